@@ -1,0 +1,78 @@
+"""What every formulation provides to the solvers: the optimality residual F(U, x, t)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..problem import Problem
+
+
+@dataclass
+class Trajectory:
+    """A rolled-out horizon, for diagnostics and logs (not used on the hot path)."""
+
+    t: np.ndarray  # (N+1,) stage times
+    q: np.ndarray  # (N+1, nq)
+    v: np.ndarray  # (N+1, nv)
+    a: np.ndarray  # (N, nv)
+    u: np.ndarray  # (N, nv) generalized torques
+    cost: float
+
+
+class Formulation(ABC):
+    """F(U, x, t) = 0 characterises the solution U of the discretised FHOCP at state x."""
+
+    name = "formulation"
+
+    def __init__(self, problem: Problem):
+        self.problem = problem
+        self.robot = problem.robot
+        self.N = problem.horizon.N
+        self._ref_cache: dict[float, tuple] = {}
+
+    #: size of U
+    dim: int
+
+    @abstractmethod
+    def residual(self, U: np.ndarray, t: float, q0: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        """F(U, x, t) for x = (q0, v0). Returns a new (dim,) array."""
+
+    @abstractmethod
+    def control(self, U: np.ndarray, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The generalized torque (nv,) to apply at state (q, v) from the solution U."""
+
+    @abstractmethod
+    def trajectory(self, U: np.ndarray, t: float, q0: np.ndarray, v0: np.ndarray) -> Trajectory:
+        """The horizon that U describes."""
+
+    def initial_guess(self) -> np.ndarray:
+        return np.zeros(self.dim)
+
+    def residual_components(self, U, t, q0, v0) -> dict[str, float]:
+        """Norms of the residual's blocks (the whole residual under ``"total"``)."""
+        F = self.residual(U, t, q0, v0)
+        return {"total": float(np.linalg.norm(F))}
+
+    # ------------------------------------------------------------------ times and references
+    def stage_times(self, t: float) -> tuple[float, np.ndarray]:
+        """``(dtau, t_i)`` with t_i = t + i dtau for i = 0..N (15)."""
+        dtau = self.problem.horizon.length(t) / self.N
+        return dtau, t + dtau * np.arange(self.N + 1)
+
+    def references(self, t: float):
+        """(dtau, stage times, stage references per term, terminal references per term), cached per t."""
+        hit = self._ref_cache.get(t)
+        if hit is not None:
+            return hit
+        dtau, ti = self.stage_times(t)
+        stage = [term.reference(ti[:-1]) for term in self.problem.stage_cost]
+        terminal = [term.reference(ti[-1:]) for term in self.problem.terminal_cost]
+        terminal = [r[0] if r.ndim == 2 else r for r in terminal]
+        if len(self._ref_cache) > 8:
+            self._ref_cache.clear()
+        out = (dtau, ti, stage, terminal)
+        self._ref_cache[t] = out
+        return out

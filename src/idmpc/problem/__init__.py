@@ -1,0 +1,8 @@
+"""Problem layer: costs, constraints, horizon."""
+
+from .constraints import EqualityConstraint, LinearEqualityConstraint, TorqueEqualityConstraint
+from .costs import Cost, CostTerm, Weight
+from .problem import Horizon, Problem, quadratic_problem
+
+__all__ = ["Cost", "CostTerm", "Weight", "EqualityConstraint", "LinearEqualityConstraint",
+           "TorqueEqualityConstraint", "Horizon", "Problem", "quadratic_problem"]

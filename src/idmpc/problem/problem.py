@@ -1,0 +1,78 @@
+"""The finite-horizon optimal control problem (FHOCP), Section 3.1.
+
+``Problem`` gathers what the user states: the robot, the stage cost L, the
+terminal cost phi, the equality constraints C, and the horizon
+T(t) = Tf (1 - exp(-alpha t)) of eq. (37) discretised in N steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..robot import Robot
+from .constraints import EqualityConstraint
+from .costs import Cost
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """``T(t) = Tf (1 - exp(-alpha t))`` (37); ``alpha=None`` keeps T = Tf."""
+
+    N: int = 30
+    Tf: float = 1.5
+    alpha: float | None = 1.0
+
+    def __post_init__(self):
+        if isinstance(self.N, bool) or not isinstance(self.N, (int, np.integer)) or self.N < 1:
+            raise ValueError(f"horizon: N must be an integer >= 1, got {self.N!r}")
+        if not (isinstance(self.Tf, (int, float, np.floating)) and math.isfinite(self.Tf) and self.Tf > 0):
+            raise ValueError(f"horizon: Tf must be a positive number, got {self.Tf!r}")
+        if self.alpha is not None and not (math.isfinite(self.alpha) and self.alpha > 0):
+            raise ValueError(f"horizon: alpha must be positive (or None for a fixed horizon), got {self.alpha!r}")
+
+    def length(self, t: float) -> float:
+        if self.alpha is None:
+            return float(self.Tf)
+        return float(self.Tf * (1.0 - math.exp(-self.alpha * t)))
+
+
+@dataclass
+class Problem:
+    """An FHOCP: minimise phi(t_N, q_N, v_N) + sum_i L(t_i, q_i, v_i, a_i, u_i) dtau (15)
+    subject to the dynamics, S̄ᵀ u_i = 0 (21) and C(t_i, ...) = 0 (22)."""
+
+    robot: Robot
+    stage_cost: Cost
+    terminal_cost: Cost
+    horizon: Horizon = field(default_factory=Horizon)
+    constraints: list[EqualityConstraint] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not isinstance(self.robot, Robot):
+            raise TypeError("robot must be an idmpc Robot")
+        if not isinstance(self.horizon, Horizon):
+            raise TypeError("horizon must be an idmpc Horizon")
+        if not self.terminal_cost.terminal:
+            self.terminal_cost = Cost(self.terminal_cost.terms, terminal=True)
+        nv = self.robot.nv
+        dims = {"q": nv, "v": nv, "a": nv, "u": nv}
+        self.stage_cost.bind(self.robot, dims)
+        self.terminal_cost.bind(self.robot, dims)
+        for c in self.constraints:
+            if not isinstance(c, EqualityConstraint):
+                raise TypeError(f"constraints must be EqualityConstraint objects, got {type(c).__name__}")
+            c.bind(self.robot)
+        self.n_constraints = sum(c.dim for c in self.constraints)
+
+
+def quadratic_problem(robot: Robot, q_ref, Qq, Qv, Qa, R, horizon: Horizon,
+                      terminal_Qq=None, terminal_Qv=None, constraints=()) -> Problem:
+    """The cost of (38)-(39): terminal 1/2|q - q_ref|²_Qq + 1/2|v|²_Qv and the stage
+    cost adding 1/2|a|²_Qa + 1/2|u|²_R."""
+    stage = Cost().configuration(Qq, q_ref).velocity(Qv).acceleration(Qa).torque(R)
+    terminal = Cost(terminal=True).configuration(Qq if terminal_Qq is None else terminal_Qq, q_ref) \
+        .velocity(Qv if terminal_Qv is None else terminal_Qv)
+    return Problem(robot, stage, terminal, horizon, list(constraints))

@@ -1,0 +1,158 @@
+"""A rigid-body robot: a Pinocchio ``Model`` and which of its joints are passive.
+
+The robot never holds a ``Data``: every consumer creates its own with
+:meth:`Robot.create_data`, as Pinocchio keeps ``Model`` and ``Data`` apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+_VECTOR_SPACE_JOINTS = (
+    "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
+    "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
+    "JointModelTranslation",
+)
+
+
+class Robot:
+    """A Pinocchio model with a passive-joint selection.
+
+    Parameters
+    ----------
+    model:
+        The Pinocchio model. It is not copied: do not modify it afterwards.
+    passive:
+        Passive joints, each a joint name (``str``) or a 0-based joint index
+        counting the model's joints without the universe (``int``). A
+        floating-base (free-flyer) joint is always passive.
+    name:
+        A label used in logs and reports.
+
+    Attributes
+    ----------
+    S_bar : ndarray, shape (nv, n_p)
+        The passive-selection matrix of eq. (9): ``S_bar.T @ u`` extracts the
+        generalized torques of the passive joints.
+    passive_dofs, actuated_dofs : ndarray of int
+        Velocity (tangent) indices of the passive and actuated degrees of freedom.
+    """
+
+    def __init__(self, model: pin.Model, passive: Iterable[int | str] = (), name: str | None = None):
+        if not isinstance(model, pin.Model):
+            raise TypeError(f"model must be a pinocchio.Model, got {type(model).__name__}")
+        if model.njoints < 2:
+            raise ValueError("the model has no joints")
+        self.model = model
+        self.name = name or model.name or "robot"
+        self.joint_names: tuple[str, ...] = tuple(model.names[1:])
+        joints = self._resolve_joints(passive)
+        self.floating_base = model.joints[1].shortname() == "JointModelFreeFlyer"
+        if self.floating_base and 1 not in joints:
+            joints = [1] + joints
+        self.passive_joints: tuple[int, ...] = tuple(sorted(set(joints)))
+        dofs: list[int] = []
+        for jid in self.passive_joints:
+            j = model.joints[jid]
+            dofs.extend(range(j.idx_v, j.idx_v + j.nv))
+        self.passive_dofs = np.array(sorted(dofs), dtype=int)
+        self.actuated_dofs = np.array([i for i in range(model.nv) if i not in set(dofs)], dtype=int)
+        if self.actuated_dofs.size == 0:
+            raise ValueError("every joint is passive: the robot has no actuator")
+        self.S_bar = np.zeros((model.nv, self.passive_dofs.size))
+        self.S_bar[self.passive_dofs, np.arange(self.passive_dofs.size)] = 1.0
+        self.S = np.zeros((self.actuated_dofs.size, model.nv))
+        self.S[np.arange(self.actuated_dofs.size), self.actuated_dofs] = 1.0
+        self.is_vector_space = all(j.shortname() in _VECTOR_SPACE_JOINTS for j in model.joints[1:])
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_urdf(cls, path: str | Path, passive: Iterable[int | str] = (), floating_base: bool = False,
+                  name: str | None = None) -> Robot:
+        """Load a URDF; ``floating_base=True`` adds a free-flyer root joint (passive)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"URDF not found: {path}")
+        if floating_base:
+            model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
+        else:
+            model = pin.buildModelFromUrdf(str(path))
+        return cls(model, passive=passive, name=name or path.stem)
+
+    @classmethod
+    def from_model(cls, model: pin.Model, passive: Iterable[int | str] = (), name: str | None = None) -> Robot:
+        return cls(model, passive=passive, name=name)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def nq(self) -> int:
+        return self.model.nq
+
+    @property
+    def nv(self) -> int:
+        return self.model.nv
+
+    @property
+    def n_passive(self) -> int:
+        return self.passive_dofs.size
+
+    @property
+    def n_actuated(self) -> int:
+        return self.actuated_dofs.size
+
+    def create_data(self) -> pin.Data:
+        return self.model.createData()
+
+    def neutral(self) -> np.ndarray:
+        return pin.neutral(self.model)
+
+    # ------------------------------------------------------------------ checks
+    def check_state(self, q, v, what: str = "state") -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(q, v)`` as float arrays, or raise ``ValueError`` naming the problem."""
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if q.shape != (self.nq,):
+            raise ValueError(f"{what}: q must have shape ({self.nq},), got {q.shape}")
+        if v.shape != (self.nv,):
+            raise ValueError(f"{what}: v must have shape ({self.nv},), got {v.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError(f"{what}: q contains NaN or inf: {q}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{what}: v contains NaN or inf: {v}")
+        return q, v
+
+    def frame_id(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            known = ", ".join(f.name for f in self.model.frames)
+            raise ValueError(f"unknown frame {name!r} in model {self.name!r}; frames: {known}")
+        return self.model.getFrameId(name)
+
+    def _resolve_joints(self, joints: Iterable[int | str]) -> list[int]:
+        if isinstance(joints, (str, int, np.integer)):
+            joints = [joints]
+        out = []
+        for j in joints:
+            if isinstance(j, str):
+                if j not in self.joint_names:
+                    raise ValueError(f"unknown joint {j!r}; joints of {self.name!r}: {', '.join(self.joint_names)}")
+                out.append(self.joint_names.index(j) + 1)
+            elif isinstance(j, (int, np.integer)) and not isinstance(j, bool):
+                if not 0 <= j < len(self.joint_names):
+                    raise ValueError(f"joint index {j} out of range: the model has {len(self.joint_names)} joints "
+                                     f"(0-based indices 0..{len(self.joint_names) - 1})")
+                out.append(int(j) + 1)
+            else:
+                raise TypeError(f"a passive joint is a name or a 0-based index, got {j!r}")
+        return out
+
+    def __repr__(self) -> str:
+        passive = [self.joint_names[j - 1] for j in self.passive_joints]
+        return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, passive={passive})"
+
+
+def as_index_list(values: Sequence[int] | None) -> list[int]:
+    return [] if values is None else [int(v) for v in values]

@@ -1,0 +1,5 @@
+"""Utilities shared across layers."""
+
+from .numdiff import numdiff
+
+__all__ = ["numdiff"]

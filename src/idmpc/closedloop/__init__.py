@@ -1,6 +1,8 @@
-"""Closed loop: plants and the simulation loop."""
+"""Closed loop: plants, the simulation loop and its log."""
 
-from .plant import Plant
+from .log import Log
 from .pinocchio_plant import PinocchioPlant
+from .plant import Plant
+from .simulate import ClosedLoopError, simulate
 
-__all__ = ["Plant", "PinocchioPlant"]
+__all__ = ["Plant", "PinocchioPlant", "Log", "simulate", "ClosedLoopError"]

@@ -45,6 +45,10 @@ class Formulation(ABC):
         """The generalized torque (nv,) to apply at state (q, v) from the solution U."""
 
     @abstractmethod
+    def first_acceleration(self, U: np.ndarray, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The planned acceleration at stage 0 (used by the delay compensation (34))."""
+
+    @abstractmethod
     def trajectory(self, U: np.ndarray, t: float, q0: np.ndarray, v0: np.ndarray) -> Trajectory:
         """The horizon that U describes."""
 

@@ -187,6 +187,9 @@ class InverseDynamicsFormulation(Formulation):
         a0 = np.ascontiguousarray(U[:self.nv])
         return pin.rnea(self.robot.model, self._data, q, v, a0).copy()
 
+    def first_acceleration(self, U, q, v):
+        return U[:self.nv].copy()
+
     def trajectory(self, U, t, q0, v0):
         N = self.N
         a, nu, mu = self.unpack(U)

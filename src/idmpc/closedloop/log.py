@@ -1,0 +1,86 @@
+"""The log of a closed-loop run: one dataclass, saved as .npz. Plots only read logs."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class Log:
+    """Time histories of a closed-loop run, one row per controller update.
+
+    ``q, v`` are the measured states the controller saw at ``t``; ``u`` the torque
+    it commanded (nv, passive components included: the planned passive torque);
+    ``u_applied`` the generalized torque the plant's actuators really produced;
+    ``optimality_error`` |F| at each update; ``update_time`` the wall time of
+    each update in seconds.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    u_applied: np.ndarray
+    optimality_error: np.ndarray
+    update_time: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the log to ``path`` (.npz) atomically: a reader never sees half a file."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {k: getattr(self, k) for k in ("t", "q", "v", "u", "u_applied", "optimality_error", "update_time")}
+        arrays.update({f"extra__{k}": np.asarray(v) for k, v in self.extra.items()})
+        arrays["meta_json"] = np.array(json.dumps(self.meta, default=_json_default))
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Log:
+        with np.load(path, allow_pickle=False) as z:
+            extra = {k[len("extra__"):]: z[k] for k in z.files if k.startswith("extra__")}
+            meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
+            return cls(t=z["t"], q=z["q"], v=z["v"], u=z["u"], u_applied=z["u_applied"],
+                       optimality_error=z["optimality_error"], update_time=z["update_time"],
+                       extra=extra, meta=meta)
+
+
+class LogRecorder:
+    """Preallocated rows, filled one update at a time; ``to_log`` keeps the rows written."""
+
+    def __init__(self, n: int, nq: int, nv: int, extra: dict[str, tuple] | None = None):
+        self.k = 0
+        self.t = np.full(n, np.nan)
+        self.q = np.full((n, nq), np.nan)
+        self.v = np.full((n, nv), np.nan)
+        self.u = np.full((n, nv), np.nan)
+        self.u_applied = np.full((n, nv), np.nan)
+        self.optimality_error = np.full(n, np.nan)
+        self.update_time = np.full(n, np.nan)
+        self.extra = {k: np.full((n,) + tuple(shape), np.nan) for k, shape in (extra or {}).items()}
+
+    def to_log(self, meta: dict | None = None) -> Log:
+        k = self.k
+        return Log(t=self.t[:k].copy(), q=self.q[:k].copy(), v=self.v[:k].copy(), u=self.u[:k].copy(),
+                   u_applied=self.u_applied[:k].copy(), optimality_error=self.optimality_error[:k].copy(),
+                   update_time=self.update_time[:k].copy(), extra={n: a[:k].copy() for n, a in self.extra.items()},
+                   meta=dict(meta or {}))
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    return str(o)

@@ -1,0 +1,479 @@
+"""A plant simulated by MuJoCo.
+
+:func:`mjmodel_from_robot` mirrors the kinematic tree of a Pinocchio model in a
+``mujoco.MjModel`` (same joint placements, axes, body inertias and gravity, no
+damping, friction or collisions, motors only on the actuated degrees of
+freedom). :class:`MujocoPlant` drives any MuJoCo model whose joints carry the
+Pinocchio joint names, converting states between the two conventions:
+
+==============  ===================================  ==========================================
+joint           Pinocchio ``q`` / ``v``              MuJoCo ``qpos`` / ``qvel``
+==============  ===================================  ==========================================
+free flyer      ``[p, qx qy qz qw]``                 ``[p, qw qx qy qz]``
+                ``[R^T dp/dt, omega_local]``         ``[dp/dt (world), omega_local]``
+hinge / slide   angle / displacement                 same
+==============  ===================================  ==========================================
+
+Generalized forces on a free joint follow the velocity map (the linear part is
+rotated the same way), so power is the same in both conventions.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from ..robot import Robot  # noqa: E402
+from .plant import Plant  # noqa: E402
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["mjmodel_from_robot", "MujocoPlant", "INTEGRATORS"]
+
+#: integrator names accepted by :func:`mjmodel_from_robot` and :class:`MujocoPlant`
+INTEGRATORS = {
+    "euler": mujoco.mjtIntegrator.mjINT_EULER,
+    "rk4": mujoco.mjtIntegrator.mjINT_RK4,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+}
+_INTEGRATOR_NAMES = {
+    int(mujoco.mjtIntegrator.mjINT_EULER): "Euler",
+    int(mujoco.mjtIntegrator.mjINT_RK4): "RK4",
+    int(mujoco.mjtIntegrator.mjINT_IMPLICIT): "implicit",
+    int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): "implicitfast",
+}
+
+_AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0),
+         "JointModelPX": (1.0, 0.0, 0.0), "JointModelPY": (0.0, 1.0, 0.0), "JointModelPZ": (0.0, 0.0, 1.0)}
+_REVOLUTE = ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned")
+_PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
+
+#: largest offscreen image the models built here can render
+MAX_RENDER_SIZE = (1920, 1080)
+
+
+def integrator_enum(integrator: str) -> mujoco.mjtIntegrator:
+    """The MuJoCo integrator of a name (``"Euler"``, ``"RK4"``, ``"implicit"``, ``"implicitfast"``)."""
+    if not isinstance(integrator, str) or integrator.lower() not in INTEGRATORS:
+        raise ValueError(f"unknown MuJoCo integrator {integrator!r}; "
+                         f"choose one of {', '.join(_INTEGRATOR_NAMES.values())}")
+    return INTEGRATORS[integrator.lower()]
+
+
+def _check_timestep(timestep: float) -> float:
+    timestep = float(timestep)
+    if not np.isfinite(timestep) or timestep <= 0:
+        raise ValueError(f"timestep must be positive, got {timestep}")
+    return timestep
+
+
+def se3_to_pos_quat(placement: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    """Position and MuJoCo quaternion ``[w x y z]`` of a Pinocchio placement."""
+    xyzw = pin.Quaternion(placement.rotation).coeffs()
+    quat = np.array([xyzw[3], xyzw[0], xyzw[1], xyzw[2]])
+    return placement.translation.copy(), quat / np.linalg.norm(quat)
+
+
+def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "RK4") -> mujoco.MjModel:
+    """Build a MuJoCo model mirroring the Pinocchio kinematic tree of ``robot``.
+
+    Each Pinocchio joint becomes a MuJoCo body placed at the joint placement,
+    carrying a hinge (``RX``/``RY``/``RZ``/``RevoluteUnaligned``) or slide
+    (``PX``/``PY``/``PZ``/``PrismaticUnaligned``) joint of the same name and axis
+    and the joint's spatial inertia (mass, centre of mass, full inertia matrix).
+    A free-flyer root joint with identity placement becomes a free joint.
+    Gravity is ``model.gravity``; joints have no damping, friction or limits
+    (Pinocchio's ABA has none) and ``model.armature`` is copied (ABA uses it).
+    Geoms are visual only: no contact at all (the arm swings through itself).
+    Motors, gear 1 and unlimited range, sit only on ``robot.actuated_dofs``.
+
+    Raises ``ValueError`` for any other joint type.
+    """
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be an idmpc Robot, got {type(robot).__name__}")
+    timestep = _check_timestep(timestep)
+    integ = integrator_enum(integrator)
+    model = robot.model
+
+    spec = mujoco.MjSpec()
+    spec.modelname = robot.name
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.compiler.autolimits = False
+    spec.option.timestep = timestep
+    spec.option.integrator = integ
+    spec.option.gravity = np.asarray(model.gravity.linear, dtype=float).copy()
+    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
+    spec.worldbody.add_light(name="top", pos=[0.0, -2.0, 6.0], dir=[0.0, 0.3, -1.0],
+                             type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.7, 0.7, 0.7])
+
+    # children positions, for the visual capsules
+    children: dict[int, list[np.ndarray]] = {j: [] for j in range(model.njoints)}
+    for j in range(1, model.njoints):
+        children[model.parents[j]].append(model.jointPlacements[j].translation.copy())
+    for frame in model.frames:
+        if frame.type == pin.FrameType.OP_FRAME and frame.parentJoint > 0:
+            children[frame.parentJoint].append(frame.placement.translation.copy())
+
+    bodies = {0: spec.worldbody}
+    actuated = set(int(i) for i in robot.actuated_dofs)
+    colors = ([0.85, 0.45, 0.1, 1.0], [0.25, 0.45, 0.8, 1.0])
+    for j in range(1, model.njoints):
+        jm = model.joints[j]
+        kind = jm.shortname()
+        name = model.names[j]
+        parent = bodies[model.parents[j]]
+        placement = model.jointPlacements[j]
+        inertia = model.inertias[j]
+        if kind == "JointModelFreeFlyer":
+            if model.parents[j] != 0 or not placement.isIdentity(1e-12):
+                raise ValueError(f"joint {name!r}: a free flyer is supported only as the root joint with an "
+                                 "identity placement")
+        elif kind not in _REVOLUTE + _PRISMATIC:
+            raise ValueError(f"joint {name!r} has type {kind}, which mjmodel_from_robot does not support; "
+                             f"supported: {', '.join(_REVOLUTE + _PRISMATIC)} and a root free flyer")
+        pos, quat = se3_to_pos_quat(placement)
+        body = parent.add_body(name=name, pos=pos, quat=quat)
+        mass = float(inertia.mass)
+        if mass > 0.0:
+            body.mass = mass
+            body.ipos = np.asarray(inertia.lever, dtype=float).copy()
+            I = np.asarray(inertia.inertia, dtype=float)  # noqa: E741 - about the centre of mass
+            body.fullinertia = [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
+            body.explicitinertial = True
+        if kind == "JointModelFreeFlyer":
+            body.add_freejoint(name=name)
+        else:
+            axis = _AXES.get(kind)
+            if axis is None:
+                axis = np.asarray(jm.extract().axis, dtype=float)
+                axis = axis / np.linalg.norm(axis)
+            jtype = mujoco.mjtJoint.mjJNT_HINGE if kind in _REVOLUTE else mujoco.mjtJoint.mjJNT_SLIDE
+            body.add_joint(name=name, type=jtype, axis=np.asarray(axis, dtype=float),
+                           limited=mujoco.mjtLimited.mjLIMITED_FALSE,
+                           actfrclimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+                           armature=float(model.armature[jm.idx_v]))
+            if jm.idx_v in actuated:
+                spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                                  gear=[1.0, 0, 0, 0, 0, 0],
+                                  ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+                                  forcelimited=mujoco.mjtLimited.mjLIMITED_FALSE)
+        _add_link_visual(body, children[j], inertia, colors[(j - 1) % 2], name)
+        bodies[j] = body
+    mjmodel = spec.compile()
+    logger.debug("built MuJoCo model %r: nq=%d nv=%d nu=%d", robot.name, mjmodel.nq, mjmodel.nv, mjmodel.nu)
+    return mjmodel
+
+
+def _add_link_visual(body, ends: list[np.ndarray], inertia: pin.Inertia, rgba, name: str) -> None:
+    """Visual-only geoms: a sphere at the joint and a capsule to each child joint (or to 2x the CoM)."""
+    lever = np.asarray(inertia.lever, dtype=float)
+    targets = [e for e in ends if np.linalg.norm(e) > 1e-6]
+    if not targets and np.linalg.norm(lever) > 1e-6:
+        targets = [2.0 * lever]
+    size = max([np.linalg.norm(t) for t in targets] + [0.1])
+    radius = min(0.05, max(0.01, 0.05 * size))
+    common = dict(contype=0, conaffinity=0, group=1, density=0.0)
+    body.add_geom(name=f"{name}_joint", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[1.3 * radius, 0, 0],
+                  rgba=[0.2, 0.2, 0.2, 1.0], **common)
+    for k, t in enumerate(targets):
+        body.add_geom(name=f"{name}_link{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                      fromto=[0.0, 0.0, 0.0, *t], size=[radius, 0, 0], rgba=rgba, **common)
+
+
+class _FreeMap:
+    """Index map of one free-flyer joint."""
+
+    __slots__ = ("pin_q", "pin_v", "mj_q", "mj_v")
+
+    def __init__(self, pin_q: int, pin_v: int, mj_q: int, mj_v: int):
+        self.pin_q, self.pin_v, self.mj_q, self.mj_v = pin_q, pin_v, mj_q, mj_v
+
+
+class MujocoPlant(Plant):
+    """A plant stepped by ``mujoco.mj_step``.
+
+    Parameters
+    ----------
+    robot:
+        The idmpc robot; its Pinocchio joint names must name the MuJoCo joints.
+    timestep, integrator:
+        MuJoCo's step and integrator. ``None`` keeps those of ``mjmodel``, or
+        ``5e-4`` s and ``"RK4"`` when the model is built here.
+    mjmodel:
+        A MuJoCo model to drive (e.g. a contact model); by default one is built
+        by :func:`mjmodel_from_robot`. It is copied, not modified.
+    contact_settings:
+        Description of the contact model, reported by :meth:`describe`.
+
+    The torque ``u`` of :meth:`step` (size ``nv``, Pinocchio order) is held for
+    the whole duration; only its actuated components reach the motors, and
+    :attr:`applied_tau` is MuJoCo's ``qfrc_actuator`` in Pinocchio's order.
+    MuJoCo's automatic reset on divergence is disabled: a diverging simulation
+    raises ``RuntimeError`` instead of silently restarting.
+    """
+
+    name = "mujoco"
+
+    def __init__(self, robot: Robot, timestep: float | None = None, integrator: str | None = None,
+                 mjmodel: mujoco.MjModel | None = None, contact_settings: dict | None = None):
+        super().__init__(robot)
+        if mjmodel is None:
+            mjmodel = mjmodel_from_robot(robot, 5e-4 if timestep is None else timestep,
+                                         "RK4" if integrator is None else integrator)
+        else:
+            if not isinstance(mjmodel, mujoco.MjModel):
+                raise TypeError(f"mjmodel must be a mujoco.MjModel, got {type(mjmodel).__name__}")
+            mjmodel = copy.deepcopy(mjmodel)
+            if timestep is not None:
+                mjmodel.opt.timestep = _check_timestep(timestep)
+            if integrator is not None:
+                mjmodel.opt.integrator = integrator_enum(integrator)
+        mjmodel.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        self.mjmodel = mjmodel
+        self.mjdata = mujoco.MjData(mjmodel)
+        self.timestep = float(mjmodel.opt.timestep)
+        self.integrator = _INTEGRATOR_NAMES.get(int(mjmodel.opt.integrator), str(mjmodel.opt.integrator))
+        self.contact_settings = None if contact_settings is None else dict(contact_settings)
+        self._build_maps()
+        self._renderer: mujoco.Renderer | None = None
+        self._camera: mujoco.MjvCamera | None = None
+        self.reset(robot.neutral(), np.zeros(robot.nv))
+
+    # ------------------------------------------------------------------ index maps
+    def _build_maps(self) -> None:
+        model, mj = self.robot.model, self.mjmodel
+        if mj.nq != model.nq or mj.nv != model.nv:
+            raise ValueError(f"MuJoCo model has nq={mj.nq}, nv={mj.nv}; robot {self.robot.name!r} has "
+                             f"nq={model.nq}, nv={model.nv}")
+        free_joints = [j for j in range(mj.njnt) if mj.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        pin_q, pin_v, mj_q, mj_v = [], [], [], []
+        self._free: list[_FreeMap] = []
+        used = set()
+        for j in range(1, model.njoints):
+            jm, name = model.joints[j], model.names[j]
+            kind = jm.shortname()
+            jid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0 and kind == "JointModelFreeFlyer" and len(free_joints) == 1:
+                jid = free_joints[0]
+            if jid < 0:
+                raise ValueError(f"the MuJoCo model has no joint named {name!r}")
+            jtype = mj.jnt_type[jid]
+            if kind == "JointModelFreeFlyer":
+                if jtype != mujoco.mjtJoint.mjJNT_FREE:
+                    raise ValueError(f"joint {name!r} is a free flyer in Pinocchio but not free in MuJoCo")
+                self._free.append(_FreeMap(jm.idx_q, jm.idx_v, mj.jnt_qposadr[jid], mj.jnt_dofadr[jid]))
+            elif kind in _REVOLUTE + _PRISMATIC:
+                expected = mujoco.mjtJoint.mjJNT_HINGE if kind in _REVOLUTE else mujoco.mjtJoint.mjJNT_SLIDE
+                if jtype != expected:
+                    raise ValueError(f"joint {name!r} is {kind} in Pinocchio but MuJoCo type {jtype}")
+                pin_q.append(jm.idx_q)
+                pin_v.append(jm.idx_v)
+                mj_q.append(mj.jnt_qposadr[jid])
+                mj_v.append(mj.jnt_dofadr[jid])
+            else:
+                raise ValueError(f"joint {name!r} has type {kind}, which MujocoPlant does not map")
+            used.add(jid)
+        if len(used) != mj.njnt:
+            extra = [mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_JOINT, k) for k in range(mj.njnt) if k not in used]
+            raise ValueError(f"MuJoCo joints without a Pinocchio counterpart: {extra}")
+        self._pin_q, self._pin_v = np.array(pin_q, dtype=int), np.array(pin_v, dtype=int)
+        self._mj_q, self._mj_v = np.array(mj_q, dtype=int), np.array(mj_v, dtype=int)
+        # actuators: pinocchio dof and gear of each
+        dof_to_pin = np.full(mj.nv, -1, dtype=int)
+        dof_to_pin[self._mj_v] = self._pin_v
+        act_dofs, gears = [], []
+        for a in range(mj.nu):
+            aname = mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_ACTUATOR, a)
+            if mj.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+                raise ValueError(f"actuator {aname!r}: only joint transmissions are supported")
+            dof = dof_to_pin[mj.jnt_dofadr[mj.actuator_trnid[a, 0]]]
+            if dof < 0 or dof in set(int(i) for i in self.robot.passive_dofs):
+                raise ValueError(f"actuator {aname!r} drives a passive degree of freedom")
+            if (mj.actuator_gaintype[a] != mujoco.mjtGain.mjGAIN_FIXED
+                    or mj.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE
+                    or mj.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE):
+                raise ValueError(f"actuator {aname!r} is not a plain motor")
+            act_dofs.append(dof)
+            gears.append(mj.actuator_gear[a, 0] * mj.actuator_gainprm[a, 0])
+        missing = sorted(set(int(i) for i in self.robot.actuated_dofs) - set(act_dofs))
+        if missing or len(set(act_dofs)) != len(act_dofs):
+            raise ValueError(f"each actuated dof needs exactly one motor; missing dofs {missing}, "
+                             f"motor dofs {act_dofs}")
+        self._act_pin_dofs = np.array(act_dofs, dtype=int)
+        self._act_scale = 1.0 / np.array(gears, dtype=float)
+
+    # ------------------------------------------------------------------ conversions
+    def to_mujoco(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """``(qpos, qvel)`` of the Pinocchio state ``(q, v)``."""
+        q = np.asarray(q, dtype=float)
+        v = np.asarray(v, dtype=float)
+        qpos = np.empty(self.mjmodel.nq)
+        qvel = np.empty(self.mjmodel.nv)
+        qpos[self._mj_q] = q[self._pin_q]
+        qvel[self._mj_v] = v[self._pin_v]
+        for f in self._free:
+            xyzw = q[f.pin_q + 3:f.pin_q + 7]
+            qpos[f.mj_q:f.mj_q + 3] = q[f.pin_q:f.pin_q + 3]
+            qpos[f.mj_q + 3] = xyzw[3]
+            qpos[f.mj_q + 4:f.mj_q + 7] = xyzw[:3]
+            R = pin.Quaternion(xyzw).toRotationMatrix()
+            qvel[f.mj_v:f.mj_v + 3] = R @ v[f.pin_v:f.pin_v + 3]
+            qvel[f.mj_v + 3:f.mj_v + 6] = v[f.pin_v + 3:f.pin_v + 6]
+        return qpos, qvel
+
+    def from_mujoco(self, qpos, qvel) -> tuple[np.ndarray, np.ndarray]:
+        """Pinocchio ``(q, v)`` of the MuJoCo state ``(qpos, qvel)``."""
+        qpos = np.asarray(qpos, dtype=float)
+        qvel = np.asarray(qvel, dtype=float)
+        q = np.empty(self.robot.nq)
+        v = np.empty(self.robot.nv)
+        q[self._pin_q] = qpos[self._mj_q]
+        v[self._pin_v] = qvel[self._mj_v]
+        for f in self._free:
+            wxyz = qpos[f.mj_q + 3:f.mj_q + 7]
+            q[f.pin_q:f.pin_q + 3] = qpos[f.mj_q:f.mj_q + 3]
+            q[f.pin_q + 3:f.pin_q + 6] = wxyz[1:]
+            q[f.pin_q + 6] = wxyz[0]
+            R = pin.Quaternion(q[f.pin_q + 3:f.pin_q + 7]).toRotationMatrix()
+            v[f.pin_v:f.pin_v + 3] = R.T @ qvel[f.mj_v:f.mj_v + 3]
+            v[f.pin_v + 3:f.pin_v + 6] = qvel[f.mj_v + 3:f.mj_v + 6]
+        return q, v
+
+    def force_from_mujoco(self, qfrc, qpos=None) -> np.ndarray:
+        """Pinocchio generalized force of a MuJoCo one (same power on the same motion)."""
+        qfrc = np.asarray(qfrc, dtype=float)
+        qpos = self.mjdata.qpos if qpos is None else np.asarray(qpos, dtype=float)
+        tau = np.zeros(self.robot.nv)
+        tau[self._pin_v] = qfrc[self._mj_v]
+        for f in self._free:
+            w, x, y, z = qpos[f.mj_q + 3:f.mj_q + 7]
+            R = pin.Quaternion(w, x, y, z).toRotationMatrix()
+            tau[f.pin_v:f.pin_v + 3] = R.T @ qfrc[f.mj_v:f.mj_v + 3]
+            tau[f.pin_v + 3:f.pin_v + 6] = qfrc[f.mj_v + 3:f.mj_v + 6]
+        return tau
+
+    # ------------------------------------------------------------------ Plant API
+    def reset(self, q, v, time: float = 0.0) -> None:
+        q, v = self.robot.check_state(q, v, "plant reset")
+        q = q.copy()
+        for f in self._free:
+            n = np.linalg.norm(q[f.pin_q + 3:f.pin_q + 7])
+            if abs(n - 1.0) > 1e-3:
+                raise ValueError(f"plant reset: the base quaternion has norm {n}, expected 1")
+            q[f.pin_q + 3:f.pin_q + 7] /= n
+        d = self.mjdata
+        mujoco.mj_resetData(self.mjmodel, d)
+        d.qpos[:], d.qvel[:] = self.to_mujoco(q, v)
+        d.time = float(time)
+        mujoco.mj_forward(self.mjmodel, d)
+        self.time = float(time)
+        self.applied_tau = np.zeros(self.robot.nv)
+
+    def step(self, u, duration: float) -> None:
+        u = self._check_torque(u)
+        duration = float(duration)
+        if not np.isfinite(duration) or duration <= 0:
+            raise ValueError(f"duration must be positive, got {duration}")
+        n = int(round(duration / self.timestep))
+        if n < 1 or abs(n * self.timestep - duration) > 1e-9:
+            raise ValueError(f"duration {duration} s is not a multiple of the MuJoCo timestep {self.timestep} s")
+        m, d = self.mjmodel, self.mjdata
+        d.ctrl[:] = u[self._act_pin_dofs] * self._act_scale
+        bad = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        warnings_before = int(d.warning[bad].number)
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+        if (int(d.warning[bad].number) != warnings_before
+                or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))):
+            raise RuntimeError(f"MuJoCo simulation diverged between t={self.time:.6g} s and "
+                               f"t={self.time + duration:.6g} s")
+        self.applied_tau = self.force_from_mujoco(d.qfrc_actuator)
+        self.time += duration
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.from_mujoco(self.mjdata.qpos, self.mjdata.qvel)
+
+    def describe(self) -> dict:
+        opt = self.mjmodel.opt
+        out = {"plant": self.name, "timestep": self.timestep, "integrator": self.integrator}
+        contacts = not (opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)) and any(
+            self.mjmodel.geom_contype[g] or self.mjmodel.geom_conaffinity[g] for g in range(self.mjmodel.ngeom))
+        out["contacts"] = bool(contacts)
+        if contacts:
+            out["solver"] = {
+                "solver": mujoco.mjtSolver(opt.solver).name,
+                "cone": mujoco.mjtCone(opt.cone).name,
+                "iterations": int(opt.iterations),
+                "tolerance": float(opt.tolerance),
+                "noslip_iterations": int(opt.noslip_iterations),
+                "noslip_tolerance": float(opt.noslip_tolerance),
+                "impratio": float(opt.impratio),
+            }
+        if self.contact_settings is not None:
+            out["contact_settings"] = dict(self.contact_settings)
+        return out
+
+    # ------------------------------------------------------------------ rendering
+    def default_camera(self) -> mujoco.MjvCamera:
+        """A free camera looking at the robot: side view of a fixed base, 3/4 view following a floating base."""
+        m, d = self.mjmodel, self.mjdata
+        cam = mujoco.MjvCamera()
+        mujoco.mjv_defaultFreeCamera(m, cam)
+        root = 1 if m.nbody > 1 else 0
+        floating = bool(self._free)
+        reach = 0.0
+        for g in range(m.ngeom):
+            if m.geom_bodyid[g] == 0 or m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+                continue
+            reach = max(reach, np.linalg.norm(d.geom_xpos[g] - d.xpos[root]) + m.geom_rbound[g])
+        reach = max(reach, 0.3)
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.lookat[:] = d.xpos[root]
+        if floating:
+            cam.distance, cam.azimuth, cam.elevation = 2.2 * reach, 135.0, -20.0
+        else:
+            cam.distance, cam.azimuth, cam.elevation = 2.6 * reach, 90.0, -5.0
+        return cam
+
+    def render(self, width: int = 640, height: int = 480, camera=None) -> np.ndarray:
+        """Render the current state offscreen: an ``(height, width, 3)`` ``uint8`` image.
+
+        ``camera`` is ``None`` (default free camera, see :meth:`default_camera`), a
+        camera name or id of the model, or a ``mujoco.MjvCamera``.
+        """
+        width, height = int(width), int(height)
+        if width < 1 or height < 1:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        vis = self.mjmodel.vis.global_
+        if width > vis.offwidth or height > vis.offheight:
+            vis.offwidth, vis.offheight = max(width, vis.offwidth), max(height, vis.offheight)
+            self._close_renderer()
+        r = self._renderer
+        if r is None or r.width != width or r.height != height:
+            self._close_renderer()
+            r = self._renderer = mujoco.Renderer(self.mjmodel, height=height, width=width)
+        if camera is None:
+            if self._camera is None:
+                self._camera = self.default_camera()
+            elif self._free:  # follow the floating base
+                self._camera.lookat[:] = self.mjdata.xpos[1]
+            camera = self._camera
+        r.update_scene(self.mjdata, camera=camera)
+        return r.render().copy()
+
+    def _close_renderer(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def close(self) -> None:
+        self._close_renderer()

@@ -1,0 +1,90 @@
+"""The closed loop: controller and plant, one sampling period at a time."""
+
+from __future__ import annotations
+
+import logging
+import time as _time
+
+import numpy as np
+
+from ..solver import SolverDivergedError
+from .log import Log, LogRecorder
+from .plant import Plant
+
+log = logging.getLogger(__name__)
+
+
+class ClosedLoopError(RuntimeError):
+    """The controller failed during a closed-loop run; ``log`` holds the run so far."""
+
+    def __init__(self, message: str, log: Log, cause: Exception | None = None):
+        super().__init__(message)
+        self.log = log
+        self.cause = cause
+
+
+def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period: float,
+             t0: float = 0.0, progress: bool = False, meta: dict | None = None,
+             on_step=None) -> Log:
+    """Run ``controller`` on ``plant`` from (q0, v0) for ``duration`` seconds.
+
+    ``controller`` has ``init(t, q, v)``, ``update(t, q, v) -> u`` (nv torques) and,
+    after each update, ``info.residual_norm`` (the optimality error). The
+    controller only sees the plant's measured state. With ``progress``, a tqdm
+    bar shows simulated time. ``on_step(k, plant)`` is called after each step
+    (for rendering videos).
+
+    If the controller diverges, raises :class:`ClosedLoopError` carrying the
+    log of the run so far (``error.log``): nothing computed is lost.
+    """
+    if not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be positive, got {duration}")
+    if not (np.isfinite(sampling_period) and sampling_period > 0):
+        raise ValueError(f"sampling period must be positive, got {sampling_period}")
+    robot = plant.robot
+    q0, v0 = robot.check_state(q0, v0, "initial state")
+    n = int(round(duration / sampling_period))
+    rec = LogRecorder(n, robot.nq, robot.nv, extra={"planned_passive_torque": (robot.n_passive,),
+                                                    "gmres_residual": ()})
+    meta = dict(meta or {})
+    meta.setdefault("plant", plant.describe())
+    plant.reset(q0, v0, t0)
+    controller.init(t0, q0, v0)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="upd", desc=f"closed loop ({plant.name})", mininterval=0.5, leave=False)
+    passive = robot.passive_dofs
+    clock = _time.perf_counter
+    try:
+        for k in range(n):
+            t = t0 + k * sampling_period
+            q, v = plant.state()
+            start = clock()
+            u = controller.update(t, q, v)
+            elapsed = clock() - start
+            plant.step(u, sampling_period)
+            rec.t[k] = t
+            rec.q[k] = q
+            rec.v[k] = v
+            rec.u[k] = u
+            rec.u_applied[k] = plant.applied_tau
+            rec.optimality_error[k] = controller.info.residual_norm
+            rec.update_time[k] = elapsed
+            rec.extra["planned_passive_torque"][k] = u[passive]
+            rec.extra["gmres_residual"][k] = controller.info.gmres_residual
+            rec.k = k + 1
+            if on_step is not None:
+                on_step(k, plant)
+            if bar is not None:
+                bar.update(1)
+            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+                raise SolverDivergedError(f"the plant state is not finite at t = {t:.4f} s", time=t, update=k)
+    except SolverDivergedError as e:
+        meta["failure"] = str(e)
+        run = rec.to_log(meta)
+        raise ClosedLoopError(str(e), run, e) from e
+    finally:
+        if bar is not None:
+            bar.close()
+    return rec.to_log(meta)

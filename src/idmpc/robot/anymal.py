@@ -1,0 +1,113 @@
+"""ANYmal B (Section 4.3) from example-robot-data's URDF.
+
+example-robot-data 6.0 is installed as a cmeel package without a Python
+loader: its files live under ``<site-packages>/cmeel.prefix/share/example-robot-data``.
+Only the kinematics and inertias are loaded (no geometry, so the ``package://``
+meshes are not needed).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .robot import Robot
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["anymal_urdf_path", "anymal", "standing_configuration", "FOOT_FRAMES", "LEGS", "JOINT_NAMES",
+           "STANDING_JOINTS", "FOOT_RADIUS"]
+
+_URDF_RELATIVE = Path("share/example-robot-data/robots/anymal_b_simple_description/robots/anymal.urdf")
+
+#: legs in Pinocchio's joint order
+LEGS = ("LF", "LH", "RF", "RH")
+#: the 12 leg joints in Pinocchio's order (each leg: HAA, HFE, KFE)
+JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEGS for j in ("HAA", "HFE", "KFE"))
+#: the foot frames, the controller's contact points
+FOOT_FRAMES = ("LF_FOOT", "LH_FOOT", "RF_FOOT", "RH_FOOT")
+#: joint reference of Table 3 (LF, LH, RF, RH; each HAA, HFE, KFE)
+STANDING_JOINTS = np.array([0.0315, 0.4, -0.806, 0.0315, -0.4, 0.806,
+                            -0.0315, 0.4, -0.806, -0.0315, -0.4, 0.806])
+STANDING_JOINTS.setflags(write=False)
+#: radius of the MuJoCo plant's contact spheres, centred at the foot frames
+FOOT_RADIUS = 0.01
+
+
+def anymal_urdf_path() -> Path:
+    """Path of example-robot-data's ``anymal.urdf`` (ANYmal B, simple description)."""
+    roots: list[Path] = []
+    spec = importlib.util.find_spec("cmeel")
+    if spec is not None and spec.submodule_search_locations:
+        for loc in spec.submodule_search_locations:
+            roots.append(Path(loc).parent / "cmeel.prefix")
+    for entry in sys.path:
+        if entry:
+            roots.append(Path(entry) / "cmeel.prefix")
+    roots.append(Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
+                 / "site-packages" / "cmeel.prefix")
+    tried = []
+    for root in roots:
+        path = root / _URDF_RELATIVE
+        if path.is_file():
+            return path
+        if str(path) not in tried:
+            tried.append(str(path))
+    raise FileNotFoundError(
+        "ANYmal URDF of example-robot-data not found; install it with `pip install example-robot-data` "
+        "(6.x, a cmeel package). Looked for:\n  " + "\n  ".join(tried))
+
+
+def anymal(name: str = "anymal") -> Robot:
+    """ANYmal B with a free-flyer base (passive) and 12 actuated leg joints.
+
+    Pinocchio orders the joints LF, LH, RF, RH, each HAA, HFE, KFE; this is
+    checked, as the rest of idmpc (Table 3's reference) relies on it.
+    """
+    robot = Robot.from_urdf(anymal_urdf_path(), floating_base=True, name=name)
+    joints = robot.joint_names[1:]
+    if robot.joint_names[0] != "root_joint" or joints != JOINT_NAMES:
+        raise RuntimeError(f"unexpected ANYmal joint order {robot.joint_names}; expected root_joint, "
+                           f"{', '.join(JOINT_NAMES)}")
+    for frame in FOOT_FRAMES:
+        robot.frame_id(frame)  # raises if absent
+    if robot.nq != 19 or robot.nv != 18:
+        raise RuntimeError(f"unexpected ANYmal sizes nq={robot.nq}, nv={robot.nv}")
+    return robot
+
+
+@lru_cache(maxsize=1)
+def _default_robot() -> Robot:
+    return anymal()
+
+
+def standing_configuration(base_height: float | None = None, foot_radius: float = FOOT_RADIUS,
+                           robot: Robot | None = None) -> np.ndarray:
+    """Standing configuration ``q`` (19): identity base orientation, legs at :data:`STANDING_JOINTS`.
+
+    The base is at ``base_height`` if given, else at the height putting the foot
+    frames (their mean height: the pose is symmetric) ``foot_radius`` above the
+    floor ``z = 0``, i.e. the contact spheres of the plant just touching it.
+    """
+    robot = _default_robot() if robot is None else robot
+    q = pin.neutral(robot.model)
+    q[:7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    q[7:] = STANDING_JOINTS
+    if base_height is None:
+        if not np.isfinite(foot_radius) or foot_radius < 0:
+            raise ValueError(f"foot_radius must be non-negative, got {foot_radius}")
+        data = robot.create_data()
+        pin.framesForwardKinematics(robot.model, data, q)
+        z = [data.oMf[robot.frame_id(f)].translation[2] for f in FOOT_FRAMES]
+        base_height = float(foot_radius - np.mean(z))
+        logger.debug("standing base height %.6f m (foot heights %s)", base_height, z)
+    elif not np.isfinite(base_height):
+        raise ValueError(f"base_height must be finite, got {base_height}")
+    q[2] = float(base_height)
+    return q

@@ -1,0 +1,254 @@
+"""C/GMRES (Ohtsuka 2004) on any :class:`~idmpc.formulation.Formulation`.
+
+Continuation (35)-(36): instead of solving F(U, x, t) = 0 at every sampling time,
+track its solution with
+
+    dF/dU · U̇ = -dF/dx · ẋ - dF/dt - zeta F,        U(t + Δt) = U(t) + U̇ Δt,
+
+where the products with the Jacobians are forward differences with increment h
+and U̇ comes from kmax GMRES iterations, warm-started at the previous U̇. One
+update costs kmax + 3 evaluations of F.
+
+The solver follows jaxopt's shape: :meth:`CGMRES.init` returns the starting
+state (Newton-GMRES at t0), :meth:`CGMRES.update` advances one sampling period
+and returns the torque to apply, :meth:`CGMRES.solve` converges the FHOCP at a
+fixed state and time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from ..formulation import Formulation
+from .gmres import gmres
+
+log = logging.getLogger(__name__)
+
+
+class SolverDivergedError(RuntimeError):
+    """The solution blew up: NaN, or an optimality error above the stated bound."""
+
+    def __init__(self, message: str, time: float | None = None, update: int | None = None,
+                 residual_norm: float | None = None):
+        super().__init__(message)
+        self.time, self.update, self.residual_norm = time, update, residual_norm
+
+
+@dataclass(frozen=True)
+class CGMRESSettings:
+    """Settings of C/GMRES, validated on construction.
+
+    kmax: GMRES iterations per update. h: forward-difference increment.
+    sampling_period: Δt of (36). zeta: stabilisation of (35), default 1 / Δt.
+    delay_compensation: apply (34) with t_app - t = ``delay`` (default one period).
+    init_tol / init_max_iter: Newton-GMRES of the initial solution at t0, stopped
+    when |F| <= init_tol. max_residual: |F| above which an update raises
+    :class:`SolverDivergedError`.
+    """
+
+    kmax: int = 5
+    h: float = 1e-8
+    sampling_period: float = 1e-3
+    zeta: float | None = None
+    delay_compensation: bool = False
+    delay: float | None = None
+    init_tol: float = 1e-8
+    init_max_iter: int = 50
+    max_residual: float = 1e6
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"C/GMRES settings: {name} {why}, got {getattr(self, name)!r}")
+        if isinstance(self.kmax, bool) or not isinstance(self.kmax, (int, np.integer)) or self.kmax < 1:
+            bad("kmax", "must be an integer >= 1")
+        for name in ("h", "sampling_period", "init_tol", "max_residual"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
+                bad(name, "must be a positive number")
+        if self.zeta is not None and not (math.isfinite(self.zeta) and self.zeta > 0):
+            bad("zeta", "must be positive (or None for 1 / sampling_period)")
+        if self.delay is not None and not (math.isfinite(self.delay) and self.delay >= 0):
+            bad("delay", "must be nonnegative")
+        if self.init_max_iter < 0:
+            bad("init_max_iter", "must be >= 0")
+
+    @property
+    def zeta_value(self) -> float:
+        return 1.0 / self.sampling_period if self.zeta is None else float(self.zeta)
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["zeta"] = self.zeta_value
+        return d
+
+
+@dataclass
+class SolveResult:
+    """What :meth:`CGMRES.solve` and :meth:`CGMRES.init` return (scipy-style)."""
+
+    U: np.ndarray
+    converged: bool
+    iterations: int
+    residual_norm: float
+    message: str = ""
+
+
+@dataclass
+class UpdateInfo:
+    """Diagnostics of the last :meth:`CGMRES.update`."""
+
+    residual_norm: float  # |F(U(t), x(t), t)|: the optimality error at this update
+    gmres_residual: float
+    gmres_iterations: int
+
+
+class CGMRES:
+    """The C/GMRES method on a formulation. See the module docstring."""
+
+    def __init__(self, formulation: Formulation, settings: CGMRESSettings | None = None, **kwargs):
+        if settings is None:
+            settings = CGMRESSettings(**kwargs)
+        elif kwargs:
+            raise TypeError("pass either settings or keyword settings, not both")
+        self.formulation = formulation
+        self.settings = settings
+        self.robot = formulation.robot
+        self._data = self.robot.create_data()
+        self._mask = np.zeros(self.robot.nv)
+        self._mask[self.robot.actuated_dofs] = 1.0
+        self.U = formulation.initial_guess()
+        self.Udot = np.zeros_like(self.U)
+        self.u = np.zeros(self.robot.nv)  # last torque output
+        self.t = 0.0
+        self.n_updates = 0
+        self.info: UpdateInfo | None = None
+        self.n_evaluations = 0
+
+    # ------------------------------------------------------------------ helpers
+    def _F(self, U, t, q, v):
+        self.n_evaluations += 1
+        return self.formulation.residual(U, t, q, v)
+
+    def _check_state(self, q, v):
+        return self.robot.check_state(q, v)
+
+    # ------------------------------------------------------------------ API
+    def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
+        """Initial solution at (t0, x0) by Newton-GMRES, to ``settings.init_tol``."""
+        q0, v0 = self._check_state(q0, v0)
+        res = self.solve(t0, q0, v0, U0=U0, tol=self.settings.init_tol, max_iter=self.settings.init_max_iter)
+        if not res.converged:
+            log.warning("C/GMRES init: Newton-GMRES stopped at |F| = %.3e > tol %.1e after %d iterations",
+                        res.residual_norm, self.settings.init_tol, res.iterations)
+        self.U = res.U.copy()
+        self.Udot = np.zeros_like(self.U)
+        self.t = float(t0)
+        self.n_updates = 0
+        self.u = self.formulation.control(self.U, q0, v0)
+        return res
+
+    def solve(self, t: float, q, v, U0: np.ndarray | None = None, tol: float = 1e-8,
+              max_iter: int = 50, kmax: int | None = None) -> SolveResult:
+        """Converge F(U, x, t) = 0 at fixed (t, x) by Newton-GMRES.
+
+        Directional derivatives are central differences with a scaled increment
+        (accurate to ~1e-10 relative); GMRES (restarted, up to ``kmax`` = dim
+        per restart) is stopped by the Eisenstat-Walker-type forcing term 1e-3.
+        """
+        q, v = self._check_state(q, v)
+        f = self.formulation
+        U = (self.U if U0 is None else np.asarray(U0, dtype=float)).copy()
+        if U.shape != (f.dim,):
+            raise ValueError(f"U0 must have shape ({f.dim},), got {U.shape}")
+        kmax = kmax or min(f.dim, 200)
+        F = self._F(U, t, q, v)
+        fn = float(np.linalg.norm(F))
+        it = 0
+        while fn > tol and it < max_iter:
+            if not np.isfinite(fn):
+                break
+            def matvec(w, U=U):
+                wn = float(np.linalg.norm(w))
+                eps = 1e-6 * (1.0 + float(np.linalg.norm(U))) / max(wn, 1e-300)
+                return (self._F(U + eps * w, t, q, v) - self._F(U - eps * w, t, q, v)) / (2 * eps)
+            dU = np.zeros_like(U)
+            r = -F
+            for _restart in range(5):
+                dU, rn, _ = gmres(matvec, -F, dU, kmax, r0=r)
+                if rn <= 1e-3 * fn:
+                    break
+                r = -F - matvec(dU)
+            # backtracking on |F| keeps Newton from overshooting far from the solution
+            step = 1.0
+            for _ in range(20):
+                Un = U + step * dU
+                Fn = self._F(Un, t, q, v)
+                fnn = float(np.linalg.norm(Fn))
+                if np.isfinite(fnn) and fnn < fn:
+                    break
+                step *= 0.5
+            U, F, fn = Un, Fn, fnn
+            it += 1
+        converged = bool(fn <= tol)
+        msg = f"|F| = {fn:.3e} after {it} Newton-GMRES iterations" + ("" if converged else f" (tol {tol:.1e})")
+        return SolveResult(U=U, converged=converged, iterations=it, residual_norm=fn, message=msg)
+
+    def update(self, t: float, q, v) -> np.ndarray:
+        """One sampling period of C/GMRES at the measured (q, v); returns the torque (33)."""
+        s = self.settings
+        q, v = self._check_state(q, v)
+        f, m, h = self.formulation, self.robot.model, s.h
+        U = self.U
+        # ẋ from the input actually applied: the passive joints receive no torque.
+        vdot = pin.aba(m, self._data, q, v, self.u * self._mask)
+        if self.robot.is_vector_space:
+            qh = q + h * v
+        else:
+            qh = pin.integrate(m, q, h * v)
+        vh = v + h * vdot
+        th = t + h
+        F0 = self._F(U, t, q, v)
+        Fxt = self._F(U, th, qh, vh)
+        fn = float(np.sqrt(F0 @ F0))
+        if not math.isfinite(fn) or fn > s.max_residual:
+            raise SolverDivergedError(
+                f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): |F| = {fn:.3e}"
+                f" > {s.max_residual:.1e}" if math.isfinite(fn) else
+                f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): F is not finite",
+                time=t, update=self.n_updates, residual_norm=fn)
+        inv_h = 1.0 / h
+        # (35): right-hand side -zeta F - (F(U, x + h ẋ, t + h) - F) / h
+        b = (-s.zeta_value) * F0 - (Fxt - F0) * inv_h
+        Udot0 = self.Udot
+        r0 = b - (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
+
+        def matvec(w):
+            return (self._F(U + h * w, th, qh, vh) - Fxt) * inv_h
+
+        Udot, gres, k = gmres(matvec, b, Udot0, s.kmax, r0=r0)
+        Unew = U + s.sampling_period * Udot  # (36)
+        if not np.all(np.isfinite(Unew)):
+            raise SolverDivergedError(
+                f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): the solution is not finite",
+                time=t, update=self.n_updates, residual_norm=fn)
+        self.U, self.Udot = Unew, Udot
+        self.t = t + s.sampling_period
+        self.n_updates += 1
+        self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k)
+        self.u = self.control(q, v)
+        return self.u
+
+    def control(self, q, v) -> np.ndarray:
+        """(33), or (34)+(33) with delay compensation, from the current solution."""
+        s = self.settings
+        if s.delay_compensation:
+            d = s.sampling_period if s.delay is None else s.delay
+            a0 = self.formulation.first_acceleration(self.U, q, v)
+            q = pin.integrate(self.robot.model, q, d * v)
+            v = v + d * a0
+        return self.formulation.control(self.U, q, v)

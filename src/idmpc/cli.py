@@ -1,0 +1,132 @@
+"""The ``idmpc`` command line.
+
+Exit codes: 0 success, 1 the controller failed (diverged, fell, missed its
+goal), 2 bad usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from . import __version__
+
+log = logging.getLogger("idmpc")
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return x
+
+
+def _positive_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return x
+
+
+def _add_swingup(sub):
+    from .experiments.swingup import CONTROLLERS, FORMULATIONS, SIMULATORS, SwingupSettings
+    d = SwingupSettings()
+    p = sub.add_parser("swingup", formatter_class=_Formatter,
+                       help="experiment 4.1: swing-up of the n-link arm with a passive joint",
+                       description="Swing the n-link arm up from hanging at rest with C/GMRES on the inverse-dynamics "
+                                   "formulation (Section 4.1). Writes the log (.npz), a figure like Fig. 2 (.png) and a "
+                                   "JSON summary. Defaults are the paper's settings.")
+    p.add_argument("--simulator", choices=SIMULATORS, default=d.simulator, help="the plant")
+    p.add_argument("--formulation", choices=FORMULATIONS, default=d.formulation,
+                   help="inverse dynamics (the paper's) or forward dynamics (Appendix B)")
+    p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="C/GMRES or the Ipopt baseline")
+    p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
+    p.add_argument("--links", type=_positive_int, default=d.links, help="number of links")
+    p.add_argument("--passive", type=_int_list, default=None,
+                   help="passive joints, comma-separated 1-based indices (default: the tip); '' for none")
+    p.add_argument("--N", type=_positive_int, default=d.N, help="horizon discretisation steps")
+    p.add_argument("--kmax", type=_positive_int, default=d.kmax, help="GMRES iterations per update")
+    p.add_argument("--Tf", type=_positive_float, default=d.Tf, help="final horizon length [s]")
+    p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
+    p.add_argument("--sampling-period", type=_positive_float, default=d.sampling_period, help="[s]")
+    p.add_argument("--Qa", type=float, default=d.Qa, help="acceleration weight")
+    p.add_argument("--delay-compensation", action="store_true", help="predict the state by (34) before (33)")
+    p.add_argument("--out", default="out/swingup", help="output directory")
+    p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_swingup)
+
+
+def _run_swingup(args) -> int:
+    from .experiments.swingup import SwingupSettings, run_swingup
+    passive = (args.links,) if args.passive is None else tuple(args.passive)
+    try:
+        settings = SwingupSettings(links=args.links, passive=passive, N=args.N, kmax=args.kmax, Tf=args.Tf,
+                                   alpha=args.alpha, sampling_period=args.sampling_period, duration=args.duration,
+                                   Qa=args.Qa, simulator=args.simulator, formulation=args.formulation,
+                                   controller=args.controller, delay_compensation=args.delay_compensation)
+    except ValueError as e:
+        log.error("bad settings: %s", e)
+        return 2
+    summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress)
+    _report(summary, ["success", "failure", "final_config_error", "final_velocity", "max_abs_passive_torque_applied",
+                      "max_abs_passive_torque_planned", "update_time_ms", "n_updates", "files"])
+    return 0 if summary["success"] else 1
+
+
+def _report(summary: dict, keys) -> None:
+    """The summary on stdout as JSON (machine-readable), the CLI's only output."""
+    sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="idmpc", formatter_class=_Formatter,
+                                     description="Nonlinear MPC of rigid-body robots on the inverse-dynamics "
+                                                 "formulation (Katayama & Ohtsuka): experiments and benchmarks.")
+    parser.add_argument("--version", action="version", version=f"idmpc {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_swingup(sub)
+    try:
+        from .experiments import bench
+        bench.add_parser(sub)
+    except ImportError:  # pragma: no cover - bench not available
+        pass
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: 0 for --help/--version, 2 for bad usage
+        return int(e.code or 0)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Experiments of the paper, as functions the CLI and the tests call."""

@@ -1,0 +1,169 @@
+"""Experiment 4.1: swing-up of the n-link arm with a passive joint."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..closedloop import ClosedLoopError, PinocchioPlant, simulate
+from ..plotting import plot_arm_run
+from ..problem import Horizon, quadratic_problem
+from ..robot import planar_arm
+from .common import machine_line, timing_stats_ms, write_json
+
+log = logging.getLogger(__name__)
+
+SIMULATORS = ("mujoco", "pinocchio")
+FORMULATIONS = ("id", "fd")
+CONTROLLERS = ("cgmres", "ipopt")
+
+
+@dataclass
+class SwingupSettings:
+    """The paper's settings of Section 4.1 are the defaults."""
+
+    links: int = 4
+    passive: tuple[int, ...] = (4,)  # 1-based joint indices, as in the paper
+    N: int = 30
+    kmax: int = 5
+    Tf: float = 1.5
+    alpha: float = 1.0
+    sampling_period: float = 1e-3
+    duration: float = 10.0
+    Qq: float = 1.0
+    Qv: float = 0.1
+    Qa: float = 0.005
+    R: float = 1e-4
+    h: float = 1e-8
+    simulator: str = "mujoco"
+    formulation: str = "id"
+    controller: str = "cgmres"
+    delay_compensation: bool = False
+    q0: tuple[float, ...] | None = None  # default: hanging, [-pi, 0, ..., 0]
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.simulator not in SIMULATORS:
+            raise ValueError(f"simulator must be one of {SIMULATORS}, got {self.simulator!r}")
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if isinstance(self.links, bool) or not isinstance(self.links, int) or self.links < 1:
+            raise ValueError(f"links must be an integer >= 1, got {self.links!r}")
+        for j in self.passive:
+            if not 1 <= j <= self.links:
+                raise ValueError(f"passive joint {j} out of range 1..{self.links} (1-based, as in the paper)")
+        if len(set(self.passive)) >= self.links:
+            raise ValueError("at least one joint must be actuated")
+        if not (self.duration > 0 and np.isfinite(self.duration)):
+            raise ValueError(f"duration must be positive, got {self.duration}")
+        if not (self.sampling_period > 0 and np.isfinite(self.sampling_period)):
+            raise ValueError(f"sampling period must be positive, got {self.sampling_period}")
+
+    def initial_state(self):
+        q0 = np.zeros(self.links) if self.q0 is None else np.asarray(self.q0, dtype=float)
+        if self.q0 is None:
+            q0[0] = -np.pi
+        return q0, np.zeros(self.links)
+
+
+def build(settings: SwingupSettings):
+    """The robot, the problem (38)-(39) and the controller of the settings."""
+    robot = planar_arm(settings.links, passive=[j - 1 for j in settings.passive])
+    horizon = Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha)
+    problem = quadratic_problem(robot, np.zeros(robot.nq), settings.Qq, settings.Qv, settings.Qa, settings.R, horizon)
+    controller = make_controller(problem, settings)
+    return robot, problem, controller
+
+
+def make_controller(problem, settings: SwingupSettings):
+    if settings.controller == "ipopt":
+        from ..solver.ipopt import IpoptMPC, IpoptSettings
+        return IpoptMPC(problem, IpoptSettings(), sampling_period=settings.sampling_period)
+    from ..solver import CGMRES, CGMRESSettings
+    if settings.formulation == "fd":
+        from ..formulation.forward_dynamics import ForwardDynamicsFormulation
+        formulation = ForwardDynamicsFormulation(problem)
+    else:
+        from ..formulation import InverseDynamicsFormulation
+        formulation = InverseDynamicsFormulation(problem)
+    return CGMRES(formulation, CGMRESSettings(kmax=settings.kmax, h=settings.h,
+                                              sampling_period=settings.sampling_period,
+                                              delay_compensation=settings.delay_compensation))
+
+
+def make_plant(robot, settings: SwingupSettings):
+    if settings.simulator == "mujoco":
+        from ..closedloop.mujoco_plant import MujocoPlant
+        return MujocoPlant(robot)
+    return PinocchioPlant(robot)
+
+
+def summarize(run, settings: SwingupSettings, robot, failure: str | None = None) -> dict:
+    """The JSON summary of a swing-up run."""
+    t = run.t
+    last = t >= (t[-1] - 1.0 + 1e-9) if len(t) else np.zeros(0, bool)
+    passive = robot.passive_dofs
+    fin_q = float(np.abs(run.q[last]).max()) if last.any() else float("nan")  # q_ref = 0
+    fin_v = float(np.abs(run.v[last]).max()) if last.any() else float("nan")
+    err = run.optimality_error
+    ok = failure is None and fin_q < 0.05 and fin_v < 0.1
+    return {
+        "success": bool(ok),
+        "failure": failure,
+        "final_config_error": fin_q,
+        "final_velocity": fin_v,
+        "max_abs_passive_torque_applied": float(np.abs(run.u_applied[:, passive]).max()) if len(t) else 0.0,
+        "max_abs_passive_torque_planned": float(np.abs(run.u[:, passive]).max()) if len(t) else 0.0,
+        "update_time_ms": timing_stats_ms(run.update_time),
+        "optimality_error": {"mean": float(np.mean(err)) if len(err) else None,
+                             "max": float(np.max(err)) if len(err) else None,
+                             "final": float(err[-1]) if len(err) else None},
+        "n_updates": int(len(t)),
+        "simulated_time": float(t[-1] + settings.sampling_period) if len(t) else 0.0,
+        "settings": asdict(settings),
+        "machine": machine_line(),
+    }
+
+
+def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", json_path: str | Path | None = None,
+                progress: bool = True, plot: bool = True) -> dict:
+    """Run the swing-up in closed loop; write the log (.npz), the figure (.png) and the JSON summary.
+
+    Returns the summary. On divergence the log of the run so far is written too,
+    and the summary has ``success = False`` and ``failure`` set.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    robot, problem, controller = build(settings)
+    plant = make_plant(robot, settings)
+    q0, v0 = settings.initial_state()
+    tag = f"swingup_{settings.controller}_{settings.formulation}_{settings.simulator}"
+    meta = {"experiment": "swingup", "settings": asdict(settings), "robot": robot.name,
+            "passive_dofs": robot.passive_dofs.tolist()}
+    failure = None
+    try:
+        run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
+                       progress=progress, meta=meta)
+    except ClosedLoopError as e:
+        failure = str(e)
+        run = e.log
+        log.error("%s", failure)
+    finally:
+        plant.close()
+    files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
+    if plot and len(run):
+        title = (f"{settings.links}-link swing-up, C/GMRES ({settings.formulation.upper()})"
+                 if settings.controller == "cgmres" else f"{settings.links}-link swing-up, Ipopt (FD)")
+        files["figure"] = str(plot_arm_run(run, out_dir / f"{tag}.png", title=title + f", {settings.simulator}",
+                                           passive_dofs=robot.passive_dofs))
+    summary = summarize(run, settings, robot, failure)
+    summary["files"] = files
+    json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
+    summary["files"]["json"] = str(json_path)
+    write_json(json_path, summary)
+    return summary

@@ -1,4 +1,8 @@
-"""Closed loop: plants, the simulation loop and its log."""
+"""Closed loop: plants, the simulation loop and its log.
+
+``MujocoPlant`` lives in :mod:`idmpc.closedloop.mujoco_plant` (imported on use:
+it loads MuJoCo and sets ``MUJOCO_GL=egl`` for offscreen rendering).
+"""
 
 from .log import Log
 from .pinocchio_plant import PinocchioPlant

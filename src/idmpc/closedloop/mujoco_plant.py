@@ -112,6 +112,9 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
     spec.option.gravity = np.asarray(model.gravity.linear, dtype=float).copy()
     spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=[0.75, 0.82, 0.9], rgb2=[0.35, 0.4, 0.5],
+                     width=256, height=256)
     spec.worldbody.add_light(name="top", pos=[0.0, -2.0, 6.0], dir=[0.0, 0.3, -1.0],
                              type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.7, 0.7, 0.7])
 
@@ -437,12 +440,18 @@ class MujocoPlant(Plant):
             reach = max(reach, np.linalg.norm(d.geom_xpos[g] - d.xpos[root]) + m.geom_rbound[g])
         reach = max(reach, 0.3)
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.lookat[:] = d.xpos[root]
+        cam.lookat[:] = self._lookat(floating, root)
         if floating:
-            cam.distance, cam.azimuth, cam.elevation = 2.2 * reach, 135.0, -20.0
+            cam.distance, cam.azimuth, cam.elevation = 3.0 * reach, 135.0, -20.0
         else:
-            cam.distance, cam.azimuth, cam.elevation = 2.6 * reach, 90.0, -5.0
+            cam.distance, cam.azimuth, cam.elevation = 2.8 * reach, 90.0, -5.0
         return cam
+
+    def _lookat(self, floating: bool, root: int) -> np.ndarray:
+        target = self.mjdata.xpos[root].copy()
+        if floating:  # halfway between the base and the floor below it
+            target[2] *= 0.6
+        return target
 
     def render(self, width: int = 640, height: int = 480, camera=None) -> np.ndarray:
         """Render the current state offscreen: an ``(height, width, 3)`` ``uint8`` image.
@@ -465,7 +474,7 @@ class MujocoPlant(Plant):
             if self._camera is None:
                 self._camera = self.default_camera()
             elif self._free:  # follow the floating base
-                self._camera.lookat[:] = self.mjdata.xpos[1]
+                self._camera.lookat[:] = self._lookat(True, 1)
             camera = self._camera
         r.update_scene(self.mjdata, camera=camera)
         return r.render().copy()

@@ -1,6 +1,7 @@
 """Robot layer: a Pinocchio model plus the passive-joint selection S̄."""
 
-from .robot import Robot
+from .anymal import anymal
 from .arm import planar_arm
+from .robot import Robot
 
-__all__ = ["Robot", "planar_arm"]
+__all__ = ["Robot", "planar_arm", "anymal"]

@@ -1,0 +1,25 @@
+"""Closed-loop outcome: the 4-link arm with a passive tip ends upright, in each plant.
+
+The plants do not share the controller's code path: MuJoCo integrates its own
+model built from the robot; the Pinocchio plant integrates ABA (forward
+dynamics), while the controller only uses RNEA (inverse dynamics).
+"""
+
+import numpy as np
+import pytest
+
+from idmpc.experiments.swingup import SwingupSettings, run_swingup
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("simulator", ["pinocchio", "mujoco"])
+def test_swingup_ends_upright(simulator, tmp_path):
+    s = SwingupSettings(simulator=simulator, duration=7.0)
+    summary = run_swingup(s, out_dir=tmp_path, progress=False)
+    assert summary["success"], summary
+    assert summary["final_config_error"] < 0.05 and summary["final_velocity"] < 0.1
+    assert summary["max_abs_passive_torque_applied"] == 0.0  # no motor on the passive joint
+    assert summary["max_abs_passive_torque_planned"] < 0.1
+    assert summary["n_updates"] == 7000
+    for key in ("log", "figure", "json"):
+        assert (tmp_path / summary["files"][key].split("/")[-1]).exists()

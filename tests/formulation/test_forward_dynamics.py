@@ -1,0 +1,189 @@
+"""The forward-dynamics formulation of Appendix B: derivative blocks, residual, ID/FD agreement."""
+
+import warnings
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import idmpc
+from idmpc.formulation import InverseDynamicsFormulation
+from idmpc.formulation.aba_stack import ABADerivativesStack
+from idmpc.formulation.forward_dynamics import ForwardDynamicsFormulation
+from idmpc.problem import Horizon, TorqueEqualityConstraint, quadratic_problem
+from idmpc.solver import CGMRES
+from idmpc.utils import numdiff
+
+# central differences with eps = 1e-6: truncation ~1e-12 x third derivative, rounding ~1e-10
+DERIV_TOL = 1e-6  # relative to max(1, |reference|)
+# ID and FD are the same NLP: the converged trajectories must coincide
+AGREEMENT_TOL = 1e-6  # relative
+
+
+def _rel(x, y):
+    return float(np.abs(np.asarray(x) - np.asarray(y)).max() / max(1.0, np.abs(y).max()))
+
+
+# ---------------------------------------------------------------- (a) derivative blocks
+@pytest.mark.parametrize("n,passive", [(3, []), (4, [3])])
+def test_aba_stack_derivatives(n, passive):
+    rng = np.random.default_rng(n)
+    r = idmpc.planar_arm(n, passive=passive)
+    m, d = r.model, r.create_data()
+    N = 3
+    Q, V, T = rng.standard_normal((3, N, n))
+    stack = ABADerivativesStack(m, N)
+    stack.compute(Q, V, T)
+    for i in range(N):
+        fd = lambda q, v, tau: pin.aba(m, d, q, v, tau).copy()  # noqa: E731
+        assert _rel(stack.a[i], fd(Q[i], V[i], T[i])) < 1e-12
+        assert _rel(stack.dq[i], numdiff(lambda q: fd(q, V[i], T[i]), Q[i], model=m)) < DERIV_TOL
+        assert _rel(stack.dv[i], numdiff(lambda v: fd(Q[i], v, T[i]), V[i])) < DERIV_TOL
+        assert _rel(stack.Minv[i], numdiff(lambda tau: fd(Q[i], V[i], tau), T[i])) < DERIV_TOL
+        np.testing.assert_allclose(stack.Minv[i], stack.Minv[i].T, atol=1e-12)
+
+
+def test_aba_stack_rollout_matches_loop():
+    rng = np.random.default_rng(0)
+    r = idmpc.planar_arm(4)
+    m, d = r.model, r.create_data()
+    N, dtau = 5, 0.03
+    q0, v0 = rng.standard_normal((2, 4))
+    T = rng.standard_normal((N, 4))
+    stack = ABADerivativesStack(m, N)
+    Q, V = stack.rollout(q0, v0, T, dtau)
+    q, v = q0.copy(), v0.copy()
+    for i in range(N):
+        a = pin.aba(m, d, q, v, T[i]).copy()
+        assert _rel(stack.a[i], a) < 1e-12
+        q, v = pin.integrate(m, q, v * dtau), v + a * dtau
+        assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
+
+
+def test_acceleration_penalty_is_eq_40_and_gradients():
+    """The "a" cost term at a_i = FD(...) is the penalty (40) on v_{i+1} - v_i; the torque
+    term acts on S^T u; the cost gradients used are those of the terms."""
+    rng = np.random.default_rng(3)
+    r = idmpc.planar_arm(4, passive=[3])
+    Qa, R = 0.005, 1e-4
+    p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, Qa, R, Horizon(N=6, Tf=1.5, alpha=1.0))
+    f = ForwardDynamicsFormulation(p)
+    U = rng.standard_normal(f.dim)
+    q0, v0 = rng.standard_normal((2, 4))
+    t = 0.8
+    tr = f.trajectory(U, t, q0, v0)
+    dtau = p.horizon.length(t) / f.N
+    dv = np.diff(tr.v, axis=0)
+    pen40 = 0.5 / dtau**2 * Qa * np.einsum("ki,ki->k", dv, dv)
+    np.testing.assert_allclose(pen40, 0.5 * Qa * np.einsum("ki,ki->k", tr.a, tr.a), rtol=1e-10)
+    assert np.all(tr.u[:, r.passive_dofs] == 0.0)
+    # independent cost: (40) on the velocities, torque weight on S^T u
+    e = tr.q[:-1]
+    ind = dtau * np.sum(0.5 * np.einsum("ki,ki->k", e, e) + 0.05 * np.einsum("ki,ki->k", tr.v[:-1], tr.v[:-1])
+                        + pen40 + 0.5 * R * np.einsum("ki,ki->k", tr.u, tr.u))
+    ind += 0.5 * tr.q[-1] @ tr.q[-1] + 0.05 * tr.v[-1] @ tr.v[-1]
+    assert abs(ind - tr.cost) < 1e-10 * abs(ind)
+    # batched gradients of every stage term against central differences
+    for term in p.stage_cost:
+        x = rng.standard_normal((1, 4))
+        ref = term.reference(np.array([t]))
+        g = term.gradient(x, ref)[0]
+        gn = numdiff(lambda y: term.value(y.reshape(1, 4), ref)[0], x[0])
+        assert _rel(g, gn) < DERIV_TOL, term.name
+
+
+def test_control_and_first_acceleration():
+    r = idmpc.planar_arm(4, passive=[1])
+    p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4))
+    f = ForwardDynamicsFormulation(p)
+    assert f.dim == 4 * 3
+    U = np.arange(f.dim, dtype=float) + 1.0
+    q, v = np.full(4, 0.2), np.full(4, -0.1)
+    tau = f.control(U, q, v)
+    np.testing.assert_array_equal(tau, [1.0, 0.0, 2.0, 3.0])
+    np.testing.assert_allclose(f.first_acceleration(U, q, v), pin.aba(r.model, r.create_data(), q, v, tau))
+
+
+def test_lie_group_robot_not_implemented():
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
+    model.appendBodyToJoint(1, pin.Inertia.Random(), pin.SE3.Identity())
+    jid = model.addJoint(1, pin.JointModelRY(), pin.SE3.Identity(), "j")
+    model.appendBodyToJoint(jid, pin.Inertia.Random(), pin.SE3.Identity())
+    r = idmpc.Robot(model)
+    p = quadratic_problem(r, None, 1.0, 0.1, 0.005, 1e-4, Horizon(N=3))
+    with pytest.raises(NotImplementedError, match="vector-space"):
+        ForwardDynamicsFormulation(p)
+
+
+# ---------------------------------------------------------------- (b) residual = gradient of (B17)
+def _reduced_lagrangian(r, U, N, nA, dtau, q0, v0, Qq, Qv, Qa, R, cons):
+    """Independent evaluation of (B17) with the states eliminated by plain per-stage loops."""
+    m, d = r.model, r.create_data()
+    Us = U.reshape(N, -1)
+    q, v = q0.copy(), v0.copy()
+    L = 0.0
+    for i in range(N):
+        tau = np.zeros(r.nv)
+        tau[r.actuated_dofs] = Us[i, :nA]
+        a = pin.aba(m, d, q, v, tau).copy()
+        q1, v1 = pin.integrate(m, q, v * dtau), v + a * dtau
+        acc_pen = 0.5 / dtau**2 * Qa * (v1 - v) @ (v1 - v)  # (40)
+        L += dtau * (0.5 * Qq * q @ q + 0.5 * Qv * v @ v + acc_pen + 0.5 * R * tau @ tau)
+        if cons:  # TorqueEqualityConstraint on joint 1 with value 0.3
+            L += dtau * Us[i, nA:] @ (tau[[1]] - 0.3)
+        q, v = q1, v1
+    return L + 0.5 * Qq * q @ q + 0.5 * Qv * v @ v
+
+
+@pytest.mark.parametrize("n,passive,cons", [(4, [], False), (4, [3], False), (5, [3, 4], True)])
+def test_residual_is_gradient_of_reduced_lagrangian(n, passive, cons):
+    rng = np.random.default_rng(7 + n)
+    r = idmpc.planar_arm(n, passive=passive)
+    Qq, Qv, Qa, R = 1.0, 0.1, 0.005, 1e-4
+    constraints = [TorqueEqualityConstraint([1], 0.3)] if cons else []
+    p = quadratic_problem(r, np.zeros(n), Qq, Qv, Qa, R, Horizon(N=6, Tf=1.5, alpha=1.0), constraints=constraints)
+    f = ForwardDynamicsFormulation(p)
+    U = rng.standard_normal(f.dim)
+    q0, v0 = rng.standard_normal((2, n))
+    t = 0.7
+    dtau = p.horizon.length(t) / f.N
+    F = f.residual(U, t, q0, v0)
+    g = numdiff(lambda x: _reduced_lagrangian(r, x, f.N, f.nA, dtau, q0, v0, Qq, Qv, Qa, R, cons), U) / dtau
+    assert _rel(F, g) < DERIV_TOL
+    # the residual does not depend on state left in the buffers by other calls
+    f.residual(rng.standard_normal(f.dim), 0.3, q0 + 1, v0)
+    np.testing.assert_array_equal(f.residual(U, t, q0, v0), F)
+
+
+# ---------------------------------------------------------------- (c) ID / FD agreement
+@pytest.mark.parametrize("n,passive", [(3, []), (4, [3])])
+def test_id_and_fd_solutions_coincide(n, passive):
+    """Same Problem, same horizon, fixed state and time: both formulations converge
+    (C/GMRES solve, tol 1e-9) to the same trajectory. FD's Newton does not converge from
+    U = 0 at this state (its dF/dU has condition ~1e6 against ~35 for ID), so it starts from the
+    actuated torques of the ID solution at t = 0.9 s, a different horizon (|F_FD| ~ 10 there)."""
+    r = idmpc.planar_arm(n, passive=passive)
+    p = quadratic_problem(r, np.zeros(n), 1.0, 0.1, 0.005, 1e-4, Horizon(N=20, Tf=1.0, alpha=1.0))
+    q = np.linspace(-2.5, 0.4, n)
+    v = np.linspace(0.3, -0.5, n)
+    t, t_start = 1.0, 0.9
+    fi, ff = InverseDynamicsFormulation(p), ForwardDynamicsFormulation(p)
+    ri = CGMRES(fi).solve(t, q, v, tol=1e-9, max_iter=100)
+    assert ri.converged, ri.message
+    r0 = CGMRES(fi).solve(t_start, q, v, tol=1e-9, max_iter=100)
+    U0 = fi.trajectory(r0.U, t_start, q, v).u[:, r.actuated_dofs].reshape(-1)
+    assert np.linalg.norm(ff.residual(U0, t, q, v)) > 1.0  # a genuine solve, not a copy
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rf = CGMRES(ff).solve(t, q, v, U0=U0, tol=1e-9, max_iter=50)
+    assert rf.converged, rf.message
+    a, b = fi.trajectory(ri.U, t, q, v), ff.trajectory(rf.U, t, q, v)
+    act = r.actuated_dofs
+    assert _rel(b.q, a.q) < AGREEMENT_TOL
+    assert _rel(b.v, a.v) < AGREEMENT_TOL
+    assert _rel(b.a, a.a) < AGREEMENT_TOL
+    assert _rel(b.u[:, act], a.u[:, act]) < AGREEMENT_TOL
+    assert abs(b.cost - a.cost) < AGREEMENT_TOL * abs(a.cost)
+    if passive:
+        assert np.abs(a.u[:, r.passive_dofs]).max() < 1e-8

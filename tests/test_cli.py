@@ -1,0 +1,55 @@
+import json
+
+import numpy as np
+import pytest
+
+from idmpc import __version__
+from idmpc.cli import main
+from idmpc.closedloop import Log
+
+
+def test_version(capsys):
+    assert main(["--version"]) == 0
+    assert __version__ in capsys.readouterr().out
+
+
+def test_help_lists_defaults(capsys):
+    assert main(["swingup", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "(default: 30)" in out and "(default: mujoco)" in out
+
+
+@pytest.mark.parametrize("argv", [["swingup", "--N", "0"], ["swingup", "--kmax", "0"], ["swingup", "--Tf", "0"],
+                                  ["swingup", "--Tf", "-1"], ["swingup", "--simulator", "raisim"],
+                                  ["swingup", "--passive", "7"], ["swingup", "--passive", "1,2,3,4"], ["nope"], []])
+def test_bad_usage_exits_2(argv, tmp_path, capsys):
+    assert main(argv + (["--out", str(tmp_path)] if argv and argv[0] == "swingup" else [])) == 2
+
+
+def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys):
+    js = tmp_path / "s.json"
+    code = main(["swingup", "--simulator", "pinocchio", "--Qa", "0", "--duration", "2", "--out", str(tmp_path),
+                 "--json", str(js), "--no-progress"])
+    assert code == 1
+    summary = json.loads(js.read_text())
+    assert not summary["success"]
+    assert "diverged at t = " in summary["failure"] and "(update " in summary["failure"]
+    run = Log.load(summary["files"]["log"])
+    assert 0 < len(run) == summary["n_updates"] < 2000
+    assert np.all(np.isfinite(run.q))
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["success"] is False
+
+
+def test_short_swingup_json_keys(tmp_path, capsys):
+    js = tmp_path / "sub" / "s.json"
+    code = main(["swingup", "--simulator", "pinocchio", "--duration", "0.2", "--out", str(tmp_path / "o"),
+                 "--json", str(js), "--no-progress"])
+    assert code == 1  # 0.2 s is not enough to swing up: the goal is missed, exit code 1
+    s = json.loads(js.read_text())
+    for key in ("success", "final_config_error", "final_velocity", "max_abs_passive_torque_applied",
+                "max_abs_passive_torque_planned", "n_updates", "settings"):
+        assert key in s
+    assert set(s["update_time_ms"]) == {"mean", "median", "p99", "max"}
+    assert set(s["optimality_error"]) == {"mean", "max", "final"}
+    assert s["n_updates"] == 200 and s["max_abs_passive_torque_applied"] == 0.0

@@ -64,13 +64,32 @@ def _check(robot, problem, w, qref, q0, v0, t, rng, ctorque=None, backend="auto"
 
 
 @pytest.mark.parametrize("backend", ["stacked", "per_stage"])
-def test_residual_is_lagrangian_gradient_arm_with_passive_joint_and_constraint(backend, rng):
+@pytest.mark.parametrize("constrained", [False, True])
+def test_residual_is_lagrangian_gradient_arm_with_passive_joint(backend, constrained, rng):
+    """Without C the fast (closed-form) path runs, with C the general one."""
     robot = planar_arm(4, passive=[3])
     w = {"q": np.array([1.0, 2.0, 0.5, 1.5]), "v": 0.1, "a": 0.005, "u": 1e-2}
+    cons = [TorqueEqualityConstraint([1], 0.3)] if constrained else []
     problem = quadratic_problem(robot, np.zeros(4), w["q"], w["v"], w["a"], w["u"], Horizon(N=6, Tf=1.5, alpha=1.0),
-                                constraints=[TorqueEqualityConstraint([1], 0.3)])
+                                constraints=cons)
+    assert InverseDynamicsFormulation(problem).fast is not constrained
     q0, v0 = rng.standard_normal(4), rng.standard_normal(4)
-    _check(robot, problem, w, np.zeros(4), q0, v0, 0.8, rng, ctorque=(1, 0.3), backend=backend)
+    _check(robot, problem, w, np.zeros(4), q0, v0, 0.8, rng, ctorque=(1, 0.3) if constrained else None,
+           backend=backend)
+
+
+def test_fast_and_general_paths_agree(rng):
+    robot = planar_arm(5, passive=[1, 4])
+    qref = rng.standard_normal(5)
+    problem = quadratic_problem(robot, qref, 1.0, np.linspace(0.1, 0.5, 5), 0.01, 1e-3, Horizon(N=7, Tf=1.0, alpha=1.0))
+    fast = InverseDynamicsFormulation(problem)
+    general = InverseDynamicsFormulation(problem)
+    general.fast = False
+    assert fast.fast
+    for _ in range(3):
+        U, q0, v0 = rng.standard_normal(fast.dim), rng.standard_normal(5), rng.standard_normal(5)
+        t = float(rng.uniform(0.1, 2.0))
+        assert np.allclose(fast.residual(U, t, q0, v0), general.residual(U, t, q0, v0), rtol=1e-11, atol=1e-10)
 
 
 def test_residual_is_lagrangian_gradient_fully_actuated(rng):

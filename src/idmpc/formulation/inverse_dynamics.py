@@ -26,6 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
+from ..problem.costs import FusedQuadratic
 from .base import Formulation, Trajectory
 from .stage_dynamics import RNEADerivativesStack
 
@@ -55,10 +56,29 @@ class InverseDynamicsFormulation(Formulation):
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
-        self._stage_terms = {k: [(j, t) for j, t in enumerate(problem.stage_cost) if t.variable == k]
-                             for k in ("q", "v", "a", "u")}
-        self._terminal_terms = {k: [(j, t) for j, t in enumerate(problem.terminal_cost) if t.variable == k]
-                                for k in ("q", "v")}
+        # Cost terms: Euclidean ones fused per variable (one gradient call each),
+        # Lie-group configuration terms (floating base) evaluated term by term.
+        self._fused, self._other = _split_terms(problem.stage_cost, ("q", "v", "a", "u"))
+        self._fused_T, self._other_T = _split_terms(problem.terminal_cost, ("q", "v"))
+        p = self.passive
+        contiguous = p.size > 0 and np.array_equal(p, np.arange(p[0], p[0] + p.size))
+        self._psel = slice(int(p[0]), int(p[0]) + p.size) if contiguous else p
+        self._lam = np.zeros((N, nv))
+        # Fast path (vector-space robot, Euclidean costs, no general constraint):
+        # closed-form rollout and costate sums as products with triangular matrices.
+        self.fast = self.vector_space and not problem.constraints and not self._other and not self._other_T
+        if self.fast:
+            self._R = np.zeros((N + 2, nv))  # [a_0..a_{N-1}; v_0; q_0]
+            self._XV = np.zeros((2 * (N + 1), nv))  # [v_0..v_N; q_0..q_N]
+            self._G = np.zeros((N, nv))
+            self._G3 = self._G[:N - 1, None, :]
+            self._G2 = np.zeros((N, nv))
+            self._G23 = self._G2[:N - 1, None, :]
+            self._Bnu = np.zeros((self.nx, nv))  # beta += U_stage @ _Bnu adds S̄ nu_i
+            self._Bnu[nv + np.arange(self.np_), self.passive] = 1.0
+            self._Ba = np.zeros((self.nx, nv))
+            self._Ba[np.arange(nv), np.arange(nv)] = 1.0
+            self._Mb = np.zeros((N, 1, nv))
 
     # ------------------------------------------------------------------ pieces
     def unpack(self, U: np.ndarray):
@@ -84,95 +104,202 @@ class InverseDynamicsFormulation(Formulation):
                 Q[i + 1] = pin.integrate(m, Q[i], V[i] * dtau)
         return Q, V
 
-    def _cost_gradients(self, terms, X: dict, refs: list, n: int):
-        """Sum of the gradients of the terms of each variable: dict var -> (K, nv) or 0."""
-        out = {}
-        for var, lst in terms.items():
-            g = 0.0
-            for j, term in lst:
-                g = g + term.gradient(X[var], refs[j])
-            out[var] = g
-        return out
-
     def _constraint_terms(self, ti, Q, V, a, u, mu):
         """C stack and the products C_x^T mu for x in q, v, a, u."""
         cons = self.problem.constraints
-        if not cons:
-            return None, {}
         C = np.concatenate([c.calc(ti, Q, V, a, u) for c in cons], axis=1)
-        prods = {"q": 0.0, "v": 0.0, "a": 0.0, "u": 0.0}
+        prods = {}
         k = 0
         for c in cons:
             J = c.calc_diff(ti, Q, V, a, u)
             mu_c = mu[:, k:k + c.dim]
-            for var in prods:
+            for var in ("q", "v", "a", "u"):
                 if J.get(var) is not None:
-                    prods[var] = prods[var] + np.einsum("kmi,km->ki", J[var], mu_c)
+                    p = np.einsum("kmi,km->ki", J[var], mu_c)
+                    prods[var] = prods[var] + p if var in prods else p
             k += c.dim
         return C, prods
 
+    def time_data(self, t):
+        """Per-time constants, cached: dtau, stage times, references and fused offsets."""
+        hit = self._ref_cache.get(("id", t))
+        if hit is not None:
+            return hit
+        dtau, ti, srefs, trefs = self.references(t)
+        N = self.N
+        c = {k: f.offset(ti[:N]) for k, f in self._fused.items()}
+        cT = {k: f.offset(ti[N:]) for k, f in self._fused_T.items()}
+        cT = {k: (None if x is None else (x[0] if x.ndim == 2 else x)) for k, x in cT.items()}
+        out = (dtau, ti, srefs, trefs, c, cT, self._fast_matrices(dtau) if self.fast else None)
+        self._ref_cache[("id", t)] = out
+        return out
+
+    def _fast_matrices(self, dtau):
+        """Closed forms of (31)-(32) and (24)-(27) on a vector space, for this dtau.
+
+        K_roll @ [a; v_0; q_0] = [v_0..v_N; q_0..q_N]:
+        v_i = v_0 + dtau sum_{j<i} a_j, q_i = q_0 + i dtau v_0 + dtau² sum_{k<i-1} (i-1-k) a_k.
+        K_costate @ [H_1..H_{N-1}; terminal] gives lambda_1..lambda_N from (24)-(25)
+        (and gamma_1..gamma_N from (26)-(27) with H = lambda_{i+1} + H_v,i).
+        """
+        N = self.N
+        i = np.arange(N + 1)[:, None]
+        k = np.arange(N)[None, :]
+        K = np.zeros((2 * (N + 1), N + 2))
+        K[:N + 1, :N] = dtau * (k < i)
+        K[:N + 1, N] = 1.0
+        K[N + 1:, :N] = dtau * dtau * np.maximum(i - 1 - k, 0)
+        K[N + 1:, N] = dtau * i[:, 0]
+        K[N + 1:, N + 1] = 1.0
+        Kc = dtau * np.triu(np.ones((N, N)))
+        Kc[:, N - 1] = 1.0
+        return K, Kc
+
+    def _stage_gradient(self, var, x, rows, c, srefs):
+        """Gradient of the stage cost in ``var`` at the stages ``rows`` (a slice), or None."""
+        g = None
+        f = self._fused.get(var)
+        if f is not None:
+            cr = c[var]
+            g = f.gradient(x, None if cr is None else (cr[rows] if cr.ndim == 2 else cr))
+        for j, term in self._other.get(var, ()):
+            ref = srefs[j]
+            gj = term.gradient(x, ref[rows] if ref.ndim == 2 else ref)
+            g = gj if g is None else g + gj
+        return g
+
+    def _terminal_gradient(self, var, x, cT, trefs):
+        g = np.zeros(x.shape[-1] if var != "q" else self.nv)
+        f = self._fused_T.get(var)
+        if f is not None:
+            g = f.gradient(x, cT[var])
+        for j, term in self._other_T.get(var, ()):
+            g = g + term.gradient(x[None], trefs[j])[0]
+        return g
+
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
-        N, nv = self.N, self.nv
-        a, nu, mu = self.unpack(U)
-        dtau, ti, srefs, trefs = self.references(t)
+        N, nv, npp = self.N, self.nv, self.np_
+        Us = U.reshape(N, self.nx)
+        a = Us[:, :nv]
+        dtau, ti, srefs, trefs, c, cT, fm = self.time_data(t)
+        if fm is not None:
+            return self._residual_fast(Us, q0, v0, c, cT, fm)
         Q, V = self.rollout(a, dtau, q0, v0)
         Qs, Vs = Q[:N], V[:N]
         dyn = self.dyn
         dyn.compute(Qs, Vs, a)
         u = dyn.tau
-        X = {"q": Qs, "v": Vs, "a": a, "u": u}
-        Lx = self._cost_gradients(self._stage_terms, X, srefs, nv)
-        C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, u, mu)
+        rows = slice(1, N)  # stages 1..N-1 carry the costate terms
         # (29): beta_i = L_u^T + S̄ nu_i + C_u^T mu_i
-        beta = np.zeros((N, nv)) + Lx["u"]
-        if self.np_:
-            beta[:, self.passive] += nu
-        if C is not None:
-            beta = beta + Cmu["u"]
-        # H_q, H_v: the stage terms of (25) and (27) divided by dtau, stages 1..N-1
+        beta = self._stage_gradient("u", u, slice(None), c, srefs)
+        beta = np.zeros((N, nv)) if beta is None else beta
+        if npp:
+            beta[:, self._psel] += Us[:, nv:nv + npp]
+        cons = self.problem.constraints
+        if cons:
+            C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, u, Us[:, nv + npp:])
+            if "u" in Cmu:
+                beta += Cmu["u"]
+        # H_q,i and H_v,i: the stage terms of (25) and (27) over dtau, i = 1..N-1
         b = beta[1:, None, :]
-        Hq = (b @ dyn.dq[1:])[:, 0] + (Lx["q"][1:] if np.ndim(Lx["q"]) else 0.0)
-        Hv = (b @ dyn.dv[1:])[:, 0] + (Lx["v"][1:] if np.ndim(Lx["v"]) else 0.0)
-        if C is not None:
-            Hq = Hq + (Cmu["q"][1:] if np.ndim(Cmu["q"]) else 0.0)
-            Hv = Hv + (Cmu["v"][1:] if np.ndim(Cmu["v"]) else 0.0)
-        # terminal cost gradients
-        XN = {"q": Q[N:], "v": V[N:]}
-        phi = self._cost_gradients(self._terminal_terms, XN, trefs, nv)
-        phi_q = phi["q"][0] if np.ndim(phi["q"]) else np.zeros(nv)
-        phi_v = phi["v"][0] if np.ndim(phi["v"]) else np.zeros(nv)
-        # costates lam[k] = lambda_{k+1}, gam[k] = gamma_{k+1}, k = 0..N-1
-        lam = self._lambdas(Q, phi_q, Hq, dtau)
-        gam = np.empty((N, nv))
-        gam[N - 1] = phi_v
-        if N > 1:
-            # (27): gamma_i = gamma_{i+1} + dtau (lambda_{i+1} + H_v,i), i = 1..N-1
-            gam[:N - 1] = phi_v + dtau * _revcumsum(lam[1:] + Hv)
-        # (28): L_a^T + gamma_{i+1} + M_i beta_i + C_a^T mu_i
-        Fa = gam + (beta[:, None, :] @ dyn.M)[:, 0] + Lx["a"]
-        if C is not None and np.ndim(Cmu["a"]):
-            Fa = Fa + Cmu["a"]
+        Hq = np.matmul(b, dyn.dq[1:])[:, 0]
+        Hv = np.matmul(b, dyn.dv[1:])[:, 0]
+        g = self._stage_gradient("q", Qs[1:], rows, c, srefs)
+        if g is not None:
+            Hq += g
+        g = self._stage_gradient("v", Vs[1:], rows, c, srefs)
+        if g is not None:
+            Hv += g
+        if cons:
+            if "q" in Cmu:
+                Hq += Cmu["q"][1:]
+            if "v" in Cmu:
+                Hv += Cmu["v"][1:]
+        phi_q = self._terminal_gradient("q", Q[N], cT, trefs)
+        phi_v = self._terminal_gradient("v", V[N], cT, trefs)
+        lam = self._lambdas(Q, phi_q, Hq, dtau)  # lam[k] = lambda_{k+1}
         F = np.empty((N, self.nx))
-        F[:, :nv] = Fa
-        if self.np_:
-            F[:, nv:nv + self.np_] = u[:, self.passive]  # (21)
-        if C is not None:
-            F[:, nv + self.np_:] = C  # (22)
+        Fa = F[:, :nv]
+        # (27): gamma_i = gamma_{i+1} + dtau (lambda_{i+1} + H_v,i); Fa[k] holds gamma_{k+1}
+        Hv += lam[1:]
+        Hv *= dtau
+        np.cumsum(Hv[::-1], axis=0, out=Fa[N - 2::-1] if N > 1 else Fa[:0])
+        Fa[N - 1] = 0.0
+        Fa += phi_v
+        # (28): L_a^T + gamma_{i+1} + M_i beta_i + C_a^T mu_i
+        Fa += np.matmul(beta[:, None, :], dyn.M)[:, 0]
+        g = self._stage_gradient("a", a, slice(None), c, srefs)
+        if g is not None:
+            Fa += g
+        if npp:
+            F[:, nv:nv + npp] = u[:, self._psel]  # (21)
+        if cons:
+            if "a" in Cmu:
+                Fa += Cmu["a"]
+            F[:, nv + npp:] = C  # (22)
+        return F.reshape(-1)
+
+    def _residual_fast(self, Us, q0, v0, c, cT, fm):
+        """The same residual on a vector space with Euclidean costs, in few numpy calls."""
+        N, nv, npp = self.N, self.nv, self.np_
+        K, Kc = fm
+        R, XV, G, G2 = self._R, self._XV, self._G, self._G2
+        np.matmul(Us, self._Ba, out=R[:N])  # a_i, contiguous
+        R[N] = v0
+        R[N + 1] = q0
+        np.matmul(K, R, out=XV)  # (31)-(32)
+        V, Q = XV[:N + 1], XV[N + 1:]
+        a = R[:N]
+        dyn = self.dyn
+        dyn.compute(Q[:N], V[:N], a)
+        u = dyn.tau
+        f = self._fused
+        # (29): beta_i = L_u^T + S̄ nu_i
+        beta = np.matmul(Us, self._Bnu) if npp else np.zeros((N, nv))
+        if "u" in f:
+            beta += f["u"].gradient(u, c["u"])
+        b = beta[1:, None, :]
+        # (24)-(25): lambda from H_q,i = L_q + beta^T ID_q (i = 1..N-1) and phi_q
+        np.matmul(b, dyn.dq[1:], out=self._G3)
+        if "q" in f:
+            cq = c["q"]
+            G[:N - 1] += f["q"].gradient(Q[1:N], cq if cq is None or cq.ndim == 1 else cq[1:])
+        fT = self._fused_T
+        G[N - 1] = fT["q"].gradient(Q[N], cT["q"]) if "q" in fT else 0.0
+        lam = np.matmul(Kc, G, out=self._lam)  # lam[k] = lambda_{k+1}
+        # (26)-(27): gamma from H = lambda_{i+1} + L_v + beta^T ID_v and phi_v
+        np.matmul(b, dyn.dv[1:], out=self._G23)
+        if "v" in f:
+            cv = c["v"]
+            G2[:N - 1] += f["v"].gradient(V[1:N], cv if cv is None or cv.ndim == 1 else cv[1:])
+        G2[:N - 1] += lam[1:]
+        G2[N - 1] = fT["v"].gradient(V[N], cT["v"]) if "v" in fT else 0.0
+        F = np.empty((N, self.nx))
+        Fa = F[:, :nv]
+        np.matmul(Kc, G2, out=Fa)  # gamma_{i+1}
+        # (28): L_a^T + gamma_{i+1} + M_i beta_i
+        Fa += np.matmul(beta[:, None, :], dyn.M, out=self._Mb)[:, 0]
+        if "a" in f:
+            Fa += f["a"].gradient(a, c["a"])
+        if npp:
+            F[:, nv:] = u[:, self._psel]  # (21)
         return F.reshape(-1)
 
     def _lambdas(self, Q, phi_q, Hq, dtau):
-        """lam[k] = lambda_{k+1}, k = 0..N-1, from (24)-(25)."""
-        N, nv = self.N, self.nv
-        lam = np.empty((N, nv))
+        """lam[k] = lambda_{k+1}, k = 0..N-1, from (24)-(25). Consumes Hq."""
+        N = self.N
+        lam = self._lam
         if self.vector_space:
             # delta(q+, q-) = q+ - q-: (24) lambda_N = phi_q, (25) lambda_i = lambda_{i+1} + dtau H_q,i
-            lam[N - 1] = phi_q
+            Hq *= dtau
             if N > 1:
-                lam[:N - 1] = phi_q + dtau * _revcumsum(Hq)
+                np.cumsum(Hq[::-1], axis=0, out=lam[N - 2::-1])
+            lam[N - 1] = 0.0
+            lam += phi_q
             return lam
         m = self.robot.model
-        # Jp[i] = d delta/d q+ (q_i, q_{i-1}), Jm[i] = d delta / d q- (q_i, q_{i-1}), i = 1..N
+        # Jp[i] = d delta / d q+ (q_i, q_{i-1}), Jm[i] = d delta / d q- (q_i, q_{i-1}), i = 1..N
         Jp = [pin.dDifference(m, Q[i - 1], Q[i], pin.ARG1) for i in range(1, N + 1)]
         Jm = [pin.dDifference(m, Q[i - 1], Q[i], pin.ARG0) for i in range(1, N + 1)]
         lam[N - 1] = np.linalg.solve(Jp[N - 1].T, phi_q)
@@ -216,3 +343,16 @@ class InverseDynamicsFormulation(Formulation):
     def planned_passive_torque(self, U, q, v):
         """|S̄ᵀ ID(q, v, a_0)|: the passive torque the solution asks for at the current state."""
         return self.control(U, q, v)[self.passive]
+
+
+def _split_terms(cost, variables):
+    """(fused Euclidean terms per variable, Lie-group terms per variable as (index, term))."""
+    fused, other = {}, {}
+    for var in variables:
+        eu = [t for t in cost if t.variable == var and not t.lie_group]
+        if eu:
+            fused[var] = FusedQuadratic(eu)
+        lie = [(j, t) for j, t in enumerate(cost) if t.variable == var and t.lie_group]
+        if lie:
+            other[var] = lie
+    return fused, other

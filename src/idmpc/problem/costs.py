@@ -209,3 +209,36 @@ class Cost:
 
     def __len__(self) -> int:
         return len(self.terms)
+
+
+class FusedQuadratic:
+    """The Euclidean terms of one variable summed into one: gradient ``W x - c(t)``.
+
+    ``W = sum_j W_j`` and ``c(t) = sum_j W_j r_j(t)``, so the gradient of any number
+    of terms on the same variable costs one or two numpy calls over the horizon.
+    """
+
+    def __init__(self, terms: list[CostTerm]):
+        if not terms or any(t.lie_group for t in terms):
+            raise ValueError("FusedQuadratic takes Euclidean terms only")
+        self.terms = terms
+        diag = all(t.weight.diag is not None for t in terms)
+        self.w = sum(t.weight.diag for t in terms) if diag else None
+        self.W = sum(t.weight.matrix for t in terms)
+        self.time_varying = any(t.time_varying for t in terms)
+        self.zero_offset = all(t.is_zero_reference or (not t.time_varying and not np.any(t._ref)) for t in terms)
+
+    def offset(self, times: np.ndarray) -> np.ndarray | None:
+        """``c`` at the given times: None (zero), (n,) when constant, else (K, n)."""
+        if self.zero_offset:
+            return None
+        return sum(t.weight.apply(np.asarray(t.reference(times))) for t in self.terms)
+
+    def gradient(self, x: np.ndarray, c: np.ndarray | None) -> np.ndarray:
+        g = x * self.w if self.w is not None else x @ self.W
+        if c is not None:
+            g -= c
+        return g
+
+    def value(self, x: np.ndarray, times: np.ndarray) -> np.ndarray:
+        return sum(t.value(x, t.reference(times)) for t in self.terms)

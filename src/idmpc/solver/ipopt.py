@@ -1,0 +1,421 @@
+"""NMPC with Ipopt on the forward-dynamics FHOCP: the paper's baseline of Section 4.1.
+
+At every sampling time :class:`IpoptMPC` solves the forward-dynamics
+discretisation of the Problem (same costs, horizon T(t) = Horizon.length(t), N
+stages) with Ipopt through cyipopt, warm-started from the previous solution.
+
+Transcription: **multiple shooting**. Decision variables, stage-major,
+z_i = (u_i, q_{i+1}, v_{i+1}), i = 0..N-1 (u_i the actuated torques), and the
+dynamics as equality constraints
+
+    q_{i+1} - q_i - dtau v_i = 0,   v_{i+1} - v_i - dtau FD(q_i, v_i, S^T u_i) = 0,
+
+with q_0, v_0 the measured state. The constraint Jacobian is sparse (banded
+stage blocks) and comes from ``pin.computeABADerivatives`` (one call per stage,
+:class:`~idmpc.formulation.aba_stack.ABADerivativesStack`). Multiple shooting
+rather than single shooting because Ipopt is built for large sparse NLPs and the
+states as variables keep the swing-up's strongly unstable rollout from making
+the objective violently nonlinear in u (the same ill-conditioning that makes
+Newton on the single-shooting FD residual fragile).
+
+The objective is the Problem's cost, phi(q_N, v_N) + sum_i L(t_i, q_i, v_i, a_i, S^T u_i) dtau,
+with the acceleration term evaluated at a_i = FD(q_i, v_i, S^T u_i). On the
+feasible set this is exactly the penalty (40), 1/(2 dtau^2)|v_{i+1} - v_i|²_Qa,
+and it stays defined at T(t) = 0 (dtau = 0), where (40) is not. The Hessian is
+approximated by L-BFGS (``hessian_approximation="limited-memory"``), as the
+paper's BFGS; MUMPS replaces HSL MA57.
+
+Warm start: the previous primal solution, *not shifted*: the sampling period
+(1 ms) is much shorter than a stage (dtau = T/N = 50 ms on the swing-up), so a
+one-stage shift would move the guess further from the new solution than not
+shifting. With ``warm_start_multipliers`` the constraint multipliers are passed
+too and Ipopt's ``warm_start_init_point`` is set.
+
+``info.residual_norm`` is Ipopt's final optimality measure
+max(inf_pr, inf_du): the unscaled constraint violation and the scaled dual
+infeasibility of the last iterate, both max-norms, as Ipopt's intermediate
+callback reports them. ``info.gmres_residual`` is NaN (no GMRES).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time as _time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..formulation.aba_stack import ABADerivativesStack
+from ..formulation.base import Trajectory
+from ..formulation.forward_dynamics import ForwardDynamicsFormulation
+from ..problem import Problem
+from .cgmres import SolverDivergedError
+
+log = logging.getLogger(__name__)
+
+#: Ipopt return statuses accepted as a usable solution (0 solved, 1 acceptable,
+#: -1 maximum iterations reached, -4 maximum CPU time reached)
+_USABLE_STATUS = (0, 1, -1, -4)
+
+
+@dataclass(frozen=True)
+class IpoptSettings:
+    """Settings of :class:`IpoptMPC`, validated on construction.
+
+    tol: Ipopt's ``tol`` (the paper: 0.005). hessian_approximation / linear_solver:
+    Ipopt options. max_iter: Ipopt iterations per solve (per sampling time).
+    print_level: Ipopt's verbosity (0: silent). warm_start: start each solve from
+    the previous solution (else from the zero-torque rollout). warm_start_multipliers:
+    also pass the previous constraint multipliers (``warm_start_init_point=yes``).
+    init_max_iter: iterations of the first solve in :meth:`IpoptMPC.init`.
+    max_cpu_time: Ipopt's per-solve limit in seconds (None: no limit).
+    options: any further Ipopt options, name -> value.
+    """
+
+    tol: float = 0.005
+    hessian_approximation: str = "limited-memory"
+    linear_solver: str = "mumps"
+    max_iter: int = 100
+    print_level: int = 0
+    warm_start: bool = True
+    warm_start_multipliers: bool = True
+    init_max_iter: int = 1000
+    max_cpu_time: float | None = None
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"Ipopt settings: {name} {why}, got {getattr(self, name)!r}")
+        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
+            bad("tol", "must be a positive number")
+        for name in ("max_iter", "init_max_iter"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                bad(name, "must be an integer >= 1")
+        if isinstance(self.print_level, bool) or not isinstance(self.print_level, int) or not 0 <= self.print_level <= 12:
+            bad("print_level", "must be an integer in 0..12")
+        if self.hessian_approximation not in ("limited-memory", "exact"):
+            bad("hessian_approximation", "must be 'limited-memory' (no exact Hessian is provided)")
+        if self.hessian_approximation == "exact":
+            bad("hessian_approximation", "'exact' is not supported: only 'limited-memory'")
+        if self.max_cpu_time is not None and not (math.isfinite(self.max_cpu_time) and self.max_cpu_time > 0):
+            bad("max_cpu_time", "must be positive (or None)")
+        if not isinstance(self.options, dict):
+            bad("options", "must be a dict of Ipopt options")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class IpoptInfo:
+    """Diagnostics of the last solve."""
+
+    residual_norm: float  # max(inf_pr, inf_du) of Ipopt's final iterate
+    gmres_residual: float  # NaN: Ipopt has no GMRES
+    iterations: int
+    status: int
+    status_msg: str
+    objective: float
+    inf_pr: float
+    inf_du: float
+    solve_time: float  # wall-clock seconds of the solve
+
+
+@dataclass
+class IpoptResult:
+    """What :meth:`IpoptMPC.solve` returns."""
+
+    trajectory: Trajectory  # Ipopt's states, a_i = FD at them, tau_i = S^T u_i, cost = objective
+    cost: float  # the objective at the solution
+    rollout_cost: float  # the cost of the single-shooting rollout of the u_i (equal up to infeasibility)
+    x: np.ndarray  # Ipopt's primal solution
+    info: IpoptInfo
+
+    @property
+    def converged(self) -> bool:
+        return self.info.status in (0, 1)
+
+
+class _ShootingNLP:
+    """The multiple-shooting NLP at one (t, q0, v0), in cyipopt's callback form."""
+
+    def __init__(self, problem: Problem, formulation: ForwardDynamicsFormulation):
+        self.problem = problem
+        self.f = formulation
+        r = problem.robot
+        N, nv, nA = formulation.N, r.nv, r.n_actuated
+        self.N, self.nv, self.nA = N, nv, nA
+        self.nz = nA + 2 * nv
+        self.n = N * self.nz
+        self.m = N * 2 * nv
+        self.act = r.actuated_dofs
+        self.dyn = ABADerivativesStack(r.model, N)
+        self.Q = np.zeros((N + 1, nv))
+        self.V = np.zeros((N + 1, nv))
+        self.TAU = np.zeros((N, nv))
+        self._key = None
+        self.set_state(0.0, np.zeros(nv), np.zeros(nv))
+        self._build_structure()
+        self.last_inf_pr = math.inf
+        self.last_inf_du = math.inf
+        self.last_obj = math.nan
+
+    # ------------------------------------------------------------------ layout
+    def set_state(self, t, q0, v0):
+        self.t = float(t)
+        self.q0 = np.array(q0, dtype=float)
+        self.v0 = np.array(v0, dtype=float)
+        self.dtau, self.ti, self.srefs, self.trefs = self.f.references(self.t)
+        self._key = None
+
+    def split(self, x):
+        """Views (u (N, nA), q (N, nv), v (N, nv)) of x: u_i, q_{i+1}, v_{i+1}."""
+        X = x.reshape(self.N, self.nz)
+        nA, nv = self.nA, self.nv
+        return X[:, :nA], X[:, nA:nA + nv], X[:, nA + nv:]
+
+    def pack(self, u, q, v):
+        x = np.empty((self.N, self.nz))
+        nA, nv = self.nA, self.nv
+        x[:, :nA], x[:, nA:nA + nv], x[:, nA + nv:] = u, q, v
+        return x.reshape(-1)
+
+    def _build_structure(self):
+        N, nv, nA, nz = self.N, self.nv, self.nA, self.nz
+        rows, cols = [], []
+        e = np.arange(nv)
+        i_all = np.arange(N)
+        i_1 = np.arange(1, N)
+        rq = lambda i: (2 * nv * i)[:, None]  # noqa: E731  first q-row of stage i
+        rv = lambda i: (2 * nv * i + nv)[:, None]  # noqa: E731
+        cu = lambda i: (nz * i)[:, None]  # noqa: E731  u_i
+        cq = lambda i: (nz * (i - 1) + nA)[:, None]  # noqa: E731  q_i (i >= 1)
+        cv = lambda i: (nz * (i - 1) + nA + nv)[:, None]  # noqa: E731  v_i (i >= 1)
+        # B1: d(q-row i)/d q_{i+1} = I ; B2: d(v-row i)/d v_{i+1} = I
+        rows += [rq(i_all) + e, rv(i_all) + e]
+        cols += [cq(i_all + 1) + e, cv(i_all + 1) + e]
+        # B3: d(q-row i)/d q_i = -I ; B4: d(q-row i)/d v_i = -dtau I   (i >= 1)
+        rows += [rq(i_1) + e, rq(i_1) + e]
+        cols += [cq(i_1) + e, cv(i_1) + e]
+        # B5: d(v-row i)/d u_i = -dtau Minv[:, act]   (dense nv x nA)
+        rr, cc = np.meshgrid(np.arange(nv), np.arange(nA), indexing="ij")
+        rows.append((rv(i_all) + rr.reshape(-1)))
+        cols.append((cu(i_all) + cc.reshape(-1)))
+        # B6: d(v-row i)/d q_i = -dtau A_q ; B7: d(v-row i)/d v_i = -I - dtau A_v   (i >= 1)
+        rr, cc = np.meshgrid(np.arange(nv), np.arange(nv), indexing="ij")
+        rows += [rv(i_1) + rr.reshape(-1), rv(i_1) + rr.reshape(-1)]
+        cols += [cq(i_1) + cc.reshape(-1), cv(i_1) + cc.reshape(-1)]
+        self.jac_rows = np.concatenate([r.reshape(-1) for r in rows]).astype(np.int32)
+        self.jac_cols = np.concatenate([c.reshape(-1) for c in cols]).astype(np.int32)
+        self._nnz_fixed = 2 * N * nv
+        self._eye = np.eye(nv)
+
+    # ------------------------------------------------------------------ evaluation
+    def _evaluate(self, x):
+        key = x.tobytes()
+        if key == self._key:
+            return
+        u, q, v = self.split(x)
+        Q, V, TAU = self.Q, self.V, self.TAU
+        Q[0], V[0] = self.q0, self.v0
+        Q[1:], V[1:] = q, v
+        TAU[:, self.act] = u
+        self.dyn.compute(Q, V, TAU)
+        self._key = key
+
+    def _stage_X(self):
+        N = self.N
+        return {"q": self.Q[:N], "v": self.V[:N], "a": self.dyn.a, "u": self.TAU}
+
+    def objective(self, x):
+        self._evaluate(x)
+        N = self.N
+        X = self._stage_X()
+        J = 0.0
+        for j, term in enumerate(self.problem.stage_cost):
+            J += float(term.value(X[term.variable], self.srefs[j]).sum()) * self.dtau
+        XN = {"q": self.Q[N:], "v": self.V[N:]}
+        for j, term in enumerate(self.problem.terminal_cost):
+            J += float(term.value(XN[term.variable], self.trefs[j]).sum())
+        return J
+
+    def gradient(self, x):
+        self._evaluate(x)
+        N, nv, dtau = self.N, self.nv, self.dtau
+        X = self._stage_X()
+        g = {k: np.zeros((N, nv)) for k in ("q", "v", "a", "u")}
+        for j, term in enumerate(self.problem.stage_cost):
+            g[term.variable] += term.gradient(X[term.variable], self.srefs[j])
+        dyn = self.dyn
+        ga = g["a"][:, None, :]
+        # chain rule through a_i = FD(q_i, v_i, tau_i)
+        gq = g["q"] + (ga @ dyn.dq)[:, 0]
+        gv = g["v"] + (ga @ dyn.dv)[:, 0]
+        gu = g["u"] + (ga @ dyn.Minv)[:, 0]
+        out_u = dtau * gu[:, self.act]
+        out_q = np.zeros((N, nv))
+        out_v = np.zeros((N, nv))
+        out_q[:N - 1] = dtau * gq[1:]  # q_{k+1} <- stage k+1
+        out_v[:N - 1] = dtau * gv[1:]
+        XN = {"q": self.Q[N:], "v": self.V[N:]}
+        for j, term in enumerate(self.problem.terminal_cost):
+            (out_q if term.variable == "q" else out_v)[N - 1] += term.gradient(XN[term.variable], self.trefs[j])[0]
+        return self.pack(out_u, out_q, out_v)
+
+    def constraints(self, x):
+        self._evaluate(x)
+        N, nv, dtau = self.N, self.nv, self.dtau
+        Q, V = self.Q, self.V
+        c = np.empty((N, 2 * nv))
+        c[:, :nv] = Q[1:] - Q[:-1] - dtau * V[:-1]
+        c[:, nv:] = V[1:] - V[:-1] - dtau * self.dyn.a
+        return c.reshape(-1)
+
+    def jacobianstructure(self):
+        return self.jac_rows, self.jac_cols
+
+    def jacobian(self, x):
+        self._evaluate(x)
+        N, nv, dtau = self.N, self.nv, self.dtau
+        dyn = self.dyn
+        parts = [np.ones(2 * N * nv), -np.ones((N - 1) * nv), np.full((N - 1) * nv, -dtau),
+                 (-dtau * dyn.Minv[:, :, self.act]).reshape(-1),
+                 (-dtau * dyn.dq[1:]).reshape(-1),
+                 (-(self._eye + dtau * dyn.dv[1:])).reshape(-1)]
+        return np.concatenate(parts)
+
+    def intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm, regularization_size,
+                     alpha_du, alpha_pr, ls_trials):
+        self.last_inf_pr, self.last_inf_du, self.last_obj = float(inf_pr), float(inf_du), float(obj_value)
+        self.iterations = int(iter_count)
+        return True
+
+    # ------------------------------------------------------------------ guesses
+    def rollout_guess(self, u):
+        """The states of the single-shooting rollout of the (N, nA) torques u, packed."""
+        Q, V, _ = self.f.rollout(np.ascontiguousarray(u), self.dtau, self.q0, self.v0)
+        return self.pack(u, Q[1:], V[1:])
+
+
+class IpoptMPC:
+    """NMPC controller: Ipopt on the multiple-shooting FD FHOCP at every sampling time.
+
+    Duck-types the controller interface of :func:`idmpc.closedloop.simulate`:
+    ``init(t, q, v)``, ``update(t, q, v) -> u`` (n_v generalized torque, zeros on the
+    passive dofs) and ``info`` (:class:`IpoptInfo`) after each update.
+    ``solve(t, q, v)`` converges one horizon and returns an :class:`IpoptResult`.
+    """
+
+    name = "ipopt"
+
+    def __init__(self, problem: Problem, settings: IpoptSettings | None = None, sampling_period: float = 1e-3):
+        try:
+            import cyipopt
+        except ImportError as e:  # pragma: no cover - depends on the environment
+            raise ImportError("IpoptMPC needs cyipopt: pip install cyipopt-wheels") from e
+        self._cyipopt = cyipopt
+        if not isinstance(problem, Problem):
+            raise TypeError("problem must be an idmpc Problem")
+        if problem.constraints:
+            raise NotImplementedError("IpoptMPC does not support general equality constraints C yet")
+        if not (math.isfinite(sampling_period) and sampling_period > 0):
+            raise ValueError(f"sampling period must be positive, got {sampling_period}")
+        self.problem = problem
+        self.settings = settings or IpoptSettings()
+        self.sampling_period = float(sampling_period)
+        self.robot = problem.robot
+        self.formulation = ForwardDynamicsFormulation(problem)  # references, rollout, Lie-group check
+        self.nlp = _ShootingNLP(problem, self.formulation)
+        self._ipopt = self._make_problem()
+        self.x: np.ndarray | None = None
+        self.lam: np.ndarray | None = None
+        self.u = np.zeros(self.robot.nv)
+        self.info: IpoptInfo | None = None
+        self.n_updates = 0
+
+    def _make_problem(self):
+        nlp = self.nlp
+        zeros = np.zeros(nlp.m)
+        p = self._cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=nlp, lb=None, ub=None, cl=zeros, cu=zeros)
+        s = self.settings
+        p.add_option("tol", float(s.tol))
+        p.add_option("hessian_approximation", s.hessian_approximation)
+        p.add_option("linear_solver", s.linear_solver)
+        p.add_option("print_level", int(s.print_level))
+        p.add_option("sb", "yes")
+        if s.max_cpu_time is not None:
+            p.add_option("max_cpu_time", float(s.max_cpu_time))
+        for k, v in s.options.items():
+            p.add_option(k, v)
+        return p
+
+    # ------------------------------------------------------------------ API
+    def solve(self, t: float, q, v, x0: np.ndarray | None = None, lam0: np.ndarray | None = None,
+              max_iter: int | None = None) -> IpoptResult:
+        """Solve the FHOCP at (t, q, v); from ``x0`` (default: the zero-torque rollout)."""
+        q, v = self.robot.check_state(q, v)
+        nlp, s = self.nlp, self.settings
+        nlp.set_state(t, q, v)
+        if x0 is None:
+            x0 = nlp.rollout_guess(np.zeros((nlp.N, nlp.nA)))
+        p = self._ipopt
+        p.add_option("max_iter", int(max_iter or s.max_iter))
+        warm = lam0 is not None and s.warm_start_multipliers
+        p.add_option("warm_start_init_point", "yes" if warm else "no")
+        nlp.iterations = 0
+        nlp.last_inf_pr = nlp.last_inf_du = math.inf
+        start = _time.perf_counter()
+        x, info = p.solve(np.asarray(x0, dtype=float).copy(), lagrange=(lam0 if warm else []))
+        elapsed = _time.perf_counter() - start
+        obj = float(info["obj_val"])
+        inf = IpoptInfo(residual_norm=max(nlp.last_inf_pr, nlp.last_inf_du), gmres_residual=math.nan,
+                        iterations=nlp.iterations, status=int(info["status"]),
+                        status_msg=info["status_msg"].decode() if isinstance(info["status_msg"], bytes)
+                        else str(info["status_msg"]),
+                        objective=obj, inf_pr=nlp.last_inf_pr, inf_du=nlp.last_inf_du, solve_time=elapsed)
+        self._last_lam = np.asarray(info["mult_g"], dtype=float)
+        u, qs, vs = nlp.split(x)
+        N, nv = nlp.N, nlp.nv
+        Q = np.vstack([q, qs])
+        V = np.vstack([v, vs])
+        tau = np.zeros((N, nv))
+        tau[:, nlp.act] = u
+        nlp._evaluate(x)
+        traj = Trajectory(t=nlp.ti.copy(), q=Q, v=V, a=nlp.dyn.a.copy(), u=tau, cost=obj)
+        rollout_cost = self.formulation.trajectory(np.ascontiguousarray(u).reshape(-1), t, q, v).cost
+        return IpoptResult(trajectory=traj, cost=obj, rollout_cost=rollout_cost, x=x, info=inf)
+
+    def init(self, t0: float, q0, v0) -> IpoptResult:
+        """First solve at (t0, x0) from the zero-torque rollout, with ``init_max_iter``."""
+        res = self.solve(t0, q0, v0, max_iter=self.settings.init_max_iter)
+        if not res.converged:
+            log.warning("Ipopt init: status %d (%s) after %d iterations", res.info.status,
+                        res.info.status_msg, res.info.iterations)
+        self._accept(res)
+        self.n_updates = 0
+        return res
+
+    def update(self, t: float, q, v) -> np.ndarray:
+        """Solve at the measured (q, v), warm-started; returns the torque S^T u_0."""
+        s = self.settings
+        x0 = self.x if (s.warm_start and self.x is not None) else None
+        lam0 = self.lam if (s.warm_start and s.warm_start_multipliers and self.x is not None) else None
+        res = self.solve(t, q, v, x0=x0, lam0=lam0)
+        if res.info.status not in _USABLE_STATUS or not np.all(np.isfinite(res.x)):
+            raise SolverDivergedError(
+                f"Ipopt failed at t = {t:.4f} s (update {self.n_updates}): status {res.info.status} "
+                f"({res.info.status_msg})", time=t, update=self.n_updates, residual_norm=res.info.residual_norm)
+        self._accept(res)
+        self.n_updates += 1
+        return self.u
+
+    def _accept(self, res: IpoptResult):
+        self.x = res.x.copy()
+        self.lam = self._last_lam.copy()
+        self.info = res.info
+        self.u = res.trajectory.u[0].copy()
+
+    def control(self, q=None, v=None) -> np.ndarray:
+        return self.u.copy()

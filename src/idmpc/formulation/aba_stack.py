@@ -51,6 +51,9 @@ class ABADerivativesStack:
         # Pinocchio writes the acceleration into data.ddq in place: keep the view.
         pin.computeABADerivatives(model, self._data, pin.neutral(model), np.zeros(nv), np.zeros(nv))
         self._ddq = self._data.ddq
+        self._tmp = np.zeros(nv)
+        self._Qrows = list(self.Q)
+        self._Vrows = list(self.V)
 
     def _stage(self, i, q, v, tau):
         a, dq, dv, Minv = self._rows[i]
@@ -76,14 +79,23 @@ class ABADerivativesStack:
         Q, V = self.Q, self.V
         Q[0] = q0
         V[0] = v0
-        stage = self._stage
-        m = self.model
+        m, d, ddq = self.model, self._data, self._ddq
+        aba_d, copy, mul, add = pin.computeABADerivatives, np.copyto, np.multiply, np.add
+        tmp = self._tmp
+        Qr, Vr = self._Qrows, self._Vrows
         vs = self._vector_space
-        for i in range(self.N):
-            a = stage(i, Q[i], V[i], TAU[i])
+        for i, (a, dq, dv, Minv) in enumerate(self._rows):
+            q, v = Qr[i], Vr[i]
+            dq_i, dv_i, Minv_i = aba_d(m, d, q, v, TAU[i])
+            copy(a, ddq)
+            copy(dq, dq_i)
+            copy(dv, dv_i)
+            copy(Minv, Minv_i)
+            mul(v, dtau, out=tmp)
             if vs:
-                np.add(Q[i], dtau * V[i], out=Q[i + 1])
+                add(q, tmp, out=Qr[i + 1])
             else:
-                Q[i + 1] = pin.integrate(m, Q[i], dtau * V[i])
-            np.add(V[i], dtau * a, out=V[i + 1])
+                Qr[i + 1][:] = pin.integrate(m, q, tmp)
+            mul(a, dtau, out=tmp)
+            add(v, tmp, out=Vr[i + 1])
         return Q, V

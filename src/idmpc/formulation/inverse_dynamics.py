@@ -79,6 +79,7 @@ class InverseDynamicsFormulation(Formulation):
             self._Ba = np.zeros((self.nx, nv))
             self._Ba[np.arange(nv), np.arange(nv)] = 1.0
             self._Mb = np.zeros((N, 1, nv))
+        self._init_time_data()
 
     # ------------------------------------------------------------------ pieces
     def unpack(self, U: np.ndarray):
@@ -121,39 +122,66 @@ class InverseDynamicsFormulation(Formulation):
         return C, prods
 
     def time_data(self, t):
-        """Per-time constants, cached: dtau, stage times, references and fused offsets."""
+        """Per-time constants, cached: dtau, stage times, references, fused offsets, fast-path matrices.
+
+        With time-invariant references only dtau changes with t, and the
+        matrices of the fast path are affine in dtau and dtau²: a cache miss
+        (every update starts with two new times) costs a few small operations.
+        """
         hit = self._ref_cache.get(("id", t))
         if hit is not None:
             return hit
-        dtau, ti, srefs, trefs = self.references(t)
         N = self.N
-        c = {k: f.offset(ti[:N]) for k, f in self._fused.items()}
-        cT = {k: f.offset(ti[N:]) for k, f in self._fused_T.items()}
-        cT = {k: (None if x is None else (x[0] if x.ndim == 2 else x)) for k, x in cT.items()}
-        out = (dtau, ti, srefs, trefs, c, cT, self._fast_matrices(dtau) if self.fast else None)
+        if self._time_varying:
+            dtau, ti, srefs, trefs = self.references(t)
+            c = {k: f.offset(ti[:N]) for k, f in self._fused.items()}
+            cT = {k: f.offset(ti[N:]) for k, f in self._fused_T.items()}
+            cT = {k: (None if x is None else (x[0] if x.ndim == 2 else x)) for k, x in cT.items()}
+        else:
+            dtau = self.problem.horizon.length(t) / N
+            ti = t + dtau * self._arange
+            srefs, trefs, c, cT = self._static_srefs, self._static_trefs, self._static_c, self._static_cT
+        fm = None
+        if self.fast:
+            K0, K1, K2, Kc0, Kc1 = self._fast_parts
+            fm = (K0 + dtau * K1 + (dtau * dtau) * K2, Kc0 + dtau * Kc1)
+        out = (dtau, ti, srefs, trefs, c, cT, fm)
+        if len(self._ref_cache) > 8:
+            self._ref_cache.clear()
         self._ref_cache[("id", t)] = out
         return out
 
-    def _fast_matrices(self, dtau):
-        """Closed forms of (31)-(32) and (24)-(27) on a vector space, for this dtau.
-
-        K_roll @ [a; v_0; q_0] = [v_0..v_N; q_0..q_N]:
-        v_i = v_0 + dtau sum_{j<i} a_j, q_i = q_0 + i dtau v_0 + dtau² sum_{k<i-1} (i-1-k) a_k.
-        K_costate @ [H_1..H_{N-1}; terminal] gives lambda_1..lambda_N from (24)-(25)
-        (and gamma_1..gamma_N from (26)-(27) with H = lambda_{i+1} + H_v,i).
-        """
+    def _init_time_data(self):
         N = self.N
-        i = np.arange(N + 1)[:, None]
-        k = np.arange(N)[None, :]
-        K = np.zeros((2 * (N + 1), N + 2))
-        K[:N + 1, :N] = dtau * (k < i)
-        K[:N + 1, N] = 1.0
-        K[N + 1:, :N] = dtau * dtau * np.maximum(i - 1 - k, 0)
-        K[N + 1:, N] = dtau * i[:, 0]
-        K[N + 1:, N + 1] = 1.0
-        Kc = dtau * np.triu(np.ones((N, N)))
-        Kc[:, N - 1] = 1.0
-        return K, Kc
+        terms = list(self.problem.stage_cost) + list(self.problem.terminal_cost)
+        self._time_varying = any(t.time_varying for t in terms)
+        self._arange = np.arange(N + 1, dtype=float)
+        if not self._time_varying:
+            zero = np.zeros(1)
+            self._static_srefs = [t.reference(zero) for t in self.problem.stage_cost]
+            self._static_trefs = [t.reference(zero) for t in self.problem.terminal_cost]
+            self._static_c = {k: f.offset(zero) for k, f in self._fused.items()}
+            self._static_cT = {k: f.offset(zero) for k, f in self._fused_T.items()}
+        if self.fast:
+            # K_roll @ [a; v_0; q_0] = [v_0..v_N; q_0..q_N], the closed form of (31)-(32):
+            # v_i = v_0 + dtau sum_{j<i} a_j, q_i = q_0 + i dtau v_0 + dtau² sum_{k<i-1} (i-1-k) a_k.
+            # K_costate @ [H_1..H_{N-1}; terminal] = lambda_1..lambda_N of (24)-(25), and
+            # gamma_1..gamma_N of (26)-(27) with H = lambda_{i+1} + H_v,i:
+            # x_i = terminal + dtau sum_{j >= i} H_j.
+            i = np.arange(N + 1)[:, None]
+            k = np.arange(N)[None, :]
+            K0 = np.zeros((2 * (N + 1), N + 2))
+            K1, K2 = np.zeros_like(K0), np.zeros_like(K0)
+            K1[:N + 1, :N] = k < i
+            K0[:N + 1, N] = 1.0
+            K2[N + 1:, :N] = np.maximum(i - 1 - k, 0)
+            K1[N + 1:, N] = i[:, 0]
+            K0[N + 1:, N + 1] = 1.0
+            Kc1 = np.triu(np.ones((N, N)))
+            Kc1[:, N - 1] = 0.0
+            Kc0 = np.zeros((N, N))
+            Kc0[:, N - 1] = 1.0
+            self._fast_parts = (K0, K1, K2, Kc0, Kc1)
 
     def _stage_gradient(self, var, x, rows, c, srefs):
         """Gradient of the stage cost in ``var`` at the stages ``rows`` (a slice), or None."""

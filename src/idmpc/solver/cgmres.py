@@ -128,6 +128,7 @@ class CGMRES:
         self.n_updates = 0
         self.info: UpdateInfo | None = None
         self.n_evaluations = 0
+        self._qshape, self._vshape = (self.robot.nq,), (self.robot.nv,)
 
     # ------------------------------------------------------------------ helpers
     def _F(self, U, t, q, v):
@@ -135,6 +136,11 @@ class CGMRES:
         return self.formulation.residual(U, t, q, v)
 
     def _check_state(self, q, v):
+        # Fast path of the check on the hot path: one dot product each catches NaN
+        # and inf; anything unusual goes through the full check and its message.
+        if (type(q) is np.ndarray and type(v) is np.ndarray and q.shape == self._qshape and v.shape == self._vshape
+                and q.dtype == np.float64 and v.dtype == np.float64 and math.isfinite(float(q @ q) + float(v @ v))):
+            return q, v
         return self.robot.check_state(q, v)
 
     # ------------------------------------------------------------------ API
@@ -232,7 +238,7 @@ class CGMRES:
 
         Udot, gres, k = gmres(matvec, b, Udot0, s.kmax, r0=r0)
         Unew = U + s.sampling_period * Udot  # (36)
-        if not np.all(np.isfinite(Unew)):
+        if not math.isfinite(float(Udot @ Udot)):
             raise SolverDivergedError(
                 f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): the solution is not finite",
                 time=t, update=self.n_updates, residual_norm=fn)

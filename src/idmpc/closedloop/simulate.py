@@ -29,7 +29,9 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
     """Run ``controller`` on ``plant`` from (q0, v0) for ``duration`` seconds.
 
     ``controller`` has ``init(t, q, v)``, ``update(t, q, v) -> u`` (nv torques) and,
-    after each update, ``info.residual_norm`` (the optimality error). The
+    after each update, ``info.residual_norm`` (the optimality error); when
+    ``info.components`` is a dict of block norms, each is logged as
+    ``extra["residual_<name>"]``. The
     controller only sees the plant's measured state. With ``progress``, a tqdm
     bar shows simulated time. ``on_step(k, plant)`` is called after each step
     (for rendering videos).
@@ -73,6 +75,13 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
             rec.update_time[k] = elapsed
             rec.extra["planned_passive_torque"][k] = u[passive]
             rec.extra["gmres_residual"][k] = controller.info.gmres_residual
+            comps = getattr(controller.info, "components", None)
+            if comps:
+                for name, value in comps.items():
+                    key = f"residual_{name}"
+                    if key not in rec.extra:
+                        rec.extra[key] = np.full(n, np.nan)
+                    rec.extra[key][k] = value
             rec.k = k + 1
             if on_step is not None:
                 on_step(k, plant)

@@ -57,7 +57,10 @@ class Formulation(ABC):
 
     def residual_components(self, U, t, q0, v0) -> dict[str, float]:
         """Norms of the residual's blocks (the whole residual under ``"total"``)."""
-        F = self.residual(U, t, q0, v0)
+        return self.split_residual_norms(self.residual(U, t, q0, v0))
+
+    def split_residual_norms(self, F: np.ndarray) -> dict[str, float]:
+        """Norms of the blocks of an evaluated residual ``F``; ``"total"`` is |F|."""
         return {"total": float(np.linalg.norm(F))}
 
     # ------------------------------------------------------------------ times and references

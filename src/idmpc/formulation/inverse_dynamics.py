@@ -360,13 +360,13 @@ class InverseDynamicsFormulation(Formulation):
                     for j, term in enumerate(self.problem.terminal_cost))
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)
 
-    def residual_components(self, U, t, q0, v0):
-        F = self.residual(U, t, q0, v0).reshape(self.N, self.nx)
+    def split_residual_norms(self, F):
+        F = F.reshape(self.N, self.nx)
         nv, npp = self.nv, self.np_
         return {"total": float(np.linalg.norm(F)),
-                "stationarity": float(np.linalg.norm(F[:, :nv])),
-                "passive_torque": float(np.linalg.norm(F[:, nv:nv + npp])),
-                "constraint": float(np.linalg.norm(F[:, nv + npp:]))}
+                "stationarity": float(np.linalg.norm(F[:, :nv])),  # (28)
+                "passive_torque": float(np.linalg.norm(F[:, nv:nv + npp])),  # (21)
+                "constraint": float(np.linalg.norm(F[:, nv + npp:]))}  # (22)
 
     def planned_passive_torque(self, U, q, v):
         """|S̄ᵀ ID(q, v, a_0)|: the passive torque the solution asks for at the current state."""

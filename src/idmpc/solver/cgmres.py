@@ -48,7 +48,8 @@ class CGMRESSettings:
     delay_compensation: apply (34) with t_app - t = ``delay`` (default one period).
     init_tol / init_max_iter: Newton-GMRES of the initial solution at t0, stopped
     when |F| <= init_tol. max_residual: |F| above which an update raises
-    :class:`SolverDivergedError`.
+    :class:`SolverDivergedError`. record_components: also keep the norms of the
+    residual's blocks at each update (``UpdateInfo.components``).
     """
 
     kmax: int = 5
@@ -60,6 +61,7 @@ class CGMRESSettings:
     init_tol: float = 1e-8
     init_max_iter: int = 50
     max_residual: float = 1e6
+    record_components: bool = False
 
     def __post_init__(self):
         def bad(name, why):
@@ -105,6 +107,7 @@ class UpdateInfo:
     residual_norm: float  # |F(U(t), x(t), t)|: the optimality error at this update
     gmres_residual: float
     gmres_iterations: int
+    components: dict | None = None  # block norms of F, with settings.record_components
 
 
 class CGMRES:
@@ -245,7 +248,8 @@ class CGMRES:
         self.U, self.Udot = Unew, Udot
         self.t = t + s.sampling_period
         self.n_updates += 1
-        self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k)
+        self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k,
+                               components=f.split_residual_norms(F0) if s.record_components else None)
         self.u = self.control(q, v)
         return self.u
 

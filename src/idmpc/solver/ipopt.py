@@ -95,10 +95,8 @@ class IpoptSettings:
                 bad(name, "must be an integer >= 1")
         if isinstance(self.print_level, bool) or not isinstance(self.print_level, int) or not 0 <= self.print_level <= 12:
             bad("print_level", "must be an integer in 0..12")
-        if self.hessian_approximation not in ("limited-memory", "exact"):
+        if self.hessian_approximation != "limited-memory":
             bad("hessian_approximation", "must be 'limited-memory' (no exact Hessian is provided)")
-        if self.hessian_approximation == "exact":
-            bad("hessian_approximation", "'exact' is not supported: only 'limited-memory'")
         if self.max_cpu_time is not None and not (math.isfinite(self.max_cpu_time) and self.max_cpu_time > 0):
             bad("max_cpu_time", "must be positive (or None)")
         if not isinstance(self.options, dict):

@@ -1,0 +1,57 @@
+"""The scaling benchmark on a tiny grid: JSON shape, output files, CLI glue."""
+
+import argparse
+import json
+
+import pytest
+
+from idmpc.experiments import bench
+
+CELL_KEYS = {"n_joints", "n_passive", "id_ms", "fd_ms", "id_floor_ms", "fd_floor_ms", "id_diverged",
+             "fd_diverged", "id_median_ms", "fd_median_ms", "reason"}
+
+
+def test_run_bench_tiny_grid(tmp_path):
+    json_path = tmp_path / "sub" / "b.json"
+    res = bench.run_bench([4], [0, 2, 4], 3, tmp_path / "out", json_path, progress=False)
+    assert set(res) >= {"machine", "settings", "updates", "cells"}
+    assert res["updates"] == 3
+    assert {"platform", "cpu", "cores", "python", "pinocchio", "numpy"} <= set(res["machine"])
+    assert res["settings"]["N"] == 50 and res["settings"]["kmax"] == 10
+    cells = res["cells"]
+    assert [(c["n_joints"], c["n_passive"]) for c in cells] == [(4, 0), (4, 2)]  # n_P >= n_J skipped
+    for c in cells:
+        assert CELL_KEYS <= set(c)
+        assert not c["id_diverged"] and not c["fd_diverged"], c["reason"]
+        for k in ("id_ms", "fd_ms", "id_floor_ms", "fd_floor_ms", "id_median_ms", "fd_median_ms"):
+            assert c[k] > 0
+        assert c["id_updates"] == c["fd_updates"] == 3
+        assert c["paper_id_ms"] == 2.5
+    on_disk = json.loads(json_path.read_text())
+    assert on_disk["cells"] == json.loads(json.dumps(cells))
+    md = (tmp_path / "out" / "bench.md").read_text()
+    assert "Table 1" in md and "Table 2" in md and "(3.8)" in md
+    assert (tmp_path / "out" / "bench.png").stat().st_size > 1000
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="command")
+    bench.add_parser(sub)
+    return p.parse_args(argv)
+
+
+def test_cli_glue(tmp_path):
+    args = _parse(["bench", "--joints", "4", "--passive", "2", "--updates", "2", "--out", str(tmp_path),
+                   "--no-progress"])
+    assert args.joints == [4] and args.passive == [2] and args.func is bench.run
+    assert bench.run(args) == 0
+    assert (tmp_path / "bench.json").exists()
+    defaults = _parse(["bench"])
+    assert defaults.joints == [4, 8, 16, 24, 32] and defaults.passive == [0, 2, 4, 6, 8]
+    assert defaults.out == "out/bench" and defaults.json is None
+    # bad usage: no cell with n_P < n_J, or a bad update count
+    assert bench.run(_parse(["bench", "--joints", "2", "--passive", "4", "--out", str(tmp_path), "--no-progress"])) == 2
+    assert bench.run(_parse(["bench", "--updates", "0", "--out", str(tmp_path), "--no-progress"])) == 2
+    with pytest.raises(SystemExit):
+        _parse(["bench", "--joints", "a,b"])

@@ -50,3 +50,49 @@ def _default(o):
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         return o.item()
     return str(o)
+
+
+class FloorSampler:
+    """Time one stage's Pinocchio call during a closed-loop run (the floor of DEVELOPERS.md).
+
+    Used as (part of) ``simulate``'s ``on_step`` callback: every ``every`` steps it
+    times ``repeats`` calls of ``call`` and keeps the per-call median of each
+    sample, so machine drift hits the updates and the floor alike.
+    """
+
+    def __init__(self, call, every: int = 500, repeats: int = 200):
+        import time as _t
+        self._clock = _t.perf_counter
+        self.call, self.every, self.repeats = call, every, repeats
+        self.samples: list[float] = []
+
+    def sample(self) -> None:
+        clock, call = self._clock, self.call
+        times = np.empty(self.repeats)
+        for i in range(self.repeats):
+            s = clock()
+            call()
+            times[i] = clock() - s
+        self.samples.append(float(np.median(times)))
+
+    def __call__(self, k: int, plant=None) -> None:
+        if k % self.every == 0:
+            self.sample()
+
+    @property
+    def seconds(self) -> float:
+        if not self.samples:
+            self.sample()
+        return float(np.median(self.samples))
+
+
+def stage_call(robot, formulation: str):
+    """The Pinocchio call of one stage evaluation: RNEA derivatives (ID) or ABA derivatives (FD)."""
+    import pinocchio as pin
+    m, d = robot.model, robot.create_data()
+    rng = np.random.default_rng(0)
+    q = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) if not robot.is_vector_space else rng.standard_normal(m.nq)
+    v, a = rng.standard_normal(m.nv), rng.standard_normal(m.nv)
+    if formulation == "fd":
+        return lambda: pin.computeABADerivatives(m, d, q, v, a)
+    return lambda: pin.computeRNEADerivatives(m, d, q, v, a)

@@ -12,7 +12,7 @@ from ..closedloop import ClosedLoopError, PinocchioPlant, simulate
 from ..plotting import plot_arm_run
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
-from .common import machine_line, timing_stats_ms, write_json
+from .common import FloorSampler, machine_line, stage_call, timing_stats_ms, write_json
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def make_plant(robot, settings: SwingupSettings):
     return PinocchioPlant(robot)
 
 
-def summarize(run, settings: SwingupSettings, robot, failure: str | None = None) -> dict:
+def summarize(run, settings: SwingupSettings, robot, failure: str | None = None, floor: FloorSampler | None = None) -> dict:
     """The JSON summary of a swing-up run."""
     t = run.t
     last = t >= (t[-1] - 1.0 + 1e-9) if len(t) else np.zeros(0, bool)
@@ -124,14 +124,27 @@ def summarize(run, settings: SwingupSettings, robot, failure: str | None = None)
                              "max": float(np.max(err)) if len(err) else None,
                              "final": float(err[-1]) if len(err) else None},
         "n_updates": int(len(t)),
+        **_floor_entry(run, settings, floor),
         "simulated_time": float(t[-1] + settings.sampling_period) if len(t) else 0.0,
         "settings": asdict(settings),
         "machine": machine_line(),
     }
 
 
+def _floor_entry(run, settings, floor) -> dict:
+    """The floor of the C/GMRES update, (kmax + 3) N t(stage call), measured during the run."""
+    if floor is None or settings.controller != "cgmres":
+        return {}
+    stage = floor.seconds
+    floor_ms = (settings.kmax + 3) * settings.N * stage * 1e3
+    med = float(np.median(run.update_time)) * 1e3 if len(run) else float("nan")
+    return {"floor_ms": floor_ms, "stage_call_us": stage * 1e6,
+            "stage_call": "computeRNEADerivatives" if settings.formulation == "id" else "computeABADerivatives",
+            "median_update_over_floor": med / floor_ms}
+
+
 def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", json_path: str | Path | None = None,
-                progress: bool = True, plot: bool = True) -> dict:
+                progress: bool = True, plot: bool = True, on_step=None) -> dict:
     """Run the swing-up in closed loop; write the log (.npz), the figure (.png) and the JSON summary.
 
     Returns the summary. On divergence the log of the run so far is written too,
@@ -146,9 +159,16 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     meta = {"experiment": "swingup", "settings": asdict(settings), "robot": robot.name,
             "passive_dofs": robot.passive_dofs.tolist()}
     failure = None
+    floor = FloorSampler(stage_call(robot, settings.formulation))
+
+    def step_hook(k, p):
+        floor(k, p)
+        if on_step is not None:
+            on_step(k, p)
+
     try:
         run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
-                       progress=progress, meta=meta)
+                       progress=progress, meta=meta, on_step=step_hook)
     except ClosedLoopError as e:
         failure = str(e)
         run = e.log
@@ -161,7 +181,7 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
                  if settings.controller == "cgmres" else f"{settings.links}-link swing-up, Ipopt (FD)")
         files["figure"] = str(plot_arm_run(run, out_dir / f"{tag}.png", title=title + f", {settings.simulator}",
                                            passive_dofs=robot.passive_dofs))
-    summary = summarize(run, settings, robot, failure)
+    summary = summarize(run, settings, robot, failure, floor)
     summary["files"] = files
     json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
     summary["files"]["json"] = str(json_path)

@@ -7,6 +7,8 @@ goal), 2 bad usage.
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import logging
 import sys
@@ -14,6 +16,10 @@ import sys
 from . import __version__
 
 log = logging.getLogger("idmpc")
+
+#: modules that add a subcommand through ``add_parser(subparsers)`` and run it through ``run(args)``
+SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "idmpc.experiments.report",
+                      "idmpc.view")
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -106,11 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_swingup(sub)
-    try:
-        from .experiments import bench
-        bench.add_parser(sub)
-    except ImportError:  # pragma: no cover - bench not available
-        pass
+    for name in SUBCOMMAND_MODULES:
+        if importlib.util.find_spec(name) is not None:
+            importlib.import_module(name).add_parser(sub)
     return parser
 
 

@@ -155,7 +155,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     robot, problem, controller = build(settings)
     plant = make_plant(robot, settings)
     q0, v0 = settings.initial_state()
-    tag = f"swingup_{settings.controller}_{settings.formulation}_{settings.simulator}"
+    formulation = "fd" if settings.controller == "ipopt" else settings.formulation  # Ipopt solves the FD NLP
+    tag = f"swingup_{settings.controller}_{formulation}_{settings.simulator}"
     meta = {"experiment": "swingup", "settings": asdict(settings), "robot": robot.name,
             "passive_dofs": robot.passive_dofs.tolist()}
     failure = None

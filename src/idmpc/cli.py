@@ -76,6 +76,9 @@ def _add_swingup(sub):
     p.add_argument("--sampling-period", type=_positive_float, default=d.sampling_period, help="[s]")
     p.add_argument("--Qa", type=float, default=d.Qa, help="acceleration weight")
     p.add_argument("--delay-compensation", action="store_true", help="predict the state by (34) before (33)")
+    p.add_argument("--video", default=None, metavar="PATH",
+                   help="also write an MP4 of the run (GIF where no encoder is available), rendered offscreen by "
+                        "MuJoCo from the log")
     p.add_argument("--out", default="out/swingup", help="output directory")
     p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -94,6 +97,13 @@ def _run_swingup(args) -> int:
         log.error("bad settings: %s", e)
         return 2
     summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress)
+    if args.video:
+        from .closedloop.log import Log
+        from .closedloop.video import render_log_video
+        from .experiments.common import write_json
+        written = render_log_video(Log.load(summary["files"]["log"]), path=args.video)
+        summary["files"]["video"] = str(written)
+        write_json(summary["files"]["json"], summary)
     _report(summary, ["success", "failure", "final_config_error", "final_velocity", "max_abs_passive_torque_applied",
                       "max_abs_passive_torque_planned", "update_time_ms", "n_updates", "files"])
     return 0 if summary["success"] else 1

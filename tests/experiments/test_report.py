@@ -1,0 +1,166 @@
+"""idmpc report: the page of every experiment beside the paper."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import re
+import sys
+import types
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from idmpc.experiments import report
+from idmpc.experiments.report import build_report
+
+
+def _available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ImportError:
+        return False
+
+
+def _tables(text: str) -> list[str]:
+    return re.findall(r"<table>.*?</table>", text, flags=re.S)
+
+
+# ---------------------------------------------------------------------- fast: every piece faked
+class _FakePlant:
+    def __init__(self):
+        self.rng = np.random.default_rng(0)
+
+    def render(self, width, height, camera=None):
+        return self.rng.integers(0, 255, (height, width, 3), dtype=np.uint8)
+
+
+def _png(path: Path) -> str:
+    from PIL import Image
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.full((20, 30, 3), 128, np.uint8)).save(path)
+    return str(path)
+
+
+@pytest.fixture
+def fakes(monkeypatch):
+    """Fake swing-up, bench and ANYmal runs that write small files, so the page logic is tested in seconds."""
+    from idmpc.experiments import bench, swingup
+
+    def run_swingup(settings, out_dir="out", json_path=None, progress=True, plot=True):
+        if settings.controller == "ipopt":
+            raise RuntimeError("cyipopt exploded")
+        out = Path(out_dir)
+        fig = _png(out / f"{settings.formulation}.png")
+        return {"success": settings.formulation == "id", "failure": None if settings.formulation == "id" else "diverged",
+                "final_config_error": 0.01, "update_time_ms": {"mean": 1.0 if settings.formulation == "id" else 2.0,
+                                                               "median": 1.0},
+                "files": {"figure": fig, "json": str(out / "x.json")}}
+
+    def run_bench(joints, passive, updates, out, json_path, progress):
+        _png(Path(out) / "bench.png")
+        cells = [{"n_joints": j, "n_passive": p, "id_ms": 1.0 * j, "fd_ms": 2.0 * j, "id_floor_ms": 0.5,
+                  "fd_floor_ms": 1.0, "id_diverged": False, "fd_diverged": p == 2} for j in joints for p in passive
+                 if p < j]
+        return {"machine": {"cpu": "fake"}, "cells": cells}
+
+    @dataclass
+    class AnymalSettings:
+        duration: float = 10.0
+        kmax: int = 400
+        sampling_period: float = 2.5e-3
+
+    def run_anymal(settings, out_dir, json_path=None, progress=True, snapshots=False, on_step=None):
+        plant = _FakePlant()
+        for k in range(int(round(settings.duration / settings.sampling_period))):
+            on_step(k, plant)
+        out = Path(out_dir)
+        return {"update_time_ms": {"mean": 50.0},
+                "files": {"snapshots": _png(out / "snapshots.png"), "base": _png(out / "base.png"),
+                          "residuals": _png(out / "residuals.png")}}
+
+    monkeypatch.setattr(swingup, "run_swingup", run_swingup)
+    monkeypatch.setattr(bench, "run_bench", run_bench)
+    fake = types.ModuleType("idmpc.experiments.anymal")
+    fake.AnymalSettings, fake.run_anymal = AnymalSettings, run_anymal
+    monkeypatch.setitem(sys.modules, "idmpc.experiments.anymal", fake)
+    monkeypatch.setattr(report, "_log_video", lambda *a, **k: None)  # no log to replay in the fakes
+    monkeypatch.setattr(report, "_arm_picture", lambda root, section: report._not_available(section, "faked"))
+
+
+def test_page_from_fakes(tmp_path, fakes):
+    out = tmp_path / "a" / "report"
+    (out / "bench").mkdir(parents=True)
+    (out / "bench" / "old.txt").write_text("old")  # a previous output, replaced whole
+    (out / "mine.txt").write_text("keep")  # an unrelated file, kept
+    index = build_report(out, quick=True, progress=False)
+    text = index.read_text()
+    assert "QUICK MODE" in text
+    tables = _tables(text)
+    assert any("Table 1" in t for t in tables) and any("Table 2" in t for t in tables)
+    t1 = next(t for t in tables if "Table 1" in t)
+    assert "31.8" in t1 and "2.5" in t1  # the paper's numbers beside ours
+    assert "ours/paper" in t1
+    assert "diverged" in next(t for t in tables if "Table 2" in t)
+    assert "0.89" in text and "1.37" in text and "5.05" in text  # 4.1 timing, paper
+    assert "not available: RuntimeError: cyipopt exploded" in text  # Ipopt failed: noted, not fatal
+    assert "Fig. 1" in text and "faked" in text
+    assert text.count("<img") >= 5  # fig2 x2, bench, fig3, fig4, fig5
+    assert "<video" in text and "anymal/anymal.mp4" in text
+    assert "idmpc report --out" in text and "run_swingup(SwingupSettings(duration=2.0" in text
+    assert "AnymalSettings(duration=0.5, kmax=5)" in text
+    assert (out / "anymal" / "anymal.mp4").stat().st_size > 0
+    assert not (out / "bench" / "old.txt").exists() and (out / "mine.txt").read_text() == "keep"
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temporary directory left
+    md = (out / "index.md").read_text()
+    assert "QUICK MODE" in md and "Table 1" in md
+    data = json.loads((out / "report.json").read_text())
+    assert {s["key"] for s in data["sections"]} >= {"fig2", "table12", "fig3", "fig4", "fig5"}
+
+
+def test_missing_pieces(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "idmpc.experiments.anymal", None)  # import raises ImportError
+    monkeypatch.setitem(sys.modules, "idmpc.experiments.bench", None)
+    monkeypatch.setitem(sys.modules, "idmpc.experiments.swingup", None)
+    monkeypatch.setattr(report, "_arm_picture", lambda root, section: None)
+    text = build_report(tmp_path / "r", quick=False, progress=False).read_text()
+    assert text.count("not available") >= 6
+    assert "QUICK" not in text
+    assert any("Table 1" in t and "31.8" in t for t in _tables(text))  # paper's values even without ours
+
+
+def test_cli(tmp_path, fakes):
+    parser = argparse.ArgumentParser()
+    report.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["report", "--out", str(tmp_path / "r"), "--quick", "--no-progress"])
+    assert report.run(args) == 0 and (tmp_path / "r" / "index.html").is_file()
+    (tmp_path / "f").write_text("x")
+    assert report.run(parser.parse_args(["report", "--out", str(tmp_path / "f")])) == 2
+
+
+# ---------------------------------------------------------------------- the real thing
+@pytest.mark.slow
+def test_build_report_quick(tmp_path):
+    index = build_report(tmp_path / "report", quick=True, progress=False)
+    text = index.read_text()
+    root = index.parent
+    assert "QUICK MODE" in text and (root / "index.md").is_file()
+    tables = _tables(text)
+    assert any("Table 1" in t for t in tables) and any("Table 2" in t for t in tables)
+    imgs = re.findall(r"<img src='([^']+)'", text)
+    videos = re.findall(r"<source src='([^']+)'", text)
+    for rel in imgs + videos:
+        assert (root / rel).is_file(), rel
+    if _available("idmpc.experiments.swingup"):
+        assert len([i for i in imgs if i.endswith(".png")]) >= 4  # Fig. 1, Fig. 2 (ID, FD, Ipopt), bench
+        assert len(videos) + len([i for i in imgs if i.endswith(".gif")]) >= 1
+    if _available("idmpc.experiments.bench"):
+        t1 = next(t for t in tables if "Table 1" in t)
+        assert re.search(r"<td>\d+\.\d\d</td>", t1)  # one of our times
+    if _available("idmpc.experiments.anymal"):
+        assert "anymal/" in text
+    else:
+        assert "not available" in text

@@ -27,10 +27,14 @@ def test_run_bench_tiny_grid(tmp_path):
             assert c[k] > 0
         assert c["id_updates"] == c["fd_updates"] == 3
         assert c["paper_id_ms"] == 2.5
+        assert c["floor_samples"] == res["settings"]["floor_repetitions"]
+        assert c["id_floor_ms"] == pytest.approx(13 * 50 * c["rnea_derivatives_us"] * 1e-3)
+        assert c["fd_floor_ms"] == pytest.approx(13 * 50 * c["aba_derivatives_us"] * 1e-3)
     on_disk = json.loads(json_path.read_text())
     assert on_disk["cells"] == json.loads(json.dumps(cells))
     md = (tmp_path / "out" / "bench.md").read_text()
     assert "Table 1" in md and "Table 2" in md and "(3.8)" in md
+    assert "Per-call time" in md and "median update" in md
     assert (tmp_path / "out" / "bench.png").stat().st_size > 1000
 
 
@@ -55,3 +59,18 @@ def test_cli_glue(tmp_path):
     assert bench.run(_parse(["bench", "--updates", "0", "--out", str(tmp_path), "--no-progress"])) == 2
     with pytest.raises(SystemExit):
         _parse(["bench", "--joints", "a,b"])
+
+
+def test_call_sampler_interleaves_and_counts():
+    from idmpc.robot import planar_arm
+
+    m = planar_arm(3).model
+    s = bench.CallSampler(m)
+    assert s.rnea == [] and s.aba == []
+    s.sample(3)
+    s.sample(2)
+    assert len(s.rnea) == len(s.aba) == 5
+    res = s.result()
+    assert res["samples"] == 5 and res["rnea_derivatives_s"] > 0 and res["aba_derivatives_s"] > 0
+    once = bench.measure_call_times(m, 7)
+    assert once["samples"] == 7 and once["aba_derivatives_s"] > 0

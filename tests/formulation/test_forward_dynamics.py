@@ -60,6 +60,31 @@ def test_aba_stack_rollout_matches_loop():
         assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
 
 
+def test_aba_stack_rollout_buffers_and_compute_agree():
+    """The per-stage views are rebuilt for a new torque buffer, follow in-place changes of the
+    same buffer, and the derivatives of the rollout equal those of compute() at its states."""
+    rng = np.random.default_rng(1)
+    r = idmpc.planar_arm(5, passive=[4])
+    m = r.model
+    N, dtau = 6, 0.05
+    q0, v0 = rng.standard_normal((2, 5))
+    stack, ref = ABADerivativesStack(m, N), ABADerivativesStack(m, N)
+    T = rng.standard_normal((N, 5))
+    for T_k in (T, T + 1.0, T):  # new buffer, then the first one again
+        Q, V = (x.copy() for x in stack.rollout(q0, v0, T_k, dtau))
+        ref.compute(Q[:N], V[:N], T_k)
+        for name in ("a", "dq", "dv", "Minv"):
+            np.testing.assert_allclose(getattr(stack, name), getattr(ref, name), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(V[1:], V[:-1] + dtau * stack.a, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(Q[1:], Q[:-1] + dtau * V[:-1], rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(stack.dqv[:, :, :5], stack.dq)
+    np.testing.assert_array_equal(stack.dqv[:, :, 5:], stack.dv)
+    T[2] += 0.5  # in place: the cached views see it
+    Q1 = stack.rollout(q0, v0, T, dtau)[0].copy()
+    Q2 = stack.rollout(q0, v0, T.copy(), dtau)[0].copy()
+    np.testing.assert_array_equal(Q1, Q2)
+
+
 def test_acceleration_penalty_is_eq_40_and_gradients():
     """The "a" cost term at a_i = FD(...) is the penalty (40) on v_{i+1} - v_i; the torque
     term acts on S^T u; the cost gradients used are those of the terms."""
@@ -136,14 +161,15 @@ def _reduced_lagrangian(r, U, N, nA, dtau, q0, v0, Qq, Qv, Qa, R, cons):
     return L + 0.5 * Qq * q @ q + 0.5 * Qv * v @ v
 
 
+@pytest.mark.parametrize("solver", ["band", "loop"])
 @pytest.mark.parametrize("n,passive,cons", [(4, [], False), (4, [3], False), (5, [3, 4], True)])
-def test_residual_is_gradient_of_reduced_lagrangian(n, passive, cons):
+def test_residual_is_gradient_of_reduced_lagrangian(n, passive, cons, solver):
     rng = np.random.default_rng(7 + n)
     r = idmpc.planar_arm(n, passive=passive)
     Qq, Qv, Qa, R = 1.0, 0.1, 0.005, 1e-4
     constraints = [TorqueEqualityConstraint([1], 0.3)] if cons else []
     p = quadratic_problem(r, np.zeros(n), Qq, Qv, Qa, R, Horizon(N=6, Tf=1.5, alpha=1.0), constraints=constraints)
-    f = ForwardDynamicsFormulation(p)
+    f = ForwardDynamicsFormulation(p, costate_solver=solver)
     U = rng.standard_normal(f.dim)
     q0, v0 = rng.standard_normal((2, n))
     t = 0.7
@@ -154,6 +180,52 @@ def test_residual_is_gradient_of_reduced_lagrangian(n, passive, cons):
     # the residual does not depend on state left in the buffers by other calls
     f.residual(rng.standard_normal(f.dim), 0.3, q0 + 1, v0)
     np.testing.assert_array_equal(f.residual(U, t, q0, v0), F)
+
+
+def _spd(rng, n):
+    A = rng.standard_normal((n, n))
+    return A @ A.T / n + np.eye(n)
+
+
+@pytest.mark.parametrize("solver", ["band", "loop"])
+@pytest.mark.parametrize("N", [1, 2, 6])
+def test_residual_is_cost_gradient_full_weights_time_varying(solver, N):
+    """Full (non-diagonal) weights, time-varying references, non-contiguous actuated dofs:
+    F is the gradient of the cost of the plain-loop ``trajectory`` over dtau, for both
+    costate solvers, and ``costates`` agrees between them."""
+    from idmpc.problem import Cost, Problem
+
+    rng = np.random.default_rng(20 + N)
+    n = 5
+    r = idmpc.planar_arm(n, passive=[1, 4])
+    ref = lambda t: np.linspace(-1.0, 1.0, n) * np.cos(t)  # noqa: E731
+    stage = (Cost().configuration(_spd(rng, n), ref).velocity(_spd(rng, n)).acceleration(_spd(rng, n))
+             .torque(_spd(rng, n), np.full(n, 0.3)))
+    terminal = Cost(terminal=True).configuration(_spd(rng, n), ref).velocity(_spd(rng, n), np.full(n, 0.2))
+    p = Problem(r, stage, terminal, Horizon(N=N, Tf=1.0, alpha=1.0), [])
+    f = ForwardDynamicsFormulation(p, costate_solver=solver)
+    U = 0.5 * rng.standard_normal(f.dim)
+    q0, v0 = rng.standard_normal((2, n))
+    t = 0.6
+    dtau = p.horizon.length(t) / N
+    F = f.residual(U, t, q0, v0)
+    g = numdiff(lambda x: f.trajectory(x, t, q0, v0).cost, U) / dtau
+    assert _rel(F, g) < DERIV_TOL
+    other = ForwardDynamicsFormulation(p, costate_solver="loop" if solver == "band" else "band")
+    np.testing.assert_allclose(other.residual(U, t, q0, v0), F, rtol=1e-12, atol=1e-12)
+    for x, y in zip(f.costates(U, t, q0, v0), other.costates(U, t, q0, v0)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+
+
+def test_costate_solver_choice():
+    r = idmpc.planar_arm(4)
+    p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4))
+    assert ForwardDynamicsFormulation(p).costate_solver == "band"
+    big = idmpc.planar_arm(12)
+    assert ForwardDynamicsFormulation(
+        quadratic_problem(big, np.zeros(12), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4))).costate_solver == "loop"
+    with pytest.raises(ValueError, match="costate_solver"):
+        ForwardDynamicsFormulation(p, costate_solver="dense")
 
 
 # ---------------------------------------------------------------- (c) ID / FD agreement

@@ -8,9 +8,13 @@ this experiment only times updates), with N = 50, kmax = 10, Tf = 1, alpha = 1,
 are **interleaved update by update**, so that drift of this noisy machine hits
 both alike. In the same cell, the per-call times of the Pinocchio routine each
 formulation's stage evaluation needs (``computeRNEADerivatives`` for ID,
-``computeABADerivatives`` for FD) are measured, interleaved, as the median of
-many repetitions; a formulation's *floor* is (kmax + 3) x N x t(call), the
-Pinocchio work of one update.
+``computeABADerivatives`` for FD) are measured as the median of many single
+calls on the cell's robot, the two routines alternating, and the samples are
+taken **between the updates** (a few after every update, each preceded by one
+untimed call to warm its Data), so that the floor sees the same drift as the
+updates; a formulation's *floor* is (kmax + 3) x N x t(call), the Pinocchio
+work of one update. Only ``CGMRES.update`` is inside the timed region of an
+update (the plant step and the bookkeeping are outside).
 
 Outputs: Markdown tables beside the paper's, a log-log PNG of time against n_J,
 and a JSON file. See :func:`run_bench`.
@@ -93,28 +97,56 @@ def _problem(n_joints: int, n_passive: int):
     return robot, problem, q_ref.copy(), np.zeros(n_joints)
 
 
+class CallSampler:
+    """Single-call timings of computeRNEADerivatives and computeABADerivatives on one model,
+    taken a few at a time (so that they can be interleaved with other work).
+
+    Every :meth:`sample` makes one untimed call of each routine (warming its Data after
+    whatever ran before), then ``pairs`` timed calls of each, alternating which goes first.
+    """
+
+    def __init__(self, model: pin.Model, rng=None):
+        rng = np.random.default_rng(0) if rng is None else rng
+        self.model = model
+        self._d1, self._d2 = model.createData(), model.createData()
+        n = model.nv
+        self._q = rng.uniform(-np.pi, np.pi, n)
+        self._v, self._w = rng.standard_normal((2, n))
+        self.rnea: list[float] = []
+        self.aba: list[float] = []
+        for _ in range(20):  # warm-up
+            self._calls()
+
+    def _calls(self):
+        m, q, v, w = self.model, self._q, self._v, self._w
+        pin.computeRNEADerivatives(m, self._d1, q, v, w)
+        pin.computeABADerivatives(m, self._d2, q, v, w)
+
+    def sample(self, pairs: int = 1) -> None:
+        m, d1, d2, q, v, w = self.model, self._d1, self._d2, self._q, self._v, self._w
+        clock = time.perf_counter
+        rnea_d, aba_d = pin.computeRNEADerivatives, pin.computeABADerivatives
+        self._calls()
+        t_r, t_a = self.rnea, self.aba
+        for k in range(pairs):
+            if (len(t_r) + k) % 2:
+                s = clock(); rnea_d(m, d1, q, v, w); t_r.append(clock() - s)  # noqa: E702
+                s = clock(); aba_d(m, d2, q, v, w); t_a.append(clock() - s)  # noqa: E702
+            else:
+                s = clock(); aba_d(m, d2, q, v, w); t_a.append(clock() - s)  # noqa: E702
+                s = clock(); rnea_d(m, d1, q, v, w); t_r.append(clock() - s)  # noqa: E702
+
+    def result(self) -> dict:
+        return {"rnea_derivatives_s": float(np.median(self.rnea)), "aba_derivatives_s": float(np.median(self.aba)),
+                "samples": len(self.rnea)}
+
+
 def measure_call_times(model: pin.Model, repetitions: int = 400, rng=None) -> dict:
     """Median per-call seconds of computeRNEADerivatives and computeABADerivatives,
-    interleaved (one call of each, in alternating order, per repetition)."""
-    rng = np.random.default_rng(0) if rng is None else rng
-    d1, d2 = model.createData(), model.createData()
-    n = model.nv
-    q = rng.uniform(-np.pi, np.pi, n)
-    v, w = rng.standard_normal((2, n))
-    clock = time.perf_counter
-    rnea_d, aba_d = pin.computeRNEADerivatives, pin.computeABADerivatives
-    for _ in range(20):  # warm-up
-        rnea_d(model, d1, q, v, w)
-        aba_d(model, d2, q, v, w)
-    t_r, t_a = np.empty(repetitions), np.empty(repetitions)
-    for k in range(repetitions):
-        if k % 2:
-            s = clock(); rnea_d(model, d1, q, v, w); t_r[k] = clock() - s  # noqa: E702
-            s = clock(); aba_d(model, d2, q, v, w); t_a[k] = clock() - s  # noqa: E702
-        else:
-            s = clock(); aba_d(model, d2, q, v, w); t_a[k] = clock() - s  # noqa: E702
-            s = clock(); rnea_d(model, d1, q, v, w); t_r[k] = clock() - s  # noqa: E702
-    return {"rnea_derivatives_s": float(np.median(t_r)), "aba_derivatives_s": float(np.median(t_a))}
+    interleaved (one call of each, in alternating order, per repetition), in one go."""
+    sampler = CallSampler(model, rng)
+    sampler.sample(repetitions)
+    return sampler.result()
 
 
 class _Loop:
@@ -172,19 +204,26 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         except (SolverDivergedError, ClosedLoopError) as e:
             loops.append(None)
             reasons.append(f"{name}: init failed: {e}")
-    calls = measure_call_times(robot.model, s["floor_repetitions"])
+    sampler = CallSampler(robot.model)
+    reps = s["floor_repetitions"]
+    pairs = max(1, math.ceil(reps / updates))
     for k in range(updates):
         # alternate which formulation goes first, so neither always follows the other
         order = loops if k % 2 == 0 else loops[::-1]
         for lp in order:
             if lp is not None:
                 lp.step()
+        if len(sampler.rnea) < reps:  # floor samples between the updates: the same drift
+            sampler.sample(min(pairs, reps - len(sampler.rnea)))
         if bar is not None:
             bar.update(1)
         if all(lp is None or lp.diverged for lp in loops):
             if bar is not None:
                 bar.update(updates - k - 1)
             break
+    while len(sampler.rnea) < reps:  # short runs (or every loop diverged): the rest in one go
+        sampler.sample(min(pairs, reps - len(sampler.rnea)))
+    calls = sampler.result()
     evals = s["kmax"] + 3
     floors = {"id": evals * s["N"] * calls["rnea_derivatives_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
     for name, lp in zip(("id", "fd"), loops):
@@ -204,6 +243,7 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         cell[f"{name}_max_residual"] = float(np.max(lp.residuals)) if (lp is not None and lp.residuals) else None
     cell["rnea_derivatives_us"] = calls["rnea_derivatives_s"] * 1e6
     cell["aba_derivatives_us"] = calls["aba_derivatives_s"] * 1e6
+    cell["floor_samples"] = calls["samples"]
     cell["id_backend"] = loops[0].controller.formulation.dyn.backend if loops[0] is not None else None
     cell["reason"] = "; ".join(reasons)
     cell["paper_id_ms"] = paper_value(PAPER_ID, n_joints, n_passive)
@@ -249,14 +289,20 @@ def markdown_tables(result: dict) -> str:
             "interleaved update by update. Mean ms per update; the paper's C++ values in parentheses "
             "(Core i5 2.0 GHz): compare ratios, not absolute times.\n",
             "Floor = (kmax + 3) x N x t(call), t(call) the median per-call time of computeRNEADerivatives "
-            "(ID) or computeABADerivatives (FD) measured in the same cell.\n"]
+            "(ID) or computeABADerivatives (FD) measured in the same cell, between its updates "
+            "(single calls, the two routines alternating).\n"]
     text.append(table("Table 1: C/GMRES (ID), ms per update, ours (paper)", ours_paper("id_ms", "paper_id_ms")))
     text.append(table("Table 2: C/GMRES (FD), ms per update, ours (paper)", ours_paper("fd_ms", "paper_fd_ms")))
     text.append(table("Median ms per update, ID / FD",
                       lambda c: f"{_fmt(c['id_median_ms'])} / {_fmt(c['fd_median_ms'])}"))
     text.append(table("Ratio ID / FD, ours (paper)",
                       lambda c: f"{ratio(c['id_ms'], c['fd_ms'])} ({ratio(c['paper_id_ms'], c['paper_fd_ms'])})"))
-    text.append(table("Ratio to floor, ID / FD (floors in ms)",
+    text.append(table("Ratio to floor of the median update, ID / FD",
+                      lambda c: f"{ratio(c['id_median_ms'], c['id_floor_ms'])} / "
+                                f"{ratio(c['fd_median_ms'], c['fd_floor_ms'])}"))
+    text.append(table("Per-call time, computeRNEADerivatives / computeABADerivatives (us)",
+                      lambda c: f"{_fmt(c.get('rnea_derivatives_us'), 2)} / {_fmt(c.get('aba_derivatives_us'), 2)}"))
+    text.append(table("Ratio to floor of the mean update, ID / FD (floors in ms)",
                       lambda c: f"{ratio(c['id_ms'], c['id_floor_ms'])} / {ratio(c['fd_ms'], c['fd_floor_ms'])} "
                                 f"({_fmt(c['id_floor_ms'], 2)} / {_fmt(c['fd_floor_ms'], 2)})"))
     div = [c for c in result["cells"] if c["reason"]]

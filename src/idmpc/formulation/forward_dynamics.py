@@ -29,30 +29,65 @@ adjoint of the rollout (this is (B19)-(B27) with the typos of NOTES.md fixed):
     gamma_i  = gamma_{i+1} + dtau (lambda_{i+1} + l_v,i + A_v,i^T w_i),  i = 1..N-1
     F_u,i = S (l_tau,i + M_i^-1 w_i),   F_mu,i = C_i.
 
+Written in y_i = (lambda_{i+1}, w_i), i = 0..N-1, the recursion needs no
+product with l_a: y_{N-1} = (phi_q, l_a,N-1 + phi_v) and, for i = N-1..1,
+
+    y_{i-1} = y_i G_i + c_i,   G_i = [[I, dtau I], [dtau A_q,i, I + dtau A_v,i]],
+    c_i = (dtau l_q,i, l_a,i-1 - l_a,i + dtau l_v,i)
+
+(row vectors), and F_u,i = S (l_tau,i + M_i^-1 w_i).
+
 The per-stage Pinocchio work is one ``computeABADerivatives`` per stage, inside
 the rollout (:class:`.aba_stack.ABADerivativesStack`). The costate recursion is
 a linear recursion with stage-dependent matrices (unlike the ID formulation,
-where it reduces to reverse cumulative sums): it is assembled as one batched
-(N, 2nv, 2nv) transition stack and run as N matrix-vector products; every other
-operation is one numpy call over the horizon. Vector-space robots only.
+where it reduces to reverse cumulative sums), i.e. one unit block-bidiagonal
+(triangular) system over the horizon. It is solved either as one banded
+triangular solve (LAPACK ``dtbtrs``, bandwidth 4 nv - 1, one call) for small
+nv, or as N - 1 products ``[y_i, 1] @ [[G_i], [c_i]]`` (one ``np.dot`` each)
+for large nv, where the band solve does twice the flops of the dense products
+at level-2 speed (see ``COSTATE_BAND_MAX_NV``). Every other operation is one
+numpy call over the horizon. Vector-space robots only.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dtbtrs
 
 from ..problem import Problem
+from ..problem.costs import FusedQuadratic
 from .aba_stack import ABADerivativesStack
 from .base import Formulation, Trajectory
 
+#: nv up to which the costate system is solved by one banded triangular solve (else N - 1 products).
+#: Measured on the n-link arms with N = 50 (interleaved medians per residual): the band is
+#: ~10 us faster at nv = 4, the two are within noise at nv = 6, the loop ties or wins by ~25 us
+#: at nv = 8, and wins by ~65 us (6 %) at nv = 16 and ~300 us (10 %) at nv = 32.
+COSTATE_BAND_MAX_NV = 6
+
+
+def _strided(base: np.ndarray, offset: int, shape, strides) -> np.ndarray:
+    """A view of the flat buffer ``base`` (any order, contiguous) at element ``offset``
+    with element ``strides``."""
+    flat = base.reshape(-1, order="A")
+    last = offset + sum((n - 1) * st for n, st in zip(shape, strides))
+    if not np.shares_memory(flat, base) or min(strides) < 0 or last >= flat.size:
+        raise RuntimeError("internal: bad strided view")  # pragma: no cover
+    it = base.itemsize
+    return np.lib.stride_tricks.as_strided(flat[offset:], shape=shape, strides=tuple(it * s for s in strides))
+
 
 class ForwardDynamicsFormulation(Formulation):
-    """F(U, x, t) of the forward-dynamics FHOCP of Appendix B, U = (u_i, mu_i)."""
+    """F(U, x, t) of the forward-dynamics FHOCP of Appendix B, U = (u_i, mu_i).
+
+    ``costate_solver``: "band" (one LAPACK banded triangular solve), "loop" (N - 1
+    matrix-vector products) or "auto" (band when nv <= :data:`COSTATE_BAND_MAX_NV`).
+    """
 
     name = "fd"
 
-    def __init__(self, problem: Problem):
+    def __init__(self, problem: Problem, costate_solver: str = "auto"):
         super().__init__(problem)
         r = self.robot
         if not r.is_vector_space:
@@ -60,6 +95,8 @@ class ForwardDynamicsFormulation(Formulation):
                 f"ForwardDynamicsFormulation supports vector-space robots only (revolute/prismatic joints); "
                 f"{r.name!r} has a Lie-group configuration (e.g. a floating base). The costates would need "
                 f"the Jacobians of delta(q+, q-) (B24)-(B25), which are not implemented for FD.")
+        if costate_solver not in ("auto", "band", "loop"):
+            raise ValueError(f"costate_solver must be 'auto', 'band' or 'loop', got {costate_solver!r}")
         N, nv, nq = self.N, r.nv, r.nq
         self.nv, self.nq = nv, nq
         self.nA = r.n_actuated
@@ -68,19 +105,73 @@ class ForwardDynamicsFormulation(Formulation):
         self.dim = N * self.nx
         self.actuated = r.actuated_dofs
         self.passive = r.passive_dofs
+        act = self.actuated
+        contiguous = act.size > 0 and np.array_equal(act, np.arange(act[0], act[0] + act.size))
+        self._asel = slice(int(act[0]), int(act[0]) + act.size) if contiguous else act
         self.dyn = ABADerivativesStack(r.model, N)
         self._data = r.create_data()
         self._tau = np.zeros((N, nv))
-        # transition stack of the costate recursion, row-vector convention:
-        # z_i = z_{i+1} @ G[i] + h[i], z = (lambda, gamma), G[i] = [[I, dtau I], [dtau A_q, I + dtau A_v]]
-        self._G = np.zeros((N, 2 * nv, 2 * nv))
-        self._G[:, np.arange(nv), np.arange(nv)] = 1.0
-        self._Z = np.zeros((N, 2 * nv))
-        self._eye = np.arange(nv)
-        self._stage_terms = {k: [(j, t) for j, t in enumerate(problem.stage_cost) if t.variable == k]
-                             for k in ("q", "v", "a", "u")}
-        self._terminal_terms = {k: [(j, t) for j, t in enumerate(problem.terminal_cost) if t.variable == k]
-                                for k in ("q", "v")}
+        self._fused = {k: FusedQuadratic([t for t in problem.stage_cost if t.variable == k])
+                       for k in ("q", "v", "a", "u") if any(t.variable == k for t in problem.stage_cost)}
+        self._fused_T = {k: FusedQuadratic([t for t in problem.terminal_cost if t.variable == k])
+                         for k in ("q", "v") if any(t.variable == k for t in problem.terminal_cost)}
+        self._time_varying = any(f.time_varying for f in (*self._fused.values(), *self._fused_T.values()))
+        self._arange = np.arange(N + 1, dtype=float)
+        # Diagonal weights (zero where a variable has no term) allow the fast path of the residual.
+        def diag(fused, k):
+            f = fused.get(k)
+            return np.zeros(nv) if f is None else f.w
+        self._w = {k: diag(self._fused, k) for k in ("q", "v", "a", "u")}
+        self._wT = {k: diag(self._fused_T, k) for k in ("q", "v")}
+        self._wu_act = None if self._w["u"] is None else self._w["u"][act].copy()
+        self._diag_qv = self._w["q"] is not None and self._w["v"] is not None
+        self._wqv = np.concatenate([self._w["q"], self._w["v"]]) if self._diag_qv else None
+        self._diag_T = self._wT["q"] is not None and self._wT["v"] is not None
+        self._wqvT = np.concatenate([self._wT["q"], self._wT["v"]]) if self._diag_T else None
+        if costate_solver == "auto":
+            costate_solver = "band" if nv <= COSTATE_BAND_MAX_NV else "loop"
+        self.costate_solver = costate_solver
+        self._la = np.zeros((N, nv))
+        self._static = None  # cost offsets, when the references do not depend on time
+        self._init_costate_buffers()
+
+    def _init_costate_buffers(self):
+        N, nv = self.N, self.nv
+        s = 2 * nv
+        if self.costate_solver == "band":
+            # The costate system A Y = rhs, Y = (y_0..y_{N-1}): A is unit upper triangular with
+            # blocks A[k, k+1] = -G_{k+1}^T. LAPACK upper band storage (Fortran order),
+            # ab[kd + i - j, j] = A[i, j], puts G_{k+1}[c, r] = -A[s k + r, s (k+1) + c] at
+            # element (kd - s + s (kd + 1)) + k s (kd + 1) + c kd + r: a view with unit inner stride.
+            kd = 2 * s - 1
+            ab = np.zeros((kd + 1, N * s), order="F")
+            self._ab = ab
+            if N > 1:
+                S0 = s * (kd + 1)
+                base = kd - s + s * (kd + 1)
+                Gv = _strided(ab, base, (N - 1, s, s), (S0, kd, 1))  # Gv[k] = -G_{k+1}
+                e = np.arange(nv)
+                Gv[:, e, e] = -1.0  # the constant -I block
+                self._band_A = Gv[:, nv:, :]  # -dtau [A_q, A_v] - [0, I]
+                self._band_Adiag = _strided(ab, base + nv * kd + nv, (N - 1, nv), (S0, kd + 1))  # Gv[:, nv+j, nv+j]
+                self._band_dt = _strided(ab, base + nv, (N - 1, nv), (S0, kd + 1))  # Gv[:, j, nv+j]
+            self._rhs = np.zeros((N, s))
+            self._rhs_T = self._rhs[N - 1]
+        else:
+            # [y_i, 1] @ Gaug[i] = y_{i-1}: Gaug[i] = [[G_i], [c_i]]
+            Gaug = np.zeros((N, s + 1, s))
+            e = np.arange(nv)
+            Gaug[:, e, e] = 1.0
+            self._Gaug = Gaug
+            self._Y = np.zeros((N, s + 1))
+            self._Y[:, s] = 1.0
+            self._rhs = Gaug[1:, s, :]  # rows 0..N-2: c_1..c_{N-1}
+            self._rhs_T = self._Y[N - 1, :s]
+            st = Gaug.strides[0] // Gaug.itemsize
+            self._G_A = Gaug[1:, nv:s, :]
+            self._G_Adiag = _strided(Gaug, st + nv * s + nv, (N - 1, nv), (st, s + 1))  # Gaug[1:, nv+j, nv+j]
+            self._G_dt = _strided(Gaug, st + nv, (N - 1, nv), (st, s + 1))  # Gaug[1:, j, nv+j]
+            self._costate_loop = [(self._Y[i], Gaug[i], self._Y[i - 1, :s]) for i in range(N - 1, 0, -1)]
 
     # ------------------------------------------------------------------ pieces
     def unpack(self, U: np.ndarray):
@@ -91,102 +182,191 @@ class ForwardDynamicsFormulation(Formulation):
     def torques(self, u: np.ndarray) -> np.ndarray:
         """Generalized torques S^T u_i, (N, nv) (an internal buffer)."""
         tau = self._tau
-        tau[:, self.actuated] = u
+        tau[:, self._asel] = u
         return tau
 
     def rollout(self, u: np.ndarray, dtau: float, q0: np.ndarray, v0: np.ndarray):
         """States (N+1, nq), (N+1, nv) and accelerations (N, nv); ABA derivatives in ``self.dyn``.
-        Returns internal buffers."""
+        Returns internal buffers (strided views)."""
         Q, V = self.dyn.rollout(q0, v0, self.torques(u), dtau)
         return Q, V, self.dyn.a
 
-    def _gradients(self, terms, X: dict, refs: list) -> dict:
-        out = {}
-        for var, lst in terms.items():
-            g = 0.0
-            for j, term in lst:
-                g = g + term.gradient(X[var], refs[j])
-            out[var] = g
+    def time_data(self, t):
+        """Per-time constants, cached: (dtau, stage times, stage offsets c, terminal offsets cT,
+        fast-path constants). Every update starts with two new times: with time-invariant
+        references a miss costs a few small operations."""
+        key = ("fd", t)
+        hit = self._ref_cache.get(key)
+        if hit is not None:
+            return hit
+        N = self.N
+        dtau = self.problem.horizon.length(t) / N
+        ti = t + dtau * self._arange
+        if self._time_varying or self._static is None:
+            offsets = self._offsets(ti)
+            if not self._time_varying:
+                self._static = offsets
+        else:
+            offsets = self._static
+        c, cT, cqv, cqvT = offsets
+        fast = {"cqvT": cqvT}
+        if self._diag_qv:
+            fast["wqv"] = dtau * self._wqv
+            fast["cqv"] = None if cqv is None else dtau * cqv
+        out = (dtau, ti, c, cT, fast)
+        if len(self._ref_cache) > 8:
+            self._ref_cache.clear()
+        self._ref_cache[key] = out
         return out
+
+    def _offsets(self, ti):
+        """Cost offsets at the stage times ti: (c, cT, (c_q, c_v) at stages 1..N-1, (c_q, c_v) terminal)."""
+        N, nv = self.N, self.nv
+        times = ti[:N] if self._time_varying else ti[:1]
+        c = {k: f.offset(times) for k, f in self._fused.items()}
+        cT = {k: f.offset(ti[N:]) for k, f in self._fused_T.items()}
+        cT = {k: (None if x is None else (x[0] if x.ndim == 2 else x)) for k, x in cT.items()}
+        cq, cv = c.get("q"), c.get("v")
+        cqv = None
+        if cq is not None or cv is not None:  # (2nv,) or (N-1, 2nv)
+            parts = [np.zeros(nv) if x is None else (x[1:] if x.ndim == 2 else x) for x in (cq, cv)]
+            if parts[0].ndim != parts[1].ndim:
+                parts = [np.broadcast_to(x, (N - 1, nv)) for x in parts]
+            cqv = np.concatenate(parts, axis=-1)
+        cqT, cvT = cT.get("q"), cT.get("v")
+        cqvT = None if cqT is None and cvT is None else np.concatenate(
+            [np.zeros(nv) if x is None else x for x in (cqT, cvT)])
+        return c, cT, cqv, cqvT
 
     def _constraint_terms(self, ti, Q, V, a, tau, mu):
         """C stack and the products C_x^T mu for x in q, v, a, u (u = generalized torque)."""
         cons = self.problem.constraints
-        if not cons:
-            return None, {}
         C = np.concatenate([c.calc(ti, Q, V, a, tau) for c in cons], axis=1)
-        prods = {"q": 0.0, "v": 0.0, "a": 0.0, "u": 0.0}
+        prods = {}
         k = 0
         for c in cons:
             J = c.calc_diff(ti, Q, V, a, tau)
             mu_c = mu[:, k:k + c.dim]
-            for var in prods:
+            for var in ("q", "v", "a", "u"):
                 if J.get(var) is not None:
-                    prods[var] = prods[var] + np.einsum("kmi,km->ki", J[var], mu_c)
+                    p = np.einsum("kmi,km->ki", J[var], mu_c)
+                    prods[var] = prods[var] + p if var in prods else p
             k += c.dim
         return C, prods
 
-    def sensitivities(self, U, t, q0, v0):
-        """Rollout and stage sensitivities: (dtau, Q, V, a, tau, l, C, phi_q, phi_v) with
-        l = {"q", "v", "a", "u"} -> (N, nv) arrays of L_x + C_x^T mu."""
-        N, nv = self.N, self.nv
-        u, mu = self.unpack(U)
-        dtau, ti, srefs, trefs = self.references(t)
-        Q, V, a = self.rollout(u, dtau, q0, v0)
-        tau = self._tau
-        Qs, Vs = Q[:N], V[:N]
-        X = {"q": Qs, "v": Vs, "a": a, "u": tau}
-        Lx = self._gradients(self._stage_terms, X, srefs)
-        C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, tau, mu)
-        zero = np.zeros((N, nv))
-        l = {}
-        for k in ("q", "v", "a", "u"):
-            g = Lx[k]
-            if C is not None:
-                g = g + Cmu[k]
-            l[k] = zero if np.ndim(g) == 0 else np.broadcast_to(g, (N, nv))
-        XN = {"q": Q[N:], "v": V[N:]}
-        phi = self._gradients(self._terminal_terms, XN, trefs)
-        phi_q = phi["q"][0] if np.ndim(phi["q"]) else np.zeros(nv)
-        phi_v = phi["v"][0] if np.ndim(phi["v"]) else np.zeros(nv)
-        return dtau, Q, V, a, tau, l, C, phi_q, phi_v
+    def _grad(self, fused, var, x, c, out):
+        """Cost gradient in ``var`` at the (K, n) stack x with offsets c, written into ``out``."""
+        f = fused.get(var)
+        if f is None:
+            out[...] = 0.0
+            return out
+        if f.w is not None:
+            np.multiply(x, f.w, out=out)
+        else:
+            np.matmul(x, f.W, out=out)
+        if c is not None:
+            out -= c
+        return out
 
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
         N, nv, nA = self.N, self.nv, self.nA
-        dtau, Q, V, a, tau, l, C, phi_q, phi_v = self.sensitivities(U, t, q0, v0)
+        Us = U.reshape(N, self.nx)
+        u = Us[:, :nA]
+        dtau, ti, c, cT, fast = self.time_data(t)
         dyn = self.dyn
-        la = l["a"]
-        Z = self._Z  # Z[k] = (lambda_{k+1}, gamma_{k+1}), k = 0..N-1
-        Z[N - 1, :nv] = phi_q
-        Z[N - 1, nv:] = phi_v
+        tau = self._tau
+        tau[:, self._asel] = u
+        dyn.rollout(q0, v0, tau, dtau)
+        X, a = dyn.X, dyn.a  # X rows [q_i, v_i, a_i]
+        cons = self.problem.constraints
+        Cmu = {}
+        if cons:
+            C, Cmu = self._constraint_terms(ti[:N], dyn.Q[:N], dyn.V[:N], a, tau, Us[:, nA:])
+        la = self._grad(self._fused, "a", a, c.get("a"), self._la)
+        if "a" in Cmu:
+            la += Cmu["a"]
+        # Right-hand sides of the costate system: rows 0..N-2 hold c_1..c_{N-1},
+        # c_i = (dtau l_q,i, dtau l_v,i + l_a,i-1 - l_a,i); the terminal row y_{N-1} = (phi_q, phi_v + l_a,N-1).
+        rhs = self._rhs
         if N > 1:
-            G = self._G
-            np.multiply(dyn.dq[1:], dtau, out=G[1:, nv:, :nv])
-            np.multiply(dyn.dv[1:], dtau, out=G[1:, nv:, nv:])
-            G[1:, nv + self._eye, nv + self._eye] += 1.0
-            G[1:, self._eye, nv + self._eye] = dtau
-            # h[i] = dtau ([l_q, l_v] + l_a @ [A_q, A_v]), stages 1..N-1
-            h = np.empty((N - 1, 2 * nv))
-            h[:, :nv] = l["q"][1:] + (la[1:, None, :] @ dyn.dq[1:])[:, 0]
-            h[:, nv:] = l["v"][1:] + (la[1:, None, :] @ dyn.dv[1:])[:, 0]
-            h *= dtau
-            mm = np.matmul
-            for k in range(N - 2, -1, -1):  # z_{k+1} from z_{k+2}
-                mm(Z[k + 1], G[k + 1], out=Z[k])
-                Z[k] += h[k]
-        w = la + Z[:, nv:]  # l_a,i + gamma_{i+1}
-        Fu = l["u"] + (w[:, None, :] @ dyn.Minv)[:, 0]  # Minv is symmetric
+            R = rhs[:N - 1]
+            if self._diag_qv and "q" not in Cmu and "v" not in Cmu:
+                np.multiply(X[1:N, :2 * nv], fast["wqv"], out=R)
+                if fast["cqv"] is not None:
+                    R -= fast["cqv"]
+            else:
+                for k, sl, x in (("q", slice(None, nv), X[1:N, :nv]), ("v", slice(nv, None), X[1:N, nv:2 * nv])):
+                    ck = c.get(k)
+                    self._grad(self._fused, k, x, None if ck is None else (ck[1:] if ck.ndim == 2 else ck),
+                               R[:, sl])
+                    if k in Cmu:
+                        R[:, sl] += Cmu[k][1:]
+                R *= dtau
+            Rv = R[:, nv:]
+            Rv += la[:N - 1]
+            Rv -= la[1:]
+        RT = self._rhs_T
+        if self._diag_T:
+            np.multiply(X[N, :2 * nv], self._wqvT, out=RT)
+            if fast["cqvT"] is not None:
+                RT -= fast["cqvT"]
+        else:
+            self._grad(self._fused_T, "q", X[N:, :nv], cT.get("q"), RT[None, :nv])
+            self._grad(self._fused_T, "v", X[N:, nv:2 * nv], cT.get("v"), RT[None, nv:])
+        RT[nv:] += la[N - 1]
+        w = self._solve_costates(dyn, dtau)
+        # F_u = S (l_tau + M^-1 w): M^-1 is symmetric, so (M^-1 w)[act] = w @ M^-1[:, :, act]
         F = np.empty((N, self.nx))
-        F[:, :nA] = Fu[:, self.actuated]
-        if C is not None:
+        sel = self._asel
+        Fu = F[:, :nA]
+        np.matmul(w[:, None, :], dyn.Minv[:, :, sel], out=Fu[:, None, :])
+        if self._wu_act is not None and "u" not in Cmu:
+            Fu += u * self._wu_act
+            cu = c.get("u")
+            if cu is not None:
+                Fu -= cu[..., sel]
+        else:
+            lu = self._grad(self._fused, "u", tau, c.get("u"), np.empty((N, nv)))
+            if "u" in Cmu:
+                lu += Cmu["u"]
+            Fu += lu[:, sel]
+        if cons:
             F[:, nA:] = C
         return F.reshape(-1)
+
+    def _solve_costates(self, dyn, dtau):
+        """y_i = (lambda_{i+1}, w_i) from the right-hand sides in ``self._rhs``; returns w (N, nv) (a view)."""
+        N, nv = self.N, self.nv
+        if self.costate_solver == "band":
+            if N > 1:
+                A = self._band_A
+                np.multiply(dyn.dqv[1:], -dtau, out=A)
+                d = self._band_Adiag
+                np.subtract(d, 1.0, out=d)
+                self._band_dt[...] = -dtau
+            y, info = dtbtrs(self._ab, self._rhs.reshape(-1), uplo="U", trans="N", diag="U")
+            if info != 0:  # pragma: no cover - unit triangular: LAPACK only fails on bad arguments
+                raise RuntimeError(f"dtbtrs failed with info = {info}")
+            Y = y.reshape(N, 2 * nv)
+            self._Ylast = Y
+            return Y[:, nv:]
+        if N > 1:
+            np.multiply(dyn.dqv[1:], dtau, out=self._G_A)
+            d = self._G_Adiag
+            np.add(d, 1.0, out=d)
+            self._G_dt[...] = dtau
+            dot = np.dot
+            for y, G, out in self._costate_loop:
+                dot(y, G, out)
+        return self._Y[:, nv:2 * nv]
 
     def costates(self, U, t, q0, v0):
         """(lambda, gamma), each (N, nv): row k holds the costate of stage k+1 (diagnostics)."""
         self.residual(U, t, q0, v0)
-        return self._Z[:, :self.nv].copy(), self._Z[:, self.nv:].copy()
+        nv = self.nv
+        Y = self._Ylast if self.costate_solver == "band" else self._Y[:, :2 * nv]
+        return Y[:, :nv].copy(), Y[:, nv:] - self._la  # gamma_{k+1} = w_k - l_a,k
 
     # ------------------------------------------------------------------ outputs
     def control(self, U, q, v):

@@ -46,18 +46,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .bench import PAPER_FD, PAPER_ID, PAPER_NP  # the paper's Tables 1 and 2, kept once
+
 log = logging.getLogger(__name__)
 
 __all__ = ["build_report", "add_parser", "run", "PAPER_ID", "PAPER_FD", "PAPER_SWINGUP_MS", "PAPER_ANYMAL_MS"]
 
-#: Tables 1 (ID) and 2 (FD) of the paper, ms per update, rows n_J, columns n_P = 0, 2, 4, 6, 8 (None: "-")
-PAPER_NP = (0, 2, 4, 6, 8)
-PAPER_ID = {4: [2.5, 2.5, None, None, None], 8: [5.3, 5.2, 5.2, None, None],
-            16: [12.3, 12.5, 12.0, 12.1, None], 24: [20.8, 20.7, 20.8, 20.8, 21.0],
-            32: [31.8, 32.0, 32.1, 32.0, 31.8]}
-PAPER_FD = {4: [3.8, 3.8, None, None, None], 8: [9.1, 9.6, 9.4, None, None],
-            16: [22.6, 22.1, 22.0, 22.2, None], 24: [41.2, 40.3, 40.4, 40.1, 40.4],
-            32: [64.8, 64.4, 65.0, 65.3, 64.8]}
 #: Section 4.1: mean ms per update (C++, Core i5 2.0 GHz)
 PAPER_SWINGUP_MS = {"id": 0.89, "fd": 1.37, "ipopt": 5.05}
 #: Section 4.3: mean ms per update (C++, Core i7 1.8 GHz)

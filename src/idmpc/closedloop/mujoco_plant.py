@@ -444,7 +444,7 @@ class MujocoPlant(Plant):
         if floating:
             cam.distance, cam.azimuth, cam.elevation = 3.0 * reach, 135.0, -20.0
         else:
-            cam.distance, cam.azimuth, cam.elevation = 2.8 * reach, 90.0, -5.0
+            cam.distance, cam.azimuth, cam.elevation = 2.5 * reach, 90.0, -5.0
         return cam
 
     def _lookat(self, floating: bool, root: int) -> np.ndarray:

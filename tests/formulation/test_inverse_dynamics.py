@@ -124,3 +124,98 @@ def test_rollout_and_control(rng):
     assert np.allclose(traj.q[1:], q0 + 0.25 * np.cumsum(traj.v[:-1], axis=0))  # (32)
     assert np.allclose(f.control(U, q0, v0), pin.rnea(robot.model, robot.create_data(), q0, v0, a[0]))  # (33)
     assert f.dim == 4 * (3 + 1)
+
+
+# ---------------------------------------------------------------------------------------- contacts
+def _psi_world(model, data, fid, p_ref, R_ref, kv, kq, surface):
+    """Psi of (20) at a frame, from Pinocchio's frame kinematics (forwardKinematics(q, v, a) done)."""
+    M = data.oMf[fid]
+    vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+    acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+    out = [acc.linear + kv * vel.linear + kq * (M.translation - p_ref)]
+    if surface:
+        E = M.rotation @ R_ref.T
+        err = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+        out.append(acc.angular + kv * vel.angular + kq * err)
+    return np.concatenate(out)
+
+
+def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w, refs, kv, kq):
+    """(23) with the states eliminated, contacts included, written with plain per-stage Pinocchio calls.
+
+    Stage block (a, f, eta, nu); f world-aligned at the contact points; cost on q in
+    coordinates (the quaternion as numbers), on v, a, u - u_ref and f - f_ref.
+    """
+    model = robot.model.copy()
+    fids = [model.addFrame(pin.Frame(f"c{k}", c.joint_id, c.placement, pin.FrameType.OP_FRAME))
+            for k, c in enumerate(contacts)]
+    data = model.createData()
+    nv, npas = robot.nv, robot.n_passive
+    nf = sum(c.dim for c in contacts)
+    Us = U.reshape(N, nv + 2 * nf + npas)
+    q, v = q0.copy(), v0.copy()
+    total = 0.0
+    for i in range(N):
+        a, f, eta, nu = Us[i, :nv], Us[i, nv:nv + nf], Us[i, nv + nf:nv + 2 * nf], Us[i, nv + 2 * nf:]
+        pin.forwardKinematics(model, data, q, v, a)
+        pin.updateFramePlacements(model, data)
+        fext = [pin.Force.Zero() for _ in range(model.njoints)]
+        psi, k = [], 0
+        for c, fid, (p_ref, R_ref) in zip(contacts, fids, targets):
+            oMc = data.oMf[fid]
+            lin = f[k:k + 3]
+            ang = f[k + 3:k + 6] if c.dim == 6 else np.zeros(3)
+            k += c.dim
+            fext[c.joint_id] = fext[c.joint_id] + c.placement.act(pin.Force(oMc.rotation.T @ lin,
+                                                                             oMc.rotation.T @ ang))
+            psi.append(_psi_world(model, data, fid, p_ref, R_ref, kv, kq, c.dim == 6))
+        u = pin.rnea(model, data, q, v, a, pin.StdVec_Force(fext)).copy()
+        eq, eu, ef = q - refs["q"], u - refs["u"], f - refs["f"]
+        L = 0.5 * (w["q"] * eq) @ eq + 0.5 * (w["v"] * v) @ v + 0.5 * (w["a"] * a) @ a
+        L += 0.5 * (w["u"] * eu) @ eu + 0.5 * (w["f"] * ef) @ ef
+        L += nu @ u[robot.passive_dofs] + eta @ np.concatenate(psi)
+        total += L * dtau
+        q, v = pin.integrate(robot.model, q, v * dtau), v + a * dtau
+    eq = q - refs["q"]
+    return total + 0.5 * (w["q"] * eq) @ eq + 0.5 * (w["v"] * v) @ v
+
+
+@pytest.mark.parametrize("surface", [False, True], ids=["point-contacts", "surface-contact"])
+def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, rng):
+    """ID residual with contacts (forces, Baumgarte rows, multipliers) on an SE(3) base."""
+    from idmpc.problem.contacts import Baumgarte, PointContact, SurfaceContact
+    from tests.formulation.test_contacts import OFFSET, contact_robot
+
+    robot = contact_robot()
+    first = SurfaceContact("tip", offset=OFFSET) if surface else PointContact("tip", offset=[0.01, 0.02, 0.03])
+    contacts = [first, PointContact("corner")]
+    nf = sum(c.dim for c in contacts)
+    kv, kq = 3.0, 7.0
+    qref = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    w = {"q": np.linspace(0.5, 2.0, robot.nq), "v": 0.2, "a": 0.05, "u": 1e-2, "f": np.linspace(1e-3, 1e-2, nf)}
+    refs = {"q": qref, "u": rng.standard_normal(robot.nv), "f": rng.standard_normal(nf)}
+    stage = (Cost().configuration(w["q"], qref, mode="coordinates").velocity(w["v"]).acceleration(w["a"])
+             .torque(w["u"], refs["u"]).contact_force(w["f"], refs["f"]))
+    terminal = Cost(terminal=True).configuration(w["q"], qref, mode="coordinates").velocity(w["v"])
+    N = 4
+    problem = Problem(robot, stage, terminal, Horizon(N=N, Tf=0.4, alpha=2.0), contacts=contacts,
+                      baumgarte=Baumgarte(k_v=kv, k_q=kq))
+    f = InverseDynamicsFormulation(problem)
+    q0 = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    v0 = rng.standard_normal(robot.nv)
+    qt = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    f.set_contact_targets(qt)
+    p_ref, R_ref = f.contact_targets
+    targets = [(p_ref[0], R_ref[0] if surface else None), (p_ref[1], None)]
+    t = 0.7
+    U = 0.5 * rng.standard_normal(f.dim)
+    F = f.residual(U, t, q0, v0)
+    dtau = 0.4 * (1 - np.exp(-2.0 * t)) / N
+    grad = numdiff(lambda x: reduced_lagrangian_contacts(robot, contacts, targets, x, dtau, q0, v0, N, w, refs,
+                                                         kv, kq), U)
+    scale = np.abs(grad).max()
+    err = np.abs(grad - F * dtau).max() / scale
+    assert err <= RTOL, err
+    comps = f.split_residual_norms(F)
+    assert {"total", "stationarity", "baumgarte", "without_baumgarte"} <= set(comps)
+    assert np.isclose(comps["total"] ** 2, comps["baumgarte"] ** 2 + comps["without_baumgarte"] ** 2)

@@ -1,17 +1,27 @@
-"""The inverse-dynamics formulation of Section 3.1 (no contacts yet).
+"""The inverse-dynamics formulation of Section 3.1, with contacts.
 
-Decision variables, stage-major: U = (a_i, nu_i, mu_i), i = 0..N-1, with
-a_i in R^nv the generalized acceleration, nu_i in R^np the multiplier of the
-passive-torque constraint (21) and mu_i in R^m that of C (22).
+Decision variables, stage-major: U = (a_i, f_i, eta_i, nu_i, mu_i), i = 0..N-1, with
+a_i in R^nv the generalized acceleration, f_i in R^nc the world-aligned contact
+forces (:mod:`idmpc.problem.contacts`), eta_i in R^nc the multiplier of Baumgarte's
+contact constraint (20), nu_i in R^np the multiplier of the passive-torque
+constraint (21) and mu_i in R^m that of C (22). Without contacts nc = 0 and U is
+(a_i, nu_i, mu_i) as before.
 
 Given U and the state x = (q_0, v_0), the residual F(U, x, t) is built as the
 paper's TPBVP:
 
 * rollout (31)-(32): v_{i+1} = v_i + a_i dtau, q_{i+1} = q_i ⊕ v_i dtau;
-* u_i = ID(q_i, v_i, a_i) (19) by RNEA;
+* u_i = ID(q_i, v_i, a_i, f_i) (19) by RNEA;
 * beta_i = L_u^T + S̄ nu_i + C_u^T mu_i (29, with the typo of NOTES.md fixed);
-* costates lambda (24)-(25) and gamma (26)-(27), backwards;
-* F = [(28) L_a^T + gamma_{i+1} + M_i beta_i + C_a^T mu_i ; (21) S̄^T u_i ; (22) C_i].
+* costates lambda (24)-(25) and gamma (26)-(27), backwards, with the contact
+  terms Psi_q^T eta_i and Psi_v^T eta_i;
+* F = [(28) L_a^T + gamma_{i+1} + M_i beta_i + Psi_a^T eta_i + C_a^T mu_i ;
+  (30) L_f^T + ID_f^T beta_i ; (20) Psi_i ; (21) S̄^T u_i ; (22) C_i].
+
+With contacts the per-stage Pinocchio work is done by
+:class:`.contact_kinematics.ContactDynamicsStack` (forward kinematics, RNEA
+derivatives with the contact forces, one kinematic-derivative getter per contact
+body); without, by :class:`.stage_dynamics.RNEADerivativesStack`.
 
 The per-stage Pinocchio work is one ``computeRNEADerivatives`` call per stage
 (or one call on the horizon model, see :mod:`.stage_dynamics`); everything else
@@ -22,14 +32,19 @@ they use the Jacobians of delta through ``pin.dDifference``.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
+from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
 from ..problem.costs import FusedQuadratic
 from .base import Formulation, Trajectory
+from .contact_kinematics import ContactDynamicsStack, _cross
 from .stage_dynamics import RNEADerivativesStack
 
+log = logging.getLogger(__name__)
 
 def _revcumsum(x: np.ndarray) -> np.ndarray:
     """out[i] = sum_{k >= i} x[k] along axis 0."""
@@ -47,26 +62,48 @@ class InverseDynamicsFormulation(Formulation):
         N, nv, nq = self.N, r.nv, r.nq
         self.nv, self.nq, self.np_ = nv, nq, r.n_passive
         self.m = problem.n_constraints
-        self.nx = nv + self.np_ + self.m  # decision variables per stage
+        self.contacts = list(getattr(problem, "contacts", []) or [])
+        self.nf = nf = int(sum(c.dim for c in self.contacts))
+        self.nx = nv + 2 * nf + self.np_ + self.m  # decision variables per stage
+        # offsets of f, eta, nu, mu in a stage's block
+        self._of, self._oe, self._on = nv, nv + nf, nv + 2 * nf
+        self._om = self._on + self.np_
         self.dim = N * self.nx
         self.passive = r.passive_dofs
         self.vector_space = r.is_vector_space
-        self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
+        if nf:
+            if backend not in ("auto", "per_stage"):
+                raise ValueError(f"with contacts only the 'per_stage' backend is available, got {backend!r}")
+            self.cdyn = ContactDynamicsStack(r, self.contacts, N)
+            self.dyn = self.cdyn
+            k = problem.baumgarte
+            self.k_v, self.k_q = float(k.k_v), float(k.k_q)
+            self._p_ref = None  # contact targets, fixed by set_contact_targets or at the first residual
+            self._R_ref = None
+            self._coef = np.zeros((N, 3, len(self.contacts), 4, 6))
+        else:
+            self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
         # Cost terms: Euclidean ones fused per variable (one gradient call each),
         # Lie-group configuration terms (floating base) evaluated term by term.
-        self._fused, self._other = _split_terms(problem.stage_cost, ("q", "v", "a", "u"))
+        self._fused, self._other = _split_terms(problem.stage_cost, ("q", "v", "a", "u", "f"))
         self._fused_T, self._other_T = _split_terms(problem.terminal_cost, ("q", "v"))
         p = self.passive
         contiguous = p.size > 0 and np.array_equal(p, np.arange(p[0], p[0] + p.size))
         self._psel = slice(int(p[0]), int(p[0]) + p.size) if contiguous else p
         self._lam = np.zeros((N, nv))
+        # tangent dofs of the Lie-group joints (free flyer, spherical, ...) and of the vector-space ones
+        lie = [k for j in r.model.joints[1:] if j.shortname() not in _VECTOR_JOINTS
+               for k in range(j.idx_v, j.idx_v + j.nv)]
+        self._lie_dofs = np.array(lie, dtype=int)
+        self._vec_dofs = np.array([k for k in range(nv) if k not in set(lie)], dtype=int)
         # Fast path (vector-space robot, Euclidean costs, no general constraint):
         # closed-form rollout and costate sums as products with triangular matrices.
-        self.fast = self.vector_space and not problem.constraints and not self._other and not self._other_T
+        self.fast = (self.vector_space and not problem.constraints and not self._other and not self._other_T
+                     and not nf)
         if self.fast:
             self._R = np.zeros((N + 2, nv))  # [a_0..a_{N-1}; v_0; q_0]
             self._XV = np.zeros((2 * (N + 1), nv))  # [v_0..v_N; q_0..q_N]
@@ -83,10 +120,141 @@ class InverseDynamicsFormulation(Formulation):
 
     # ------------------------------------------------------------------ pieces
     def unpack(self, U: np.ndarray):
-        """Views (a, nu, mu) of U, shapes (N, nv), (N, np), (N, m)."""
+        """Views (a, nu, mu) of U, shapes (N, nv), (N, np), (N, m) (see :meth:`unpack_all` with contacts)."""
+        a, f, eta, nu, mu = self.unpack_all(U)
+        return a, nu, mu
+
+    def unpack_all(self, U: np.ndarray):
+        """Views (a, f, eta, nu, mu) of U, shapes (N, nv), (N, nc), (N, nc), (N, np), (N, m)."""
         Us = U.reshape(self.N, self.nx)
-        nv, npp = self.nv, self.np_
-        return Us[:, :nv], Us[:, nv:nv + npp], Us[:, nv + npp:]
+        nv, of, oe, on, om = self.nv, self._of, self._oe, self._on, self._om
+        return Us[:, :nv], Us[:, of:oe], Us[:, oe:on], Us[:, on:om], Us[:, om:]
+
+    # ------------------------------------------------------------------ contacts
+    def set_contact_targets(self, q: np.ndarray | None = None) -> None:
+        """Fix the contact targets: the user's, else the contact points (placements) at ``q``.
+
+        Called automatically by the first residual evaluation (C/GMRES's first
+        ``init``) with the initial measured configuration; call it again, or
+        :meth:`reset_contact_targets`, to re-anchor the contacts.
+        """
+        if not self.nf:
+            raise ValueError("the problem has no contacts")
+        placements = None
+        if any(c.target is None for c in self.contacts):
+            if q is None:
+                raise ValueError("some contacts have no target: give the configuration q to measure them at")
+            data = self.robot.create_data()
+            pin.forwardKinematics(self.robot.model, data, np.asarray(q, dtype=float))
+            placements = [data.oMi[c.joint_id] * c.placement for c in self.contacts]
+        p, R = [], []
+        for k, c in enumerate(self.contacts):
+            if c.target is None:
+                M = placements[k]
+                p.append(M.translation.copy())
+                if c.dim == 6:
+                    R.append(M.rotation.copy())
+            elif c.dim == 3:
+                p.append(np.asarray(c.target, dtype=float))
+            else:
+                p.append(c.target.translation.copy())
+                R.append(c.target.rotation.copy())
+        self._p_ref = np.array(p)
+        self._R_ref = np.array(R) if R else None
+        log.info("contact targets fixed: %s", {c.name: p_.round(5).tolist() for c, p_ in zip(self.contacts, p)})
+
+    def reset_contact_targets(self) -> None:
+        """Forget the contact targets: the next residual fixes them from its initial state."""
+        if self.nf:
+            self._p_ref = self._R_ref = None
+
+    @property
+    def contact_targets(self):
+        """(p_ref (nc, 3), R_ref (n_surface, 3, 3) or None), or None before they are fixed."""
+        return None if not self.nf or self._p_ref is None else (self._p_ref, self._R_ref)
+
+    def contact_error(self, q: np.ndarray) -> np.ndarray:
+        """The original contact constraint psi(q) (10) at a configuration: (nc,) stacked, world-aligned."""
+        if self.contact_targets is None:
+            raise ValueError("the contact targets are not fixed yet")
+        data = self._data
+        pin.forwardKinematics(self.robot.model, data, np.asarray(q, dtype=float))
+        out, s = [], 0
+        for k, c in enumerate(self.contacts):
+            M = data.oMi[c.joint_id] * c.placement
+            out.append(M.translation - self._p_ref[k])
+            if c.dim == 6:
+                E = M.rotation @ self._R_ref[s].T
+                out.append(0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]))
+                s += 1
+        return np.concatenate(out)
+
+    def _fext(self, q, f) -> pin.StdVec_Force:
+        """Joint-local external forces of world-aligned contact forces f at configuration q."""
+        cd = self.cdyn
+        data = self._data
+        pin.forwardKinematics(self.robot.model, data, q)
+        R = np.array([data.oMi[j].rotation for j in cd.joints])[None]
+        phi = cd.local_forces(R, np.asarray(f, dtype=float)[None])[0]
+        fext = pin.StdVec_Force()
+        for _ in range(self.robot.model.njoints):
+            fext.append(pin.Force.Zero())
+        for k, j in enumerate(cd.joints):
+            fext[j] = pin.Force(phi[k])
+        return fext
+
+    def _contact_products(self, beta, fw, eta):
+        """(Psi_q^T eta + ID_q,f^T beta, Psi_v^T eta, Psi_a^T eta) (N, nv) each, ID_f^T beta and Psi (N, nc).
+
+        ``ID_q,f`` is the world-aligned-force correction of Pinocchio's dID/dq:
+        beta^T (-J_p^T [f]x J_ang - J_ang^T [tau]x J_ang).
+        """
+        cd = self.cdyn
+        N, nv = self.N, self.nv
+        k_v, k_q = self.k_v, self.k_q
+        p, w, aw, vp, ap = cd.p, cd.w, cd.aw, cd.vp, cd.ap
+        lr = cd.lin_rows
+        el = eta[:, lr]  # (N, nc, 3)
+        fl = fw[:, lr]
+        Jpb, Jab = cd.point_jacobian_times(beta)
+        cross = _cross
+
+        def L(y):
+            return np.concatenate([y, cross(p, y)], axis=-1)
+
+        z = cross(el, w)
+        vxe = cross(vp, el)
+        Le = L(el)
+        C = self._coef
+        C.fill(0.0)
+        VQ, AQ, AV, JJ = 0, 1, 2, 3
+        C[:, 0, :, AQ] = Le
+        C[:, 0, :, VQ] = L(z + k_v * el)
+        C[:, 0, :, VQ, 3:] += vxe
+        C[:, 0, :, JJ] = L(cross(el, aw) + cross(z, w) + k_v * z + k_q * el)
+        C[:, 0, :, JJ, 3:] += cross(fl, Jpb)  # world-aligned force correction of dID/dq
+        C[:, 1, :, AV] = Le
+        C[:, 1, :, JJ] = L(cross(el, w) + k_v * el)
+        C[:, 1, :, JJ, 3:] += vxe
+        C[:, 2, :, JJ] = Le
+        Ff = np.empty((N, self.nf))
+        Ff[:, lr] = -Jpb
+        psi = np.empty((N, self.nf))
+        psi[:, lr] = ap + k_v * vp + k_q * (p - self._p_ref[None])
+        if cd.any_surface:
+            s, ar = cd.surface, cd.ang_rows
+            er, tw = eta[:, ar], fw[:, ar]
+            psi_R, D = cd.rotation_error(self._R_ref)
+            C[:, 0, s, AQ, 3:] += er
+            C[:, 0, s, VQ, 3:] += k_v * er
+            C[:, 0, s, JJ, 3:] += k_q * np.einsum("ncji,ncj->nci", D, er) + cross(tw, Jab[:, s])
+            C[:, 1, s, AV, 3:] += er
+            C[:, 1, s, JJ, 3:] += k_v * er
+            C[:, 2, s, JJ, 3:] += er
+            Ff[:, ar] = -Jab[:, s]
+            psi[:, ar] = aw[:, s] + k_v * w[:, s] + k_q * psi_R
+        prods = np.matmul(C.reshape(N, 3, -1), cd.mats.reshape(N, -1, nv))
+        return prods[:, 0], prods[:, 1], prods[:, 2], Ff, psi
 
     def rollout(self, a: np.ndarray, dtau: float, q0: np.ndarray, v0: np.ndarray):
         """States (N+1, nq), (N+1, nv) from (31)-(32). Returns internal buffers."""
@@ -215,24 +383,36 @@ class InverseDynamicsFormulation(Formulation):
             return self._residual_fast(Us, q0, v0, c, cT, fm)
         Q, V = self.rollout(a, dtau, q0, v0)
         Qs, Vs = Q[:N], V[:N]
+        nf, on, om = self.nf, self._on, self._om
         dyn = self.dyn
-        dyn.compute(Qs, Vs, a)
+        if nf:
+            if self._p_ref is None:
+                self.set_contact_targets(q0)
+            fw, eta = Us[:, nv:nv + nf], Us[:, nv + nf:nv + 2 * nf]
+            dyn.compute(Qs, Vs, a, fw)
+        else:
+            dyn.compute(Qs, Vs, a)
         u = dyn.tau
         rows = slice(1, N)  # stages 1..N-1 carry the costate terms
         # (29): beta_i = L_u^T + S̄ nu_i + C_u^T mu_i
         beta = self._stage_gradient("u", u, slice(None), c, srefs)
         beta = np.zeros((N, nv)) if beta is None else beta
         if npp:
-            beta[:, self._psel] += Us[:, nv:nv + npp]
+            beta[:, self._psel] += Us[:, on:on + npp]
         cons = self.problem.constraints
         if cons:
-            C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, u, Us[:, nv + npp:])
+            C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, u, Us[:, om:])
             if "u" in Cmu:
                 beta += Cmu["u"]
         # H_q,i and H_v,i: the stage terms of (25) and (27) over dtau, i = 1..N-1
         b = beta[1:, None, :]
         Hq = np.matmul(b, dyn.dq[1:])[:, 0]
         Hv = np.matmul(b, dyn.dv[1:])[:, 0]
+        if nf:
+            # eta^T Psi_q (+ the world-aligned force term of beta^T ID_q), eta^T Psi_v, eta^T Psi_a, (30), (20)
+            Pq, Pv, Pa, Ff, Psi = self._contact_products(beta, fw, eta)
+            Hq += Pq[1:]
+            Hv += Pv[1:]
         g = self._stage_gradient("q", Qs[1:], rows, c, srefs)
         if g is not None:
             Hq += g
@@ -260,12 +440,17 @@ class InverseDynamicsFormulation(Formulation):
         g = self._stage_gradient("a", a, slice(None), c, srefs)
         if g is not None:
             Fa += g
+        if nf:
+            Fa += Pa
+            g = self._stage_gradient("f", fw, slice(None), c, srefs)
+            F[:, nv:nv + nf] = Ff if g is None else Ff + g  # (30)
+            F[:, nv + nf:on] = Psi  # (20)
         if npp:
-            F[:, nv:nv + npp] = u[:, self._psel]  # (21)
+            F[:, on:om] = u[:, self._psel]  # (21)
         if cons:
             if "a" in Cmu:
                 Fa += Cmu["a"]
-            F[:, nv + npp:] = C  # (22)
+            F[:, om:] = C  # (22)
         return F.reshape(-1)
 
     def _residual_fast(self, Us, q0, v0, c, cT, fm):
@@ -327,19 +512,37 @@ class InverseDynamicsFormulation(Formulation):
             lam += phi_q
             return lam
         m = self.robot.model
-        # Jp[i] = d delta / d q+ (q_i, q_{i-1}), Jm[i] = d delta / d q- (q_i, q_{i-1}), i = 1..N
-        Jp = [pin.dDifference(m, Q[i - 1], Q[i], pin.ARG1) for i in range(1, N + 1)]
-        Jm = [pin.dDifference(m, Q[i - 1], Q[i], pin.ARG0) for i in range(1, N + 1)]
-        lam[N - 1] = np.linalg.solve(Jp[N - 1].T, phi_q)
-        for i in range(N - 1, 0, -1):  # lambda_i from lambda_{i+1}
-            rhs = -Jm[i].T @ lam[i] + dtau * Hq[i - 1]
-            lam[i - 1] = np.linalg.solve(Jp[i - 1].T, rhs)
+        # Jp[k] = d delta / d q+ (q_{k+1}, q_k), Jm[k] = d delta / d q- (q_{k+1}, q_k), k = 0..N-1.
+        # Both are block diagonal per joint, I and -I on the vector-space joints: only the
+        # Lie-group dofs (e.g. the SE(3) base) need solves.
+        dd, A0, A1 = pin.dDifference, pin.ARG0, pin.ARG1
+        L, E = self._lie_dofs, self._vec_dofs
+        Jp = np.array([dd(m, Q[k], Q[k + 1], A1) for k in range(N)])[:, L][:, :, L]
+        Jm = np.array([dd(m, Q[k], Q[k + 1], A0) for k in range(N)])[:, L][:, :, L]
+        # kappa[k] = Jp[k]^T lambda_{k+1}: (24) kappa[N-1] = phi_q, (25)
+        # kappa[k-1] = -(Jp[k]^-1 Jm[k])^T kappa[k] + dtau H_q,k: two batched solves, N-1 small matvecs.
+        Hq *= dtau
+        # vector-space dofs: lambda_i = lambda_{i+1} + dtau H_q,i, a reverse cumulative sum
+        if E.size:
+            lam[N - 1, E] = phi_q[E]
+            if N > 1:
+                lam[:N - 1, E] = phi_q[E] + _revcumsum(Hq[:, E])
+        Yt = np.swapaxes(np.linalg.solve(Jp, Jm), 1, 2)
+        HL = Hq[:, L]
+        kap = np.empty((N, L.size))
+        kap[N - 1] = phi_q[L]
+        for k in range(N - 1, 0, -1):
+            np.subtract(HL[k - 1], Yt[k] @ kap[k], out=kap[k - 1])
+        lam[:, L] = np.linalg.solve(np.swapaxes(Jp, 1, 2), kap[..., None])[..., 0]
         return lam
 
     # ------------------------------------------------------------------ outputs
     def control(self, U, q, v):
-        """(33): u = ID(q, v, a_0) at the measured state."""
+        """(33): u = ID(q, v, a_0, f_0) at the measured state."""
         a0 = np.ascontiguousarray(U[:self.nv])
+        if self.nf:
+            fext = self._fext(q, U[self.nv:self.nv + self.nf])
+            return pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy()
         return pin.rnea(self.robot.model, self._data, q, v, a0).copy()
 
     def first_acceleration(self, U, q, v):
@@ -347,12 +550,16 @@ class InverseDynamicsFormulation(Formulation):
 
     def trajectory(self, U, t, q0, v0):
         N = self.N
-        a, nu, mu = self.unpack(U)
+        a, f, eta, nu, mu = self.unpack_all(U)
         a = np.ascontiguousarray(a)
         dtau, ti, srefs, trefs = self.references(t)
         Q, V = (x.copy() for x in self.rollout(a, dtau, q0, v0))
-        u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
-        X = {"q": Q[:N], "v": V[:N], "a": a, "u": u}
+        if self.nf:
+            u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i], self._fext(Q[i], f[i]))
+                          for i in range(N)])
+        else:
+            u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
+        X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
         cost = sum(float(term.value(X[term.variable], srefs[j]).sum()) * dtau
                    for j, term in enumerate(self.problem.stage_cost))
         XN = {"q": Q[N:], "v": V[N:]}
@@ -361,12 +568,24 @@ class InverseDynamicsFormulation(Formulation):
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)
 
     def split_residual_norms(self, F):
+        """Norms of the blocks of F: ``total``; ``stationarity`` ((28) and (30));
+        ``passive_torque`` (21); ``constraint`` (22); with contacts also
+        ``stationarity_a`` (28), ``stationarity_f`` (30), ``baumgarte`` (the Psi rows (20))
+        and ``without_baumgarte`` (|F| without them)."""
         F = F.reshape(self.N, self.nx)
-        nv, npp = self.nv, self.np_
-        return {"total": float(np.linalg.norm(F)),
-                "stationarity": float(np.linalg.norm(F[:, :nv])),  # (28)
-                "passive_torque": float(np.linalg.norm(F[:, nv:nv + npp])),  # (21)
-                "constraint": float(np.linalg.norm(F[:, nv + npp:]))}  # (22)
+        nv, nf, on, om = self.nv, self.nf, self._on, self._om
+        total = float(np.linalg.norm(F))
+        out = {"total": total,
+               "stationarity": float(np.linalg.norm(F[:, :nv + nf])),  # (28), (30)
+               "passive_torque": float(np.linalg.norm(F[:, on:om])),  # (21)
+               "constraint": float(np.linalg.norm(F[:, om:]))}  # (22)
+        if nf:
+            b = float(np.linalg.norm(F[:, nv + nf:on]))
+            out["stationarity_a"] = float(np.linalg.norm(F[:, :nv]))
+            out["stationarity_f"] = float(np.linalg.norm(F[:, nv:nv + nf]))
+            out["baumgarte"] = b
+            out["without_baumgarte"] = float(np.sqrt(max(total * total - b * b, 0.0)))
+        return out
 
     def planned_passive_torque(self, U, q, v):
         """|S̄ᵀ ID(q, v, a_0)|: the passive torque the solution asks for at the current state."""

@@ -1,8 +1,9 @@
 """Problem layer: costs, constraints, horizon."""
 
+from .contacts import Baumgarte, PointContact, SurfaceContact
 from .constraints import EqualityConstraint, LinearEqualityConstraint, TorqueEqualityConstraint
 from .costs import Cost, CostTerm, Weight
 from .problem import Horizon, Problem, quadratic_problem
 
-__all__ = ["Cost", "CostTerm", "Weight", "EqualityConstraint", "LinearEqualityConstraint",
+__all__ = ["PointContact", "SurfaceContact", "Baumgarte", "Cost", "CostTerm", "Weight", "EqualityConstraint", "LinearEqualityConstraint",
            "TorqueEqualityConstraint", "Horizon", "Problem", "quadratic_problem"]

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..robot import Robot
 from .constraints import EqualityConstraint
+from .contacts import Baumgarte, Contact, gravity_forces
 from .costs import Cost
 
 
@@ -41,14 +42,24 @@ class Horizon:
 
 @dataclass
 class Problem:
-    """An FHOCP: minimise phi(t_N, q_N, v_N) + sum_i L(t_i, q_i, v_i, a_i, u_i) dtau (15)
-    subject to the dynamics, S̄ᵀ u_i = 0 (21) and C(t_i, ...) = 0 (22)."""
+    """An FHOCP: minimise phi(t_N, q_N, v_N) + sum_i L(t_i, q_i, v_i, a_i, u_i, f_i) dtau (15)
+    subject to the dynamics, Baumgarte's contact constraint (20), S̄ᵀ u_i = 0 (21) and C(t_i, ...) = 0 (22).
+
+    ``contacts``: :class:`~idmpc.problem.contacts.PointContact` /
+    :class:`~idmpc.problem.contacts.SurfaceContact` objects (their forces are the
+    cost variable ``"f"``, of size ``n_contact``). ``baumgarte``: the gains of (20),
+    default :class:`~idmpc.problem.contacts.Baumgarte` () when there are contacts;
+    giving it without contacts is an error. A contact-force cost term may take
+    ``reference="gravity"``: the total weight split equally among the contacts.
+    """
 
     robot: Robot
     stage_cost: Cost
     terminal_cost: Cost
     horizon: Horizon = field(default_factory=Horizon)
     constraints: list[EqualityConstraint] = field(default_factory=list)
+    contacts: list[Contact] = field(default_factory=list)
+    baumgarte: Baumgarte | None = None
 
     def __post_init__(self):
         if not isinstance(self.robot, Robot):
@@ -59,6 +70,33 @@ class Problem:
             self.terminal_cost = Cost(self.terminal_cost.terms, terminal=True)
         nv = self.robot.nv
         dims = {"q": nv, "v": nv, "a": nv, "u": nv}
+        self.contacts = list(self.contacts)
+        names = set()
+        for c in self.contacts:
+            if not isinstance(c, Contact):
+                raise TypeError(f"contacts must be PointContact or SurfaceContact objects, got {type(c).__name__}")
+            c.bind(self.robot)
+            if c.name in names:
+                raise ValueError(f"two contacts are named {c.name!r}")
+            names.add(c.name)
+        self.n_contact = sum(c.dim for c in self.contacts)
+        if self.contacts:
+            dims["f"] = self.n_contact
+            if self.baumgarte is None:
+                self.baumgarte = Baumgarte()
+            elif not isinstance(self.baumgarte, Baumgarte):
+                raise TypeError(f"baumgarte must be a Baumgarte object, got {type(self.baumgarte).__name__}")
+        elif self.baumgarte is not None:
+            raise ValueError("Baumgarte gains were given but the problem has no contacts")
+        for term in self.stage_cost:
+            ref = term._reference_in
+            if term.variable == "f" and isinstance(ref, str):
+                if not self.contacts:
+                    raise ValueError(f"{term.name}: a contact-force cost needs contacts; the problem has none")
+                if ref != "gravity":
+                    raise ValueError(f"{term.name}: unknown force reference {ref!r}; use 'gravity', an array "
+                                     "or a callable")
+                term._reference_in = gravity_forces(self.robot, self.contacts)
         self.stage_cost.bind(self.robot, dims)
         self.terminal_cost.bind(self.robot, dims)
         for c in self.constraints:

@@ -1,0 +1,571 @@
+"""Experiment 4.3: whole-body twisting of ANYmal on four point contacts, C/GMRES (ID), MuJoCo plant.
+
+The problem is the paper's (44) with Table 3 and the NOTES.md fixes (Q_u on all
+18 components; Baumgarte Psi = psi_a + k_v psi_v + k_q psi; T = 5 s), on the
+configuration coordinates (quaternion as numbers, gradient mapped to the tangent
+space). Its terminal cost, which the paper does not state, repeats the q and v terms.
+
+Weights:
+
+``paper``
+    Q_u |u|^2 and Q_f |f|^2 on the absolute torques and forces, exactly (44).
+``default``
+    the same weights, but on the deviations from the gravity-compensating torques
+    and forces at the initial standing state (least-norm forces balancing the
+    base wrench, :func:`idmpc.problem.contacts.gravity_compensating_forces`).
+    With the paper's, the absolute penalties fight gravity compensation against
+    the weak base-height weight and the base sinks (measured: see the JSON's
+    ``weights_reason`` and the report).
+
+References: base at its initial position (x, y) and height (the plant's standing
+height, not the paper's nominal 0.48 m, whose foot geometry differs), yaw
+``theta_ref(t) = y_ref sin(2 pi (t - t1) / T)`` on [t1, t1 + t2] (42) in
+q6 = sin(theta/2), q7 = cos(theta/2), yaw rate its derivative (43), joints at Table 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from ..closedloop import ClosedLoopError, simulate
+from ..problem import Cost, Horizon, Problem
+from ..problem.contacts import (Baumgarte, PointContact, gravity_compensating_forces,
+                                gravity_compensating_torques)
+from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
+from .common import machine_line, timing_stats_ms, write_json
+
+log = logging.getLogger(__name__)
+
+WEIGHTS = ("default", "paper")
+WEIGHTS_REASON = (
+    "default weights = the paper's Table 3 weights, with Q_u and Q_f on the deviations from the "
+    "gravity-compensating torques and forces of the initial standing state instead of on |u| and |f|: "
+    "the paper's absolute penalties pull the torques and forces towards zero, against gravity "
+    "compensation, and with the weak base-height weight the base sinks (NOTES.md; measured here, "
+    "see the report / README of the run)")
+#: the base is considered fallen below this height [m]
+FALL_HEIGHT = 0.3
+
+
+@dataclass
+class AnymalSettings:
+    """Settings of experiment 4.3; the defaults are the paper's (Section 4.3, NOTES.md)."""
+
+    N: int = 20
+    kmax: int = 400
+    Tf: float = 0.2
+    alpha: float = 0.3
+    sampling_period: float = 2.5e-3
+    k_v: float = 20.0
+    k_q: float = 400.0
+    t1: float = 2.0
+    t2: float = 10.0
+    y_ref: float = 0.12
+    period: float = 5.0
+    duration: float = 14.0
+    weights: str = "default"
+    h: float = 1e-8
+    init_tol: float = 1e-6
+    #: seconds the plant settles under a joint PD plus gravity-compensating torques before the run (0: start
+    #: as is). The contact targets are taken from the settled state: started as is, the feet sink 0.23 mm
+    #: into MuJoCo's soft floor, k_q psi then asks for a constant upward foot acceleration, which the plant
+    #: realises as extra leg thrust, and the base rises (measured: 1.5 cm/s).
+    settle: float = 0.5
+
+    def __post_init__(self):
+        if self.weights not in WEIGHTS:
+            raise ValueError(f"weights must be one of {WEIGHTS}, got {self.weights!r}")
+        for name in ("N", "kmax"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        for name in ("Tf", "alpha", "sampling_period", "duration", "period", "h", "init_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("k_v", "k_q", "t1", "t2", "y_ref", "settle"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {v!r}")
+        n = self.duration / self.sampling_period
+        if abs(n - round(n)) > 1e-6:
+            raise ValueError(f"duration {self.duration} is not a multiple of the sampling period {self.sampling_period}")
+
+    # ------------------------------------------------------------------ references
+    def yaw_ref(self, t: float) -> float:
+        """theta_ref(t) of (42)."""
+        if self.t1 <= t <= self.t1 + self.t2:
+            return self.y_ref * math.sin(2.0 * math.pi * (t - self.t1) / self.period)
+        return 0.0
+
+    def yaw_rate_ref(self, t: float) -> float:
+        """d theta_ref / dt, (43) (amplitude 2 pi y_ref / T = 0.151 rad/s for the defaults)."""
+        if self.t1 <= t <= self.t1 + self.t2:
+            return self.y_ref * 2.0 * math.pi / self.period * math.cos(2.0 * math.pi * (t - self.t1) / self.period)
+        return 0.0
+
+
+def paper_weights():
+    """Table 3 (with Q_u on 18 components, NOTES.md): (Qq (19,), Qv (18,), Qa (18,), Qu (18,), Qf (12,))."""
+    Qq = np.concatenate([[1.0, 1.0, 10.0, 100.0, 100.0, 100.0, 100.0], np.full(12, 0.1)])
+    Qv = np.concatenate([np.full(6, 10.0), np.full(12, 0.1)])
+    Qa = np.concatenate([np.full(6, 0.1), np.full(12, 0.01)])
+    return Qq, Qv, Qa, np.full(18, 1e-4), np.full(12, 1e-4)
+
+
+def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
+    """The FHOCP of (44) around the initial configuration ``q0`` (its base position is the reference)."""
+    contacts = [PointContact(f) for f in FOOT_FRAMES]
+    Qq, Qv, Qa, Qu, Qf = paper_weights()
+    base = np.asarray(q0[:3], dtype=float).copy()
+
+    def q_ref(t, s=settings, base=base):
+        th = s.yaw_ref(t)
+        q = np.empty(19)
+        q[:3] = base
+        q[3:7] = [0.0, 0.0, math.sin(th / 2.0), math.cos(th / 2.0)]
+        q[7:] = STANDING_JOINTS
+        return q
+
+    def v_ref(t, s=settings):
+        v = np.zeros(18)
+        v[5] = s.yaw_rate_ref(t)
+        return v
+
+    if settings.weights == "paper":
+        u_ref, f_ref = None, None
+    else:
+        bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES])
+        f_ref = gravity_compensating_forces(robot, bound.contacts, q0)
+        u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_ref)
+        u_ref[robot.passive_dofs] = 0.0
+    stage = (Cost().configuration(Qq, q_ref, mode="coordinates").velocity(Qv, v_ref).acceleration(Qa)
+             .torque(Qu, u_ref).contact_force(Qf, f_ref))
+    terminal = Cost(terminal=True).configuration(Qq, q_ref, mode="coordinates").velocity(Qv, v_ref)
+    problem = Problem(robot, stage, terminal, Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha),
+                      contacts=contacts, baumgarte=Baumgarte(k_v=settings.k_v, k_q=settings.k_q))
+    return problem, {"u_ref": u_ref, "f_ref": f_ref}
+
+
+def _contact_cgmres_class():
+    from ..solver import CGMRES
+    from ..solver.cgmres import SolverDivergedError, UpdateInfo, gmres
+
+    class ContactCGMRES(CGMRES):
+        """C/GMRES whose state derivative includes the planned contact forces.
+
+        :meth:`CGMRES.update` estimates x-dot by ABA under the applied torque alone,
+        which on a standing robot is free fall (9.81 m/s^2 on the base): through
+        the k_v psi_v rows of (20) that injects a residual of about k_v g = 196 at
+        every update and the robot rises onto straight legs (measured). Here
+        x-dot = (v, FD(q, v, S^T S u, f_0)): ABA with the planned contact forces f_0
+        as external forces. Everything else is :meth:`CGMRES.update`.
+        """
+
+        def update(self, t, q, v):
+            s = self.settings
+            q, v = self._check_state(q, v)
+            f, m, h = self.formulation, self.robot.model, s.h
+            U = self.U
+            fext = f._fext(q, U[f.nv:f.nv + f.nf])
+            vdot = pin.aba(m, self._data, q, v, self.u * self._mask, fext)
+            qh = pin.integrate(m, q, h * v)
+            vh = v + h * vdot
+            th = t + h
+            F0 = self._F(U, t, q, v)
+            Fxt = self._F(U, th, qh, vh)
+            fn = float(np.sqrt(F0 @ F0))
+            if not math.isfinite(fn) or fn > s.max_residual:
+                raise SolverDivergedError(
+                    f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): |F| = {fn:.3e}",
+                    time=t, update=self.n_updates, residual_norm=fn)
+            inv_h = 1.0 / h
+            b = (-s.zeta_value) * F0 - (Fxt - F0) * inv_h
+            Udot0 = self.Udot
+            r0 = b - (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
+
+            def matvec(w):
+                return (self._F(U + h * w, th, qh, vh) - Fxt) * inv_h
+
+            Udot, gres, k = gmres(matvec, b, Udot0, s.kmax, r0=r0)
+            if not math.isfinite(float(Udot @ Udot)):
+                raise SolverDivergedError(
+                    f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): the solution is not finite",
+                    time=t, update=self.n_updates, residual_norm=fn)
+            self.U, self.Udot = U + s.sampling_period * Udot, Udot
+            self.t = t + s.sampling_period
+            self.n_updates += 1
+            self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k,
+                                   components=f.split_residual_norms(F0) if s.record_components else None)
+            self.u = self.control(q, v)
+            return self.u
+
+    return ContactCGMRES
+
+
+def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
+    """Robot, problem, formulation and C/GMRES controller for the initial configuration q0."""
+    from ..formulation import InverseDynamicsFormulation
+    from ..solver import CGMRESSettings
+    robot = anymal() if robot is None else robot
+    problem, refs = build_problem(settings, robot, q0)
+    formulation = InverseDynamicsFormulation(problem)
+    controller = _contact_cgmres_class()(formulation, CGMRESSettings(
+        kmax=settings.kmax, h=settings.h, sampling_period=settings.sampling_period,
+        init_tol=settings.init_tol, record_components=True))
+    return robot, problem, formulation, controller, refs
+
+
+def initial_state(plant, robot, settle: float = 0.0):
+    """standing_configuration() at rest, optionally settled by a joint PD on the plant for ``settle`` s."""
+    q0 = standing_configuration(robot=robot)
+    v0 = np.zeros(robot.nv)
+    if settle > 0:
+        contacts = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES]).contacts
+        u_g = gravity_compensating_torques(robot, contacts, q0, gravity_compensating_forces(robot, contacts, q0))
+        plant.reset(q0, v0)
+        dt = 2.5e-3
+        act = robot.actuated_dofs
+        for _ in range(int(round(settle / dt))):
+            q, v = plant.state()
+            u = np.zeros(robot.nv)
+            u[act] = u_g[act] + 200.0 * (STANDING_JOINTS - q[7:]) - 5.0 * v[act]
+            plant.step(u, dt)
+        q0, v0 = plant.state()
+        log.info("settled %.2f s: base height %.5f m, |v| %.2e", settle, q0[2], np.linalg.norm(v0))
+    return q0, v0
+
+
+# ---------------------------------------------------------------------------------------- analysis
+def yaw_of(q: np.ndarray) -> np.ndarray:
+    """Yaw angles (rad) of the base quaternions of configurations q (K, 19) (x, y, z, w)."""
+    x, y, z, w = q[:, 3], q[:, 4], q[:, 5], q[:, 6]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def foot_positions(robot, q: np.ndarray) -> np.ndarray:
+    """World positions (K, 4, 3) of the foot frames."""
+    data = robot.create_data()
+    ids = [robot.frame_id(f) for f in FOOT_FRAMES]
+    out = np.empty((len(q), len(ids), 3))
+    for k, qk in enumerate(q):
+        pin.framesForwardKinematics(robot.model, data, qk)
+        for j, fid in enumerate(ids):
+            out[k, j] = data.oMf[fid].translation
+    return out
+
+
+class _ContactWatch:
+    """on_step callback: records floor contacts of bodies other than the feet (a fall)."""
+
+    def __init__(self, plant, user_on_step=None):
+        import mujoco
+
+        from ..closedloop.mujoco_anymal import FLOOR_GEOM, foot_geom_names
+        m = plant.mjmodel
+        self._mujoco = mujoco
+        self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
+        self.feet = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in foot_geom_names()}
+        self.first_body_contact = None
+        self.user = user_on_step
+
+    def __call__(self, k, plant):
+        d = plant.mjdata
+        if self.first_body_contact is None:
+            for c in d.contact[:d.ncon]:
+                g1, g2 = int(c.geom1), int(c.geom2)
+                if self.floor in (g1, g2):
+                    other = g2 if g1 == self.floor else g1
+                    if other not in self.feet:
+                        name = self._mujoco.mj_id2name(plant.mjmodel, self._mujoco.mjtObj.mjOBJ_GEOM, other)
+                        self.first_body_contact = {"time": float(plant.time), "geom": name}
+                        break
+        if self.user is not None:
+            self.user(k, plant)
+
+
+def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
+    """Time (s) of one stage's Pinocchio calls of the residual, and of one whole residual evaluation.
+
+    The stage's calls: forwardKinematics + the contact bodies' placements, setting fext,
+    computeRNEADerivatives with fext, one getJointAccelerationDerivatives per contact
+    body, the two dDifference and the integrate of the rollout, and the tangentMap of
+    the coordinate cost.
+    """
+    robot = formulation.robot
+    m, d = robot.model, robot.create_data()
+    cd = formulation.cdyn
+    fext = pin.StdVec_Force()
+    for _ in range(m.njoints):
+        fext.append(pin.Force.Zero())
+    refs = [fext[j] for j in cd.joints]
+    phi = np.zeros(6)
+    q1 = pin.integrate(m, q, v * 0.01)
+    cj = [c.joint_id for c in cd.contacts]
+    clock = time.perf_counter
+
+    def stage():
+        pin.forwardKinematics(m, d, q)
+        for j in cd.joints:
+            d.oMi[j].homogeneous  # noqa: B018 - the read is the cost
+        for fr in refs:
+            fr.vector = phi
+        pin.computeRNEADerivatives(m, d, q, v, a, fext)
+        for j in cj:
+            pin.getJointAccelerationDerivatives(m, d, j, pin.WORLD)
+        pin.dDifference(m, q, q1, pin.ARG0)
+        pin.dDifference(m, q, q1, pin.ARG1)
+        pin.integrate(m, q, v * 0.01)
+        pin.tangentMap(m, q)
+
+    for _ in range(20):
+        stage()
+    best = []
+    for _ in range(5):
+        t0 = clock()
+        for _ in range(repeats):
+            stage()
+        best.append((clock() - t0) / repeats)
+    U = formulation.initial_guess()
+    Us = U.reshape(formulation.N, formulation.nx)
+    Us[:, :robot.nv] = a
+    Us[:, robot.nv:robot.nv + formulation.nf] = f
+    res = []
+    for _ in range(5):
+        t0 = clock()
+        for _ in range(20):
+            formulation.residual(U, 1.0, q, v)
+        res.append((clock() - t0) / 20)
+    return {"stage_pinocchio_s": float(np.median(best)), "residual_s": float(np.median(res))}
+
+
+def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure, plant_desc, timing, refs):
+    t = run.t
+    n = len(t)
+    z = run.q[:, 2] if n else np.zeros(0)
+    z_ref = float(run.meta.get("base_height_ref", np.nan))
+    fell_height = bool(n and np.min(z) < FALL_HEIGHT)
+    body = watch.first_body_contact
+    fell = bool(fell_height or body is not None)
+    win = (t >= settings.t1) & (t <= settings.t1 + settings.t2)
+    yaw = yaw_of(run.q) if n else np.zeros(0)
+    yref = np.array([settings.yaw_ref(float(x)) for x in t])
+    if win.any():
+        err = yaw[win] - yref[win]
+        rms = float(np.sqrt(np.mean(err ** 2)))
+        amp = 0.5 * float(yaw[win].max() - yaw[win].min())
+        ratio = amp / settings.y_ref if settings.y_ref > 0 else float("nan")
+    else:
+        rms, amp, ratio = float("nan"), float("nan"), float("nan")
+    feet = foot_positions(robot, run.q) if n else np.zeros((0, 4, 3))
+    p_ref = formulation.contact_targets[0] if formulation.contact_targets is not None else None
+    slip = float(np.linalg.norm((feet - feet[:1])[..., :2], axis=-1).max()) if n else float("nan")
+    psi = np.array([np.linalg.norm(formulation.contact_error(qk)) for qk in run.q]) if n and p_ref is not None \
+        else np.zeros(0)
+    comps = {}
+    for key, arr in run.extra.items():
+        if key.startswith("residual_"):
+            a = np.asarray(arr, dtype=float)
+            comps[key[len("residual_"):]] = {"mean": float(np.nanmean(a)), "max": float(np.nanmax(a)),
+                                             "final": float(a[-1])} if a.size else None
+    hz = float(np.max(np.abs(z - z_ref))) if n else float("nan")
+    stats = timing_stats_ms(run.update_time)
+    floor_ms = (settings.kmax + 3) * settings.N * timing["stage_pinocchio_s"] * 1e3
+    targets = {"max_base_height_error": 0.03, "yaw_amplitude_ratio": [0.8, 1.2], "yaw_tracking_rms": 0.03,
+               "max_foot_slip": 0.02}
+    met = (failure is None and not fell and hz <= 0.03 and 0.8 <= ratio <= 1.2 and rms <= 0.03 and slip <= 0.02
+           and n > 0 and abs(t[-1] + settings.sampling_period - settings.duration) < 1e-6)
+    return {
+        "success": bool(met),
+        "failure": failure,
+        "fell": fell,
+        "fell_reason": ("base below %.2f m" % FALL_HEIGHT if fell_height else None) or
+                       (f"{body['geom']} touched the floor at t = {body['time']:.3f} s" if body else None),
+        "min_base_height": float(np.min(z)) if n else None,
+        "base_height_ref": z_ref,
+        "max_base_height_error": hz,
+        "final_base_height_error": float(z[-1] - z_ref) if n else None,
+        "yaw_tracking_rms": rms,
+        "yaw_amplitude": amp,
+        "yaw_amplitude_ratio": ratio,
+        "max_foot_slip": slip,
+        "max_contact_error": float(psi.max()) if psi.size else None,
+        "optimality_error": comps,
+        "update_time_ms": stats,
+        "timing": {"stage_pinocchio_us": timing["stage_pinocchio_s"] * 1e6,
+                   "residual_ms": timing["residual_s"] * 1e3,
+                   "residual_floor_ms": settings.N * timing["stage_pinocchio_s"] * 1e3,
+                   "update_floor_ms": floor_ms,
+                   "median_update_over_floor": (stats["median"] / floor_ms) if stats["median"] else None,
+                   "paper_update_ms": 83.0},
+        "targets": targets,
+        "weights_reason": WEIGHTS_REASON if settings.weights == "default" else "the paper's (44) and Table 3",
+        "references": {"u_ref": None if refs["u_ref"] is None else np.asarray(refs["u_ref"]).tolist(),
+                       "f_ref": None if refs["f_ref"] is None else np.asarray(refs["f_ref"]).tolist()},
+        "contact_targets": None if p_ref is None else p_ref.tolist(),
+        "n_updates": int(n),
+        "simulated_time": float(t[-1] + settings.sampling_period) if n else 0.0,
+        "plant": plant_desc,
+        "settings": asdict(settings),
+        "machine": machine_line(),
+    }
+
+
+def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", json_path: str | Path | None = None,
+               progress: bool = True, snapshots: bool = False, on_step=None) -> dict:
+    """Run the twisting experiment in closed loop; write the log (.npz), Figs. 4-5 (.png), the JSON summary.
+
+    ``snapshots=True`` also renders a few MuJoCo frames (Fig. 3). ``on_step(k, plant)``
+    is called after every plant step (e.g. to record a video). Returns the summary.
+    """
+    from ..closedloop.mujoco_anymal import anymal_plant
+    from .anymal_plots import plot_anymal_base, plot_anymal_residuals, snapshot_times
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    robot = anymal()
+    plant = anymal_plant(robot)
+    tag = f"anymal_{settings.weights}"
+    q0, v0 = initial_state(plant, robot, settings.settle)
+    robot, problem, formulation, controller, refs = build(settings, q0, robot)
+    frames = {}
+    shots = snapshot_times(settings) if snapshots else []
+    watch_user = on_step
+    if shots:
+        steps = {int(round(ts / settings.sampling_period)) - 1: ts for ts in shots}
+
+        def grab(k, plant, steps=steps, user=on_step):
+            if k in steps:
+                frames[steps[k]] = plant.render(640, 480)
+            if user is not None:
+                user(k, plant)
+        watch_user = grab
+    watch = _ContactWatch(plant, watch_user)
+    meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
+            "base_height_ref": float(q0[2]), "q0": q0.tolist()}
+    failure = None
+    try:
+        run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
+                       progress=progress, meta=meta, on_step=watch)
+    except ClosedLoopError as e:
+        failure = str(e)
+        run = e.log
+        log.error("%s", failure)
+    except RuntimeError as e:  # the MuJoCo plant diverged
+        failure = f"plant: {e}"
+        log.error("%s", failure)
+        run = None
+    plant_desc = plant.describe()
+    if run is None:
+        from ..closedloop.log import Log
+        z = np.zeros(0)
+        run = Log(t=z, q=np.zeros((0, robot.nq)), v=np.zeros((0, robot.nv)), u=np.zeros((0, robot.nv)),
+                  u_applied=np.zeros((0, robot.nv)), optimality_error=z, update_time=z, meta=meta)
+    # one stage's Pinocchio calls and one residual, timed in the same process after the run
+    qs, vs = (run.q[-1], run.v[-1]) if len(run) else (q0, v0)
+    U = controller.U.reshape(formulation.N, formulation.nx)
+    timing = stage_pinocchio_time(formulation, qs, vs, np.ascontiguousarray(U[0, :robot.nv]),
+                                  U[:, robot.nv:robot.nv + formulation.nf].copy())
+    if len(run):
+        psi = np.array([np.linalg.norm(formulation.contact_error(qk)) for qk in run.q])
+        run.extra["contact_error"] = psi
+    files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
+    if len(run):
+        files["fig4"] = str(plot_anymal_base(run, out_dir / f"{tag}_fig4.png", settings))
+        files["fig5"] = str(plot_anymal_residuals(run, out_dir / f"{tag}_fig5.png"))
+    if frames:
+        from .anymal_plots import save_snapshots
+        files["snapshots"] = [str(p) for p in save_snapshots(frames, out_dir / f"{tag}_snapshot")]
+    plant.close()
+    summary = summarize(run, settings, robot, formulation, watch, failure, plant_desc, timing, refs)
+    summary["files"] = files
+    json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
+    summary["files"]["json"] = str(json_path)
+    write_json(json_path, summary)
+    return summary
+
+
+# ---------------------------------------------------------------------------------------- CLI
+def _positive_float(text):
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (x > 0 and math.isfinite(x)):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return x
+
+
+def _positive_int(text):
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return x
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``anymal`` subcommand (experiment 4.3) to an argparse subparsers object."""
+    d = AnymalSettings()
+    p = subparsers.add_parser(
+        "anymal", formatter_class=_Formatter,
+        help="experiment 4.3: whole-body twisting of ANYmal on four point contacts (MuJoCo)",
+        description="Twist ANYmal's base in yaw (Section 4.3) with C/GMRES on the inverse-dynamics formulation "
+                    "with four point contacts, Baumgarte-stabilised, in MuJoCo. Writes the log (.npz), figures "
+                    "like Figs. 4 and 5 (.png), optionally snapshots like Fig. 3, and a JSON summary (also "
+                    "printed). Exit code 0 if it did not fall and met the targets, 1 otherwise, 2 bad usage.\n\n"
+                    "--weights paper: the paper's (44) exactly (Q_u |u|^2, Q_f |f|^2). --weights default: "
+                    "the same weights on the deviations from gravity-compensating torques and forces, because "
+                    "the paper's absolute penalties fight gravity compensation and let the base sink.")
+    p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
+    p.add_argument("--N", type=_positive_int, default=d.N, help="horizon discretisation steps")
+    p.add_argument("--kmax", type=_positive_int, default=d.kmax, help="GMRES iterations per update")
+    p.add_argument("--weights", choices=WEIGHTS, default=d.weights,
+                   help="cost weights: 'paper' = (44) and Table 3; 'default' = the same on deviations from "
+                        "gravity compensation (the paper's let the base sink)")
+    p.add_argument("--Tf", type=_positive_float, default=d.Tf, help="final horizon length [s]")
+    p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
+    p.add_argument("--kv", type=float, default=d.k_v, help="Baumgarte velocity gain k_v")
+    p.add_argument("--kq", type=float, default=d.k_q, help="Baumgarte position gain k_q")
+    p.add_argument("--out", default="out/anymal", help="output directory")
+    p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
+    p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args, on_step=None) -> int:
+    """Run the ``anymal`` subcommand; print the JSON summary; return the exit code."""
+    import json
+    try:
+        settings = AnymalSettings(N=args.N, kmax=args.kmax, duration=args.duration, weights=args.weights,
+                                  Tf=getattr(args, "Tf", AnymalSettings.Tf),
+                                  alpha=getattr(args, "alpha", AnymalSettings.alpha),
+                                  k_v=getattr(args, "kv", AnymalSettings.k_v),
+                                  k_q=getattr(args, "kq", AnymalSettings.k_q))
+    except ValueError as e:
+        log.error("bad settings: %s", e)
+        return 2
+    on_step = on_step or getattr(args, "on_step", None)
+    summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
+                         snapshots=args.snapshots, on_step=on_step)
+    keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
+            "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
+            "optimality_error", "n_updates", "weights_reason", "files"]
+    sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
+    return 0 if summary["success"] else 1

@@ -1,0 +1,60 @@
+"""Experiment 4.3 pieces: ANYmal stands in MuJoCo under C/GMRES (ID) with four contacts; CLI glue."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from idmpc.closedloop.log import Log
+from idmpc.experiments import anymal as exp
+
+
+def test_anymal_stands_half_a_second(tmp_path):
+    """0.5 s of standing (the twist starts at t1 = 2 s), kmax = 10 for speed."""
+    settings = exp.AnymalSettings(duration=0.5, kmax=10)
+    s = exp.run_anymal(settings, out_dir=tmp_path, progress=False)
+    assert s["failure"] is None
+    assert not s["fell"], s["fell_reason"]
+    assert s["min_base_height"] > 0.3
+    assert s["max_foot_slip"] < 0.01
+    assert s["max_base_height_error"] < 0.03
+    for key in ("yaw_tracking_rms", "yaw_amplitude_ratio", "update_time_ms", "optimality_error", "plant",
+                "settings", "success", "max_contact_error", "timing"):
+        assert key in s
+    assert {"mean", "median", "p99", "max"} <= set(s["update_time_ms"])
+    assert {"total", "stationarity", "baumgarte", "without_baumgarte"} <= set(s["optimality_error"])
+    assert s["n_updates"] == 200
+    run = Log.load(s["files"]["log"])
+    assert len(run) == 200 and "contact_error" in run.extra and "residual_baumgarte" in run.extra
+    for k in ("fig4", "fig5", "json"):
+        assert (tmp_path / s["files"][k].split("/")[-1]).exists()
+    assert json.loads((tmp_path / "anymal_default.json").read_text())["fell"] is False
+
+
+def test_references_and_yaw():
+    s = exp.AnymalSettings()
+    assert s.yaw_ref(1.0) == 0.0 and s.yaw_ref(13.0) == 0.0
+    assert np.isclose(s.yaw_ref(2.0 + 5.0 / 4), 0.12)
+    assert np.isclose(s.yaw_rate_ref(2.0), 0.12 * 2 * np.pi / 5.0)
+    th = 0.1
+    q = np.zeros((1, 19))
+    q[0, 5:7] = [np.sin(th / 2), np.cos(th / 2)]
+    assert np.isclose(exp.yaw_of(q)[0], th)
+    Qq, Qv, Qa, Qu, Qf = exp.paper_weights()
+    assert Qq.shape == (19,) and Qu.shape == (18,) and Qf.shape == (12,)
+
+
+def test_cli_parser_and_bad_usage(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="command")
+    exp.add_parser(sub)
+    args = parser.parse_args(["anymal", "--out", str(tmp_path)])
+    assert (args.duration, args.N, args.kmax, args.weights) == (14.0, 20, 400, "default")
+    assert not args.snapshots and not args.no_progress and args.json is None
+    with pytest.raises(SystemExit):
+        parser.parse_args(["anymal", "--weights", "other"])
+    bad = parser.parse_args(["anymal", "--duration", "0.001", "--out", str(tmp_path)])
+    assert exp.run(bad) == 2
+    with pytest.raises(ValueError, match="weights"):
+        exp.AnymalSettings(weights="nope")

@@ -5,7 +5,6 @@ model built from the robot; the Pinocchio plant integrates ABA (forward
 dynamics), while the controller only uses RNEA (inverse dynamics).
 """
 
-import numpy as np
 import pytest
 
 from idmpc.experiments.swingup import SwingupSettings, run_swingup

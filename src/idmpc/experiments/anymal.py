@@ -156,70 +156,15 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     return problem, {"u_ref": u_ref, "f_ref": f_ref}
 
 
-def _contact_cgmres_class():
-    from ..solver import CGMRES
-    from ..solver.cgmres import SolverDivergedError, UpdateInfo, gmres
-
-    class ContactCGMRES(CGMRES):
-        """C/GMRES whose state derivative includes the planned contact forces.
-
-        :meth:`CGMRES.update` estimates x-dot by ABA under the applied torque alone,
-        which on a standing robot is free fall (9.81 m/s^2 on the base): through
-        the k_v psi_v rows of (20) that injects a residual of about k_v g = 196 at
-        every update and the robot rises onto straight legs (measured). Here
-        x-dot = (v, FD(q, v, S^T S u, f_0)): ABA with the planned contact forces f_0
-        as external forces. Everything else is :meth:`CGMRES.update`.
-        """
-
-        def update(self, t, q, v):
-            s = self.settings
-            q, v = self._check_state(q, v)
-            f, m, h = self.formulation, self.robot.model, s.h
-            U = self.U
-            fext = f._fext(q, U[f.nv:f.nv + f.nf])
-            vdot = pin.aba(m, self._data, q, v, self.u * self._mask, fext)
-            qh = pin.integrate(m, q, h * v)
-            vh = v + h * vdot
-            th = t + h
-            F0 = self._F(U, t, q, v)
-            Fxt = self._F(U, th, qh, vh)
-            fn = float(np.sqrt(F0 @ F0))
-            if not math.isfinite(fn) or fn > s.max_residual:
-                raise SolverDivergedError(
-                    f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): |F| = {fn:.3e}",
-                    time=t, update=self.n_updates, residual_norm=fn)
-            inv_h = 1.0 / h
-            b = (-s.zeta_value) * F0 - (Fxt - F0) * inv_h
-            Udot0 = self.Udot
-            r0 = b - (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
-
-            def matvec(w):
-                return (self._F(U + h * w, th, qh, vh) - Fxt) * inv_h
-
-            Udot, gres, k = gmres(matvec, b, Udot0, s.kmax, r0=r0)
-            if not math.isfinite(float(Udot @ Udot)):
-                raise SolverDivergedError(
-                    f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): the solution is not finite",
-                    time=t, update=self.n_updates, residual_norm=fn)
-            self.U, self.Udot = U + s.sampling_period * Udot, Udot
-            self.t = t + s.sampling_period
-            self.n_updates += 1
-            self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k,
-                                   components=f.split_residual_norms(F0) if s.record_components else None)
-            self.u = self.control(q, v)
-            return self.u
-
-    return ContactCGMRES
-
 
 def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
     """Robot, problem, formulation and C/GMRES controller for the initial configuration q0."""
     from ..formulation import InverseDynamicsFormulation
-    from ..solver import CGMRESSettings
+    from ..solver import CGMRES, CGMRESSettings
     robot = anymal() if robot is None else robot
     problem, refs = build_problem(settings, robot, q0)
     formulation = InverseDynamicsFormulation(problem)
-    controller = _contact_cgmres_class()(formulation, CGMRESSettings(
+    controller = CGMRES(formulation, CGMRESSettings(
         kmax=settings.kmax, h=settings.h, sampling_period=settings.sampling_period,
         init_tol=settings.init_tol, record_components=True))
     return robot, problem, formulation, controller, refs

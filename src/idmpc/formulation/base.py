@@ -6,6 +6,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from ..problem import Problem
 
@@ -51,6 +52,17 @@ class Formulation(ABC):
     @abstractmethod
     def trajectory(self, U: np.ndarray, t: float, q0: np.ndarray, v0: np.ndarray) -> Trajectory:
         """The horizon that U describes."""
+
+    def state_derivative(self, U: np.ndarray, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """v̇ of the plant model under the applied generalized torque ``tau``: FD(q, v, tau) by ABA.
+
+        C/GMRES feeds (v, v̇) to the continuation (35) as ẋ. Formulations with
+        contacts override this to include the planned contact forces.
+        """
+        data = self.__dict__.get("_sd_data")
+        if data is None:
+            data = self._sd_data = self.robot.create_data()
+        return pin.aba(self.robot.model, data, q, v, tau)
 
     def initial_guess(self) -> np.ndarray:
         return np.zeros(self.dim)

@@ -189,6 +189,17 @@ class InverseDynamicsFormulation(Formulation):
                 s += 1
         return np.concatenate(out)
 
+    def state_derivative(self, U, q, v, tau):
+        """FD(q, v, tau, f_0): with contacts, the planned contact forces f_0 act as external forces.
+
+        Without them a standing robot's ẋ would be free fall, and through the
+        k_v psi_v rows of (20) the continuation would see |F| ~ k_v g at every update.
+        """
+        if not self.nf:
+            return super().state_derivative(U, q, v, tau)
+        fext = self._fext(q, U[self.nv:self.nv + self.nf])
+        return pin.aba(self.robot.model, self._data, q, v, tau, fext)
+
     def _fext(self, q, f) -> pin.StdVec_Force:
         """Joint-local external forces of world-aligned contact forces f at configuration q."""
         cd = self.cdyn

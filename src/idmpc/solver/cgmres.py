@@ -214,7 +214,7 @@ class CGMRES:
         f, m, h = self.formulation, self.robot.model, s.h
         U = self.U
         # ẋ from the input actually applied: the passive joints receive no torque.
-        vdot = pin.aba(m, self._data, q, v, self.u * self._mask)
+        vdot = f.state_derivative(U, q, v, self.u * self._mask)
         if self.robot.is_vector_space:
             qh = q + h * v
         else:

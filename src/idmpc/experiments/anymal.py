@@ -10,12 +10,16 @@ Weights:
 ``paper``
     Q_u |u|^2 and Q_f |f|^2 on the absolute torques and forces, exactly (44).
 ``default``
-    the same weights, but on the deviations from the gravity-compensating torques
-    and forces at the initial standing state (least-norm forces balancing the
-    base wrench, :func:`idmpc.problem.contacts.gravity_compensating_forces`).
-    With the paper's, the absolute penalties fight gravity compensation against
-    the weak base-height weight and the base sinks (measured: see the JSON's
-    ``weights_reason`` and the report).
+    the same weights, but (a) Q_u and Q_f on the deviations from the
+    gravity-compensating torques and forces at the initial standing state
+    (least-norm forces balancing the base wrench,
+    :func:`idmpc.problem.contacts.gravity_compensating_forces`), and (b) the base
+    position weights of Q_q,base 100 times the paper's (diag{100, 100, 1000}
+    instead of diag{1, 1, 10}). Measured (MuJoCo, kmax = 50): with the paper's
+    weights the base sinks 4.3 mm/s while standing; with (a) alone it stands
+    (0.6 um in 2 s) but sinks once the twist starts (13 mm by t = 6 s, a fall at
+    12.7 s); with (a) and (b) the height error stays at 0.6 mm over 6 s, with the
+    same yaw tracking (rms 0.012 rad, amplitude ratio 0.87).
 
 References: base at its initial position (x, y) and height (the plant's standing
 height, not the paper's nominal 0.48 m, whose foot geometry differs), yaw
@@ -46,12 +50,16 @@ from .common import machine_line, timing_stats_ms, write_json
 log = logging.getLogger(__name__)
 
 WEIGHTS = ("default", "paper")
+#: base position weights of the default, times the paper's Q_q,base[:3] = (1, 1, 10)
+DEFAULT_BASE_POSITION_SCALE = 100.0
 WEIGHTS_REASON = (
-    "default weights = the paper's Table 3 weights, with Q_u and Q_f on the deviations from the "
-    "gravity-compensating torques and forces of the initial standing state instead of on |u| and |f|: "
-    "the paper's absolute penalties pull the torques and forces towards zero, against gravity "
-    "compensation, and with the weak base-height weight the base sinks (NOTES.md; measured here, "
-    "see the report / README of the run)")
+    "default weights = the paper's Table 3 weights, with (a) Q_u and Q_f on the deviations from the "
+    "gravity-compensating torques and forces of the initial standing state instead of on |u| and |f|, and "
+    "(b) base position weights 100 x the paper's (diag{100, 100, 1000} for x, y, z). Measured in MuJoCo "
+    "(kmax = 50): with the paper's weights the base sinks 4.3 mm/s while standing (its absolute penalties "
+    "pull torques and forces towards zero, against gravity compensation); with (a) alone it stands but sinks "
+    "once the twist starts (13 mm by t = 6 s, falls at 12.7 s); with (a) and (b) the height error stays "
+    "at 0.6 mm over 6 s with the same yaw tracking (rms 0.012 rad).")
 #: the base is considered fallen below this height [m]
 FALL_HEIGHT = 0.3
 
@@ -144,6 +152,8 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     if settings.weights == "paper":
         u_ref, f_ref = None, None
     else:
+        Qq = Qq.copy()
+        Qq[:3] *= DEFAULT_BASE_POSITION_SCALE
         bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES])
         f_ref = gravity_compensating_forces(robot, bound.contacts, q0)
         u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_ref)
@@ -474,14 +484,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "like Figs. 4 and 5 (.png), optionally snapshots like Fig. 3, and a JSON summary (also "
                     "printed). Exit code 0 if it did not fall and met the targets, 1 otherwise, 2 bad usage.\n\n"
                     "--weights paper: the paper's (44) exactly (Q_u |u|^2, Q_f |f|^2). --weights default: "
-                    "the same weights on the deviations from gravity-compensating torques and forces, because "
-                    "the paper's absolute penalties fight gravity compensation and let the base sink.")
+                    "the same weights on the deviations from gravity-compensating torques and forces, and base "
+                    "position weights 100 x the paper's, because the paper's absolute penalties fight gravity "
+                    "compensation and let the base sink (4.3 mm/s standing, measured), and with the paper's weak "
+                    "base-height weight the base still sinks once the twist starts (13 mm in 4 s, measured).")
     p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon discretisation steps")
     p.add_argument("--kmax", type=_positive_int, default=d.kmax, help="GMRES iterations per update")
     p.add_argument("--weights", choices=WEIGHTS, default=d.weights,
                    help="cost weights: 'paper' = (44) and Table 3; 'default' = the same on deviations from "
-                        "gravity compensation (the paper's let the base sink)")
+                        "gravity compensation, base position weights x100 (the paper's let the base sink)")
     p.add_argument("--Tf", type=_positive_float, default=d.Tf, help="final horizon length [s]")
     p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
     p.add_argument("--kv", type=float, default=d.k_v, help="Baumgarte velocity gain k_v")

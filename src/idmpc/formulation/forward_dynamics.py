@@ -56,6 +56,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dtbtrs
 
 from ..problem import Problem
+from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from .aba_stack import ABADerivativesStack
 from .base import Formulation, Trajectory
@@ -238,22 +239,6 @@ class ForwardDynamicsFormulation(Formulation):
             [np.zeros(nv) if x is None else x for x in (cqT, cvT)])
         return c, cT, cqv, cqvT
 
-    def _constraint_terms(self, ti, Q, V, a, tau, mu):
-        """C stack and the products C_x^T mu for x in q, v, a, u (u = generalized torque)."""
-        cons = self.problem.constraints
-        C = np.concatenate([c.calc(ti, Q, V, a, tau) for c in cons], axis=1)
-        prods = {}
-        k = 0
-        for c in cons:
-            J = c.calc_diff(ti, Q, V, a, tau)
-            mu_c = mu[:, k:k + c.dim]
-            for var in ("q", "v", "a", "u"):
-                if J.get(var) is not None:
-                    p = np.einsum("kmi,km->ki", J[var], mu_c)
-                    prods[var] = prods[var] + p if var in prods else p
-            k += c.dim
-        return C, prods
-
     def _grad(self, fused, var, x, c, out):
         """Cost gradient in ``var`` at the (K, n) stack x with offsets c, written into ``out``."""
         f = fused.get(var)
@@ -282,7 +267,7 @@ class ForwardDynamicsFormulation(Formulation):
         cons = self.problem.constraints
         Cmu = {}
         if cons:
-            C, Cmu = self._constraint_terms(ti[:N], dyn.Q[:N], dyn.V[:N], a, tau, Us[:, nA:])
+            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], dyn.Q[:N], dyn.V[:N], a, tau, Us[:, nA:])
         la = self._grad(self._fused, "a", a, c.get("a"), self._la)
         if "a" in Cmu:
             la += Cmu["a"]

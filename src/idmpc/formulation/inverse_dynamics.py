@@ -38,8 +38,9 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
-from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
+from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
+from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
 from .base import Formulation, Trajectory
 from .contact_kinematics import ContactDynamicsStack, _cross
 from .stage_dynamics import RNEADerivativesStack
@@ -284,22 +285,6 @@ class InverseDynamicsFormulation(Formulation):
                 Q[i + 1] = pin.integrate(m, Q[i], V[i] * dtau)
         return Q, V
 
-    def _constraint_terms(self, ti, Q, V, a, u, mu):
-        """C stack and the products C_x^T mu for x in q, v, a, u."""
-        cons = self.problem.constraints
-        C = np.concatenate([c.calc(ti, Q, V, a, u) for c in cons], axis=1)
-        prods = {}
-        k = 0
-        for c in cons:
-            J = c.calc_diff(ti, Q, V, a, u)
-            mu_c = mu[:, k:k + c.dim]
-            for var in ("q", "v", "a", "u"):
-                if J.get(var) is not None:
-                    p = np.einsum("kmi,km->ki", J[var], mu_c)
-                    prods[var] = prods[var] + p if var in prods else p
-            k += c.dim
-        return C, prods
-
     def time_data(self, t):
         """Per-time constants, cached: dtau, stage times, references, fused offsets, fast-path matrices.
 
@@ -412,7 +397,7 @@ class InverseDynamicsFormulation(Formulation):
             beta[:, self._psel] += Us[:, on:on + npp]
         cons = self.problem.constraints
         if cons:
-            C, Cmu = self._constraint_terms(ti[:N], Qs, Vs, a, u, Us[:, om:])
+            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, u, Us[:, om:])
             if "u" in Cmu:
                 beta += Cmu["u"]
         # H_q,i and H_v,i: the stage terms of (25) and (27) over dtau, i = 1..N-1

@@ -14,6 +14,10 @@ import logging
 import sys
 
 from . import __version__
+from .argtypes import HelpFormatter as _Formatter
+from .argtypes import int_list as _int_list
+from .argtypes import positive_float as _positive_float
+from .argtypes import positive_int as _positive_int
 
 log = logging.getLogger("idmpc")
 
@@ -22,39 +26,13 @@ SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "id
                       "idmpc.view")
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
-
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not x > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return x
-
-
-def _positive_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return x
-
-
 def _add_swingup(sub):
-    from .experiments.swingup import CONTROLLERS, FORMULATIONS, SIMULATORS, SwingupSettings
+    from .experiments.swingup import (
+        CONTROLLERS,
+        FORMULATIONS,
+        SIMULATORS,
+        SwingupSettings,
+    )
     d = SwingupSettings()
     p = sub.add_parser("swingup", formatter_class=_Formatter,
                        help="experiment 4.1: swing-up of the n-link arm with a passive joint",

@@ -40,10 +40,17 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from ..argtypes import HelpFormatter as _Formatter
+from ..argtypes import positive_float as _positive_float
+from ..argtypes import positive_int as _positive_int
 from ..closedloop import ClosedLoopError, simulate
 from ..problem import Cost, Horizon, Problem
-from ..problem.contacts import (Baumgarte, PointContact, gravity_compensating_forces,
-                                gravity_compensating_torques)
+from ..problem.contacts import (
+    Baumgarte,
+    PointContact,
+    gravity_compensating_forces,
+    gravity_compensating_torques,
+)
 from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
 from .common import machine_line, timing_stats_ms, write_json
 
@@ -449,30 +456,6 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
 
 
 # ---------------------------------------------------------------------------------------- CLI
-def _positive_float(text):
-    try:
-        x = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (x > 0 and math.isfinite(x)):
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return x
-
-
-def _positive_int(text):
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return x
-
-
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``anymal`` subcommand (experiment 4.3) to an argparse subparsers object."""
     d = AnymalSettings()

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from ..argtypes import int_list as _int_list
 from ..closedloop import ClosedLoopError, PinocchioPlant
 from ..formulation import InverseDynamicsFormulation
 from ..formulation.forward_dynamics import ForwardDynamicsFormulation
@@ -398,13 +399,6 @@ def run_bench(joints=DEFAULT_JOINTS, passive=DEFAULT_PASSIVE, updates: int = DEF
     json_path.write_text(json.dumps(result, indent=2))
     log.info("bench: wrote %s, %s, %s", out / "bench.md", out / "bench.png", json_path)
     return result
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers, got {text!r}") from None
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -74,3 +74,27 @@ def test_divergence_raises_and_keeps_the_log():
     assert f"update {err.cause.update}" in str(err) and "t = " in str(err)
     assert len(err.log) == err.cause.update > 0
     assert np.all(np.isfinite(err.log.q))
+
+
+def test_delay_compensation_applies_eq_34():
+    """(34): q̃ = q ⊕ d v, ṽ = v + d â_0, then (33) at (q̃, ṽ)."""
+    robot, problem = _arm_problem()
+    f = InverseDynamicsFormulation(problem)
+    d = 2e-3
+    s = CGMRES(f, CGMRESSettings(delay_compensation=True, delay=d))
+    q, v = np.array([-2.0, 0.4, -0.3, 0.2]), np.array([0.5, -0.2, 0.1, 0.3])
+    s.init(0.5, q, v)
+    u = s.update(0.5, q, v)
+    a0 = s.U[:4]
+    assert np.allclose(u, f.control(s.U, q + d * v, v + d * a0))
+    assert not np.allclose(u, f.control(s.U, q, v))
+    plain = CGMRES(InverseDynamicsFormulation(problem))
+    plain.init(0.5, q, v)
+    assert np.allclose(plain.update(0.5, q, v), f.control(plain.U, q, v))
+
+
+def test_swingup_start_with_delay_compensation_tracks():
+    robot, problem = _arm_problem(N=15)
+    s = CGMRES(InverseDynamicsFormulation(problem), kmax=5, delay_compensation=True)
+    run = simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3)
+    assert run.optimality_error.max() < 0.05

@@ -258,10 +258,10 @@ class _ContactWatch:
 def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
     """Time (s) of one stage's Pinocchio calls of the residual, and of one whole residual evaluation.
 
-    The stage's calls: forwardKinematics + the contact bodies' placements, setting fext,
-    computeRNEADerivatives with fext, one getJointAccelerationDerivatives per contact
-    body, the two dDifference and the integrate of the rollout, and the tangentMap of
-    the coordinate cost.
+    The stage's calls, as the residual makes them (formulation/contact_kinematics.py and the
+    Lie-group rollout and costates of formulation/inverse_dynamics.py): forwardKinematics (the
+    contact bodies' rotations for the world-aligned forces), computeRNEADerivatives with fext,
+    the integrate of the rollout (32) and the one dDifference of the costates (24)-(25).
     """
     robot = formulation.robot
     m, d = robot.model, robot.create_data()
@@ -269,25 +269,16 @@ def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
     fext = pin.StdVec_Force()
     for _ in range(m.njoints):
         fext.append(pin.Force.Zero())
-    refs = [fext[j] for j in cd.joints]
-    phi = np.zeros(6)
+    for j in cd.joints:
+        fext[j] = pin.Force(np.array([0.0, 0.0, 50.0, 0.0, 0.0, 0.0]))
     q1 = pin.integrate(m, q, v * 0.01)
-    cj = [c.joint_id for c in cd.contacts]
     clock = time.perf_counter
 
     def stage():
         pin.forwardKinematics(m, d, q)
-        for j in cd.joints:
-            d.oMi[j].homogeneous  # noqa: B018 - the read is the cost
-        for fr in refs:
-            fr.vector = phi
         pin.computeRNEADerivatives(m, d, q, v, a, fext)
-        for j in cj:
-            pin.getJointAccelerationDerivatives(m, d, j, pin.WORLD)
-        pin.dDifference(m, q, q1, pin.ARG0)
-        pin.dDifference(m, q, q1, pin.ARG1)
         pin.integrate(m, q, v * 0.01)
-        pin.tangentMap(m, q)
+        pin.dDifference(m, q, q1, pin.ARG1)
 
     for _ in range(20):
         stage()

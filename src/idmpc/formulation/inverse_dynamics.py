@@ -19,15 +19,19 @@ paper's TPBVP:
   (30) L_f^T + ID_f^T beta_i ; (20) Psi_i ; (21) S̄^T u_i ; (22) C_i].
 
 With contacts the per-stage Pinocchio work is done by
-:class:`.contact_kinematics.ContactDynamicsStack` (forward kinematics, RNEA
-derivatives with the contact forces, one kinematic-derivative getter per contact
-body); without, by :class:`.stage_dynamics.RNEADerivativesStack`.
+:class:`.contact_kinematics.ContactDynamicsStack` (forward kinematics and RNEA
+derivatives with the contact forces; the contact bodies' kinematic derivatives are
+rebuilt from RNEA's J and dJ for the whole horizon); without, by
+:class:`.stage_dynamics.RNEADerivativesStack`.
 
 The per-stage Pinocchio work is one ``computeRNEADerivatives`` call per stage
 (or one call on the horizon model, see :mod:`.stage_dynamics`); everything else
 is one numpy operation over the whole horizon. On a vector-space robot the
 costate recursions are reverse cumulative sums; on a Lie group (floating base)
-they use the Jacobians of delta through ``pin.dDifference``.
+they use the Jacobians of delta through ``pin.dDifference``. With one free flyer
+as the only Lie-group joint, the base's costate recursion is a reverse cumulative
+sum of world wrenches too (:meth:`InverseDynamicsFormulation._free_flyer_lambdas`)
+and the coordinate cost's tangent map is batched numpy.
 """
 
 from __future__ import annotations
@@ -46,6 +50,46 @@ from .contact_kinematics import ContactDynamicsStack, _cross
 from .stage_dynamics import RNEADerivativesStack
 
 log = logging.getLogger(__name__)
+
+def _quaternion_map() -> np.ndarray:
+    """B with R = I + (q q^T).reshape(16) @ B for unit quaternions q = (x, y, z, w) (Eigen's formula)."""
+    B = np.zeros((4, 4, 3, 3))
+    x, y, z, w = range(4)
+    for (i, j), terms in {(0, 0): [(-2, y, y), (-2, z, z)], (1, 1): [(-2, x, x), (-2, z, z)],
+                          (2, 2): [(-2, x, x), (-2, y, y)], (0, 1): [(2, x, y), (-2, z, w)],
+                          (1, 0): [(2, x, y), (2, z, w)], (0, 2): [(2, x, z), (2, y, w)],
+                          (2, 0): [(2, x, z), (-2, y, w)], (1, 2): [(2, y, z), (-2, x, w)],
+                          (2, 1): [(2, y, z), (2, x, w)]}.items():
+        for c, a, b in terms:
+            B[a, b, i, j] += c
+    return B.reshape(16, 9)
+
+
+_QUAT_B = _quaternion_map()
+
+
+def _quaternion_tangent() -> np.ndarray:
+    """T with g^T dq/domega = (g q^T).reshape(16) @ T: the quaternion block of the free flyer's tangent map."""
+    T = np.zeros((4, 4, 3))
+    x, y, z, w = range(4)
+    rows = [[(w, 0.5), (z, -0.5), (y, 0.5)], [(z, 0.5), (w, 0.5), (x, -0.5)],
+            [(y, -0.5), (x, 0.5), (w, 0.5)], [(x, -0.5), (y, -0.5), (z, -0.5)]]
+    for i, row in enumerate(rows):  # tangent map entry (i, k) = c * q[a]
+        for k, (a, c) in enumerate(row):
+            T[i, a, k] += c
+    return T.reshape(16, 3)
+
+
+_QUAT_TANGENT = _quaternion_tangent()
+
+
+def _quat_to_rotation(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (K, 3, 3) of unit quaternions (K, 4) stored (x, y, z, w)."""
+    o = quat[:, :, None] * quat[:, None, :]
+    R = np.matmul(o.reshape(-1, 16), _QUAT_B).reshape(-1, 3, 3)
+    R[:, [0, 1, 2], [0, 1, 2]] += 1.0
+    return R
+
 
 def _revcumsum(x: np.ndarray) -> np.ndarray:
     """out[i] = sum_{k >= i} x[k] along axis 0."""
@@ -101,6 +145,16 @@ class InverseDynamicsFormulation(Formulation):
                for k in range(j.idx_v, j.idx_v + j.nv)]
         self._lie_dofs = np.array(lie, dtype=int)
         self._vec_dofs = np.array([k for k in range(nv) if k not in set(lie)], dtype=int)
+        # one free flyer as the only Lie-group joint: (its dof slice, its configuration slice)
+        lie_joints = [j for j in r.model.joints[1:] if j.shortname() not in _VECTOR_JOINTS]
+        self._ff = None
+        if len(lie_joints) == 1 and lie_joints[0].shortname() == "JointModelFreeFlyer":
+            j = lie_joints[0]
+            self._ff = (slice(j.idx_v, j.idx_v + 6), slice(j.idx_q, j.idx_q + 7))
+            # configuration index of each vector-space dof (nq = nv on those joints)
+            cfg = {k: jj.idx_q + (k - jj.idx_v) for jj in r.model.joints[1:] if jj.shortname() in _VECTOR_JOINTS
+                   for k in range(jj.idx_v, jj.idx_v + jj.nv)}
+            self._vec_cfg = np.array([cfg[k] for k in self._vec_dofs], dtype=int)
         # Fast path (vector-space robot, Euclidean costs, no general constraint):
         # closed-form rollout and costate sums as products with triangular matrices.
         self.fast = (self.vector_space and not problem.constraints and not self._other and not self._other_T
@@ -231,24 +285,25 @@ class InverseDynamicsFormulation(Formulation):
         Jpb, Jab = cd.point_jacobian_times(beta)
         cross = _cross
 
-        def L(y):
-            return np.concatenate([y, cross(p, y)], axis=-1)
-
         z = cross(el, w)
         vxe = cross(vp, el)
-        Le = L(el)
+        # the three distinct "L(y) = (y, p x y)" of the coefficients, their p x y in one call
+        Y = np.empty((N, self.cdyn.nc, 3, 3))
+        Y[:, :, 0] = el
+        np.add(z, k_v * el, out=Y[:, :, 1])
+        np.add(cross(el, aw) + cross(z, w), k_v * z + k_q * el, out=Y[:, :, 2])
+        pY = cross(p[:, :, None], Y)
         C = self._coef
-        C.fill(0.0)
         VQ, AQ, AV, JJ = 0, 1, 2, 3
-        C[:, 0, :, AQ] = Le
-        C[:, 0, :, VQ] = L(z + k_v * el)
-        C[:, 0, :, VQ, 3:] += vxe
-        C[:, 0, :, JJ] = L(cross(el, aw) + cross(z, w) + k_v * z + k_q * el)
-        C[:, 0, :, JJ, 3:] += cross(fl, Jpb)  # world-aligned force correction of dID/dq
-        C[:, 1, :, AV] = Le
-        C[:, 1, :, JJ] = L(cross(el, w) + k_v * el)
-        C[:, 1, :, JJ, 3:] += vxe
-        C[:, 2, :, JJ] = Le
+        C[:, 0, :, AQ, :3] = el
+        C[:, 0, :, AQ, 3:] = pY[:, :, 0]
+        C[:, 0, :, VQ, :3] = Y[:, :, 1]
+        np.add(pY[:, :, 1], vxe, out=C[:, 0, :, VQ, 3:])
+        C[:, 0, :, JJ, :3] = Y[:, :, 2]
+        np.add(pY[:, :, 2], cross(fl, Jpb), out=C[:, 0, :, JJ, 3:])  # + world-aligned force correction of dID/dq
+        C[:, 1, :, AV] = C[:, 0, :, AQ]
+        C[:, 1, :, JJ] = C[:, 0, :, VQ]  # L(el x w + k_v el) + (0, v_p x el)
+        C[:, 2, :, JJ] = C[:, 0, :, AQ]
         Ff = np.empty((N, self.nf))
         Ff[:, lr] = -Jpb
         psi = np.empty((N, self.nf))
@@ -265,7 +320,7 @@ class InverseDynamicsFormulation(Formulation):
             C[:, 2, s, JJ, 3:] += er
             Ff[:, ar] = -Jab[:, s]
             psi[:, ar] = aw[:, s] + k_v * w[:, s] + k_q * psi_R
-        prods = np.matmul(C.reshape(N, 3, -1), cd.mats.reshape(N, -1, nv))
+        prods = cd.products(C)
         return prods[:, 0], prods[:, 1], prods[:, 2], Ff, psi
 
     def rollout(self, a: np.ndarray, dtau: float, q0: np.ndarray, v0: np.ndarray):
@@ -281,8 +336,10 @@ class InverseDynamicsFormulation(Formulation):
         else:
             m = self.robot.model
             Q[0] = q0
+            Vd = V[:-1] * dtau
+            integrate = pin.integrate
             for i in range(self.N):
-                Q[i + 1] = pin.integrate(m, Q[i], V[i] * dtau)
+                Q[i + 1] = integrate(m, Q[i], Vd[i])
         return Q, V
 
     def time_data(self, t):
@@ -347,8 +404,11 @@ class InverseDynamicsFormulation(Formulation):
             Kc0[:, N - 1] = 1.0
             self._fast_parts = (K0, K1, K2, Kc0, Kc1)
 
-    def _stage_gradient(self, var, x, rows, c, srefs):
-        """Gradient of the stage cost in ``var`` at the stages ``rows`` (a slice), or None."""
+    def _stage_gradient(self, var, x, rows, c, srefs, R=None):
+        """Gradient of the stage cost in ``var`` at the stages ``rows`` (a slice), or None.
+
+        ``R``: the base rotations at x (free-flyer robots, ``var == "q"``), for the coordinate terms.
+        """
         g = None
         f = self._fused.get(var)
         if f is not None:
@@ -356,18 +416,43 @@ class InverseDynamicsFormulation(Formulation):
             g = f.gradient(x, None if cr is None else (cr[rows] if cr.ndim == 2 else cr))
         for j, term in self._other.get(var, ()):
             ref = srefs[j]
-            gj = term.gradient(x, ref[rows] if ref.ndim == 2 else ref)
+            ref = ref[rows] if ref.ndim == 2 else ref
+            if R is not None and term.mode == "coordinates":
+                gj = self._coordinate_gradient(term, x, ref, R)
+            else:
+                gj = term.gradient(x, ref)
             g = gj if g is None else g + gj
         return g
 
-    def _terminal_gradient(self, var, x, cT, trefs):
+    def _terminal_gradient(self, var, x, cT, trefs, R=None):
         g = np.zeros(x.shape[-1] if var != "q" else self.nv)
         f = self._fused_T.get(var)
         if f is not None:
             g = f.gradient(x, cT[var])
         for j, term in self._other_T.get(var, ()):
-            g = g + term.gradient(x[None], trefs[j])[0]
+            if R is not None and term.mode == "coordinates":
+                g = g + self._coordinate_gradient(term, x[None], trefs[j], R[None])[0]
+            else:
+                g = g + term.gradient(x[None], trefs[j])[0]
         return g
+
+    def _coordinate_gradient(self, term, x, ref, R):
+        """``term.gradient`` of a coordinate configuration term on a free-flyer robot, batched.
+
+        The tangent map of the free flyer is block diagonal: R on the position and
+        0.5 [[w, -z, y], [z, w, -x], [-y, x, w], [-x, -y, -z]] on the quaternion (x, y, z, w);
+        the identity on the vector-space joints.
+        """
+        gq = term.weight.apply(x - ref)  # (K, nq)
+        (vs, qs), E = self._ff, self._vec_dofs
+        out = np.empty((x.shape[0], self.nv))
+        out[:, E] = gq[:, self._vec_cfg]
+        gb = gq[:, qs]
+        v0 = vs.start
+        out[:, v0:v0 + 3] = np.matmul(gb[:, None, :3], R)[:, 0]
+        o = gb[:, 3:7, None] * x[:, qs][:, None, 3:7]
+        out[:, v0 + 3:v0 + 6] = np.matmul(o.reshape(-1, 16), _QUAT_TANGENT)
+        return out
 
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
@@ -409,7 +494,11 @@ class InverseDynamicsFormulation(Formulation):
             Pq, Pv, Pa, Ff, Psi = self._contact_products(beta, fw, eta)
             Hq += Pq[1:]
             Hv += Pv[1:]
-        g = self._stage_gradient("q", Qs[1:], rows, c, srefs)
+        Rb = None
+        if self._ff is not None:
+            # base rotations at q_1..q_N: the coordinate cost's tangent map and the costates
+            Rb = self._Rb = _quat_to_rotation(Q[1:, self._ff[1]][:, 3:7])
+        g = self._stage_gradient("q", Qs[1:], rows, c, srefs, None if Rb is None else Rb[:N - 1])
         if g is not None:
             Hq += g
         g = self._stage_gradient("v", Vs[1:], rows, c, srefs)
@@ -420,7 +509,7 @@ class InverseDynamicsFormulation(Formulation):
                 Hq += Cmu["q"][1:]
             if "v" in Cmu:
                 Hv += Cmu["v"][1:]
-        phi_q = self._terminal_gradient("q", Q[N], cT, trefs)
+        phi_q = self._terminal_gradient("q", Q[N], cT, trefs, None if Rb is None else Rb[N - 1])
         phi_v = self._terminal_gradient("v", V[N], cT, trefs)
         lam = self._lambdas(Q, phi_q, Hq, dtau)  # lam[k] = lambda_{k+1}
         F = np.empty((N, self.nx))
@@ -513,16 +602,19 @@ class InverseDynamicsFormulation(Formulation):
         # Lie-group dofs (e.g. the SE(3) base) need solves.
         dd, A0, A1 = pin.dDifference, pin.ARG0, pin.ARG1
         L, E = self._lie_dofs, self._vec_dofs
-        Jp = np.array([dd(m, Q[k], Q[k + 1], A1) for k in range(N)])[:, L][:, :, L]
-        Jm = np.array([dd(m, Q[k], Q[k + 1], A0) for k in range(N)])[:, L][:, :, L]
-        # kappa[k] = Jp[k]^T lambda_{k+1}: (24) kappa[N-1] = phi_q, (25)
-        # kappa[k-1] = -(Jp[k]^-1 Jm[k])^T kappa[k] + dtau H_q,k: two batched solves, N-1 small matvecs.
         Hq *= dtau
         # vector-space dofs: lambda_i = lambda_{i+1} + dtau H_q,i, a reverse cumulative sum
         if E.size:
             lam[N - 1, E] = phi_q[E]
             if N > 1:
                 lam[:N - 1, E] = phi_q[E] + _revcumsum(Hq[:, E])
+        if self._ff is not None:
+            lam[:, self._ff[0]] = self._free_flyer_lambdas(Q, phi_q, Hq)
+            return lam
+        Jp = np.array([dd(m, Q[k], Q[k + 1], A1) for k in range(N)])[:, L][:, :, L]
+        Jm = np.array([dd(m, Q[k], Q[k + 1], A0) for k in range(N)])[:, L][:, :, L]
+        # kappa[k] = Jp[k]^T lambda_{k+1}: (24) kappa[N-1] = phi_q, (25)
+        # kappa[k-1] = -(Jp[k]^-1 Jm[k])^T kappa[k] + dtau H_q,k: two batched solves, N-1 small matvecs.
         Yt = np.swapaxes(np.linalg.solve(Jp, Jm), 1, 2)
         HL = Hq[:, L]
         kap = np.empty((N, L.size))
@@ -531,6 +623,35 @@ class InverseDynamicsFormulation(Formulation):
             np.subtract(HL[k - 1], Yt[k] @ kap[k], out=kap[k - 1])
         lam[:, L] = np.linalg.solve(np.swapaxes(Jp, 1, 2), kap[..., None])[..., 0]
         return lam
+
+    def _free_flyer_lambdas(self, Q, phi_q, Hq):
+        """The free-flyer block of lam (N, 6) when it is the only Lie-group joint; Hq already times dtau.
+
+        With M_k the base placement at q_k and delta(q_{k+1}, q_k) = log6(M_k^-1 M_{k+1}),
+        Jp[k]^-1 Jm[k] = -Ad(M_{k+1}^-1 M_k). The recursion kappa[k-1] = HL[k-1] +
+        Ad(M_k)^T Ad(M_{k+1})^-T kappa[k] is then a reverse cumulative sum of world wrenches:
+        w_k = M_{k+1} . kappa[k] (the force action) obeys w_{k-1} = M_k . HL[k-1] + w_k, and
+        w_{N-1} = M_N . phi_q. lam = Jp^-T kappa needs Jp = dDifference(ARG1) only.
+        """
+        N = self.N
+        m = self.robot.model
+        vs, qs = self._ff
+        dd, A1 = pin.dDifference, pin.ARG1
+        Jp = np.array([dd(m, Q[k], Q[k + 1], A1) for k in range(N)])[:, vs, vs]
+        R = self._Rb  # rotations of M_1..M_N, from residual
+        pos = Q[1:, qs][:, :3]
+        G = np.empty((N, 3, 2))  # (lin, ang) of M_{k+1}^-T-transported wrenches, as columns
+        G[:N - 1, :, 0] = Hq[:, vs][:, :3]
+        G[:N - 1, :, 1] = Hq[:, vs][:, 3:]
+        G[N - 1, :, 0] = phi_q[vs][:3]
+        G[N - 1, :, 1] = phi_q[vs][3:]
+        W = np.matmul(R, G)  # R f_lin, R f_ang
+        W[:, :, 1] += _cross(pos, W[:, :, 0])
+        W = np.cumsum(W[::-1], axis=0)[::-1]  # w_k
+        W[:, :, 1] -= _cross(pos, W[:, :, 0])
+        K = np.matmul(np.swapaxes(R, 1, 2), W)  # kappa[k] = M_{k+1}^-1 . w_k
+        kap = np.concatenate([K[:, :, 0], K[:, :, 1]], axis=1)
+        return np.linalg.solve(np.swapaxes(Jp, 1, 2), kap[..., None])[..., 0]
 
     # ------------------------------------------------------------------ outputs
     def control(self, U, q, v):

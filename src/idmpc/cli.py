@@ -42,7 +42,9 @@ def _add_swingup(sub):
     p.add_argument("--simulator", choices=SIMULATORS, default=d.simulator, help="the plant")
     p.add_argument("--formulation", choices=FORMULATIONS, default=d.formulation,
                    help="inverse dynamics (the paper's) or forward dynamics (Appendix B)")
-    p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="C/GMRES or the Ipopt baseline")
+    p.add_argument("--controller", choices=CONTROLLERS, default=d.controller,
+                   help="C/GMRES, the Ipopt baseline, or the Gauss-Newton/Riccati real-time iteration on the ID "
+                        "formulation (fixed-base robots; not yet real-time)")
     p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
     p.add_argument("--links", type=_positive_int, default=d.links, help="number of links")
     p.add_argument("--passive", type=_int_list, default=None,

@@ -22,3 +22,13 @@ def test_swingup_ends_upright(simulator, tmp_path):
     assert summary["n_updates"] == 7000
     for key in ("log", "figure", "json"):
         assert (tmp_path / summary["files"][key].split("/")[-1]).exists()
+
+
+@pytest.mark.slow
+def test_newton_swingup_ends_upright_pinocchio(tmp_path):
+    """The Gauss-Newton/Riccati controller (issue 6, first part) on the same swing-up."""
+    s = SwingupSettings(simulator="pinocchio", controller="newton", duration=7.0)
+    summary = run_swingup(s, out_dir=tmp_path, progress=False, plot=False)
+    assert summary["success"], summary
+    assert summary["max_abs_passive_torque_applied"] == 0.0
+    assert summary["floor_ms"] > 0 and summary["median_update_over_floor"] > 1.0

@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 
 SIMULATORS = ("mujoco", "pinocchio")
 FORMULATIONS = ("id", "fd")
-CONTROLLERS = ("cgmres", "ipopt")
+CONTROLLERS = ("cgmres", "ipopt", "newton")
 
 
 @dataclass
@@ -84,6 +84,9 @@ def make_controller(problem, settings: SwingupSettings):
     if settings.controller == "ipopt":
         from ..solver.ipopt import IpoptMPC, IpoptSettings
         return IpoptMPC(problem, IpoptSettings(), sampling_period=settings.sampling_period)
+    if settings.controller == "newton":
+        from ..solver.newton import NewtonRiccati, NewtonSettings
+        return NewtonRiccati(problem, NewtonSettings(sampling_period=settings.sampling_period))
     from ..solver import CGMRES, CGMRESSettings
     if settings.formulation == "fd":
         from ..formulation.forward_dynamics import ForwardDynamicsFormulation
@@ -132,11 +135,13 @@ def summarize(run, settings: SwingupSettings, robot, failure: str | None = None,
 
 
 def _floor_entry(run, settings, floor) -> dict:
-    """The floor of the C/GMRES update, (kmax + 3) N t(stage call), measured during the run."""
-    if floor is None or settings.controller != "cgmres":
+    """The floor of the update, measured during the run: (kmax + 3) N t(stage call) for C/GMRES,
+    N t(stage call) for one Gauss-Newton iteration (issue 6)."""
+    if floor is None or settings.controller == "ipopt":
         return {}
     stage = floor.seconds
-    floor_ms = (settings.kmax + 3) * settings.N * stage * 1e3
+    evaluations = settings.kmax + 3 if settings.controller == "cgmres" else 1
+    floor_ms = evaluations * settings.N * stage * 1e3
     med = float(np.median(run.update_time)) * 1e3 if len(run) else float("nan")
     return {"floor_ms": floor_ms, "stage_call_us": stage * 1e6,
             "stage_call": "computeRNEADerivatives" if settings.formulation == "id" else "computeABADerivatives",
@@ -155,7 +160,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     robot, problem, controller = build(settings)
     plant = make_plant(robot, settings)
     q0, v0 = settings.initial_state()
-    formulation = "fd" if settings.controller == "ipopt" else settings.formulation  # Ipopt solves the FD NLP
+    # Ipopt solves the FD NLP, Newton the ID one
+    formulation = {"ipopt": "fd", "newton": "id"}.get(settings.controller, settings.formulation)
     tag = f"swingup_{settings.controller}_{formulation}_{settings.simulator}"
     meta = {"experiment": "swingup", "settings": asdict(settings), "robot": robot.name,
             "passive_dofs": robot.passive_dofs.tolist()}
@@ -178,8 +184,9 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
         plant.close()
     files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
     if plot and len(run):
-        title = (f"{settings.links}-link swing-up, C/GMRES ({settings.formulation.upper()})"
-                 if settings.controller == "cgmres" else f"{settings.links}-link swing-up, Ipopt (FD)")
+        title = {"cgmres": f"{settings.links}-link swing-up, C/GMRES ({settings.formulation.upper()})",
+                 "ipopt": f"{settings.links}-link swing-up, Ipopt (FD)",
+                 "newton": f"{settings.links}-link swing-up, Gauss-Newton/Riccati (ID)"}[settings.controller]
         files["figure"] = str(plot_arm_run(run, out_dir / f"{tag}.png", title=title + f", {settings.simulator}",
                                            passive_dofs=robot.passive_dofs))
     summary = summarize(run, settings, robot, failure, floor)

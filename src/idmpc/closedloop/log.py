@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils.jsonio import json_default
+
 
 @dataclass
 class Log:
@@ -40,7 +42,7 @@ class Log:
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {k: getattr(self, k) for k in ("t", "q", "v", "u", "u_applied", "optimality_error", "update_time")}
         arrays.update({f"extra__{k}": np.asarray(v) for k, v in self.extra.items()})
-        arrays["meta_json"] = np.array(json.dumps(self.meta, default=_json_default))
+        arrays["meta_json"] = np.array(json.dumps(self.meta, default=json_default))
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, path)
@@ -76,11 +78,3 @@ class LogRecorder:
                    u_applied=self.u_applied[:k].copy(), optimality_error=self.optimality_error[:k].copy(),
                    update_time=self.update_time[:k].copy(), extra={n: a[:k].copy() for n, a in self.extra.items()},
                    meta=dict(meta or {}))
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    return str(o)

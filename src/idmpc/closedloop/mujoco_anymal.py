@@ -25,7 +25,14 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from ..robot import Robot
-from ..robot.anymal import FOOT_FRAMES, FOOT_RADIUS, JOINT_NAMES, LEGS, anymal, anymal_urdf_path
+from ..robot.anymal import (
+    FOOT_FRAMES,
+    FOOT_RADIUS,
+    JOINT_NAMES,
+    LEGS,
+    anymal,
+    anymal_urdf_path,
+)
 from .mujoco_plant import MAX_RENDER_SIZE, MujocoPlant, integrator_enum, mujoco
 
 logger = logging.getLogger(__name__)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils.jsonio import json_default
+
 
 def machine_line() -> str:
     cpu = platform.processor() or "unknown CPU"
@@ -39,17 +41,9 @@ def write_json(path: str | Path, obj: dict) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_default) + "\n")
+    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
     os.replace(tmp, path)
     return path
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    return str(o)
 
 
 class FloorSampler:

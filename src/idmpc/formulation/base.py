@@ -64,6 +64,14 @@ class Formulation(ABC):
             data = self._sd_data = self.robot.create_data()
         return pin.aba(self.robot.model, data, q, v, tau)
 
+    def horizon_cost(self, X: dict, XN: dict, dtau: float, srefs: list, trefs: list) -> float:
+        """J of (15): sum_i L(t_i, ...) dtau + phi(t_N, q_N, v_N), for the stage stacks ``X`` and
+        terminal stacks ``XN`` (variable name -> array) and the references of :meth:`references`."""
+        cost = sum(float(term.value(X[term.variable], srefs[j]).sum()) * dtau
+                   for j, term in enumerate(self.problem.stage_cost))
+        return cost + sum(float(term.value(XN[term.variable], trefs[j]).sum())
+                          for j, term in enumerate(self.problem.terminal_cost))
+
     def initial_guess(self) -> np.ndarray:
         return np.zeros(self.dim)
 

@@ -378,11 +378,7 @@ class ForwardDynamicsFormulation(Formulation):
             Q[i + 1] = pin.integrate(m, Q[i], V[i] * dtau)
             V[i + 1] = V[i] + a[i] * dtau
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": tau}
-        cost = sum(float(term.value(X[term.variable], srefs[j]).sum()) * dtau
-                   for j, term in enumerate(self.problem.stage_cost))
-        XN = {"q": Q[N:], "v": V[N:]}
-        cost += sum(float(term.value(XN[term.variable], trefs[j]).sum())
-                    for j, term in enumerate(self.problem.terminal_cost))
+        cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=tau, cost=cost)
 
     def residual_components(self, U, t, q0, v0):

@@ -276,7 +276,7 @@ class InverseDynamicsFormulation(Formulation):
         beta^T (-J_p^T [f]x J_ang - J_ang^T [tau]x J_ang).
         """
         cd = self.cdyn
-        N, nv = self.N, self.nv
+        N = self.N
         k_v, k_q = self.k_v, self.k_q
         p, w, aw, vp, ap = cd.p, cd.w, cd.aw, cd.vp, cd.ap
         lr = cd.lin_rows
@@ -677,11 +677,7 @@ class InverseDynamicsFormulation(Formulation):
         else:
             u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
-        cost = sum(float(term.value(X[term.variable], srefs[j]).sum()) * dtau
-                   for j, term in enumerate(self.problem.stage_cost))
-        XN = {"q": Q[N:], "v": V[N:]}
-        cost += sum(float(term.value(XN[term.variable], trefs[j]).sum())
-                    for j, term in enumerate(self.problem.terminal_cost))
+        cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)
 
     def split_residual_norms(self, F):

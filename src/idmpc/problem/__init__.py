@@ -1,7 +1,11 @@
 """Problem layer: costs, constraints, horizon."""
 
+from .constraints import (
+           EqualityConstraint,
+           LinearEqualityConstraint,
+           TorqueEqualityConstraint,
+)
 from .contacts import Baumgarte, PointContact, SurfaceContact
-from .constraints import EqualityConstraint, LinearEqualityConstraint, TorqueEqualityConstraint
 from .costs import Cost, CostTerm, Weight
 from .problem import Horizon, Problem, quadratic_problem
 

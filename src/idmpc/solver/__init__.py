@@ -1,6 +1,6 @@
 """Solver layer: C/GMRES and its GMRES, a Gauss-Newton/Riccati solver, the Ipopt baseline (solver.ipopt)."""
 
-from .cgmres import CGMRES, CGMRESSettings, SolveResult, SolverDivergedError, UpdateInfo
+from .cgmres import CGMRES, CGMRESSettings, SolverDivergedError, SolveResult, UpdateInfo
 from .gmres import gmres
 from .newton import NewtonRiccati, NewtonSettings
 

@@ -381,14 +381,10 @@ class ForwardDynamicsFormulation(Formulation):
         cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=tau, cost=cost)
 
-    def residual_components(self, U, t, q0, v0):
-        F = self.residual(U, t, q0, v0).reshape(self.N, self.nx)
+    def split_residual_norms(self, F):
+        F = F.reshape(self.N, self.nx)
         nA = self.nA
         return {"total": float(np.linalg.norm(F)),
                 "stationarity": float(np.linalg.norm(F[:, :nA])),
                 "passive_torque": 0.0,
                 "constraint": float(np.linalg.norm(F[:, nA:]))}
-
-    def planned_passive_torque(self, U, q, v):
-        """Always zero: the passive dofs have no decision variable in FD."""
-        return np.zeros(self.robot.n_passive)

@@ -700,10 +700,6 @@ class InverseDynamicsFormulation(Formulation):
             out["without_baumgarte"] = float(np.sqrt(max(total * total - b * b, 0.0)))
         return out
 
-    def planned_passive_torque(self, U, q, v):
-        """|S̄ᵀ ID(q, v, a_0)|: the passive torque the solution asks for at the current state."""
-        return self.control(U, q, v)[self.passive]
-
 
 def _split_terms(cost, variables):
     """(fused Euclidean terms per variable, Lie-group terms per variable as (index, term))."""

@@ -3,16 +3,18 @@ import itertools
 import numpy as np
 import pinocchio as pin
 import pytest
+import scipy.linalg
 
 from idmpc import planar_arm
 from idmpc.closedloop import PinocchioPlant, simulate
 from idmpc.formulation import InverseDynamicsFormulation
-from idmpc.problem import Horizon, quadratic_problem
+from idmpc.problem import Baumgarte, Cost, Horizon, PointContact, Problem, SurfaceContact, quadratic_problem
 from idmpc.solver import CGMRES
 from idmpc.solver.newton import (
     NewtonRiccati,
     NewtonSettings,
-    condense_passive,
+    condense,
+    kkt_residual,
     riccati_step,
 )
 from idmpc.utils.numdiff import numdiff
@@ -48,111 +50,192 @@ def test_bad_settings(kwargs, message):
         NewtonSettings(**kwargs)
 
 
-def test_unsupported_problems(floating):
-    p = quadratic_problem(floating, np.r_[np.zeros(6), 1.0, np.zeros(2)], 1.0, 0.1, 0.005, 1e-4, Horizon(N=3))
-    with pytest.raises(NotImplementedError, match="floating-base"):
-        NewtonRiccati(p)
+def _contact_problem(N=3, mode="coordinates"):
+    """The floating arm of the contact tests on two point contacts, every cost term (ANYmal's shape)."""
+    from tests.formulation.test_contacts import contact_robot
+    robot = contact_robot()
+    contacts = [PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")]
+    q_ref = pin.neutral(robot.model)
+    nq_res = robot.nq if mode == "coordinates" else robot.nv
+    Wq = np.linspace(0.5, 2.0, nq_res)
+    stage = (Cost().configuration(Wq, q_ref, mode=mode).velocity(0.1).acceleration(0.01).torque(1e-2)
+             .contact_force(1e-3, "gravity"))
+    terminal = Cost(terminal=True).configuration(Wq, q_ref, mode=mode).velocity(0.1)
+    problem = Problem(robot, stage, terminal, Horizon(N=N, Tf=0.3, alpha=None), contacts=contacts,
+                      baumgarte=Baumgarte(k_v=3.0, k_q=7.0))
+    return robot, problem
 
 
-def test_kkt_blocks_match_finite_differences(rng):
-    """(a) the cost gradient, the linearised passive torque and dynamics, and the GN Hessian."""
-    robot, problem = _small()
-    s = NewtonRiccati(problem)
-    N, nv = s.N, s.nv
-    t = 0.3
-    X, A = _random_iterate(s, rng)
-    q, v = rng.standard_normal(nv), rng.standard_normal(nv)
-    b = s.linearize(t, X, A, q, v)
-    nX = X.size
+def _iterate_of(case, rng, N=3):
+    """(solver, X, A, F, q, v, t): a random infeasible iterate of a small problem."""
+    if case == "arm":
+        robot, problem = _small(N)
+        s = NewtonRiccati(problem)
+        X, A = _random_iterate(s, rng)
+        F = np.zeros((N, 0))
+        q, v = rng.standard_normal(robot.nv), rng.standard_normal(robot.nv)
+    else:
+        robot, problem = _contact_problem(N, mode=case)
+        s = NewtonRiccati(problem)
+        m = robot.model
+        X = np.array([np.concatenate([pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)),
+                                      0.5 * rng.standard_normal(robot.nv)]) for _ in range(N + 1)])
+        A = 0.5 * rng.standard_normal((N, robot.nv))
+        F = rng.standard_normal((N, s.nf))
+        q = pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq))
+        v = rng.standard_normal(robot.nv)
+        s.stages.set_targets(pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)))
+    return s, X, A, F, q, v, 0.3
 
-    def split(z):
-        return z[:nX].reshape(X.shape), z[nX:].reshape(A.shape)
 
-    z0 = np.concatenate([X.ravel(), A.ravel()])
-    assert b.cost == pytest.approx(s.cost(t, X, A), rel=1e-13)
-    # cost gradient
-    grad = numdiff(lambda z: s.cost(t, *split(z)), z0)
-    gX = np.zeros_like(X)
-    gX[:N] = b.dtau * b.g[:, :2 * nv]
+def _retract(s, X, A, F, dz):
+    """(X ⊕ dX, A + dA, F + dF) for a flat tangent vector dz = (dX (N+1, 2nv), dA, dF)."""
+    N, nv, nf = s.N, s.nv, s.nf
+    n = (N + 1) * 2 * nv
+    dX = dz[:n].reshape(N + 1, 2 * nv)
+    dA = dz[n:n + N * nv].reshape(N, nv)
+    dF = dz[n + N * nv:].reshape(N, nf)
+    return s._retract(X, dX, 1.0), A + dA, F + dF
+
+
+def _terms(s, var):
+    return [tm for tm in s.problem.stage_cost if tm.variable == var]
+
+
+CASES = ["arm", "coordinates", "difference"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_kkt_blocks_match_finite_differences(case, rng):
+    """(a) the cost gradient, the stage constraints, the dynamics and the Gauss-Newton Hessian, against
+    central differences of independent evaluations, configurations perturbed through pin.integrate.
+
+    Tolerance 1e-6 relative (central differences, eps = 1e-6, of O(1..100) functions: ~1e-9 when right;
+    a missing term, e.g. the world-aligned force term of dID/dq, is O(1) off).
+    """
+    s, X, A, F, q, v, t = _iterate_of(case, rng)
+    N, nv, nf, nx, nq = s.N, s.nv, s.nf, 2 * s.nv, s.nq
+    b = s.linearize(t, X, A, q, v, F)
+    nX = (N + 1) * nx
+    z0 = np.zeros(nX + N * (nv + nf))
+    assert b.cost == pytest.approx(s.cost(t, X, A, F), rel=1e-13)
+    grad = numdiff(lambda z: s.cost(t, *_retract(s, X, A, F, z)), z0)
+    gX = np.zeros((N + 1, nx))
+    gX[:N] = b.dtau * b.g[:, :nx]
     gX[N] = b.gT
-    gA = b.dtau * b.g[:, 2 * nv:]
-    np.testing.assert_allclose(np.concatenate([gX.ravel(), gA.ravel()]), grad, rtol=1e-7, atol=1e-8)
-    # constraints: initial state, dynamics defects, passive torque
-    Jc = numdiff(lambda z: np.concatenate([x.ravel() for x in s.constraints(t, *split(z), q, v)]), z0)
-    d0, d, c = s.constraints(t, X, A, q, v)
+    gW = b.dtau * b.g[:, nx:]
+    expect = np.concatenate([gX.ravel(), gW[:, :nv].ravel(), gW[:, nv:].ravel()])
+    np.testing.assert_allclose(expect, grad, rtol=1e-6, atol=1e-7 * np.abs(grad).max())
+    d0, d, c = s.constraints(t, X, A, q, v, F)
     np.testing.assert_allclose(b.d0, d0, atol=1e-14)
     np.testing.assert_allclose(b.d, d, atol=1e-14)
     np.testing.assert_allclose(b.c, c, atol=1e-12)
-    nx = 2 * nv
-    n0, nd = nx, N * nx
-    Ad, Bd = b.A, b.B
+    nr = b.c.shape[1]
+    assert nr == s.np_ + nf
+    Bfull = np.zeros((nx, nv + nf))
+    Bfull[nv:, :nv] = b.dtau * np.eye(nv)
+    Ws = [tm.weight.matrix for tm in _terms(s, "q")] + [
+        sum(tm.weight.matrix for tm in _terms(s, k)) for k in ("v", "a", "u")]
+    if nf:
+        Ws.append(sum(tm.weight.matrix for tm in _terms(s, "f")))
+    Wbig = scipy.linalg.block_diag(*Ws)
     for i in range(N):
-        rows = slice(n0 + i * nx, n0 + (i + 1) * nx)
-        np.testing.assert_allclose(Jc[rows, i * nx:(i + 1) * nx], Ad, atol=1e-8)
-        np.testing.assert_allclose(Jc[rows, (i + 1) * nx:(i + 2) * nx], -np.eye(nx), atol=1e-8)
-        np.testing.assert_allclose(Jc[rows, nX + i * nv:nX + (i + 1) * nv], Bd, atol=1e-8)
-        prow = slice(n0 + nd + i * s.np_, n0 + nd + (i + 1) * s.np_)
-        np.testing.assert_allclose(Jc[prow, i * nx:(i + 1) * nx], b.Cx[i], rtol=1e-7, atol=1e-7)
-        np.testing.assert_allclose(Jc[prow, nX + i * nv:nX + (i + 1) * nv], b.Ca[i], rtol=1e-7, atol=1e-7)
-    np.testing.assert_allclose(Jc[:n0, :nx], -np.eye(nx), atol=1e-8)
-    # Gauss-Newton Hessian: blkdiag(W) + J_uᵀ W_u J_u with J_u = d ID / d(q, v, a) by finite differences
-    data = robot.create_data()
-    W = np.diag(np.r_[np.full(nv, 1.0), np.full(nv, 0.1), np.full(nv, 0.005)])
-    for i in range(N):
-        zi = np.concatenate([X[i], A[i]])
-        Ju = numdiff(lambda z: pin.rnea(robot.model, data, z[:nv], z[nv:2 * nv], z[2 * nv:]).copy(), zi)
-        np.testing.assert_allclose(b.Ju[i], Ju, rtol=1e-7, atol=1e-7)
-        np.testing.assert_allclose(b.H[i], W + 1e-4 * Ju.T @ Ju, rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(b.HT, np.diag(np.r_[np.full(nv, 1.0), np.full(nv, 0.1)]))
+        def perturbed(zi, i=i):
+            dz = np.zeros_like(z0)
+            dz[i * nx:(i + 1) * nx] = zi[:nx]
+            dz[nX + i * nv:nX + (i + 1) * nv] = zi[nx:nx + nv]
+            dz[nX + N * nv + i * nf:nX + N * nv + (i + 1) * nf] = zi[nx + nv:]
+            return _retract(s, X, A, F, dz)
+
+        def stage(zi, i=i):
+            Xp, Ap, Fp = perturbed(zi)
+            _d0, dp, cp = s.constraints(t, Xp, Ap, q, v, Fp)
+            return np.concatenate([cp[i], dp[i]])
+
+        # stage constraints [S̄ᵀu_i, Psi_i] and the defect d_i (x_{i+1} fixed) in (x_i, w_i)
+        Jz = numdiff(stage, np.zeros(nx + nv + nf))
+        C = np.concatenate([b.Cx[i], b.Cw[i]], axis=1)
+        np.testing.assert_allclose(Jz[:nr], C, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(C).max()))
+        np.testing.assert_allclose(Jz[nr:], np.concatenate([b.Ax[i], Bfull], axis=1), rtol=1e-6, atol=1e-7)
+
+        # Gauss-Newton Hessian: sum over the cost residuals of R_iᵀ W R_i, residuals by finite differences
+        def residuals(zi, i=i):
+            Xp, Ap, Fp = perturbed(zi)
+            u, _ = s.stages.values(Xp[:N, :nq], Xp[:N, nq:], Ap, Fp)
+            qres = [tm.residual(Xp[i:i + 1, :nq], tm.reference(np.array([t])))[0] for tm in _terms(s, "q")]
+            return np.concatenate(qres + [Xp[i, nq:], Ap[i], u[i], Fp[i]])
+
+        Jr = numdiff(residuals, np.zeros(nx + nv + nf))
+        Hexp = Jr.T @ Wbig @ Jr
+        np.testing.assert_allclose(b.H[i], Hexp, rtol=1e-6, atol=1e-7 * np.abs(Hexp).max())
+        Ju = Jr[Jr.shape[0] - nv - nf:Jr.shape[0] - nf]
+        np.testing.assert_allclose(b.Ju[i], Ju, rtol=1e-6, atol=1e-6 * np.abs(Ju).max())
 
 
-def _dense_kkt(b, N, nv, npass):
-    """[[H, Gᵀ], [G, 0]] and [-g; -h] of the QP, z = (x_0..x_N, a_0..a_{N-1}), y = (lam_0..lam_N, nu)."""
+def _dense_kkt(b, N, nv, nf):
+    """[[H, Gᵀ], [G, 0]] and [-g; -h] of the QP, z = (dx_0..dx_N, w_0..w_{N-1}), y = (lam_0..lam_N, nu)."""
     nx = 2 * nv
+    nw = nv + nf
+    nr = b.c.shape[1]
     nX = (N + 1) * nx
-    nz = nX + N * nv
+    nz = nX + N * nw
     H = np.zeros((nz, nz))
     g = np.zeros(nz)
     dt = b.dtau
     for i in range(N):
-        idx = np.r_[np.arange(i * nx, (i + 1) * nx), np.arange(nX + i * nv, nX + (i + 1) * nv)]
+        idx = np.r_[np.arange(i * nx, (i + 1) * nx), np.arange(nX + i * nw, nX + (i + 1) * nw)]
         H[np.ix_(idx, idx)] += dt * b.H[i]
         g[idx] += dt * b.g[i]
     H[N * nx:nX, N * nx:nX] += b.HT
     g[N * nx:nX] += b.gT
-    m = nX + N * npass
+    m = nX + N * nr
     G = np.zeros((m, nz))
     h = np.zeros(m)
     G[:nx, :nx] = -np.eye(nx)
     h[:nx] = b.d0
+    B = np.zeros((nx, nw))
+    B[nv:, :nv] = dt * np.eye(nv)
     for i in range(N):
         r = slice((i + 1) * nx, (i + 2) * nx)
-        G[r, i * nx:(i + 1) * nx] = b.A
+        G[r, i * nx:(i + 1) * nx] = b.Ax[i]
         G[r, (i + 1) * nx:(i + 2) * nx] = -np.eye(nx)
-        G[r, nX + i * nv:nX + (i + 1) * nv] = b.B
+        G[r, nX + i * nw:nX + (i + 1) * nw] = B
         h[r] = b.d[i]
-        p = slice(nX + i * npass, nX + (i + 1) * npass)
+        p = slice(nX + i * nr, nX + (i + 1) * nr)
         G[p, i * nx:(i + 1) * nx] = b.Cx[i]
-        G[p, nX + i * nv:nX + (i + 1) * nv] = b.Ca[i]
+        G[p, nX + i * nw:nX + (i + 1) * nw] = b.Cw[i]
         h[p] = b.c[i]
     K = np.block([[H, G.T], [G, np.zeros((m, m))]])
     return K, np.concatenate([-g, -h]), nX, nz
 
 
-def test_riccati_step_equals_dense_kkt_solve(rng):
-    """(b) the Riccati recursion with the null-space condensation solves the full KKT system."""
-    _robot, problem = _small(N=4)
-    s = NewtonRiccati(problem)
-    N, nv = s.N, s.nv
-    X, A = _random_iterate(s, rng)  # infeasible: every defect and passive torque nonzero
-    b = s.linearize(0.2, X, A, rng.standard_normal(nv), rng.standard_normal(nv))
-    st = riccati_step(b, condense_passive(b.H, b.g, b.Cx, b.Ca, b.c))
-    K, rhs, _nX, nz = _dense_kkt(b, N, nv, s.np_)
+@pytest.mark.parametrize("case", CASES)
+def test_riccati_step_equals_dense_kkt_solve(case, rng):
+    """(b) the Riccati recursion with the null-space condensation solves the full KKT system
+    (the numpy reference and the compiled step alike), and the compiled KKT error is the reference's."""
+    s, X, A, F, q, v, t = _iterate_of(case, rng, N=4)
+    b = s.linearize(t, X, A, q, v, F)
+    cd = condense(b.H, b.g, b.Cx, b.Cw, b.c)
+    K, rhs, _nX, nz = _dense_kkt(b, s.N, s.nv, s.nf)
     sol = np.linalg.solve(K, rhs)
-    dz = np.concatenate([st.dX.ravel(), st.dA.ravel()])
-    y = np.concatenate([st.lam.ravel(), st.nu.ravel()])
-    assert np.abs(dz - sol[:nz]).max() <= 1e-9 * max(1.0, np.abs(sol[:nz]).max())
-    assert np.abs(y - sol[nz:]).max() <= 1e-8 * max(1.0, np.abs(sol[nz:]).max())
+    ref_r, ref_comps = kkt_residual(b, cd)
+    fast, comps = s.step(b)
+    for st in (riccati_step(b, cd), fast):
+        dz = np.concatenate([st.dX.ravel(), st.dW.ravel()])
+        y = np.concatenate([st.lam.ravel(), st.nu.ravel()])
+        assert np.abs(dz - sol[:nz]).max() <= 1e-9 * max(1.0, np.abs(sol[:nz]).max())
+        assert np.abs(y - sol[nz:]).max() <= 1e-8 * max(1.0, np.abs(sol[nz:]).max())
+    # the compiled KKT error equals the numpy reference's
+    for key, value in ref_comps.items():
+        assert comps[key] == pytest.approx(value, rel=1e-9, abs=1e-14), key
+
+
+def test_unsupported_problems():
+    from tests.formulation.test_contacts import contact_robot
+    robot = contact_robot()
+    p = Problem(robot, Cost().velocity(1.0), Cost(terminal=True), Horizon(N=3), contacts=[SurfaceContact("tip")])
+    with pytest.raises(NotImplementedError, match="surface contacts"):
+        NewtonRiccati(p)
 
 
 def test_agrees_with_cgmres_at_a_fixed_state():
@@ -185,7 +268,9 @@ def test_gauss_newton_converges_linearly_fast():
     res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
     assert res.converged and res.iterations <= 30, res.message
     k = np.array([r.kkt for r in s.history] + [res.residual_norm])
-    near = k[:-1] < 1e-3
+    # below ~1e-8 the merit's decrease (~KKT²) reaches the rounding of the O(1) cost: the line search
+    # then shortens steps (measured: steps of 0.25-0.5 from 4e-9 on), so the rate is read above it
+    near = (k[:-1] < 1e-3) & (k[:-1] > 1e-8)
     ratios = (k[1:] / k[:-1])[near]
     assert ratios.size >= 5
     assert ratios.max() < 0.5

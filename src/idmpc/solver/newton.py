@@ -1,65 +1,80 @@
 """A Newton-type solver with a Riccati recursion on the inverse-dynamics FHOCP.
 
 Same discretised problem as :class:`~idmpc.formulation.InverseDynamicsFormulation`
-(fixed-base vector-space robots without contacts or general constraints), but
-solved by multiple shooting and sequential quadratic programming:
+(passive joints, point contacts with Baumgarte's constraint, the floating base on
+SE(3)), solved by multiple shooting and sequential quadratic programming:
 
 * decision variables: the states x_i = (q_i, v_i), i = 0..N (infeasible iterates
-  are allowed) and the accelerations a_i, i = 0..N-1; u_i = ID(q_i, v_i, a_i) (19);
+  are allowed), the accelerations a_i and the contact forces f_i, i = 0..N-1;
+  u_i = ID(q_i, v_i, a_i, f_i) (19) (world-aligned forces, as the formulation);
 * equality constraints: x_0 = x̂ (the measured state), the dynamics (31)-(32)
-  q_{i+1} = q_i + dtau v_i, v_{i+1} = v_i + dtau a_i (linear), and the passive
-  torque S̄ᵀ ID(q_i, v_i, a_i) = 0 (21) at every stage;
-* cost: sum_i L(t_i, q_i, v_i, a_i, u_i) dtau + phi(q_N, v_N) (15).
+  q_{i+1} = q_i ⊕ dtau v_i, v_{i+1} = v_i + dtau a_i, and per stage the
+  passive torque S̄ᵀ ID(q_i, v_i, a_i, f_i) = 0 (21) and Baumgarte's contact
+  constraint Psi(q_i, v_i, a_i) = psi_a + k_v psi_v + k_q psi = 0 (20);
+* cost: sum_i L(t_i, q_i, v_i, a_i, u_i, f_i) dtau + phi(q_N, v_N) (15).
 
-One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense_passive`,
+Increments live in the tangent spaces: q ⊕ dq (``pinocchio.integrate``), so the
+state increment dx = (dq, dv) has 2 nv entries and the stage variables are
+z_i = (dq_i, dv_i, w_i), w_i = (da_i, df_i).
+
+One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
 :func:`riccati_step`, the line search):
 
-1. **Linearise** once with Pinocchio's analytical RNEA derivatives for the whole
-   horizon (:class:`~idmpc.formulation.stage_dynamics.RNEADerivativesStack`):
-   J_u,i = [dID/dq, dID/dv, M]. The cost is a sum of weighted squares of the
-   residuals q - q_ref, v - v_ref, a - a_ref and u - u_ref, so the **Gauss-Newton**
-   Hessian of stage i in z_i = (q_i, v_i, a_i) is
-   ``H_i = blkdiag(W_q, W_v, W_a) + J_u,iᵀ W_u J_u,i`` (times dtau) and its gradient
-   ``g_i = (W_q r_q, W_v r_v, W_a r_a) + J_u,iᵀ W_u r_u``; the curvature of ID and
-   of the passive-torque constraint is neglected (it vanishes at zero residual
-   and multipliers; Gauss-Newton converges linearly to the same KKT point).
-2. **Condense** each stage (:func:`condense_passive`): the np rows
-   C_x dx + C_a da + c = 0 of the linearised passive torque, with C_a = S̄ᵀ M of full
-   row rank, are eliminated by the null space of C_a: da = K_c dx + k_c + Z w,
-   with a QR factorisation of C_aᵀ per stage (batched). The stage then is an
-   unconstrained LQ stage in (dx, w), w of size nv - np. A barrier term for
-   inequality constraints would be added to the stage's H_i and g_i (in
-   (q, v, a), or through J_u for torque limits) *before* this condensation.
+1. **Linearise** once with Pinocchio's analytical derivatives for the whole
+   horizon: RNEA derivatives (with the contact forces as fext and the correction
+   for world-aligned forces, :class:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack`)
+   give J_u,i = [dID/dq, dID/dv, M, -J_cᵀ]; the contact bodies' kinematic
+   derivatives give dPsi/d(q, v, a); on a Lie group the dynamics (32) are
+   linearised with the Jacobians of integrate and difference:
+   dq_{i+1} = Jd (J0 dq_i + dtau J1 dv_i) + e_i, e_i = q_{i+1} ⊖ (q_i ⊕ dtau v_i)...
+   (J0, J1 = dIntegrate, Jd = dDifference in its second argument). The cost is a
+   sum of weighted squares of residuals, so the **Gauss-Newton** Hessian of stage i is
+   ``H_i = blkdiag(R_qᵀ W_q R_q, W_v, W_a, W_f) + J_u,iᵀ W_u J_u,i`` (per unit time),
+   R_q the Jacobian of the configuration residual (the tangent map for the
+   paper's coordinate cost, dDifference for q ⊖ q_ref); the curvature of ID, Psi
+   and the manifold is neglected (it vanishes at zero residuals and multipliers:
+   Gauss-Newton converges linearly to the same KKT point).
+2. **Condense** each stage (:func:`condense`): the n_P + n_f rows
+   C_x dx + C_w w + c = 0 of the linearised passive torque and contact
+   constraint, with C_w = [S̄ᵀ M, -S̄ᵀ J_cᵀ; J_c, 0] of full row rank, are
+   eliminated by the null space of C_w: w = K_c dx + k_c + Z s, with a QR
+   factorisation of C_wᵀ per stage (batched). The stage then is an unconstrained
+   LQ stage in (dx, s), s of size nv + n_f - n_P - n_f = nv - n_P. **A barrier
+   term for inequality constraints (torque, joint and friction-cone limits) is
+   added to the stage's H_i and g_i** (in (q, v, a, f), or through J_u for
+   torque limits) **before this condensation**: nothing after it changes.
 3. **Riccati** (:func:`riccati_step`): backward recursion of the value function
-   (P_i, p_i) and the feedback w = K_i dx + k_i, then a forward rollout of the
-   step from dx_0 = x̂ - x_0. The multipliers of the QP are recovered as
-   lambda_i = P_i dx_i + p_i (dynamics and initial state) and nu_i (passive
-   torque, by least squares on the stationarity in a_i). The a-blocks are scaled
-   by 1/dtau, so the recursion stays defined at dtau = 0 (T(0) = 0 when alpha is set).
+   (P_i, p_i) and the feedback s = K_i dx + k_i, then a forward rollout of the
+   step from dx_0 = x̂ ⊖ x_0. The multipliers are recovered as
+   lambda_i = P_i dx_i + p_i (dynamics and initial state) and nu_i (stage
+   constraints, by least squares on the stationarity in w_i). The w-blocks are
+   scaled by 1/dtau, so the recursion stays defined at dtau = 0 (T(0) = 0 when
+   alpha is set). Chosen by measurement over a banded factorisation of the whole
+   KKT matrix: the recursion costs O(N) small dense products and runs compiled
+   (``_riccati_kernel``, numba), where a banded LU of the (N (4 nv + n_f))-sized
+   system would be O(N) too but with a band ~3x wider and no compiled path.
 4. **Line search**: backtracking (Armijo) on the l1 merit function
-   ``phi_rho(z) = J(z) + rho (|x̂ - x_0|_1 + sum_i |x_{i+1} - f(x_i, a_i)|_1 + sum_i |S̄ᵀ u_i|_1)``,
+   ``phi_rho(z) = J(z) + rho (|x̂ ⊖ x_0|_1 + sum_i |defect_i|_1 + sum_i |S̄ᵀ u_i|_1 + sum_i |Psi_i|_1)``,
    ``rho = max(rho_prev, rho_factor * |(lambda, nu)|_inf + rho_min)`` from the QP
    multipliers (rho never decreases within one solve or update). Its directional
    derivative along the SQP step is D = ∇Jᵀdz - rho |h|_1 < 0; a step is accepted
-   only if the merit change (computed as a difference, exact for the quadratic
-   terms: sum Δxᵀ ∇J(midpoint)) is <= armijo * alpha * D < 0. If no step length
-   passes, nothing is accepted: the merit never increases.
+   only if the merit change (the cost change computed as a difference, exact for
+   the quadratic terms: sum Δxᵀ ∇J(midpoint)) is <= armijo * alpha * D < 0. If no
+   step length passes, nothing is accepted: the merit never increases.
 
 The KKT error reported (``info.residual_norm``, the stopping test) is the norm of
-[the stationarity in a_i divided by dtau, the dynamics and initial-state defects,
-the passive torques], with the least-squares multipliers of the current primal
+[the stationarity in w_i divided by dtau, the dynamics and initial-state defects,
+the stage constraints], with the least-squares multipliers of the current primal
 point (the costates by the backward recursion, as the ID formulation's F builds
 them): it is a function of the iterate alone, and at a feasible point it is the
-ID formulation's residual (28), (21) minimised over nu.
+ID formulation's residual (28)-(30), (21) minimised over (eta, nu).
 
 The real-time iteration (:meth:`NewtonRiccati.update`) warm-starts by shifting
 the previous solution: node j of the new horizon takes the previous trajectory at
 the fractional stage index j + Δt/dtau (Δt the time since the previous update,
-dtau the new stage length), linearly interpolated, the last state and
-acceleration held beyond the end. With a fixed horizon length this is the time
-shift of the trajectory; with a growing T(t) the nodes keep their indices (the
-trajectory stretches with the horizon). The shifted x_0 is generally not x̂: the
-Newton step embeds the new measurement (initial-value embedding).
+dtau the new stage length), interpolated (``pinocchio.interpolate`` for q), the
+last state, acceleration and force held beyond the end. The shifted x_0 is
+generally not x̂: the Newton step embeds the new measurement (initial-value embedding).
 """
 
 from __future__ import annotations
@@ -70,8 +85,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from ..formulation.contact_kinematics import JJ, AQ, AV, VQ, ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
+from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from .cgmres import SolverDivergedError, SolveResult
 
@@ -83,7 +100,7 @@ __all__ = [
     "NewtonSettings",
     "NewtonUpdateInfo",
     "RiccatiStep",
-    "condense_passive",
+    "condense",
     "riccati_step",
 ]
 
@@ -166,96 +183,91 @@ class IterationRecord:
 
 @dataclass
 class KKTBlocks:
-    """The linearisation at an iterate. Stage variables z_i = (q_i, v_i, a_i).
+    """The linearisation at an iterate. Stage variables z_i = (dq_i, dv_i, da_i, df_i) (tangent).
 
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
-    stage cost is dtau L); ``HT``, ``gT``: those of phi in x_N. ``Cx``, ``Ca``, ``c``:
-    the passive torque S̄ᵀ u_i and its Jacobians. ``d0 = x̂ - x_0`` and
-    ``d[i] = A x_i + B a_i - x_{i+1}``: the defects. ``Ju = [dID/dq, dID/dv, M]``.
+    stage cost is dtau L); ``HT``, ``gT``: those of phi in x_N. ``Cx``, ``Cw``,
+    ``c``: the stage constraints [S̄ᵀ u_i; Psi_i] and their Jacobians in x and
+    w = (a, f). ``Ax``: the dynamics' Jacobian in x_i (the a-columns are dtau on
+    the v rows: B = dtau B̃). ``d0 = x̂ ⊖ x_0`` and ``d[i]``, with
+    dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
+    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``.
     """
 
     t: float
     dtau: float
-    H: np.ndarray  # (N, 3nv, 3nv)
-    g: np.ndarray  # (N, 3nv)
-    HT: np.ndarray  # (2nv, 2nv)
-    gT: np.ndarray  # (2nv,)
-    Cx: np.ndarray  # (N, np, 2nv)
-    Ca: np.ndarray  # (N, np, nv)
-    c: np.ndarray  # (N, np)
-    d0: np.ndarray  # (2nv,)
-    d: np.ndarray  # (N, 2nv)
-    Ju: np.ndarray  # (N, nv, 3nv)
+    H: np.ndarray  # (N, nz, nz)
+    g: np.ndarray  # (N, nz)
+    HT: np.ndarray  # (nx, nx)
+    gT: np.ndarray  # (nx,)
+    Ax: np.ndarray  # (N, nx, nx)
+    Cx: np.ndarray  # (N, nr, nx)
+    Cw: np.ndarray  # (N, nr, nw)
+    c: np.ndarray  # (N, nr)
+    d0: np.ndarray  # (nx,)
+    d: np.ndarray  # (N, nx)
+    Ju: np.ndarray  # (N, nv, nz)
     u: np.ndarray  # (N, nv)
     cost: float
 
     @property
-    def A(self) -> np.ndarray:
-        n = self.Ca.shape[2]
-        A = np.eye(2 * n)
-        A[:n, n:] = self.dtau * np.eye(n)
-        return A
-
-    @property
-    def B(self) -> np.ndarray:
-        n = self.Ca.shape[2]
-        B = np.zeros((2 * n, n))
-        B[n:] = self.dtau * np.eye(n)
-        return B
+    def h1(self) -> float:
+        """The l1 norm of every equality-constraint residual."""
+        return float(np.abs(self.d0).sum() + np.abs(self.d).sum() + np.abs(self.c).sum())
 
 
 @dataclass
 class Condensed:
-    """A stage after eliminating its passive-torque rows: a = Kc x + kc + Z w.
+    """A stage after eliminating its constraint rows: w = Kc x + kc + Z s.
 
-    ``Hc``, ``gc``: the stage's Hessian and gradient (per unit time) in (x, w);
-    ``Pnu = -(C_a C_aᵀ)^{-1} C_a``, so that nu/dtau = Pnu e for a stationarity e in a.
+    ``Hc``, ``gc``: the stage's Hessian and gradient (per unit time) in (x, s);
+    ``Pnu = -(C_w C_wᵀ)^{-1} C_w``, so that nu/dtau = Pnu e for a stationarity e in w.
     """
 
-    Z: np.ndarray  # (N, nv, nw)
-    Kc: np.ndarray  # (N, nv, 2nv)
-    kc: np.ndarray  # (N, nv)
-    Hc: np.ndarray  # (N, 2nv + nw, 2nv + nw)
-    gc: np.ndarray  # (N, 2nv + nw)
-    Pnu: np.ndarray  # (N, np, nv)
+    Z: np.ndarray  # (N, nw, ns)
+    Kc: np.ndarray  # (N, nw, nx)
+    kc: np.ndarray  # (N, nw)
+    Hc: np.ndarray  # (N, nx + ns, nx + ns)
+    gc: np.ndarray  # (N, nx + ns)
+    Pnu: np.ndarray  # (N, nr, nw)
 
 
 @dataclass
 class RiccatiStep:
-    """The SQP step and the QP multipliers: lam[i] of x_i's constraint (lam[0]: x_0 = x̂), nu[i] of S̄ᵀu_i."""
+    """The SQP step and the QP multipliers: lam[i] of x_i's constraint (lam[0]: x_0 = x̂), nu[i] of stage i's."""
 
-    dX: np.ndarray  # (N+1, 2nv)
-    dA: np.ndarray  # (N, nv)
-    lam: np.ndarray  # (N+1, 2nv)
-    nu: np.ndarray  # (N, np)
-    K: np.ndarray = field(repr=False, default=None)  # (N, nw, 2nv) feedback gains
-    k: np.ndarray = field(repr=False, default=None)  # (N, nw)
+    dX: np.ndarray  # (N+1, nx) tangent
+    dW: np.ndarray  # (N, nw) = (da, df)
+    lam: np.ndarray  # (N+1, nx)
+    nu: np.ndarray  # (N, nr)
+    K: np.ndarray = field(repr=False, default=None)  # (N, ns, nx) feedback gains
+    k: np.ndarray = field(repr=False, default=None)  # (N, ns)
 
 
-def condense_passive(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Ca: np.ndarray, c: np.ndarray) -> Condensed:
-    """Eliminate the stage-wise constraint C_x x + C_a a + c = 0 (C_a full row rank) by its null space.
+def condense(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Cw: np.ndarray, c: np.ndarray) -> Condensed:
+    """Eliminate the stage-wise constraint C_x x + C_w w + c = 0 (C_w full row rank) by its null space.
 
-    With the QR factorisation C_aᵀ = [Q1 Z] [R; 0] (batched over the stages),
-    C_a⁺ = Q1 R^{-T}, a = -C_a⁺ (C_x x + c) + Z w. A barrier for inequality
+    With the QR factorisation C_wᵀ = [Q1 Z] [R; 0] (batched over the stages),
+    C_w⁺ = Q1 R^{-T}, w = -C_w⁺ (C_x x + c) + Z s. A barrier for inequality
     constraints is to be added to H and g before calling this.
     """
-    N, npass, nv = Ca.shape
-    nx = 2 * nv
-    if npass:
-        Qf, Rf = np.linalg.qr(np.swapaxes(Ca, 1, 2), mode="complete")
-        Q1, Z = Qf[:, :, :npass], Qf[:, :, npass:]
-        Rt = np.swapaxes(Rf[:, :npass, :], 1, 2)  # R^T, lower triangular
+    N, nr, nw = Cw.shape
+    nx = Cx.shape[2]
+    if nr:
+        Qf, Rf = np.linalg.qr(np.swapaxes(Cw, 1, 2), mode="complete")
+        Q1, Z = Qf[:, :, :nr], Qf[:, :, nr:]
+        Rt = np.swapaxes(Rf[:, :nr, :], 1, 2)  # R^T, lower triangular
         rhs = np.concatenate([Cx, c[:, :, None]], axis=2)
         sol = np.linalg.solve(Rt, rhs)  # R^{-T} [C_x, c]
         Kkc = -np.matmul(Q1, sol)
         Kc, kc = Kkc[:, :, :nx], Kkc[:, :, nx]
-        Pnu = -np.linalg.solve(Rf[:, :npass, :], np.swapaxes(Q1, 1, 2))
+        Pnu = -np.linalg.solve(Rf[:, :nr, :], np.swapaxes(Q1, 1, 2))
     else:
-        Z = np.broadcast_to(np.eye(nv), (N, nv, nv))
-        Kc, kc = np.zeros((N, nv, nx)), np.zeros((N, nv))
-        Pnu = np.zeros((N, 0, nv))
-    nw = Z.shape[2]
-    T = np.zeros((N, nx + nv, nx + nw))
+        Z = np.broadcast_to(np.eye(nw), (N, nw, nw))
+        Kc, kc = np.zeros((N, nw, nx)), np.zeros((N, nw))
+        Pnu = np.zeros((N, 0, nw))
+    ns = Z.shape[2]
+    T = np.zeros((N, nx + nw, nx + ns))
     T[:, :nx, :nx] = np.eye(nx)
     T[:, nx:, :nx] = Kc
     T[:, nx:, nx:] = Z
@@ -263,104 +275,244 @@ def condense_passive(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Ca: np.ndarra
     Hc = np.matmul(Tt, np.matmul(H, T))
     go = g + np.matmul(H[:, :, nx:], kc[:, :, None])[:, :, 0]
     gc = np.matmul(Tt, go[:, :, None])[:, :, 0]
-    return Condensed(Z=np.ascontiguousarray(Z), Kc=Kc, kc=kc, Hc=Hc, gc=gc, Pnu=Pnu)
+    return Condensed(Z=np.ascontiguousarray(Z), Kc=np.ascontiguousarray(Kc), kc=np.ascontiguousarray(kc),
+                     Hc=Hc, gc=gc, Pnu=Pnu)
 
 
-def riccati_step(b: KKTBlocks, cd: Condensed) -> RiccatiStep:
-    """Backward Riccati recursion and forward rollout of the SQP step of the condensed LQ problem.
+#: backwards-compatible name (the passive torque was the only stage constraint before contacts)
+condense_passive = condense
 
-    Scaled by 1/dtau in the w-blocks: Qww/dtau = H_ww + dtau (B̃Z)ᵀ P (B̃Z), with
-    B = dtau B̃, B̃ = [0; I], so that the recursion is defined at dtau = 0.
-    """
-    N, nv = b.u.shape
-    nx = 2 * nv
-    dt = b.dtau
-    nw = cd.Z.shape[2]
-    A = b.A
-    Ap = np.broadcast_to(A, (N, nx, nx)).copy()
-    Ap[:, nv:, :] += dt * cd.Kc  # A' = A + B Kc
-    BZ = np.zeros((N, nx, nw))
-    BZ[:, nv:, :] = cd.Z  # B̃ Z
-    dp = b.d.copy()
-    dp[:, nv:] += dt * cd.kc  # d' = d + B kc
-    Hxx, Hwx, Hww = cd.Hc[:, :nx, :nx], cd.Hc[:, nx:, :nx], cd.Hc[:, nx:, nx:]
-    gx, gw = cd.gc[:, :nx], cd.gc[:, nx:]
-    Apt = np.swapaxes(Ap, 1, 2)
-    BZt = np.swapaxes(BZ, 1, 2)
-    Ps = np.empty((N + 1, nx, nx))
-    ps = np.empty((N + 1, nx))
-    K = np.empty((N, nw, nx))
-    k = np.empty((N, nw))
-    P, p = b.HT.copy(), b.gT.copy()
+
+def _riccati_numpy(Ap, BZ, Hxx, Hwx, Hww, gx, gw, dp, PT, pT, dt, d0, K, k, Ps, ps, dX, S):
+    """The recursion of :func:`riccati_step` (numpy)."""
+    N, nx = Ap.shape[0], Ap.shape[1]
+    P, p = PT.copy(), pT.copy()
     Ps[N], ps[N] = P, p
-    solve = np.linalg.solve
     for i in range(N - 1, -1, -1):
-        PA = P @ Ap[i]
+        Api, BZi = Ap[i], BZ[i]
+        PA = P @ Api
         s = P @ dp[i] + p
-        BtP = BZt[i] @ P
-        Qxx = dt * Hxx[i] + Apt[i] @ PA
-        Qwx = Hwx[i] + BtP @ Ap[i]
-        Qww = Hww[i] + dt * (BtP @ BZ[i])
-        qx = dt * gx[i] + Apt[i] @ s
-        qw = gw[i] + BZt[i] @ s
-        sol = solve(Qww, np.column_stack([Qwx, qw]))
+        BtP = BZi.T @ P
+        Qxx = dt * Hxx[i] + Api.T @ PA
+        Qwx = Hwx[i] + BtP @ Api
+        Qww = Hww[i] + dt * (BtP @ BZi)
+        qx = dt * gx[i] + Api.T @ s
+        qw = gw[i] + BZi.T @ s
+        sol = np.linalg.solve(Qww, np.column_stack([Qwx, qw]))
         K[i], k[i] = -sol[:, :nx], -sol[:, nx]
         QwxT = Qwx.T
         P = Qxx + dt * (QwxT @ K[i])
         P = 0.5 * (P + P.T)
         p = qx + dt * (QwxT @ k[i])
         Ps[i], ps[i] = P, p
-    dX = np.empty((N + 1, nx))
-    W = np.empty((N, nw))
-    dX[0] = b.d0
+    dX[0] = d0
     for i in range(N):
-        W[i] = K[i] @ dX[i] + k[i]
-        dX[i + 1] = Ap[i] @ dX[i] + dt * (BZ[i] @ W[i]) + dp[i]
-    dA = (np.matmul(cd.Kc, dX[:N, :, None])[:, :, 0] + cd.kc + np.matmul(cd.Z, W[:, :, None])[:, :, 0])
+        S[i] = K[i] @ dX[i] + k[i]
+        dX[i + 1] = Ap[i] @ dX[i] + dt * (BZ[i] @ S[i]) + dp[i]
+
+
+def riccati_step(b: KKTBlocks, cd: Condensed) -> RiccatiStep:
+    """Backward Riccati recursion and forward rollout of the SQP step of the condensed LQ problem.
+
+    Scaled by 1/dtau in the s-blocks: Qss/dtau = H_ss + dtau (B̃Z)ᵀ P (B̃Z), with
+    B = dtau B̃, B̃ = [0; I] (a moves v), so that the recursion is defined at dtau = 0.
+    This numpy code is the reference of the compiled :meth:`NewtonRiccati.step`.
+    """
+    N, nv = b.u.shape
+    nx = 2 * nv
+    dt = b.dtau
+    ns = cd.Z.shape[2]
+    Ap = b.Ax.copy()
+    Ap[:, nv:, :] += dt * cd.Kc[:, :nv]  # A' = A + B Kc
+    BZ = np.zeros((N, nx, ns))
+    BZ[:, nv:, :] = cd.Z[:, :nv]  # B̃ Z
+    dp = b.d.copy()
+    dp[:, nv:] += dt * cd.kc[:, :nv]  # d' = d + B kc
+    Hc, gc = cd.Hc, cd.gc
+    Hxx = np.ascontiguousarray(Hc[:, :nx, :nx])
+    Hwx = np.ascontiguousarray(Hc[:, nx:, :nx])
+    Hww = np.ascontiguousarray(Hc[:, nx:, nx:])
+    gx, gw = np.ascontiguousarray(gc[:, :nx]), np.ascontiguousarray(gc[:, nx:])
+    Ps = np.empty((N + 1, nx, nx))
+    ps = np.empty((N + 1, nx))
+    K = np.empty((N, ns, nx))
+    k = np.empty((N, ns))
+    dX = np.empty((N + 1, nx))
+    S = np.empty((N, ns))
+    _riccati_numpy(Ap, BZ, Hxx, Hwx, Hww, gx, gw, dp, np.ascontiguousarray(b.HT), np.ascontiguousarray(b.gT), float(dt),
+        np.ascontiguousarray(b.d0), K, k, Ps, ps, dX, S)
+    dW = (np.matmul(cd.Kc, dX[:N, :, None])[:, :, 0] + cd.kc + np.matmul(cd.Z, S[:, :, None])[:, :, 0])
     lam = np.matmul(Ps, dX[:, :, None])[:, :, 0] + ps
-    # nu from the stationarity in a_i: dt (H_a dz + g_a + B̃ᵀ lam_{i+1}) + C_aᵀ nu = 0
-    dZ = np.concatenate([dX[:N], dA], axis=1)
-    e = np.matmul(b.H[:, nx:, :], dZ[:, :, None])[:, :, 0] + b.g[:, nx:] + lam[1:, nv:]
+    # nu from the stationarity in w_i: dt (H_w dz + g_w + B̃ᵀ lam_{i+1}) + C_wᵀ nu = 0
+    dZ = np.concatenate([dX[:N], dW], axis=1)
+    e = np.matmul(b.H[:, nx:, :], dZ[:, :, None])[:, :, 0] + b.g[:, nx:]
+    e[:, :nv] += lam[1:, nv:]
     nu = dt * np.matmul(cd.Pnu, e[:, :, None])[:, :, 0]
-    return RiccatiStep(dX=dX, dA=dA, lam=lam, nu=nu, K=K, k=k)
+    return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu, K=K, k=k)
 
 
 def kkt_residual(b: KKTBlocks, cd: Condensed) -> tuple[np.ndarray, dict]:
     """The KKT residual with least-squares multipliers of the current iterate (see the module docstring).
 
-    Returns the stacked vector [stationarity in a / dtau, d0, defects, passive torques]
+    Returns the stacked vector [stationarity in w / dtau, d0, defects, stage constraints]
     and the norms of its blocks.
     """
     N, nv = b.u.shape
+    nx = 2 * nv
     dt = b.dtau
     g = b.g
-    lam_q, lam_v = b.gT[:nv].copy(), b.gT[nv:].copy()
-    E = np.empty((N, nv))
+    nw = g.shape[1] - nx
+    lam = b.gT.copy()
+    E = np.empty((N, nw))
     CxT = np.swapaxes(b.Cx, 1, 2)
+    AxT = np.swapaxes(b.Ax, 1, 2)
+    gw = g[:, nx:]
     for i in range(N - 1, -1, -1):
-        e = g[i, 2 * nv:] + lam_v
+        e = gw[i].copy()
+        e[:nv] += lam[nv:]
         E[i] = e
-        nut = cd.Pnu[i] @ e
-        hx = g[i, :2 * nv] + CxT[i] @ nut
-        lam_v = dt * (hx[nv:] + lam_q) + lam_v
-        lam_q = dt * hx[:nv] + lam_q
-    # stationarity residual: the part of e not absorbed by C_aᵀ nu, Z Zᵀ e
+        hx = g[i, :nx] + CxT[i] @ (cd.Pnu[i] @ e)
+        lam = dt * hx + AxT[i] @ lam
+    # stationarity residual: the part of e not absorbed by C_wᵀ nu, Z Zᵀ e
     Zt_e = np.matmul(np.swapaxes(cd.Z, 1, 2), E[:, :, None])
-    Ra = np.matmul(cd.Z, Zt_e)[:, :, 0]
-    r = np.concatenate([Ra.ravel(), b.d0, b.d.ravel(), b.c.ravel()])
-    comps = {"total": float(np.linalg.norm(r)), "stationarity": float(np.linalg.norm(Ra)),
-             "dynamics": float(np.sqrt(b.d0 @ b.d0 + np.sum(b.d * b.d))),
-             "passive_torque": float(np.linalg.norm(b.c))}
+    Rw = np.matmul(cd.Z, Zt_e)[:, :, 0]
+    r = np.concatenate([Rw.ravel(), b.d0, b.d.ravel(), b.c.ravel()])
+    comps = {"total": float(np.linalg.norm(r)), "stationarity": float(np.linalg.norm(Rw)),
+             "dynamics": float(np.sqrt(b.d0 @ b.d0 + np.sum(b.d * b.d)))}
+    npass = b.c.shape[1] - (nw - nv)
+    comps["passive_torque"] = float(np.linalg.norm(b.c[:, :npass]))
+    if nw > nv:
+        comps["contact"] = float(np.linalg.norm(b.c[:, npass:]))
     return r, comps
+
+
+@dataclass
+class _References:
+    """Cost references at the stage times of one t (``ref`` by id of the term, (K, n)) and the fused offsets."""
+
+    t: float
+    dtau: float
+    ti: np.ndarray
+    ref: dict = field(default_factory=dict)
+    off: dict = field(default_factory=dict)
+    offT: dict = field(default_factory=dict)
+
+
+def _skew(x: np.ndarray) -> np.ndarray:
+    """[x]x for a stack of 3-vectors (..., 3) -> (..., 3, 3)."""
+    S = np.zeros(x.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2] = -x[..., 2], x[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = x[..., 2], -x[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -x[..., 1], x[..., 0]
+    return S
+
+
+class _StageFunctions:
+    """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i over the horizon, with their Jacobians in z_i.
+
+    Without contacts: :class:`RNEADerivativesStack` (and one ``rnea`` on the horizon
+    model for values). With point contacts: :class:`ContactDynamicsStack`, whose
+    world kinematic derivatives of the contact bodies give, for a point p with
+    ``ov = (u, w)``, ``oa = (au, aw)`` (see formulation/contact_kinematics.py):
+    J_p = J_lin - [p]x J_ang, dv_p/dq = Vq_lin - [p]x Vq_ang + [w]x J_p,
+    da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
+    da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p, dv_p/dv = da_p/da = J_p,
+    and dID/dq gains -J_pᵀ [f]x J_ang (the forces are world-aligned; RNEA's
+    derivatives hold them fixed in the joint frames).
+    """
+
+    def __init__(self, problem: Problem, N: int):
+        robot = problem.robot
+        self.robot, self.N = robot, N
+        self.nv, self.nq = robot.nv, robot.nq
+        self.contacts = problem.contacts
+        self.nc = len(self.contacts)
+        self.nf = problem.n_contact
+        if self.nc:
+            bg = problem.baumgarte
+            self.k_v, self.k_q = float(bg.k_v), float(bg.k_q)
+            self.cd = ContactDynamicsStack(robot, self.contacts, N)
+            self.cd1 = ContactDynamicsStack(robot, self.contacts, 1)
+        else:
+            self.dyn = RNEADerivativesStack(robot.model, N)
+            self._big = horizon_model(robot.model, N)
+            self._big_data = self._big.createData()
+        self._data = robot.create_data()
+        self.p_ref: np.ndarray | None = None
+
+    def set_targets(self, q: np.ndarray) -> None:
+        """Contact targets: the user's, else the contact points at ``q`` (as the ID formulation)."""
+        pl = contact_placements(self.robot, self.contacts, q)
+        self.p_ref = np.array([pl[k].translation.copy() if c.target is None else np.asarray(c.target, dtype=float)
+                               for k, c in enumerate(self.contacts)])
+
+    def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
+        """(u (N, nv), Psi (N, nf)) at the N stages."""
+        N, nv = self.N, self.nv
+        if not self.nc:
+            u = pin.rnea(self._big, self._big_data, np.ascontiguousarray(Q).reshape(-1),
+                         np.ascontiguousarray(V).reshape(-1), np.ascontiguousarray(A).reshape(-1))
+            return u.reshape(N, nv).copy(), np.zeros((N, 0))
+        cd = self.cd
+        cd.compute(Q, V, A, F)
+        psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
+        return cd.tau.copy(), psi.reshape(N, self.nf)
+
+    def linearize(self, Q, V, A, F):
+        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
+        N, nv, nf = self.N, self.nv, self.nf
+        nz = 3 * nv + nf
+        Ju = np.zeros((N, nv, nz))
+        if not self.nc:
+            dyn = self.dyn
+            dyn.compute(np.ascontiguousarray(Q), np.ascontiguousarray(V), np.ascontiguousarray(A))
+            Ju[:, :, :nv], Ju[:, :, nv:2 * nv], Ju[:, :, 2 * nv:3 * nv] = dyn.dq, dyn.dv, dyn.M
+            return np.array(dyn.tau), np.zeros((N, 0)), Ju, np.zeros((N, 0, nz))
+        cd = self.cd
+        cd.compute(Q, V, A, F)
+        mats = cd.mats  # (N, nc, 4, 6, nv)
+        p, w, aw, vp = cd.p, cd.w, cd.aw, cd.vp
+        Sp, Sw, Saw, Svp = _skew(p), _skew(w), _skew(aw), _skew(vp)
+        J = mats[:, :, JJ]
+        Jang = J[..., 3:, :]
+        Jp = J[..., :3, :] - Sp @ Jang  # (N, nc, 3, nv)
+        Vq, Aq, Av = mats[:, :, VQ], mats[:, :, AQ], mats[:, :, AV]
+        dvp_dq = Vq[..., :3, :] - Sp @ Vq[..., 3:, :] + Sw @ Jp
+        dap_dq = Aq[..., :3, :] - Sp @ Aq[..., 3:, :] + Saw @ Jp - Svp @ Vq[..., 3:, :] + Sw @ dvp_dq
+        dap_dv = Av[..., :3, :] - Sp @ Av[..., 3:, :] - Svp @ Jang + Sw @ Jp
+        kv, kq = self.k_v, self.k_q
+        Jpsi = np.zeros((N, nf, nz))
+        Jpsi[:, :, :nv] = (dap_dq + kv * dvp_dq + kq * Jp).reshape(N, nf, nv)
+        Jpsi[:, :, nv:2 * nv] = (dap_dv + kv * Jp).reshape(N, nf, nv)
+        Jp2 = Jp.reshape(N, nf, nv)
+        Jpsi[:, :, 2 * nv:3 * nv] = Jp2
+        psi = (cd.ap + kv * vp + kq * (p - self.p_ref[None])).reshape(N, nf)
+        fl = F.reshape(N, self.nc, 3)
+        corr = np.matmul(np.swapaxes(Jp, -1, -2), _skew(fl) @ Jang).sum(axis=1)  # sum_c J_pᵀ [f]x J_ang
+        Ju[:, :, :nv] = cd.dq - corr
+        Ju[:, :, nv:2 * nv] = cd.dv
+        Ju[:, :, 2 * nv:3 * nv] = cd.M
+        Ju[:, :, 3 * nv:] = -np.swapaxes(Jp2, 1, 2)
+        return cd.tau.copy(), psi, Ju, Jpsi
+
+    def control(self, q, v, a0, f0) -> np.ndarray:
+        """(33): u = ID(q, v, a_0, f_0) at one state."""
+        if not self.nc:
+            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
+        cd = self.cd1
+        cd.compute(q[None], v[None], np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None])
+        return cd.tau[0].copy()
 
 
 class NewtonRiccati:
     """Gauss-Newton SQP with a Riccati recursion on the ID FHOCP (see the module docstring).
 
-    The solution is kept as ``X`` (N+1, 2nv) = states (q_i, v_i) and ``A`` (N, nv)
-    = accelerations; ``SolveResult.U`` packs them as ``concatenate([X.ravel(), A.ravel()])``
-    (:meth:`unpack`). ``history``: the :class:`IterationRecord` of the last
-    solve or update.
+    The solution is kept as ``X`` (N+1, nq + nv) = states (q_i, v_i) (coordinates),
+    ``A`` (N, nv) = accelerations and ``F`` (N, n_f) = contact forces;
+    ``SolveResult.U`` packs them as ``concatenate([X.ravel(), A.ravel(), F.ravel()])``
+    (:meth:`unpack`). ``history``: the :class:`IterationRecord` of the last solve or update.
+    Point contacts only (a :class:`~idmpc.problem.contacts.SurfaceContact` raises
+    ``NotImplementedError``); general equality constraints C are not supported yet.
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -370,183 +522,345 @@ class NewtonRiccati:
             raise TypeError("pass either settings or keyword settings, not both")
         if not isinstance(problem, Problem):
             raise TypeError("problem must be an idmpc Problem")
-        r = problem.robot
-        if not r.is_vector_space:
-            raise NotImplementedError("NewtonRiccati: floating-base (Lie-group) robots are not supported yet")
-        if problem.contacts:
-            raise NotImplementedError("NewtonRiccati: contacts are not supported yet")
         if problem.constraints:
             raise NotImplementedError("NewtonRiccati: general equality constraints C are not supported yet")
+        if any(isinstance(c, SurfaceContact) for c in problem.contacts):
+            raise NotImplementedError("NewtonRiccati: surface contacts are not supported yet (point contacts are)")
+        r = problem.robot
         self.problem, self.settings, self.robot = problem, settings, r
-        self.N, self.nv = N, nv = problem.horizon.N, r.nv
+        self.N, self.nv, self.nq = N, nv, nq = problem.horizon.N, r.nv, r.nq
+        self.nf = nf = problem.n_contact
+        self.lie = not r.is_vector_space
         self.passive = r.passive_dofs
         self.np_ = r.n_passive
-        model = r.model
-        self.dyn = RNEADerivativesStack(model, N)
-        self._big = horizon_model(model, N)
-        self._big_data = self._big.createData()
-        self._data = r.create_data()
-        self._fused = {}
-        for var in ("q", "v", "a", "u"):
+        self.model = r.model
+        self.stages = _StageFunctions(problem, N)
+        # costs: Euclidean terms fused per variable; configuration terms on a Lie group kept apart
+        self._fused, self._fused_T, self._lie_terms, self._lie_terms_T = {}, {}, [], []
+        for var in ("q", "v", "a", "u", "f"):
             terms = [tm for tm in problem.stage_cost if tm.variable == var]
-            if terms:
+            if var == "q" and self.lie:
+                self._lie_terms = terms
+            elif terms:
                 self._fused[var] = FusedQuadratic(terms)
-        self._fused_T = {}
         for var in ("q", "v"):
             terms = [tm for tm in problem.terminal_cost if tm.variable == var]
-            if terms:
+            if var == "q" and self.lie:
+                self._lie_terms_T = terms
+            elif terms:
                 self._fused_T[var] = FusedQuadratic(terms)
+        nx, nw = 2 * nv, nv + nf
+        self.nx, self.nw, self.nz = nx, nw, nx + nw
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
-        self._Hdiag = np.zeros((3 * nv, 3 * nv))
+        W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
+        self._Hdiag = np.zeros((self.nz, self.nz))
         for j, var in enumerate(("q", "v", "a")):
             self._Hdiag[j * nv:(j + 1) * nv, j * nv:(j + 1) * nv] = W[var]
+        self._Hdiag[3 * nv:, 3 * nv:] = W["f"]
         self._Wu = W["u"]
-        self._HT = np.zeros((2 * nv, 2 * nv))
+        self._HT = np.zeros((nx, nx))
         for j, var in enumerate(("q", "v")):
             if var in self._fused_T:
                 self._HT[j * nv:(j + 1) * nv, j * nv:(j + 1) * nv] = self._fused_T[var].W
-        self._mask = np.zeros(nv)
-        self._mask[r.actuated_dofs] = 1.0
-        self.X = np.zeros((N + 1, 2 * nv))
+        self.X = np.zeros((N + 1, nq + nv))
         self.A = np.zeros((N, nv))
+        self.F = np.zeros((N, nf))
         self.t = 0.0
         self.u = np.zeros(nv)
+        self._ref_cache: _References | None = None
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
         self.n_updates = 0
 
     # ------------------------------------------------------------------ packing
-    def pack(self, X: np.ndarray, A: np.ndarray) -> np.ndarray:
-        return np.concatenate([X.ravel(), A.ravel()])
+    def pack(self, X: np.ndarray, A: np.ndarray, F: np.ndarray | None = None) -> np.ndarray:
+        F = np.zeros((self.N, self.nf)) if F is None else F
+        return np.concatenate([X.ravel(), A.ravel(), F.ravel()])
 
-    def unpack(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(X (N+1, 2nv), A (N, nv)) from a packed solution."""
-        n = (self.N + 1) * 2 * self.nv
-        return U[:n].reshape(self.N + 1, 2 * self.nv), U[n:].reshape(self.N, self.nv)
+    def unpack(self, U: np.ndarray):
+        """(X (N+1, nq+nv), A (N, nv)), and F (N, n_f) as a third item when the problem has contacts."""
+        n = (self.N + 1) * (self.nq + self.nv)
+        m = n + self.N * self.nv
+        X, A = U[:n].reshape(self.N + 1, self.nq + self.nv), U[n:m].reshape(self.N, self.nv)
+        if self.nf:
+            return X, A, U[m:].reshape(self.N, self.nf)
+        return X, A
+
+    def _unpack3(self, U):
+        out = self.unpack(U)
+        return out if self.nf else (out[0], out[1], np.zeros((self.N, 0)))
+
+    @property
+    def contact_targets(self):
+        """(p_ref (nc, 3), None) once fixed (as the ID formulation's), else None."""
+        return None if self.stages.p_ref is None else (self.stages.p_ref, None)
 
     # ------------------------------------------------------------------ problem functions
     def _times(self, t: float):
         dtau = self.problem.horizon.length(t) / self.N
         ti = t + dtau * np.arange(self.N + 1)
-        c = {k: f.offset(ti[:self.N]) for k, f in self._fused.items()}
-        cT = {}
-        for k, f in self._fused_T.items():
-            o = f.offset(ti[self.N:])
-            cT[k] = None if o is None else (o[0] if o.ndim == 2 else o)
-        return dtau, c, cT
+        return dtau, ti
 
-    def _rnea(self, X: np.ndarray, A: np.ndarray) -> np.ndarray:
-        """u_i = ID(q_i, v_i, a_i), i = 0..N-1, in one call on the horizon model."""
-        nv, N = self.nv, self.N
-        Q = np.ascontiguousarray(X[:N, :nv]).reshape(-1)
-        V = np.ascontiguousarray(X[:N, nv:]).reshape(-1)
-        return pin.rnea(self._big, self._big_data, Q, V, np.ascontiguousarray(A).reshape(-1)).reshape(N, nv).copy()
+    def _refs(self, t: float) -> _References:
+        """The cost references at the stage times of t, evaluated once per t (callables are Python)."""
+        if self._ref_cache is not None and self._ref_cache.t == t:
+            return self._ref_cache
+        N = self.N
+        dtau, ti = self._times(t)
+        rc = _References(t=t, dtau=dtau, ti=ti)
+        for terms, times, K in ((self.problem.stage_cost, ti[:N], N), (self.problem.terminal_cost, ti[N:], 1)):
+            for tm in terms:
+                r = np.asarray(tm.reference(times), dtype=float)
+                rc.ref[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
+        for table, fused in ((rc.off, self._fused), (rc.offT, self._fused_T)):
+            for k, f in fused.items():
+                table[k] = None if f.zero_offset else sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
+        self._ref_cache = rc
+        return rc
 
-    def _defects(self, dtau, X, A, xhat):
-        nv = self.nv
-        d = np.empty((self.N, 2 * nv))
-        d[:, :nv] = X[:-1, :nv] + dtau * X[:-1, nv:] - X[1:, :nv]
-        d[:, nv:] = X[:-1, nv:] + dtau * A - X[1:, nv:]
-        return xhat - X[0], d
+    def _value(self, rc: _References, terms, x) -> float:
+        return float(sum(float(tm.value(x, rc.ref[id(tm)]).sum()) for tm in terms))
 
-    def _stage_vars(self, X, A, u):
-        nv, N = self.nv, self.N
-        return {"q": X[:N, :nv], "v": X[:N, nv:], "a": A, "u": u}
+    def _split(self, X):
+        nq = self.nq
+        return X[:, :nq], X[:, nq:]
 
-    def cost(self, t: float, X: np.ndarray, A: np.ndarray) -> float:
-        """J = sum_i L(t_i, q_i, v_i, a_i, ID(q_i, v_i, a_i)) dtau + phi(t_N, q_N, v_N)."""
-        dtau = self.problem.horizon.length(t) / self.N
-        ti = t + dtau * np.arange(self.N + 1)
-        s = self._stage_vars(X, A, self._rnea(X, A))
-        J = dtau * sum(float(f.value(s[k], ti[:self.N]).sum()) for k, f in self._fused.items())
-        xN = {"q": X[self.N:, :self.nv], "v": X[self.N:, self.nv:]}
-        J += sum(float(f.value(xN[k], ti[self.N:]).sum()) for k, f in self._fused_T.items())
+    def _lie_residuals(self, terms, Q, rc, jac: bool):
+        """Per configuration term on a Lie group: (residual r (K, n), W, ref, R = dr/dq (K, n, nv) or None)."""
+        out = []
+        m = self.model
+        for tm in terms:
+            ref = rc.ref[id(tm)]
+            W = tm.weight.matrix
+            if tm.mode == "coordinates":
+                r = Q - ref
+                R = np.array([pin.tangentMap(m, q) for q in Q]) if jac else None
+            else:
+                r = np.array([pin.difference(m, rr, q) for rr, q in zip(ref, Q)])
+                R = np.array([pin.dDifference(m, rr, q, pin.ARG1) for rr, q in zip(ref, Q)]) if jac else None
+            out.append((tm, r, W, ref, R))
+        return out
+
+    def _dynamics(self, dtau, X, A, xhat, jac: bool):
+        """Defects (d0 = x̂ ⊖ x_0, d (N, nx)) and, with jac, the Jacobians Ax (N, nx, nx) of (31)-(32)."""
+        N, nv = self.N, self.nv
+        Q, V = self._split(X)
+        qh, vh = xhat
+        d = np.empty((N, 2 * nv))
+        d[:, nv:] = V[:-1] + dtau * A - V[1:]
+        d0 = np.empty(2 * nv)
+        d0[nv:] = vh - V[0]
+        Ax = None
+        if not self.lie:
+            d[:, :nv] = Q[:-1] + dtau * V[:-1] - Q[1:]
+            d0[:nv] = qh - Q[0]
+            if jac:
+                Ax = np.broadcast_to(np.eye(2 * nv), (N, 2 * nv, 2 * nv)).copy()
+                Ax[:, :nv, nv:] += dtau * np.eye(nv)
+            return d0, d, Ax
+        m = self.model
+        integrate, difference = pin.integrate, pin.difference
+        d0[:nv] = difference(m, Q[0], qh)
+        if not jac:
+            for i in range(N):
+                d[i, :nv] = difference(m, Q[i + 1], integrate(m, Q[i], dtau * V[i]))
+            return d0, d, None
+        J0 = np.empty((N, nv, nv))
+        J1 = np.empty((N, nv, nv))
+        Jd = np.empty((N, nv, nv))
+        dDiff, dInt, ARG1 = pin.dDifference, pin.dIntegrate, pin.ARG1
+        for i in range(N):
+            dv = dtau * V[i]
+            qn = integrate(m, Q[i], dv)
+            J0[i], J1[i] = dInt(m, Q[i], dv)
+            d[i, :nv] = difference(m, Q[i + 1], qn)
+            Jd[i] = dDiff(m, Q[i + 1], qn, ARG1)
+        Ax = np.zeros((N, 2 * nv, 2 * nv))
+        Ax[:, :nv, :nv] = np.matmul(Jd, J0)
+        Ax[:, :nv, nv:] = dtau * np.matmul(Jd, J1)
+        Ax[:, nv:, nv:] = np.eye(nv)
+        return d0, d, Ax
+
+    def _stage_vars(self, X, A, F, u):
+        N = self.N
+        Q, V = self._split(X)
+        return {"q": Q[:N], "v": V[:N], "a": A, "u": u, "f": F}
+
+    def _cost(self, rc: _References, s, XN) -> float:
+        J = sum(self._value(rc, f.terms, s[k]) for k, f in self._fused.items())
+        J += self._value(rc, self._lie_terms, s["q"])
+        J *= rc.dtau
+        QN, VN = self._split(XN)
+        xN = {"q": QN, "v": VN}
+        J += sum(self._value(rc, f.terms, xN[k]) for k, f in self._fused_T.items())
+        J += self._value(rc, self._lie_terms_T, QN)
         return J
 
-    def constraints(self, t: float, X: np.ndarray, A: np.ndarray, q, v):
-        """(x̂ - x_0, defects (N, 2nv), passive torques S̄ᵀ u_i (N, np)) at an iterate."""
-        dtau = self.problem.horizon.length(t) / self.N
-        d0, d = self._defects(dtau, X, A, np.concatenate([q, v]))
-        return d0, d, self._rnea(X, A)[:, self.passive]
+    def cost(self, t: float, X: np.ndarray, A: np.ndarray, F: np.ndarray | None = None) -> float:
+        """J = sum_i L(t_i, q_i, v_i, a_i, ID(q_i, v_i, a_i, f_i), f_i) dtau + phi(t_N, q_N, v_N)."""
+        F = np.zeros((self.N, self.nf)) if F is None else F
+        Q, V = self._split(X)
+        u, _ = self.stages.values(Q[:self.N], V[:self.N], A, F)
+        return self._cost(self._refs(t), self._stage_vars(X, A, F, u), X[self.N:])
 
-    def linearize(self, t: float, X: np.ndarray, A: np.ndarray, q, v) -> KKTBlocks:
-        """The Gauss-Newton KKT blocks at the iterate (X, A) for the measured state (q, v)."""
-        nv, N = self.nv, self.N
-        dtau, c, cT = self._times(t)
-        Q = np.ascontiguousarray(X[:N, :nv])
-        V = np.ascontiguousarray(X[:N, nv:])
-        A = np.ascontiguousarray(A)
-        dyn = self.dyn
-        dyn.compute(Q, V, A)
-        u = np.array(dyn.tau)
-        Ju = np.concatenate([dyn.dq, dyn.dv, dyn.M], axis=2)
-        s = {"q": Q, "v": V, "a": A, "u": u}
-        grads = {k: f.gradient(s[k], c[k]) for k, f in self._fused.items()}
-        z = np.zeros((N, nv))
-        g = np.concatenate([grads.get("q", z), grads.get("v", z), grads.get("a", z)], axis=1)
-        if "u" in grads:
-            g += np.matmul(grads["u"][:, None, :], Ju)[:, 0]
-        JuT = np.swapaxes(Ju, 1, 2)
-        H = self._Hdiag + np.matmul(JuT, np.matmul(self._Wu, Ju))
-        xN = {"q": X[N, :nv], "v": X[N, nv:]}
-        gT = np.concatenate([self._fused_T[k].gradient(xN[k], cT[k]) if k in self._fused_T else np.zeros(nv)
-                             for k in ("q", "v")])
-        Cj = Ju[:, self.passive, :]
-        d0, d = self._defects(dtau, X, A, np.concatenate([q, v]))
-        ti = t + dtau * np.arange(N + 1)
-        J = dtau * sum(float(f.value(s[k], ti[:N]).sum()) for k, f in self._fused.items())
-        J += sum(float(f.value(np.atleast_2d(xN[k]), ti[N:]).sum()) for k, f in self._fused_T.items())
-        return KKTBlocks(t=t, dtau=dtau, H=H, g=g, HT=self._HT.copy(), gT=gT, Cx=Cj[:, :, :2 * nv],
-                         Ca=Cj[:, :, 2 * nv:], c=u[:, self.passive].copy(), d0=d0, d=d, Ju=Ju, u=u, cost=J)
+    def constraints(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None):
+        """(x̂ ⊖ x_0, defects (N, nx), stage constraints [S̄ᵀ u_i, Psi_i] (N, n_P + n_f)) at an iterate."""
+        F = np.zeros((self.N, self.nf)) if F is None else F
+        dtau, _ = self._times(t)
+        d0, d, _ = self._dynamics(dtau, X, A, (q, v), jac=False)
+        Q, V = self._split(X)
+        u, psi = self.stages.values(Q[:self.N], V[:self.N], A, F)
+        return d0, d, np.concatenate([u[:, self.passive], psi], axis=1)
 
-    def _merit_change(self, b: KKTBlocks, X, A, Xn, An, un, q, v, rho) -> tuple[float, float]:
+    def linearize(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None) -> KKTBlocks:
+        """The Gauss-Newton KKT blocks at the iterate (X, A, F) for the measured state (q, v)."""
+        nv, N, nx = self.nv, self.N, self.nx
+        F = np.zeros((N, self.nf)) if F is None else np.ascontiguousarray(F)
+        if self.nf and self.stages.p_ref is None:
+            self.stages.set_targets(q)
+        rc = self._refs(t)
+        dtau = rc.dtau
+        Q, V = self._split(X)
+        Qs, Vs, A = np.ascontiguousarray(Q[:N]), np.ascontiguousarray(V[:N]), np.ascontiguousarray(A)
+        u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
+        s = self._stage_vars(X, A, F, u)
+        g = np.zeros((N, self.nz))
+        H = self._Hdiag + np.matmul(np.swapaxes(Ju, 1, 2), np.matmul(self._Wu, Ju))
+        cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, None)}
+        for k, f in self._fused.items():
+            gk = f.gradient(s[k], rc.off[k])
+            if k == "u":
+                g += np.matmul(gk[:, None, :], Ju)[:, 0]
+            else:
+                g[:, cols[k]] += gk
+        for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms, Qs, rc, jac=True):
+            WR = np.matmul(W, R)
+            g[:, :nv] += np.matmul((r @ W)[:, None, :], R)[:, 0]
+            H[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), WR)
+        QN, VN = self._split(X[N:])
+        xN = {"q": QN, "v": VN}
+        gT = np.zeros(nx)
+        HT = self._HT.copy()
+        for j, k in enumerate(("q", "v")):
+            if k in self._fused_T:
+                gT[j * nv:(j + 1) * nv] = self._fused_T[k].gradient(xN[k], rc.offT[k])[0]
+        for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms_T, QN, rc, jac=True):
+            gT[:nv] += (r[0] @ W) @ R[0]
+            HT[:nv, :nv] += R[0].T @ W @ R[0]
+        C = np.concatenate([Ju[:, self.passive, :], Jpsi], axis=1)
+        c = np.concatenate([u[:, self.passive], psi], axis=1)
+        d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
+        J = self._cost(rc, s, X[N:])
+        return KKTBlocks(t=t, dtau=dtau, H=H, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
+                         Cw=np.ascontiguousarray(C[:, :, nx:]), c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+
+    def _retract(self, X, dX, alpha):
+        """X ⊕ alpha dX, node by node (integrate on q, + on v)."""
+        nq, nv = self.nq, self.nv
+        Xn = np.empty_like(X)
+        Xn[:, nq:] = X[:, nq:] + alpha * dX[:, nv:]
+        if self.lie:
+            m = self.model
+            for i in range(X.shape[0]):
+                Xn[i, :nq] = pin.integrate(m, X[i, :nq], alpha * dX[i, :nv])
+        else:
+            Xn[:, :nq] = X[:, :nq] + alpha * dX[:, :nv]
+        return Xn
+
+    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho) -> tuple[float, float]:
         """(phi_rho(new) - phi_rho(old), h1(new)) with the cost change as sum Δxᵀ ∇J(midpoint)."""
-        nv, N = self.nv, self.N
-        dtau, c, cT = self._times(b.t)
-        old = self._stage_vars(X, A, b.u)
-        new = self._stage_vars(Xn, An, un)
+        N = self.N
+        rc = self._refs(b.t)
+        dtau = rc.dtau
+        Q, V = self._split(Xn)
+        un, psi = self.stages.values(Q[:N], V[:N], An, Fn)
+        old = self._stage_vars(X, A, F, b.u)
+        new = self._stage_vars(Xn, An, Fn, un)
         dJ = 0.0
         for k, f in self._fused.items():
             dx = new[k] - old[k]
-            dJ += dtau * float(np.sum(dx * f.gradient(0.5 * (new[k] + old[k]), c[k])))
-        for j, k in enumerate(("q", "v")):
-            if k in self._fused_T:
-                x0, x1 = X[N, j * nv:(j + 1) * nv], Xn[N, j * nv:(j + 1) * nv]
-                dJ += float((x1 - x0) @ self._fused_T[k].gradient(0.5 * (x0 + x1), cT[k]))
-        d0, d = self._defects(dtau, Xn, An, np.concatenate([q, v]))
-        h1_new = float(np.abs(d0).sum() + np.abs(d).sum() + np.abs(un[:, self.passive]).sum())
-        h1_old = float(np.abs(b.d0).sum() + np.abs(b.d).sum() + np.abs(b.c).sum())
-        return dJ + rho * (h1_new - h1_old), h1_new
+            dJ += dtau * float(np.sum(dx * f.gradient(0.5 * (new[k] + old[k]), rc.off[k])))
+        dJ += dtau * self._lie_change(rc, self._lie_terms, old["q"], new["q"])
+        QN0, VN0 = self._split(X[N:])
+        QN1, VN1 = self._split(Xn[N:])
+        xo, xn = {"q": QN0, "v": VN0}, {"q": QN1, "v": VN1}
+        for k, f in self._fused_T.items():
+            dJ += float(np.sum((xn[k] - xo[k]) * f.gradient(0.5 * (xo[k] + xn[k]), rc.offT[k])))
+        dJ += self._lie_change(rc, self._lie_terms_T, QN0, QN1)
+        d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
+        h1_new = float(np.abs(d0).sum() + np.abs(d).sum() + np.abs(un[:, self.passive]).sum() + np.abs(psi).sum())
+        return dJ + rho * (h1_new - b.h1), h1_new
+
+    def _lie_change(self, rc, terms, Q0, Q1) -> float:
+        """Change of the Lie-group configuration terms: exact midpoint form on coordinates, else a difference."""
+        out = 0.0
+        for tm in terms:
+            ref = rc.ref[id(tm)]
+            if tm.mode == "coordinates":
+                out += float(np.sum((Q1 - Q0) * tm.weight.apply(0.5 * (Q0 + Q1) - ref)))
+            else:
+                out += float(tm.value(Q1, ref).sum() - tm.value(Q0, ref).sum())
+        return out
 
     # ------------------------------------------------------------------ one SQP iteration
-    def _iterate(self, b: KKTBlocks, cd: Condensed, kkt: float, X, A, q, v, rho: float):
-        """Riccati step + line search. Returns (X, A, rho, record); X, A unchanged if rejected."""
+    def _iterate(self, b: KKTBlocks, st: RiccatiStep, kkt: float, X, A, F, q, v, rho: float):
+        """Line search along the SQP step st. Returns (X, A, F, rho, record); unchanged if rejected."""
         s = self.settings
-        st = riccati_step(b, cd)
+        nv = self.nv
         ymax = max(float(np.abs(st.lam).max(initial=0.0)), float(np.abs(st.nu).max(initial=0.0)))
         rho = max(rho, s.rho_factor * ymax + s.rho_min)
-        h1 = float(np.abs(b.d0).sum() + np.abs(b.d).sum() + np.abs(b.c).sum())
+        h1 = b.h1
         merit = b.cost + rho * h1
         N = self.N
-        gdz = b.dtau * float(np.sum(b.g * np.concatenate([st.dX[:N], st.dA], axis=1))) + float(b.gT @ st.dX[N])
+        gdz = b.dtau * float(np.sum(b.g * np.concatenate([st.dX[:N], st.dW], axis=1))) + float(b.gT @ st.dX[N])
         D = gdz - rho * h1
         alpha = 1.0
         if D < 0.0 and math.isfinite(D):
             for _ in range(s.max_backtracks):
-                Xn, An = X + alpha * st.dX, A + alpha * st.dA
-                un = self._rnea(Xn, An)
-                dphi, _ = self._merit_change(b, X, A, Xn, An, un, q, v, rho)
+                Xn = self._retract(X, st.dX, alpha)
+                An, Fn = A + alpha * st.dW[:, :nv], F + alpha * st.dW[:, nv:]
+                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
-                    return Xn, An, rho, IterationRecord(kkt, merit, merit + dphi, rho, alpha, True), st
+                    return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rho, alpha, True)
                 alpha *= s.backtrack
-        return X, A, rho, IterationRecord(kkt, merit, merit, rho, 0.0, False), st
+        return X, A, F, rho, IterationRecord(kkt, merit, merit, rho, 0.0, False)
 
-    def _linearize_kkt(self, t, X, A, q, v):
-        b = self.linearize(t, X, A, q, v)
-        cd = condense_passive(b.H, b.g, b.Cx, b.Ca, b.c)
-        _r, comps = kkt_residual(b, cd)
-        return b, cd, comps
+    def step(self, b: KKTBlocks) -> tuple[RiccatiStep, dict]:
+        """The SQP step (compiled condensation and Riccati recursion) and the KKT error's blocks at b.
+
+        The same as ``riccati_step(b, condense(...))`` and ``kkt_residual`` (their
+        numpy code is the reference), in one compiled call after one batched QR.
+        """
+        from ._newton_kernel import sqp_kernel
+        N, nv, nw = self.N, self.nv, self.nw
+        nr = b.Cw.shape[1]
+        if nr:
+            Qf, Rf = np.linalg.qr(np.swapaxes(b.Cw, 1, 2), mode="complete")
+            R = np.ascontiguousarray(Rf[:, :nr, :])
+        else:
+            Qf, R = np.broadcast_to(np.eye(nw), (N, nw, nw)), np.zeros((N, 0, 0))
+        dX = np.empty((N + 1, self.nx))
+        dW = np.empty((N, nw))
+        lam = np.empty((N + 1, self.nx))
+        nu = np.zeros((N, nr))
+        E = np.empty((N, nw))
+        sq = sqp_kernel(b.H, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d, np.ascontiguousarray(Qf), R,
+                        float(b.dtau), nv, dX, dW, lam, nu, E)
+        dyn2 = float(b.d0 @ b.d0 + np.sum(b.d * b.d))
+        npass = self.np_
+        c2p = float(np.sum(b.c[:, :npass] ** 2))
+        c2f = float(np.sum(b.c[:, npass:] ** 2))
+        comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
+                 "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
+        if self.nf:
+            comps["contact"] = math.sqrt(c2f)
+        return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu), comps
+
+    def _linearize_kkt(self, t, X, A, F, q, v):
+        b = self.linearize(t, X, A, q, v, F)
+        st, comps = self.step(b)
+        return b, st, comps
 
     # ------------------------------------------------------------------ API
     def solve(self, t: float, q, v, tol: float | None = None, max_iter: int | None = None,
@@ -562,18 +876,19 @@ class NewtonRiccati:
         tol = s.tol if tol is None else float(tol)
         max_iter = s.max_iter if max_iter is None else int(max_iter)
         if U0 is None:
-            X, A = self.X.copy(), self.A.copy()
+            X, A, F = self.X.copy(), self.A.copy(), self.F.copy()
         else:
             U0 = np.asarray(U0, dtype=float)
-            if U0.shape != ((self.N + 1) * 2 * self.nv + self.N * self.nv,):
-                raise ValueError(f"U0 has shape {U0.shape}; expected the packed (X, A) of this solver")
-            X, A = (x.copy() for x in self.unpack(U0))
+            size = (self.N + 1) * (self.nq + self.nv) + self.N * (self.nv + self.nf)
+            if U0.shape != (size,):
+                raise ValueError(f"U0 has shape {U0.shape}; expected the packed (X, A, F) of this solver ({size},)")
+            X, A, F = (x.copy() for x in self._unpack3(U0))
         self.history = []
         rho = 0.0
         it = 0
         msg = ""
         while True:
-            b, cd, comps = self._linearize_kkt(t, X, A, q, v)
+            b, st, comps = self._linearize_kkt(t, X, A, F, q, v)
             kkt = comps["total"]
             if not math.isfinite(kkt):
                 msg = "the KKT error is not finite"
@@ -582,7 +897,7 @@ class NewtonRiccati:
                 break
             if it >= max_iter:
                 break
-            X, A, rho, rec, _ = self._iterate(b, cd, kkt, X, A, q, v, rho)
+            X, A, F, rho, rec = self._iterate(b, st, kkt, X, A, F, q, v, rho)
             self.history.append(rec)
             if not rec.accepted:
                 msg = "line search found no merit decrease"
@@ -593,17 +908,33 @@ class NewtonRiccati:
         if not converged:
             message += f" (tol {tol:.1e})" + (f": {msg}" if msg else "")
         self._last_components = comps
-        return SolveResult(U=self.pack(X, A), converged=converged, iterations=it, residual_norm=kkt,
+        return SolveResult(U=self.pack(X, A, F), converged=converged, iterations=it, residual_norm=kkt,
                            message=message)
 
+    def initial_guess(self, q0, v0) -> np.ndarray:
+        """x_i = x0, a_i = 0 and, with contacts, the gravity-compensating forces of the problem's
+        force reference when it has one (else the weight split equally)."""
+        X = np.tile(np.concatenate([q0, v0]), (self.N + 1, 1))
+        A = np.zeros((self.N, self.nv))
+        F = np.zeros((self.N, self.nf))
+        if self.nf:
+            from ..problem.contacts import gravity_forces
+            F[:] = gravity_forces(self.robot, self.problem.contacts)
+        return self.pack(X, A, F)
+
     def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
-        """Initial solution at (t0, x0): from U0, or from x_i = x0 and a_i = 0, to settings.tol."""
+        """Initial solution at (t0, x0): from U0, or from :meth:`initial_guess`, to settings.tol.
+
+        With contacts, the contact targets (when the contacts have none) are the
+        contact points at q0, as the ID formulation fixes them.
+        """
         q0, v0 = self.robot.check_state(q0, v0)
+        if self.nf:
+            self.stages.set_targets(q0)
         if U0 is None:
-            self.X[:] = np.concatenate([q0, v0])
-            self.A[:] = 0.0
+            U0 = self.initial_guess(q0, v0)
         res = self.solve(t0, q0, v0, U0=U0)
-        self.X, self.A = (x.copy() for x in self.unpack(res.U))
+        self.X, self.A, self.F = (x.copy() for x in self._unpack3(res.U))
         self.t = float(t0)
         self.n_updates = 0
         self.info = NewtonUpdateInfo(residual_norm=res.residual_norm, iterations=res.iterations,
@@ -619,24 +950,26 @@ class NewtonRiccati:
         if delta == 0.0:
             return
         idx = np.arange(N + 1) + delta
-        self.X = _interp_rows(self.X, np.clip(idx, 0.0, N))
+        model = self.model if self.lie else None
+        self.X = _interp_rows(self.X, np.clip(idx, 0.0, N), model, self.nq)
         self.A = _interp_rows(self.A, np.clip(idx[:N], 0.0, N - 1))
+        if self.nf:
+            self.F = _interp_rows(self.F, np.clip(idx[:N], 0.0, N - 1))
 
     def update(self, t: float, q, v) -> np.ndarray:
         """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33)."""
         s = self.settings
         q, v = self.robot.check_state(q, v)
         self.shift(t)
-        X, A = self.X, self.A
+        X, A, F = self.X, self.A, self.F
         self.history = []
         rho = 0.0
         kkt0 = None
         comps0 = None
         failed = False
         alpha = float("nan")
-        it = 0
-        for it in range(s.max_iter_per_update):
-            b, cd, comps = self._linearize_kkt(t, X, A, q, v)
+        for _ in range(s.max_iter_per_update):
+            b, st, comps = self._linearize_kkt(t, X, A, F, q, v)
             kkt = comps["total"]
             if kkt0 is None:
                 kkt0, comps0 = kkt, comps
@@ -647,13 +980,13 @@ class NewtonRiccati:
                         time=t, update=self.n_updates, residual_norm=kkt)
             if kkt <= s.tol:
                 break
-            X, A, rho, rec, _ = self._iterate(b, cd, kkt, X, A, q, v, rho)
+            X, A, F, rho, rec = self._iterate(b, st, kkt, X, A, F, q, v, rho)
             self.history.append(rec)
             if not rec.accepted:
                 failed = True
                 break
             alpha = rec.step_size
-        self.X, self.A = X, A
+        self.X, self.A, self.F = X, A, F
         self.t = float(t)
         self.n_updates += 1
         self.info = NewtonUpdateInfo(residual_norm=kkt0, iterations=len(self.history), step_size=alpha,
@@ -662,14 +995,21 @@ class NewtonRiccati:
         return self.u
 
     def control(self, q, v) -> np.ndarray:
-        """(33): u = ID(q, v, a_0) at the measured state."""
-        return pin.rnea(self.robot.model, self._data, np.asarray(q, dtype=float), np.asarray(v, dtype=float),
-                        np.ascontiguousarray(self.A[0])).copy()
+        """(33): u = ID(q, v, a_0, f_0) at the measured state."""
+        return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],
+                                   self.F[0] if self.nf else None)
 
 
-def _interp_rows(Y: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Rows of Y at fractional indices idx (already within [0, len(Y) - 1]), linearly interpolated."""
+def _interp_rows(Y: np.ndarray, idx: np.ndarray, model=None, nq: int = 0) -> np.ndarray:
+    """Rows of Y at fractional indices idx (already within [0, len(Y) - 1]), interpolated.
+
+    With a model, the first nq columns are configurations: ``pinocchio.interpolate``.
+    """
     lo = np.minimum(np.floor(idx).astype(int), Y.shape[0] - 1)
     hi = np.minimum(lo + 1, Y.shape[0] - 1)
     w = (idx - lo)[:, None]
-    return (1.0 - w) * Y[lo] + w * Y[hi]
+    out = (1.0 - w) * Y[lo] + w * Y[hi]
+    if model is not None:
+        for j in range(len(idx)):
+            out[j, :nq] = pin.interpolate(model, Y[lo[j], :nq], Y[hi[j], :nq], float(w[j, 0]))
+    return out

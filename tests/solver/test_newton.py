@@ -280,19 +280,21 @@ def test_line_search_never_accepts_a_merit_increase(rng):
     """(e) from a far, infeasible start: every accepted step decreases the l1 merit (same rho)."""
     _robot, problem = _arm4()
     s = NewtonRiccati(problem)
-    X0 = 3.0 * rng.standard_normal(s.X.shape)
+    X0 = 6.0 * rng.standard_normal(s.X.shape)
     A0 = 100.0 * rng.standard_normal(s.A.shape)
-    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-8, U0=s.pack(X0, A0))
-    assert res.converged, res.message  # measured: 42 iterations, 17 of them with a step < 1
+    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-8, U0=s.pack(X0, A0), max_iter=100)
+    assert res.converged, res.message  # measured: 52 iterations, 25 of them with a step < 1
     recs = s.history
     assert all(r.accepted for r in recs)
     assert sum(r.step_size < 1.0 for r in recs) >= 5  # the line search is exercised
-    assert all(r.merit_new < r.merit for r in recs)
+    assert all(r.merit_new < r.merit for r in recs if not r.tiny)
+    assert all(r.kkt < 1e-6 for r in recs if r.tiny)  # the tiny-step rule acts only near the solution
     rho = np.array([r.rho for r in recs])
     assert np.all(np.diff(rho) >= 0)
-    # with rho fixed the merit values form a decreasing sequence
+    # while no penalty grows the merit function is fixed and its values form a decreasing sequence
+    assert sum(not r.rho_increased for r in recs) >= 10
     for r0, r1 in itertools.pairwise(recs):
-        if r1.rho == r0.rho:
+        if not r1.rho_increased:
             assert r1.merit <= r0.merit_new + 1e-9 * abs(r0.merit_new)
 
 
@@ -314,3 +316,53 @@ def test_closed_loop_swingup_start():
     assert np.all(run.u_applied[:, 3] == 0.0)
     assert np.abs(run.q[-1] - run.q[0]).max() > 1e-3  # it moves
     assert not s.info.line_search_failed
+
+
+def test_line_search_values_equal_the_derivative_stack(rng):
+    """The derivative-free evaluation of u and Psi (views of Pinocchio's storage) equals the stack's."""
+    s, X, A, F, q, v, t = _iterate_of("coordinates", rng, N=4)
+    st = s.stages
+    assert st.cv.ok
+    Q, V = X[:4, :s.nq], X[:4, s.nq:]
+    u, psi = st.values(Q, V, A, F)
+    ul, psil, _Ju, _Jpsi = st.linearize(Q, V, A, F)
+    np.testing.assert_allclose(u, ul, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(psi, psil, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(st.control(Q[1], V[1], A[1], F[1]), ul[1], rtol=1e-12, atol=1e-12)
+
+
+def test_agrees_with_cgmres_on_anymal_standing():
+    """(c) ANYmal standing on four point contacts, floating base, during the twist's reference (t = 2.5 s),
+    from a perturbed state: Gauss-Newton and Newton-GMRES (C/GMRES's solve) reach the same KKT point.
+
+    Measured: a 1.2e-8 (|a| <= 3.8), f 1.4e-6 (|f| <= 88: C/GMRES's |F| = 5e-10 with Q_f = 1e-4 leaves
+    ~1e-6 in f), q 2e-11, v 3e-10, cost 1.5e-13 relative; Newton in 5 iterations.
+    """
+    from idmpc.experiments.anymal import AnymalSettings, build_problem
+    from idmpc.robot.anymal import anymal, standing_configuration
+    settings = AnymalSettings(N=8)
+    robot = anymal()
+    q0 = standing_configuration(robot=robot)
+    rng = np.random.default_rng(0)
+    q = q0.copy()
+    q[:3] += [0.005, -0.003, 0.004]
+    v = 0.05 * rng.standard_normal(18)
+    problem, _refs = build_problem(settings, robot, q0)
+    t = 2.5
+    f = InverseDynamicsFormulation(problem)
+    f.set_contact_targets(q0)
+    cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
+    assert cg.converged, cg.message
+    s = NewtonRiccati(problem)
+    s.stages.set_targets(q0)
+    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
+    assert res.converged and res.iterations <= 8, res.message
+    X, A, F = s.unpack(res.U)
+    a, fo, *_ = f.unpack_all(cg.U)
+    tr = f.trajectory(cg.U, t, q, v)
+    np.testing.assert_allclose(A, a, atol=1e-6)
+    np.testing.assert_allclose(F, fo, atol=1e-4)
+    np.testing.assert_allclose(X[:, :19], tr.q, atol=1e-8)
+    np.testing.assert_allclose(X[:, 19:], tr.v, atol=1e-7)
+    assert s.cost(t, X, A, F) == pytest.approx(tr.cost, rel=1e-9)
+    np.testing.assert_allclose(s.contact_error(X[3, :19]), f.contact_error(X[3, :19]), atol=1e-15)

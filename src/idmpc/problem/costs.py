@@ -19,6 +19,20 @@ import pinocchio as pin
 
 Reference = None | np.ndarray | Callable[[float], np.ndarray]
 
+
+def vectorized(reference: Callable) -> Callable:
+    """Mark a reference callable as vectorized: it takes an array of K times and returns (K, n).
+
+    A plain callable is called once per stage time (a Python call each); a
+    vectorized one once per horizon, which matters in real-time loops::
+
+        @vectorized
+        def q_ref(t):  # t: (K,) -> (K, n)
+            ...
+    """
+    reference.vectorized = True
+    return reference
+
 VARIABLES = ("q", "v", "a", "u", "f")
 
 
@@ -62,7 +76,8 @@ class CostTerm:
     ----------
     variable : {"q", "v", "a", "u", "f"}
     weight : scalar, (n,) or (n, n)
-    reference : None, array, or callable ``t -> array``
+    reference : None, array, or callable ``t -> array`` (or, marked with :func:`vectorized`,
+        ``times (K,) -> (K, n)``)
     mode : {"difference", "coordinates"}
         Only for ``variable="q"`` on a Lie group (floating base):
         ``"difference"`` uses ``r = q ⊖ q_ref`` (tangent space, n = nv);
@@ -81,6 +96,7 @@ class CostTerm:
         self.name = name or f"{variable}-cost"
         self._weight_in = weight
         self._reference_in = reference
+        self.vectorized = False
         self.model = None
         self.lie_group = False
 
@@ -102,9 +118,16 @@ class CostTerm:
             self._ref = np.zeros(n_ref) if not (self.variable == "q" and self.lie_group) else pin.neutral(robot.model)
         elif callable(ref):
             self._ref = ref
-            r0 = np.asarray(ref(0.0), dtype=float)
-            if r0.shape != (n_ref,):
-                raise ValueError(f"{self.name}: reference(t) must return shape ({n_ref},), got {r0.shape}")
+            self.vectorized = bool(getattr(ref, "vectorized", False))
+            if self.vectorized:
+                r0 = np.asarray(ref(np.zeros(2)), dtype=float)
+                if r0.shape != (2, n_ref):
+                    raise ValueError(f"{self.name}: a vectorized reference(t) must return shape (K, {n_ref}) for "
+                                     f"K times, got {r0.shape} for K = 2")
+            else:
+                r0 = np.asarray(ref(0.0), dtype=float)
+                if r0.shape != (n_ref,):
+                    raise ValueError(f"{self.name}: reference(t) must return shape ({n_ref},), got {r0.shape}")
         else:
             r = np.asarray(ref, dtype=float)
             if r.shape != (n_ref,):
@@ -118,6 +141,8 @@ class CostTerm:
     def reference(self, t: np.ndarray) -> np.ndarray:
         """References at the K times ``t``: (K, n_ref), or (n_ref,) when constant."""
         if self.time_varying:
+            if self.vectorized:
+                return np.asarray(self._ref(np.atleast_1d(np.asarray(t, dtype=float))), dtype=float)
             return np.array([self._ref(float(ti)) for ti in np.atleast_1d(t)], dtype=float)
         return self._ref
 

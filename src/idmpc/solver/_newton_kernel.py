@@ -29,6 +29,58 @@ from numba import njit
 
 
 @njit(cache=True)
+def _upper_solve(R, B):  # pragma: no cover - compiled
+    """R^{-1} B for an upper-triangular R (back substitution; LAPACK's call overhead dominates at this size)."""
+    n, m = B.shape
+    X = np.empty((n, m))
+    for i in range(n - 1, -1, -1):
+        inv = 1.0 / R[i, i]
+        for j in range(m):
+            acc = B[i, j]
+            for k in range(i + 1, n):
+                acc -= R[i, k] * X[k, j]
+            X[i, j] = acc * inv
+    return X
+
+
+@njit(cache=True)
+def _cholesky_solve(A, B):  # pragma: no cover - compiled
+    """A^{-1} B for a symmetric positive-definite A (Cholesky, in loops; A is small)."""
+    n, m = B.shape
+    L = np.zeros((n, n))
+    for j in range(n):
+        acc = A[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if acc <= 0.0:
+            raise np.linalg.LinAlgError("the condensed Hessian Q_ss is not positive definite")
+        d = np.sqrt(acc)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            acc = 0.5 * (A[i, j] + A[j, i])
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / d
+    Y = np.empty((n, m))
+    for i in range(n):
+        inv = 1.0 / L[i, i]
+        for j in range(m):
+            acc = B[i, j]
+            for k in range(i):
+                acc -= L[i, k] * Y[k, j]
+            Y[i, j] = acc * inv
+    X = np.empty((n, m))
+    for i in range(n - 1, -1, -1):
+        inv = 1.0 / L[i, i]
+        for j in range(m):
+            acc = Y[i, j]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * X[k, j]
+            X[i, j] = acc * inv
+    return X
+
+
+@njit(cache=True)
 def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E):  # pragma: no cover - compiled
     """Fill the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E (N, nw).
 
@@ -54,12 +106,11 @@ def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E
     for i in range(N):
         Z = np.ascontiguousarray(Qf[i, :, nr:])
         if nr > 0:
-            Q1 = np.ascontiguousarray(Qf[i, :, :nr])
-            Rinv = np.linalg.inv(np.ascontiguousarray(R[i]))
-            W = Q1 @ np.ascontiguousarray(Rinv.T)  # C_w⁺
+            Wt = _upper_solve(R[i], np.ascontiguousarray(Qf[i, :, :nr].T))  # (C_w⁺)ᵀ = R^{-1} Q1ᵀ
+            W = np.ascontiguousarray(Wt.T)
             Kc = -(W @ np.ascontiguousarray(Cx[i]))
             kc = -(W @ np.ascontiguousarray(c[i]))
-            Pnus[i] = -(Rinv @ np.ascontiguousarray(Q1.T))
+            Pnus[i] = -Wt
         else:
             Kc = np.zeros((nw, nx))
             kc = np.zeros(nw)
@@ -113,8 +164,7 @@ def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E
         qs = gss[i] + BZ.T @ sv
         rhs[:, :nx] = Qsx
         rhs[:, nx] = qs
-        L = np.linalg.cholesky(0.5 * (Qss + Qss.T))
-        sol = np.linalg.solve(L.T, np.linalg.solve(L, rhs))
+        sol = _cholesky_solve(Qss, rhs)
         K = -np.ascontiguousarray(sol[:, :nx])
         k = -np.ascontiguousarray(sol[:, nx])
         Ks[i] = K

@@ -54,13 +54,22 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    (``_riccati_kernel``, numba), where a banded LU of the (N (4 nv + n_f))-sized
    system would be O(N) too but with a band ~3x wider and no compiled path.
 4. **Line search**: backtracking (Armijo) on the l1 merit function
-   ``phi_rho(z) = J(z) + rho (|x̂ ⊖ x_0|_1 + sum_i |defect_i|_1 + sum_i |S̄ᵀ u_i|_1 + sum_i |Psi_i|_1)``,
-   ``rho = max(rho_prev, rho_factor * |(lambda, nu)|_inf + rho_min)`` from the QP
-   multipliers (rho never decreases within one solve or update). Its directional
-   derivative along the SQP step is D = ∇Jᵀdz - rho |h|_1 < 0; a step is accepted
+   ``phi_rho(z) = J(z) + sum_j rho_j |h_j(z)|``, h = (x̂ ⊖ x_0, the defects, S̄ᵀ u_i, Psi_i)
+   row by row, with one penalty per constraint row
+   ``rho_j = max(rho_j,prev, rho_factor * |y_j| + rho_min)`` from the row's QP
+   multiplier y_j (lambda or nu; rho never decreases within one solve or update).
+   Per-row penalties keep the merit exact (rho_j > |y_j*|) without charging the
+   Baumgarte rows, whose multipliers are ~1e-4, at the rate of the costates (~1):
+   measured on ANYmal from rest at t = 2.5 s, one rho for all rows accepted steps of
+   1/64 to 1/16 (the k_q-amplified second-order violation of Psi) and took 30
+   iterations to reduce the KKT error 3x. Its directional
+   derivative along the SQP step is D = ∇Jᵀdz - sum_j rho_j |h_j| < 0; a step is accepted
    only if the merit change (the cost change computed as a difference, exact for
    the quadratic terms: sum Δxᵀ ∇J(midpoint)) is <= armijo * alpha * D < 0. If no
-   step length passes, nothing is accepted: the merit never increases.
+   step length passes, nothing is accepted: the merit never increases. The one
+   exception is the tiny-step rule: when -D <= 1e-14 (1 + |phi|), below the rounding
+   of the merit's evaluation (a KKT error of ~1e-9 on an O(1) cost), the full step is
+   taken (``IterationRecord.tiny``).
 
 The KKT error reported (``info.residual_norm``, the stopping test) is the norm of
 [the stationarity in w_i divided by dtau, the dynamics and initial-state defects,
@@ -113,8 +122,8 @@ class NewtonSettings:
     tol / max_iter: stopping test and iteration limit of :meth:`NewtonRiccati.solve`
     (and :meth:`NewtonRiccati.init`). armijo: sufficient-decrease constant of the
     line search; backtrack: step-length factor; max_backtracks: step halvings before
-    the line search gives up. rho_factor, rho_min: the merit's penalty
-    rho >= rho_factor |multipliers|_inf + rho_min. hessian: only "gauss-newton".
+    the line search gives up. rho_factor, rho_min: the merit's per-row penalties
+    rho_j >= rho_factor |y_j| + rho_min (y_j the row's QP multiplier). hessian: only "gauss-newton".
     max_kkt: KKT error above which an update raises :class:`SolverDivergedError`.
     """
 
@@ -171,7 +180,8 @@ class NewtonUpdateInfo:
 
 @dataclass
 class IterationRecord:
-    """One SQP iteration: KKT error before it, the merit before and after the step (same rho)."""
+    """One SQP iteration: KKT error before it, the merit before and after the step (same penalties);
+    ``rho`` is the largest of the per-row penalties."""
 
     kkt: float
     merit: float
@@ -179,6 +189,8 @@ class IterationRecord:
     rho: float
     step_size: float
     accepted: bool
+    tiny: bool = False  # taken by the tiny-step rule (the predicted decrease is below the merit's rounding)
+    rho_increased: bool = True  # some row's penalty grew at this iteration (the merit function changed)
 
 
 @dataclass
@@ -407,6 +419,107 @@ def _skew(x: np.ndarray) -> np.ndarray:
     return S
 
 
+#: relative size of a predicted merit decrease below which the line search cannot judge a step
+_TINY = 1e-14
+
+
+def _vector_view(vectors, n: int):
+    """An (n, k) numpy view over Pinocchio's contiguous storage of n vectors (Motion/Force ``.vector``,
+    or an SE3's ``.rotation`` for (n, 3, 4) [R | t]), or None if the storage is not evenly strided.
+
+    The views follow Pinocchio's writes (checked by the caller against element access).
+    """
+    from numpy.lib.stride_tricks import as_strided
+    try:
+        first = vectors(0)
+        addr = [vectors(j).ctypes.data for j in range(n)]
+        step = addr[1] - addr[0] if n > 1 else first.nbytes
+        if any(b - a != step for a, b in zip(addr, addr[1:])):
+            return None
+        if first.ndim == 1:
+            return as_strided(first, shape=(n, first.shape[0]), strides=(step, first.strides[0]))
+        return as_strided(first, shape=(n, 3, 4), strides=(step, 8, 24), writeable=False)
+    except Exception:  # noqa: BLE001 - an unexpected binding: the caller falls back
+        return None
+
+
+class _ContactValues:
+    """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i without derivatives (the line search's evaluations).
+
+    Per stage ``forwardKinematics(q, v, a)`` and ``rnea(q, v, a, fext)`` with numpy
+    views of ``data.oMi``, ``data.v``, ``data.a`` and of the fext vector; the contact
+    points' position, velocity and classical acceleration and the joint-local forces
+    for all stages in whole-horizon numpy between the two loops. ``ok`` is False if
+    Pinocchio's storage cannot be viewed (then the derivative stack is used).
+    """
+
+    def __init__(self, robot, contacts, N: int):
+        m = robot.model
+        self.model, self.data, self.N, self.nv = m, m.createData(), N, robot.nv
+        nJ = m.njoints
+        self.jid = np.array([c.joint_id for c in contacts])
+        self.p_loc = np.array([c.placement.translation for c in contacts])  # (nc, 3) in the joint frame
+        self.fext = pin.StdVec_Force()
+        for _ in range(nJ):
+            self.fext.append(pin.Force.Zero())
+        d = self.data
+        self.oMi = _vector_view(lambda j: d.oMi[j].rotation, nJ)
+        self.vv = _vector_view(lambda j: d.v[j].vector, nJ)
+        self.av = _vector_view(lambda j: d.a[j].vector, nJ)
+        self.fv = _vector_view(lambda j: self.fext[j].vector, nJ)
+        self.ok = all(x is not None for x in (self.oMi, self.vv, self.av, self.fv)) and len(set(self.jid)) == len(
+            self.jid)
+        if self.ok:  # the views must follow Pinocchio's calls
+            rng = np.random.default_rng(0)
+            q = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
+            v, a = rng.standard_normal(m.nv), rng.standard_normal(m.nv)
+            pin.forwardKinematics(m, d, q, v, a)
+            self.ok = (np.array_equal(self.oMi, np.array([d.oMi[j].homogeneous[:3] for j in range(nJ)]))
+                       and np.array_equal(self.vv, np.array([d.v[j].vector for j in range(nJ)]))
+                       and np.array_equal(self.av, np.array([d.a[j].vector for j in range(nJ)])))
+            phi = rng.standard_normal((nJ, 6))
+            self.fv[...] = phi
+            self.ok = self.ok and all(np.array_equal(self.fext[j].vector, phi[j]) for j in range(nJ))
+            self.fv[...] = 0.0
+        nc = len(contacts)
+        self._H = np.empty((N, nc, 3, 4))
+        self._V = np.empty((N, nc, 6))
+        self._A = np.empty((N, nc, 6))
+        self._phi = np.zeros((N, nJ, 6))
+        self.tau = np.empty((N, robot.nv))
+
+    def compute(self, Q, V, A, F, p_ref, k_v, k_q):
+        """(u (N, nv), Psi (N, n_f)) with world-aligned forces F (N, n_f)."""
+        m, d = self.model, self.data
+        fk, rnea = pin.forwardKinematics, pin.rnea
+        jid = self.jid
+        Hs, Vs, As = self._H, self._V, self._A
+        oMi, vv, av = self.oMi, self.vv, self.av
+        for i in range(self.N):
+            fk(m, d, Q[i], V[i], A[i])
+            Hs[i] = oMi[jid]
+            Vs[i] = vv[jid]
+            As[i] = av[jid]
+        R, t = Hs[..., :3], Hs[..., 3]
+        pl = self.p_loc[None]
+        w, al = Vs[..., 3:], As[..., 3:]
+        vp_l = Vs[..., :3] + np.cross(w, pl)  # point velocity and classical acceleration, joint frame
+        ap_l = As[..., :3] + np.cross(al, pl) + np.cross(w, vp_l)
+        p = np.matmul(R, pl[..., None])[..., 0] + t
+        vp = np.matmul(R, vp_l[..., None])[..., 0]
+        ap = np.matmul(R, ap_l[..., None])[..., 0]
+        psi = ap + k_v * vp + k_q * (p - p_ref[None])
+        f_l = np.matmul(F.reshape(R.shape[:2] + (1, 3)), R)[..., 0, :]  # Rᵀ f
+        phi = self._phi
+        phi[:, jid, :3] = f_l
+        phi[:, jid, 3:] = np.cross(pl, f_l)
+        fv, fext, tau = self.fv, self.fext, self.tau
+        for i in range(self.N):
+            fv[...] = phi[i]
+            tau[i] = rnea(m, d, Q[i], V[i], A[i], fext)
+        return tau.copy(), psi.reshape(self.N, -1)
+
+
 class _StageFunctions:
     """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i over the horizon, with their Jacobians in z_i.
 
@@ -433,6 +546,8 @@ class _StageFunctions:
             self.k_v, self.k_q = float(bg.k_v), float(bg.k_q)
             self.cd = ContactDynamicsStack(robot, self.contacts, N)
             self.cd1 = ContactDynamicsStack(robot, self.contacts, 1)
+            self.cv = _ContactValues(robot, self.contacts, N)
+            self.cv1 = _ContactValues(robot, self.contacts, 1)
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
             self._big = horizon_model(robot.model, N)
@@ -453,6 +568,8 @@ class _StageFunctions:
             u = pin.rnea(self._big, self._big_data, np.ascontiguousarray(Q).reshape(-1),
                          np.ascontiguousarray(V).reshape(-1), np.ascontiguousarray(A).reshape(-1))
             return u.reshape(N, nv).copy(), np.zeros((N, 0))
+        if self.cv.ok:
+            return self.cv.compute(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
         psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
@@ -499,8 +616,11 @@ class _StageFunctions:
         """(33): u = ID(q, v, a_0, f_0) at one state."""
         if not self.nc:
             return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
+        a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
+        if self.cv1.ok:
+            return self.cv1.compute(q[None], v[None], a0, f0, self.p_ref, self.k_v, self.k_q)[0][0]
         cd = self.cd1
-        cd.compute(q[None], v[None], np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None])
+        cd.compute(q[None], v[None], a0, f0)
         return cd.tau[0].copy()
 
 
@@ -768,8 +888,14 @@ class NewtonRiccati:
             Xn[:, :nq] = X[:, :nq] + alpha * dX[:, :nv]
         return Xn
 
+    @staticmethod
+    def _penalty(rho, d0, d, c) -> float:
+        """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints)."""
+        r0, rd, rcn = rho
+        return float(r0 @ np.abs(d0) + np.sum(rd * np.abs(d)) + np.sum(rcn * np.abs(c)))
+
     def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho) -> tuple[float, float]:
-        """(phi_rho(new) - phi_rho(old), h1(new)) with the cost change as sum Δxᵀ ∇J(midpoint)."""
+        """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint)."""
         N = self.N
         rc = self._refs(b.t)
         dtau = rc.dtau
@@ -789,8 +915,8 @@ class NewtonRiccati:
             dJ += float(np.sum((xn[k] - xo[k]) * f.gradient(0.5 * (xo[k] + xn[k]), rc.offT[k])))
         dJ += self._lie_change(rc, self._lie_terms_T, QN0, QN1)
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
-        h1_new = float(np.abs(d0).sum() + np.abs(d).sum() + np.abs(un[:, self.passive]).sum() + np.abs(psi).sum())
-        return dJ + rho * (h1_new - b.h1), h1_new
+        pen_new = self._penalty(rho, d0, d, np.concatenate([un[:, self.passive], psi], axis=1))
+        return dJ + pen_new - self._penalty(rho, b.d0, b.d, b.c), pen_new
 
     def _lie_change(self, rc, terms, Q0, Q1) -> float:
         """Change of the Lie-group configuration terms: exact midpoint form on coordinates, else a difference."""
@@ -804,27 +930,43 @@ class NewtonRiccati:
         return out
 
     # ------------------------------------------------------------------ one SQP iteration
-    def _iterate(self, b: KKTBlocks, st: RiccatiStep, kkt: float, X, A, F, q, v, rho: float):
-        """Line search along the SQP step st. Returns (X, A, F, rho, record); unchanged if rejected."""
+    def _iterate(self, b: KKTBlocks, st: RiccatiStep, kkt: float, X, A, F, q, v, rho):
+        """Line search along the SQP step st. Returns (X, A, F, rho, record); unchanged if rejected.
+
+        ``rho``: the per-row penalties (initial state (nx,), defects (N, nx), stage rows
+        (N, nr)), or None at the first iteration of a solve or update.
+        """
         s = self.settings
         nv = self.nv
-        ymax = max(float(np.abs(st.lam).max(initial=0.0)), float(np.abs(st.nu).max(initial=0.0)))
-        rho = max(rho, s.rho_factor * ymax + s.rho_min)
-        h1 = b.h1
-        merit = b.cost + rho * h1
+        fac, lo = s.rho_factor, s.rho_min
+        new = (fac * np.abs(st.lam[0]) + lo, fac * np.abs(st.lam[1:]) + lo, fac * np.abs(st.nu) + lo)
+        grew = rho is None or any(bool(np.any(n > r)) for r, n in zip(rho, new))
+        rho = new if rho is None else tuple(np.maximum(r, n) for r, n in zip(rho, new))
+        pen = self._penalty(rho, b.d0, b.d, b.c)
+        merit = b.cost + pen
+        rmax = max(float(r.max(initial=0.0)) for r in rho)
         N = self.N
         gdz = b.dtau * float(np.sum(b.g * np.concatenate([st.dX[:N], st.dW], axis=1))) + float(b.gT @ st.dX[N])
-        D = gdz - rho * h1
+        D = gdz - pen
         alpha = 1.0
+        if math.isfinite(D) and -D <= _TINY * (1.0 + abs(merit)):
+            # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an
+            # O(1) cost): the merit cannot judge the step, take it whole (as Ipopt's tiny-step rule)
+            Xn = self._retract(X, st.dX, 1.0)
+            An, Fn = A + st.dW[:, :nv], F + st.dW[:, nv:]
+            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho)
+            return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
+                                                    rho_increased=grew)
         if D < 0.0 and math.isfinite(D):
             for _ in range(s.max_backtracks):
                 Xn = self._retract(X, st.dX, alpha)
                 An, Fn = A + alpha * st.dW[:, :nv], F + alpha * st.dW[:, nv:]
                 dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
-                    return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rho, alpha, True)
+                    return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,
+                                                            rho_increased=grew)
                 alpha *= s.backtrack
-        return X, A, F, rho, IterationRecord(kkt, merit, merit, rho, 0.0, False)
+        return X, A, F, rho, IterationRecord(kkt, merit, merit, rmax, 0.0, False, rho_increased=grew)
 
     def step(self, b: KKTBlocks) -> tuple[RiccatiStep, dict]:
         """The SQP step (compiled condensation and Riccati recursion) and the KKT error's blocks at b.
@@ -884,7 +1026,7 @@ class NewtonRiccati:
                 raise ValueError(f"U0 has shape {U0.shape}; expected the packed (X, A, F) of this solver ({size},)")
             X, A, F = (x.copy() for x in self._unpack3(U0))
         self.history = []
-        rho = 0.0
+        rho = None
         it = 0
         msg = ""
         while True:
@@ -951,10 +1093,10 @@ class NewtonRiccati:
             return
         idx = np.arange(N + 1) + delta
         model = self.model if self.lie else None
-        self.X = _interp_rows(self.X, np.clip(idx, 0.0, N), model, self.nq)
-        self.A = _interp_rows(self.A, np.clip(idx[:N], 0.0, N - 1))
-        if self.nf:
-            self.F = _interp_rows(self.F, np.clip(idx[:N], 0.0, N - 1))
+        self.X = _interp_rows(self.X, np.minimum(idx, N), model, self.nq)
+        W = np.concatenate([self.A, self.F], axis=1)
+        W = _interp_rows(W, np.minimum(idx[:N], N - 1))
+        self.A, self.F = W[:, :self.nv], W[:, self.nv:]
 
     def update(self, t: float, q, v) -> np.ndarray:
         """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33)."""
@@ -963,7 +1105,7 @@ class NewtonRiccati:
         self.shift(t)
         X, A, F = self.X, self.A, self.F
         self.history = []
-        rho = 0.0
+        rho = None
         kkt0 = None
         comps0 = None
         failed = False
@@ -994,6 +1136,70 @@ class NewtonRiccati:
         self.u = self.control(q, v)
         return self.u
 
+    def contact_error(self, q) -> np.ndarray:
+        """The original contact constraint psi(q) (10) at a configuration: (n_f,), world-aligned."""
+        if self.stages.p_ref is None:
+            raise ValueError("the contact targets are not fixed yet (init fixes them)")
+        pl = contact_placements(self.robot, self.problem.contacts, np.asarray(q, dtype=float))
+        return np.concatenate([M.translation - p for M, p in zip(pl, self.stages.p_ref)])
+
+    def stage_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
+        """Median time (s) of the Pinocchio calls one stage of :meth:`linearize` makes, at (q, v, a, f).
+
+        The floor of issue 6 is N times this. The calls: with contacts
+        ``forwardKinematics`` and ``computeRNEADerivatives`` with fext (the stage of
+        :class:`ContactDynamicsStack`), else ``computeRNEADerivatives``; on a Lie
+        group ``integrate``, ``dIntegrate``, ``difference``, ``dDifference`` of the
+        dynamics (32) and, per configuration cost term, ``tangentMap`` or
+        ``dDifference``. The line search's evaluations and the compiled algebra
+        are what the floor leaves out.
+        """
+        import time
+        m, d = self.model, self.robot.create_data()
+        q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
+        fext = pin.StdVec_Force()
+        for _ in range(m.njoints):
+            fext.append(pin.Force.Zero())
+        if self.nf:
+            for c in self.problem.contacts:
+                fext[c.joint_id] = pin.Force(np.r_[np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3),
+                                                   np.zeros(3)])
+        dv = 0.01 * v
+        q1 = pin.integrate(m, q, dv)
+        ref = pin.neutral(m)
+        lie = self.lie
+        nterms = len(self._lie_terms)
+        coords = [tm.mode == "coordinates" for tm in self._lie_terms]
+        contacts = bool(self.nf)
+
+        def stage():
+            if contacts:
+                pin.forwardKinematics(m, d, q)
+                pin.computeRNEADerivatives(m, d, q, v, a, fext)
+            else:
+                pin.computeRNEADerivatives(m, d, q, v, a)
+            if lie:
+                qn = pin.integrate(m, q, dv)
+                pin.dIntegrate(m, q, dv)
+                pin.difference(m, q1, qn)
+                pin.dDifference(m, q1, qn, pin.ARG1)
+                for j in range(nterms):
+                    if coords[j]:
+                        pin.tangentMap(m, q)
+                    else:
+                        pin.dDifference(m, ref, q, pin.ARG1)
+
+        for _ in range(20):
+            stage()
+        clock = time.perf_counter
+        best = []
+        for _ in range(5):
+            t0 = clock()
+            for _ in range(repeats):
+                stage()
+            best.append((clock() - t0) / repeats)
+        return float(np.median(best))
+
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""
         return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],
@@ -1010,6 +1216,7 @@ def _interp_rows(Y: np.ndarray, idx: np.ndarray, model=None, nq: int = 0) -> np.
     w = (idx - lo)[:, None]
     out = (1.0 - w) * Y[lo] + w * Y[hi]
     if model is not None:
-        for j in range(len(idx)):
-            out[j, :nq] = pin.interpolate(model, Y[lo[j], :nq], Y[hi[j], :nq], float(w[j, 0]))
+        interp = pin.interpolate
+        for j, (a, b, wj) in enumerate(zip(lo.tolist(), hi.tolist(), w[:, 0].tolist())):
+            out[j, :nq] = interp(model, Y[a, :nq], Y[b, :nq], wj) if a != b and wj > 0.0 else Y[a, :nq]
     return out

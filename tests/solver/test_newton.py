@@ -8,7 +8,15 @@ import scipy.linalg
 from idmpc import planar_arm
 from idmpc.closedloop import PinocchioPlant, simulate
 from idmpc.formulation import InverseDynamicsFormulation
-from idmpc.problem import Baumgarte, Cost, Horizon, PointContact, Problem, SurfaceContact, quadratic_problem
+from idmpc.problem import (
+    Baumgarte,
+    Cost,
+    Horizon,
+    PointContact,
+    Problem,
+    SurfaceContact,
+    quadratic_problem,
+)
 from idmpc.solver import CGMRES
 from idmpc.solver.newton import (
     NewtonRiccati,
@@ -218,7 +226,7 @@ def test_riccati_step_equals_dense_kkt_solve(case, rng):
     cd = condense(b.H, b.g, b.Cx, b.Cw, b.c)
     K, rhs, _nX, nz = _dense_kkt(b, s.N, s.nv, s.nf)
     sol = np.linalg.solve(K, rhs)
-    ref_r, ref_comps = kkt_residual(b, cd)
+    _r, ref_comps = kkt_residual(b, cd)
     fast, comps = s.step(b)
     for st in (riccati_step(b, cd), fast):
         dz = np.concatenate([st.dX.ravel(), st.dW.ravel()])
@@ -320,7 +328,7 @@ def test_closed_loop_swingup_start():
 
 def test_line_search_values_equal_the_derivative_stack(rng):
     """The derivative-free evaluation of u and Psi (views of Pinocchio's storage) equals the stack's."""
-    s, X, A, F, q, v, t = _iterate_of("coordinates", rng, N=4)
+    s, X, A, F, *_ = _iterate_of("coordinates", rng, N=4)
     st = s.stages
     assert st.cv.ok
     Q, V = X[:4, :s.nq], X[:4, s.nq:]

@@ -9,5 +9,18 @@ from .contacts import Baumgarte, PointContact, SurfaceContact
 from .costs import Cost, CostTerm, Weight, vectorized
 from .problem import Horizon, Problem, quadratic_problem
 
-__all__ = ["PointContact", "SurfaceContact", "Baumgarte", "Cost", "CostTerm", "Weight", "EqualityConstraint", "LinearEqualityConstraint",
-           "TorqueEqualityConstraint", "Horizon", "Problem", "quadratic_problem", "vectorized"]
+__all__ = [
+           "Baumgarte",
+           "Cost",
+           "CostTerm",
+           "EqualityConstraint",
+           "Horizon",
+           "LinearEqualityConstraint",
+           "PointContact",
+           "Problem",
+           "SurfaceContact",
+           "TorqueEqualityConstraint",
+           "Weight",
+           "quadratic_problem",
+           "vectorized",
+]

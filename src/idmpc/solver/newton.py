@@ -88,13 +88,14 @@ generally not x̂: the Newton step embeds the new measurement (initial-value emb
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 
-from ..formulation.contact_kinematics import JJ, AQ, AV, VQ, ContactDynamicsStack
+from ..formulation.contact_kinematics import AQ, AV, JJ, VQ, ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
@@ -434,7 +435,7 @@ def _vector_view(vectors, n: int):
         first = vectors(0)
         addr = [vectors(j).ctypes.data for j in range(n)]
         step = addr[1] - addr[0] if n > 1 else first.nbytes
-        if any(b - a != step for a, b in zip(addr, addr[1:])):
+        if any(b - a != step for a, b in itertools.pairwise(addr)):
             return None
         if first.ndim == 1:
             return as_strided(first, shape=(n, first.shape[0]), strides=(step, first.strides[0]))

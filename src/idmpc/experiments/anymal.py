@@ -44,7 +44,7 @@ from ..argtypes import HelpFormatter as _Formatter
 from ..argtypes import positive_float as _positive_float
 from ..argtypes import positive_int as _positive_int
 from ..closedloop import ClosedLoopError, simulate
-from ..problem import Cost, Horizon, Problem
+from ..problem import Cost, Horizon, Problem, vectorized
 from ..problem.contacts import (
     Baumgarte,
     PointContact,
@@ -57,6 +57,8 @@ from .common import machine_line, timing_stats_ms, write_json
 log = logging.getLogger(__name__)
 
 WEIGHTS = ("default", "paper")
+#: the closed-loop controllers: the paper's C/GMRES, or the Gauss-Newton/Riccati real-time iteration (issue 6)
+CONTROLLERS = ("cgmres", "newton")
 #: base position weights of the default, times the paper's Q_q,base[:3] = (1, 1, 10)
 DEFAULT_BASE_POSITION_SCALE = 100.0
 WEIGHTS_REASON = (
@@ -95,10 +97,18 @@ class AnymalSettings:
     #: into MuJoCo's soft floor, k_q psi then asks for a constant upward foot acceleration, which the plant
     #: realises as extra leg thrust, and the base rises (measured: 1.5 cm/s).
     settle: float = 0.5
+    #: "cgmres" (the paper's) or "newton" (Gauss-Newton/Riccati, ``newton_iterations`` per update)
+    controller: str = "cgmres"
+    newton_iterations: int = 1
 
     def __post_init__(self):
         if self.weights not in WEIGHTS:
             raise ValueError(f"weights must be one of {WEIGHTS}, got {self.weights!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        v = self.newton_iterations
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"newton_iterations must be an integer >= 1, got {v!r}")
         for name in ("N", "kmax"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -143,17 +153,27 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     Qq, Qv, Qa, Qu, Qf = paper_weights()
     base = np.asarray(q0[:3], dtype=float).copy()
 
-    def q_ref(t, s=settings, base=base):
-        th = s.yaw_ref(t)
-        q = np.empty(19)
-        q[:3] = base
-        q[3:7] = [0.0, 0.0, math.sin(th / 2.0), math.cos(th / 2.0)]
-        q[7:] = STANDING_JOINTS
+    def yaw(t, s=settings):
+        """theta_ref (42) and its rate (43) at the times t (K,)."""
+        on = (t >= s.t1) & (t <= s.t1 + s.t2)
+        ph = 2.0 * math.pi * (t - s.t1) / s.period
+        w = 2.0 * math.pi / s.period
+        return np.where(on, s.y_ref * np.sin(ph), 0.0), np.where(on, s.y_ref * w * np.cos(ph), 0.0)
+
+    @vectorized
+    def q_ref(t, base=base):
+        th = yaw(t)[0]
+        q = np.empty((len(t), 19))
+        q[:, :3] = base
+        q[:, 3:5] = 0.0
+        q[:, 5], q[:, 6] = np.sin(th / 2.0), np.cos(th / 2.0)
+        q[:, 7:] = STANDING_JOINTS
         return q
 
-    def v_ref(t, s=settings):
-        v = np.zeros(18)
-        v[5] = s.yaw_rate_ref(t)
+    @vectorized
+    def v_ref(t):
+        v = np.zeros((len(t), 18))
+        v[:, 5] = yaw(t)[1]
         return v
 
     if settings.weights == "paper":
@@ -175,12 +195,22 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
 
 
 def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
-    """Robot, problem, formulation and C/GMRES controller for the initial configuration q0."""
+    """Robot, problem, formulation and controller (C/GMRES or Newton) for the initial configuration q0.
+
+    With ``controller="newton"`` the formulation is still built, its contact targets
+    fixed at q0 as the solver's: it serves the diagnostics (psi of (10)).
+    """
     from ..formulation import InverseDynamicsFormulation
     from ..solver import CGMRES, CGMRESSettings
     robot = anymal() if robot is None else robot
     problem, refs = build_problem(settings, robot, q0)
     formulation = InverseDynamicsFormulation(problem)
+    if settings.controller == "newton":
+        from ..solver.newton import NewtonRiccati, NewtonSettings
+        formulation.set_contact_targets(q0)
+        controller = NewtonRiccati(problem, NewtonSettings(sampling_period=settings.sampling_period,
+                                                           max_iter_per_update=settings.newton_iterations))
+        return robot, problem, formulation, controller, refs
     controller = CGMRES(formulation, CGMRESSettings(
         kmax=settings.kmax, h=settings.h, sampling_period=settings.sampling_period,
         init_tol=settings.init_tol, record_components=True))
@@ -258,10 +288,11 @@ class _ContactWatch:
 def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
     """Time (s) of one stage's Pinocchio calls of the residual, and of one whole residual evaluation.
 
-    The stage's calls, as the residual makes them (formulation/contact_kinematics.py and the
-    Lie-group rollout and costates of formulation/inverse_dynamics.py): forwardKinematics (the
+    The stage's calls, as the residual makes them (formulation/_id_kernels.py, or the numpy path of
+    formulation/contact_kinematics.py and formulation/inverse_dynamics.py): forwardKinematics (the
     contact bodies' rotations for the world-aligned forces), computeRNEADerivatives with fext,
-    the integrate of the rollout (32) and the one dDifference of the costates (24)-(25).
+    the integrate of the rollout (32) and the one dDifference of the costates (24)-(25); their
+    arguments prepared outside the timed loop, as the residual prepares them (v_i dtau in one kernel).
     """
     robot = formulation.robot
     m, d = robot.model, robot.create_data()
@@ -271,13 +302,14 @@ def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
         fext.append(pin.Force.Zero())
     for j in cd.joints:
         fext[j] = pin.Force(np.array([0.0, 0.0, 50.0, 0.0, 0.0, 0.0]))
-    q1 = pin.integrate(m, q, v * 0.01)
+    vd = v * 0.01
+    q1 = pin.integrate(m, q, vd)
     clock = time.perf_counter
 
     def stage():
         pin.forwardKinematics(m, d, q)
         pin.computeRNEADerivatives(m, d, q, v, a, fext)
-        pin.integrate(m, q, v * 0.01)
+        pin.integrate(m, q, vd)
         pin.dDifference(m, q, q1, pin.ARG1)
 
     for _ in range(20):
@@ -332,10 +364,19 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
                                              "final": float(a[-1])} if a.size else None
     hz = float(np.max(np.abs(z - z_ref))) if n else float("nan")
     stats = timing_stats_ms(run.update_time)
-    floor_ms = (settings.kmax + 3) * settings.N * timing["stage_pinocchio_s"] * 1e3
-    targets = {"max_base_height_error": 0.03, "yaw_amplitude_ratio": [0.8, 1.2], "yaw_tracking_rms": 0.03,
-               "max_foot_slip": 0.02}
-    met = (failure is None and not fell and hz <= 0.03 and 0.8 <= ratio <= 1.2 and rms <= 0.03 and slip <= 0.02
+    newton = settings.controller == "newton"
+    # the floor: (kmax + 3) N t(stage) for C/GMRES (issue 4), N t(stage) per Gauss-Newton iteration (issue 6)
+    evals = settings.newton_iterations if newton else settings.kmax + 3
+    floor_ms = evals * settings.N * timing["stage_pinocchio_s"] * 1e3
+    if newton:  # issue 6's closed-loop targets are tighter
+        targets = {"max_base_height_error": 0.02, "yaw_amplitude_ratio": [0.9, 1.1], "yaw_tracking_rms": 0.02,
+                   "max_foot_slip": 0.02}
+    else:
+        targets = {"max_base_height_error": 0.03, "yaw_amplitude_ratio": [0.8, 1.2], "yaw_tracking_rms": 0.03,
+                   "max_foot_slip": 0.02}
+    lo, hi = targets["yaw_amplitude_ratio"]
+    met = (failure is None and not fell and hz <= targets["max_base_height_error"] and lo <= ratio <= hi
+           and rms <= targets["yaw_tracking_rms"] and slip <= targets["max_foot_slip"]
            and n > 0 and abs(t[-1] + settings.sampling_period - settings.duration) < 1e-6)
     return {
         "success": bool(met),
@@ -355,9 +396,11 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
         "optimality_error": comps,
         "update_time_ms": stats,
         "timing": {"stage_pinocchio_us": timing["stage_pinocchio_s"] * 1e6,
-                   "residual_ms": timing["residual_s"] * 1e3,
+                   "residual_ms": timing["residual_s"] * 1e3 if timing.get("residual_s") is not None else None,
                    "residual_floor_ms": settings.N * timing["stage_pinocchio_s"] * 1e3,
                    "update_floor_ms": floor_ms,
+                   "floor": (f"{evals} x N x t(stage)" + (" (Gauss-Newton iterations per update)" if newton
+                                                          else " (kmax + 3 residual evaluations)")),
                    "median_update_over_floor": (stats["median"] / floor_ms) if stats["median"] else None,
                    "paper_update_ms": 83.0},
         "targets": targets,
@@ -386,7 +429,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     out_dir.mkdir(parents=True, exist_ok=True)
     robot = anymal()
     plant = anymal_plant(robot)
-    tag = f"anymal_{settings.weights}"
+    tag = f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
     q0, v0 = initial_state(plant, robot, settings.settle)
     robot, problem, formulation, controller, refs = build(settings, q0, robot)
     frames = {}
@@ -424,9 +467,13 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
                   u_applied=np.zeros((0, robot.nv)), optimality_error=z, update_time=z, meta=meta)
     # one stage's Pinocchio calls and one residual, timed in the same process after the run
     qs, vs = (run.q[-1], run.v[-1]) if len(run) else (q0, v0)
-    U = controller.U.reshape(formulation.N, formulation.nx)
-    timing = stage_pinocchio_time(formulation, qs, vs, np.ascontiguousarray(U[0, :robot.nv]),
-                                  U[:, robot.nv:robot.nv + formulation.nf].copy())
+    if settings.controller == "newton":
+        timing = {"stage_pinocchio_s": controller.stage_call_time(qs, vs, controller.A[0], controller.F[0]),
+                  "residual_s": None}
+    else:
+        U = controller.U.reshape(formulation.N, formulation.nx)
+        timing = stage_pinocchio_time(formulation, qs, vs, np.ascontiguousarray(U[0, :robot.nv]),
+                                      U[:, robot.nv:robot.nv + formulation.nf].copy())
     if len(run):
         psi = np.array([np.linalg.norm(formulation.contact_error(qk)) for qk in run.q])
         run.extra["contact_error"] = psi
@@ -465,6 +512,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon discretisation steps")
     p.add_argument("--kmax", type=_positive_int, default=d.kmax, help="GMRES iterations per update")
+    p.add_argument("--controller", choices=CONTROLLERS, default=d.controller,
+                   help="C/GMRES (the paper's) or the Gauss-Newton/Riccati real-time iteration on the same "
+                        "inverse-dynamics problem")
+    p.add_argument("--newton-iterations", type=_positive_int, default=d.newton_iterations,
+                   help="Gauss-Newton iterations per update (--controller newton)")
     p.add_argument("--weights", choices=WEIGHTS, default=d.weights,
                    help="cost weights: 'paper' = (44) and Table 3; 'default' = the same on deviations from "
                         "gravity compensation, base position weights x100 (the paper's let the base sink)")
@@ -488,7 +540,10 @@ def run(args, on_step=None) -> int:
                                   Tf=getattr(args, "Tf", AnymalSettings.Tf),
                                   alpha=getattr(args, "alpha", AnymalSettings.alpha),
                                   k_v=getattr(args, "kv", AnymalSettings.k_v),
-                                  k_q=getattr(args, "kq", AnymalSettings.k_q))
+                                  k_q=getattr(args, "kq", AnymalSettings.k_q),
+                                  controller=getattr(args, "controller", AnymalSettings.controller),
+                                  newton_iterations=getattr(args, "newton_iterations",
+                                                            AnymalSettings.newton_iterations))
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2

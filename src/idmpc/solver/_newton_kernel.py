@@ -81,12 +81,16 @@ def _cholesky_solve(A, B):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E):  # pragma: no cover - compiled
+def sqp_kernel(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv,
+               dX, dW, lam, nu, E):  # pragma: no cover - compiled
     """Fill the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E (N, nw).
 
-    Returns the squared norm of E (the KKT error's stationarity block).
+    The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
+    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``), so that the condensed
+    Hessian is formed from G = Ju T: Hc = Tᵀ blkdiag(Dxx, Dww) T + Gᵀ Wu G. Returns the
+    squared norm of E (the KKT error's stationarity block).
     """
-    N, nz = H.shape[0], H.shape[1]
+    N, nz = Ju.shape[0], Ju.shape[2]
     nx = 2 * nv
     nw = nz - nx
     nr = Cx.shape[1]
@@ -115,21 +119,37 @@ def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E
             Kc = np.zeros((nw, nx))
             kc = np.zeros(nw)
         Zs[i], Kcs[i], kcs[i] = Z, Kc, kc
-        Hi = H[i]
-        Hxx = np.ascontiguousarray(Hi[:nx, :nx])
-        Hwx = np.ascontiguousarray(Hi[nx:, :nx])
-        Hww = np.ascontiguousarray(Hi[nx:, nx:])
+        Jux = np.ascontiguousarray(Ju[i, :, :nx])
+        Juw = np.ascontiguousarray(Ju[i, :, nx:])
         gx = g[i, :nx]
         gw = g[i, nx:]
-        HwwKc = Hww @ Kc
-        M = Hwx + HwwKc  # (nw, nx): rows of H T for w, x-columns
-        Hxxc = Hxx + Hwx.T @ Kc + Kc.T @ M
+        Gx = Jux + Juw @ Kc  # G = Ju T
+        Gs = Juw @ Z
+        r = Juw @ kc
+        if diag_u:
+            WGx = Gx * wu[:, None]
+            WGs = Gs * wu[:, None]
+            Wr = r * wu
+        else:
+            WGx = Wu @ Gx
+            WGs = Wu @ Gs
+            Wr = Wu @ r
+        if diag_w:
+            DKc = Kc * dww[:, None]
+            DZ = Z * dww[:, None]
+            Dkc = kc * dww
+        else:
+            DKc = Dww @ Kc
+            DZ = Dww @ Z
+            Dkc = Dww @ kc
+        Zt = np.ascontiguousarray(Z.T)
+        Hxxc = Dxx[i] + np.ascontiguousarray(Kc.T) @ DKc + np.ascontiguousarray(Gx.T) @ WGx
         Hxxs[i] = 0.5 * (Hxxc + Hxxc.T)
-        Hsxs[i] = Z.T @ M
-        Hsss[i] = Z.T @ (Hww @ Z)
-        gwo = gw + Hww @ kc
-        gxs[i] = gx + Hwx.T @ kc + Kc.T @ gwo
-        gss[i] = Z.T @ gwo
+        Hsxs[i] = Zt @ DKc + np.ascontiguousarray(Gs.T) @ WGx
+        Hsss[i] = Zt @ DZ + np.ascontiguousarray(Gs.T) @ WGs
+        gwo = gw + Dkc + np.ascontiguousarray(Juw.T) @ Wr
+        gxs[i] = gx + np.ascontiguousarray(Jux.T) @ Wr + np.ascontiguousarray(Kc.T) @ gwo
+        gss[i] = Zt @ gwo
         Ap = Ax[i].copy()
         for r in range(nv):
             for cc in range(nx):
@@ -187,7 +207,17 @@ def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E
     for i in range(N):
         dz[:nx] = dX[i]
         dz[nx:] = dW[i]
-        e = np.ascontiguousarray(H[i, nx:, :]) @ dz + g[i, nx:]
+        r = np.ascontiguousarray(Ju[i]) @ dz
+        if diag_u:
+            r = r * wu
+        else:
+            r = Wu @ r
+        dw = dW[i].copy()
+        if diag_w:
+            dw = dw * dww
+        else:
+            dw = Dww @ dw
+        e = dw + np.ascontiguousarray(Ju[i, :, nx:].T) @ r + g[i, nx:]  # H_w dz + g_w
         for r in range(nv):
             e[r] += lam[i + 1, nv + r]
         if nr > 0:
@@ -209,3 +239,117 @@ def sqp_kernel(H, g, HT, gT, Ax, Cx, c, d0, d, Qf, R, dt, nv, dX, dW, lam, nu, E
             hx += np.ascontiguousarray(Cx[i].T) @ (Pnus[i] @ e)
         lk = dt * hx + np.ascontiguousarray(Ax[i].T) @ lk
     return sq
+
+
+@njit(cache=True)
+def _cross_rows(x, M, out, sign):  # pragma: no cover - compiled
+    """out += sign [x]x M for a 3-vector x and a (3, n) M."""
+    n = M.shape[1]
+    for k in range(n):
+        m0, m1, m2 = M[0, k], M[1, k], M[2, k]
+        out[0, k] += sign * (x[1] * m2 - x[2] * m1)
+        out[1, k] += sign * (x[2] * m0 - x[0] * m2)
+        out[2, k] += sign * (x[0] * m1 - x[1] * m0)
+
+
+@njit(cache=True)
+def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju, Jpsi, psi):  # pragma: no cover
+    """Ju = dID/d(q, v, a, f) with world-aligned forces and Baumgarte's Psi (20) with its Jacobian.
+
+    ``mats`` (N, nc, 4, 6, nv): the world kinematic derivatives of the contact bodies
+    (d ov/dq, d oa/dq, d oa/dv, J; formulation/contact_kinematics.py). For a point p with
+    ``ov = (u, w)``, ``oa = (au, aw)``: J_p = J_lin - [p]x J_ang,
+    dv_p/dq = Vq_lin - [p]x Vq_ang + [w]x J_p,
+    da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
+    da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p; dID/dq gains -sum_c J_pᵀ [f_c]x J_ang
+    (RNEA's derivatives hold fext fixed in the joint frames).
+    """
+    N, nc = mats.shape[0], mats.shape[1]
+    nv = mats.shape[4]
+    Jp = np.empty((3, nv))
+    dvq = np.empty((3, nv))
+    daq = np.empty((3, nv))
+    dav = np.empty((3, nv))
+    fJ = np.empty((3, nv))
+    for i in range(N):
+        for a in range(nv):
+            for b in range(nv):
+                Ju[i, a, b] = dq[i, a, b]
+                Ju[i, a, nv + b] = dv[i, a, b]
+                Ju[i, a, 2 * nv + b] = M[i, a, b]
+        for c in range(nc):
+            J = mats[i, c, 3]
+            Vq = mats[i, c, 0]
+            Aq = mats[i, c, 1]
+            Av = mats[i, c, 2]
+            Jang = J[3:]
+            for r in range(3):
+                for k in range(nv):
+                    Jp[r, k] = J[r, k]
+                    dvq[r, k] = Vq[r, k]
+                    daq[r, k] = Aq[r, k]
+                    dav[r, k] = Av[r, k]
+                    fJ[r, k] = 0.0
+            pc, wc, awc, vpc = p[i, c], w[i, c], aw[i, c], vp[i, c]
+            _cross_rows(pc, Jang, Jp, -1.0)
+            _cross_rows(pc, Vq[3:], dvq, -1.0)
+            _cross_rows(wc, Jp, dvq, 1.0)
+            _cross_rows(pc, Aq[3:], daq, -1.0)
+            _cross_rows(awc, Jp, daq, 1.0)
+            _cross_rows(vpc, Vq[3:], daq, -1.0)
+            _cross_rows(wc, dvq, daq, 1.0)
+            _cross_rows(pc, Av[3:], dav, -1.0)
+            _cross_rows(vpc, Jang, dav, -1.0)
+            _cross_rows(wc, Jp, dav, 1.0)
+            fc = F[i, 3 * c:3 * c + 3]
+            _cross_rows(fc, Jang, fJ, 1.0)
+            for r in range(3):
+                row = 3 * c + r
+                psi[i, row] = ap[i, c, r] + k_v * vpc[r] + k_q * (pc[r] - p_ref[c, r])
+                for k in range(nv):
+                    Jpsi[i, row, k] = daq[r, k] + k_v * dvq[r, k] + k_q * Jp[r, k]
+                    Jpsi[i, row, nv + k] = dav[r, k] + k_v * Jp[r, k]
+                    Jpsi[i, row, 2 * nv + k] = Jp[r, k]
+                    Ju[i, k, 3 * nv + row] = -Jp[r, k]
+            for a in range(nv):  # -J_pᵀ [f]x J_ang
+                for b in range(nv):
+                    Ju[i, a, b] -= Jp[0, a] * fJ[0, b] + Jp[1, a] * fJ[1, b] + Jp[2, a] * fJ[2, b]
+
+
+@njit(cache=True)
+def point_values(H, Vl, Al, F, p_loc, p_ref, k_v, k_q, jid, psi, phi):  # pragma: no cover - compiled
+    """Psi (20) of point contacts and the joint-local forces of world-aligned F, from joint-frame kinematics.
+
+    H (N, nc, 3, 4) = [R | t] of the contact joints, Vl, Al (N, nc, 6) their local spatial
+    velocity and acceleration (linear; angular); in the joint frame the point p_l has velocity
+    v_l + w x p_l and classical acceleration a_l + dw x p_l + w x (v_l + w x p_l); rotated to the
+    world. phi[i, jid[c]] = (Rᵀ f_c, p_l x Rᵀ f_c).
+    """
+    N, nc = H.shape[0], H.shape[1]
+    for i in range(N):
+        for c in range(nc):
+            R = H[i, c]
+            pl = p_loc[c]
+            v, w = Vl[i, c, :3], Vl[i, c, 3:]
+            a, dw = Al[i, c, :3], Al[i, c, 3:]
+            vp = np.empty(3)
+            ap = np.empty(3)
+            vp[0] = v[0] + w[1] * pl[2] - w[2] * pl[1]
+            vp[1] = v[1] + w[2] * pl[0] - w[0] * pl[2]
+            vp[2] = v[2] + w[0] * pl[1] - w[1] * pl[0]
+            ap[0] = a[0] + dw[1] * pl[2] - dw[2] * pl[1] + w[1] * vp[2] - w[2] * vp[1]
+            ap[1] = a[1] + dw[2] * pl[0] - dw[0] * pl[2] + w[2] * vp[0] - w[0] * vp[2]
+            ap[2] = a[2] + dw[0] * pl[1] - dw[1] * pl[0] + w[0] * vp[1] - w[1] * vp[0]
+            f = F[i, 3 * c:3 * c + 3]
+            fl = np.empty(3)
+            for r in range(3):
+                pw = R[r, 3] + R[r, 0] * pl[0] + R[r, 1] * pl[1] + R[r, 2] * pl[2]
+                vw = R[r, 0] * vp[0] + R[r, 1] * vp[1] + R[r, 2] * vp[2]
+                aw = R[r, 0] * ap[0] + R[r, 1] * ap[1] + R[r, 2] * ap[2]
+                psi[i, 3 * c + r] = aw + k_v * vw + k_q * (pw - p_ref[c, r])
+                fl[r] = R[0, r] * f[0] + R[1, r] * f[1] + R[2, r] * f[2]
+            j = jid[c]
+            phi[i, j, 0], phi[i, j, 1], phi[i, j, 2] = fl[0], fl[1], fl[2]
+            phi[i, j, 3] = pl[1] * fl[2] - pl[2] * fl[1]
+            phi[i, j, 4] = pl[2] * fl[0] - pl[0] * fl[2]
+            phi[i, j, 5] = pl[0] * fl[1] - pl[1] * fl[0]

@@ -95,7 +95,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from ..formulation.contact_kinematics import AQ, AV, JJ, VQ, ContactDynamicsStack
+from ..formulation.contact_kinematics import ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
@@ -199,7 +199,8 @@ class KKTBlocks:
     """The linearisation at an iterate. Stage variables z_i = (dq_i, dv_i, da_i, df_i) (tangent).
 
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
-    stage cost is dtau L); ``HT``, ``gT``: those of phi in x_N. ``Cx``, ``Cw``,
+    stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
+    (formed only on request, :attr:`H`); ``HT``, ``gT``: those of phi in x_N. ``Cx``, ``Cw``,
     ``c``: the stage constraints [S̄ᵀ u_i; Psi_i] and their Jacobians in x and
     w = (a, f). ``Ax``: the dynamics' Jacobian in x_i (the a-columns are dtau on
     the v rows: B = dtau B̃). ``d0 = x̂ ⊖ x_0`` and ``d[i]``, with
@@ -209,7 +210,9 @@ class KKTBlocks:
 
     t: float
     dtau: float
-    H: np.ndarray  # (N, nz, nz)
+    Dxx: np.ndarray  # (N, nx, nx)
+    Dww: np.ndarray  # (nw, nw)
+    Wu: np.ndarray  # (nv, nv)
     g: np.ndarray  # (N, nz)
     HT: np.ndarray  # (nx, nx)
     gT: np.ndarray  # (nx,)
@@ -222,6 +225,17 @@ class KKTBlocks:
     Ju: np.ndarray  # (N, nv, nz)
     u: np.ndarray  # (N, nv)
     cost: float
+
+    @property
+    def H(self) -> np.ndarray:
+        """(N, nz, nz): the stage Hessians blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i."""
+        N, nx = self.Dxx.shape[:2]
+        nz = self.Ju.shape[2]
+        H = np.matmul(np.swapaxes(self.Ju, 1, 2), np.matmul(self.Wu, self.Ju))
+        H[:, :nx, :nx] += self.Dxx
+        H[:, nx:, nx:] += self.Dww
+        assert H.shape == (N, nz, nz)
+        return H
 
     @property
     def h1(self) -> float:
@@ -411,15 +425,6 @@ class _References:
     offT: dict = field(default_factory=dict)
 
 
-def _skew(x: np.ndarray) -> np.ndarray:
-    """[x]x for a stack of 3-vectors (..., 3) -> (..., 3, 3)."""
-    S = np.zeros(x.shape + (3,))
-    S[..., 0, 1], S[..., 0, 2] = -x[..., 2], x[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = x[..., 2], -x[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -x[..., 1], x[..., 0]
-    return S
-
-
 #: relative size of a predicted merit decrease below which the line search cannot judge a step
 _TINY = 1e-14
 
@@ -450,7 +455,7 @@ class _ContactValues:
     Per stage ``forwardKinematics(q, v, a)`` and ``rnea(q, v, a, fext)`` with numpy
     views of ``data.oMi``, ``data.v``, ``data.a`` and of the fext vector; the contact
     points' position, velocity and classical acceleration and the joint-local forces
-    for all stages in whole-horizon numpy between the two loops. ``ok`` is False if
+    for all stages in one compiled call between the two loops (``point_values``). ``ok`` is False if
     Pinocchio's storage cannot be viewed (then the derivative stack is used).
     """
 
@@ -501,24 +506,15 @@ class _ContactValues:
             Hs[i] = oMi[jid]
             Vs[i] = vv[jid]
             As[i] = av[jid]
-        R, t = Hs[..., :3], Hs[..., 3]
-        pl = self.p_loc[None]
-        w, al = Vs[..., 3:], As[..., 3:]
-        vp_l = Vs[..., :3] + np.cross(w, pl)  # point velocity and classical acceleration, joint frame
-        ap_l = As[..., :3] + np.cross(al, pl) + np.cross(w, vp_l)
-        p = np.matmul(R, pl[..., None])[..., 0] + t
-        vp = np.matmul(R, vp_l[..., None])[..., 0]
-        ap = np.matmul(R, ap_l[..., None])[..., 0]
-        psi = ap + k_v * vp + k_q * (p - p_ref[None])
-        f_l = np.matmul(F.reshape(R.shape[:2] + (1, 3)), R)[..., 0, :]  # Rᵀ f
+        from ._newton_kernel import point_values
+        psi = np.empty((self.N, 3 * len(jid)))
         phi = self._phi
-        phi[:, jid, :3] = f_l
-        phi[:, jid, 3:] = np.cross(pl, f_l)
+        point_values(Hs, Vs, As, np.ascontiguousarray(F), self.p_loc, p_ref, k_v, k_q, jid, psi, phi)
         fv, fext, tau = self.fv, self.fext, self.tau
         for i in range(self.N):
             fv[...] = phi[i]
             tau[i] = rnea(m, d, Q[i], V[i], A[i], fext)
-        return tau.copy(), psi.reshape(self.N, -1)
+        return tau.copy(), psi
 
 
 class _StageFunctions:
@@ -588,29 +584,12 @@ class _StageFunctions:
             return np.array(dyn.tau), np.zeros((N, 0)), Ju, np.zeros((N, 0, nz))
         cd = self.cd
         cd.compute(Q, V, A, F)
-        mats = cd.mats  # (N, nc, 4, 6, nv)
-        p, w, aw, vp = cd.p, cd.w, cd.aw, cd.vp
-        Sp, Sw, Saw, Svp = _skew(p), _skew(w), _skew(aw), _skew(vp)
-        J = mats[:, :, JJ]
-        Jang = J[..., 3:, :]
-        Jp = J[..., :3, :] - Sp @ Jang  # (N, nc, 3, nv)
-        Vq, Aq, Av = mats[:, :, VQ], mats[:, :, AQ], mats[:, :, AV]
-        dvp_dq = Vq[..., :3, :] - Sp @ Vq[..., 3:, :] + Sw @ Jp
-        dap_dq = Aq[..., :3, :] - Sp @ Aq[..., 3:, :] + Saw @ Jp - Svp @ Vq[..., 3:, :] + Sw @ dvp_dq
-        dap_dv = Av[..., :3, :] - Sp @ Av[..., 3:, :] - Svp @ Jang + Sw @ Jp
-        kv, kq = self.k_v, self.k_q
+        from ._newton_kernel import contact_jacobians
+        psi = np.empty((N, nf))
         Jpsi = np.zeros((N, nf, nz))
-        Jpsi[:, :, :nv] = (dap_dq + kv * dvp_dq + kq * Jp).reshape(N, nf, nv)
-        Jpsi[:, :, nv:2 * nv] = (dap_dv + kv * Jp).reshape(N, nf, nv)
-        Jp2 = Jp.reshape(N, nf, nv)
-        Jpsi[:, :, 2 * nv:3 * nv] = Jp2
-        psi = (cd.ap + kv * vp + kq * (p - self.p_ref[None])).reshape(N, nf)
-        fl = F.reshape(N, self.nc, 3)
-        corr = np.matmul(np.swapaxes(Jp, -1, -2), _skew(fl) @ Jang).sum(axis=1)  # sum_c J_pᵀ [f]x J_ang
-        Ju[:, :, :nv] = cd.dq - corr
-        Ju[:, :, nv:2 * nv] = cd.dv
-        Ju[:, :, 2 * nv:3 * nv] = cd.M
-        Ju[:, :, 3 * nv:] = -np.swapaxes(Jp2, 1, 2)
+        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
+                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
+                          np.ascontiguousarray(F), self.p_ref, self.k_v, self.k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
         return cd.tau.copy(), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
@@ -690,6 +669,7 @@ class NewtonRiccati:
         self.t = 0.0
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
+        self._const_refs: dict | None = None
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
         self.n_updates = 0
@@ -730,10 +710,20 @@ class NewtonRiccati:
         N = self.N
         dtau, ti = self._times(t)
         rc = _References(t=t, dtau=dtau, ti=ti)
+        const = self._const_refs
+        if const is None:  # constant references and the fused offsets of constant terms, once
+            const = self._const_refs = {}
+            for terms, K in ((self.problem.stage_cost, N), (self.problem.terminal_cost, 1)):
+                for tm in terms:
+                    if not tm.time_varying:
+                        r = np.asarray(tm.reference(ti[:1]), dtype=float)
+                        const[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
+        rc.ref.update(const)
         for terms, times, K in ((self.problem.stage_cost, ti[:N], N), (self.problem.terminal_cost, ti[N:], 1)):
             for tm in terms:
-                r = np.asarray(tm.reference(times), dtype=float)
-                rc.ref[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
+                if tm.time_varying:
+                    r = np.asarray(tm.reference(times), dtype=float)
+                    rc.ref[id(tm)] = r if r.shape == (K, r.shape[-1]) else np.broadcast_to(r, (K, r.shape[-1]))
         for table, fused in ((rc.off, self._fused), (rc.offT, self._fused_T)):
             for k, f in fused.items():
                 table[k] = None if f.zero_offset else sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
@@ -847,7 +837,7 @@ class NewtonRiccati:
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
         s = self._stage_vars(X, A, F, u)
         g = np.zeros((N, self.nz))
-        H = self._Hdiag + np.matmul(np.swapaxes(Ju, 1, 2), np.matmul(self._Wu, Ju))
+        Dxx = np.broadcast_to(self._Hdiag[:nx, :nx], (N, nx, nx)).copy()
         cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, None)}
         for k, f in self._fused.items():
             gk = f.gradient(s[k], rc.off[k])
@@ -858,7 +848,7 @@ class NewtonRiccati:
         for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms, Qs, rc, jac=True):
             WR = np.matmul(W, R)
             g[:, :nv] += np.matmul((r @ W)[:, None, :], R)[:, 0]
-            H[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), WR)
+            Dxx[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), WR)
         QN, VN = self._split(X[N:])
         xN = {"q": QN, "v": VN}
         gT = np.zeros(nx)
@@ -873,7 +863,7 @@ class NewtonRiccati:
         c = np.concatenate([u[:, self.passive], psi], axis=1)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
         J = self._cost(rc, s, X[N:])
-        return KKTBlocks(t=t, dtau=dtau, H=H, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
+        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Hdiag[nx:, nx:], Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
                          Cw=np.ascontiguousarray(C[:, :, nx:]), c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _retract(self, X, dX, alpha):
@@ -988,8 +978,11 @@ class NewtonRiccati:
         lam = np.empty((N + 1, self.nx))
         nu = np.zeros((N, nr))
         E = np.empty((N, nw))
-        sq = sqp_kernel(b.H, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d, np.ascontiguousarray(Qf), R,
-                        float(b.dtau), nv, dX, dW, lam, nu, E)
+        Dww, Wu = b.Dww, b.Wu
+        dww, wu = np.ascontiguousarray(np.diag(Dww)), np.ascontiguousarray(np.diag(Wu))
+        sq = sqp_kernel(b.Dxx, Dww, dww, bool(np.array_equal(Dww, np.diag(dww))), Wu, wu,
+                        bool(np.array_equal(Wu, np.diag(wu))), b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d,
+                        np.ascontiguousarray(Qf), R, float(b.dtau), nv, dX, dW, lam, nu, E)
         dyn2 = float(b.d0 @ b.d0 + np.sum(b.d * b.d))
         npass = self.np_
         c2p = float(np.sum(b.c[:, :npass] ** 2))

@@ -19,7 +19,12 @@ Weights:
     weights the base sinks 4.3 mm/s while standing; with (a) alone it stands
     (0.6 um in 2 s) but sinks once the twist starts (13 mm by t = 6 s, a fall at
     12.7 s); with (a) and (b) the height error stays at 0.6 mm over 6 s, with the
-    same yaw tracking (rms 0.012 rad, amplitude ratio 0.87).
+    same yaw tracking (rms 0.012 rad, amplitude ratio 0.87); and (c) the base
+    orientation (quaternion) weights 4 times the paper's (400 instead of 100): with
+    (a) and (b) alone the yaw amplitude is 0.876-0.879 of the reference whichever
+    solver (C/GMRES at kmax = 400, Gauss-Newton converged to 1e-3): the optimum of
+    the problem trades yaw for the other terms; with (c), 0.943 (Gauss-Newton, 7.5 s,
+    rms 0.0048 rad; x10: 0.973).
 
 References: base at its initial position (x, y) and height (the plant's standing
 height, not the paper's nominal 0.48 m, whose foot geometry differs), yaw
@@ -61,6 +66,8 @@ WEIGHTS = ("default", "paper")
 CONTROLLERS = ("cgmres", "newton")
 #: base position weights of the default, times the paper's Q_q,base[:3] = (1, 1, 10)
 DEFAULT_BASE_POSITION_SCALE = 100.0
+#: base orientation (quaternion) weights of the default, times the paper's Q_q,base[3:7] = 100
+DEFAULT_BASE_ORIENTATION_SCALE = 4.0
 WEIGHTS_REASON = (
     "default weights = the paper's Table 3 weights, with (a) Q_u and Q_f on the deviations from the "
     "gravity-compensating torques and forces of the initial standing state instead of on |u| and |f|, and "
@@ -68,7 +75,10 @@ WEIGHTS_REASON = (
     "(kmax = 50): with the paper's weights the base sinks 4.3 mm/s while standing (its absolute penalties "
     "pull torques and forces towards zero, against gravity compensation); with (a) alone it stands but sinks "
     "once the twist starts (13 mm by t = 6 s, falls at 12.7 s); with (a) and (b) the height error stays "
-    "at 0.6 mm over 6 s with the same yaw tracking (rms 0.012 rad).")
+    "at 0.6 mm over 6 s with the same yaw tracking (rms 0.012 rad); and (c) base orientation (quaternion) "
+    "weights 4 x the paper's (400): with (a) and (b) alone the yaw amplitude reached 0.876-0.879 of the "
+    "reference with either solver (the problem's optimum trades yaw for the other terms), with (c) 0.943 "
+    "(Gauss-Newton, 7.5 s).")
 #: the base is considered fallen below this height [m]
 FALL_HEIGHT = 0.3
 
@@ -181,6 +191,7 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     else:
         Qq = Qq.copy()
         Qq[:3] *= DEFAULT_BASE_POSITION_SCALE
+        Qq[3:7] *= DEFAULT_BASE_ORIENTATION_SCALE
         bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES])
         f_ref = gravity_compensating_forces(robot, bound.contacts, q0)
         u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_ref)
@@ -444,6 +455,14 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = grab
+    post_kkt = []
+    if settings.controller == "newton":  # the KKT error after each update, outside the timed update
+
+        def record_post(k, plant, user=watch_user):
+            post_kkt.append(controller.kkt_after_update()["total"])
+            if user is not None:
+                user(k, plant)
+        watch_user = record_post
     watch = _ContactWatch(plant, watch_user)
     meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
             "base_height_ref": float(q0[2]), "q0": q0.tolist()}
@@ -477,6 +496,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     if len(run):
         psi = np.array([np.linalg.norm(formulation.contact_error(qk)) for qk in run.q])
         run.extra["contact_error"] = psi
+        if len(post_kkt) == len(run):
+            run.extra["kkt_after_update"] = np.asarray(post_kkt)
     files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
     if len(run):
         files["fig4"] = str(plot_anymal_base(run, out_dir / f"{tag}_fig4.png", settings))
@@ -486,6 +507,10 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
         files["snapshots"] = [str(p) for p in save_snapshots(frames, out_dir / f"{tag}_snapshot")]
     plant.close()
     summary = summarize(run, settings, robot, formulation, watch, failure, plant_desc, timing, refs)
+    if post_kkt:
+        a = np.asarray(post_kkt)
+        summary["kkt_after_update"] = {"mean": float(a.mean()), "median": float(np.median(a)),
+                                       "p99": float(np.percentile(a, 99)), "max": float(a.max())}
     summary["files"] = files
     json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
     summary["files"]["json"] = str(json_path)
@@ -500,13 +525,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "anymal", formatter_class=_Formatter,
         help="experiment 4.3: whole-body twisting of ANYmal on four point contacts (MuJoCo)",
-        description="Twist ANYmal's base in yaw (Section 4.3) with C/GMRES on the inverse-dynamics formulation "
+        description="Twist ANYmal's base in yaw (Section 4.3) with C/GMRES (or, --controller newton, the "
+                    "Gauss-Newton/Riccati real-time iteration) on the inverse-dynamics formulation "
                     "with four point contacts, Baumgarte-stabilised, in MuJoCo. Writes the log (.npz), figures "
                     "like Figs. 4 and 5 (.png), optionally snapshots like Fig. 3, and a JSON summary (also "
                     "printed). Exit code 0 if it did not fall and met the targets, 1 otherwise, 2 bad usage.\n\n"
                     "--weights paper: the paper's (44) exactly (Q_u |u|^2, Q_f |f|^2). --weights default: "
                     "the same weights on the deviations from gravity-compensating torques and forces, and base "
-                    "position weights 100 x the paper's, because the paper's absolute penalties fight gravity "
+                    "position weights 100 x and orientation weights 4 x the paper's, because the paper's "
+                    "absolute penalties fight gravity "
                     "compensation and let the base sink (4.3 mm/s standing, measured), and with the paper's weak "
                     "base-height weight the base still sinks once the twist starts (13 mm in 4 s, measured).")
     p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
@@ -519,7 +546,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="Gauss-Newton iterations per update (--controller newton)")
     p.add_argument("--weights", choices=WEIGHTS, default=d.weights,
                    help="cost weights: 'paper' = (44) and Table 3; 'default' = the same on deviations from "
-                        "gravity compensation, base position weights x100 (the paper's let the base sink)")
+                        "gravity compensation, base position weights x100 (the paper's let the base sink), "
+                        "base orientation weights x4 (yaw amplitude 0.88 -> 0.94)")
     p.add_argument("--Tf", type=_positive_float, default=d.Tf, help="final horizon length [s]")
     p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
     p.add_argument("--kv", type=float, default=d.k_v, help="Baumgarte velocity gain k_v")
@@ -552,6 +580,6 @@ def run(args, on_step=None) -> int:
                          snapshots=args.snapshots, on_step=on_step)
     keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
             "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
-            "optimality_error", "n_updates", "weights_reason", "files"]
+            "optimality_error", "kkt_after_update", "n_updates", "weights_reason", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

@@ -1124,11 +1124,23 @@ class NewtonRiccati:
             alpha = rec.step_size
         self.X, self.A, self.F = X, A, F
         self.t = float(t)
+        self._xhat = (q, v)
         self.n_updates += 1
         self.info = NewtonUpdateInfo(residual_norm=kkt0, iterations=len(self.history), step_size=alpha,
                                      line_search_failed=failed, components=comps0)
         self.u = self.control(q, v)
         return self.u
+
+    def kkt_after_update(self) -> dict:
+        """The KKT error's blocks at the solution the last update left (at its t and x̂): the optimality
+        of what the controller applies. ``info.residual_norm`` is the error *before* the update's
+        iterations (after the shift, at the new x̂), as C/GMRES reports |F| before its update.
+        Costs one linearization: a diagnostic, call it outside timed loops."""
+        if self.n_updates == 0:
+            raise ValueError("no update yet")
+        q, v = self._xhat
+        _b, _st, comps = self._linearize_kkt(self.t, self.X, self.A, self.F, q, v)
+        return comps
 
     def contact_error(self, q) -> np.ndarray:
         """The original contact constraint psi(q) (10) at a configuration: (n_f,), world-aligned."""

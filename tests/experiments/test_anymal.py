@@ -58,3 +58,29 @@ def test_cli_parser_and_bad_usage(tmp_path, capsys):
     assert exp.run(bad) == 2
     with pytest.raises(ValueError, match="weights"):
         exp.AnymalSettings(weights="nope")
+
+
+def test_anymal_stands_and_twists_under_newton(tmp_path):
+    """Gauss-Newton/Riccati (one iteration per update) on the same problem: 0.5 s standing, then through
+    the start of the twist to t = 2.6 s; the KKT error after each update is recorded outside the timing."""
+    settings = exp.AnymalSettings(duration=2.6, controller="newton")
+    s = exp.run_anymal(settings, out_dir=tmp_path, progress=False)
+    assert s["failure"] is None
+    assert not s["fell"], s["fell_reason"]
+    assert s["max_foot_slip"] < 0.01
+    assert s["max_base_height_error"] < 0.02
+    assert s["targets"]["yaw_amplitude_ratio"] == [0.9, 1.1]
+    # measured: KKT error median ~4e-3 before an update (new x̂, shifted horizon), ~1e-6 after it
+    assert s["kkt_after_update"]["median"] < 1e-2 * s["optimality_error"]["total"]["mean"]
+    assert {"total", "stationarity", "dynamics", "passive_torque", "contact"} <= set(s["optimality_error"])
+    assert s["timing"]["floor"].startswith("1 x N")
+    run = Log.load(s["files"]["log"])
+    assert "kkt_after_update" in run.extra and len(run) == 1040
+    assert s["files"]["json"].endswith("anymal_default_newton.json")
+
+
+def test_newton_settings_are_checked():
+    with pytest.raises(ValueError, match="controller"):
+        exp.AnymalSettings(controller="ddp")
+    with pytest.raises(ValueError, match="newton_iterations"):
+        exp.AnymalSettings(newton_iterations=0)

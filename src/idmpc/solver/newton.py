@@ -659,6 +659,7 @@ class NewtonRiccati:
             self._Hdiag[j * nv:(j + 1) * nv, j * nv:(j + 1) * nv] = W[var]
         self._Hdiag[3 * nv:, 3 * nv:] = W["f"]
         self._Wu = W["u"]
+        self._Dww = np.ascontiguousarray(self._Hdiag[2 * nv:, 2 * nv:])
         self._HT = np.zeros((nx, nx))
         for j, var in enumerate(("q", "v")):
             if var in self._fused_T:
@@ -670,6 +671,7 @@ class NewtonRiccati:
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
         self._const_refs: dict | None = None
+        self._diag_key = None
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
         self.n_updates = 0
@@ -863,7 +865,7 @@ class NewtonRiccati:
         c = np.concatenate([u[:, self.passive], psi], axis=1)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
         J = self._cost(rc, s, X[N:])
-        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Hdiag[nx:, nx:], Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
+        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
                          Cw=np.ascontiguousarray(C[:, :, nx:]), c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _retract(self, X, dX, alpha):
@@ -979,9 +981,13 @@ class NewtonRiccati:
         nu = np.zeros((N, nr))
         E = np.empty((N, nw))
         Dww, Wu = b.Dww, b.Wu
-        dww, wu = np.ascontiguousarray(np.diag(Dww)), np.ascontiguousarray(np.diag(Wu))
-        sq = sqp_kernel(b.Dxx, Dww, dww, bool(np.array_equal(Dww, np.diag(dww))), Wu, wu,
-                        bool(np.array_equal(Wu, np.diag(wu))), b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d,
+        key = (id(Dww), id(Wu))
+        if self._diag_key != key:  # the weights' diagonals and whether they are diagonal, once per matrix
+            dww, wu = np.ascontiguousarray(np.diag(Dww)), np.ascontiguousarray(np.diag(Wu))
+            self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
+            self._diag_key = key
+        dww, diag_w, wu, diag_u = self._diag
+        sq = sqp_kernel(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d,
                         np.ascontiguousarray(Qf), R, float(b.dtau), nv, dX, dW, lam, nu, E)
         dyn2 = float(b.d0 @ b.d0 + np.sum(b.d * b.d))
         npass = self.np_

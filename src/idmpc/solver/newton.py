@@ -488,9 +488,9 @@ class _ContactValues:
             self.ok = self.ok and all(np.array_equal(self.fext[j].vector, phi[j]) for j in range(nJ))
             self.fv[...] = 0.0
         nc = len(contacts)
-        self._H = np.empty((N, nc, 3, 4))
-        self._V = np.empty((N, nc, 6))
-        self._A = np.empty((N, nc, 6))
+        self._H = np.empty((N, nJ, 3, 4))
+        self._V = np.empty((N, nJ, 6))
+        self._A = np.empty((N, nJ, 6))
         self._phi = np.zeros((N, nJ, 6))
         self.tau = np.empty((N, robot.nv))
 
@@ -501,11 +501,12 @@ class _ContactValues:
         jid = self.jid
         Hs, Vs, As = self._H, self._V, self._A
         oMi, vv, av = self.oMi, self.vv, self.av
+        copy = np.copyto
         for i in range(self.N):
             fk(m, d, Q[i], V[i], A[i])
-            Hs[i] = oMi[jid]
-            Vs[i] = vv[jid]
-            As[i] = av[jid]
+            copy(Hs[i], oMi)
+            copy(Vs[i], vv)
+            copy(As[i], av)
         from ._newton_kernel import point_values
         psi = np.empty((self.N, 3 * len(jid)))
         phi = self._phi
@@ -721,11 +722,15 @@ class NewtonRiccati:
                         r = np.asarray(tm.reference(ti[:1]), dtype=float)
                         const[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
         rc.ref.update(const)
-        for terms, times, K in ((self.problem.stage_cost, ti[:N], N), (self.problem.terminal_cost, ti[N:], 1)):
+        by_callable = {}  # one evaluation over the N + 1 times per reference callable (stage and terminal)
+        for terms, part, K in ((self.problem.stage_cost, slice(0, N), N), (self.problem.terminal_cost,
+                                                                             slice(N, N + 1), 1)):
             for tm in terms:
                 if tm.time_varying:
-                    r = np.asarray(tm.reference(times), dtype=float)
-                    rc.ref[id(tm)] = r if r.shape == (K, r.shape[-1]) else np.broadcast_to(r, (K, r.shape[-1]))
+                    key = id(tm._ref)
+                    if key not in by_callable:
+                        by_callable[key] = np.asarray(tm.reference(ti), dtype=float)
+                    rc.ref[id(tm)] = by_callable[key][part]
         for table, fused in ((rc.off, self._fused), (rc.offT, self._fused_T)):
             for k, f in fused.items():
                 table[k] = None if f.zero_offset else sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
@@ -973,8 +978,13 @@ class NewtonRiccati:
         if nr:
             Qf, Rf = np.linalg.qr(np.swapaxes(b.Cw, 1, 2), mode="complete")
             R = np.ascontiguousarray(Rf[:, :nr, :])
+            Q1T = np.ascontiguousarray(np.swapaxes(Qf[:, :, :nr], 1, 2))
+            Z = np.ascontiguousarray(Qf[:, :, nr:])
         else:
-            Qf, R = np.broadcast_to(np.eye(nw), (N, nw, nw)), np.zeros((N, 0, 0))
+            Q1T, R = np.zeros((N, 0, nw)), np.zeros((N, 0, 0))
+            Z = np.ascontiguousarray(np.broadcast_to(np.eye(nw), (N, nw, nw)))
+        nx = self.nx
+        Jux, Juw = np.ascontiguousarray(b.Ju[:, :, :nx]), np.ascontiguousarray(b.Ju[:, :, nx:])
         dX = np.empty((N + 1, self.nx))
         dW = np.empty((N, nw))
         lam = np.empty((N + 1, self.nx))
@@ -987,8 +997,8 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_kernel(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0, b.d,
-                        np.ascontiguousarray(Qf), R, float(b.dtau), nv, dX, dW, lam, nu, E)
+        sq = sqp_kernel(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Jux, Juw, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0,
+                        b.d, Q1T, Z, R, float(b.dtau), nv, dX, dW, lam, nu, E)
         dyn2 = float(b.d0 @ b.d0 + np.sum(b.d * b.d))
         npass = self.np_
         c2p = float(np.sum(b.c[:, :npass] ** 2))

@@ -23,18 +23,23 @@ def test_run_bench_tiny_grid(tmp_path):
     for c in cells:
         assert CELL_KEYS <= set(c)
         assert not c["id_diverged"] and not c["fd_diverged"], c["reason"]
-        for k in ("id_ms", "fd_ms", "id_floor_ms", "fd_floor_ms", "id_median_ms", "fd_median_ms"):
+        for k in ("id_ms", "fd_ms", "id_floor_ms", "fd_floor_ms", "id_median_ms", "fd_median_ms",
+                  "id_cpu_median_ms", "fd_cpu_median_ms"):
             assert c[k] > 0
         assert c["id_updates"] == c["fd_updates"] == 3
         assert c["paper_id_ms"] == 2.5
         assert c["floor_samples"] == res["settings"]["floor_repetitions"]
-        assert c["id_floor_ms"] == pytest.approx(13 * 50 * c["rnea_derivatives_us"] * 1e-3)
+        assert c["id_floor_ms"] == pytest.approx(13 * 50 * c["rnea_stage_us"] * 1e-3)
+        assert c["id_floor_single_ms"] == pytest.approx(13 * 50 * c["rnea_derivatives_us"] * 1e-3)
+        assert c["id_stages_per_call"] >= 1 and c["id_backend"]
+        if c["id_stages_per_call"] == 1:
+            assert c["rnea_stage_us"] == c["rnea_derivatives_us"]
         assert c["fd_floor_ms"] == pytest.approx(13 * 50 * c["aba_derivatives_us"] * 1e-3)
     on_disk = json.loads(json_path.read_text())
     assert on_disk["cells"] == json.loads(json.dumps(cells))
     md = (tmp_path / "out" / "bench.md").read_text()
     assert "Table 1" in md and "Table 2" in md and "(3.8)" in md
-    assert "Per-call time" in md and "median update" in md
+    assert "Per-call time" in md and "median update" in md and "CPU time" in md
     assert (tmp_path / "out" / "bench.png").stat().st_size > 1000
 
 
@@ -74,3 +79,26 @@ def test_call_sampler_interleaves_and_counts():
     assert res["samples"] == 5 and res["rnea_derivatives_s"] > 0 and res["aba_derivatives_s"] > 0
     once = bench.measure_call_times(m, 7)
     assert once["samples"] == 7 and once["aba_derivatives_s"] > 0
+    assert once["rnea_stage_s"] == once["rnea_derivatives_s"] and once["rnea_chunk"] == 1
+    c = bench.CallSampler(m, rnea_chunk=4)
+    c.sample(3)
+    assert len(c.rnea_chunked) == 3
+    res = c.result()
+    assert res["rnea_chunk"] == 4 and 0 < res["rnea_stage_s"] != res["rnea_derivatives_s"]
+
+
+def test_id_stage_calls():
+    import numpy as np
+
+    from idmpc.formulation import InverseDynamicsFormulation
+    from idmpc.problem import Horizon, quadratic_problem
+    from idmpc.robot import planar_arm
+
+    r = planar_arm(4)
+    f = InverseDynamicsFormulation(quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.1, 0.01, Horizon(N=50)))
+    backend, K = bench.id_stage_calls(f)
+    assert K == f.dyn.chunk == 10 and backend == "chunked"
+    from idmpc.formulation._stack_id import FusedIDResidual
+
+    f.__dict__["_fused_id"] = FusedIDResidual(f, chunk=5)  # what the fused path sets up on first use
+    assert bench.id_stage_calls(f) == ("fused (K = 5)", 5)

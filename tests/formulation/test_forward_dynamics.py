@@ -161,8 +161,10 @@ def _reduced_lagrangian(r, U, N, nA, dtau, q0, v0, Qq, Qv, Qa, R, cons):
     return L + 0.5 * Qq * q @ q + 0.5 * Qv * v @ v
 
 
-@pytest.mark.parametrize("solver", ["band", "loop"])
-@pytest.mark.parametrize("n,passive,cons", [(4, [], False), (4, [3], False), (5, [3, 4], True)])
+# the compiled residual ("kernel") has no general constraint (see test_costate_solver_choice)
+@pytest.mark.parametrize("n,passive,cons,solver", [
+    (n, p, c, s) for n, p, c in [(4, [], False), (4, [3], False), (5, [3, 4], True)]
+    for s in ("band", "loop", "kernel") if not (c and s == "kernel")])
 def test_residual_is_gradient_of_reduced_lagrangian(n, passive, cons, solver):
     rng = np.random.default_rng(7 + n)
     r = idmpc.planar_arm(n, passive=passive)
@@ -220,12 +222,65 @@ def test_residual_is_cost_gradient_full_weights_time_varying(solver, N):
 def test_costate_solver_choice():
     r = idmpc.planar_arm(4)
     p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4))
-    assert ForwardDynamicsFormulation(p).costate_solver == "band"
+    assert ForwardDynamicsFormulation(p).costate_solver == "kernel"
+    cons = [TorqueEqualityConstraint([1], 0.3)]
+    pc = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4), constraints=cons)
+    assert ForwardDynamicsFormulation(pc).costate_solver == "band"
     big = idmpc.planar_arm(12)
-    assert ForwardDynamicsFormulation(
-        quadratic_problem(big, np.zeros(12), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4))).costate_solver == "loop"
+    assert ForwardDynamicsFormulation(quadratic_problem(big, np.zeros(12), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4),
+                                                        constraints=cons)).costate_solver == "loop"
     with pytest.raises(ValueError, match="costate_solver"):
         ForwardDynamicsFormulation(p, costate_solver="dense")
+    with pytest.raises(ValueError, match="diagonal weights and no general constraint"):
+        ForwardDynamicsFormulation(pc, costate_solver="kernel")
+
+
+@pytest.mark.parametrize("N", [1, 2, 7])
+def test_kernel_residual_matches_numpy_paths_time_varying_diagonal(N):
+    """The compiled residual (diagonal weights) equals both numpy paths, with time-varying
+    references on every term, constant offsets, non-contiguous actuated dofs, and the costates."""
+    from idmpc.problem import Cost, Problem
+
+    rng = np.random.default_rng(40 + N)
+    n = 5
+    r = idmpc.planar_arm(n, passive=[1, 4])
+    ref = lambda t: np.linspace(-1.0, 1.0, n) * np.cos(t)  # noqa: E731
+    d = lambda: rng.uniform(0.1, 2.0, n)  # noqa: E731
+    for tv in (True, False):
+        rq = ref if tv else np.full(n, 0.4)
+        stage = (Cost().configuration(d(), rq).velocity(d(), np.full(n, -0.2)).acceleration(d(), rq)
+                 .torque(d(), rq))
+        terminal = Cost(terminal=True).configuration(d(), rq).velocity(d(), np.full(n, 0.2))
+        p = Problem(r, stage, terminal, Horizon(N=N, Tf=1.0, alpha=1.0), [])
+        fk = ForwardDynamicsFormulation(p)
+        assert fk.costate_solver == "kernel"
+        U = 0.5 * rng.standard_normal(fk.dim)
+        q0, v0 = rng.standard_normal((2, n))
+        t = 0.6
+        F = fk.residual(U, t, q0, v0)
+        for solver in ("band", "loop"):
+            other = ForwardDynamicsFormulation(p, costate_solver=solver)
+            np.testing.assert_allclose(F, other.residual(U, t, q0, v0), rtol=1e-12, atol=1e-12)
+            for x, y in zip(fk.costates(U, t, q0, v0), other.costates(U, t, q0, v0)):
+                np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+        dtau = p.horizon.length(t) / N
+        g = numdiff(lambda x: fk.trajectory(x, t, q0, v0).cost, U) / dtau
+        assert _rel(F, g) < DERIV_TOL
+        # a new array each call, independent of the buffers
+        F2 = fk.residual(U, t, q0, v0)
+        assert F2 is not F and np.array_equal(F, F2)
+
+
+def test_kernel_residual_propagates_nan():
+    """A non-finite input gives a non-finite residual (C/GMRES's divergence check relies on it)."""
+    r = idmpc.planar_arm(4)
+    p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=5))
+    f = ForwardDynamicsFormulation(p)
+    U = np.zeros(f.dim)
+    U[7] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert not np.all(np.isfinite(f.residual(U, 0.0, np.zeros(4), np.zeros(4))))
 
 
 # ---------------------------------------------------------------- (c) ID / FD agreement
@@ -259,3 +314,27 @@ def test_id_and_fd_solutions_coincide(n, passive):
     assert abs(b.cost - a.cost) < AGREEMENT_TOL * abs(a.cost)
     if passive:
         assert np.abs(a.u[:, r.passive_dofs]).max() < 1e-8
+
+
+def test_aba_stack_lie_group_rollout_and_compute():
+    """The stack on a floating-base robot: rollout through pin.integrate, compute at given states."""
+    from tests.conftest import floating_arm
+
+    rng = np.random.default_rng(5)
+    r = floating_arm(2)
+    m, d = r.model, r.create_data()
+    N, dtau = 4, 0.02
+    q0 = pin.randomConfiguration(m, -np.ones(r.nq), np.ones(r.nq))
+    v0 = rng.standard_normal(r.nv)
+    T = rng.standard_normal((N, r.nv))
+    stack, ref = ABADerivativesStack(m, N), ABADerivativesStack(m, N)
+    Q, V = (x.copy() for x in stack.rollout(q0, v0, T, dtau))
+    q, v = q0.copy(), v0.copy()
+    for i in range(N):
+        a = pin.aba(m, d, q, v, T[i]).copy()
+        assert _rel(stack.a[i], a) < 1e-12
+        q, v = pin.integrate(m, q, v * dtau), v + a * dtau
+        assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
+    ref.compute(Q[:N], V[:N], T)
+    for name in ("a", "dq", "dv", "Minv"):
+        np.testing.assert_allclose(getattr(stack, name), getattr(ref, name), rtol=1e-13, atol=1e-13)

@@ -16,6 +16,13 @@ updates; a formulation's *floor* is (kmax + 3) x N x t(call), the Pinocchio
 work of one update. Only ``CGMRES.update`` is inside the timed region of an
 update (the plant step and the bookkeeping are outside).
 
+The floor counts the calls the stage evaluation actually makes: where the ID
+residual evaluates K stages per call on a horizon model of K copies
+(:mod:`idmpc.formulation.stage_dynamics`, "chunked"), t(call) is the time of that
+call over K, sampled the same way (a K-copy call costs less than K single calls,
+so the single-call floor, also reported as ``id_floor_single_ms``, would flatter
+ID by up to ~15 % at small n_J).
+
 Outputs: Markdown tables beside the paper's, a log-log PNG of time against n_J,
 and a JSON file. See :func:`run_bench`.
 """
@@ -39,6 +46,7 @@ from ..argtypes import int_list as _int_list
 from ..closedloop import ClosedLoopError, PinocchioPlant
 from ..formulation import InverseDynamicsFormulation
 from ..formulation.forward_dynamics import ForwardDynamicsFormulation
+from ..formulation.stage_dynamics import horizon_model
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
 from ..solver import CGMRES, CGMRESSettings, SolverDivergedError
@@ -104,9 +112,11 @@ class CallSampler:
 
     Every :meth:`sample` makes one untimed call of each routine (warming its Data after
     whatever ran before), then ``pairs`` timed calls of each, alternating which goes first.
+    With ``rnea_chunk`` = K > 1 it also times computeRNEADerivatives on the horizon model
+    of K copies (the call a chunked ID stage loop makes), stored per stage (time / K).
     """
 
-    def __init__(self, model: pin.Model, rng=None):
+    def __init__(self, model: pin.Model, rng=None, rnea_chunk: int = 1):
         rng = np.random.default_rng(0) if rng is None else rng
         self.model = model
         self._d1, self._d2 = model.createData(), model.createData()
@@ -115,6 +125,15 @@ class CallSampler:
         self._v, self._w = rng.standard_normal((2, n))
         self.rnea: list[float] = []
         self.aba: list[float] = []
+        self.rnea_chunk = int(rnea_chunk)
+        self.rnea_chunked: list[float] = []
+        self._big = None
+        if self.rnea_chunk > 1:
+            K = self.rnea_chunk
+            self._big = horizon_model(model, K)
+            self._d3 = self._big.createData()
+            self._qK = rng.uniform(-np.pi, np.pi, K * n)
+            self._vK, self._wK = rng.standard_normal((2, K * n))
         for _ in range(20):  # warm-up
             self._calls()
 
@@ -122,13 +141,16 @@ class CallSampler:
         m, q, v, w = self.model, self._q, self._v, self._w
         pin.computeRNEADerivatives(m, self._d1, q, v, w)
         pin.computeABADerivatives(m, self._d2, q, v, w)
+        if self._big is not None:
+            pin.computeRNEADerivatives(self._big, self._d3, self._qK, self._vK, self._wK)
 
     def sample(self, pairs: int = 1) -> None:
         m, d1, d2, q, v, w = self.model, self._d1, self._d2, self._q, self._v, self._w
         clock = time.perf_counter
         rnea_d, aba_d = pin.computeRNEADerivatives, pin.computeABADerivatives
         self._calls()
-        t_r, t_a = self.rnea, self.aba
+        t_r, t_a, t_c = self.rnea, self.aba, self.rnea_chunked
+        big = self._big
         for k in range(pairs):
             if (len(t_r) + k) % 2:
                 s = clock(); rnea_d(m, d1, q, v, w); t_r.append(clock() - s)  # noqa: E702
@@ -136,10 +158,31 @@ class CallSampler:
             else:
                 s = clock(); aba_d(m, d2, q, v, w); t_a.append(clock() - s)  # noqa: E702
                 s = clock(); rnea_d(m, d1, q, v, w); t_r.append(clock() - s)  # noqa: E702
+            if big is not None:
+                s = clock(); rnea_d(big, self._d3, self._qK, self._vK, self._wK)  # noqa: E702
+                t_c.append((clock() - s) / self.rnea_chunk)
 
     def result(self) -> dict:
-        return {"rnea_derivatives_s": float(np.median(self.rnea)), "aba_derivatives_s": float(np.median(self.aba)),
-                "samples": len(self.rnea)}
+        out = {"rnea_derivatives_s": float(np.median(self.rnea)), "aba_derivatives_s": float(np.median(self.aba)),
+               "samples": len(self.rnea), "rnea_chunk": self.rnea_chunk}
+        # per stage, as the ID stage loop calls it (the single call when it makes single calls)
+        out["rnea_stage_s"] = float(np.median(self.rnea_chunked)) if self.rnea_chunked else out["rnea_derivatives_s"]
+        return out
+
+
+def id_stage_calls(formulation) -> tuple[str, int]:
+    """(backend, K): how the ID residual calls computeRNEADerivatives, K stages per call.
+
+    The fused vector-space path (:mod:`idmpc.formulation._stack_id`), when the formulation
+    uses it, is set up by its first fast residual (C/GMRES's ``init``)."""
+    fused = formulation.__dict__.get("_fused_id")
+    if fused:
+        return f"fused (K = {fused.chunk})", int(fused.chunk)
+    dyn = formulation.dyn
+    backend = getattr(dyn, "backend", "per_stage")
+    if backend == "stacked":
+        return backend, int(formulation.N)
+    return backend, int(getattr(dyn, "chunk", 1))
 
 
 def measure_call_times(model: pin.Model, repetitions: int = 400, rng=None) -> dict:
@@ -162,6 +205,7 @@ class _Loop:
         self.plant.reset(q0, v0, 0.0)
         self.controller.init(0.0, q0, v0)
         self.times: list[float] = []
+        self.cpu_times: list[float] = []  # the same updates in thread CPU time (not preempted time)
         self.gmres_iterations: list[int] = []
         self.residuals: list[float] = []
         self.diverged = False
@@ -175,9 +219,9 @@ class _Loop:
         t = self.k * s["sampling_period"]
         q, v = self.plant.state()
         try:
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.thread_time()
             u = self.controller.update(t, q, v)
-            elapsed = time.perf_counter() - start
+            elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
             self.plant.step(u, s["sampling_period"])
             q, v = self.plant.state()
             if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
@@ -187,6 +231,7 @@ class _Loop:
             self.reason = f"{self.name}: {e}"
             return
         self.times.append(elapsed)
+        self.cpu_times.append(cpu)
         self.gmres_iterations.append(self.controller.info.gmres_iterations)
         self.residuals.append(self.controller.info.residual_norm)
         self.k += 1
@@ -205,7 +250,8 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         except (SolverDivergedError, ClosedLoopError) as e:
             loops.append(None)
             reasons.append(f"{name}: init failed: {e}")
-    sampler = CallSampler(robot.model)
+    id_backend, chunk = id_stage_calls(loops[0].controller.formulation) if loops[0] is not None else ("-", 1)
+    sampler = CallSampler(robot.model, rnea_chunk=chunk)
     reps = s["floor_repetitions"]
     pairs = max(1, math.ceil(reps / updates))
     for k in range(updates):
@@ -226,17 +272,18 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         sampler.sample(min(pairs, reps - len(sampler.rnea)))
     calls = sampler.result()
     evals = s["kmax"] + 3
-    floors = {"id": evals * s["N"] * calls["rnea_derivatives_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
+    floors = {"id": evals * s["N"] * calls["rnea_stage_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
     for name, lp in zip(("id", "fd"), loops):
         if lp is None:
-            diverged, times, its = True, [], []
+            diverged, times, its, cpu = True, [], [], []
         else:
-            diverged, times, its = lp.diverged, lp.times, lp.gmres_iterations
+            diverged, times, its, cpu = lp.diverged, lp.times, lp.gmres_iterations, lp.cpu_times
             if lp.diverged:
                 reasons.append(lp.reason)
         ok = bool(times) and not diverged
         cell[f"{name}_ms"] = float(np.mean(times) * 1e3) if ok else None
         cell[f"{name}_median_ms"] = float(np.median(times) * 1e3) if ok else None
+        cell[f"{name}_cpu_median_ms"] = float(np.median(cpu) * 1e3) if ok else None
         cell[f"{name}_floor_ms"] = floors[name] * 1e3
         cell[f"{name}_diverged"] = bool(diverged)
         cell[f"{name}_updates"] = len(times)
@@ -244,8 +291,11 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         cell[f"{name}_max_residual"] = float(np.max(lp.residuals)) if (lp is not None and lp.residuals) else None
     cell["rnea_derivatives_us"] = calls["rnea_derivatives_s"] * 1e6
     cell["aba_derivatives_us"] = calls["aba_derivatives_s"] * 1e6
+    cell["rnea_stage_us"] = calls["rnea_stage_s"] * 1e6  # per stage, as the ID stage loop calls it
+    cell["id_floor_single_ms"] = evals * s["N"] * calls["rnea_derivatives_s"] * 1e3
     cell["floor_samples"] = calls["samples"]
-    cell["id_backend"] = loops[0].controller.formulation.dyn.backend if loops[0] is not None else None
+    cell["id_backend"] = id_backend if loops[0] is not None else None
+    cell["id_stages_per_call"] = chunk
     cell["reason"] = "; ".join(reasons)
     cell["paper_id_ms"] = paper_value(PAPER_ID, n_joints, n_passive)
     cell["paper_fd_ms"] = paper_value(PAPER_FD, n_joints, n_passive)
@@ -291,7 +341,9 @@ def markdown_tables(result: dict) -> str:
             "(Core i5 2.0 GHz): compare ratios, not absolute times.\n",
             "Floor = (kmax + 3) x N x t(call), t(call) the median per-call time of computeRNEADerivatives "
             "(ID) or computeABADerivatives (FD) measured in the same cell, between its updates "
-            "(single calls, the two routines alternating).\n"]
+            "(single calls, the two routines alternating). Where the ID stage loop evaluates K stages per "
+            "call on a horizon model of K copies, t(call) is that call's time over K (the single-call floor "
+            "is in the JSON as id_floor_single_ms).\n"]
     text.append(table("Table 1: C/GMRES (ID), ms per update, ours (paper)", ours_paper("id_ms", "paper_id_ms")))
     text.append(table("Table 2: C/GMRES (FD), ms per update, ours (paper)", ours_paper("fd_ms", "paper_fd_ms")))
     text.append(table("Median ms per update, ID / FD",
@@ -301,8 +353,16 @@ def markdown_tables(result: dict) -> str:
     text.append(table("Ratio to floor of the median update, ID / FD",
                       lambda c: f"{ratio(c['id_median_ms'], c['id_floor_ms'])} / "
                                 f"{ratio(c['fd_median_ms'], c['fd_floor_ms'])}"))
+    text.append("The same in thread CPU time (time.thread_time), which leaves out the time the update "
+                "was preempted by other processes (the floor's median of short single calls leaves it "
+                "out too); on a loaded machine this one is the comparable ratio.\n")
+    text.append(table("Ratio to floor of the median update in CPU time, ID / FD",
+                      lambda c: f"{ratio(c.get('id_cpu_median_ms'), c['id_floor_ms'])} / "
+                                f"{ratio(c.get('fd_cpu_median_ms'), c['fd_floor_ms'])}"))
     text.append(table("Per-call time, computeRNEADerivatives / computeABADerivatives (us)",
                       lambda c: f"{_fmt(c.get('rnea_derivatives_us'), 2)} / {_fmt(c.get('aba_derivatives_us'), 2)}"))
+    text.append(table("ID: stages per Pinocchio call K, and per-stage time of that call (us)",
+                      lambda c: f"K = {c.get('id_stages_per_call', 1)}: {_fmt(c.get('rnea_stage_us'), 2)}"))
     text.append(table("Ratio to floor of the mean update, ID / FD (floors in ms)",
                       lambda c: f"{ratio(c['id_ms'], c['id_floor_ms'])} / {ratio(c['fd_ms'], c['fd_floor_ms'])} "
                                 f"({_fmt(c['id_floor_ms'], 2)} / {_fmt(c['fd_floor_ms'], 2)})"))

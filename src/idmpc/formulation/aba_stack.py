@@ -17,20 +17,23 @@ derivatives in the same loop; :meth:`ABADerivativesStack.compute` evaluates
 at given states (multiple shooting).
 
 Hot-loop layout (measured): on a vector space the rollout keeps one row
-``[q_i, v_i, a_i]`` per stage, so that a stage costs the Pinocchio call, four
-copies (``data.ddq`` and the three derivative matrices) and one product
-``x_{i+1} = [q_i, v_i, a_i] @ K`` with ``K = [[I, 0], [dtau I, I], [0, dtau I]]``
-(``np.dot`` with ``out``: cheaper than a multiply and an add). One Data per
-stage (Pinocchio returns views of its buffers, so the matrix copies could be
-replaced by one ``np.concatenate`` each after the loop) was measured slower
-for every nv, in the residual: the N Data objects evict each other from the
-caches and each Pinocchio call slows down more than the copies cost.
+``[q_i, v_i, a_i]`` per stage; after its Pinocchio call a stage makes one compiled
+call (:func:`._fd_kernels.rollout_stage`, ~0.3 us) that copies ``data.ddq`` and
+the three derivative matrices into the stacks (through an address table, see
+:mod:`._stack_kernels`) and takes the Euler step into the next row. It replaced
+four ``np.copyto`` and one ``np.dot`` per stage (~3 us). One Data per stage
+(Pinocchio returns views of its buffers, so no copy would be needed) was measured
+slower for every nv: the N Data objects evict each other from the caches and
+each Pinocchio call slows down more than the copies cost.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+
+from ._fd_kernels import rollout_stage
+from ._stack_kernels import check_table, copy_table, gather
 
 
 class ABADerivativesStack:
@@ -64,34 +67,44 @@ class ABADerivativesStack:
             self.Q = self.X[:, :nv]
             self.V = self.X[:, nv:2 * nv]
             self.a = self.X[:N, 2 * nv:]
-            self._K = np.zeros((3 * nv, 2 * nv))
-            self._K[np.arange(2 * nv), np.arange(2 * nv)] = 1.0
-            self._Kdiag = self._K[nv:, :].reshape(-1)[::2 * nv + 1]  # the dtau entries
-            self._Kdtau = None
         else:
             self.X = None
             self.Q = np.zeros((N + 1, nq))
             self.V = np.zeros((N + 1, nv))
             self.a = np.zeros((N, nv))
         self._data = model.createData()
-        pin.computeABADerivatives(model, self._data, q_n, z, z)
-        # Pinocchio writes the acceleration into data.ddq in place: keep the view.
-        self._ddq = self._data.ddq
-        self._rows = [(self.a[i], self.dq[i], self.dv[i], self.Minv[i]) for i in range(N)]
+        outs = (self._data.ddq, *pin.computeABADerivatives(model, self._data, q_n, z, z))
+        # Pinocchio writes into the same Data buffers on every call: copy them by address.
+        check_table(copy_table([(x, x) for x in outs]),
+                    (self._data.ddq, *pin.computeABADerivatives(model, self._data, q_n, z, z)))
+        self._outs = outs
+        self._ddq = outs[0]
+        self._tables = [copy_table(zip(outs, (self.a[i], self.dq[i], self.dv[i], self.Minv[i]))) for i in range(N)]
         self._loop = None
         self._loop_tau = None
+        self._Qin, self._Vin, self._Tin = np.zeros((N, nq)), np.zeros((N, nv)), np.zeros((N, nv))
+        self._compute_loop = list(zip(self._Qin, self._Vin, self._Tin, self._tables))
+        gather(self._tables[0])  # compile (or load from the cache) now
+        if self._vector_space:
+            rollout_stage(self._tables[0], np.zeros((2, 3 * nv)), 0, 0.0)
+            self.a[0] = 0.0
+
+    def __reduce_ex__(self, protocol):
+        # the copy tables hold raw addresses of this object's Data and stacks: a copy would write
+        # into the original's memory. Build a new one instead.
+        raise TypeError(f"{type(self).__name__} cannot be copied or pickled (it holds raw buffer addresses)")
 
     # ------------------------------------------------------------------ evaluation at given states
     def compute(self, Q: np.ndarray, V: np.ndarray, TAU: np.ndarray) -> None:
         """Evaluate at the given (N, nq) configurations, (N, nv) velocities and torques."""
-        m, aba_d, copy = self.model, pin.computeABADerivatives, np.copyto
-        d, ddq = self._data, self._ddq
-        for i, (a, dq, dv, Minv) in enumerate(self._rows):
-            dq_i, dv_i, Minv_i = aba_d(m, d, Q[i], V[i], TAU[i])
-            copy(a, ddq)
-            copy(dq, dq_i)
-            copy(dv, dv_i)
-            copy(Minv, Minv_i)
+        N = self.N  # the arrays may hold more rows (e.g. a terminal state): stages 0..N-1
+        np.copyto(self._Qin, Q[:N])
+        np.copyto(self._Vin, V[:N])
+        np.copyto(self._Tin, TAU[:N])
+        m, aba_d, g, d = self.model, pin.computeABADerivatives, gather, self._data
+        for q, v, tau, table in self._compute_loop:
+            aba_d(m, d, q, v, tau)
+            g(table)
 
     # ------------------------------------------------------------------ rollout
     def _loop_args(self, TAU):
@@ -99,13 +112,7 @@ class ABADerivativesStack:
         if self._loop is not None and self._loop_tau is TAU:
             return self._loop
         X, nv, N = self.X, self.nv, self.N
-        T = [TAU[i] for i in range(N)]
-        q = [X[i, :nv] for i in range(N)]
-        v = [X[i, nv:2 * nv] for i in range(N)]
-        a = [X[i, 2 * nv:] for i in range(N)]
-        x = [X[i] for i in range(N)]
-        xn = [X[i + 1, :2 * nv] for i in range(N)]
-        loop = list(zip(q, v, T, a, x, xn, self.dq, self.dv, self.Minv))
+        loop = [(X[i, :nv], X[i, nv:2 * nv], TAU[i], i, self._tables[i]) for i in range(N)]
         self._loop, self._loop_tau = loop, TAU
         return loop
 
@@ -120,37 +127,32 @@ class ABADerivativesStack:
         if not self._vector_space:
             return self._rollout_lie(q0, v0, TAU, dtau)
         nv = self.nv
-        X, K = self.X, self._K
+        X = self.X
         X[0, :nv] = q0
         X[0, nv:2 * nv] = v0
-        if dtau != self._Kdtau:
-            self._Kdiag[:] = dtau
-            self._Kdtau = dtau
-        m, aba_d, copy, dot = self.model, pin.computeABADerivatives, np.copyto, np.dot
-        d, ddq = self._data, self._ddq
-        for q, v, tau, a, x, xn, dq, dv, Minv in self._loop_args(TAU):
-            dq_i, dv_i, Minv_i = aba_d(m, d, q, v, tau)
-            copy(a, ddq)
-            dot(x, K, xn)
-            copy(dq, dq_i)
-            copy(dv, dv_i)
-            copy(Minv, Minv_i)
+        self.rollout_from_start(TAU, dtau)
         return self.Q, self.V
+
+    def rollout_from_start(self, TAU: np.ndarray, dtau: float) -> None:
+        """:meth:`rollout` from the initial state already in ``X[0]`` (vector spaces only)."""
+        m, aba_d, step = self.model, pin.computeABADerivatives, rollout_stage
+        d, X = self._data, self.X
+        dtau = float(dtau)
+        for q, v, tau, i, table in self._loop_args(TAU):
+            aba_d(m, d, q, v, tau)
+            step(table, X, i, dtau)
 
     def _rollout_lie(self, q0, v0, TAU, dtau):
         Q, V = self.Q, self.V
         Q[0] = q0
         V[0] = v0
-        m, aba_d, copy = self.model, pin.computeABADerivatives, np.copyto
+        m, aba_d, g = self.model, pin.computeABADerivatives, gather
         tmp = self._tmp
-        for i, (a, dq, dv, Minv) in enumerate(self._rows):
+        for i, table in enumerate(self._tables):
             q, v = Q[i], V[i]
-            dq_i, dv_i, Minv_i = aba_d(m, self._data, q, v, TAU[i])
-            copy(a, self._ddq)
-            copy(dq, dq_i)
-            copy(dv, dv_i)
-            copy(Minv, Minv_i)
+            aba_d(m, self._data, q, v, TAU[i])
+            g(table)
             np.multiply(v, dtau, out=tmp)
             Q[i + 1] = pin.integrate(m, q, tmp)
-            V[i + 1] = v + a * dtau
+            V[i + 1] = v + self.a[i] * dtau
         return Q, V

@@ -38,7 +38,14 @@ product with l_a: y_{N-1} = (phi_q, l_a,N-1 + phi_v) and, for i = N-1..1,
 (row vectors), and F_u,i = S (l_tau,i + M_i^-1 w_i).
 
 The per-stage Pinocchio work is one ``computeABADerivatives`` per stage, inside
-the rollout (:class:`.aba_stack.ABADerivativesStack`). The costate recursion is
+the rollout (:class:`.aba_stack.ABADerivativesStack`), followed by one compiled
+call that copies its outputs and takes the Euler step.
+
+With diagonal weights and no general constraint (the paper's setting, and
+``idmpc bench``'s), everything after the rollout is one compiled call
+(``costate_solver = "kernel"``, :func:`._fd_kernels.residual_diagonal`): the
+recursion above with y_i G_i formed from w_i^T [A_q,i, A_v,i] only. Otherwise the
+numpy path below is used. The costate recursion is
 a linear recursion with stage-dependent matrices (unlike the ID formulation,
 where it reduces to reverse cumulative sums), i.e. one unit block-bidiagonal
 (triangular) system over the horizon. It is solved either as one banded
@@ -58,6 +65,7 @@ from scipy.linalg.lapack import dtbtrs
 from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
+from ._fd_kernels import residual_diagonal, rollout_start
 from .aba_stack import ABADerivativesStack
 from .base import Formulation, Trajectory
 
@@ -82,8 +90,10 @@ def _strided(base: np.ndarray, offset: int, shape, strides) -> np.ndarray:
 class ForwardDynamicsFormulation(Formulation):
     """F(U, x, t) of the forward-dynamics FHOCP of Appendix B, U = (u_i, mu_i).
 
-    ``costate_solver``: "band" (one LAPACK banded triangular solve), "loop" (N - 1
-    matrix-vector products) or "auto" (band when nv <= :data:`COSTATE_BAND_MAX_NV`).
+    ``costate_solver``: "kernel" (the whole residual after the rollout in one compiled
+    call; diagonal weights and no constraint only), "band" (numpy, one LAPACK banded
+    triangular solve), "loop" (numpy, N - 1 matrix-vector products) or "auto" (kernel
+    when the problem allows it, else band when nv <= :data:`COSTATE_BAND_MAX_NV`, else loop).
     """
 
     name = "fd"
@@ -96,8 +106,8 @@ class ForwardDynamicsFormulation(Formulation):
                 f"ForwardDynamicsFormulation supports vector-space robots only (revolute/prismatic joints); "
                 f"{r.name!r} has a Lie-group configuration (e.g. a floating base). The costates would need "
                 f"the Jacobians of delta(q+, q-) (B24)-(B25), which are not implemented for FD.")
-        if costate_solver not in ("auto", "band", "loop"):
-            raise ValueError(f"costate_solver must be 'auto', 'band' or 'loop', got {costate_solver!r}")
+        if costate_solver not in ("auto", "kernel", "band", "loop"):
+            raise ValueError(f"costate_solver must be 'auto', 'kernel', 'band' or 'loop', got {costate_solver!r}")
         N, nv, nq = self.N, r.nv, r.nq
         self.nv, self.nq = nv, nq
         self.nA = r.n_actuated
@@ -129,12 +139,22 @@ class ForwardDynamicsFormulation(Formulation):
         self._wqv = np.concatenate([self._w["q"], self._w["v"]]) if self._diag_qv else None
         self._diag_T = self._wT["q"] is not None and self._wT["v"] is not None
         self._wqvT = np.concatenate([self._wT["q"], self._wT["v"]]) if self._diag_T else None
+        kernel_ok = (not problem.constraints and self._diag_qv and self._diag_T and self._w["a"] is not None
+                     and self._w["u"] is not None)
+        if costate_solver == "kernel" and not kernel_ok:
+            raise ValueError("costate_solver 'kernel' needs diagonal weights and no general constraint")
         if costate_solver == "auto":
-            costate_solver = "band" if nv <= COSTATE_BAND_MAX_NV else "loop"
+            costate_solver = "kernel" if kernel_ok else ("band" if nv <= COSTATE_BAND_MAX_NV else "loop")
         self.costate_solver = costate_solver
         self._la = np.zeros((N, nv))
         self._static = None  # cost offsets, when the references do not depend on time
-        self._init_costate_buffers()
+        if costate_solver == "kernel":
+            w, wT = self._w, self._wT
+            self._W = np.array([w["q"], w["v"], w["a"], w["u"], wT["q"], wT["v"]], dtype=float)
+            self._act = np.ascontiguousarray(act, dtype=np.int64)
+            self._Yk = np.zeros((N, 2 * nv))
+        else:
+            self._init_costate_buffers()
 
     def _init_costate_buffers(self):
         N, nv = self.N, self.nv
@@ -209,8 +229,10 @@ class ForwardDynamicsFormulation(Formulation):
                 self._static = offsets
         else:
             offsets = self._static
-        c, cT, cqv, cqvT = offsets
+        c, cT, cqv, cqvT = offsets[:4]
         fast = {"cqvT": cqvT}
+        if self.costate_solver == "kernel":
+            fast["C"], fast["CT"] = offsets[4]
         if self._diag_qv:
             fast["wqv"] = dtau * self._wqv
             fast["cqv"] = None if cqv is None else dtau * cqv
@@ -237,7 +259,17 @@ class ForwardDynamicsFormulation(Formulation):
         cqT, cvT = cT.get("q"), cT.get("v")
         cqvT = None if cqT is None and cvT is None else np.concatenate(
             [np.zeros(nv) if x is None else x for x in (cqT, cvT)])
-        return c, cT, cqv, cqvT
+        # the kernel's offsets: C (R, 4, nv) of q, v, a, tau (R = N if any varies, else 1), CT (2, nv)
+        R = N if any(x is not None and x.ndim == 2 for x in c.values()) else 1
+        Ck = np.zeros((R, 4, nv))
+        for j, k in enumerate("qvau"):
+            if c.get(k) is not None:
+                Ck[:, j] = c[k]
+        CTk = np.zeros((2, nv))
+        for j, k in enumerate("qv"):
+            if cT.get(k) is not None:
+                CTk[j] = cT[k]
+        return c, cT, cqv, cqvT, (Ck, CTk)
 
     def _grad(self, fused, var, x, c, out):
         """Cost gradient in ``var`` at the (K, n) stack x with offsets c, written into ``out``."""
@@ -256,6 +288,17 @@ class ForwardDynamicsFormulation(Formulation):
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
         N, nv, nA = self.N, self.nv, self.nA
+        if self.costate_solver == "kernel":
+            dtau, ti, c, cT, fast = self.time_data(t)
+            Us = np.asarray(U, dtype=np.float64).reshape(N, self.nx)
+            dyn = self.dyn
+            q0, v0 = np.asarray(q0, dtype=np.float64), np.asarray(v0, dtype=np.float64)
+            rollout_start(dyn.X, q0, v0, self._tau, Us, self._act)  # X[0] = x, tau_i = S^T u_i
+            dyn.rollout_from_start(self._tau, dtau)  # (B12)-(B13) with the ABA derivatives
+            F = np.empty((N, self.nx))
+            residual_diagonal(dyn.X, dyn.dqv, dyn.Minv, Us, self._act, self._W, fast["C"], fast["CT"], dtau,
+                              F, self._Yk, self._la)
+            return F.reshape(-1)
         Us = U.reshape(N, self.nx)
         u = Us[:, :nA]
         dtau, ti, c, cT, fast = self.time_data(t)
@@ -350,7 +393,9 @@ class ForwardDynamicsFormulation(Formulation):
         """(lambda, gamma), each (N, nv): row k holds the costate of stage k+1 (diagnostics)."""
         self.residual(U, t, q0, v0)
         nv = self.nv
-        Y = self._Ylast if self.costate_solver == "band" else self._Y[:, :2 * nv]
+        Y = {"band": getattr(self, "_Ylast", None), "kernel": getattr(self, "_Yk", None)}.get(self.costate_solver)
+        if Y is None:
+            Y = self._Y[:, :2 * nv]
         return Y[:, :nv].copy(), Y[:, nv:] - self._la  # gamma_{k+1} = w_k - l_a,k
 
     # ------------------------------------------------------------------ outputs

@@ -2,27 +2,49 @@
 
 The formulations need, at every stage i of the horizon, Pinocchio's RNEA
 derivatives (``dID/dq``, ``dID/dv``, ``M = dID/da`` and ``ID`` itself) or ABA
-derivatives. Everything else is batched numpy over the stacks these classes
-fill. Two interchangeable backends, chosen by measurement (BENCHMARKS.md):
+derivatives. Everything else is batched over the stacks these classes fill.
+Three interchangeable backends, chosen by measurement (BENCHMARKS.md):
 
 ``"per_stage"``
-    one Pinocchio call per stage, its results copied into preallocated stacks.
+    one Pinocchio call per stage; its four results are copied into the stacks by
+    one compiled call per stage (:mod:`._stack_kernels`: ~0.2 us, against ~0.5 us
+    for each of the four ``np.copyto`` it replaced).
+``"chunked"``
+    one *horizon model* of K independent copies of the robot per call, so that
+    ceil(N / K) Pinocchio calls evaluate the horizon; the diagonal blocks of their
+    block-diagonal outputs are copied into the stacks by one compiled call per
+    chunk. A call on K copies costs less than K calls (one Python/pybind dispatch,
+    one argument conversion): measured per stage, -27 % at nv = 4 (K = 10), -19 % at
+    8 (K = 5), -7 % at 16, -5 % at 24 and -2 % at 32 (K = 2).
 ``"stacked"``
-    one *horizon model*: N independent copies of the robot under the universe,
-    so that a single Pinocchio call evaluates every stage. Its derivative
-    matrices are block diagonal; the stacks are zero-copy strided views of their
-    diagonal blocks. It removes N-1 calls and every copy, and wins while
-    N * nv is small (the dense (N nv)² outputs grow quadratically).
+    one horizon model of all N stages; the stacks are zero-copy strided views of
+    the diagonal blocks of its outputs (the dense (N nv)² outputs grow
+    quadratically, so it only suits small N * nv).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pinocchio as pin
 from numpy.lib.stride_tricks import as_strided
 
-#: N * nv up to which "auto" picks the stacked horizon model for RNEA derivatives
-STACKED_RNEA_MAX_SIZE = 256
+from ._stack_kernels import check_table, copy_table, gather
+
+#: "auto": stages per Pinocchio call by nv. Measured on the n-link arms, N = 50, medians of
+#: interleaved stage loops (us; K = 1 / best K): nv = 4: 206 / 141 (K = 5-10), 6: 279 / 212 (5),
+#: 8: 282 / 242 (5-10), 12: 465 / 419 (5), 16: 579 / 546 (2-4), 24: 978 / 949 (2), 32: 1631 / 1601 (2).
+#: K * nv of about 40 below nv = 16, then two stages per call.
+CHUNK_DOFS = 40
+CHUNK_MAX_NV = 32
+
+
+def auto_chunk(nv: int, N: int) -> int:
+    """Stages per call that the "auto" backend uses (1: per stage)."""
+    if nv > CHUNK_MAX_NV:
+        return 1
+    return max(1, min(N, CHUNK_DOFS // nv if nv < 16 else 2))
 
 
 def horizon_model(model: pin.Model, copies: int) -> pin.Model:
@@ -52,16 +74,28 @@ class RNEADerivativesStack:
 
     After :meth:`compute`, ``tau`` is (N, nv) and ``dq``, ``dv``, ``M`` are
     (N, nv, nv): ``dq[i] = dID/dq`` (tangent), ``dv[i] = dID/dv``, ``M[i] = dID/da``.
-    The arrays are overwritten by the next call.
+    The arrays are overwritten by the next call (with ``"stacked"``, read-only views).
+
+    ``chunk``: stages per Pinocchio call of the ``"chunked"`` backend (default
+    :func:`auto_chunk`); ``"per_stage"`` is ``"chunked"`` with one stage per call.
     """
 
-    def __init__(self, model: pin.Model, N: int, backend: str = "auto"):
-        if backend not in ("auto", "stacked", "per_stage"):
-            raise ValueError(f"backend must be 'auto', 'stacked' or 'per_stage', got {backend!r}")
+    def __init__(self, model: pin.Model, N: int, backend: str = "auto", chunk: int | None = None):
+        if backend not in ("auto", "stacked", "chunked", "per_stage"):
+            raise ValueError(f"backend must be 'auto', 'stacked', 'chunked' or 'per_stage', got {backend!r}")
         nv = model.nv
+        if chunk is not None and (isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1):
+            raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
         if backend == "auto":
-            backend = "stacked" if N * nv <= STACKED_RNEA_MAX_SIZE else "per_stage"
+            K = auto_chunk(nv, N) if chunk is None else int(chunk)
+            backend = "per_stage" if K == 1 else "chunked"
+        elif backend == "chunked":
+            K = auto_chunk(nv, N) if chunk is None else int(chunk)
+        else:
+            K = 1 if backend == "per_stage" else N
+        K = min(K, N)
         self.backend = backend
+        self.chunk = K
         self.model, self.N, self.nv, self.nq = model, N, nv, model.nq
         if backend == "stacked":
             self._big = horizon_model(model, N)
@@ -76,26 +110,58 @@ class RNEADerivativesStack:
             self.tau = self._data.tau.reshape(N, nv)
             if not np.shares_memory(self.tau, self._data.tau):
                 raise RuntimeError("pinocchio's data.tau is not exposed as a view; use backend='per_stage'")
-        else:
-            self._data = model.createData()
-            self.tau = np.zeros((N, nv))
-            self.dq = np.zeros((N, nv, nv))
-            self.dv = np.zeros((N, nv, nv))
-            self.M = np.zeros((N, nv, nv))
-            self._tau_view = self._data.tau
-            self._rows = [(self.tau[i], self.dq[i], self.dv[i], self.M[i]) for i in range(N)]
+            return
+        self.tau = np.zeros((N, nv))
+        self.dq = np.zeros((N, nv, nv))
+        self.dv = np.zeros((N, nv, nv))
+        # Pinocchio's M is column-major: so is each M[i] (a transposed view), and its copy is contiguous
+        self.M = np.zeros((N, nv, nv)).transpose(0, 2, 1)
+        # the inputs are copied into these first, so that the per-chunk views are built once
+        self._Qin, self._Vin, self._Ain = np.zeros((N, self.nq)), np.zeros((N, nv)), np.zeros((N, nv))
+        n_chunks = math.ceil(N / K)
+        sizes = [N // n_chunks + (1 if c < N % n_chunks else 0) for c in range(n_chunks)]  # balanced
+        per_size = {}  # chunk size -> (model, data, output buffers): one Data per distinct size
+        self._chunks = []
+        i0 = 0
+        for k in sizes:
+            if k not in per_size:
+                m = model if k == 1 else horizon_model(model, k)
+                d = m.createData()
+                q, z = pin.neutral(m), np.zeros(m.nv)
+                outs = (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z))
+                check_table(copy_table([(x, x) for x in outs]), (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z)))
+                per_size[k] = (m, d, outs)
+            m, d, (tau_d, dq_d, dv_d, M_d) = per_size[k]
+            pairs = []
+            for j in range(k):  # stage i0 + j is copy j of the chunk's model: diagonal block j
+                b = slice(j * nv, (j + 1) * nv)
+                i = i0 + j
+                pairs += [(tau_d[b], self.tau[i]), (dq_d[b, b], self.dq[i]), (dv_d[b, b], self.dv[i]),
+                          (M_d[b, b], self.M[i])]
+            rows = slice(i0, i0 + k)
+            self._chunks.append((m, d, self._Qin[rows].reshape(-1), self._Vin[rows].reshape(-1),
+                                 self._Ain[rows].reshape(-1), copy_table(pairs)))
+            i0 += k
+        self._per_size = per_size  # keeps the Data (the tables hold addresses into them) alive
+        gather(self._chunks[0][5])  # compile (or load from the cache) now
+
+    def __reduce_ex__(self, protocol):
+        # the copy tables hold raw addresses of this object's Data and stacks: a copy would write
+        # into the original's memory. Build a new one instead.
+        raise TypeError(f"{type(self).__name__} cannot be copied or pickled (it holds raw buffer addresses)")
 
     def compute(self, Q: np.ndarray, V: np.ndarray, A: np.ndarray) -> None:
         """Evaluate at the (N, nq) configurations ``Q`` and (N, nv) ``V``, ``A``."""
         if self.backend == "stacked":
-            pin.computeRNEADerivatives(self._big, self._data, Q.reshape(-1), V.reshape(-1),
-                                       np.ascontiguousarray(A).reshape(-1))
+            N = self.N
+            pin.computeRNEADerivatives(self._big, self._data, Q[:N].reshape(-1), V[:N].reshape(-1),
+                                       np.ascontiguousarray(A[:N]).reshape(-1))
             return
-        m, d, tau_d, rnea_d = self.model, self._data, self._tau_view, pin.computeRNEADerivatives
-        copy = np.copyto
-        for i, (tau, dq, dv, M) in enumerate(self._rows):
-            dq_i, dv_i, M_i = rnea_d(m, d, Q[i], V[i], A[i])
-            copy(tau, tau_d)
-            copy(dq, dq_i)
-            copy(dv, dv_i)
-            copy(M, M_i)
+        N = self.N  # the arrays may hold more rows (e.g. a terminal state): stages 0..N-1
+        np.copyto(self._Qin, Q[:N])
+        np.copyto(self._Vin, V[:N])
+        np.copyto(self._Ain, A[:N])
+        rnea_d, g = pin.computeRNEADerivatives, gather
+        for m, d, q, v, a, table in self._chunks:
+            rnea_d(m, d, q, v, a)
+            g(table)

@@ -102,3 +102,22 @@ def test_id_stage_calls():
 
     f.__dict__["_fused_id"] = FusedIDResidual(f, chunk=5)  # what the fused path sets up on first use
     assert bench.id_stage_calls(f) == ("fused (K = 5)", 5)
+
+
+def test_newton_column(tmp_path):
+    """--controller newton: the Gauss-Newton real-time iteration timed beside ID and FD, with its floor."""
+    import argparse
+    parser = argparse.ArgumentParser()
+    bench.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["bench", "--controller", "newton", "--joints", "4", "--passive", "0,2",
+                              "--updates", "5", "--out", str(tmp_path), "--no-progress"])
+    assert bench.run(args) == 0
+    res = json.loads((tmp_path / "bench.json").read_text())
+    assert res["newton"] is True
+    for c in res["cells"]:
+        assert not c["newton_diverged"] and c["newton_updates"] == 5
+        assert c["newton_ms"] > 0 and c["newton_floor_ms"] > 0
+        # one linearisation per update: N x the stage call, not (kmax + 3) N
+        assert c["newton_floor_ms"] < c["id_floor_ms"] / 5
+    md = (tmp_path / "bench.md").read_text()
+    assert "Gauss-Newton, mean ms per update" in md

@@ -196,12 +196,12 @@ def measure_call_times(model: pin.Model, repetitions: int = 400, rng=None) -> di
 class _Loop:
     """One closed loop advanced one update at a time (the semantics of ``simulate``)."""
 
-    def __init__(self, name, robot, formulation, q0, v0):
+    def __init__(self, name, robot, formulation, q0, v0, controller=None):
         s = SETTINGS
         self.name = name
         self.plant = PinocchioPlant(robot, dt=5e-4)
-        self.controller = CGMRES(formulation, CGMRESSettings(kmax=s["kmax"], h=s["h"],
-                                                            sampling_period=s["sampling_period"]))
+        self.controller = controller if controller is not None else CGMRES(
+            formulation, CGMRESSettings(kmax=s["kmax"], h=s["h"], sampling_period=s["sampling_period"]))
         self.plant.reset(q0, v0, 0.0)
         self.controller.init(0.0, q0, v0)
         self.times: list[float] = []
@@ -232,21 +232,32 @@ class _Loop:
             return
         self.times.append(elapsed)
         self.cpu_times.append(cpu)
-        self.gmres_iterations.append(self.controller.info.gmres_iterations)
+        self.gmres_iterations.append(getattr(self.controller.info, "gmres_iterations", 0))
         self.residuals.append(self.controller.info.residual_norm)
         self.k += 1
 
 
-def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
-    """Time ``updates`` interleaved closed-loop updates of ID and FD on one arm."""
+def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None, newton: bool = False) -> dict:
+    """Time ``updates`` interleaved closed-loop updates of ID and FD on one arm (and, with
+    ``newton``, of the Gauss-Newton/Riccati real-time iteration on the ID problem, one iteration
+    per update; its floor is N x t(call): one linearisation per update)."""
     robot, problem, q0, v0 = _problem(n_joints, n_passive)
     s = SETTINGS
     cell = {"n_joints": n_joints, "n_passive": n_passive}
     loops = []
     reasons = []
-    for name, make in (("id", InverseDynamicsFormulation), ("fd", ForwardDynamicsFormulation)):
+    names = ("id", "fd", "newton") if newton else ("id", "fd")
+    for name in names:
         try:
-            loops.append(_Loop(name, robot, make(problem), q0, v0))
+            if name == "newton":
+                from ..solver.newton import NewtonRiccati, NewtonSettings
+                # tol ~ 0: the iteration runs at every update, even where the warm start already solves
+                # the problem (the bench's arm starts at rest at its reference)
+                ctrl = NewtonRiccati(problem, NewtonSettings(sampling_period=s["sampling_period"], tol=1e-300))
+                loops.append(_Loop(name, robot, None, q0, v0, controller=ctrl))
+            else:
+                make = InverseDynamicsFormulation if name == "id" else ForwardDynamicsFormulation
+                loops.append(_Loop(name, robot, make(problem), q0, v0))
         except (SolverDivergedError, ClosedLoopError) as e:
             loops.append(None)
             reasons.append(f"{name}: init failed: {e}")
@@ -273,7 +284,15 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
     calls = sampler.result()
     evals = s["kmax"] + 3
     floors = {"id": evals * s["N"] * calls["rnea_stage_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
-    for name, lp in zip(("id", "fd"), loops):
+    if newton:
+        nl = loops[2]
+        dyn = nl.controller.stages.dyn if nl is not None else None
+        k_newton = int(getattr(dyn, "chunk", 1)) if getattr(dyn, "backend", "") == "chunked" else 1
+        # N x the stage's call: the sampled K-copy call when Newton's stack makes the same, else single calls
+        per_stage = calls["rnea_stage_s"] if k_newton == chunk else calls["rnea_derivatives_s"]
+        floors["newton"] = s["N"] * per_stage
+        cell["newton_stages_per_call"] = k_newton
+    for name, lp in zip(names, loops):
         if lp is None:
             diverged, times, its, cpu = True, [], [], []
         else:
@@ -289,6 +308,9 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None) -> dict:
         cell[f"{name}_updates"] = len(times)
         cell[f"{name}_gmres_iterations_mean"] = float(np.mean(its)) if its else None
         cell[f"{name}_max_residual"] = float(np.max(lp.residuals)) if (lp is not None and lp.residuals) else None
+        if name == "newton":
+            cell["newton_median_residual"] = float(np.median(lp.residuals)) if (lp is not None and lp.residuals) \
+                else None
     cell["rnea_derivatives_us"] = calls["rnea_derivatives_s"] * 1e6
     cell["aba_derivatives_us"] = calls["aba_derivatives_s"] * 1e6
     cell["rnea_stage_us"] = calls["rnea_stage_s"] * 1e6  # per stage, as the ID stage loop calls it
@@ -366,6 +388,15 @@ def markdown_tables(result: dict) -> str:
     text.append(table("Ratio to floor of the mean update, ID / FD (floors in ms)",
                       lambda c: f"{ratio(c['id_ms'], c['id_floor_ms'])} / {ratio(c['fd_ms'], c['fd_floor_ms'])} "
                                 f"({_fmt(c['id_floor_ms'], 2)} / {_fmt(c['fd_floor_ms'], 2)})"))
+    if any("newton_ms" in c for c in result["cells"]):
+        text.append("Gauss-Newton/Riccati (`--controller newton`): the same ID problem, one iteration per update "
+                    "(real-time iteration, warm-started by shifting), interleaved with ID and FD; its floor is "
+                    "N x t(call), one linearisation per update.\n")
+        text.append(table("Gauss-Newton, mean ms per update / ratio of the median to its floor N x t(call)",
+                          lambda c: f"{_fmt(c.get('newton_ms'), 2)} / "
+                                    f"{ratio(c.get('newton_median_ms'), c.get('newton_floor_ms'), 1)}"))
+        text.append(table("Gauss-Newton mean ms per update over C/GMRES (ID)'s",
+                          lambda c: ratio(c.get('newton_ms'), c['id_ms'])))
     div = [c for c in result["cells"] if c["reason"]]
     if div:
         text.append("### Divergences\n\n" + "".join(f"- n_J = {c['n_joints']}, n_P = {c['n_passive']}: "
@@ -393,7 +424,11 @@ def plot(result: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.8))
     for key, label, style in (("id_ms", "C/GMRES (ID)", "o-C0"), ("fd_ms", "C/GMRES (FD)", "s-C1"),
                               ("id_floor_ms", "ID floor", "o:C0"), ("fd_floor_ms", "FD floor", "s:C1"),
-                              ("paper_id_ms", "paper ID (C++)", "^--C2"), ("paper_fd_ms", "paper FD (C++)", "v--C3")):
+                              ("paper_id_ms", "paper ID (C++)", "^--C2"), ("paper_fd_ms", "paper FD (C++)", "v--C3"),
+                              ("newton_ms", "Gauss-Newton (1 iteration)", "d-C4"),
+                              ("newton_floor_ms", "Gauss-Newton floor", "d:C4")):
+        if not all(key in c for c in cells):
+            continue
         xs, ys = series(key)
         if xs:
             ax.loglog(xs, ys, style, label=label, markersize=5)
@@ -415,8 +450,11 @@ def _grid(joints, passive):
 
 
 def run_bench(joints=DEFAULT_JOINTS, passive=DEFAULT_PASSIVE, updates: int = DEFAULT_UPDATES,
-              out: str | Path = DEFAULT_OUT, json_path: str | Path | None = None, progress: bool = True) -> dict:
+              out: str | Path = DEFAULT_OUT, json_path: str | Path | None = None, progress: bool = True,
+              newton: bool = False) -> dict:
     """Run the benchmark on the grid ``joints`` x ``passive`` (cells with n_P >= n_J skipped).
+
+    ``newton=True`` adds the Gauss-Newton/Riccati column (``idmpc bench --controller newton``).
 
     Writes ``out/bench.md``, ``out/bench.png`` and the JSON (``json_path``, default
     ``out/bench.json``); returns the JSON's content.
@@ -444,14 +482,14 @@ def run_bench(joints=DEFAULT_JOINTS, passive=DEFAULT_PASSIVE, updates: int = DEF
         for j, p in grid:
             if bar is not None:
                 bar.set_postfix_str(f"n_J={j} n_P={p}")
-            cell = bench_cell(j, p, updates, bar)
+            cell = bench_cell(j, p, updates, bar, newton=newton)
             cells.append(cell)
             log.info("n_J=%d n_P=%d: ID %s ms, FD %s ms %s", j, p, _fmt(cell["id_ms"], 2), _fmt(cell["fd_ms"], 2),
                      cell["reason"])
     finally:
         if bar is not None:
             bar.close()
-    result = {"machine": machine_info(), "settings": dict(SETTINGS), "updates": updates,
+    result = {"machine": machine_info(), "settings": dict(SETTINGS), "updates": updates, "newton": bool(newton),
               "wall_time_s": time.perf_counter() - start, "cells": cells}
     (out / "bench.md").write_text(markdown_tables(result))
     plot(result, out / "bench.png")
@@ -474,6 +512,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="timed closed-loop updates per formulation and cell")
     p.add_argument("--out", default=DEFAULT_OUT, help="output directory (bench.md, bench.png, bench.json)")
     p.add_argument("--json", default=None, help="JSON output path (default: OUT/bench.json)")
+    p.add_argument("--controller", choices=("cgmres", "newton"), default="cgmres",
+                   help="newton: add the Gauss-Newton/Riccati real-time iteration (1 iteration per update) "
+                        "beside C/GMRES (ID) and C/GMRES (FD)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
@@ -484,7 +525,8 @@ def run(args) -> int:
     joints = args.joints if isinstance(args.joints, list) else _int_list(str(args.joints))
     passive = args.passive if isinstance(args.passive, list) else _int_list(str(args.passive))
     try:
-        result = run_bench(joints, passive, args.updates, args.out, args.json, progress=not args.no_progress)
+        result = run_bench(joints, passive, args.updates, args.out, args.json, progress=not args.no_progress,
+                           newton=getattr(args, "controller", "cgmres") == "newton")
     except ValueError as e:
         log.error("bench: %s", e)
         return 2

@@ -425,6 +425,9 @@ class _References:
     offT: dict = field(default_factory=dict)
 
 
+#: K nv up to which the values' horizon model of K copies is built (its Data holds (K nv)² matrices)
+_VALUES_MODEL_SIZE = 256
+
 #: relative size of a predicted merit decrease below which the line search cannot judge a step
 _TINY = 1e-14
 
@@ -548,8 +551,12 @@ class _StageFunctions:
             self.cv1 = _ContactValues(robot, self.contacts, 1)
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
-            self._big = horizon_model(robot.model, N)
+            # values by rnea in chunks of K stages on a horizon model of K copies (its Data holds
+            # (K nv)² matrices: K nv <= 256, as the stacked RNEA backend)
+            self._K = K = max(1, min(N, _VALUES_MODEL_SIZE // robot.nv))
+            self._big = horizon_model(robot.model, K)
             self._big_data = self._big.createData()
+            self._u = np.empty((N, robot.nv))
         self._data = robot.create_data()
         self.p_ref: np.ndarray | None = None
 
@@ -563,9 +570,18 @@ class _StageFunctions:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
         N, nv = self.N, self.nv
         if not self.nc:
-            u = pin.rnea(self._big, self._big_data, np.ascontiguousarray(Q).reshape(-1),
-                         np.ascontiguousarray(V).reshape(-1), np.ascontiguousarray(A).reshape(-1))
-            return u.reshape(N, nv).copy(), np.zeros((N, 0))
+            K, big, bd, u = self._K, self._big, self._big_data, self._u
+            Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
+            for s in range(0, N, K):
+                e = min(s + K, N)
+                if e - s == K:
+                    u[s:e] = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(
+                        K, nv)
+                else:
+                    m, d = self.robot.model, self._data
+                    for i in range(s, e):
+                        u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
+            return u.copy(), np.zeros((N, 0))
         if self.cv.ok:
             return self.cv.compute(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd

@@ -490,7 +490,6 @@ class _ContactValues:
             self.fv[...] = phi
             self.ok = self.ok and all(np.array_equal(self.fext[j].vector, phi[j]) for j in range(nJ))
             self.fv[...] = 0.0
-        nc = len(contacts)
         self._H = np.empty((N, nJ, 3, 4))
         self._V = np.empty((N, nJ, 6))
         self._A = np.empty((N, nJ, 6))

@@ -180,9 +180,10 @@ def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w,
     return total + 0.5 * (w["q"] * eq) @ eq + 0.5 * (w["v"] * v) @ v
 
 
+@pytest.mark.parametrize("path", ["compiled", "numpy"])
 @pytest.mark.parametrize("surface", [False, True], ids=["point-contacts", "surface-contact"])
-def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, rng):
-    """ID residual with contacts (forces, Baumgarte rows, multipliers) on an SE(3) base."""
+def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, path, rng):
+    """ID residual with contacts (forces, Baumgarte rows, multipliers) on an SE(3) base, on both paths."""
     from idmpc.problem.contacts import Baumgarte, PointContact, SurfaceContact
     from tests.formulation.test_contacts import OFFSET, contact_robot
 
@@ -201,6 +202,9 @@ def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, rn
     problem = Problem(robot, stage, terminal, Horizon(N=N, Tf=0.4, alpha=2.0), contacts=contacts,
                       baumgarte=Baumgarte(k_v=kv, k_q=kq))
     f = InverseDynamicsFormulation(problem)
+    assert f._kern is not None
+    if path == "numpy":
+        f._kern = None
     q0 = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
     v0 = rng.standard_normal(robot.nv)
     qt = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
@@ -219,3 +223,103 @@ def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, rn
     comps = f.split_residual_norms(F)
     assert {"total", "stationarity", "baumgarte", "without_baumgarte"} <= set(comps)
     assert np.isclose(comps["total"] ** 2, comps["baumgarte"] ** 2 + comps["without_baumgarte"] ** 2)
+
+
+# ---------------------------------------------------------------------------------------- compiled contact path
+def _contact_case(kind, rng, N=5):
+    """A problem with contacts for the compiled-vs-numpy checks: robot, problem, (q0, v0) sampler."""
+    from idmpc.problem.contacts import Baumgarte, PointContact, SurfaceContact
+    from tests.formulation.test_contacts import OFFSET, contact_robot
+
+    if kind == "vector-space":
+        robot = planar_arm(3, passive=[1])
+        contacts = [PointContact("tip", offset=[0.02, 0.0, -0.03]), PointContact("link2")]
+    else:
+        robot = contact_robot()
+        first = SurfaceContact("tip", offset=OFFSET) if kind == "surface" else PointContact("tip", offset=[0.01, 0.02,
+                                                                                                      0.03])
+        contacts = [first, PointContact("corner")]
+        if kind == "same-joint":
+            contacts.append(PointContact("tip", offset=[-0.03, 0.01, 0.05], name="tip2"))
+    nf = sum(c.dim for c in contacts)
+    qref = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    coord = {"mode": "coordinates"} if not robot.is_vector_space else {}
+
+    def vref(t, n=robot.nv):
+        return np.sin(t + np.arange(n))
+
+    stage = (Cost().configuration(np.linspace(0.5, 2.0, robot.nq), qref, **coord)
+             .configuration(0.3, lambda t, q=qref: q + 0.1 * np.sin(t), **coord)
+             .velocity(np.linspace(0.1, 0.3, robot.nv), vref).acceleration(0.05)
+             .torque(1e-2, rng.standard_normal(robot.nv)).contact_force(np.linspace(1e-3, 1e-2, nf),
+                                                                        rng.standard_normal(nf)))
+    terminal = Cost(terminal=True).configuration(2.0, qref, **coord).velocity(0.2, vref)
+    problem = Problem(robot, stage, terminal, Horizon(N=N, Tf=0.4, alpha=2.0), contacts=contacts,
+                      baumgarte=Baumgarte(k_v=3.0, k_q=7.0))
+
+    def state():
+        q0 = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+        return q0, rng.standard_normal(robot.nv)
+    return robot, problem, state
+
+
+@pytest.mark.parametrize("kind", ["point", "surface", "same-joint", "vector-space"])
+def test_compiled_contact_residual_matches_numpy(kind, rng):
+    """formulation/_id_kernels.py against the whole-horizon numpy residual (itself checked against (23) above)."""
+    _, problem, state = _contact_case(kind, rng)
+    f = InverseDynamicsFormulation(problem)
+    assert f._kern is not None
+    f.set_contact_targets(state()[0])
+    f._p_ref = f._p_ref + 0.1 * rng.standard_normal(f._p_ref.shape)
+    for _ in range(3):
+        q0, v0 = state()
+        U = rng.standard_normal(f.dim)
+        t = float(rng.uniform(0.05, 2.0))
+        F1, F0 = f.residual(U, t, q0, v0), f._residual_numpy(U, t, q0, v0)
+        assert np.abs(F1 - F0).max() <= 1e-11 * max(1.0, np.abs(F0).max())
+        assert np.array_equal(F1, f.residual(U.copy(), t, q0.copy(), v0.copy()))  # no state kept between calls
+
+
+def test_compiled_contact_residual_anymal(rng):
+    """The experiment's problem (free flyer, 4 point feet, time-varying references) on both paths."""
+    from idmpc.experiments import anymal as exp
+    from idmpc.robot.anymal import anymal, standing_configuration
+
+    robot = anymal()
+    q0 = standing_configuration(robot=robot)
+    problem, refs = exp.build_problem(exp.AnymalSettings(N=6), robot, q0)
+    f = InverseDynamicsFormulation(problem)
+    assert f._kern is not None
+    f.set_contact_targets(q0)
+    for t in (0.5, 2.7, 3.1):
+        U = 0.3 * rng.standard_normal(f.dim)
+        U.reshape(f.N, f.nx)[:, f.nv:f.nv + f.nf] += refs["f_ref"]
+        q = pin.integrate(robot.model, q0, 0.05 * rng.standard_normal(robot.nv))
+        v = 0.2 * rng.standard_normal(robot.nv)
+        F1, F0 = f.residual(U, t, q, v), f._residual_numpy(U, t, q, v)
+        assert np.abs(F1 - F0).max() <= 1e-11 * max(1.0, np.abs(F0).max())
+
+
+def test_compiled_contact_path_falls_back_outside_its_scope(rng):
+    """Multi-dof non-root joints, Lie-group difference costs, full weights and constraints keep the numpy path."""
+    from idmpc.problem.contacts import Baumgarte, PointContact
+    from tests.formulation.test_contact_kinematics import spherical_robot
+    from tests.formulation.test_contacts import contact_robot
+
+    def problem(robot, stage, constraints=()):
+        return Problem(robot, stage, Cost(terminal=True).velocity(0.1), Horizon(N=3, Tf=0.3, alpha=None),
+                       contacts=[PointContact("tip")], baumgarte=Baumgarte(k_v=3.0, k_q=7.0),
+                       constraints=list(constraints))
+
+    base = Cost().velocity(0.1).acceleration(0.01)
+    r = contact_robot()
+    cases = [problem(spherical_robot(), Cost().velocity(0.1).acceleration(0.01)),
+             problem(r, Cost().velocity(0.1).acceleration(0.01).configuration(1.0)),  # q ⊖ q_ref
+             problem(r, Cost().velocity(np.eye(r.nv) + 0.1).acceleration(0.01)),  # a full weight
+             problem(r, base, [TorqueEqualityConstraint(["j2"], 0.3)])]
+    for p in cases:
+        f = InverseDynamicsFormulation(p)
+        assert f._kern is None
+        q0 = pin.randomConfiguration(p.robot.model, -np.ones(p.robot.nq), np.ones(p.robot.nq))
+        F = f.residual(0.1 * rng.standard_normal(f.dim), 0.2, q0, rng.standard_normal(p.robot.nv))
+        assert np.all(np.isfinite(F))

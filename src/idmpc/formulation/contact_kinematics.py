@@ -1,7 +1,9 @@
 """Inverse dynamics with world-aligned contact forces, and Baumgarte's contact constraint, over a horizon.
 
 Per stage only Pinocchio calls run, their results copied into stacks; all the
-algebra is whole-horizon numpy (:class:`ContactDynamicsStack`).
+algebra is whole-horizon numpy (:class:`ContactDynamicsStack`). This is the numpy
+path of the contact residual, its reference; the compiled path of
+:mod:`._id_kernels` does the same maths without the copies, in numba.
 
 Per stage i (``per_stage`` backend, one ``Data``):
 

@@ -18,11 +18,17 @@ paper's TPBVP:
 * F = [(28) L_a^T + gamma_{i+1} + M_i beta_i + Psi_a^T eta_i + C_a^T mu_i ;
   (30) L_f^T + ID_f^T beta_i ; (20) Psi_i ; (21) S̄^T u_i ; (22) C_i].
 
-With contacts the per-stage Pinocchio work is done by
+With contacts the residual is, whenever the problem is within its scope (every
+non-root joint with one dof, a vector space or one free flyer, no general C,
+diagonal costs), the compiled one of :mod:`._id_kernels`: per stage only the
+Pinocchio calls, each stage on its own ``Data`` read in place, and all the algebra
+below in three numba kernels (checked against the numpy path at construction).
+Otherwise, and as the reference (:meth:`InverseDynamicsFormulation._residual_numpy`),
+the per-stage Pinocchio work is done by
 :class:`.contact_kinematics.ContactDynamicsStack` (forward kinematics and RNEA
 derivatives with the contact forces; the contact bodies' kinematic derivatives are
-rebuilt from RNEA's J and dJ for the whole horizon); without, by
-:class:`.stage_dynamics.RNEADerivativesStack`.
+rebuilt from RNEA's J and dJ for the whole horizon) and the rest is whole-horizon
+numpy; without contacts, by :class:`.stage_dynamics.RNEADerivativesStack`.
 
 The per-stage Pinocchio work is one ``computeRNEADerivatives`` call per stage
 (or one call on the horizon model, see :mod:`.stage_dynamics`); everything else
@@ -45,6 +51,7 @@ from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
+from ._id_kernels import ContactResidualKernels
 from .base import Formulation, Trajectory
 from .contact_kinematics import ContactDynamicsStack, _cross
 from .stage_dynamics import RNEADerivativesStack
@@ -172,6 +179,14 @@ class InverseDynamicsFormulation(Formulation):
             self._Ba[np.arange(nv), np.arange(nv)] = 1.0
             self._Mb = np.zeros((N, 1, nv))
         self._init_time_data()
+        # With contacts: the compiled path (Pinocchio per stage on its own Data, numba for the rest,
+        # formulation/_id_kernels.py) when the problem is within it, checked once against the numpy path.
+        self._kern = None
+        if nf:
+            self._kvq = np.array([self.k_v, self.k_q])
+            self._kern = ContactResidualKernels.build(self)
+            if self._kern is not None:
+                self._check_kernels()
 
     # ------------------------------------------------------------------ pieces
     def unpack(self, U: np.ndarray):
@@ -456,6 +471,55 @@ class InverseDynamicsFormulation(Formulation):
 
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
+        if self._kern is not None:
+            return self._residual_compiled(U, t, q0, v0)
+        return self._residual_numpy(U, t, q0, v0)
+
+    def _residual_compiled(self, U, t, q0, v0):
+        """The residual by :class:`._id_kernels.ContactResidualKernels` (same maths as :meth:`_residual_numpy`)."""
+        if self._p_ref is None:
+            self.set_contact_targets(q0)
+        key = ("idk", t)
+        hit = self._ref_cache.get(key)
+        if hit is None:
+            dtau, _, srefs, trefs, c, cT, _ = self.time_data(t)
+            hit = (dtau, self._kern.offsets(self, srefs, trefs, c, cT))
+            self._ref_cache[key] = hit
+        Us = np.asarray(U, dtype=float).reshape(self.N, self.nx)
+        return self._kern.residual(Us, hit[0], hit[1], np.asarray(q0, dtype=float), np.asarray(v0, dtype=float),
+                                   self._p_ref, self._R_ref, self._kvq)
+
+    def _check_kernels(self) -> None:
+        """The compiled residual against the numpy one at a random point (random contact targets); on a
+        mismatch (another Pinocchio or binding behaving differently) keep the numpy path."""
+        m = self.robot.model
+        rng = np.random.default_rng(7)
+        saved = self._p_ref, self._R_ref
+        q0 = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
+        v0 = rng.standard_normal(self.nv)
+        self._p_ref = rng.standard_normal((len(self.contacts), 3))
+        ns = sum(c.dim == 6 for c in self.contacts)
+        self._R_ref = np.array([pin.exp3(rng.standard_normal(3)) for _ in range(ns)]) if ns else None
+        U = 0.5 * rng.standard_normal(self.dim)
+        t = 0.5
+        try:
+            F0 = self._residual_numpy(U, t, q0, v0)
+            try:
+                F1 = self._residual_compiled(U, t, q0, v0)
+                err = float(np.abs(F1 - F0).max()) / max(1.0, float(np.abs(F0).max()))
+            except Exception as e:  # noqa: BLE001 - e.g. numba cannot compile here: keep the numpy path
+                log.warning("compiled contact residual failed (%s: %s): not used", type(e).__name__, e)
+                err = np.inf
+        finally:
+            self._p_ref, self._R_ref = saved
+            self._ref_cache.clear()
+        if not err <= 1e-10:
+            if np.isfinite(err):
+                log.warning("compiled contact residual differs from the numpy one (%.1e relative): not used", err)
+            self._kern = None
+
+    def _residual_numpy(self, U, t, q0, v0):
+        """The residual in whole-horizon numpy (the reference, and the path outside the compiled one)."""
         N, nv, npp = self.N, self.nv, self.np_
         Us = U.reshape(N, self.nx)
         a = Us[:, :nv]

@@ -52,6 +52,7 @@ from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
 from ._id_kernels import ContactResidualKernels
+from ._stack_id import fused_residual
 from .base import Formulation, Trajectory
 from .contact_kinematics import ContactDynamicsStack, _cross
 from .stage_dynamics import RNEADerivativesStack
@@ -525,7 +526,9 @@ class InverseDynamicsFormulation(Formulation):
         a = Us[:, :nv]
         dtau, ti, srefs, trefs, c, cT, fm = self.time_data(t)
         if fm is not None:
-            return self._residual_fast(Us, q0, v0, c, cT, fm)
+            # the vector-space fast path, fused stage by stage in compiled calls (falls back to
+            # _residual_fast for non-diagonal weights; tests/formulation check the two agree)
+            return fused_residual(self, Us, q0, v0, dtau, c, cT, fm)
         Q, V = self.rollout(a, dtau, q0, v0)
         Qs, Vs = Q[:N], V[:N]
         nf, on, om = self.nf, self._on, self._om

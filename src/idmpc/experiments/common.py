@@ -54,10 +54,12 @@ class FloorSampler:
     sample, so machine drift hits the updates and the floor alike.
     """
 
-    def __init__(self, call, every: int = 500, repeats: int = 200):
+    def __init__(self, call, every: int = 500, repeats: int = 200, stages: int = 1):
         import time as _t
         self._clock = _t.perf_counter
         self.call, self.every, self.repeats = call, every, repeats
+        #: stages evaluated by one call (a horizon model of K copies): the floor is per stage
+        self.stages = int(stages)
         self.samples: list[float] = []
 
     def sample(self) -> None:
@@ -67,7 +69,7 @@ class FloorSampler:
             s = clock()
             call()
             times[i] = clock() - s
-        self.samples.append(float(np.median(times)))
+        self.samples.append(float(np.median(times)) / self.stages)
 
     def __call__(self, k: int, plant=None) -> None:
         if k % self.every == 0:
@@ -80,13 +82,36 @@ class FloorSampler:
         return float(np.median(self.samples))
 
 
-def stage_call(robot, formulation: str):
-    """The Pinocchio call of one stage evaluation: RNEA derivatives (ID) or ABA derivatives (FD)."""
+def stage_call(robot, formulation: str, stages: int = 1):
+    """The Pinocchio call of one stage evaluation: RNEA derivatives (ID) or ABA derivatives (FD).
+
+    ``stages`` = K > 1: the call the chunked ID stage loop makes, computeRNEADerivatives on a
+    horizon model of K copies (time it, then divide by K: :class:`FloorSampler` ``stages``).
+    """
     import pinocchio as pin
-    m, d = robot.model, robot.create_data()
+    m = robot.model
+    if stages > 1 and formulation != "fd":
+        from ..formulation.stage_dynamics import horizon_model
+        m = horizon_model(m, stages)
+    d = m.createData()
     rng = np.random.default_rng(0)
     q = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) if not robot.is_vector_space else rng.standard_normal(m.nq)
     v, a = rng.standard_normal(m.nv), rng.standard_normal(m.nv)
     if formulation == "fd":
         return lambda: pin.computeABADerivatives(m, d, q, v, a)
     return lambda: pin.computeRNEADerivatives(m, d, q, v, a)
+
+
+def stages_per_call(controller) -> int:
+    """How many stages one computeRNEADerivatives call of the controller's stage loop evaluates (1 for FD,
+    Ipopt and single calls; K for a chunked horizon model; N for the stacked one)."""
+    from .bench import id_stage_calls
+    formulation = getattr(controller, "formulation", None)
+    if formulation is not None and hasattr(formulation, "dyn") and hasattr(formulation, "_fused"):
+        return id_stage_calls(formulation)[1]
+    stages = getattr(controller, "stages", None)
+    dyn = getattr(stages, "dyn", None)
+    if dyn is not None:
+        backend = getattr(dyn, "backend", "per_stage")
+        return int(dyn.N) if backend == "stacked" else int(getattr(dyn, "chunk", 1))
+    return 1

@@ -12,7 +12,7 @@ from ..closedloop import ClosedLoopError, PinocchioPlant, simulate
 from ..plotting import plot_arm_run
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
-from .common import FloorSampler, machine_line, stage_call, timing_stats_ms, write_json
+from .common import FloorSampler, machine_line, stage_call, stages_per_call, timing_stats_ms, write_json
 
 log = logging.getLogger(__name__)
 
@@ -137,13 +137,13 @@ def summarize(run, settings: SwingupSettings, robot, failure: str | None = None,
 def _floor_entry(run, settings, floor) -> dict:
     """The floor of the update, measured during the run: (kmax + 3) N t(stage call) for C/GMRES,
     N t(stage call) for one Gauss-Newton iteration (issue 6)."""
-    if floor is None or settings.controller == "ipopt":
+    if floor is None or floor.call is None or settings.controller == "ipopt":
         return {}
     stage = floor.seconds
     evaluations = settings.kmax + 3 if settings.controller == "cgmres" else 1
     floor_ms = evaluations * settings.N * stage * 1e3
     med = float(np.median(run.update_time)) * 1e3 if len(run) else float("nan")
-    return {"floor_ms": floor_ms, "stage_call_us": stage * 1e6,
+    return {"floor_ms": floor_ms, "stage_call_us": stage * 1e6, "stages_per_call": floor.stages,
             "stage_call": "computeRNEADerivatives" if settings.formulation == "id" else "computeABADerivatives",
             "median_update_over_floor": med / floor_ms}
 
@@ -166,9 +166,13 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     meta = {"experiment": "swingup", "settings": asdict(settings), "robot": robot.name,
             "passive_dofs": robot.passive_dofs.tolist()}
     failure = None
-    floor = FloorSampler(stage_call(robot, settings.formulation))
+    floor = FloorSampler(None)
 
     def step_hook(k, p):
+        if floor.call is None:  # after the controller's init: how its stage loop calls Pinocchio
+            K = stages_per_call(controller) if settings.formulation == "id" or settings.controller == "newton" else 1
+            floor.call, floor.stages = stage_call(robot, "id" if settings.controller == "newton" else
+                                                  settings.formulation, K), K
         floor(k, p)
         if on_step is not None:
             on_step(k, p)

@@ -38,7 +38,6 @@ import argparse
 import logging
 import math
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -57,6 +56,7 @@ from ..problem.contacts import (
     gravity_compensating_torques,
 )
 from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
+from ..utils.timing import median_call_time
 from .common import machine_line, timing_stats_ms, write_json
 
 log = logging.getLogger(__name__)
@@ -315,7 +315,6 @@ def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
         fext[j] = pin.Force(np.array([0.0, 0.0, 50.0, 0.0, 0.0, 0.0]))
     vd = v * 0.01
     q1 = pin.integrate(m, q, vd)
-    clock = time.perf_counter
 
     def stage():
         pin.forwardKinematics(m, d, q)
@@ -323,25 +322,13 @@ def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
         pin.integrate(m, q, vd)
         pin.dDifference(m, q, q1, pin.ARG1)
 
-    for _ in range(20):
-        stage()
-    best = []
-    for _ in range(5):
-        t0 = clock()
-        for _ in range(repeats):
-            stage()
-        best.append((clock() - t0) / repeats)
+    stage_s = median_call_time(stage, repeats)
     U = formulation.initial_guess()
     Us = U.reshape(formulation.N, formulation.nx)
     Us[:, :robot.nv] = a
     Us[:, robot.nv:robot.nv + formulation.nf] = f
-    res = []
-    for _ in range(5):
-        t0 = clock()
-        for _ in range(20):
-            formulation.residual(U, 1.0, q, v)
-        res.append((clock() - t0) / 20)
-    return {"stage_pinocchio_s": float(np.median(best)), "residual_s": float(np.median(res))}
+    residual_s = median_call_time(lambda: formulation.residual(U, 1.0, q, v), 20, warmup=1)
+    return {"stage_pinocchio_s": stage_s, "residual_s": residual_s}
 
 
 def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure, plant_desc, timing, refs):

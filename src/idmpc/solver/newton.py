@@ -100,6 +100,7 @@ from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
+from ..utils.timing import median_call_time
 from .cgmres import SolverDivergedError, SolveResult
 
 __all__ = [
@@ -1191,7 +1192,6 @@ class NewtonRiccati:
         ``dDifference``. The line search's evaluations and the compiled algebra
         are what the floor leaves out.
         """
-        import time
         m, d = self.model, self.robot.create_data()
         q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
         fext = pin.StdVec_Force()
@@ -1226,16 +1226,7 @@ class NewtonRiccati:
                     else:
                         pin.dDifference(m, ref, q, pin.ARG1)
 
-        for _ in range(20):
-            stage()
-        clock = time.perf_counter
-        best = []
-        for _ in range(5):
-            t0 = clock()
-            for _ in range(repeats):
-                stage()
-            best.append((clock() - t0) / repeats)
-        return float(np.median(best))
+        return median_call_time(stage, repeats)
 
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""

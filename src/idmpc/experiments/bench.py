@@ -285,9 +285,9 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None, newton: bo
     evals = s["kmax"] + 3
     floors = {"id": evals * s["N"] * calls["rnea_stage_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
     if newton:
+        from .common import stages_per_call
         nl = loops[2]
-        dyn = nl.controller.stages.dyn if nl is not None else None
-        k_newton = int(getattr(dyn, "chunk", 1)) if getattr(dyn, "backend", "") == "chunked" else 1
+        k_newton = stages_per_call(nl.controller) if nl is not None else 1
         # N x the stage's call: the sampled K-copy call when Newton's stack makes the same, else single calls
         per_stage = calls["rnea_stage_s"] if k_newton == chunk else calls["rnea_derivatives_s"]
         floors["newton"] = s["N"] * per_stage

@@ -101,6 +101,7 @@ from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
+from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
 from .cgmres import SolverDivergedError, SolveResult
 
 __all__ = [
@@ -238,11 +239,6 @@ class KKTBlocks:
         assert H.shape == (N, nz, nz)
         return H
 
-    @property
-    def h1(self) -> float:
-        """The l1 norm of every equality-constraint residual."""
-        return float(np.abs(self.d0).sum() + np.abs(self.d).sum() + np.abs(self.c).sum())
-
 
 @dataclass
 class Condensed:
@@ -305,10 +301,6 @@ def condense(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Cw: np.ndarray, c: np
     gc = np.matmul(Tt, go[:, :, None])[:, :, 0]
     return Condensed(Z=np.ascontiguousarray(Z), Kc=np.ascontiguousarray(Kc), kc=np.ascontiguousarray(kc),
                      Hc=Hc, gc=gc, Pnu=Pnu)
-
-
-#: backwards-compatible name (the passive torque was the only stage constraint before contacts)
-condense_passive = condense
 
 
 def _riccati_numpy(Ap, BZ, Hxx, Hwx, Hww, gx, gw, dp, PT, pT, dt, d0, K, k, Ps, ps, dX, S):
@@ -510,7 +502,6 @@ class _ContactValues:
             copy(Hs[i], oMi)
             copy(Vs[i], vv)
             copy(As[i], av)
-        from ._newton_kernel import point_values
         psi = np.empty((self.N, 3 * len(jid)))
         phi = self._phi
         point_values(Hs, Vs, As, np.ascontiguousarray(F), self.p_loc, p_ref, k_v, k_q, jid, psi, phi)
@@ -601,7 +592,6 @@ class _StageFunctions:
             return np.array(dyn.tau), np.zeros((N, 0)), Ju, np.zeros((N, 0, nz))
         cd = self.cd
         cd.compute(Q, V, A, F)
-        from ._newton_kernel import contact_jacobians
         psi = np.empty((N, nf))
         Jpsi = np.zeros((N, nf, nz))
         contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
@@ -671,12 +661,12 @@ class NewtonRiccati:
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
         W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
-        self._Hdiag = np.zeros((self.nz, self.nz))
-        for j, var in enumerate(("q", "v", "a")):
-            self._Hdiag[j * nv:(j + 1) * nv, j * nv:(j + 1) * nv] = W[var]
-        self._Hdiag[3 * nv:, 3 * nv:] = W["f"]
+        # the constant blocks of the Gauss-Newton factors: blkdiag(W_q, W_v) and blkdiag(W_a, W_f)
+        self._Dxx0 = np.zeros((nx, nx))
+        self._Dxx0[:nv, :nv], self._Dxx0[nv:, nv:] = W["q"], W["v"]
+        self._Dww = np.zeros((nw, nw))
+        self._Dww[:nv, :nv], self._Dww[nv:, nv:] = W["a"], W["f"]
         self._Wu = W["u"]
-        self._Dww = np.ascontiguousarray(self._Hdiag[2 * nv:, 2 * nv:])
         self._HT = np.zeros((nx, nx))
         for j, var in enumerate(("q", "v")):
             if var in self._fused_T:
@@ -688,6 +678,7 @@ class NewtonRiccati:
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
         self._const_refs: dict | None = None
+        self._const_offsets: dict = {}
         self._diag_key = None
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
@@ -737,6 +728,12 @@ class NewtonRiccati:
                     if not tm.time_varying:
                         r = np.asarray(tm.reference(ti[:1]), dtype=float)
                         const[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
+            self._const_offsets = {}
+            for name, fused in (("off", self._fused), ("offT", self._fused_T)):
+                for k, f in fused.items():
+                    if f.zero_offset or not f.time_varying:
+                        self._const_offsets[(name, k)] = None if f.zero_offset else sum(
+                            tm.weight.apply(const[id(tm)]) for tm in f.terms)
         rc.ref.update(const)
         by_callable = {}  # one evaluation over the N + 1 times per reference callable (stage and terminal)
         for terms, part, K in ((self.problem.stage_cost, slice(0, N), N), (self.problem.terminal_cost,
@@ -747,9 +744,13 @@ class NewtonRiccati:
                     if key not in by_callable:
                         by_callable[key] = np.asarray(tm.reference(ti), dtype=float)
                     rc.ref[id(tm)] = by_callable[key][part]
-        for table, fused in ((rc.off, self._fused), (rc.offT, self._fused_T)):
+        for name, table, fused in (("off", rc.off, self._fused), ("offT", rc.offT, self._fused_T)):
             for k, f in fused.items():
-                table[k] = None if f.zero_offset else sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
+                key = (name, k)
+                if key in self._const_offsets:
+                    table[k] = self._const_offsets[key]
+                else:
+                    table[k] = sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
         self._ref_cache = rc
         return rc
 
@@ -860,7 +861,7 @@ class NewtonRiccati:
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
         s = self._stage_vars(X, A, F, u)
         g = np.zeros((N, self.nz))
-        Dxx = np.broadcast_to(self._Hdiag[:nx, :nx], (N, nx, nx)).copy()
+        Dxx = np.broadcast_to(self._Dxx0, (N, nx, nx)).copy()
         cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, None)}
         for k, f in self._fused.items():
             gk = f.gradient(s[k], rc.off[k])
@@ -988,7 +989,6 @@ class NewtonRiccati:
         The same as ``riccati_step(b, condense(...))`` and ``kkt_residual`` (their
         numpy code is the reference), in one compiled call after one batched QR.
         """
-        from ._newton_kernel import sqp_kernel
         N, nv, nw = self.N, self.nv, self.nw
         nr = b.Cw.shape[1]
         if nr:

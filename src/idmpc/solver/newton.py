@@ -95,12 +95,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from ..formulation._id_kernels import _address_table, _joint_forces, _LayoutError
 from ..formulation.contact_kinematics import ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
+from ._newton_assembly import (VARS, contact_linearization, directional, fused_change, fused_gradient,
+                               lie_dynamics_jacobian, penalty, stage_constraints, update_penalties)
 from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
 from .cgmres import SolverDivergedError, SolveResult
 
@@ -416,6 +419,10 @@ class _References:
     ref: dict = field(default_factory=dict)
     off: dict = field(default_factory=dict)
     offT: dict = field(default_factory=dict)
+    offs: tuple = ()  # the offsets as the compiled assembly takes them (see NewtonRiccati._offset_tuple)
+    offsT: tuple = ()
+    const: float = 0.0  # the fused terms' constants (stage, terminal)
+    constT: float = 0.0
 
 
 #: K nv up to which the values' horizon model of K copies is built (its Data holds (K nv)² matrices)
@@ -512,6 +519,97 @@ class _ContactValues:
         return tau.copy(), psi
 
 
+class _ContactLinearization:
+    """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place.
+
+    Per stage only ``forwardKinematics`` (the placements, for the joint-local fext of the
+    world-aligned forces) and ``computeRNEADerivatives`` with fext; the rest is two compiled
+    calls over the horizon (``_joint_forces`` of the ID formulation's compiled path and
+    :func:`._newton_assembly.contact_linearization`) on the buffers' addresses. Built only when every
+    non-root joint has one dof and Pinocchio's storage has the layout the kernels read (else
+    :func:`build` returns None and :class:`ContactDynamicsStack` is used); checked against it at
+    construction.
+    """
+
+    @classmethod
+    def build(cls, robot, contacts, N: int, reference: ContactDynamicsStack):
+        if not reference._one_dof:
+            return None
+        try:
+            lin = cls(robot, contacts, N)
+        except _LayoutError:
+            return None
+        return lin if lin._agrees(reference) else None
+
+    def __init__(self, robot, contacts, N: int):
+        m = self.model = robot.model
+        self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
+        nJ = m.njoints
+        self.datas = [m.createData() for _ in range(N)]
+        self.fexts = []
+        for _ in range(N):
+            fx = pin.StdVec_Force()
+            for _ in range(nJ):
+                fx.append(pin.Force.Zero())
+            self.fexts.append(fx)
+        self.addr, self.dq_rows = _address_table(m, self.datas, self.fexts, robot.nv)
+        nc = len(contacts)
+        self.cj = np.array([c.joint_id for c in contacts], dtype=np.int64)
+        self.p_loc = np.ascontiguousarray([c.placement.translation for c in contacts], dtype=float)
+        self.ci = np.full((nc, 3), -1, dtype=np.int64)
+        self.ci[:, 0] = 3 * np.arange(nc)
+        self.cf = np.zeros((nc, 12))
+        self.cf[:, :3] = self.p_loc
+        sups = []
+        for j in self.cj:
+            dofs = [k for i in m.supports[int(j)][1:] for k in range(m.idx_vs[i], m.idx_vs[i] + m.nvs[i])]
+            sups.append(dofs)
+        self.sup = np.zeros((nc, max(len(x) for x in sups)), dtype=np.int64)
+        self.nsup = np.array([len(x) for x in sups], dtype=np.int64)
+        for c, dofs in enumerate(sups):
+            self.sup[c, :len(dofs)] = dofs
+        self.root = np.zeros(robot.nv, dtype=np.int64)
+        for j in range(1, nJ):
+            if m.parents[j] == 0:
+                self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
+
+    def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
+        """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
+        m, N, nv, nf = self.model, self.N, self.nv, self.nf
+        fk, rnea_d = pin.forwardKinematics, pin.computeRNEADerivatives
+        datas, fexts = self.datas, self.fexts
+        for d, q in zip(datas, Q):
+            fk(m, d, q)
+        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
+        for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
+            rnea_d(m, d, q, v, a, fx)
+        nz = 3 * nv + nf
+        u, psi = np.empty((N, nv)), np.empty((N, nf))
+        Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
+        contact_linearization(self.addr, self.dq_rows, m.njoints, self.cj, self.p_loc, self.sup, self.nsup,
+                              self.root, V, A, F, p_ref, float(k_v), float(k_q), u, Ju, Jpsi, psi)
+        return u, psi, Ju, Jpsi
+
+    def _agrees(self, cd: ContactDynamicsStack) -> bool:
+        """The same u, Psi, Ju, Jpsi as the numpy stack and the compiled Jacobians at random states."""
+        m, N, nv, nf = self.model, self.N, self.nv, self.nf
+        rng = np.random.default_rng(2)
+        Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(N)])
+        V, A, F = rng.standard_normal((N, nv)), rng.standard_normal((N, nv)), rng.standard_normal((N, nf))
+        p_ref = rng.standard_normal((len(self.cj), 3))
+        k_v, k_q = 3.0, 7.0
+        got = self.linearize(Q, V, A, F, p_ref, k_v, k_q)
+        cd.compute(Q, V, A, F)
+        nz = 3 * nv + nf
+        Ju, Jpsi, psi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz)), np.empty((N, nf))
+        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
+                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
+                          F, p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
+        ref = (cd.tau, psi, Ju, Jpsi)
+        return all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+                   for a, b in zip(got, ref))
+
+
 class _StageFunctions:
     """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i over the horizon, with their Jacobians in z_i.
 
@@ -540,6 +638,7 @@ class _StageFunctions:
             self.cd1 = ContactDynamicsStack(robot, self.contacts, 1)
             self.cv = _ContactValues(robot, self.contacts, N)
             self.cv1 = _ContactValues(robot, self.contacts, 1)
+            self.lin = _ContactLinearization.build(robot, self.contacts, N, self.cd)
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
             # values by rnea in chunks of K stages on a horizon model of K copies (its Data holds
@@ -590,6 +689,8 @@ class _StageFunctions:
             dyn.compute(np.ascontiguousarray(Q), np.ascontiguousarray(V), np.ascontiguousarray(A))
             Ju[:, :, :nv], Ju[:, :, nv:2 * nv], Ju[:, :, 2 * nv:3 * nv] = dyn.dq, dyn.dv, dyn.M
             return np.array(dyn.tau), np.zeros((N, 0)), Ju, np.zeros((N, 0, nz))
+        if self.lin is not None:
+            return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
         psi = np.empty((N, nf))
@@ -658,6 +759,18 @@ class NewtonRiccati:
                 self._fused_T[var] = FusedQuadratic(terms)
         nx, nw = 2 * nv, nv + nf
         self.nx, self.nw, self.nz = nx, nw, nx + nw
+        # the compiled assembly's tables (solver/_newton_assembly.py)
+        self._dims = (nv, nv, nv, nv, nf)
+        self._zeros: dict = {}
+        self._const_values: dict = {}
+        self._tab = self._weight_tables(self._fused)
+        self._tabT = self._weight_tables(self._fused_T)
+        self._passive_idx = np.asarray(self.passive, dtype=np.int64)
+        self.nr = len(self.passive) + nf
+        self._all_rows = np.arange(self.nr, dtype=np.int64)
+        self._no_psi = np.zeros((N, 0))
+        self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
+        self._Ax_cache: tuple | None = None
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
         W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
@@ -683,6 +796,24 @@ class NewtonRiccati:
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
         self.n_updates = 0
+
+    def _weight_tables(self, fused):
+        """(W's, diagonals, is-diagonal flags, present flags) over VARS, as the compiled assembly takes them."""
+        Ws, ws, diag, present = [], [], [], []
+        for k, n in zip(VARS, self._dims):
+            f = fused.get(k)
+            if f is None:
+                Ws.append(np.zeros((n, n)))
+                ws.append(np.zeros(n))
+                diag.append(True)
+                present.append(False)
+            else:
+                W = np.ascontiguousarray(f.W, dtype=float)
+                Ws.append(W)
+                ws.append(np.ascontiguousarray(np.diag(W)))
+                diag.append(f.w is not None)
+                present.append(True)
+        return tuple(Ws), tuple(ws), np.array(diag), np.array(present)
 
     # ------------------------------------------------------------------ packing
     def pack(self, X: np.ndarray, A: np.ndarray, F: np.ndarray | None = None) -> np.ndarray:
@@ -751,8 +882,44 @@ class NewtonRiccati:
                     table[k] = self._const_offsets[key]
                 else:
                     table[k] = sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
+        # for the compiled assembly: the offsets as one tuple of (K, n) arrays per part (zeros when absent)
+        # and the terms' constants 0.5 sum_i r_iᵀ W r_i (the fused value is 0.5 yᵀ W y - yᵀ c_i)
+        rc.offs = self._offset_tuple(rc.off, self._fused, N)
+        rc.offsT = self._offset_tuple(rc.offT, self._fused_T, 1)
+        rc.const = self._fused_constant(rc, self.problem.stage_cost)
+        rc.constT = self._fused_constant(rc, self.problem.terminal_cost)
         self._ref_cache = rc
         return rc
+
+    def _offset_tuple(self, table, fused, K):
+        out = []
+        for k, n in zip(VARS, self._dims):
+            off = table.get(k) if k in fused else None
+            if off is None:
+                key = (K, n)
+                if key not in self._zeros:
+                    self._zeros[key] = np.zeros(key)
+                out.append(self._zeros[key])
+            else:
+                out.append(np.require(np.broadcast_to(off, (K, n)), dtype=float, requirements=("C", "W")))
+        return tuple(out)
+
+    def _fused_constant(self, rc, terms) -> float:
+        """0.5 sum_i r_iᵀ W r_i over the fused (Euclidean, not Lie-group q) terms: constant ones once."""
+        out = 0.0
+        for tm in terms:
+            if tm.variable == "q" and self.lie or tm.is_zero_reference:
+                continue
+            key = id(tm)
+            if not tm.time_varying and key in self._const_values:
+                out += self._const_values[key]
+                continue
+            r = rc.ref[key]
+            val = 0.5 * float(np.sum(r * tm.weight.apply(r)))
+            if not tm.time_varying:
+                self._const_values[key] = val
+            out += val
+        return out
 
     def _value(self, rc: _References, terms, x) -> float:
         return float(sum(float(tm.value(x, rc.ref[id(tm)]).sum()) for tm in terms))
@@ -779,42 +946,43 @@ class NewtonRiccati:
 
     def _dynamics(self, dtau, X, A, xhat, jac: bool):
         """Defects (d0 = x̂ ⊖ x_0, d (N, nx)) and, with jac, the Jacobians Ax (N, nx, nx) of (31)-(32)."""
-        N, nv = self.N, self.nv
-        Q, V = self._split(X)
+        N, nv, nq = self.N, self.nv, self.nq
         qh, vh = xhat
         d = np.empty((N, 2 * nv))
-        d[:, nv:] = V[:-1] + dtau * A - V[1:]
+        np.subtract(X[:-1, nq:] + dtau * A, X[1:, nq:], out=d[:, nv:])
         d0 = np.empty(2 * nv)
-        d0[nv:] = vh - V[0]
+        np.subtract(vh, X[0, nq:], out=d0[nv:])
         Ax = None
         if not self.lie:
-            d[:, :nv] = Q[:-1] + dtau * V[:-1] - Q[1:]
-            d0[:nv] = qh - Q[0]
-            if jac:
-                Ax = np.broadcast_to(np.eye(2 * nv), (N, 2 * nv, 2 * nv)).copy()
-                Ax[:, :nv, nv:] += dtau * np.eye(nv)
+            np.subtract(X[:-1, :nq] + dtau * X[:-1, nq:], X[1:, :nq], out=d[:, :nv])
+            np.subtract(qh, X[0, :nq], out=d0[:nv])
+            if jac:  # constant for a given dtau (which changes with t while T(t) grows)
+                if self._Ax_cache is None or self._Ax_cache[0] != dtau:
+                    Ax = np.broadcast_to(np.eye(2 * nv), (N, 2 * nv, 2 * nv)).copy()
+                    Ax[:, :nv, nv:] += dtau * np.eye(nv)
+                    self._Ax_cache = (dtau, Ax)
+                Ax = self._Ax_cache[1]
             return d0, d, Ax
         m = self.model
         integrate, difference = pin.integrate, pin.difference
-        d0[:nv] = difference(m, Q[0], qh)
+        d0[:nv] = difference(m, X[0, :nq], qh)
         if not jac:
             for i in range(N):
-                d[i, :nv] = difference(m, Q[i + 1], integrate(m, Q[i], dtau * V[i]))
+                d[i, :nv] = difference(m, X[i + 1, :nq], integrate(m, X[i, :nq], dtau * X[i, nq:]))
             return d0, d, None
         J0 = np.empty((N, nv, nv))
         J1 = np.empty((N, nv, nv))
         Jd = np.empty((N, nv, nv))
         dDiff, dInt, ARG1 = pin.dDifference, pin.dIntegrate, pin.ARG1
         for i in range(N):
-            dv = dtau * V[i]
-            qn = integrate(m, Q[i], dv)
-            J0[i], J1[i] = dInt(m, Q[i], dv)
-            d[i, :nv] = difference(m, Q[i + 1], qn)
-            Jd[i] = dDiff(m, Q[i + 1], qn, ARG1)
-        Ax = np.zeros((N, 2 * nv, 2 * nv))
-        Ax[:, :nv, :nv] = np.matmul(Jd, J0)
-        Ax[:, :nv, nv:] = dtau * np.matmul(Jd, J1)
-        Ax[:, nv:, nv:] = np.eye(nv)
+            qi = X[i, :nq]
+            dv = dtau * X[i, nq:]
+            qn = integrate(m, qi, dv)
+            J0[i], J1[i] = dInt(m, qi, dv)
+            d[i, :nv] = difference(m, X[i + 1, :nq], qn)
+            Jd[i] = dDiff(m, X[i + 1, :nq], qn, ARG1)
+        Ax = np.empty((N, 2 * nv, 2 * nv))
+        lie_dynamics_jacobian(Jd, J0, J1, float(dtau), Ax)
         return d0, d, Ax
 
     def _stage_vars(self, X, A, F, u):
@@ -850,45 +1018,58 @@ class NewtonRiccati:
 
     def linearize(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None) -> KKTBlocks:
         """The Gauss-Newton KKT blocks at the iterate (X, A, F) for the measured state (q, v)."""
-        nv, N, nx = self.nv, self.N, self.nx
-        F = np.zeros((N, self.nf)) if F is None else np.ascontiguousarray(F)
+        nv, N, nx, nq = self.nv, self.N, self.nx, self.nq
+        F = np.zeros((N, self.nf)) if F is None else np.ascontiguousarray(F, dtype=float)
         if self.nf and self.stages.p_ref is None:
             self.stages.set_targets(q)
         rc = self._refs(t)
         dtau = rc.dtau
-        Q, V = self._split(X)
-        Qs, Vs, A = np.ascontiguousarray(Q[:N]), np.ascontiguousarray(V[:N]), np.ascontiguousarray(A)
+        X, A = np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(A, dtype=float)
+        Qs, Vs = np.ascontiguousarray(X[:N, :nq]), np.ascontiguousarray(X[:N, nq:])
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
-        s = self._stage_vars(X, A, F, u)
-        g = np.zeros((N, self.nz))
-        Dxx = np.broadcast_to(self._Dxx0, (N, nx, nx)).copy()
-        cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, None)}
-        for k, f in self._fused.items():
-            gk = f.gradient(s[k], rc.off[k])
-            if k == "u":
-                g += np.matmul(gk[:, None, :], Ju)[:, 0]
-            else:
-                g[:, cols[k]] += gk
-        for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms, Qs, rc, jac=True):
-            WR = np.matmul(W, R)
-            g[:, :nv] += np.matmul((r @ W)[:, None, :], R)[:, 0]
-            Dxx[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), WR)
-        QN, VN = self._split(X[N:])
-        xN = {"q": QN, "v": VN}
-        gT = np.zeros(nx)
-        HT = self._HT.copy()
-        for j, k in enumerate(("q", "v")):
-            if k in self._fused_T:
-                gT[j * nv:(j + 1) * nv] = self._fused_T[k].gradient(xN[k], rc.offT[k])[0]
-        for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms_T, QN, rc, jac=True):
-            gT[:nv] += (r[0] @ W) @ R[0]
-            HT[:nv, :nv] += R[0].T @ W @ R[0]
-        C = np.concatenate([Ju[:, self.passive, :], Jpsi], axis=1)
-        c = np.concatenate([u[:, self.passive], psi], axis=1)
+        # the fused Euclidean terms: gradient in z (u through Ju) and value, one compiled call per part
+        g = np.empty((N, self.nz))
+        Ws, ws, diag, present = self._tab
+        J = fused_gradient(X, A, u, F, Ju, Ws, ws, diag, rc.offs, present, nq, nv, g) + rc.const
+        if self._lie_terms:
+            Dxx = np.empty((N, nx, nx))
+            Dxx[:] = self._Dxx0
+            for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms, Qs, rc, jac=True):
+                rW = r @ W
+                g[:, :nv] += np.matmul(rW[:, None, :], R)[:, 0]
+                Dxx[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), np.matmul(W, R))
+                J += 0.5 * float(np.sum(rW * r))
+        else:
+            Dxx = self._Dxx_const()
+        J *= dtau
+        gt = np.empty((1, self.nz))
+        Wt, wt, diagt, presentt = self._tabT
+        Ad, Ud, Fd, Jd = self._terminal_dummies
+        J += fused_gradient(X[N:], Ad, Ud, Fd, Jd, Wt, wt, diagt, rc.offsT, presentt, nq, nv, gt) + rc.constT
+        gT = gt[0, :nx].copy()
+        HT = self._HT
+        if self._lie_terms_T:
+            HT = HT.copy()
+            for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms_T, X[N:, :nq], rc, jac=True):
+                rW = r[0] @ W
+                gT[:nv] += rW @ R[0]
+                HT[:nv, :nv] += R[0].T @ W @ R[0]
+                J += 0.5 * float(rW @ r[0])
+        nr = self.nr
+        Cx, Cw, c = np.empty((N, nr, nx)), np.empty((N, nr, self.nw)), np.empty((N, nr))
+        stage_constraints(Ju, Jpsi, u, psi, self._passive_idx, nx, Cx, Cw, c)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
-        J = self._cost(rc, s, X[N:])
-        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=np.ascontiguousarray(C[:, :, :nx]),
-                         Cw=np.ascontiguousarray(C[:, :, nx:]), c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=Cx,
+                         Cw=Cw, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+
+    def _Dxx_const(self):
+        """(N, nx, nx) copies of blkdiag(W_q, W_v) (no Lie-group configuration terms), once (shared: not to be
+        written)."""
+        if getattr(self, "_Dxx_stack", None) is None:
+            D = np.empty((self.N, self.nx, self.nx))
+            D[:] = self._Dxx0
+            self._Dxx_stack = D
+        return self._Dxx_stack
 
     def _retract(self, X, dX, alpha):
         """X ⊕ alpha dX, node by node (integrate on q, + on v)."""
@@ -903,35 +1084,30 @@ class NewtonRiccati:
             Xn[:, :nq] = X[:, :nq] + alpha * dX[:, :nv]
         return Xn
 
-    @staticmethod
-    def _penalty(rho, d0, d, c) -> float:
-        """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints)."""
-        r0, rd, rcn = rho
-        return float(r0 @ np.abs(d0) + np.sum(rd * np.abs(d)) + np.sum(rcn * np.abs(c)))
+    def _penalty_old(self, rho, b: KKTBlocks) -> float:
+        """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints) at the linearisation point."""
+        return penalty(rho[0], b.d0, rho[1], b.d, rho[2], b.c, self._all_rows, self._no_psi)
 
-    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho) -> tuple[float, float]:
-        """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint)."""
-        N = self.N
+    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old) -> tuple[float, float]:
+        """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint);
+        pen_old: the penalty at the linearisation point."""
+        N, nq, nv = self.N, self.nq, self.nv
         rc = self._refs(b.t)
         dtau = rc.dtau
-        Q, V = self._split(Xn)
-        un, psi = self.stages.values(Q[:N], V[:N], An, Fn)
-        old = self._stage_vars(X, A, F, b.u)
-        new = self._stage_vars(Xn, An, Fn, un)
-        dJ = 0.0
-        for k, f in self._fused.items():
-            dx = new[k] - old[k]
-            dJ += dtau * float(np.sum(dx * f.gradient(0.5 * (new[k] + old[k]), rc.off[k])))
-        dJ += dtau * self._lie_change(rc, self._lie_terms, old["q"], new["q"])
-        QN0, VN0 = self._split(X[N:])
-        QN1, VN1 = self._split(Xn[N:])
-        xo, xn = {"q": QN0, "v": VN0}, {"q": QN1, "v": VN1}
-        for k, f in self._fused_T.items():
-            dJ += float(np.sum((xn[k] - xo[k]) * f.gradient(0.5 * (xo[k] + xn[k]), rc.offT[k])))
-        dJ += self._lie_change(rc, self._lie_terms_T, QN0, QN1)
+        un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
+        Ws, ws, diag, present = self._tab
+        dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, Ws, ws, diag, rc.offs, present, nq, nv)
+        if self._lie_terms:
+            dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])
+        dJ *= dtau
+        Wt, wt, diagt, presentt = self._tabT
+        Ad, Ud, Fd, _ = self._terminal_dummies
+        dJ += fused_change(X[N:], Ad, Ud, Fd, Xn[N:], Ad, Ud, Fd, Wt, wt, diagt, rc.offsT, presentt, nq, nv)
+        if self._lie_terms_T:
+            dJ += self._lie_change(rc, self._lie_terms_T, X[N:, :nq], Xn[N:, :nq])
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
-        pen_new = self._penalty(rho, d0, d, np.concatenate([un[:, self.passive], psi], axis=1))
-        return dJ + pen_new - self._penalty(rho, b.d0, b.d, b.c), pen_new
+        pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
+        return dJ + pen_new - pen_old, pen_new
 
     def _lie_change(self, rc, terms, Q0, Q1) -> float:
         """Change of the Lie-group configuration terms: exact midpoint form on coordinates, else a difference."""
@@ -953,30 +1129,28 @@ class NewtonRiccati:
         """
         s = self.settings
         nv = self.nv
-        fac, lo = s.rho_factor, s.rho_min
-        new = (fac * np.abs(st.lam[0]) + lo, fac * np.abs(st.lam[1:]) + lo, fac * np.abs(st.nu) + lo)
-        grew = rho is None or any(bool(np.any(n > r)) for r, n in zip(rho, new))
-        rho = new if rho is None else tuple(np.maximum(r, n) for r, n in zip(rho, new))
-        pen = self._penalty(rho, b.d0, b.d, b.c)
+        first = rho is None
+        if first:
+            rho = (np.empty(self.nx), np.empty((self.N, self.nx)), np.empty((self.N, self.nr)))
+        grew, rmax = update_penalties(st.lam, st.nu, rho[0], rho[1], rho[2], float(s.rho_factor), float(s.rho_min),
+                                      first)
+        pen = self._penalty_old(rho, b)
         merit = b.cost + pen
-        rmax = max(float(r.max(initial=0.0)) for r in rho)
-        N = self.N
-        gdz = b.dtau * float(np.sum(b.g * np.concatenate([st.dX[:N], st.dW], axis=1))) + float(b.gT @ st.dX[N])
-        D = gdz - pen
+        D = directional(b.g, st.dX, st.dW, b.gT, float(b.dtau)) - pen
         alpha = 1.0
         if math.isfinite(D) and -D <= _TINY * (1.0 + abs(merit)):
             # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an
             # O(1) cost): the merit cannot judge the step, take it whole (as Ipopt's tiny-step rule)
             Xn = self._retract(X, st.dX, 1.0)
             An, Fn = A + st.dW[:, :nv], F + st.dW[:, nv:]
-            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho)
+            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
             return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
                                                     rho_increased=grew)
         if D < 0.0 and math.isfinite(D):
             for _ in range(s.max_backtracks):
                 Xn = self._retract(X, st.dX, alpha)
                 An, Fn = A + alpha * st.dW[:, :nv], F + alpha * st.dW[:, nv:]
-                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho)
+                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
                     return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,
                                                             rho_increased=grew)

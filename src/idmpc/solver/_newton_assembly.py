@@ -1,0 +1,388 @@
+"""Compiled assembly of the Gauss-Newton linearisation and of the line search's merit terms.
+
+What :meth:`idmpc.solver.newton.NewtonRiccati.linearize` and its line search did
+with some 60-100 whole-horizon numpy calls per iteration (a numpy call costs
+~1-2 us whatever its size: on the 4-link arm that was most of the update), in a
+few compiled calls. The Euclidean cost terms enter fused per variable
+(:class:`~idmpc.problem.costs.FusedQuadratic`): on variable y of stage i the
+cost is 0.5 yᵀ W y - yᵀ c_i + const, its gradient W y - c_i, and the change
+between two points y0, y1 is exactly (y1 - y0)ᵀ (W (y0 + y1)/2 - c_i).
+
+Variables, in this order (``VARS``): q (only when the configuration space is a
+vector space: on a Lie group its terms are handled apart), v, a, u, f. The
+per-variable data come as tuples of 2-D arrays, one entry per variable (an
+absent variable has a (0, 0) weight and is skipped by its flag).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit
+
+from ..formulation._id_kernels import _f64_ptr
+
+#: the fused variables' order in the kernels' tuples
+VARS = ("q", "v", "a", "u", "f")
+
+
+@njit(cache=True, inline="always")
+def _weighted(W, w, diag, x, out):  # pragma: no cover - compiled
+    """out = W x (W diagonal: w * x)."""
+    n = x.shape[0]
+    if diag:
+        for r in range(n):
+            out[r] = w[r] * x[r]
+    else:
+        for r in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += W[r, k] * x[k]
+            out[r] = acc
+
+
+@njit(cache=True)
+def _var(i, k, X, A, U, F, nq):  # pragma: no cover - compiled
+    """The stage-i value of variable k (q, v, a, u, f) as a view."""
+    if k == 0:
+        return X[i, :nq]
+    if k == 1:
+        return X[i, nq:]
+    if k == 2:
+        return A[i]
+    if k == 3:
+        return U[i]
+    return F[i]
+
+
+@njit(cache=True)
+def fused_gradient(X, A, U, F, Ju, Ws, ws, diag, offs, present, nq, nv, g):  # pragma: no cover - compiled
+    """g (K, nz) = the fused terms' gradients in z = (dq, dv, da, df) (u through Ju: Juᵀ (W u - c));
+    returns sum_i sum_k (0.5 yᵀ W y - yᵀ c_i) (the constants of the terms excluded).
+
+    K = g.shape[0] stages; X (>= K, nq + nv) (rows of the states), A, U (K, nv), F (K, nf);
+    Ju (K, nv, nz) is read only when u is present.
+    """
+    K, nz = g.shape
+    val = 0.0
+    buf = np.empty(max(nv, F.shape[1]))
+    col = (0, nv, 2 * nv, -1, 3 * nv)
+    for i in range(K):
+        for j in range(nz):
+            g[i, j] = 0.0
+        for k in range(5):
+            if not present[k]:
+                continue
+            x = _var(i, k, X, A, U, F, nq)
+            n = x.shape[0]
+            gk = buf[:n]
+            _weighted(Ws[k], ws[k], diag[k], x, gk)
+            c = offs[k][i]
+            for r in range(n):
+                val += x[r] * (0.5 * gk[r] - c[r])
+                gk[r] -= c[r]
+            if k == 3:  # u: Juᵀ gk
+                J = Ju[i]
+                for r in range(n):
+                    gr = gk[r]
+                    if gr != 0.0:
+                        for j in range(nz):
+                            g[i, j] += J[r, j] * gr
+            else:
+                o = col[k]
+                for r in range(n):
+                    g[i, o + r] += gk[r]
+    return val
+
+
+@njit(cache=True)
+def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, Ws, ws, diag, offs, present, nq, nv):  # pragma: no cover
+    """sum_i sum_k (y1 - y0)ᵀ (W (y0 + y1)/2 - c_i): the fused terms' exact change between two points
+    (K = A0.shape[0] stages; X0, X1 may have more rows)."""
+    K = A0.shape[0]
+    out = 0.0
+    n_max = max(nv, F0.shape[1], nq)
+    mid = np.empty(n_max)
+    wm = np.empty(n_max)
+    for i in range(K):
+        for k in range(5):
+            if not present[k]:
+                continue
+            x0 = _var(i, k, X0, A0, U0, F0, nq)
+            x1 = _var(i, k, X1, A1, U1, F1, nq)
+            n = x0.shape[0]
+            m = mid[:n]
+            for r in range(n):
+                m[r] = 0.5 * (x0[r] + x1[r])
+            gm = wm[:n]
+            _weighted(Ws[k], ws[k], diag[k], m, gm)
+            c = offs[k][i]
+            for r in range(n):
+                out += (x1[r] - x0[r]) * (gm[r] - c[r])
+    return out
+
+
+@njit(cache=True)
+def stage_constraints(Ju, Jpsi, u, psi, passive, nx, Cx, Cw, c):  # pragma: no cover - compiled
+    """[S̄ᵀ u_i; Psi_i] and their Jacobians split in x (first nx columns of z) and w."""
+    N, nz = Ju.shape[0], Ju.shape[2]
+    npas = passive.shape[0]
+    nf = psi.shape[1]
+    for i in range(N):
+        for r in range(npas):
+            p = passive[r]
+            c[i, r] = u[i, p]
+            for j in range(nx):
+                Cx[i, r, j] = Ju[i, p, j]
+            for j in range(nx, nz):
+                Cw[i, r, j - nx] = Ju[i, p, j]
+        for r in range(nf):
+            c[i, npas + r] = psi[i, r]
+            for j in range(nx):
+                Cx[i, npas + r, j] = Jpsi[i, r, j]
+            for j in range(nx, nz):
+                Cw[i, npas + r, j - nx] = Jpsi[i, r, j]
+
+
+@njit(cache=True)
+def lie_dynamics_jacobian(Jd, J0, J1, dt, Ax):  # pragma: no cover - compiled
+    """Ax = [[Jd J0, dt Jd J1], [0, I]] (the Jacobian of (31)-(32) in x_i on a Lie group)."""
+    N, nv = J0.shape[0], J0.shape[1]
+    for i in range(N):
+        for r in range(2 * nv):
+            for j in range(2 * nv):
+                Ax[i, r, j] = 0.0
+        for r in range(nv):
+            Ax[i, nv + r, nv + r] = 1.0
+            for k in range(nv):
+                dk = Jd[i, r, k]
+                if dk != 0.0:
+                    for j in range(nv):
+                        Ax[i, r, j] += dk * J0[i, k, j]
+                        Ax[i, r, nv + j] += dt * dk * J1[i, k, j]
+
+
+@njit(cache=True)
+def penalty(r0, d0, rd, d, rc, u, passive, psi):  # pragma: no cover - compiled
+    """sum_j rho_j |h_j| over the rows: the initial state, the defects and [S̄ᵀ u_i, Psi_i]."""
+    out = 0.0
+    for r in range(d0.shape[0]):
+        out += r0[r] * abs(d0[r])
+    N = d.shape[0]
+    npas = passive.shape[0]
+    for i in range(N):
+        for r in range(d.shape[1]):
+            out += rd[i, r] * abs(d[i, r])
+        for r in range(npas):
+            out += rc[i, r] * abs(u[i, passive[r]])
+        for r in range(psi.shape[1]):
+            out += rc[i, npas + r] * abs(psi[i, r])
+    return out
+
+
+@njit(cache=True)
+def directional(g, dX, dW, gT, dt):  # pragma: no cover - compiled
+    """dtau sum_i g_iᵀ (dx_i, dw_i) + gTᵀ dx_N: the cost's derivative along the step."""
+    N, nx = dX.shape[0] - 1, dX.shape[1]
+    nw = dW.shape[1]
+    out = 0.0
+    for i in range(N):
+        for j in range(nx):
+            out += g[i, j] * dX[i, j]
+        for j in range(nw):
+            out += g[i, nx + j] * dW[i, j]
+    out *= dt
+    for j in range(nx):
+        out += gT[j] * dX[N, j]
+    return out
+
+
+@njit(cache=True)
+def update_penalties(lam, nu, r0, rd, rc, fac, lo, first):  # pragma: no cover - compiled
+    """rho_j = max(rho_j, fac |y_j| + lo) in place (= fac |y_j| + lo when first), y = (lam_0, lam_1.., nu).
+
+    Returns (whether some rho_j grew (True when first), the largest rho_j).
+    """
+    grew = first
+    top = 0.0
+    nx = lam.shape[1]
+    for r in range(nx):
+        v = fac * abs(lam[0, r]) + lo
+        if first or v > r0[r]:
+            r0[r] = v
+            grew = True
+        top = max(top, r0[r])
+    for i in range(rd.shape[0]):
+        for r in range(nx):
+            v = fac * abs(lam[i + 1, r]) + lo
+            if first or v > rd[i, r]:
+                rd[i, r] = v
+                grew = True
+            top = max(top, rd[i, r])
+        for r in range(rc.shape[1]):
+            v = fac * abs(nu[i, r]) + lo
+            if first or v > rc[i, r]:
+                rc[i, r] = v
+                grew = True
+            top = max(top, rc[i, r])
+    return grew, top
+
+
+# ------------------------------------------------------------------ point contacts, read in Pinocchio's storage
+@njit(cache=True, inline="always")
+def _x3(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True)
+def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F, p_ref, k_v, k_q, tau,
+                          Ju, Jpsi, psi):  # pragma: no cover - compiled
+    """u, Ju = dID/d(q, v, a, f) (world-aligned forces), Baumgarte's Psi (20) and its Jacobian, per stage,
+    read in place from each stage's Pinocchio ``Data`` after ``computeRNEADerivatives`` (with fext).
+
+    ``addr`` (N, 10): the buffers' addresses (:func:`idmpc.formulation._id_kernels._address_table`:
+    tau, dtau_dq, dtau_dv, M, J, dJ, dAdq, dAdv column-major, oMi [R col-major | t], fext).
+    Contact c on joint cj[c] at p_loc[c]; sup[c, :nsup[c]] the dofs of its support; root[k] = 1 on the
+    dofs of a root joint. Every non-root joint has one dof, so that Pinocchio's dAdv, dAdq give the
+    world kinematic derivatives of the contact body column by column (k in its support, (u, w) = ov_c,
+    (au, aw) = oa_c, m x y the motion cross product):
+    d ov/dq = dAdv - dJ - ov x J, d oa/dv = dAdv - ov x J, d oa/dq = dAdq - oa x J - ov x dJ (no dJ
+    term on root columns), d oa/da = J; then for the point p = R p_loc + t (J_p = J_lin - p x J_ang):
+    dv_p/dq = Vq_lin - p x Vq_ang + w x J_p,
+    da_p/dq = Aq_lin - p x Aq_ang + aw x J_p - v_p x Vq_ang + w x dv_p/dq,
+    da_p/dv = Av_lin - p x Av_ang - v_p x J_ang + w x J_p, and dID/dq gains -J_pᵀ [f]x J_ang
+    (RNEA's derivatives hold fext fixed in the joint frames).
+    """
+    N, nv = V.shape
+    nc = cj.shape[0]
+    nz = Ju.shape[2]
+    smax = sup.shape[1]
+    Jp = np.empty((smax, 3))
+    fJ = np.empty((smax, 3))
+    for i in range(N):
+        t_ = numba.carray(_f64_ptr(addr[i, 0]), (nv,))
+        dq = numba.carray(_f64_ptr(addr[i, 1]), (nv * nv,))
+        dv = numba.carray(_f64_ptr(addr[i, 2]), (nv * nv,))
+        M = numba.carray(_f64_ptr(addr[i, 3]), (nv * nv,))
+        J = numba.carray(_f64_ptr(addr[i, 4]), (6 * nv,))
+        dJ = numba.carray(_f64_ptr(addr[i, 5]), (6 * nv,))
+        dAq = numba.carray(_f64_ptr(addr[i, 6]), (6 * nv,))
+        dAv = numba.carray(_f64_ptr(addr[i, 7]), (6 * nv,))
+        oM = numba.carray(_f64_ptr(addr[i, 8]), (12 * nJ,))
+        Ji = Ju[i]
+        for a in range(nv):
+            tau[i, a] = t_[a]
+            for b in range(nv):
+                if dq_rows:
+                    Ji[a, b] = dq[a * nv + b]
+                    Ji[a, nv + b] = dv[a * nv + b]
+                else:
+                    Ji[a, b] = dq[b * nv + a]
+                    Ji[a, nv + b] = dv[b * nv + a]
+                Ji[a, 2 * nv + b] = M[a * nv + b]  # symmetric
+            for b in range(3 * nv, nz):
+                Ji[a, b] = 0.0
+        Pi = Jpsi[i]
+        for r in range(Pi.shape[0]):
+            for b in range(nz):
+                Pi[r, b] = 0.0
+        vi, ai, fi = V[i], A[i], F[i]
+        for c in range(nc):
+            j = cj[c]
+            o = 12 * j
+            # the contact point in the world; the body's world spatial velocity and acceleration
+            pl = p_loc[c]
+            p = np.empty(3)
+            for r in range(3):
+                p[r] = oM[o + 9 + r] + oM[o + r] * pl[0] + oM[o + 3 + r] * pl[1] + oM[o + 6 + r] * pl[2]
+            ov = np.zeros(6)
+            oa = np.zeros(6)
+            ns = nsup[c]
+            for s in range(ns):
+                k = sup[c, s]
+                vk, ak = vi[k], ai[k]
+                for r in range(6):
+                    ov[r] += J[6 * k + r] * vk
+                    oa[r] += J[6 * k + r] * ak + dJ[6 * k + r] * vk
+            w0, w1, w2 = ov[3], ov[4], ov[5]
+            e0, e1, e2 = oa[3], oa[4], oa[5]
+            c0, c1, c2 = _x3(w0, w1, w2, p[0], p[1], p[2])
+            vp0, vp1, vp2 = ov[0] + c0, ov[1] + c1, ov[2] + c2
+            c0, c1, c2 = _x3(e0, e1, e2, p[0], p[1], p[2])
+            d0, d1, d2 = _x3(w0, w1, w2, vp0, vp1, vp2)
+            ap0, ap1, ap2 = oa[0] + c0 + d0, oa[1] + c1 + d1, oa[2] + c2 + d2
+            row = 3 * c
+            psi[i, row] = ap0 + k_v * vp0 + k_q * (p[0] - p_ref[c, 0])
+            psi[i, row + 1] = ap1 + k_v * vp1 + k_q * (p[1] - p_ref[c, 1])
+            psi[i, row + 2] = ap2 + k_v * vp2 + k_q * (p[2] - p_ref[c, 2])
+            f0, f1, f2 = fi[row], fi[row + 1], fi[row + 2]
+            for s in range(ns):
+                k = sup[c, s]
+                b = 6 * k
+                jv0, jv1, jv2 = J[b], J[b + 1], J[b + 2]
+                jw0, jw1, jw2 = J[b + 3], J[b + 4], J[b + 5]
+                # ov x J_k and oa x J_k: (w x J_v + u x J_w, w x J_w)
+                a0, a1, a2 = _x3(w0, w1, w2, jv0, jv1, jv2)
+                b0, b1, b2 = _x3(ov[0], ov[1], ov[2], jw0, jw1, jw2)
+                g0, g1, g2 = _x3(w0, w1, w2, jw0, jw1, jw2)
+                oxv0, oxv1, oxv2, oxw0, oxw1, oxw2 = a0 + b0, a1 + b1, a2 + b2, g0, g1, g2
+                a0, a1, a2 = _x3(e0, e1, e2, jv0, jv1, jv2)
+                b0, b1, b2 = _x3(oa[0], oa[1], oa[2], jw0, jw1, jw2)
+                g0, g1, g2 = _x3(e0, e1, e2, jw0, jw1, jw2)
+                aq0 = dAq[b] - a0 - b0
+                aq1 = dAq[b + 1] - a1 - b1
+                aq2 = dAq[b + 2] - a2 - b2
+                aq3, aq4, aq5 = dAq[b + 3] - g0, dAq[b + 4] - g1, dAq[b + 5] - g2
+                if root[k] == 0:  # - ov x dJ_k
+                    u0, u1, u2 = dJ[b], dJ[b + 1], dJ[b + 2]
+                    y0, y1, y2 = dJ[b + 3], dJ[b + 4], dJ[b + 5]
+                    a0, a1, a2 = _x3(w0, w1, w2, u0, u1, u2)
+                    b0, b1, b2 = _x3(ov[0], ov[1], ov[2], y0, y1, y2)
+                    g0, g1, g2 = _x3(w0, w1, w2, y0, y1, y2)
+                    aq0 -= a0 + b0
+                    aq1 -= a1 + b1
+                    aq2 -= a2 + b2
+                    aq3 -= g0
+                    aq4 -= g1
+                    aq5 -= g2
+                av0, av1, av2 = dAv[b] - oxv0, dAv[b + 1] - oxv1, dAv[b + 2] - oxv2
+                av3, av4, av5 = dAv[b + 3] - oxw0, dAv[b + 4] - oxw1, dAv[b + 5] - oxw2
+                vq0, vq1, vq2 = av0 - dJ[b], av1 - dJ[b + 1], av2 - dJ[b + 2]
+                vq3, vq4, vq5 = av3 - dJ[b + 3], av4 - dJ[b + 4], av5 - dJ[b + 5]
+                # the point: J_p = J_lin - p x J_ang
+                x0, x1, x2 = _x3(p[0], p[1], p[2], jw0, jw1, jw2)
+                jp0, jp1, jp2 = jv0 - x0, jv1 - x1, jv2 - x2
+                # dv_p/dq = Vq_lin - p x Vq_ang + w x J_p
+                x0, x1, x2 = _x3(p[0], p[1], p[2], vq3, vq4, vq5)
+                y0, y1, y2 = _x3(w0, w1, w2, jp0, jp1, jp2)
+                dvq0, dvq1, dvq2 = vq0 - x0 + y0, vq1 - x1 + y1, vq2 - x2 + y2
+                # da_p/dq = Aq_lin - p x Aq_ang + aw x J_p - v_p x Vq_ang + w x dv_p/dq
+                x0, x1, x2 = _x3(p[0], p[1], p[2], aq3, aq4, aq5)
+                y0, y1, y2 = _x3(e0, e1, e2, jp0, jp1, jp2)
+                z0, z1, z2 = _x3(vp0, vp1, vp2, vq3, vq4, vq5)
+                h0, h1, h2 = _x3(w0, w1, w2, dvq0, dvq1, dvq2)
+                daq0, daq1, daq2 = aq0 - x0 + y0 - z0 + h0, aq1 - x1 + y1 - z1 + h1, aq2 - x2 + y2 - z2 + h2
+                # da_p/dv = Av_lin - p x Av_ang - v_p x J_ang + w x J_p
+                x0, x1, x2 = _x3(p[0], p[1], p[2], av3, av4, av5)
+                z0, z1, z2 = _x3(vp0, vp1, vp2, jw0, jw1, jw2)
+                y0, y1, y2 = _x3(w0, w1, w2, jp0, jp1, jp2)
+                dav0, dav1, dav2 = av0 - x0 - z0 + y0, av1 - x1 - z1 + y1, av2 - x2 - z2 + y2
+                Pi[row, k] = daq0 + k_v * dvq0 + k_q * jp0
+                Pi[row + 1, k] = daq1 + k_v * dvq1 + k_q * jp1
+                Pi[row + 2, k] = daq2 + k_v * dvq2 + k_q * jp2
+                Pi[row, nv + k] = dav0 + k_v * jp0
+                Pi[row + 1, nv + k] = dav1 + k_v * jp1
+                Pi[row + 2, nv + k] = dav2 + k_v * jp2
+                Pi[row, 2 * nv + k] = jp0
+                Pi[row + 1, 2 * nv + k] = jp1
+                Pi[row + 2, 2 * nv + k] = jp2
+                Ji[k, 3 * nv + row] = -jp0
+                Ji[k, 3 * nv + row + 1] = -jp1
+                Ji[k, 3 * nv + row + 2] = -jp2
+                Jp[s, 0], Jp[s, 1], Jp[s, 2] = jp0, jp1, jp2
+                fJ[s, 0], fJ[s, 1], fJ[s, 2] = _x3(f0, f1, f2, jw0, jw1, jw2)
+            for s in range(ns):  # dID/dq -= J_pᵀ [f]x J_ang on the support
+                ka = sup[c, s]
+                for s2 in range(ns):
+                    kb = sup[c, s2]
+                    Ji[ka, kb] -= Jp[s, 0] * fJ[s2, 0] + Jp[s, 1] * fJ[s2, 1] + Jp[s, 2] * fJ[s2, 2]

@@ -386,3 +386,56 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
                 for s2 in range(ns):
                     kb = sup[c, s2]
                     Ji[ka, kb] -= Jp[s, 0] * fJ[s2, 0] + Jp[s, 1] * fJ[s2, 1] + Jp[s, 2] * fJ[s2, 2]
+
+
+# ------------------------------------------------------------------ dynamics defects, norms, the shift
+@njit(cache=True)
+def euclidean_defects(X, A, vh, qh, dt, nq, lie, d0, d):  # pragma: no cover - compiled
+    """The defects of (31) (and of (32) on a vector space): d_i = x_i (+) dt (v_i, a_i) - x_{i+1},
+    d0 = x̂ - x_0; on a Lie group only the v rows (the q rows are Pinocchio's difference)."""
+    N, nv = A.shape
+    for r in range(nv):
+        d0[nv + r] = vh[r] - X[0, nq + r]
+    for i in range(N):
+        for r in range(nv):
+            d[i, nv + r] = X[i, nq + r] + dt * A[i, r] - X[i + 1, nq + r]
+    if not lie:
+        for r in range(nv):
+            d0[r] = qh[r] - X[0, r]
+        for i in range(N):
+            for r in range(nv):
+                d[i, r] = X[i, r] + dt * X[i, nq + r] - X[i + 1, r]
+
+
+@njit(cache=True)
+def constraint_norms(d0, d, c, npas):  # pragma: no cover - compiled
+    """(|d0|² + |d|², |S̄ᵀ u|², |Psi|²): the squared norms of the KKT error's feasibility blocks."""
+    dyn = 0.0
+    for r in range(d0.shape[0]):
+        dyn += d0[r] * d0[r]
+    for i in range(d.shape[0]):
+        for r in range(d.shape[1]):
+            dyn += d[i, r] * d[i, r]
+    cp = 0.0
+    cf = 0.0
+    for i in range(c.shape[0]):
+        for r in range(c.shape[1]):
+            if r < npas:
+                cp += c[i, r] * c[i, r]
+            else:
+                cf += c[i, r] * c[i, r]
+    return dyn, cp, cf
+
+
+@njit(cache=True)
+def interpolate_rows(Y, delta, n_last, first_col, out):  # pragma: no cover - compiled
+    """out[j] = Y at the fractional row j + delta, clipped to [0, n_last], linearly interpolated
+    (columns first_col.. only; the configurations of a Lie group are interpolated by the caller)."""
+    K, n = out.shape
+    for j in range(K):
+        x = max(0.0, min(j + delta, float(n_last)))
+        lo = min(int(np.floor(x)), n_last)
+        hi = min(lo + 1, n_last)
+        w = x - lo
+        for r in range(first_col, n):
+            out[j, r] = (1.0 - w) * Y[lo, r] + w * Y[hi, r]

@@ -102,8 +102,9 @@ from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
-from ._newton_assembly import (VARS, contact_linearization, directional, fused_change, fused_gradient,
-                               lie_dynamics_jacobian, penalty, stage_constraints, update_penalties)
+from ._newton_assembly import (VARS, constraint_norms, contact_linearization, directional, euclidean_defects,
+                               fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
+                               stage_constraints, update_penalties)
 from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
 from .cgmres import SolverDivergedError, SolveResult
 
@@ -892,34 +893,36 @@ class NewtonRiccati:
         return rc
 
     def _offset_tuple(self, table, fused, K):
+        """The offsets over VARS as contiguous (K, n) arrays (zeros when absent); constant ones made once."""
         out = []
         for k, n in zip(VARS, self._dims):
-            off = table.get(k) if k in fused else None
-            if off is None:
-                key = (K, n)
-                if key not in self._zeros:
-                    self._zeros[key] = np.zeros(key)
-                out.append(self._zeros[key])
+            f = fused.get(k)
+            key = (id(fused), k)
+            if f is None or f.zero_offset or not f.time_varying:
+                arr = self._zeros.get(key)
+                if arr is None:
+                    off = None if f is None else table.get(k)
+                    arr = np.zeros((K, n)) if off is None else np.require(
+                        np.broadcast_to(off, (K, n)), dtype=float, requirements=("C", "W"))
+                    self._zeros[key] = arr
             else:
-                out.append(np.require(np.broadcast_to(off, (K, n)), dtype=float, requirements=("C", "W")))
+                arr = np.require(np.broadcast_to(table[k], (K, n)), dtype=float, requirements=("C", "W"))
+            out.append(arr)
         return tuple(out)
 
     def _fused_constant(self, rc, terms) -> float:
-        """0.5 sum_i r_iᵀ W r_i over the fused (Euclidean, not Lie-group q) terms: constant ones once."""
-        out = 0.0
-        for tm in terms:
-            if tm.variable == "q" and self.lie or tm.is_zero_reference:
-                continue
-            key = id(tm)
-            if not tm.time_varying and key in self._const_values:
-                out += self._const_values[key]
-                continue
-            r = rc.ref[key]
-            val = 0.5 * float(np.sum(r * tm.weight.apply(r)))
-            if not tm.time_varying:
-                self._const_values[key] = val
-            out += val
-        return out
+        """0.5 sum_i r_iᵀ W r_i over the fused (Euclidean, not Lie-group q) terms; the constant terms' sum once."""
+        key = id(terms)
+        if key not in self._const_values:
+            fused = [tm for tm in terms if not (tm.variable == "q" and self.lie) and not tm.is_zero_reference]
+            const = sum(0.5 * float(np.sum(rc.ref[id(tm)] * tm.weight.apply(rc.ref[id(tm)])))
+                        for tm in fused if not tm.time_varying)
+            self._const_values[key] = (float(const), [tm for tm in fused if tm.time_varying])
+        const, varying = self._const_values[key]
+        for tm in varying:
+            r = rc.ref[id(tm)]
+            const += 0.5 * float(np.sum(r * tm.weight.apply(r)))
+        return const
 
     def _value(self, rc: _References, terms, x) -> float:
         return float(sum(float(tm.value(x, rc.ref[id(tm)]).sum()) for tm in terms))
@@ -949,13 +952,10 @@ class NewtonRiccati:
         N, nv, nq = self.N, self.nv, self.nq
         qh, vh = xhat
         d = np.empty((N, 2 * nv))
-        np.subtract(X[:-1, nq:] + dtau * A, X[1:, nq:], out=d[:, nv:])
         d0 = np.empty(2 * nv)
-        np.subtract(vh, X[0, nq:], out=d0[nv:])
+        euclidean_defects(X, A, vh, qh, float(dtau), nq, self.lie, d0, d)
         Ax = None
         if not self.lie:
-            np.subtract(X[:-1, :nq] + dtau * X[:-1, nq:], X[1:, :nq], out=d[:, :nv])
-            np.subtract(qh, X[0, :nq], out=d0[:nv])
             if jac:  # constant for a given dtau (which changes with t while T(t) grows)
                 if self._Ax_cache is None or self._Ax_cache[0] != dtau:
                     Ax = np.broadcast_to(np.eye(2 * nv), (N, 2 * nv, 2 * nv)).copy()
@@ -1189,10 +1189,7 @@ class NewtonRiccati:
         dww, diag_w, wu, diag_u = self._diag
         sq = sqp_kernel(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Jux, Juw, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0,
                         b.d, Q1T, Z, R, float(b.dtau), nv, dX, dW, lam, nu, E)
-        dyn2 = float(b.d0 @ b.d0 + np.sum(b.d * b.d))
-        npass = self.np_
-        c2p = float(np.sum(b.c[:, :npass] ** 2))
-        c2f = float(np.sum(b.c[:, npass:] ** 2))
+        dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
         if self.nf:
@@ -1291,12 +1288,21 @@ class NewtonRiccati:
         delta = (t - self.t) / dtau if dtau > 0 else 0.0
         if delta == 0.0:
             return
-        idx = np.arange(N + 1) + delta
-        model = self.model if self.lie else None
-        self.X = _interp_rows(self.X, np.minimum(idx, N), model, self.nq)
-        W = np.concatenate([self.A, self.F], axis=1)
-        W = _interp_rows(W, np.minimum(idx[:N], N - 1))
-        self.A, self.F = W[:, :self.nv], W[:, self.nv:]
+        nq = self.nq
+        X = np.empty_like(self.X)
+        interpolate_rows(self.X, delta, N, nq if self.lie else 0, X)
+        if self.lie:  # the configurations on the group
+            interp, m, Y = pin.interpolate, self.model, self.X
+            for j in range(N + 1):
+                x = max(0.0, min(j + delta, N))
+                lo = min(int(math.floor(x)), N)
+                hi, w = min(lo + 1, N), x - lo
+                X[j, :nq] = interp(m, Y[lo, :nq], Y[hi, :nq], w) if hi != lo and w > 0.0 else Y[lo, :nq]
+        A = np.empty_like(self.A)
+        interpolate_rows(self.A, delta, N - 1, 0, A)
+        F = np.empty_like(self.F)
+        interpolate_rows(self.F, delta, N - 1, 0, F)
+        self.X, self.A, self.F = X, A, F
 
     def update(self, t: float, q, v) -> np.ndarray:
         """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33)."""
@@ -1406,19 +1412,3 @@ class NewtonRiccati:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""
         return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],
                                    self.F[0] if self.nf else None)
-
-
-def _interp_rows(Y: np.ndarray, idx: np.ndarray, model=None, nq: int = 0) -> np.ndarray:
-    """Rows of Y at fractional indices idx (already within [0, len(Y) - 1]), interpolated.
-
-    With a model, the first nq columns are configurations: ``pinocchio.interpolate``.
-    """
-    lo = np.minimum(np.floor(idx).astype(int), Y.shape[0] - 1)
-    hi = np.minimum(lo + 1, Y.shape[0] - 1)
-    w = (idx - lo)[:, None]
-    out = (1.0 - w) * Y[lo] + w * Y[hi]
-    if model is not None:
-        interp = pin.interpolate
-        for j, (a, b, wj) in enumerate(zip(lo.tolist(), hi.tolist(), w[:, 0].tolist())):
-            out[j, :nq] = interp(model, Y[a, :nq], Y[b, :nq], wj) if a != b and wj > 0.0 else Y[a, :nq]
-    return out

@@ -102,7 +102,8 @@ from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
-from ._newton_assembly import (VARS, constraint_norms, contact_linearization, directional, euclidean_defects,
+from ._newton_assembly import (VARS, constraint_norms, contact_linearization, contact_values, directional,
+                               euclidean_defects,
                                fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
                                stage_constraints, update_penalties)
 from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
@@ -520,6 +521,15 @@ class _ContactValues:
         return tau.copy(), psi
 
 
+def _motion_base(motions, nJ: int) -> int:
+    """The address of Pinocchio's contiguous array of nJ Motions (``data.v``, ``data.a``), else _LayoutError."""
+    vec = [motions[j].vector for j in range(nJ)]
+    base = vec[0].ctypes.data
+    if vec[0].strides != (8,) or any(x.ctypes.data - base != 48 * j for j, x in enumerate(vec)):
+        raise _LayoutError("data.v / data.a is not a contiguous array of 6-vectors")
+    return base
+
+
 class _ContactLinearization:
     """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place.
 
@@ -544,6 +554,7 @@ class _ContactLinearization:
 
     def __init__(self, robot, contacts, N: int):
         m = self.model = robot.model
+        self._robot, self._contacts = robot, contacts
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
         self.datas = [m.createData() for _ in range(N)]
@@ -573,6 +584,24 @@ class _ContactLinearization:
         for j in range(1, nJ):
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
+        # the joints' local velocities and accelerations (the values' forwardKinematics(q, v, a))
+        self.vaddr = np.array([_motion_base(d.v, nJ) for d in self.datas], dtype=np.int64)
+        self.aaddr = np.array([_motion_base(d.a, nJ) for d in self.datas], dtype=np.int64)
+
+    def values(self, Q, V, A, F, p_ref, k_v, k_q):
+        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations)."""
+        m, N = self.model, self.N
+        fk, rnea = pin.forwardKinematics, pin.rnea
+        datas, fexts = self.datas, self.fexts
+        for d, q, v, a in zip(datas, Q, V, A):
+            fk(m, d, q, v, a)
+        psi = np.empty((N, self.nf))
+        contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, F, p_ref, float(k_v),
+                       float(k_q), psi)
+        u = np.empty((N, self.nv))
+        for i, (d, q, v, a, fx) in enumerate(zip(datas, Q, V, A, fexts)):
+            u[i] = rnea(m, d, q, v, a, fx)
+        return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
@@ -607,8 +636,15 @@ class _ContactLinearization:
                           np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
                           F, p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
         ref = (cd.tau, psi, Ju, Jpsi)
-        return all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
-                   for a, b in zip(got, ref))
+        ok = all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+                 for a, b in zip(got, ref))
+        cv = _ContactValues(self._robot, self._contacts, N)
+        if not cv.ok:
+            return False
+        ref = cv.compute(Q, V, A, F, p_ref, k_v, k_q)
+        got = self.values(Q, V, A, F, p_ref, k_v, k_q)
+        return ok and all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+                          for a, b in zip(got, ref))
 
 
 class _StageFunctions:
@@ -673,6 +709,8 @@ class _StageFunctions:
                     for i in range(s, e):
                         u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
             return u.copy(), np.zeros((N, 0))
+        if self.lin is not None:
+            return self.lin.values(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         if self.cv.ok:
             return self.cv.compute(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd

@@ -489,3 +489,45 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, F, p_ref, k_v, k_q, psi): 
             fx[b + 3] += m0
             fx[b + 4] += m1
             fx[b + 5] += m2
+
+
+@njit(cache=True)
+def coordinate_terms(Q, ref, W, w, diag, R, g, Dxx):  # pragma: no cover - compiled
+    """A configuration cost on the coordinates of a Lie group, r = q - q_ref, through the tangent map
+    R = dq/dtangent (K, nq, nv): g[:, :nv] += Rᵀ W r, Dxx[:, :nv, :nv] += Rᵀ W R (Gauss-Newton);
+    returns sum 0.5 rᵀ W r."""
+    K, nq, nv = R.shape
+    val = 0.0
+    r = np.empty(nq)
+    Wr = np.empty(nq)
+    WR = np.empty((nq, nv))
+    for i in range(K):
+        for k in range(nq):
+            r[k] = Q[i, k] - ref[i, k]
+        _weighted(W, w, diag, r, Wr)
+        for k in range(nq):
+            val += 0.5 * r[k] * Wr[k]
+        Ri = R[i]
+        for c in range(nv):
+            acc = 0.0
+            for k in range(nq):
+                acc += Ri[k, c] * Wr[k]
+            g[i, c] += acc
+        for k in range(nq):
+            if diag:
+                for c in range(nv):
+                    WR[k, c] = w[k] * Ri[k, c]
+            else:
+                for c in range(nv):
+                    acc = 0.0
+                    for l in range(nq):
+                        acc += W[k, l] * Ri[l, c]
+                    WR[k, c] = acc
+        D = Dxx[i]
+        for k in range(nq):
+            for a in range(nv):
+                rka = Ri[k, a]
+                if rka != 0.0:
+                    for c in range(nv):
+                        D[a, c] += rka * WR[k, c]
+    return val

@@ -102,7 +102,8 @@ from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
-from ._newton_assembly import (VARS, constraint_norms, contact_linearization, contact_values, directional,
+from ._newton_assembly import (VARS, constraint_norms, contact_linearization, contact_values, coordinate_terms,
+                               directional,
                                euclidean_defects,
                                fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
                                stage_constraints, update_penalties)
@@ -1072,7 +1073,18 @@ class NewtonRiccati:
         if self._lie_terms:
             Dxx = np.empty((N, nx, nx))
             Dxx[:] = self._Dxx0
-            for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms, Qs, rc, jac=True):
+            m = self.model
+            for tm in self._lie_terms:
+                ref = rc.ref[id(tm)]
+                if tm.mode == "coordinates":  # through the tangent map, compiled
+                    R = np.empty((N, nq, nv))
+                    for i in range(N):
+                        R[i] = pin.tangentMap(m, Qs[i])
+                    W = tm.weight.matrix
+                    J += coordinate_terms(Qs, np.ascontiguousarray(ref), W, np.ascontiguousarray(np.diag(W)),
+                                          tm.weight.diag is not None, R, g, Dxx)
+                    continue
+                _, r, W, _, R = self._lie_residuals([tm], Qs, rc, jac=True)[0]
                 rW = r @ W
                 g[:, :nv] += np.matmul(rW[:, None, :], R)[:, 0]
                 Dxx[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), np.matmul(W, R))

@@ -811,6 +811,7 @@ class NewtonRiccati:
         self._no_psi = np.zeros((N, 0))
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
         self._Ax_cache: tuple | None = None
+        self._big_models: dict = {}
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
         W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
@@ -1003,26 +1004,33 @@ class NewtonRiccati:
                 Ax = self._Ax_cache[1]
             return d0, d, Ax
         m = self.model
-        integrate, difference = pin.integrate, pin.difference
-        d0[:nv] = difference(m, X[0, :nq], qh)
+        d0[:nv] = pin.difference(m, X[0, :nq], qh)
+        # integrate and difference of all stages in one call each, on the horizon model of N copies
+        Q0, Q1 = np.ascontiguousarray(X[:N, :nq]), np.ascontiguousarray(X[1:, :nq])
+        dV = dtau * X[:N, nq:]
+        big = self._big_model(N)
+        qn = pin.integrate(big, Q0.reshape(-1), dV.reshape(-1))
+        d[:, :nv] = pin.difference(big, Q1.reshape(-1), qn).reshape(N, nv)
         if not jac:
-            for i in range(N):
-                d[i, :nv] = difference(m, X[i + 1, :nq], integrate(m, X[i, :nq], dtau * X[i, nq:]))
             return d0, d, None
+        qn = qn.reshape(N, nq)
         J0 = np.empty((N, nv, nv))
         J1 = np.empty((N, nv, nv))
         Jd = np.empty((N, nv, nv))
         dDiff, dInt, ARG1 = pin.dDifference, pin.dIntegrate, pin.ARG1
         for i in range(N):
-            qi = X[i, :nq]
-            dv = dtau * X[i, nq:]
-            qn = integrate(m, qi, dv)
-            J0[i], J1[i] = dInt(m, qi, dv)
-            d[i, :nv] = difference(m, X[i + 1, :nq], qn)
-            Jd[i] = dDiff(m, X[i + 1, :nq], qn, ARG1)
+            J0[i], J1[i] = dInt(m, Q0[i], dV[i])
+            Jd[i] = dDiff(m, Q1[i], qn[i], ARG1)
         Ax = np.empty((N, 2 * nv, 2 * nv))
         lie_dynamics_jacobian(Jd, J0, J1, float(dtau), Ax)
         return d0, d, Ax
+
+    def _big_model(self, K: int):
+        """The horizon model of K copies (``integrate`` and ``difference`` of K nodes in one call), once per K."""
+        big = self._big_models.get(K)
+        if big is None:
+            big = self._big_models[K] = horizon_model(self.model, K)
+        return big
 
     def _stage_vars(self, X, A, F, u):
         N = self.N
@@ -1127,9 +1135,9 @@ class NewtonRiccati:
         Xn = np.empty_like(X)
         Xn[:, nq:] = X[:, nq:] + alpha * dX[:, nv:]
         if self.lie:
-            m = self.model
-            for i in range(X.shape[0]):
-                Xn[i, :nq] = pin.integrate(m, X[i, :nq], alpha * dX[i, :nv])
+            K = X.shape[0]
+            Xn[:, :nq] = pin.integrate(self._big_model(K), np.ascontiguousarray(X[:, :nq]).reshape(-1),
+                                       (alpha * dX[:, :nv]).reshape(-1)).reshape(K, nq)
         else:
             Xn[:, :nq] = X[:, :nq] + alpha * dX[:, :nv]
         return Xn
@@ -1415,12 +1423,13 @@ class NewtonRiccati:
         """Median time (s) of the Pinocchio calls one stage of :meth:`linearize` makes, at (q, v, a, f).
 
         The floor of issue 6 is N times this. The calls: with contacts
-        ``forwardKinematics`` and ``computeRNEADerivatives`` with fext (the stage of
-        :class:`ContactDynamicsStack`), else ``computeRNEADerivatives``; on a Lie
-        group ``integrate``, ``dIntegrate``, ``difference``, ``dDifference`` of the
-        dynamics (32) and, per configuration cost term, ``tangentMap`` or
-        ``dDifference``. The line search's evaluations and the compiled algebra
-        are what the floor leaves out.
+        ``forwardKinematics`` and ``computeRNEADerivatives`` with fext, else
+        ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and ``dDifference``
+        of the dynamics (32), one N-th of the ``integrate`` and ``difference`` that
+        the linearisation makes for all stages at once on the horizon model of N
+        copies, and, per configuration cost term, ``tangentMap`` or ``dDifference``.
+        The line search's evaluations and the compiled algebra are what the floor
+        leaves out.
         """
         m, d = self.model, self.robot.create_data()
         q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
@@ -1446,17 +1455,25 @@ class NewtonRiccati:
             else:
                 pin.computeRNEADerivatives(m, d, q, v, a)
             if lie:
-                qn = pin.integrate(m, q, dv)
                 pin.dIntegrate(m, q, dv)
-                pin.difference(m, q1, qn)
-                pin.dDifference(m, q1, qn, pin.ARG1)
+                pin.dDifference(m, q1, q, pin.ARG1)
                 for j in range(nterms):
                     if coords[j]:
                         pin.tangentMap(m, q)
                     else:
                         pin.dDifference(m, ref, q, pin.ARG1)
 
-        return median_call_time(stage, repeats)
+        t = median_call_time(stage, repeats)
+        if lie:
+            N = self.N
+            big = self._big_model(N)
+            Qb, dVb, Q1b = np.tile(q, N), np.tile(dv, N), np.tile(q1, N)
+
+            def horizon():
+                pin.difference(big, Q1b, pin.integrate(big, Qb, dVb))
+
+            t += median_call_time(horizon, repeats) / N
+        return t
 
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""

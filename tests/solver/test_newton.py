@@ -374,3 +374,57 @@ def test_agrees_with_cgmres_on_anymal_standing():
     np.testing.assert_allclose(X[:, 19:], tr.v, atol=1e-7)
     assert s.cost(t, X, A, F) == pytest.approx(tr.cost, rel=1e-9)
     np.testing.assert_allclose(s.contact_error(X[3, :19]), f.contact_error(X[3, :19]), atol=1e-15)
+
+
+def test_in_place_contact_path_equals_the_stack(rng):
+    """u, Psi and their Jacobians read in place from one Data per stage (compiled) equal the numpy
+    ContactDynamicsStack path with the compiled contact Jacobians, and the line search's values too."""
+    s, X, A, F, *_ = _iterate_of("coordinates", rng, N=4)
+    st = s.stages
+    assert st.lin is not None
+    Q, V = np.ascontiguousarray(X[:4, :s.nq]), np.ascontiguousarray(X[:4, s.nq:])
+    fast = st.linearize(Q, V, A, F)
+    fast_values = st.values(Q, V, A, F)
+    lin, st.lin = st.lin, None
+    try:
+        ref = st.linearize(Q, V, A, F)
+        ref_values = st.values(Q, V, A, F)
+    finally:
+        st.lin = lin
+    for a, b in zip(fast, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+    for a, b in zip(fast_values, ref_values):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("delta", [0.0001, 0.3, 1.0, 2.5, 3.0, 3.7, 10.0, -0.4])
+def test_shift_interpolates_node_by_node(delta, rng):
+    """The warm start of the shift (batched on the horizon model) equals the node-by-node definition:
+    node j takes the previous trajectory at j + delta, clipped to the horizon, ``pinocchio.interpolate`` on q."""
+    import math
+    N = 4
+    robot, problem = _contact_problem(N)
+    s = NewtonRiccati(problem)
+    m = robot.model
+    Y = np.array([np.concatenate([pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)),
+                                  rng.standard_normal(robot.nv)]) for _ in range(N + 1)])
+    A0, F0 = rng.standard_normal((N, robot.nv)), rng.standard_normal((N, s.nf))
+    s.X, s.A, s.F, s.t = Y.copy(), A0.copy(), F0.copy(), 1.0
+    t = 1.0 + delta * problem.horizon.length(1.0) / N
+    s.shift(t)
+    d = (t - 1.0) / (problem.horizon.length(t) / N)
+
+    def at(j, last):
+        x = max(0.0, min(j + d, last))
+        lo = min(int(math.floor(x)), last)
+        return lo, min(lo + 1, last), x - lo
+
+    for j in range(N + 1):
+        lo, hi, w = at(j, N)
+        q = pin.interpolate(m, Y[lo, :robot.nq], Y[hi, :robot.nq], w) if hi != lo and w > 0 else Y[lo, :robot.nq]
+        np.testing.assert_allclose(s.X[j, :robot.nq], q, atol=1e-13)
+        np.testing.assert_allclose(s.X[j, robot.nq:], (1 - w) * Y[lo, robot.nq:] + w * Y[hi, robot.nq:], atol=1e-13)
+    for j in range(N):
+        lo, hi, w = at(j, N - 1)
+        np.testing.assert_allclose(s.A[j], (1 - w) * A0[lo] + w * A0[hi], atol=1e-13)
+        np.testing.assert_allclose(s.F[j], (1 - w) * F0[lo] + w * F0[hi], atol=1e-13)

@@ -1349,13 +1349,24 @@ class NewtonRiccati:
         nq = self.nq
         X = np.empty_like(self.X)
         interpolate_rows(self.X, delta, N, nq if self.lie else 0, X)
-        if self.lie:  # the configurations on the group
-            interp, m, Y = pin.interpolate, self.model, self.X
+        if self.lie and delta < 0.0:  # backwards in time (unusual): node by node, clipped at the first node
+            Y, m = self.X, self.model
             for j in range(N + 1):
                 x = max(0.0, min(j + delta, N))
                 lo = min(int(math.floor(x)), N)
                 hi, w = min(lo + 1, N), x - lo
-                X[j, :nq] = interp(m, Y[lo, :nq], Y[hi, :nq], w) if hi != lo and w > 0.0 else Y[lo, :nq]
+                X[j, :nq] = pin.interpolate(m, Y[lo, :nq], Y[hi, :nq], w) if hi != lo and w > 0.0 else Y[lo, :nq]
+        elif self.lie:  # the configurations on the group: the nodes j < N - delta share the weight frac(delta)
+            Y = self.X
+            s0, w = int(math.floor(delta)), delta - math.floor(delta)
+            J = max(0, min(N + 1, math.ceil(N - delta)))  # the nodes with j + delta < N
+            if J and w > 0.0:
+                X[:J, :nq] = pin.interpolate(self._big_model(J), np.ascontiguousarray(Y[s0:s0 + J, :nq]).reshape(-1),
+                                             np.ascontiguousarray(Y[s0 + 1:s0 + J + 1, :nq]).reshape(-1),
+                                             w).reshape(J, nq)
+            elif J:
+                X[:J, :nq] = Y[s0:s0 + J, :nq]
+            X[J:, :nq] = Y[N, :nq]
         A = np.empty_like(self.A)
         interpolate_rows(self.A, delta, N - 1, 0, A)
         F = np.empty_like(self.F)

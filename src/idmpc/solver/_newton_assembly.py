@@ -10,8 +10,9 @@ between two points y0, y1 is exactly (y1 - y0)ᵀ (W (y0 + y1)/2 - c_i).
 
 Variables, in this order (``VARS``): q (only when the configuration space is a
 vector space: on a Lie group its terms are handled apart), v, a, u, f. The
-per-variable data come as tuples of 2-D arrays, one entry per variable (an
-absent variable has a (0, 0) weight and is skipped by its flag).
+per-variable data come stacked and zero-padded to n = max(nv, nf): weights
+(5, n, n), their diagonals (5, n), flags (5, 2) = (present, diagonal), offsets
+(K, 5, n) (few arguments: a numba call unboxes each one).
 """
 
 from __future__ import annotations
@@ -27,98 +28,107 @@ VARS = ("q", "v", "a", "u", "f")
 
 
 @njit(cache=True, inline="always")
-def _weighted(W, w, diag, x, out):  # pragma: no cover - compiled
-    """out = W x (W diagonal: w * x)."""
-    n = x.shape[0]
+def _weighted(W, w, k, diag, x, i, c0, n, out):  # pragma: no cover - compiled
+    """out[:n] = W[k] x with x = row i of a stack from column c0 (W[k] diagonal: w[k] * x)."""
     if diag:
         for r in range(n):
-            out[r] = w[r] * x[r]
+            out[r] = w[k, r] * x[i, c0 + r]
     else:
         for r in range(n):
             acc = 0.0
-            for k in range(n):
-                acc += W[r, k] * x[k]
+            for l in range(n):
+                acc += W[k, r, l] * x[i, c0 + l]
             out[r] = acc
 
 
-@njit(cache=True)
-def _var(i, k, X, A, U, F, nq):  # pragma: no cover - compiled
-    """The stage-i value of variable k (q, v, a, u, f) as a view."""
-    if k == 0:
-        return X[i, :nq]
-    if k == 1:
-        return X[i, nq:]
-    if k == 2:
-        return A[i]
-    if k == 3:
-        return U[i]
-    return F[i]
+@njit(cache=True, inline="always")
+def _grad_row(x, i, c0, n, W, w, k, diag, offs, gk):  # pragma: no cover - compiled
+    """gk[:n] = W[k] y - c_i for y = x[i, c0:c0 + n]; returns 0.5 yᵀ W y - yᵀ c_i."""
+    _weighted(W, w, k, diag, x, i, c0, n, gk)
+    val = 0.0
+    for r in range(n):
+        c = offs[i, k, r]
+        val += x[i, c0 + r] * (0.5 * gk[r] - c)
+        gk[r] -= c
+    return val
+
+
+@njit(cache=True, inline="always")
+def _change_row(x0, x1, i, c0, n, W, w, k, diag, offs, mid, gm):  # pragma: no cover - compiled
+    """(y1 - y0)ᵀ (W (y0 + y1)/2 - c_i) for y = x[i, c0:c0 + n]."""
+    for r in range(n):
+        mid[0, r] = 0.5 * (x0[i, c0 + r] + x1[i, c0 + r])
+    _weighted(W, w, k, diag, mid, 0, 0, n, gm)
+    out = 0.0
+    for r in range(n):
+        out += (x1[i, c0 + r] - x0[i, c0 + r]) * (gm[r] - offs[i, k, r])
+    return out
 
 
 @njit(cache=True)
-def fused_gradient(X, A, U, F, Ju, Ws, ws, diag, offs, present, nq, nv, g):  # pragma: no cover - compiled
+def fused_gradient(X, A, U, F, Ju, W, w, flags, offs, nq, nv, g):  # pragma: no cover - compiled
     """g (K, nz) = the fused terms' gradients in z = (dq, dv, da, df) (u through Ju: Juᵀ (W u - c));
     returns sum_i sum_k (0.5 yᵀ W y - yᵀ c_i) (the constants of the terms excluded).
 
     K = g.shape[0] stages; X (>= K, nq + nv) (rows of the states), A, U (K, nv), F (K, nf);
-    Ju (K, nv, nz) is read only when u is present.
+    per variable k of VARS: W[k] (n, n) padded, w[k] its diagonal, flags[k] = (present, diagonal),
+    offs[i, k] the offset c_i. Ju (K, nv, nz) is read only when u is present. (Written out per
+    variable: a numba function returning or slicing arrays costs reference counting, ~10x the
+    arithmetic at these sizes.)
     """
     K, nz = g.shape
+    nf = F.shape[1]
     val = 0.0
-    buf = np.empty(max(nv, F.shape[1]))
-    col = (0, nv, 2 * nv, -1, 3 * nv)
+    gk = np.empty(W.shape[1])
     for i in range(K):
         for j in range(nz):
             g[i, j] = 0.0
-        for k in range(5):
-            if not present[k]:
-                continue
-            x = _var(i, k, X, A, U, F, nq)
-            n = x.shape[0]
-            gk = buf[:n]
-            _weighted(Ws[k], ws[k], diag[k], x, gk)
-            c = offs[k][i]
-            for r in range(n):
-                val += x[r] * (0.5 * gk[r] - c[r])
-                gk[r] -= c[r]
-            if k == 3:  # u: Juᵀ gk
-                J = Ju[i]
-                for r in range(n):
-                    gr = gk[r]
-                    if gr != 0.0:
-                        for j in range(nz):
-                            g[i, j] += J[r, j] * gr
-            else:
-                o = col[k]
-                for r in range(n):
-                    g[i, o + r] += gk[r]
+        if flags[0, 0]:
+            val += _grad_row(X, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs, gk)
+            for r in range(nq):
+                g[i, r] += gk[r]
+        if flags[1, 0]:
+            val += _grad_row(X, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs, gk)
+            for r in range(nv):
+                g[i, nv + r] += gk[r]
+        if flags[2, 0]:
+            val += _grad_row(A, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs, gk)
+            for r in range(nv):
+                g[i, 2 * nv + r] += gk[r]
+        if flags[3, 0]:  # u: Juᵀ gk
+            val += _grad_row(U, i, 0, nv, W, w, 3, flags[3, 1] != 0, offs, gk)
+            for r in range(nv):
+                gr = gk[r]
+                if gr != 0.0:
+                    for j in range(nz):
+                        g[i, j] += Ju[i, r, j] * gr
+        if flags[4, 0]:
+            val += _grad_row(F, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs, gk)
+            for r in range(nf):
+                g[i, 3 * nv + r] += gk[r]
     return val
 
 
 @njit(cache=True)
-def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, Ws, ws, diag, offs, present, nq, nv):  # pragma: no cover
+def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, W, w, flags, offs, nq):  # pragma: no cover - compiled
     """sum_i sum_k (y1 - y0)ᵀ (W (y0 + y1)/2 - c_i): the fused terms' exact change between two points
-    (K = A0.shape[0] stages; X0, X1 may have more rows)."""
-    K = A0.shape[0]
+    (K = A0.shape[0] stages; X0, X1 may have more rows; the tables as :func:`fused_gradient`'s)."""
+    K, nv = A0.shape
+    nf = F0.shape[1]
     out = 0.0
-    n_max = max(nv, F0.shape[1], nq)
-    mid = np.empty(n_max)
-    wm = np.empty(n_max)
+    mid = np.empty((1, W.shape[1]))
+    gm = np.empty(W.shape[1])
     for i in range(K):
-        for k in range(5):
-            if not present[k]:
-                continue
-            x0 = _var(i, k, X0, A0, U0, F0, nq)
-            x1 = _var(i, k, X1, A1, U1, F1, nq)
-            n = x0.shape[0]
-            m = mid[:n]
-            for r in range(n):
-                m[r] = 0.5 * (x0[r] + x1[r])
-            gm = wm[:n]
-            _weighted(Ws[k], ws[k], diag[k], m, gm)
-            c = offs[k][i]
-            for r in range(n):
-                out += (x1[r] - x0[r]) * (gm[r] - c[r])
+        if flags[0, 0]:
+            out += _change_row(X0, X1, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs, mid, gm)
+        if flags[1, 0]:
+            out += _change_row(X0, X1, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs, mid, gm)
+        if flags[2, 0]:
+            out += _change_row(A0, A1, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs, mid, gm)
+        if flags[3, 0]:
+            out += _change_row(U0, U1, i, 0, nv, W, w, 3, flags[3, 1] != 0, offs, mid, gm)
+        if flags[4, 0]:
+            out += _change_row(F0, F1, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs, mid, gm)
     return out
 
 
@@ -504,7 +514,14 @@ def coordinate_terms(Q, ref, W, w, diag, R, g, Dxx):  # pragma: no cover - compi
     for i in range(K):
         for k in range(nq):
             r[k] = Q[i, k] - ref[i, k]
-        _weighted(W, w, diag, r, Wr)
+        for k in range(nq):
+            if diag:
+                Wr[k] = w[k] * r[k]
+            else:
+                acc = 0.0
+                for l in range(nq):
+                    acc += W[k, l] * r[l]
+                Wr[k] = acc
         for k in range(nq):
             val += 0.5 * r[k] * Wr[k]
         Ri = R[i]

@@ -422,8 +422,8 @@ class _References:
     ref: dict = field(default_factory=dict)
     off: dict = field(default_factory=dict)
     offT: dict = field(default_factory=dict)
-    offs: tuple = ()  # the offsets as the compiled assembly takes them (see NewtonRiccati._offset_tuple)
-    offsT: tuple = ()
+    offs: np.ndarray | None = None  # the offsets as the compiled assembly takes them (NewtonRiccati._offset_tuple)
+    offsT: np.ndarray | None = None
     const: float = 0.0  # the fused terms' constants (stage, terminal)
     constT: float = 0.0
 
@@ -839,22 +839,17 @@ class NewtonRiccati:
         self.n_updates = 0
 
     def _weight_tables(self, fused):
-        """(W's, diagonals, is-diagonal flags, present flags) over VARS, as the compiled assembly takes them."""
-        Ws, ws, diag, present = [], [], [], []
-        for k, n in zip(VARS, self._dims):
-            f = fused.get(k)
-            if f is None:
-                Ws.append(np.zeros((n, n)))
-                ws.append(np.zeros(n))
-                diag.append(True)
-                present.append(False)
-            else:
-                W = np.ascontiguousarray(f.W, dtype=float)
-                Ws.append(W)
-                ws.append(np.ascontiguousarray(np.diag(W)))
-                diag.append(f.w is not None)
-                present.append(True)
-        return tuple(Ws), tuple(ws), np.array(diag), np.array(present)
+        """(W (5, n, n), diagonals (5, n), flags (5, 2) = (present, diagonal)) over VARS, zero-padded to
+        n = max(nv, nf): the compiled assembly's weight tables."""
+        n = max(self._dims)
+        W, w, flags = np.zeros((5, n, n)), np.zeros((5, n)), np.zeros((5, 2), dtype=np.int64)
+        for k, (var, nk) in enumerate(zip(VARS, self._dims)):
+            f = fused.get(var)
+            if f is not None:
+                W[k, :nk, :nk] = f.W
+                w[k, :nk] = np.diag(f.W)
+                flags[k] = (1, f.w is not None)
+        return W, w, flags
 
     # ------------------------------------------------------------------ packing
     def pack(self, X: np.ndarray, A: np.ndarray, F: np.ndarray | None = None) -> np.ndarray:
@@ -933,22 +928,18 @@ class NewtonRiccati:
         return rc
 
     def _offset_tuple(self, table, fused, K):
-        """The offsets over VARS as contiguous (K, n) arrays (zeros when absent); constant ones made once."""
-        out = []
-        for k, n in zip(VARS, self._dims):
-            f = fused.get(k)
-            key = (id(fused), k)
-            if f is None or f.zero_offset or not f.time_varying:
-                arr = self._zeros.get(key)
-                if arr is None:
-                    off = None if f is None else table.get(k)
-                    arr = np.zeros((K, n)) if off is None else np.require(
-                        np.broadcast_to(off, (K, n)), dtype=float, requirements=("C", "W"))
-                    self._zeros[key] = arr
-            else:
-                arr = np.require(np.broadcast_to(table[k], (K, n)), dtype=float, requirements=("C", "W"))
-            out.append(arr)
-        return tuple(out)
+        """The offsets c_i over VARS as one (K, 5, n) array (zero when absent); when all are constant, once."""
+        key = (id(fused), K)
+        if key in self._zeros:
+            return self._zeros[key]
+        out = np.zeros((K, 5, max(self._dims)))
+        for k, (var, n) in enumerate(zip(VARS, self._dims)):
+            off = table.get(var) if var in fused else None
+            if off is not None:
+                out[:, k, :n] = off
+        if all(f.zero_offset or not f.time_varying for f in fused.values()):
+            self._zeros[key] = out
+        return out
 
     def _fused_constant(self, rc, terms) -> float:
         """0.5 sum_i r_iᵀ W r_i over the fused (Euclidean, not Lie-group q) terms; the constant terms' sum once."""
@@ -1076,8 +1067,7 @@ class NewtonRiccati:
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
         # the fused Euclidean terms: gradient in z (u through Ju) and value, one compiled call per part
         g = np.empty((N, self.nz))
-        Ws, ws, diag, present = self._tab
-        J = fused_gradient(X, A, u, F, Ju, Ws, ws, diag, rc.offs, present, nq, nv, g) + rc.const
+        J = fused_gradient(X, A, u, F, Ju, *self._tab, rc.offs, nq, nv, g) + rc.const
         if self._lie_terms:
             Dxx = np.empty((N, nx, nx))
             Dxx[:] = self._Dxx0
@@ -1101,9 +1091,8 @@ class NewtonRiccati:
             Dxx = self._Dxx_const()
         J *= dtau
         gt = np.empty((1, self.nz))
-        Wt, wt, diagt, presentt = self._tabT
         Ad, Ud, Fd, Jd = self._terminal_dummies
-        J += fused_gradient(X[N:], Ad, Ud, Fd, Jd, Wt, wt, diagt, rc.offsT, presentt, nq, nv, gt) + rc.constT
+        J += fused_gradient(X[N:], Ad, Ud, Fd, Jd, *self._tabT, rc.offsT, nq, nv, gt) + rc.constT
         gT = gt[0, :nx].copy()
         HT = self._HT
         if self._lie_terms_T:
@@ -1153,14 +1142,12 @@ class NewtonRiccati:
         rc = self._refs(b.t)
         dtau = rc.dtau
         un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
-        Ws, ws, diag, present = self._tab
-        dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, Ws, ws, diag, rc.offs, present, nq, nv)
+        dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
         if self._lie_terms:
             dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])
         dJ *= dtau
-        Wt, wt, diagt, presentt = self._tabT
         Ad, Ud, Fd, _ = self._terminal_dummies
-        dJ += fused_change(X[N:], Ad, Ud, Fd, Xn[N:], Ad, Ud, Fd, Wt, wt, diagt, rc.offsT, presentt, nq, nv)
+        dJ += fused_change(X[N:], Ad, Ud, Fd, Xn[N:], Ad, Ud, Fd, *self._tabT, rc.offsT, nq)
         if self._lie_terms_T:
             dJ += self._lie_change(rc, self._lie_terms_T, X[N:, :nq], Xn[N:, :nq])
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)

@@ -548,3 +548,17 @@ def coordinate_terms(Q, ref, W, w, diag, R, g, Dxx):  # pragma: no cover - compi
                     for c in range(nv):
                         D[a, c] += rka * WR[k, c]
     return val
+
+
+@njit(cache=True)
+def pack_torque_jacobian(dq, dv, M, Ju):  # pragma: no cover - compiled
+    """Ju = [dID/dq, dID/dv, M, 0] (N, nv, nz) from the derivative stacks (no contacts)."""
+    N, nv, nz = Ju.shape
+    for i in range(N):
+        for a in range(nv):
+            for b in range(nv):
+                Ju[i, a, b] = dq[i, a, b]
+                Ju[i, a, nv + b] = dv[i, a, b]
+                Ju[i, a, 2 * nv + b] = M[i, a, b]
+            for b in range(3 * nv, nz):
+                Ju[i, a, b] = 0.0

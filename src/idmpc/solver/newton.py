@@ -106,7 +106,7 @@ from ._newton_assembly import (VARS, constraint_norms, contact_linearization, co
                                directional,
                                euclidean_defects,
                                fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
-                               stage_constraints, update_penalties)
+                               pack_torque_jacobian, stage_constraints, update_penalties)
 from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
 from .cgmres import SolverDivergedError, SolveResult
 
@@ -685,6 +685,7 @@ class _StageFunctions:
             self._big = horizon_model(robot.model, K)
             self._big_data = self._big.createData()
             self._u = np.empty((N, robot.nv))
+            self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
         self._data = robot.create_data()
         self.p_ref: np.ndarray | None = None
 
@@ -723,12 +724,13 @@ class _StageFunctions:
         """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
         N, nv, nf = self.N, self.nv, self.nf
         nz = 3 * nv + nf
-        Ju = np.zeros((N, nv, nz))
         if not self.nc:
             dyn = self.dyn
-            dyn.compute(np.ascontiguousarray(Q), np.ascontiguousarray(V), np.ascontiguousarray(A))
-            Ju[:, :, :nv], Ju[:, :, nv:2 * nv], Ju[:, :, 2 * nv:3 * nv] = dyn.dq, dyn.dv, dyn.M
-            return np.array(dyn.tau), np.zeros((N, 0)), Ju, np.zeros((N, 0, nz))
+            dyn.compute(Q, V, A)
+            Ju = np.empty((N, nv, nz))
+            pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
+            return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
+        Ju = np.zeros((N, nv, nz))
         if self.lin is not None:
             return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd

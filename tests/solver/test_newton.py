@@ -327,10 +327,10 @@ def test_closed_loop_swingup_start():
 
 
 def test_line_search_values_equal_the_derivative_stack(rng):
-    """The derivative-free evaluation of u and Psi (views of Pinocchio's storage) equals the stack's."""
+    """The derivative-free evaluation of u and Psi (in Pinocchio's storage) equals the linearisation's."""
     s, X, A, F, *_ = _iterate_of("coordinates", rng, N=4)
     st = s.stages
-    assert st.cv.ok
+    assert st.lin is not None
     Q, V = X[:4, :s.nq], X[:4, s.nq:]
     u, psi = st.values(Q, V, A, F)
     ul, psil, _Ju, _Jpsi = st.linearize(Q, V, A, F)

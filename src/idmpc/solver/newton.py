@@ -88,7 +88,6 @@ generally not x̂: the Newton step embeds the new measurement (initial-value emb
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -107,7 +106,7 @@ from ._newton_assembly import (VARS, constraint_norms, contact_linearization, co
                                euclidean_defects,
                                fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
                                pack_torque_jacobian, stage_constraints, update_penalties)
-from ._newton_kernel import contact_jacobians, point_values, sqp_kernel
+from ._newton_kernel import contact_jacobians, sqp_kernel
 from .cgmres import SolverDivergedError, SolveResult
 
 __all__ = [
@@ -435,93 +434,6 @@ _VALUES_MODEL_SIZE = 256
 _TINY = 1e-14
 
 
-def _vector_view(vectors, n: int):
-    """An (n, k) numpy view over Pinocchio's contiguous storage of n vectors (Motion/Force ``.vector``,
-    or an SE3's ``.rotation`` for (n, 3, 4) [R | t]), or None if the storage is not evenly strided.
-
-    The views follow Pinocchio's writes (checked by the caller against element access).
-    """
-    from numpy.lib.stride_tricks import as_strided
-    try:
-        first = vectors(0)
-        addr = [vectors(j).ctypes.data for j in range(n)]
-        step = addr[1] - addr[0] if n > 1 else first.nbytes
-        if any(b - a != step for a, b in itertools.pairwise(addr)):
-            return None
-        if first.ndim == 1:
-            return as_strided(first, shape=(n, first.shape[0]), strides=(step, first.strides[0]))
-        return as_strided(first, shape=(n, 3, 4), strides=(step, 8, 24), writeable=False)
-    except Exception:  # noqa: BLE001 - an unexpected binding: the caller falls back
-        return None
-
-
-class _ContactValues:
-    """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i without derivatives (the line search's evaluations).
-
-    Per stage ``forwardKinematics(q, v, a)`` and ``rnea(q, v, a, fext)`` with numpy
-    views of ``data.oMi``, ``data.v``, ``data.a`` and of the fext vector; the contact
-    points' position, velocity and classical acceleration and the joint-local forces
-    for all stages in one compiled call between the two loops (``point_values``). ``ok`` is False if
-    Pinocchio's storage cannot be viewed (then the derivative stack is used).
-    """
-
-    def __init__(self, robot, contacts, N: int):
-        m = robot.model
-        self.model, self.data, self.N, self.nv = m, m.createData(), N, robot.nv
-        nJ = m.njoints
-        self.jid = np.array([c.joint_id for c in contacts])
-        self.p_loc = np.array([c.placement.translation for c in contacts])  # (nc, 3) in the joint frame
-        self.fext = pin.StdVec_Force()
-        for _ in range(nJ):
-            self.fext.append(pin.Force.Zero())
-        d = self.data
-        self.oMi = _vector_view(lambda j: d.oMi[j].rotation, nJ)
-        self.vv = _vector_view(lambda j: d.v[j].vector, nJ)
-        self.av = _vector_view(lambda j: d.a[j].vector, nJ)
-        self.fv = _vector_view(lambda j: self.fext[j].vector, nJ)
-        self.ok = all(x is not None for x in (self.oMi, self.vv, self.av, self.fv)) and len(set(self.jid)) == len(
-            self.jid)
-        if self.ok:  # the views must follow Pinocchio's calls
-            rng = np.random.default_rng(0)
-            q = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
-            v, a = rng.standard_normal(m.nv), rng.standard_normal(m.nv)
-            pin.forwardKinematics(m, d, q, v, a)
-            self.ok = (np.array_equal(self.oMi, np.array([d.oMi[j].homogeneous[:3] for j in range(nJ)]))
-                       and np.array_equal(self.vv, np.array([d.v[j].vector for j in range(nJ)]))
-                       and np.array_equal(self.av, np.array([d.a[j].vector for j in range(nJ)])))
-            phi = rng.standard_normal((nJ, 6))
-            self.fv[...] = phi
-            self.ok = self.ok and all(np.array_equal(self.fext[j].vector, phi[j]) for j in range(nJ))
-            self.fv[...] = 0.0
-        self._H = np.empty((N, nJ, 3, 4))
-        self._V = np.empty((N, nJ, 6))
-        self._A = np.empty((N, nJ, 6))
-        self._phi = np.zeros((N, nJ, 6))
-        self.tau = np.empty((N, robot.nv))
-
-    def compute(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, n_f)) with world-aligned forces F (N, n_f)."""
-        m, d = self.model, self.data
-        fk, rnea = pin.forwardKinematics, pin.rnea
-        jid = self.jid
-        Hs, Vs, As = self._H, self._V, self._A
-        oMi, vv, av = self.oMi, self.vv, self.av
-        copy = np.copyto
-        for i in range(self.N):
-            fk(m, d, Q[i], V[i], A[i])
-            copy(Hs[i], oMi)
-            copy(Vs[i], vv)
-            copy(As[i], av)
-        psi = np.empty((self.N, 3 * len(jid)))
-        phi = self._phi
-        point_values(Hs, Vs, As, np.ascontiguousarray(F), self.p_loc, p_ref, k_v, k_q, jid, psi, phi)
-        fv, fext, tau = self.fv, self.fext, self.tau
-        for i in range(self.N):
-            fv[...] = phi[i]
-            tau[i] = rnea(m, d, Q[i], V[i], A[i], fext)
-        return tau.copy(), psi
-
-
 def _motion_base(motions, nJ: int) -> int:
     """The address of Pinocchio's contiguous array of nJ Motions (``data.v``, ``data.a``), else _LayoutError."""
     vec = [motions[j].vector for j in range(nJ)]
@@ -532,7 +444,8 @@ def _motion_base(motions, nJ: int) -> int:
 
 
 class _ContactLinearization:
-    """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place.
+    """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place; and u, Psi
+    alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q, v, a)`` and ``rnea``).
 
     Per stage only ``forwardKinematics`` (the placements, for the joint-local fext of the
     world-aligned forces) and ``computeRNEADerivatives`` with fext; the rest is two compiled
@@ -555,7 +468,6 @@ class _ContactLinearization:
 
     def __init__(self, robot, contacts, N: int):
         m = self.model = robot.model
-        self._robot, self._contacts = robot, contacts
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
         self.datas = [m.createData() for _ in range(N)]
@@ -637,15 +549,10 @@ class _ContactLinearization:
                           np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
                           F, p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
         ref = (cd.tau, psi, Ju, Jpsi)
-        ok = all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
-                 for a, b in zip(got, ref))
-        cv = _ContactValues(self._robot, self._contacts, N)
-        if not cv.ok:
-            return False
-        ref = cv.compute(Q, V, A, F, p_ref, k_v, k_q)
-        got = self.values(Q, V, A, F, p_ref, k_v, k_q)
-        return ok and all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
-                          for a, b in zip(got, ref))
+        got += self.values(Q, V, A, F, p_ref, k_v, k_q)
+        ref += (cd.tau, psi)
+        return all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+                   for a, b in zip(got, ref))
 
 
 class _StageFunctions:
@@ -674,9 +581,9 @@ class _StageFunctions:
             self.k_v, self.k_q = float(bg.k_v), float(bg.k_q)
             self.cd = ContactDynamicsStack(robot, self.contacts, N)
             self.cd1 = ContactDynamicsStack(robot, self.contacts, 1)
-            self.cv = _ContactValues(robot, self.contacts, N)
-            self.cv1 = _ContactValues(robot, self.contacts, 1)
+            # the compiled path on one Data per stage when Pinocchio's storage allows it (else the stack)
             self.lin = _ContactLinearization.build(robot, self.contacts, N, self.cd)
+            self.lin1 = _ContactLinearization.build(robot, self.contacts, 1, self.cd1)
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
             # values by rnea in chunks of K stages on a horizon model of K copies (its Data holds
@@ -713,8 +620,6 @@ class _StageFunctions:
             return u.copy(), np.zeros((N, 0))
         if self.lin is not None:
             return self.lin.values(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
-        if self.cv.ok:
-            return self.cv.compute(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
         psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
@@ -747,8 +652,8 @@ class _StageFunctions:
         if not self.nc:
             return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
         a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
-        if self.cv1.ok:
-            return self.cv1.compute(q[None], v[None], a0, f0, self.p_ref, self.k_v, self.k_q)[0][0]
+        if self.lin1 is not None:
+            return self.lin1.values(q[None], v[None], a0, f0, self.p_ref, self.k_v, self.k_q)[0][0]
         cd = self.cd1
         cd.compute(q[None], v[None], a0, f0)
         return cd.tau[0].copy()

@@ -22,9 +22,15 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
 
 1. **Linearise** once with Pinocchio's analytical derivatives for the whole
    horizon: RNEA derivatives (with the contact forces as fext and the correction
-   for world-aligned forces, :class:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack`)
-   give J_u,i = [dID/dq, dID/dv, M, -J_cᵀ]; the contact bodies' kinematic
-   derivatives give dPsi/d(q, v, a); on a Lie group the dynamics (32) are
+   for world-aligned forces) give J_u,i = [dID/dq, dID/dv, M, -J_cᵀ]; the contact
+   bodies' kinematic derivatives give dPsi/d(q, v, a). Per stage only the Pinocchio
+   calls are made (with contacts on one ``Data`` per stage, whose buffers compiled
+   kernels read in place: :class:`_ContactLinearization`; else, or as the fallback,
+   :class:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack`); cost
+   gradients, the Gauss-Newton factors and the constraint rows are assembled by a
+   few compiled calls over the horizon (``_newton_assembly``), and ``integrate`` /
+   ``difference`` of all nodes are one call each on the horizon model of N copies.
+   On a Lie group the dynamics (32) are
    linearised with the Jacobians of integrate and difference:
    dq_{i+1} = Jd (J0 dq_i + dtau J1 dv_i) + e_i, e_i = q_{i+1} ⊖ (q_i ⊕ dtau v_i)...
    (J0, J1 = dIntegrate, Jd = dDifference in its second argument). The cost is a

@@ -416,7 +416,7 @@ def test_shift_interpolates_node_by_node(delta, rng):
 
     def at(j, last):
         x = max(0.0, min(j + d, last))
-        lo = min(int(math.floor(x)), last)
+        lo = min(math.floor(x), last)
         return lo, min(lo + 1, last), x - lo
 
     for j in range(N + 1):

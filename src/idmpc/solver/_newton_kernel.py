@@ -1,245 +1,625 @@
-"""The compiled core of one Gauss-Newton iteration: condensation, Riccati recursion, KKT residual.
+"""The compiled core of one Gauss-Newton iteration: null space, condensation, Riccati recursion, KKT residual.
 
-One call per iteration replaces some 40 whole-horizon numpy calls and a Python
-loop over the stages (a numpy call costs ~1-2 us here whatever its size). It
-computes exactly what :func:`idmpc.solver.newton.condense`,
-:func:`~idmpc.solver.newton.riccati_step` and
-:func:`~idmpc.solver.newton.kkt_residual` compute (their numpy code is the
-reference; tests/solver/test_newton.py checks the two agree), from the batched
-QR factorisation C_wᵀ = Qf [R; 0] made by numpy before the call.
+One call per iteration (:func:`sqp_step`) replaces some 40 whole-horizon numpy
+calls, a batched QR and a Python loop over the stages (a numpy call costs
+~1-2 us here whatever its size). It computes what
+:func:`idmpc.solver.newton.condense`, :func:`~idmpc.solver.newton.riccati_step`
+and :func:`~idmpc.solver.newton.kkt_residual` compute (their numpy code, with a
+QR null space, is the reference; tests/solver/test_newton.py and
+tests/solver/test_newton_kernel.py check that they agree), finding each stage's
+null space by a pivoted Gauss-Jordan elimination inside the kernel, in a
+workspace allocated once by :func:`sqp_workspace` (no temporary arrays; the
+products of two matrices go to BLAS by np.dot into the workspace, the rest are
+loops). Any basis of the null space gives the same step; the multipliers nu and
+the stationarity residual are those of the least-squares formula.
 
 Per stage i (notation of solver/newton.py; w = (a, f), s the null-space variable):
 
-* condensation: C_w⁺ = Q1 R^{-T}; w = K_c x + k_c + Z s with K_c = -C_w⁺ C_x,
-  k_c = -C_w⁺ c; Pnu = -R^{-1} Q1ᵀ; the condensed Hessian and gradient through
-  the structure T = [[I, 0], [K_c, Z]] (no product with its zero and identity blocks);
+* condensation: w = K_c x + k_c + Z s, Pnu = -(C_w C_wᵀ)^{-1} C_w; the condensed Hessian
+  and gradient through the structure T = [[I, 0], [K_c, Z]] (no product with its zero
+  and identity blocks); C_B = C_w[:, basic], Z = [-C_B^{-1} C_N; I] and
+  [K_c, k_c] = [-C_B^{-1} [C_x, c]; 0] on the rows (basic; free),
+  Pnu e = -C_B^{-T} (e - Z (ZᵀZ)^{-1} Zᵀ e)_B;
 * dynamics of the condensed stage: A' = A + B K_c, B̃Z (B = dtau B̃, a moves v), d' = d + B k_c;
 * Riccati: Q_xx = dtau H_xx + A'ᵀ P A', Q_sx = H_sx + (B̃Z)ᵀ P A',
   Q_ss = H_ss + dtau (B̃Z)ᵀ P (B̃Z) (the s-blocks scaled by 1/dtau), K = -Q_ss^{-1} Q_sx
   (Cholesky), P = Q_xx + dtau Q_sxᵀ K;
 * KKT residual with least-squares multipliers of the current iterate: the costates
   lambda_i = dtau (g_x + C_xᵀ Pnu e_i) + Aᵀ lambda_{i+1}, e_i = g_w + B̃ᵀ lambda_{i+1},
-  stationarity residual Z Zᵀ e_i.
-"""
+  stationarity residual Z Zᵀ e_i (the orthogonal projection of e_i on null(C_w)).
 
+Also here: the contact Jacobians of the numpy fallback path (:func:`contact_jacobians`, from
+:attr:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack.mats`).
+"""
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True, fastmath=True)
-def _upper_solve(R, B):  # pragma: no cover - compiled
-    """R^{-1} B for an upper-triangular R: back substitution by rows, the inner loop along the right-hand
-    sides (measured 2-3x faster than LAPACK through numba at these sizes, whose call overhead dominates)."""
-    n, m = B.shape
-    X = B.copy()
-    for i in range(n - 1, -1, -1):
-        for k in range(i + 1, n):
-            rik = R[i, k]
-            for j in range(m):
-                X[i, j] -= rik * X[k, j]
-        inv = 1.0 / R[i, i]
-        for j in range(m):
-            X[i, j] *= inv
-    return X
+#: numba fastmath flags of the step (no "nnan"/"ninf": a NaN must reach the caller's checks)
+_FM = {"reassoc", "contract", "nsz", "arcp"}
+_RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
+_GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
 
 
-@njit(cache=True, fastmath=True)
-def _cholesky_solve(A, B):  # pragma: no cover - compiled
-    """A^{-1} B for a symmetric positive-definite A: Cholesky, then two substitutions by rows
-    (12 x 12 with 37 right-hand sides: 1.8 us, LAPACK's solve through numba 4.9 us)."""
-    n, m = B.shape
-    L = np.zeros((n, n))
+def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> tuple:
+    """Allocate the workspace of :func:`sqp_step` once: a tuple of arrays (none needs initialising).
+
+    ``nu``: the rows of Ju (default nx // 2 = nv). Per stage it keeps the null-space factors, the
+    Cholesky factors of the Riccati step and the value function; the rest is one stage's scratch
+    (ANYmal, N = 20: 27 kB per stage, P 10 kB of it, and 0.12 MB of scratch, 0.65 MB in all).
+    """
+    if not 0 <= nr < nw:
+        raise ValueError(f"sqp_workspace: need 0 <= nr < nw (got nr={nr}, nw={nw})")
+    nv = nx // 2
+    nu = nv if nu is None else nu
+    ns = nw - nr
+    nF = nw + nu  # at most: the factor rows of the condensed Hessian
+    e, i64 = np.empty, np.int64
+    return (
+        # per stage
+        e((N, nr), i64),  # basic: the pivot columns of C_w (w indices); C_B = C_w[:, basic]
+        e((N, ns), i64),  # nonb: the free w indices, s = w[nonb]
+        e((N, nr, nr)),  # Binv = C_B^{-1}
+        e((N, nr, ns)),  # ZB = -C_B^{-1} C_N: Z = [ZB; I] on the rows (basic; nonb)
+        e((N, nr, nx + 1)),  # KB = -C_B^{-1} [C_x, c] = [Kc, kc] on the basic rows (zero on the free ones)
+        e((N, ns, ns)),  # Lz: Cholesky factor of Zᵀ Z
+        e((N, ns, ns)),  # Lq: Cholesky factor of Q_ss
+        e((N, ns, nx + 1)),  # Yc = Lq^{-1} [Q_sx, q_s]
+        e((N + 1, nx, nx)),  # P
+        e((N + 1, nx)),  # p
+        # one stage
+        e((nr, nw + nr)),  # Aw: elimination of [C_w, I]
+        e((nr, nx + 1)),  # Cr = -[C_x, c]
+        e((nr, nw)),  # Uc: the compacted [U_N, L^{-1}] of the backward pass
+        e(nw, i64),  # pos: position of w_j in basic (>= 0) or -1 - its position in nonb
+        e(max(nr, 1)),  # rscale: the rows' scales of the rank test
+        e((nu, nr)),  # Jb: Ju's basic w columns on the weighted rows
+        e((nu, nx + 1)),  # Gk = Jb KB
+        e((nu, ns)),  # Gz = Jb ZB
+        e((nx + nF + ns, nx)),  # X1 = [Ap; dt F_x; -dt Yc_x]
+        e((nx + nF + ns, nx)),  # X2 = [P Ap; Omega F_x; Yc_x]
+        e((2 * nv + nF, ns)),  # Y1 = [Za; F_s; dt Za]
+        e((nF + nv, ns)),  # Y1w = [Omega F_s; P_vv Za]
+        e((ns, nx)),  # Qsx
+        e((ns, ns)),  # Qss
+        e((nv, nv)),  # Pvv: the v-block of the next stage's P
+        e(nu, i64),  # ueff: the rows of Ju with a weight
+        e(nu * nu),  # Wue (flat): Wu on those rows
+        e(nx), e(nx), e(nx), e(nx), e(nx),  # sv, gcx, lk, lk2, qx
+        e(nx + nw),  # zv: (dx, dw) of a stage
+        e(ns), e(ns),  # gcs, S
+        e(nw), e(nw),  # ev, Ev
+        e(max(nr, 1)), e(max(nr, 1)),  # tv, mu
+        e(nu), e(nu),  # ru, uv
+        e(nF),  # fv
+    )
+
+
+@njit(cache=True, fastmath=_FM)
+def _mm(A, B, C):  # pragma: no cover - compiled
+    """C = A B: BLAS (np.dot into C) but for the tiniest products (loops)."""
+    n, m = A.shape
+    p = B.shape[1]
+    if n * m * p < _GEMM_MIN:
+        for i in range(n):
+            for j in range(p):
+                acc = 0.0
+                for k in range(m):
+                    acc += A[i, k] * B[k, j]
+                C[i, j] = acc
+    else:
+        np.dot(A, B, C)
+
+
+@njit(cache=True, fastmath=_FM)
+def _chol(A, L, n, i, what):  # pragma: no cover - compiled
+    """L Lᵀ = (A + Aᵀ)/2, L lower with its strict upper part zeroed (A may be L itself); what: for the error."""
     for j in range(n):
         acc = A[j, j]
-        for k in range(j):
-            acc -= L[j, k] * L[j, k]
+        for t in range(j):
+            acc -= L[j, t] * L[j, t]
         if not acc > 0.0:
-            raise np.linalg.LinAlgError("the condensed Hessian Q_ss is not positive definite")
+            raise np.linalg.LinAlgError(what + " of stage " + str(i) + " is not positive definite")
         dj = np.sqrt(acc)
+        inv = 1.0 / dj
+        for r in range(j + 1, n):
+            acc = 0.5 * (A[r, j] + A[j, r])
+            for t in range(j):
+                acc -= L[r, t] * L[j, t]
+            L[r, j] = acc * inv
         L[j, j] = dj
-        for i in range(j + 1, n):
-            acc = 0.5 * (A[i, j] + A[j, i])
-            for k in range(j):
-                acc -= L[i, k] * L[j, k]
-            L[i, j] = acc / dj
-    X = B.copy()
-    for i in range(n):  # L Y = B
-        for k in range(i):
-            lik = L[i, k]
-            for j in range(m):
-                X[i, j] -= lik * X[k, j]
-        inv = 1.0 / L[i, i]
-        for j in range(m):
-            X[i, j] *= inv
-    for i in range(n - 1, -1, -1):  # Lᵀ X = Y
-        for k in range(i + 1, n):
-            lki = L[k, i]
-            for j in range(m):
-                X[i, j] -= lki * X[k, j]
-        inv = 1.0 / L[i, i]
-        for j in range(m):
-            X[i, j] *= inv
-    return X
+        for r in range(j):
+            L[r, j] = 0.0
 
 
-@njit(cache=True)
-def sqp_kernel(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Jux, Juw, g, HT, gT, Ax, Cx, c, d0, d, Q1T, Zq, R, dt,
-               nv, dX, dW, lam, nu, E):  # pragma: no cover - compiled
-    """Fill the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E (N, nw).
+@njit(cache=True, fastmath=_FM)
+def _lower_solve(L, B, n, m):  # pragma: no cover - compiled
+    """B[:n, :m] <- L^{-1} B (forward substitution by rows)."""
+    for r in range(n):
+        for t in range(r):
+            lrt = L[r, t]
+            for j in range(m):
+                B[r, j] -= lrt * B[t, j]
+        inv = 1.0 / L[r, r]
+        for j in range(m):
+            B[r, j] *= inv
+
+
+@njit(cache=True, fastmath=_FM)
+def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale):  # pragma: no cover - compiled
+    """Stage i's constraint C_w w + C_x x + c = 0: Gauss-Jordan elimination of [C_w, I] with column pivoting.
+
+    Row k's pivot is its largest entry (partial pivoting of C_wᵀ: the columns already chosen are zero
+    in it), so that |U[k, j]| <= |U[k, k]| in C_w[:, perm] = L [U_B, U_N]; the forward pass leaves
+    [U, L^{-1}] (only the lower L^{-1} is touched). The backward pass on the compacted [U_N, L^{-1}]
+    leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]: ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and
+    KB = -Binv [C_x, c] (BLAS). On the rows (basic; nonb), w = [KB (x, 1) + ZB s; s]. A pivot below
+    _RANK_RTOL times its row's scale (its largest entry, or the largest entry eliminated from it,
+    whichever is larger) is a rank deficiency.
+    """
+    nr, nw = Cw.shape[1], Cw.shape[2]
+    nx = Cx.shape[2]
+    ns = nw - nr
+    for r in range(nr):
+        s = 0.0
+        for j in range(nw):
+            a = Cw[i, r, j]
+            Aw[r, j] = a
+            s = max(s, abs(a))
+        for j in range(nr):
+            Aw[r, nw + j] = 0.0
+        Aw[r, nw + r] = 1.0
+        rscale[r] = s
+        for j in range(nx):
+            Cr[r, j] = -Cx[i, r, j]
+        Cr[r, nx] = -c[i, r]
+    for j in range(nw):
+        pos[j] = -1
+    for k in range(nr):
+        jm = 0
+        am = abs(Aw[k, 0])
+        for j in range(1, nw):
+            a = abs(Aw[k, j])
+            if a > am:
+                am = a
+                jm = j
+        if not am > _RANK_RTOL * rscale[k]:  # also a zero row, and NaN
+            raise np.linalg.LinAlgError("C_w of stage " + str(i) + " is rank deficient (its constraint row "
+                                        + str(k) + " depends on the rows before it)")
+        pos[jm] = k
+        basic[i, k] = jm
+        inv = 1.0 / Aw[k, jm]
+        W = nw + k + 1  # row k of L^{-1} is zero beyond k
+        for r in range(k + 1, nr):
+            a = Aw[r, jm]
+            if a != 0.0:
+                rscale[r] = max(rscale[r], abs(a))
+                l = a * inv
+                for t in range(W):
+                    Aw[r, t] -= l * Aw[k, t]
+                Aw[r, jm] = 0.0
+    nl = 0
+    for j in range(nw):
+        if pos[j] < 0:
+            nonb[i, nl] = j
+            pos[j] = -1 - nl
+            nl += 1
+    W = ns + nr
+    for k in range(nr):
+        for l in range(ns):
+            Uc[k, l] = Aw[k, nonb[i, l]]
+        for j in range(nr):
+            Uc[k, ns + j] = Aw[k, nw + j]
+    for k in range(nr - 1, -1, -1):  # the columns chosen after k are already zero in row k
+        jk = basic[i, k]
+        inv = 1.0 / Aw[k, jk]
+        for t in range(W):
+            Uc[k, t] *= inv
+        for r in range(k):
+            a = Aw[r, jk]
+            if a != 0.0:
+                for t in range(W):
+                    Uc[r, t] -= a * Uc[k, t]
+    for k in range(nr):
+        for l in range(ns):
+            ZB[i, k, l] = -Uc[k, l]
+        for j in range(nr):
+            Binv[i, k, j] = Uc[k, ns + j]
+    _mm(Binv[i], Cr, KB[i])
+
+
+@njit(cache=True, fastmath=_FM)
+def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: no cover - compiled
+    """For a stationarity e in w: Ev = its projection on null(C_w), mu = (C_w C_wᵀ)^{-1} C_w e.
+
+    With the basis Z = [ZB; I] (rows basic; nonb): Ev = Z (ZᵀZ)^{-1} Zᵀ e; then e - Ev = C_wᵀ mu
+    exactly, so mu = C_B^{-T} (e - Ev)_B. The QP's Pnu e is -mu. (zt: scratch of ns.)
+    """
+    nr, ns = ZB.shape[1], ZB.shape[2]
+    for l in range(ns):
+        zt[l] = e[nonb[i, l]]
+    for m in range(nr):
+        em = e[basic[i, m]]
+        for l in range(ns):
+            zt[l] += ZB[i, m, l] * em
+    for r in range(ns):  # (L Lᵀ)^{-1} zt
+        acc = zt[r]
+        for t in range(r):
+            acc -= Lz[i, r, t] * zt[t]
+        zt[r] = acc / Lz[i, r, r]
+    for r in range(ns - 1, -1, -1):
+        acc = zt[r]
+        for t in range(r + 1, ns):
+            acc -= Lz[i, t, r] * zt[t]
+        zt[r] = acc / Lz[i, r, r]
+    for l in range(ns):
+        Ev[nonb[i, l]] = zt[l]
+    for m in range(nr):
+        acc = 0.0
+        for l in range(ns):
+            acc += ZB[i, m, l] * zt[l]
+        j = basic[i, m]
+        Ev[j] = acc
+        tv[m] = e[j] - acc
+    for a in range(nr):
+        mu[a] = 0.0
+    for m in range(nr):  # mu = Binvᵀ t
+        tm = tv[m]
+        for a in range(nr):
+            mu[a] += Binv[i, m, a] * tm
+
+
+@njit(cache=True, fastmath=_FM)
+def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c, d0, d, dt, nv,
+             dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
+    """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
+    (N, nw); returns |E|² (the KKT error's stationarity block).
 
     The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``; Ju = [Jux, Juw]), so that
-    the condensed Hessian is formed from G = Ju T: Hc = Tᵀ blkdiag(Dxx, Dww) T + Gᵀ Wu G. The QR
-    factors of C_wᵀ come as Q1ᵀ (N, nr, nw), Z (N, nw, ns) and R (N, nr, nr). Returns the
-    squared norm of E (the KKT error's stationarity block).
+    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw),
+    C_w (N, nr, nw), C_x (N, nr, nx), c (N, nr) the stage constraints, ``ws`` = :func:`sqp_workspace`
+    (N, nx, nw, nr, nu), allocated once. Raises ``np.linalg.LinAlgError`` if a stage's C_w is
+    (numerically) rank deficient or a condensed Hessian Q_ss is not positive definite.
+
+    * Null space (:func:`_null_space`): Gauss-Jordan elimination of [C_w, I] with column pivoting
+      gives C_B^{-1}, the basis Z = [-C_B^{-1} C_N; I] and the particular solution [Kc, kc] =
+      [-C_B^{-1} [C_x, c]; 0]: they are zero / the identity on the free rows, which the products
+      skip. The step does not depend on the basis; the multipliers nu and the stationarity residual
+      E are those of the least-squares formula (:func:`_least_squares`, through Zᵀ Z), as the
+      reference's (C_w⁺ from the QR).
+    * Condensed Hessian by its factor rows F (the weighted basic rows of [Kc, Z] and the weighted
+      rows of G = Ju T; rows of zero weight, in Wu or a diagonal Dww, are skipped), stacked under the
+      dynamics so that Qxx = dt Hxx + Apᵀ P Ap - dt Qsxᵀ Qss^{-1} Qsx (the Riccati update itself,
+      with Yc = Lq^{-1} Qsx), Qsx = Hsx + (B̃Z)ᵀ P Ap and Qss = Hss + dt (B̃Z)ᵀ P B̃Z are one BLAS
+      product each (besides M = P Ap and P_vv B̃Z).
+    * One backward sweep: stage i's null space, its KKT-residual costate and its Riccati step; the
+      rollout then needs neither Ap nor K: s = K dx + k = -Lq^{-T} Yc (dx, 1),
+      dw = Kc dx + kc + Z s, dx_{i+1} = A dx + d + dt B̃ dw.
+    * P is not symmetrised (the reference averages it with its transpose; here it stays symmetric to
+      rounding, and nothing relies on its symmetry).
     """
-    N, nx, nw = Jux.shape[0], Jux.shape[2], Juw.shape[2]
-    nz = nx + nw
-    nr = Cx.shape[1]
+    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, Jb, Gk, Gz, X1, X2, Y1, Y1w,
+     Qsx, Qss, Pvv, ueff, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
+    N, nr, nw = Cw.shape
+    nx = Ax.shape[1]
+    nuj = Ju.shape[1]
     ns = nw - nr
-    Zs = np.empty((N, nw, ns))
-    Kcs = np.empty((N, nw, nx))
-    kcs = np.empty((N, nw))
-    Pnus = np.empty((N, nr, nw))
-    Aps = np.empty((N, nx, nx))
-    BZs = np.zeros((N, nx, ns))
-    dps = np.empty((N, nx))
-    Hxxs = np.empty((N, nx, nx))
-    Hsxs = np.empty((N, ns, nx))
-    Hsss = np.empty((N, ns, ns))
-    gxs = np.empty((N, nx))
-    gss = np.empty((N, ns))
-    for i in range(N):
-        Z = Zq[i]
-        if nr > 0:
-            Wt = _upper_solve(R[i], Q1T[i])  # (C_w⁺)ᵀ = R^{-1} Q1ᵀ
-            Kc = -(Wt.T @ Cx[i])
-            kc = -(Wt.T @ c[i])
-            Pnus[i] = -Wt
-        else:
-            Kc = np.zeros((nw, nx))
-            kc = np.zeros(nw)
-        Zs[i], Kcs[i], kcs[i] = Z, Kc, kc
-        Jx = Jux[i]
-        Jw = Juw[i]
-        gx = g[i, :nx]
-        gw = g[i, nx:]
-        Gx = Jx + Jw @ Kc  # G = Ju T
-        Gs = Jw @ Z
-        r = Jw @ kc
+    # the rows of Ju that carry a weight (a zero row of Wu contributes nothing to Gᵀ Wu G)
+    nue = 0
+    for u in range(nuj):
+        keep = False
         if diag_u:
-            WGx = Gx * wu[:, None]
-            WGs = Gs * wu[:, None]
-            Wr = r * wu
+            keep = wu[u] != 0.0
         else:
-            WGx = Wu @ Gx
-            WGs = Wu @ Gs
-            Wr = Wu @ r
-        if diag_w:
-            DKc = Kc * dww[:, None]
-            DZ = Z * dww[:, None]
-            Dkc = kc * dww
-        else:
-            DKc = Dww @ Kc
-            DZ = Dww @ Z
-            Dkc = Dww @ kc
-        Zt = Z.T
-        Hxxc = Dxx[i] + Kc.T @ DKc + Gx.T @ WGx
-        Hxxs[i] = 0.5 * (Hxxc + Hxxc.T)
-        Hsxs[i] = Zt @ DKc + Gs.T @ WGx
-        Hsss[i] = Zt @ DZ + Gs.T @ WGs
-        gwo = gw + Dkc + Jw.T @ Wr
-        gxs[i] = gx + Jx.T @ Wr + Kc.T @ gwo
-        gss[i] = Zt @ gwo
-        Ap = Ax[i].copy()
-        for r in range(nv):
-            for cc in range(nx):
-                Ap[nv + r, cc] += dt * Kc[r, cc]
-            for cc in range(ns):
-                BZs[i, nv + r, cc] = Z[r, cc]
-        Aps[i] = Ap
-        dpi = d[i].copy()
-        for r in range(nv):
-            dpi[nv + r] += dt * kc[r]
-        dps[i] = dpi
-    # backward Riccati recursion
-    Ps = np.empty((N + 1, nx, nx))
-    ps = np.empty((N + 1, nx))
-    Ks = np.empty((N, ns, nx))
-    ks = np.empty((N, ns))
-    P = HT.copy()
-    p = gT.copy()
-    Ps[N] = P
-    ps[N] = p
-    rhs = np.empty((ns, nx + 1))
-    for i in range(N - 1, -1, -1):
-        Ap = Aps[i]
-        BZ = BZs[i]
-        PA = P @ Ap
-        sv = P @ dps[i] + p
-        BtP = BZ.T @ P
-        Qxx = dt * Hxxs[i] + Ap.T @ PA
-        Qsx = Hsxs[i] + BtP @ Ap
-        Qss = Hsss[i] + dt * (BtP @ BZ)
-        qx = dt * gxs[i] + Ap.T @ sv
-        qs = gss[i] + BZ.T @ sv
-        rhs[:, :nx] = Qsx
-        rhs[:, nx] = qs
-        sol = _cholesky_solve(Qss, rhs)
-        K = Ks[i]
-        k = ks[i]
-        for r in range(ns):
-            for cc in range(nx):
-                K[r, cc] = -sol[r, cc]
-            k[r] = -sol[r, nx]
-        QsxT = Qsx.T
-        P = Qxx + dt * (QsxT @ K)
-        P = 0.5 * (P + P.T)
-        p = qx + dt * (QsxT @ k)
-        Ps[i] = P
-        ps[i] = p
-    # forward rollout of the step, the multipliers
-    dX[0] = d0
-    for i in range(N):
-        S = Ks[i] @ dX[i] + ks[i]
-        dX[i + 1] = Aps[i] @ dX[i] + dt * (BZs[i] @ S) + dps[i]
-        dW[i] = Kcs[i] @ dX[i] + kcs[i] + Zs[i] @ S
-    for i in range(N + 1):
-        lam[i] = Ps[i] @ dX[i] + ps[i]
-    for i in range(N):
-        r = Jux[i] @ dX[i] + Juw[i] @ dW[i]
-        if diag_u:
-            r = r * wu
-        else:
-            r = Wu @ r
-        dw = dW[i].copy()
-        if diag_w:
-            dw = dw * dww
-        else:
-            dw = Dww @ dw
-        e = dw + Juw[i].T @ r + g[i, nx:]  # H_w dz + g_w
-        for r in range(nv):
-            e[r] += lam[i + 1, nv + r]
-        if nr > 0:
-            nu[i] = dt * (Pnus[i] @ e)
-    # KKT residual of the current iterate: least-squares costates, stationarity Z Zᵀ e
-    lk = gT.copy()
+            for v in range(nuj):
+                if Wu[u, v] != 0.0:
+                    keep = True
+        if keep:
+            ueff[nue] = u
+            nue += 1
+    Wue = Wue_flat[:nue * nue].reshape((nue, nue))
+    if not diag_u:
+        for a in range(nue):
+            for b in range(nue):
+                Wue[a, b] = Wu[ueff[a], ueff[b]]
+    for a in range(nx):
+        for b in range(nx):
+            Ps[N, a, b] = HT[a, b]
+        ps[N, a] = gT[a]
+        lk[a] = gT[a]
+    for a in range(nv):
+        for b in range(nv):
+            Pvv[a, b] = HT[nv + a, nv + b]
     sq = 0.0
     for i in range(N - 1, -1, -1):
-        e = g[i, nx:].copy()
-        for r in range(nv):
-            e[r] += lk[nv + r]
-        Z = Zs[i]
-        ri = Z @ (Z.T @ e)
-        E[i] = ri
-        for r in range(nw):
-            sq += ri[r] * ri[r]
-        hx = g[i, :nx].copy()
+        # ---- null space of C_w
         if nr > 0:
-            hx += Cx[i].T @ (Pnus[i] @ e)
-        lk = dt * hx + Ax[i].T @ lk
+            _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale)
+        else:
+            for j in range(nw):
+                nonb[i, j] = j
+                pos[j] = -1 - j
+        _mm(ZB[i].T, ZB[i], Lz[i])  # Zᵀ Z = I + ZBᵀ ZB
+        for a in range(ns):
+            Lz[i, a, a] += 1.0
+        _chol(Lz[i], Lz[i], ns, i, "Z^T Z of the null-space basis")
+        # ---- KKT residual of the iterate: the least-squares costates
+        for j in range(nw):
+            ev[j] = g[i, nx + j]
+        for j in range(nv):
+            ev[j] += lk[nv + j]
+        _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
+        for j in range(nw):
+            E[i, j] = Ev[j]
+            sq += Ev[j] * Ev[j]
+        for a in range(nx):
+            lk2[a] = dt * g[i, a]
+        for m in range(nr):
+            cm = -dt * mu[m]
+            for a in range(nx):
+                lk2[a] += cm * Cx[i, m, a]
+        for r in range(nx):
+            lr = lk[r]
+            if lr != 0.0:
+                for a in range(nx):
+                    lk2[a] += lr * Ax[i, r, a]
+        for a in range(nx):
+            lk[a] = lk2[a]
+        # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
+        for a in range(nue):
+            u = ueff[a]
+            for m in range(nr):
+                Jb[a, m] = Ju[i, u, nx + basic[i, m]]
+        _mm(Jb[:nue], KB[i], Gk[:nue])  # Jw [Kc, kc]
+        _mm(Jb[:nue], ZB[i], Gz[:nue])  # Jw Z - Jw_N
+        for a in range(nx):  # gradient [g_x + Kcᵀ g_w; Zᵀ g_w] + Fᵀ Omega f0 (the basic rows' terms with F's)
+            gcx[a] = g[i, a]
+        for l in range(ns):
+            gcs[l] = g[i, nx + nonb[i, l]]
+        nF = 0
+        if diag_w:  # the basic rows of [Kc, Z] with a weight (the free rows add diag(d_N) to Hss)
+            for m in range(nr):
+                w = dww[basic[i, m]]
+                cf = g[i, nx + basic[i, m]] + w * KB[i, m, nx]  # the linear term and f0 (Omega F)
+                if w != 0.0:
+                    row = nx + nF
+                    for a in range(nx):
+                        v = KB[i, m, a]
+                        X1[row, a] = dt * v
+                        X2[row, a] = w * v
+                        gcx[a] += cf * v
+                    row = nv + nF
+                    for l in range(ns):
+                        v = ZB[i, m, l]
+                        Y1[row, l] = v
+                        Y1w[nF, l] = w * v
+                        gcs[l] += cf * v
+                    fv[nF] = 0.0  # done
+                    nF += 1
+                else:
+                    for a in range(nx):
+                        gcx[a] += cf * KB[i, m, a]
+                    for l in range(ns):
+                        gcs[l] += cf * ZB[i, m, l]
+        else:  # all rows of [Kc, Z], weighted by Dww
+            for m in range(nr):
+                gm = g[i, nx + basic[i, m]]
+                for a in range(nx):
+                    gcx[a] += KB[i, m, a] * gm
+                for l in range(ns):
+                    gcs[l] += ZB[i, m, l] * gm
+            for j in range(nw):
+                m = pos[j]
+                if m >= 0:
+                    for a in range(nx):
+                        X1[nx + j, a] = KB[i, m, a]
+                    for l in range(ns):
+                        Y1[nv + j, l] = ZB[i, m, l]
+                    fv[j] = KB[i, m, nx]
+                else:
+                    for a in range(nx):
+                        X1[nx + j, a] = 0.0
+                    for l in range(ns):
+                        Y1[nv + j, l] = 0.0
+                    Y1[nv + j, -1 - m] = 1.0
+                    fv[j] = 0.0
+            _mm(Dww, X1[nx:nx + nw], X2[nx:nx + nw])
+            _mm(Dww, Y1[nv:nv + nw], Y1w[:nw])
+            for j in range(nw):
+                for a in range(nx):
+                    X1[nx + j, a] *= dt
+            nF = nw
+        base = nF  # the rows of G = Ju T
+        for a in range(nue):
+            u = ueff[a]
+            row = nx + nF
+            if diag_u:
+                w = wu[u]
+                cf = w * Gk[a, nx]
+                for b in range(nx):
+                    v = Ju[i, u, b] + Gk[a, b]
+                    X1[row, b] = dt * v
+                    X2[row, b] = w * v
+                    gcx[b] += cf * v
+                for l in range(ns):
+                    v = Ju[i, u, nx + nonb[i, l]] + Gz[a, l]
+                    Y1[nv + nF, l] = v
+                    Y1w[nF, l] = w * v
+                    gcs[l] += cf * v
+                fv[nF] = 0.0  # done
+                nF += 1
+                continue
+            else:
+                for b in range(nx):
+                    X1[row, b] = Ju[i, u, b] + Gk[a, b]
+                for l in range(ns):
+                    Y1[nv + nF, l] = Ju[i, u, nx + nonb[i, l]] + Gz[a, l]
+            fv[nF] = Gk[a, nx]  # Jw kc
+            nF += 1
+        if not diag_u and nue > 0:
+            _mm(Wue, X1[nx + base:nx + nF], X2[nx + base:nx + nF])
+            _mm(Wue, Y1[nv + base:nv + nF], Y1w[base:nF])
+            for rho in range(base, nF):
+                for b in range(nx):
+                    X1[nx + rho, b] *= dt
+        for rho in range(nF):  # Fᵀ Omega f0 = sum_rho f0_rho (Omega F)_rho
+            cf = fv[rho]
+            if cf != 0.0:
+                for b in range(nx):
+                    gcx[b] += cf * X2[nx + rho, b]
+                for l in range(ns):
+                    gcs[l] += cf * Y1w[rho, l]
+        # ---- condensed dynamics: Ap = A + B Kc, sv = P (d + B kc) + p, Za = B̃ Z (a moves v), dt Za
+        for r in range(nx):
+            for b in range(nx):
+                X1[r, b] = Ax[i, r, b]
+            sv[r] = d[i, r]  # dp, for now
+        for j in range(nv):
+            m = pos[j]
+            row = nv + nF + j
+            if m >= 0:
+                for b in range(nx):
+                    X1[nv + j, b] += dt * KB[i, m, b]
+                sv[nv + j] += dt * KB[i, m, nx]
+                for l in range(ns):
+                    v = ZB[i, m, l]
+                    Y1[j, l] = v
+                    Y1[row, l] = dt * v
+            else:
+                for l in range(ns):
+                    Y1[j, l] = 0.0
+                    Y1[row, l] = 0.0
+                Y1[j, -1 - m] = 1.0
+                Y1[row, -1 - m] = dt
+        for r in range(nx):
+            acc = ps[i + 1, r]
+            for b in range(nx):
+                acc += Ps[i + 1, r, b] * sv[b]
+            qx[r] = acc
+        for r in range(nx):
+            sv[r] = qx[r]
+        # ---- Riccati
+        _mm(Ps[i + 1], X1[:nx], X2[:nx])  # M = P Ap
+        _mm(Y1[:nv + nF].T, X2[nv:nx + nF], Qsx)  # Zaᵀ (P Ap)_v + Hsx
+        _mm(Pvv, Y1[:nv], Y1w[nF:nF + nv])  # P_vv Za
+        _mm(Y1[nv:2 * nv + nF].T, Y1w[:nF + nv], Qss)  # Hss (- the free rows' weights) + dt Zaᵀ P_vv Za
+        if diag_w:
+            for l in range(ns):
+                Qss[l, l] += dww[nonb[i, l]]
+        for b in range(nx):
+            qx[b] = dt * gcx[b]
+        for r in range(nx):
+            sr = sv[r]
+            for b in range(nx):
+                qx[b] += X1[r, b] * sr
+        for l in range(ns):
+            for b in range(nx):
+                Yc[i, l, b] = Qsx[l, b]
+            Yc[i, l, nx] = gcs[l]
+        for j in range(nv):
+            sj = sv[nv + j]
+            for l in range(ns):
+                gcs[l] = Y1[j, l] * sj
+            for l in range(ns):
+                Yc[i, l, nx] += gcs[l]
+        _chol(Qss, Lq[i], ns, i, "the condensed Hessian Q_ss")
+        _lower_solve(Lq[i], Yc[i], ns, nx + 1)
+        # P = Qxx + dt Qsxᵀ K = Apᵀ P Ap + dt Hxx - dt Yxᵀ Yx (Yx = Yc's first nx columns): one product,
+        # Yx's rows stacked under F
+        row = nx + nF
+        for l in range(ns):
+            yl = Yc[i, l, nx]
+            for b in range(nx):
+                v = Yc[i, l, b]
+                X1[row + l, b] = -dt * v
+                X2[row + l, b] = v
+                qx[b] -= dt * yl * v
+        _mm(X1[:row + ns].T, X2[:row + ns], Ps[i])  # Apᵀ P Ap + dt (Hxx - Dxx) - dt Yxᵀ Yx
+        for a in range(nx):
+            for b in range(nx):
+                Ps[i, a, b] += dt * Dxx[i, a, b]
+            ps[i, a] = qx[a]
+        for a in range(nv):
+            for b in range(nv):
+                Pvv[a, b] = Ps[i, nv + a, nv + b]
+    # ---- forward rollout: s = K dx + k = -Lq^{-T} Yc (dx, 1), w = Kc dx + kc + Z s, dx' = A dx + d + dt B̃ w
+    for a in range(nx):
+        dX[0, a] = d0[a]
+    for i in range(N):
+        for l in range(ns):
+            acc = Yc[i, l, nx]
+            for b in range(nx):
+                acc += Yc[i, l, b] * dX[i, b]
+            S[l] = acc
+        for r in range(ns - 1, -1, -1):
+            acc = S[r]
+            for t in range(r + 1, ns):
+                acc -= Lq[i, t, r] * S[t]
+            S[r] = acc / Lq[i, r, r]
+        for m in range(nr):
+            acc = KB[i, m, nx]
+            for b in range(nx):
+                acc += KB[i, m, b] * dX[i, b]
+            for l in range(ns):
+                acc -= ZB[i, m, l] * S[l]
+            dW[i, basic[i, m]] = acc
+        for l in range(ns):
+            dW[i, nonb[i, l]] = -S[l]
+        for r in range(nx):
+            acc = d[i, r]
+            for b in range(nx):
+                acc += Ax[i, r, b] * dX[i, b]
+            dX[i + 1, r] = acc
+        for j in range(nv):
+            dX[i + 1, nv + j] += dt * dW[i, j]
+    for i in range(N + 1):
+        for r in range(nx):
+            acc = ps[i, r]
+            for b in range(nx):
+                acc += Ps[i, r, b] * dX[i, b]
+            lam[i, r] = acc
+    # ---- the QP's stage multipliers: least squares on the stationarity in w
+    if nr > 0:
+        for i in range(N):
+            for b in range(nx):
+                zv[b] = dX[i, b]
+            for j in range(nw):
+                zv[nx + j] = dW[i, j]
+            for a in range(nue):
+                u = ueff[a]
+                acc = 0.0
+                for b in range(nx + nw):
+                    acc += Ju[i, u, b] * zv[b]
+                ru[a] = acc
+            if diag_u:
+                for a in range(nue):
+                    uv[a] = wu[ueff[a]] * ru[a]
+            else:
+                for a in range(nue):
+                    acc = 0.0
+                    for b in range(nue):
+                        acc += Wue[a, b] * ru[b]
+                    uv[a] = acc
+            if diag_w:
+                for j in range(nw):
+                    ev[j] = g[i, nx + j] + dww[j] * dW[i, j]
+            else:
+                for j in range(nw):
+                    acc = g[i, nx + j]
+                    for k in range(nw):
+                        acc += Dww[j, k] * dW[i, k]
+                    ev[j] = acc
+            for a in range(nue):
+                ca = uv[a]
+                u = ueff[a]
+                for j in range(nw):
+                    ev[j] += ca * Ju[i, u, nx + j]
+            for j in range(nv):
+                ev[j] += lam[i + 1, nv + j]
+            _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
+            for m in range(nr):
+                nu[i, m] = -dt * mu[m]
     return sq
 
 
@@ -316,42 +696,3 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju,
             for a in range(nv):  # -J_pᵀ [f]x J_ang
                 for b in range(nv):
                     Ju[i, a, b] -= Jp[0, a] * fJ[0, b] + Jp[1, a] * fJ[1, b] + Jp[2, a] * fJ[2, b]
-
-
-@njit(cache=True)
-def point_values(H, Vl, Al, F, p_loc, p_ref, k_v, k_q, jid, psi, phi):  # pragma: no cover - compiled
-    """Psi (20) of point contacts and the joint-local forces of world-aligned F, from joint-frame kinematics.
-
-    H (N, njoints, 3, 4) = [R | t] of the joints, Vl, Al (N, njoints, 6) their local spatial
-    velocity and acceleration (linear; angular), of which the contact joints jid are read; in the joint frame the point p_l has velocity
-    v_l + w x p_l and classical acceleration a_l + dw x p_l + w x (v_l + w x p_l); rotated to the
-    world. phi[i, jid[c]] = (Rᵀ f_c, p_l x Rᵀ f_c).
-    """
-    N, nc = H.shape[0], jid.shape[0]
-    for i in range(N):
-        for c in range(nc):
-            j = jid[c]
-            R = H[i, j]
-            pl = p_loc[c]
-            v, w = Vl[i, j, :3], Vl[i, j, 3:]
-            a, dw = Al[i, j, :3], Al[i, j, 3:]
-            vp = np.empty(3)
-            ap = np.empty(3)
-            vp[0] = v[0] + w[1] * pl[2] - w[2] * pl[1]
-            vp[1] = v[1] + w[2] * pl[0] - w[0] * pl[2]
-            vp[2] = v[2] + w[0] * pl[1] - w[1] * pl[0]
-            ap[0] = a[0] + dw[1] * pl[2] - dw[2] * pl[1] + w[1] * vp[2] - w[2] * vp[1]
-            ap[1] = a[1] + dw[2] * pl[0] - dw[0] * pl[2] + w[2] * vp[0] - w[0] * vp[2]
-            ap[2] = a[2] + dw[0] * pl[1] - dw[1] * pl[0] + w[0] * vp[1] - w[1] * vp[0]
-            f = F[i, 3 * c:3 * c + 3]
-            fl = np.empty(3)
-            for r in range(3):
-                pw = R[r, 3] + R[r, 0] * pl[0] + R[r, 1] * pl[1] + R[r, 2] * pl[2]
-                vw = R[r, 0] * vp[0] + R[r, 1] * vp[1] + R[r, 2] * vp[2]
-                aw = R[r, 0] * ap[0] + R[r, 1] * ap[1] + R[r, 2] * ap[2]
-                psi[i, 3 * c + r] = aw + k_v * vw + k_q * (pw - p_ref[c, r])
-                fl[r] = R[0, r] * f[0] + R[1, r] * f[1] + R[2, r] * f[2]
-            phi[i, j, 0], phi[i, j, 1], phi[i, j, 2] = fl[0], fl[1], fl[2]
-            phi[i, j, 3] = pl[1] * fl[2] - pl[2] * fl[1]
-            phi[i, j, 4] = pl[2] * fl[0] - pl[0] * fl[2]
-            phi[i, j, 5] = pl[0] * fl[1] - pl[1] * fl[0]

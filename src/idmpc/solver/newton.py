@@ -107,12 +107,24 @@ from ..problem import Problem
 from ..problem.contacts import SurfaceContact, contact_placements
 from ..problem.costs import FusedQuadratic
 from ..utils.timing import median_call_time
-from ._newton_assembly import (VARS, constraint_norms, contact_linearization, contact_values, coordinate_terms,
-                               directional,
-                               euclidean_defects,
-                               fused_change, fused_gradient, interpolate_rows, lie_dynamics_jacobian, penalty,
-                               pack_torque_jacobian, stage_constraints, update_penalties)
-from ._newton_kernel import contact_jacobians, sqp_kernel
+from ._newton_assembly import (
+    VARS,
+    constraint_norms,
+    contact_linearization,
+    contact_values,
+    coordinate_terms,
+    directional,
+    euclidean_defects,
+    fused_change,
+    fused_gradient,
+    interpolate_rows,
+    lie_dynamics_jacobian,
+    pack_torque_jacobian,
+    penalty,
+    stage_constraints,
+    update_penalties,
+)
+from ._newton_kernel import contact_jacobians, sqp_step, sqp_workspace
 from .cgmres import SolverDivergedError, SolveResult
 
 __all__ = [
@@ -725,6 +737,7 @@ class NewtonRiccati:
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
         self._Ax_cache: tuple | None = None
         self._big_models: dict = {}
+        self._ws_key, self._ws = None, None  # sqp_step's workspace
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
         W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
@@ -1051,7 +1064,7 @@ class NewtonRiccati:
     def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old) -> tuple[float, float]:
         """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint);
         pen_old: the penalty at the linearisation point."""
-        N, nq, nv = self.N, self.nq, self.nv
+        N, nq = self.N, self.nq
         rc = self._refs(b.t)
         dtau = rc.dtau
         un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
@@ -1116,27 +1129,22 @@ class NewtonRiccati:
         return X, A, F, rho, IterationRecord(kkt, merit, merit, rmax, 0.0, False, rho_increased=grew)
 
     def step(self, b: KKTBlocks) -> tuple[RiccatiStep, dict]:
-        """The SQP step (compiled condensation and Riccati recursion) and the KKT error's blocks at b.
+        """The SQP step (compiled null space, condensation and Riccati recursion) and the KKT error's blocks.
 
         The same as ``riccati_step(b, condense(...))`` and ``kkt_residual`` (their
-        numpy code is the reference), in one compiled call after one batched QR.
+        numpy code is the reference, with a QR null space), in one compiled call
+        (:func:`._newton_kernel.sqp_step`: a pivoted elimination of C_w per stage)
+        into a workspace allocated once.
         """
-        N, nv, nw = self.N, self.nv, self.nw
+        N, nv, nw, nx = self.N, self.nv, self.nw, self.nx
         nr = b.Cw.shape[1]
-        if nr:
-            Qf, Rf = np.linalg.qr(np.swapaxes(b.Cw, 1, 2), mode="complete")
-            R = np.ascontiguousarray(Rf[:, :nr, :])
-            Q1T = np.ascontiguousarray(np.swapaxes(Qf[:, :, :nr], 1, 2))
-            Z = np.ascontiguousarray(Qf[:, :, nr:])
-        else:
-            Q1T, R = np.zeros((N, 0, nw)), np.zeros((N, 0, 0))
-            Z = np.ascontiguousarray(np.broadcast_to(np.eye(nw), (N, nw, nw)))
-        nx = self.nx
-        Jux, Juw = np.ascontiguousarray(b.Ju[:, :, :nx]), np.ascontiguousarray(b.Ju[:, :, nx:])
-        dX = np.empty((N + 1, self.nx))
+        if self._ws_key != (N, nr):
+            self._ws = sqp_workspace(N, nx, nw, nr, b.Ju.shape[1])
+            self._ws_key = (N, nr)
+        dX = np.empty((N + 1, nx))
         dW = np.empty((N, nw))
-        lam = np.empty((N + 1, self.nx))
-        nu = np.zeros((N, nr))
+        lam = np.empty((N + 1, nx))
+        nu = np.empty((N, nr))
         E = np.empty((N, nw))
         Dww, Wu = b.Dww, b.Wu
         key = (id(Dww), id(Wu))
@@ -1145,8 +1153,8 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_kernel(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Jux, Juw, b.g, b.HT, b.gT, b.Ax, b.Cx, b.c, b.d0,
-                        b.d, Q1T, Z, R, float(b.dtau), nv, dX, dW, lam, nu, E)
+        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c, b.d0,
+                      b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
@@ -1253,12 +1261,12 @@ class NewtonRiccati:
             Y, m = self.X, self.model
             for j in range(N + 1):
                 x = max(0.0, min(j + delta, N))
-                lo = min(int(math.floor(x)), N)
+                lo = min(math.floor(x), N)
                 hi, w = min(lo + 1, N), x - lo
                 X[j, :nq] = pin.interpolate(m, Y[lo, :nq], Y[hi, :nq], w) if hi != lo and w > 0.0 else Y[lo, :nq]
         elif self.lie:  # the configurations on the group: the nodes j < N - delta share the weight frac(delta)
             Y = self.X
-            s0, w = int(math.floor(delta)), delta - math.floor(delta)
+            s0, w = math.floor(delta), delta - math.floor(delta)
             J = max(0, min(N + 1, math.ceil(N - delta)))  # the nodes with j + delta < N
             if J and w > 0.0:
                 X[:J, :nq] = pin.interpolate(self._big_model(J), np.ascontiguousarray(Y[s0:s0 + J, :nq]).reshape(-1),

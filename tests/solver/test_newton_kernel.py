@@ -1,0 +1,128 @@
+"""The compiled step sqp_step (null space from C_w inside the kernel) against the numpy reference.
+
+The reference is condense / riccati_step / kkt_residual of solver/newton.py (QR of C_wᵀ, numpy);
+the problems are random but well posed (positive weights, full-rank C_w with nr < nw), in the shapes
+of the 4-link arm and of a floating base in contact.
+"""
+
+import numpy as np
+import pytest
+
+from idmpc.solver._newton_kernel import sqp_step, sqp_workspace
+from idmpc.solver.newton import KKTBlocks, condense, kkt_residual, riccati_step
+
+RTOL = 1e-9
+
+
+def _spd(rng, n, scale=1.0, floor=0.1):
+    A = rng.standard_normal((n, n))
+    return scale * (0.2 * A @ A.T / n + floor * np.eye(n))
+
+
+def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
+    """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v)."""
+    nx, nw = 2 * nv, nv + nf
+    nz = nx + nw
+    Dxx = np.stack([_spd(rng, nx) for _ in range(N)])
+    if diag:
+        Dww = np.diag(rng.uniform(0.01, 0.2, nw))
+        Wu = np.diag(rng.uniform(0.5, 1.5, nv))
+    else:
+        Dww = _spd(rng, nw, 0.1)
+        Wu = _spd(rng, nv)
+    if zero_wu:  # e.g. a floating base's passive rows: no torque weight
+        Wu[:zero_wu, :] = 0.0
+        Wu[:, :zero_wu] = 0.0
+    if zero_dw:  # some w without their own weight (the torque rows still weigh them)
+        Dww[-zero_dw:, :] = 0.0
+        Dww[:, -zero_dw:] = 0.0
+    Ax = np.zeros((N, nx, nx))
+    Ax[:, :nv, :nv] = np.eye(nv) + 0.01 * rng.standard_normal((N, nv, nv))
+    Ax[:, :nv, nv:] = dtau * np.eye(nv) + 0.001 * rng.standard_normal((N, nv, nv))
+    Ax[:, nv:, nv:] = np.eye(nv)
+    Cw = rng.standard_normal((N, nr, nw))
+    return KKTBlocks(
+        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=rng.standard_normal((N, nz)), HT=_spd(rng, nx),
+        gT=rng.standard_normal(nx), Ax=Ax, Cx=rng.standard_normal((N, nr, nx)), Cw=Cw, c=rng.standard_normal((N, nr)),
+        d0=0.1 * rng.standard_normal(nx), d=0.1 * rng.standard_normal((N, nx)), Ju=rng.standard_normal((N, nv, nz)),
+        u=np.zeros((N, nv)), cost=0.0)
+
+
+def _reference(b):
+    cd = condense(b.H, b.g, b.Cx, b.Cw, b.c)
+    st = riccati_step(b, cd)
+    r, _ = kkt_residual(b, cd)
+    N, _nr, nw = b.Cw.shape
+    E = r[:N * nw].reshape(N, nw)
+    return {"dX": st.dX, "dW": st.dW, "lam": st.lam, "nu": st.nu, "E": E, "sq": np.sum(E * E)}
+
+
+def _fast(b, ws=None):
+    N, nv = b.u.shape
+    nx, nw, nr = 2 * nv, b.Cw.shape[2], b.Cw.shape[1]
+    if ws is None:
+        ws = sqp_workspace(N, nx, nw, nr, b.Ju.shape[1])
+    dww, wu = np.ascontiguousarray(np.diag(b.Dww)), np.ascontiguousarray(np.diag(b.Wu))
+    diag_w, diag_u = bool(np.array_equal(b.Dww, np.diag(dww))), bool(np.array_equal(b.Wu, np.diag(wu)))
+    out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
+           "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
+    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c,
+                         b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
+    return out, (diag_w, diag_u)
+
+
+def _assert_equal(out, ref):
+    for key, r in ref.items():
+        r = np.asarray(r)
+        assert np.shape(out[key]) == r.shape, key
+        if r.size == 0:
+            continue
+        scale = max(float(np.abs(r).max()), 1e-12)
+        assert np.abs(np.asarray(out[key]) - r).max() <= RTOL * scale, key
+
+
+CASES = {  # N, nv, nf, nr, options
+    "arm": (6, 4, 0, 1, {}),
+    "arm, dtau 0": (5, 4, 0, 1, {"dtau": 0.0}),
+    "floating base in contact": (5, 9, 6, 12, {"zero_wu": 6}),
+    "floating base, non-diagonal weights": (4, 9, 6, 12, {"diag": False, "zero_wu": 6}),
+    "forces without own weight": (4, 9, 6, 12, {"zero_dw": 6}),
+    "no constraint": (5, 4, 0, 0, {}),
+    "no constraint, non-diagonal weights": (4, 4, 2, 0, {"diag": False}),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_sqp_step_equals_the_numpy_reference(case):
+    N, nv, nf, nr, kw = CASES[case]
+    rng = np.random.default_rng(list(CASES).index(case))
+    b = _blocks(rng, N, nv, nf, nr, **kw)
+    out, (diag_w, diag_u) = _fast(b)
+    assert diag_w == kw.get("diag", True) and diag_u == kw.get("diag", True)
+    _assert_equal(out, _reference(b))
+    # the workspace is reused as is: a second problem of the same shapes
+    b2 = _blocks(rng, N, nv, nf, nr, **kw)
+    ws = sqp_workspace(N, 2 * nv, nv + nf, nr)
+    _fast(b, ws)
+    out2, _ = _fast(b2, ws)
+    _assert_equal(out2, _reference(b2))
+
+
+@pytest.mark.parametrize("how", ["duplicate row", "zero row", "combination of rows"])
+def test_rank_deficient_constraint_raises(how):
+    rng = np.random.default_rng(1)
+    b = _blocks(rng, 4, 9, 6, 12)
+    C = b.Cw[2]
+    if how == "duplicate row":
+        C[5] = C[1]
+    elif how == "zero row":
+        C[7] = 0.0
+    else:
+        C[11] = 0.3 * C[0] - 2.0 * C[4] + C[9]
+    with pytest.raises(np.linalg.LinAlgError, match="stage 2 is rank deficient"):
+        _fast(b)
+
+
+def test_workspace_rejects_nr_not_below_nw():
+    with pytest.raises(ValueError, match="nr < nw"):
+        sqp_workspace(3, 8, 4, 4)

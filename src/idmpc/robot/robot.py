@@ -6,6 +6,8 @@ The robot never holds a ``Data``: every consumer creates its own with
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -119,11 +121,13 @@ class Robot:
             raise ValueError(f"{what}: q must have shape ({self.nq},), got {q.shape}")
         if v.shape != (self.nv,):
             raise ValueError(f"{what}: v must have shape ({self.nv},), got {v.shape}")
+        if math.isfinite(q.sum()) and math.isfinite(v.sum()):  # NaN and inf propagate to the sums (fast path)
+            return q, v
         if not np.all(np.isfinite(q)):
             raise ValueError(f"{what}: q contains NaN or inf: {q}")
         if not np.all(np.isfinite(v)):
             raise ValueError(f"{what}: v contains NaN or inf: {v}")
-        return q, v
+        return q, v  # finite entries whose sum overflows
 
     def frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):

@@ -562,3 +562,36 @@ def pack_torque_jacobian(dq, dv, M, Ju):  # pragma: no cover - compiled
                 Ju[i, a, 2 * nv + b] = M[i, a, b]
             for b in range(3 * nv, nz):
                 Ju[i, a, b] = 0.0
+
+
+@njit(cache=True)
+def euclidean_dynamics_jacobian(dt, Ax):  # pragma: no cover - compiled
+    """Ax = [[I, dt I], [0, I]] (the Jacobian of (31)-(32) in x_i on a vector space)."""
+    N, nx = Ax.shape[0], Ax.shape[1]
+    nv = nx // 2
+    for i in range(N):
+        for r in range(nx):
+            for c in range(nx):
+                Ax[i, r, c] = 0.0
+            Ax[i, r, r] = 1.0
+        for r in range(nv):
+            Ax[i, r, nv + r] = dt
+
+
+@njit(cache=True)
+def euclidean_step(X, dX, A, F, dW, alpha, nq, lie, Xn, An, Fn):  # pragma: no cover - compiled
+    """X + alpha dX on the v columns (and on q on a vector space; on a Lie group the caller integrates q),
+    A + alpha dW_a, F + alpha dW_f: the line search's trial point."""
+    K, nv = X.shape[0], X.shape[1] - nq
+    for i in range(K):
+        for r in range(nv):
+            Xn[i, nq + r] = X[i, nq + r] + alpha * dX[i, nv + r]
+        if not lie:
+            for r in range(nq):
+                Xn[i, r] = X[i, r] + alpha * dX[i, r]
+    N, nf = F.shape
+    for i in range(N):
+        for r in range(nv):
+            An[i, r] = A[i, r] + alpha * dW[i, r]
+        for r in range(nf):
+            Fn[i, r] = F[i, r] + alpha * dW[i, nv + r]

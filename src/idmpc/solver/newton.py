@@ -115,6 +115,8 @@ from ._newton_assembly import (
     coordinate_terms,
     directional,
     euclidean_defects,
+    euclidean_dynamics_jacobian,
+    euclidean_step,
     fused_change,
     fused_gradient,
     interpolate_rows,
@@ -737,6 +739,9 @@ class NewtonRiccati:
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
         self._Ax_cache: tuple | None = None
         self._big_models: dict = {}
+        self._no_stage = (np.zeros((0, nv)), np.zeros((0, nf)), np.zeros((0, nv + nf)))
+        self._stage_index = np.arange(N + 1, dtype=float)
+        self._time_varying = any(tm.time_varying for tm in (*problem.stage_cost, *problem.terminal_cost))
         self._ws_key, self._ws = None, None  # sqp_step's workspace
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
@@ -803,15 +808,21 @@ class NewtonRiccati:
     # ------------------------------------------------------------------ problem functions
     def _times(self, t: float):
         dtau = self.problem.horizon.length(t) / self.N
-        ti = t + dtau * np.arange(self.N + 1)
+        ti = t + dtau * self._stage_index
         return dtau, ti
 
     def _refs(self, t: float) -> _References:
         """The cost references at the stage times of t, evaluated once per t (callables are Python)."""
-        if self._ref_cache is not None and self._ref_cache.t == t:
-            return self._ref_cache
+        prev = self._ref_cache
+        if prev is not None and prev.t == t:
+            return prev
         N = self.N
         dtau, ti = self._times(t)
+        if prev is not None and not self._time_varying:  # constant references: only the times change
+            rc = _References(t=t, dtau=dtau, ti=ti, ref=prev.ref, off=prev.off, offT=prev.offT, offs=prev.offs,
+                             offsT=prev.offsT, const=prev.const, constT=prev.constT)
+            self._ref_cache = rc
+            return rc
         rc = _References(t=t, dtau=dtau, ti=ti)
         const = self._const_refs
         if const is None:  # constant references and the fused offsets of constant terms, once
@@ -915,8 +926,8 @@ class NewtonRiccati:
         if not self.lie:
             if jac:  # constant for a given dtau (which changes with t while T(t) grows)
                 if self._Ax_cache is None or self._Ax_cache[0] != dtau:
-                    Ax = np.broadcast_to(np.eye(2 * nv), (N, 2 * nv, 2 * nv)).copy()
-                    Ax[:, :nv, nv:] += dtau * np.eye(nv)
+                    Ax = np.empty((N, 2 * nv, 2 * nv))
+                    euclidean_dynamics_jacobian(float(dtau), Ax)
                     self._Ax_cache = (dtau, Ax)
                 Ax = self._Ax_cache[1]
             return d0, d, Ax
@@ -1046,16 +1057,20 @@ class NewtonRiccati:
 
     def _retract(self, X, dX, alpha):
         """X ⊕ alpha dX, node by node (integrate on q, + on v)."""
-        nq, nv = self.nq, self.nv
-        Xn = np.empty_like(X)
-        Xn[:, nq:] = X[:, nq:] + alpha * dX[:, nv:]
+        return self._trial(X, dX, None, None, None, alpha)[0]
+
+    def _trial(self, X, dX, A, F, dW, alpha):
+        """(X ⊕ alpha dX, A + alpha dW_a, F + alpha dW_f): q integrated on the horizon model on a Lie group."""
+        nq = self.nq
+        if A is None:
+            A, F, dW = self._no_stage
+        Xn, An, Fn = np.empty_like(X), np.empty_like(A), np.empty_like(F)
+        euclidean_step(X, dX, A, F, dW, float(alpha), nq, self.lie, Xn, An, Fn)
         if self.lie:
             K = X.shape[0]
             Xn[:, :nq] = pin.integrate(self._big_model(K), np.ascontiguousarray(X[:, :nq]).reshape(-1),
-                                       (alpha * dX[:, :nv]).reshape(-1)).reshape(K, nq)
-        else:
-            Xn[:, :nq] = X[:, :nq] + alpha * dX[:, :nv]
-        return Xn
+                                       (alpha * dX[:, :self.nv]).reshape(-1)).reshape(K, nq)
+        return Xn, An, Fn
 
     def _penalty_old(self, rho, b: KKTBlocks) -> float:
         """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints) at the linearisation point."""
@@ -1099,7 +1114,6 @@ class NewtonRiccati:
         (N, nr)), or None at the first iteration of a solve or update.
         """
         s = self.settings
-        nv = self.nv
         first = rho is None
         if first:
             rho = (np.empty(self.nx), np.empty((self.N, self.nx)), np.empty((self.N, self.nr)))
@@ -1112,15 +1126,13 @@ class NewtonRiccati:
         if math.isfinite(D) and -D <= _TINY * (1.0 + abs(merit)):
             # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an
             # O(1) cost): the merit cannot judge the step, take it whole (as Ipopt's tiny-step rule)
-            Xn = self._retract(X, st.dX, 1.0)
-            An, Fn = A + st.dW[:, :nv], F + st.dW[:, nv:]
+            Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, 1.0)
             dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
             return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
                                                     rho_increased=grew)
         if D < 0.0 and math.isfinite(D):
             for _ in range(s.max_backtracks):
-                Xn = self._retract(X, st.dX, alpha)
-                An, Fn = A + alpha * st.dW[:, :nv], F + alpha * st.dW[:, nv:]
+                Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, alpha)
                 dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
                     return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,

@@ -163,21 +163,27 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     Qq, Qv, Qa, Qu, Qf = paper_weights()
     base = np.asarray(q0[:3], dtype=float).copy()
 
+    last = {}  # the controllers ask for q_ref and v_ref at the same times: yaw() once per time grid
+
     def yaw(t, s=settings):
         """theta_ref (42) and its rate (43) at the times t (K,)."""
-        on = (t >= s.t1) & (t <= s.t1 + s.t2)
-        ph = 2.0 * math.pi * (t - s.t1) / s.period
-        w = 2.0 * math.pi / s.period
-        return np.where(on, s.y_ref * np.sin(ph), 0.0), np.where(on, s.y_ref * w * np.cos(ph), 0.0)
+        key = t.tobytes()
+        if last.get("key") != key:
+            on = (t >= s.t1) & (t <= s.t1 + s.t2)
+            w = 2.0 * math.pi / s.period
+            ph = w * (t - s.t1)
+            last["key"], last["value"] = key, (np.where(on, s.y_ref * np.sin(ph), 0.0),
+                                               np.where(on, s.y_ref * w * np.cos(ph), 0.0))
+        return last["value"]
+
+    q_template = np.concatenate([base, [0.0, 0.0, 0.0, 1.0], STANDING_JOINTS])
 
     @vectorized
-    def q_ref(t, base=base):
-        th = yaw(t)[0]
+    def q_ref(t):
+        half = 0.5 * yaw(t)[0]
         q = np.empty((len(t), 19))
-        q[:, :3] = base
-        q[:, 3:5] = 0.0
-        q[:, 5], q[:, 6] = np.sin(th / 2.0), np.cos(th / 2.0)
-        q[:, 7:] = STANDING_JOINTS
+        q[:] = q_template
+        q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
         return q
 
     @vectorized

@@ -595,3 +595,13 @@ def euclidean_step(X, dX, A, F, dW, alpha, nq, lie, Xn, An, Fn):  # pragma: no c
             An[i, r] = A[i, r] + alpha * dW[i, r]
         for r in range(nf):
             Fn[i, r] = F[i, r] + alpha * dW[i, nv + r]
+
+
+@njit(cache=True)
+def gather_vectors(addr, col, out):  # pragma: no cover - compiled
+    """out[i] = the out.shape[1] float64 at address addr[i, col] (a buffer of stage i's Data, e.g. tau)."""
+    N, n = out.shape
+    for i in range(N):
+        x = numba.carray(_f64_ptr(addr[i, col]), (n,))
+        for r in range(n):
+            out[i, r] = x[r]

@@ -119,6 +119,7 @@ from ._newton_assembly import (
     euclidean_step,
     fused_change,
     fused_gradient,
+    gather_vectors,
     interpolate_rows,
     lie_dynamics_jacobian,
     pack_torque_jacobian,
@@ -531,9 +532,10 @@ class _ContactLinearization:
         psi = np.empty((N, self.nf))
         contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, F, p_ref, float(k_v),
                        float(k_q), psi)
+        for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
+            rnea(m, d, q, v, a, fx)
         u = np.empty((N, self.nv))
-        for i, (d, q, v, a, fx) in enumerate(zip(datas, Q, V, A, fexts)):
-            u[i] = rnea(m, d, q, v, a, fx)
+        gather_vectors(self.addr, 0, u)  # each Data's tau (address table column 0)
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
@@ -1034,7 +1036,18 @@ class NewtonRiccati:
         HT = self._HT
         if self._lie_terms_T:
             HT = HT.copy()
-            for tm, r, W, _ref, R in self._lie_residuals(self._lie_terms_T, X[N:, :nq], rc, jac=True):
+            QN = X[N:, :nq]
+            for tm in self._lie_terms_T:
+                W = tm.weight.matrix
+                if tm.mode == "coordinates":  # through the tangent map, compiled
+                    R = pin.tangentMap(self.model, QN[0])[None]
+                    gl = np.zeros((1, nv))
+                    J += coordinate_terms(QN, np.ascontiguousarray(rc.ref[id(tm)]), W,
+                                          np.ascontiguousarray(np.diag(W)), tm.weight.diag is not None, R, gl,
+                                          HT[None])
+                    gT[:nv] += gl[0]
+                    continue
+                _, r, W, _, R = self._lie_residuals([tm], QN, rc, jac=True)[0]
                 rW = r[0] @ W
                 gT[:nv] += rW @ R[0]
                 HT[:nv, :nv] += R[0].T @ W @ R[0]

@@ -428,3 +428,51 @@ def test_shift_interpolates_node_by_node(delta, rng):
         lo, hi, w = at(j, N - 1)
         np.testing.assert_allclose(s.A[j], (1 - w) * A0[lo] + w * A0[hi], atol=1e-13)
         np.testing.assert_allclose(s.F[j], (1 - w) * F0[lo] + w * F0[hi], atol=1e-13)
+
+
+def test_time_varying_references_cost_and_gradient(rng):
+    """With time-varying (vectorized) references on every kind of term, the linearisation's cost equals
+    cost() and its gradient the central differences of cost() along random tangent directions."""
+    from idmpc.problem import vectorized
+    from tests.formulation.test_contacts import contact_robot
+    robot = contact_robot()
+    m = robot.model
+    q_a, q_b = pin.neutral(m), pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq))
+
+    @vectorized
+    def q_ref(t):
+        return np.array([pin.interpolate(m, q_a, q_b, 0.5 + 0.5 * np.sin(ti)) for ti in t])
+
+    @vectorized
+    def v_ref(t):
+        return np.outer(np.cos(t), np.linspace(-1.0, 1.0, robot.nv))
+
+    @vectorized
+    def u_ref(t):
+        return np.outer(np.sin(2 * t), np.ones(robot.nv))
+
+    contacts = [PointContact("tip"), PointContact("corner")]
+    stage = (Cost().configuration(np.linspace(0.5, 2.0, robot.nq), q_ref, mode="coordinates").velocity(0.1, v_ref)
+             .acceleration(0.01).torque(1e-2, u_ref).contact_force(1e-3, "gravity"))
+    terminal = Cost(terminal=True).configuration(1.0, q_ref, mode="coordinates").velocity(0.1, v_ref)
+    problem = Problem(robot, stage, terminal, Horizon(N=3, Tf=0.3, alpha=None), contacts=contacts,
+                      baumgarte=Baumgarte(k_v=3.0, k_q=7.0))
+    s = NewtonRiccati(problem)
+    N, nv = 3, robot.nv
+    X = np.array([np.concatenate([pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)),
+                                  rng.standard_normal(nv)]) for _ in range(N + 1)])
+    A, F = rng.standard_normal((N, nv)), rng.standard_normal((N, s.nf))
+    q = pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq))
+    s.stages.set_targets(q)
+    for t in (0.2, 1.3):
+        b = s.linearize(t, X, A, q, np.zeros(nv), F)
+        assert b.cost == pytest.approx(s.cost(t, X, A, F), rel=1e-12)
+        # the flat tangent order of _retract: dX (N+1, 2nv) node by node, then dA, dF; g is per unit time
+        gX = np.zeros((N + 1, 2 * nv))
+        gX[:N] = b.dtau * b.g[:, :2 * nv]
+        gX[N] = b.gT
+        grad = np.concatenate([gX.ravel(), (b.dtau * b.g[:, 2 * nv:3 * nv]).ravel(), (b.dtau * b.g[:, 3 * nv:]).ravel()])
+        for _ in range(3):
+            dz = rng.standard_normal(grad.size)
+            fd = numdiff(lambda e: np.array([s.cost(t, *_retract(s, X, A, F, e[0] * dz))]), np.zeros(1))[0, 0]
+            assert grad @ dz == pytest.approx(fd, rel=1e-6, abs=1e-8)

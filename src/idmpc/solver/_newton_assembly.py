@@ -605,3 +605,24 @@ def gather_vectors(addr, col, out):  # pragma: no cover - compiled
         x = numba.carray(_f64_ptr(addr[i, col]), (n,))
         for r in range(n):
             out[i, r] = x[r]
+
+
+@njit(cache=True)
+def coordinate_change(X0, X1, ref, W, w, diag):  # pragma: no cover - compiled
+    """sum_i (q1 - q0)ᵀ W ((q0 + q1)/2 - ref_i) over the K = ref.shape[0] rows of the configuration
+    columns of X0, X1: the exact change of a coordinate configuration cost."""
+    K, nq = ref.shape
+    m = np.empty(nq)
+    out = 0.0
+    for i in range(K):
+        for k in range(nq):
+            m[k] = 0.5 * (X0[i, k] + X1[i, k]) - ref[i, k]
+        for k in range(nq):
+            if diag:
+                wm = w[k] * m[k]
+            else:
+                wm = 0.0
+                for l in range(nq):
+                    wm += W[k, l] * m[l]
+            out += (X1[i, k] - X0[i, k]) * wm
+    return out

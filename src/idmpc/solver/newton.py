@@ -112,6 +112,7 @@ from ._newton_assembly import (
     constraint_norms,
     contact_linearization,
     contact_values,
+    coordinate_change,
     coordinate_terms,
     directional,
     euclidean_defects,
@@ -440,9 +441,7 @@ class _References:
     dtau: float
     ti: np.ndarray
     ref: dict = field(default_factory=dict)
-    off: dict = field(default_factory=dict)
-    offT: dict = field(default_factory=dict)
-    offs: np.ndarray | None = None  # the offsets as the compiled assembly takes them (NewtonRiccati._offset_tuple)
+    offs: np.ndarray | None = None  # the fused offsets (K, 5, n) as the compiled assembly takes them
     offsT: np.ndarray | None = None
     const: float = 0.0  # the fused terms' constants (stage, terminal)
     constT: float = 0.0
@@ -730,8 +729,6 @@ class NewtonRiccati:
         self.nx, self.nw, self.nz = nx, nw, nx + nw
         # the compiled assembly's tables (solver/_newton_assembly.py)
         self._dims = (nv, nv, nv, nv, nf)
-        self._zeros: dict = {}
-        self._const_values: dict = {}
         self._tab = self._weight_tables(self._fused)
         self._tabT = self._weight_tables(self._fused_T)
         self._passive_idx = np.asarray(self.passive, dtype=np.int64)
@@ -764,8 +761,7 @@ class NewtonRiccati:
         self.t = 0.0
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
-        self._const_refs: dict | None = None
-        self._const_offsets: dict = {}
+        self._plan: tuple | None = None  # what the references need once (_reference_plan)
         self._diag_key = None
         self.info: NewtonUpdateInfo | None = None
         self.history: list[IterationRecord] = []
@@ -814,85 +810,79 @@ class NewtonRiccati:
         return dtau, ti
 
     def _refs(self, t: float) -> _References:
-        """The cost references at the stage times of t, evaluated once per t (callables are Python)."""
+        """The cost references at the stage times of t, evaluated once per t (callables are Python).
+
+        ``ref`` by term; for the compiled assembly the fused offsets c_i = sum_j W_j r_j(t_i)
+        as (K, 5, n) arrays (``offs``, ``offsT``) and the terms' constants
+        0.5 sum_i r_iᵀ W r_i (``const``, ``constT``: the fused value is 0.5 yᵀ W y - yᵀ c_i). What
+        does not depend on t is computed at the first call (:meth:`_reference_plan`).
+        """
         prev = self._ref_cache
         if prev is not None and prev.t == t:
             return prev
-        N = self.N
         dtau, ti = self._times(t)
-        if prev is not None and not self._time_varying:  # constant references: only the times change
-            rc = _References(t=t, dtau=dtau, ti=ti, ref=prev.ref, off=prev.off, offT=prev.offT, offs=prev.offs,
-                             offsT=prev.offsT, const=prev.const, constT=prev.constT)
+        plan = self._plan
+        if plan is None:
+            plan = self._plan = self._reference_plan(ti)
+        const_refs, callables, varying, offs0, offsT0, c0, cT0 = plan
+        rc = _References(t=t, dtau=dtau, ti=ti, ref=dict(const_refs), offs=offs0, offsT=offsT0, const=c0,
+                         constT=cT0)
+        if not callables:  # constant references: only the times change
             self._ref_cache = rc
             return rc
-        rc = _References(t=t, dtau=dtau, ti=ti)
-        const = self._const_refs
-        if const is None:  # constant references and the fused offsets of constant terms, once
-            const = self._const_refs = {}
-            for terms, K in ((self.problem.stage_cost, N), (self.problem.terminal_cost, 1)):
-                for tm in terms:
-                    if not tm.time_varying:
-                        r = np.asarray(tm.reference(ti[:1]), dtype=float)
-                        const[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
-            self._const_offsets = {}
-            for name, fused in (("off", self._fused), ("offT", self._fused_T)):
-                for k, f in fused.items():
-                    if f.zero_offset or not f.time_varying:
-                        self._const_offsets[(name, k)] = None if f.zero_offset else sum(
-                            tm.weight.apply(const[id(tm)]) for tm in f.terms)
-        rc.ref.update(const)
-        by_callable = {}  # one evaluation over the N + 1 times per reference callable (stage and terminal)
-        for terms, part, K in ((self.problem.stage_cost, slice(0, N), N), (self.problem.terminal_cost,
-                                                                             slice(N, N + 1), 1)):
-            for tm in terms:
-                if tm.time_varying:
-                    key = id(tm._ref)
-                    if key not in by_callable:
-                        by_callable[key] = np.asarray(tm.reference(ti), dtype=float)
-                    rc.ref[id(tm)] = by_callable[key][part]
-        for name, table, fused in (("off", rc.off, self._fused), ("offT", rc.offT, self._fused_T)):
-            for k, f in fused.items():
-                key = (name, k)
-                if key in self._const_offsets:
-                    table[k] = self._const_offsets[key]
+        N = self.N
+        for fn, stage_terms, terminal_terms in callables:  # one evaluation over the N + 1 times per callable
+            r = np.asarray(fn(ti), dtype=float)
+            for key in stage_terms:
+                rc.ref[key] = r[:N]
+            for key in terminal_terms:
+                rc.ref[key] = r[N:]
+        if varying:
+            rc.offs, rc.offsT = offs0.copy(), offsT0.copy()
+            for key, weight, slot, n, terminal in varying:
+                r = rc.ref[key]
+                Wr = weight.apply(r)
+                (rc.offsT if terminal else rc.offs)[:, slot, :n] += Wr
+                if terminal:
+                    rc.constT += 0.5 * float(np.vdot(r, Wr))
                 else:
-                    table[k] = sum(tm.weight.apply(rc.ref[id(tm)]) for tm in f.terms)
-        # for the compiled assembly: the offsets as one tuple of (K, n) arrays per part (zeros when absent)
-        # and the terms' constants 0.5 sum_i r_iᵀ W r_i (the fused value is 0.5 yᵀ W y - yᵀ c_i)
-        rc.offs = self._offset_tuple(rc.off, self._fused, N)
-        rc.offsT = self._offset_tuple(rc.offT, self._fused_T, 1)
-        rc.const = self._fused_constant(rc, self.problem.stage_cost)
-        rc.constT = self._fused_constant(rc, self.problem.terminal_cost)
+                    rc.const += 0.5 * float(np.vdot(r, Wr))
         self._ref_cache = rc
         return rc
 
-    def _offset_tuple(self, table, fused, K):
-        """The offsets c_i over VARS as one (K, 5, n) array (zero when absent); when all are constant, once."""
-        key = (id(fused), K)
-        if key in self._zeros:
-            return self._zeros[key]
-        out = np.zeros((K, 5, max(self._dims)))
-        for k, (var, n) in enumerate(zip(VARS, self._dims)):
-            off = table.get(var) if var in fused else None
-            if off is not None:
-                out[:, k, :n] = off
-        if all(f.zero_offset or not f.time_varying for f in fused.values()):
-            self._zeros[key] = out
-        return out
-
-    def _fused_constant(self, rc, terms) -> float:
-        """0.5 sum_i r_iᵀ W r_i over the fused (Euclidean, not Lie-group q) terms; the constant terms' sum once."""
-        key = id(terms)
-        if key not in self._const_values:
-            fused = [tm for tm in terms if not (tm.variable == "q" and self.lie) and not tm.is_zero_reference]
-            const = sum(0.5 * float(np.sum(rc.ref[id(tm)] * tm.weight.apply(rc.ref[id(tm)])))
-                        for tm in fused if not tm.time_varying)
-            self._const_values[key] = (float(const), [tm for tm in fused if tm.time_varying])
-        const, varying = self._const_values[key]
-        for tm in varying:
-            r = rc.ref[id(tm)]
-            const += 0.5 * float(np.sum(r * tm.weight.apply(r)))
-        return const
+    def _reference_plan(self, ti):
+        """What :meth:`_refs` needs that does not depend on t: the constant references (by term), the
+        time-varying reference callables (each evaluated once per t for all its terms), the time-varying
+        fused terms (key, weight, slot in VARS, size, terminal?) and the offsets and constants of the
+        constant fused terms."""
+        N = self.N
+        const_refs, callables = {}, {}
+        for terms, K, terminal in ((self.problem.stage_cost, N, False), (self.problem.terminal_cost, 1, True)):
+            for tm in terms:
+                if tm.time_varying:
+                    entry = callables.setdefault(id(tm._ref), (tm.reference, [], []))
+                    entry[2 if terminal else 1].append(id(tm))
+                else:
+                    r = np.asarray(tm.reference(ti[:1]), dtype=float)
+                    const_refs[id(tm)] = np.broadcast_to(r, (K, r.shape[-1]))
+        n_max = max(self._dims)
+        offs, offsT = np.zeros((N, 5, n_max)), np.zeros((1, 5, n_max))
+        consts = [0.0, 0.0]
+        varying = []
+        for terms, out, terminal in ((self.problem.stage_cost, offs, False), (self.problem.terminal_cost, offsT, True)):
+            for tm in terms:
+                if (tm.variable == "q" and self.lie) or tm.is_zero_reference:
+                    continue  # Lie-group configuration terms apart; a zero reference adds nothing
+                slot = VARS.index(tm.variable)
+                n = self._dims[slot]
+                if tm.time_varying:
+                    varying.append((id(tm), tm.weight, slot, n, terminal))
+                    continue
+                r = const_refs[id(tm)]
+                Wr = tm.weight.apply(r)
+                out[:, slot, :n] += Wr
+                consts[terminal] += 0.5 * float(np.vdot(r, Wr))
+        return const_refs, list(callables.values()), varying, offs, offsT, consts[0], consts[1]
 
     def _value(self, rc: _References, terms, x) -> float:
         return float(sum(float(tm.value(x, rc.ref[id(tm)]).sum()) for tm in terms))
@@ -1114,7 +1104,9 @@ class NewtonRiccati:
         for tm in terms:
             ref = rc.ref[id(tm)]
             if tm.mode == "coordinates":
-                out += float(np.sum((Q1 - Q0) * tm.weight.apply(0.5 * (Q0 + Q1) - ref)))
+                W = tm.weight.matrix
+                out += coordinate_change(Q0, Q1, np.ascontiguousarray(ref), W, np.ascontiguousarray(np.diag(W)),
+                                         tm.weight.diag is not None)
             else:
                 out += float(tm.value(Q1, ref).sum() - tm.value(Q0, ref).sum())
         return out

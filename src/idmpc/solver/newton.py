@@ -43,8 +43,10 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
 2. **Condense** each stage (:func:`condense`): the n_P + n_f rows
    C_x dx + C_w w + c = 0 of the linearised passive torque and contact
    constraint, with C_w = [S̄ᵀ M, -S̄ᵀ J_cᵀ; J_c, 0] of full row rank, are
-   eliminated by the null space of C_w: w = K_c dx + k_c + Z s, with a QR
-   factorisation of C_wᵀ per stage (batched). The stage then is an unconstrained
+   eliminated by the null space of C_w: w = K_c dx + k_c + Z s (in the compiled
+   step a pivoted Gauss-Jordan elimination of C_w per stage, Z = [-C_B^{-1} C_N; I];
+   the numpy reference :func:`condense` uses a QR factorisation of C_wᵀ: the step
+   does not depend on the basis). The stage then is an unconstrained
    LQ stage in (dx, s), s of size nv + n_f - n_P - n_f = nv - n_P. **A barrier
    term for inequality constraints (torque, joint and friction-cone limits) is
    added to the stage's H_i and g_i** (in (q, v, a, f), or through J_u for
@@ -57,7 +59,8 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    scaled by 1/dtau, so the recursion stays defined at dtau = 0 (T(0) = 0 when
    alpha is set). Chosen by measurement over a banded factorisation of the whole
    KKT matrix: the recursion costs O(N) small dense products and runs compiled
-   (``_riccati_kernel``, numba), where a banded LU of the (N (4 nv + n_f))-sized
+   (:func:`._newton_kernel.sqp_step`, numba, with the null space and the KKT
+   error in the same call), where a banded LU of the (N (4 nv + n_f))-sized
    system would be O(N) too but with a band ~3x wider and no compiled path.
 4. **Line search**: backtracking (Armijo) on the l1 merit function
    ``phi_rho(z) = J(z) + sum_j rho_j |h_j(z)|``, h = (x̂ ⊖ x_0, the defects, S̄ᵀ u_i, Psi_i)

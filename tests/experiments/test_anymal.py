@@ -74,6 +74,10 @@ def test_anymal_stands_and_twists_under_newton(tmp_path):
     assert s["kkt_after_update"]["median"] < 1e-2 * s["optimality_error"]["total"]["mean"]
     assert {"total", "stationarity", "dynamics", "passive_torque", "contact"} <= set(s["optimality_error"])
     assert s["timing"]["floor"].startswith("1 x N")
+    tm = s["timing"]
+    assert 0 < tm["stage_line_search_us"] < tm["stage_pinocchio_us"]  # fk + rnea against fk + RNEA derivatives
+    assert tm["pinocchio_per_update_ms"] == pytest.approx(
+        settings.N * (tm["stage_pinocchio_us"] + tm["stage_line_search_us"]) * 1e-3)
     run = Log.load(s["files"]["log"])
     assert "kkt_after_update" in run.extra and len(run) == 1040
     assert s["files"]["json"].endswith("anymal_default_newton.json")

@@ -406,7 +406,12 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
                    "floor": (f"{evals} x N x t(stage)" + (" (Gauss-Newton iterations per update)" if newton
                                                           else " (kmax + 3 residual evaluations)")),
                    "median_update_over_floor": (stats["median"] / floor_ms) if stats["median"] else None,
-                   "paper_update_ms": 83.0},
+                   "paper_update_ms": 83.0,
+                   **({} if timing.get("stage_line_search_s") is None else {
+                       # beside the floor, not in it: the Pinocchio calls of one line-search trial per stage
+                       "stage_line_search_us": timing["stage_line_search_s"] * 1e6,
+                       "pinocchio_per_update_ms": evals * settings.N * (
+                           timing["stage_pinocchio_s"] + timing["stage_line_search_s"]) * 1e3})},
         "targets": targets,
         "weights_reason": WEIGHTS_REASON if settings.weights == "default" else "the paper's (44) and Table 3",
         "references": {"u_ref": None if refs["u_ref"] is None else np.asarray(refs["u_ref"]).tolist(),
@@ -481,7 +486,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     qs, vs = (run.q[-1], run.v[-1]) if len(run) else (q0, v0)
     if settings.controller == "newton":
         timing = {"stage_pinocchio_s": controller.stage_call_time(qs, vs, controller.A[0], controller.F[0]),
-                  "residual_s": None}
+                  "residual_s": None,
+                  "stage_line_search_s": controller.line_search_call_time(qs, vs, controller.A[0], controller.F[0])}
     else:
         U = controller.U.reshape(formulation.N, formulation.nx)
         timing = stage_pinocchio_time(formulation, qs, vs, np.ascontiguousarray(U[0, :robot.nv]),

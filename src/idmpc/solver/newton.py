@@ -1414,6 +1414,49 @@ class NewtonRiccati:
             t += median_call_time(horizon, repeats) / N
         return t
 
+    def line_search_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
+        """Median time (s) per stage of the Pinocchio calls of one line-search trial at (q, v, a, f).
+
+        Not part of issue 6's floor (:meth:`stage_call_time`); reported beside it, because
+        every iteration evaluates at least one trial point: with contacts
+        ``forwardKinematics(q, v, a)`` and ``rnea`` with fext, else the share of one stage of ``rnea`` on
+        the horizon model of the values' chunk; on a Lie group one N-th of the retraction's
+        ``integrate`` and of the defects' ``integrate`` and ``difference`` on the horizon model.
+        """
+        m, d = self.model, self.robot.create_data()
+        q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
+        N = self.N
+        if self.nf:
+            fext = pin.StdVec_Force()
+            for _ in range(m.njoints):
+                fext.append(pin.Force.Zero())
+            for c in self.problem.contacts:
+                fext[c.joint_id] = pin.Force(np.r_[np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3),
+                                                   np.zeros(3)])
+
+            def stage():
+                pin.forwardKinematics(m, d, q, v, a)
+                pin.rnea(m, d, q, v, a, fext)
+
+            t = median_call_time(stage, repeats)
+        else:
+            st = self.stages
+            K = st._K
+            Qb, Vb, Ab = np.tile(q, K), np.tile(v, K), np.tile(a, K)
+            t = median_call_time(lambda: pin.rnea(st._big, st._big_data, Qb, Vb, Ab), repeats) / K
+        if self.lie:
+            big, big1 = self._big_model(N), self._big_model(N + 1)
+            dv = 0.01 * v
+            Qb, dVb, Q1 = np.tile(q, N), np.tile(dv, N), np.tile(q, N + 1)
+            dV1 = np.tile(dv, N + 1)
+
+            def horizon():
+                pin.integrate(big1, Q1, dV1)
+                pin.difference(big, Qb, pin.integrate(big, Qb, dVb))
+
+            t += median_call_time(horizon, repeats) / N
+        return t
+
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""
         return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],

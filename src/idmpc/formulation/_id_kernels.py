@@ -573,13 +573,7 @@ class ContactResidualKernels:
         cd = f.cdyn
         nJ = m.njoints
         # one Data and fext per stage, Pinocchio's buffers addressed directly
-        self.datas = [m.createData() for _ in range(N)]
-        self.fexts = []
-        for _ in range(N):
-            fx = pin.StdVec_Force()
-            for _ in range(nJ):
-                fx.append(pin.Force.Zero())
-            self.fexts.append(fx)
+        self.datas, self.fexts = stage_datas(m, N)
         self.addr, dq_rows = _address_table(m, self.datas, self.fexts, nv)
         # buffers and their per-stage rows (the arguments of the Pinocchio calls)
         self.A = np.zeros((N, nv))
@@ -723,6 +717,18 @@ def _weights(f, n):
         for _, term in other.get(var, ()):
             W[row, :term.weight.diag.size] += term.weight.diag
     return W
+
+
+def stage_datas(model, N: int):
+    """(datas, fexts): one ``Data`` and one zero fext vector per stage, for reading in place by
+    :func:`_address_table`'s addresses."""
+    datas, fexts = [model.createData() for _ in range(N)], []
+    for _ in range(N):
+        fx = pin.StdVec_Force()
+        for _ in range(model.njoints):
+            fx.append(pin.Force.Zero())
+        fexts.append(fx)
+    return datas, fexts
 
 
 def _address_table(model, datas, fexts, nv):

@@ -453,25 +453,17 @@ def interpolate_rows(Y, delta, n_last, first_col, out):  # pragma: no cover - co
 
 @njit(cache=True)
 def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, F, p_ref, k_v, k_q, psi):  # pragma: no cover - compiled
-    """Psi (20) of point contacts and, into each stage's fext, the joint-local forces of world-aligned F,
-    after ``forwardKinematics(q, v, a)`` on each stage's Data (oMi [R col-major | t] at addr[i, 8], fext
-    at addr[i, 9], the joints' local v and a as contiguous 6-vectors at vaddr[i], aaddr[i]).
-
-    In the joint frame the point p_l moves at v_l + w x p_l with classical acceleration
-    a_l + dw x p_l + w x (v_l + w x p_l), rotated to the world; the force's local wrench is
-    (Rᵀ f, p_l x Rᵀ f), summed per joint.
+    """Psi (20) of point contacts after ``forwardKinematics(q, v, a)`` on each stage's Data (oMi
+    [R col-major | t] at addr[i, 8], the joints' local v and a as contiguous 6-vectors at vaddr[i],
+    aaddr[i]). In the joint frame the point p_l moves at v_l + w x p_l with classical acceleration
+    a_l + dw x p_l + w x (v_l + w x p_l), rotated to the world. (F: the forces, for their row count.)
     """
     N = F.shape[0]
     nc = cj.shape[0]
     for i in range(N):
         oM = numba.carray(_f64_ptr(addr[i, 8]), (12 * nJ,))
-        fx = numba.carray(_f64_ptr(addr[i, 9]), (6 * nJ,))
         vl = numba.carray(_f64_ptr(vaddr[i]), (6 * nJ,))
         al = numba.carray(_f64_ptr(aaddr[i]), (6 * nJ,))
-        for c in range(nc):
-            j = cj[c]
-            for r in range(6):
-                fx[6 * j + r] = 0.0
         for c in range(nc):
             j = cj[c]
             o, b = 12 * j, 6 * j
@@ -483,22 +475,11 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, F, p_ref, k_v, k_q, psi): 
             y0, y1, y2 = _x3(w0, w1, w2, vp0, vp1, vp2)
             ap0, ap1, ap2 = al[b] + x0 + y0, al[b + 1] + x1 + y1, al[b + 2] + x2 + y2
             row = 3 * c
-            f0, f1, f2 = F[i, row], F[i, row + 1], F[i, row + 2]
             for r in range(3):  # R[r, k] = oM[o + 3 k + r]
                 R0, R1, R2 = oM[o + r], oM[o + 3 + r], oM[o + 6 + r]
                 pw = oM[o + 9 + r] + R0 * pl[0] + R1 * pl[1] + R2 * pl[2]
                 psi[i, row + r] = (R0 * ap0 + R1 * ap1 + R2 * ap2 + k_v * (R0 * vp0 + R1 * vp1 + R2 * vp2)
                                    + k_q * (pw - p_ref[c, r]))
-            l0 = oM[o] * f0 + oM[o + 1] * f1 + oM[o + 2] * f2  # Rᵀ f
-            l1 = oM[o + 3] * f0 + oM[o + 4] * f1 + oM[o + 5] * f2
-            l2 = oM[o + 6] * f0 + oM[o + 7] * f1 + oM[o + 8] * f2
-            m0, m1, m2 = _x3(pl[0], pl[1], pl[2], l0, l1, l2)
-            fx[b] += l0
-            fx[b + 1] += l1
-            fx[b + 2] += l2
-            fx[b + 3] += m0
-            fx[b + 4] += m1
-            fx[b + 5] += m2
 
 
 @njit(cache=True)

@@ -103,7 +103,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from ..formulation._id_kernels import _address_table, _joint_forces, _LayoutError
+from ..formulation._id_kernels import (
+    _address_table,
+    _joint_forces,
+    _LayoutError,
+    stage_datas,
+)
 from ..formulation.contact_kinematics import ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
 from ..problem import Problem
@@ -493,13 +498,7 @@ class _ContactLinearization:
         m = self.model = robot.model
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
-        self.datas = [m.createData() for _ in range(N)]
-        self.fexts = []
-        for _ in range(N):
-            fx = pin.StdVec_Force()
-            for _ in range(nJ):
-                fx.append(pin.Force.Zero())
-            self.fexts.append(fx)
+        self.datas, self.fexts = stage_datas(m, N)
         self.addr, self.dq_rows = _address_table(m, self.datas, self.fexts, robot.nv)
         nc = len(contacts)
         self.cj = np.array([c.joint_id for c in contacts], dtype=np.int64)
@@ -534,6 +533,7 @@ class _ContactLinearization:
         psi = np.empty((N, self.nf))
         contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, F, p_ref, float(k_v),
                        float(k_q), psi)
+        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
         for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
             rnea(m, d, q, v, a, fx)
         u = np.empty((N, self.nv))

@@ -290,8 +290,10 @@ def test_line_search_never_accepts_a_merit_increase(rng):
     s = NewtonRiccati(problem)
     X0 = 6.0 * rng.standard_normal(s.X.shape)
     A0 = 100.0 * rng.standard_normal(s.A.shape)
-    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-8, U0=s.pack(X0, A0), max_iter=100)
-    assert res.converged, res.message  # measured: 52 iterations, 25 of them with a step < 1
+    # tol 1e-7: at 1e-8 the last merit decrease is at the rounding level of the merit (a kernel variant that
+    # only reordered its sums stopped at 1.4e-8 with "no merit decrease")
+    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-7, U0=s.pack(X0, A0), max_iter=100)
+    assert res.converged, res.message  # measured: ~50 iterations, 25 of them with a step < 1
     recs = s.history
     assert all(r.accepted for r in recs)
     assert sum(r.step_size < 1.0 for r in recs) >= 5  # the line search is exercised

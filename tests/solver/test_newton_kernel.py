@@ -87,6 +87,8 @@ CASES = {  # N, nv, nf, nr, options
     "floating base in contact": (5, 9, 6, 12, {"zero_wu": 6}),
     "floating base, non-diagonal weights": (4, 9, 6, 12, {"diag": False, "zero_wu": 6}),
     "forces without own weight": (4, 9, 6, 12, {"zero_dw": 6}),
+    "odd number of constraints": (4, 9, 6, 11, {"zero_wu": 6}),
+    "ANYmal's shapes": (3, 18, 12, 18, {"zero_wu": 6}),
     "no constraint": (5, 4, 0, 0, {}),
     "no constraint, non-diagonal weights": (4, 4, 2, 0, {"diag": False}),
 }
@@ -108,7 +110,7 @@ def test_sqp_step_equals_the_numpy_reference(case):
     _assert_equal(out2, _reference(b2))
 
 
-@pytest.mark.parametrize("how", ["duplicate row", "zero row", "combination of rows"])
+@pytest.mark.parametrize("how", ["duplicate row", "zero row", "combination of rows", "duplicate of an earlier row"])
 def test_rank_deficient_constraint_raises(how):
     rng = np.random.default_rng(1)
     b = _blocks(rng, 4, 9, 6, 12)
@@ -117,6 +119,8 @@ def test_rank_deficient_constraint_raises(how):
         C[5] = C[1]
     elif how == "zero row":
         C[7] = 0.0
+    elif how == "duplicate of an earlier row":
+        C[6] = C[3]
     else:
         C[11] = 0.3 * C[0] - 2.0 * C[4] + C[9]
     with pytest.raises(np.linalg.LinAlgError, match="stage 2 is rank deficient"):

@@ -36,6 +36,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._newton_assembly import pack_torque_jacobian
+
 #: numba fastmath flags of the step (no "nnan"/"ninf": a NaN must reach the caller's checks)
 _FM = {"reassoc", "contract", "nsz", "arcp"}
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
@@ -653,12 +655,8 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju,
     daq = np.empty((3, nv))
     dav = np.empty((3, nv))
     fJ = np.empty((3, nv))
+    pack_torque_jacobian(dq, dv, M, Ju)  # the f columns are all written below
     for i in range(N):
-        for a in range(nv):
-            for b in range(nv):
-                Ju[i, a, b] = dq[i, a, b]
-                Ju[i, a, nv + b] = dv[i, a, b]
-                Ju[i, a, 2 * nv + b] = M[i, a, b]
         for c in range(nc):
             J = mats[i, c, 3]
             Vq = mats[i, c, 0]

@@ -741,6 +741,7 @@ class NewtonRiccati:
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
         self._Ax_cache: tuple | None = None
         self._big_models: dict = {}
+        self._diagonals: dict = {}
         self._no_stage = (np.zeros((0, nv)), np.zeros((0, nf)), np.zeros((0, nv + nf)))
         self._stage_index = np.arange(N + 1, dtype=float)
         self._time_varying = any(tm.time_varying for tm in (*problem.stage_cost, *problem.terminal_cost))
@@ -949,6 +950,13 @@ class NewtonRiccati:
         lie_dynamics_jacobian(Jd, J0, J1, float(dtau), Ax)
         return d0, d, Ax
 
+    def _diagonal(self, tm) -> np.ndarray:
+        """The diagonal of a configuration term's weight matrix, contiguous, once per term."""
+        d = self._diagonals.get(id(tm))
+        if d is None:
+            d = self._diagonals[id(tm)] = np.ascontiguousarray(np.diag(tm.weight.matrix))
+        return d
+
     def _big_model(self, K: int):
         """The horizon model of K copies (``integrate`` and ``difference`` of K nodes in one call), once per K."""
         big = self._big_models.get(K)
@@ -1011,7 +1019,7 @@ class NewtonRiccati:
                     tmap = pin.tangentMap
                     R = np.array([tmap(m, qi) for qi in Qs])
                     W = tm.weight.matrix
-                    J += coordinate_terms(Qs, np.ascontiguousarray(ref), W, np.ascontiguousarray(np.diag(W)),
+                    J += coordinate_terms(Qs, np.ascontiguousarray(ref), W, self._diagonal(tm),
                                           tm.weight.diag is not None, R, g, Dxx)
                     continue
                 _, r, W, _, R = self._lie_residuals([tm], Qs, rc, jac=True)[0]
@@ -1036,7 +1044,7 @@ class NewtonRiccati:
                     R = pin.tangentMap(self.model, QN[0])[None]
                     gl = np.zeros((1, nv))
                     J += coordinate_terms(QN, np.ascontiguousarray(rc.ref[id(tm)]), W,
-                                          np.ascontiguousarray(np.diag(W)), tm.weight.diag is not None, R, gl,
+                                          self._diagonal(tm), tm.weight.diag is not None, R, gl,
                                           HT[None])
                     gT[:nv] += gl[0]
                     continue
@@ -1108,7 +1116,7 @@ class NewtonRiccati:
             ref = rc.ref[id(tm)]
             if tm.mode == "coordinates":
                 W = tm.weight.matrix
-                out += coordinate_change(Q0, Q1, np.ascontiguousarray(ref), W, np.ascontiguousarray(np.diag(W)),
+                out += coordinate_change(Q0, Q1, np.ascontiguousarray(ref), W, self._diagonal(tm),
                                          tm.weight.diag is not None)
             else:
                 out += float(tm.value(Q1, ref).sum() - tm.value(Q0, ref).sum())

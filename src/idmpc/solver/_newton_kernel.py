@@ -135,16 +135,6 @@ def _chol(A, L, n, i, what):  # pragma: no cover - compiled
             L[r, j] = 0.0
 
 
-@njit(cache=True, fastmath=_FM, inline='always')
-def _transposed_solve(L, i, x, n):  # pragma: no cover - compiled
-    """x[:n] <- L[i]^{-T} x for the lower-triangular L[i] (back substitution with its transpose)."""
-    for r in range(n - 1, -1, -1):
-        acc = x[r]
-        for t in range(r + 1, n):
-            acc -= L[i, t, r] * x[t]
-        x[r] = acc / L[i, r, r]
-
-
 @njit(cache=True, fastmath=_FM)
 def _lower_solve(L, B, n, m):  # pragma: no cover - compiled
     """B[:n, :m] <- L^{-1} B (forward substitution by rows)."""
@@ -260,7 +250,11 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
         for t in range(r):
             acc -= Lz[i, r, t] * zt[t]
         zt[r] = acc / Lz[i, r, r]
-    _transposed_solve(Lz, i, zt, ns)
+    for r in range(ns - 1, -1, -1):
+        acc = zt[r]
+        for t in range(r + 1, ns):
+            acc -= Lz[i, t, r] * zt[t]
+        zt[r] = acc / Lz[i, r, r]
     for l in range(ns):
         Ev[nonb[i, l]] = zt[l]
     for m in range(nr):
@@ -560,7 +554,11 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
             for b in range(nx):
                 acc += Yc[i, l, b] * dX[i, b]
             S[l] = acc
-        _transposed_solve(Lq, i, S, ns)
+        for r in range(ns - 1, -1, -1):
+            acc = S[r]
+            for t in range(r + 1, ns):
+                acc -= Lq[i, t, r] * S[t]
+            S[r] = acc / Lq[i, r, r]
         for m in range(nr):
             acc = KB[i, m, nx]
             for b in range(nx):

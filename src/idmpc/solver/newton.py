@@ -242,7 +242,9 @@ class KKTBlocks:
     w = (a, f). ``Ax``: the dynamics' Jacobian in x_i (the a-columns are dtau on
     the v rows: B = dtau B̃). ``d0 = x̂ ⊖ x_0`` and ``d[i]``, with
     dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
-    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``.
+    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dxx`` without Lie-group
+    configuration terms, ``Ax`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
+    read them, do not write them.
     """
 
     t: float

@@ -731,6 +731,17 @@ def stage_datas(model, N: int):
     return datas, fexts
 
 
+def sixvector_base(items, nJ: int, what: str, writeable: bool = False) -> int:
+    """The address of nJ Pinocchio Motions or Forces (``data.v``, ``data.a``, an fext vector) stored as one
+    contiguous array of 6-vectors, else :class:`_LayoutError` naming ``what``."""
+    vec = [items[j].vector for j in range(nJ)]
+    base = vec[0].ctypes.data
+    if (vec[0].strides != (8,) or (writeable and not vec[0].flags.writeable)
+            or any(x.ctypes.data - base != 48 * j for j, x in enumerate(vec))):
+        raise _LayoutError(f"{what} is not a contiguous array of 6-vectors")
+    return base
+
+
 def _address_table(model, datas, fexts, nv):
     """(N, 10) addresses of each stage's buffers, checked, and whether dtau_dq, dtau_dv are row-major.
 
@@ -768,12 +779,7 @@ def _address_table(model, datas, fexts, nv):
                 or any(rot[j].ctypes.data - base != 96 * j for j in range(nJ))):
             raise _LayoutError("oMi is not a contiguous array of [R | t]")
         addr[i, _OMI] = base
-        vec = [fx[j].vector for j in range(nJ)]
-        fb = vec[0].ctypes.data
-        if (vec[0].strides != (8,) or not vec[0].flags.writeable
-                or any(vec[j].ctypes.data - fb != 48 * j for j in range(nJ))):
-            raise _LayoutError("fext is not a contiguous array of 6-vectors")
-        addr[i, _FEXT] = fb
+        addr[i, _FEXT] = sixvector_base(fx, nJ, "fext", writeable=True)
     _check_aliasing(model, datas[0], fexts[0], addr[0], nv)
     return addr, bool(dq_rows)
 

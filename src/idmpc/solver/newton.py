@@ -107,6 +107,7 @@ from ..formulation._id_kernels import (
     _address_table,
     _joint_forces,
     _LayoutError,
+    sixvector_base,
     stage_datas,
 )
 from ..formulation.contact_kinematics import ContactDynamicsStack
@@ -464,15 +465,6 @@ _VALUES_MODEL_SIZE = 256
 _TINY = 1e-14
 
 
-def _motion_base(motions, nJ: int) -> int:
-    """The address of Pinocchio's contiguous array of nJ Motions (``data.v``, ``data.a``), else _LayoutError."""
-    vec = [motions[j].vector for j in range(nJ)]
-    base = vec[0].ctypes.data
-    if vec[0].strides != (8,) or any(x.ctypes.data - base != 48 * j for j, x in enumerate(vec)):
-        raise _LayoutError("data.v / data.a is not a contiguous array of 6-vectors")
-    return base
-
-
 class _ContactLinearization:
     """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place; and u, Psi
     alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q, v, a)`` and ``rnea``).
@@ -522,8 +514,8 @@ class _ContactLinearization:
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
         # the joints' local velocities and accelerations (the values' forwardKinematics(q, v, a))
-        self.vaddr = np.array([_motion_base(d.v, nJ) for d in self.datas], dtype=np.int64)
-        self.aaddr = np.array([_motion_base(d.a, nJ) for d in self.datas], dtype=np.int64)
+        self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self.datas], dtype=np.int64)
+        self.aaddr = np.array([sixvector_base(d.a, nJ, "data.a") for d in self.datas], dtype=np.int64)
 
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations)."""
@@ -746,7 +738,6 @@ class NewtonRiccati:
         self._diagonals: dict = {}
         self._no_stage = (np.zeros((0, nv)), np.zeros((0, nf)), np.zeros((0, nv + nf)))
         self._stage_index = np.arange(N + 1, dtype=float)
-        self._time_varying = any(tm.time_varying for tm in (*problem.stage_cost, *problem.terminal_cost))
         self._ws_key, self._ws = None, None  # sqp_step's workspace
         zero = np.zeros((nv, nv))
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
@@ -897,22 +888,6 @@ class NewtonRiccati:
         nq = self.nq
         return X[:, :nq], X[:, nq:]
 
-    def _lie_residuals(self, terms, Q, rc, jac: bool):
-        """Per configuration term on a Lie group: (residual r (K, n), W, ref, R = dr/dq (K, n, nv) or None)."""
-        out = []
-        m = self.model
-        for tm in terms:
-            ref = rc.ref[id(tm)]
-            W = tm.weight.matrix
-            if tm.mode == "coordinates":
-                r = Q - ref
-                R = np.array([pin.tangentMap(m, q) for q in Q]) if jac else None
-            else:
-                r = np.array([pin.difference(m, rr, q) for rr, q in zip(ref, Q)])
-                R = np.array([pin.dDifference(m, rr, q, pin.ARG1) for rr, q in zip(ref, Q)]) if jac else None
-            out.append((tm, r, W, ref, R))
-        return out
-
     def _dynamics(self, dtau, X, A, xhat, jac: bool):
         """Defects (d0 = x̂ ⊖ x_0, d (N, nx)) and, with jac, the Jacobians Ax (N, nx, nx) of (31)-(32)."""
         N, nv, nq = self.N, self.nv, self.nq
@@ -1014,21 +989,7 @@ class NewtonRiccati:
         if self._lie_terms:
             Dxx = np.empty((N, nx, nx))
             Dxx[:] = self._Dxx0
-            m = self.model
-            for tm in self._lie_terms:
-                ref = rc.ref[id(tm)]
-                if tm.mode == "coordinates":  # through the tangent map, compiled
-                    tmap = pin.tangentMap
-                    R = np.array([tmap(m, qi) for qi in Qs])
-                    W = tm.weight.matrix
-                    J += coordinate_terms(Qs, np.ascontiguousarray(ref), W, self._diagonal(tm),
-                                          tm.weight.diag is not None, R, g, Dxx)
-                    continue
-                _, r, W, _, R = self._lie_residuals([tm], Qs, rc, jac=True)[0]
-                rW = r @ W
-                g[:, :nv] += np.matmul(rW[:, None, :], R)[:, 0]
-                Dxx[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), np.matmul(W, R))
-                J += 0.5 * float(np.sum(rW * r))
+            J += self._configuration_terms(self._lie_terms, Qs, rc, g, Dxx)
         else:
             Dxx = self._Dxx_const()
         J *= dtau
@@ -1039,28 +1000,36 @@ class NewtonRiccati:
         HT = self._HT
         if self._lie_terms_T:
             HT = HT.copy()
-            QN = X[N:, :nq]
-            for tm in self._lie_terms_T:
-                W = tm.weight.matrix
-                if tm.mode == "coordinates":  # through the tangent map, compiled
-                    R = pin.tangentMap(self.model, QN[0])[None]
-                    gl = np.zeros((1, nv))
-                    J += coordinate_terms(QN, np.ascontiguousarray(rc.ref[id(tm)]), W,
-                                          self._diagonal(tm), tm.weight.diag is not None, R, gl,
-                                          HT[None])
-                    gT[:nv] += gl[0]
-                    continue
-                _, r, W, _, R = self._lie_residuals([tm], QN, rc, jac=True)[0]
-                rW = r[0] @ W
-                gT[:nv] += rW @ R[0]
-                HT[:nv, :nv] += R[0].T @ W @ R[0]
-                J += 0.5 * float(rW @ r[0])
+            J += self._configuration_terms(self._lie_terms_T, X[N:, :nq], rc, gT[None], HT[None])
         nr = self.nr
         Cx, Cw, c = np.empty((N, nr, nx)), np.empty((N, nr, self.nw)), np.empty((N, nr))
         stage_constraints(Ju, Jpsi, u, psi, self._passive_idx, nx, Cx, Cw, c)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
         return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=Cx,
                          Cw=Cw, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+
+    def _configuration_terms(self, terms, Q, rc, g, D) -> float:
+        """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
+        g[:, :nv] and their Gauss-Newton Hessian R_qᵀ W R_q to D[:, :nv, :nv]; returns their value
+        (stage terms per unit time, or the terminal ones with K = 1)."""
+        nv, m = self.nv, self.model
+        J = 0.0
+        for tm in terms:
+            if tm.mode == "coordinates":  # through the tangent map, compiled
+                tmap = pin.tangentMap
+                R = np.array([tmap(m, qi) for qi in Q])
+                J += coordinate_terms(Q, np.ascontiguousarray(rc.ref[id(tm)]), tm.weight.matrix, self._diagonal(tm),
+                                      tm.weight.diag is not None, R, g, D)
+                continue
+            # on q ⊖ q_ref: the residual and its Jacobian in q by Pinocchio, per row
+            ref, W = rc.ref[id(tm)], tm.weight.matrix
+            r = np.array([pin.difference(m, rr, qi) for rr, qi in zip(ref, Q)])
+            R = np.array([pin.dDifference(m, rr, qi, pin.ARG1) for rr, qi in zip(ref, Q)])
+            rW = r @ W
+            g[:, :nv] += np.matmul(rW[:, None, :], R)[:, 0]
+            D[:, :nv, :nv] += np.matmul(np.swapaxes(R, 1, 2), np.matmul(W, R))
+            J += 0.5 * float(np.sum(rW * r))
+        return J
 
     def _Dxx_const(self):
         """(N, nx, nx) copies of blkdiag(W_q, W_v) (no Lie-group configuration terms), once (shared: not to be
@@ -1368,6 +1337,16 @@ class NewtonRiccati:
         pl = contact_placements(self.robot, self.problem.contacts, np.asarray(q, dtype=float))
         return np.concatenate([M.translation - p for M, p in zip(pl, self.stages.p_ref)])
 
+    def _timing_fext(self, f):
+        """The fext of the timing loops: on each contact joint the force f[:3] (ones without f), else zero."""
+        fext = pin.StdVec_Force()
+        for _ in range(self.model.njoints):
+            fext.append(pin.Force.Zero())
+        f3 = np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3)
+        for c in self.problem.contacts:
+            fext[c.joint_id] = pin.Force(np.r_[f3, np.zeros(3)])
+        return fext
+
     def stage_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
         """Median time (s) of the Pinocchio calls one stage of :meth:`linearize` makes, at (q, v, a, f).
 
@@ -1382,13 +1361,7 @@ class NewtonRiccati:
         """
         m, d = self.model, self.robot.create_data()
         q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
-        fext = pin.StdVec_Force()
-        for _ in range(m.njoints):
-            fext.append(pin.Force.Zero())
-        if self.nf:
-            for c in self.problem.contacts:
-                fext[c.joint_id] = pin.Force(np.r_[np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3),
-                                                   np.zeros(3)])
+        fext = self._timing_fext(f)
         dv = 0.01 * v
         q1 = pin.integrate(m, q, dv)
         ref = pin.neutral(m)
@@ -1437,12 +1410,7 @@ class NewtonRiccati:
         q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
         N = self.N
         if self.nf:
-            fext = pin.StdVec_Force()
-            for _ in range(m.njoints):
-                fext.append(pin.Force.Zero())
-            for c in self.problem.contacts:
-                fext[c.joint_id] = pin.Force(np.r_[np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3),
-                                                   np.zeros(3)])
+            fext = self._timing_fext(f)
 
             def stage():
                 pin.forwardKinematics(m, d, q, v, a)

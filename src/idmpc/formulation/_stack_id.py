@@ -32,7 +32,6 @@ It reads the formulation's ``fast``, ``_fused``, ``_fused_T``, ``passive``, ``np
 
 from __future__ import annotations
 
-import math
 
 import numba
 import numpy as np
@@ -40,7 +39,7 @@ import pinocchio as pin
 from numba import njit
 
 from ._stack_kernels import _f64_pointer
-from .stage_dynamics import auto_chunk, horizon_model
+from .stage_dynamics import auto_chunk, chunk_plan
 
 #: columns of a stage descriptor row (addresses, strides in elements)
 _D_TAU, _D_DQ, _D_DV, _D_M = 0, 1, 2, 3
@@ -170,21 +169,10 @@ class FusedIDResidual:
         self.H = np.zeros((N, 3, nv))
         K = auto_chunk(nv, N) if chunk is None else max(1, min(int(chunk), N))
         self.chunk = K
-        n_chunks = math.ceil(N / K)
-        sizes = [N // n_chunks + (1 if c < N % n_chunks else 0) for c in range(n_chunks)]
-        per_size, self._chunks, i0 = {}, [], 0
+        self._chunks = []
         it = 8
-        for k in sizes:
-            if k not in per_size:
-                m = model if k == 1 else horizon_model(model, k)
-                d = m.createData()
-                qn, z = pin.neutral(m), np.zeros(m.nv)
-                outs = (d.tau, *pin.computeRNEADerivatives(m, d, qn, z, z))
-                again = (d.tau, *pin.computeRNEADerivatives(m, d, qn, z, z))
-                if any(x.ctypes.data != y.ctypes.data for x, y in zip(outs, again)):
-                    raise RuntimeError("Pinocchio's output buffers move between calls")  # pragma: no cover
-                per_size[k] = (m, d, outs)
-            m, d, (tau_d, dq_d, dv_d, M_d) = per_size[k]
+        plan = chunk_plan(model, N, K)
+        for i0, k, (m, d, (tau_d, dq_d, dv_d, M_d)) in plan:
             desc = np.zeros((k, _D_COLS), dtype=np.int64)
             for j in range(k):
                 i = i0 + j
@@ -204,8 +192,7 @@ class FusedIDResidual:
             rows = slice(i0, i0 + k)
             self._chunks.append((m, d, self.Q[rows].reshape(-1), self.V[rows].reshape(-1),
                                  self.A[rows].reshape(-1), desc))
-            i0 += k
-        self._per_size = per_size  # the descriptors hold addresses into these Data: keep them alive
+        self._per_size = plan  # the descriptors hold addresses into these Data: keep them alive
         self._offsets = {}
 
     def __reduce_ex__(self, protocol):

@@ -30,7 +30,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.lib.stride_tricks import as_strided
 
-from ._stack_kernels import check_table, copy_table, gather
+from ._stack_kernels import copy_table, gather
 
 #: "auto": stages per Pinocchio call by nv. Measured on the n-link arms, N = 50, medians of
 #: interleaved stage loops (us; K = 1 / best K): nv = 4: 206 / 141 (K = 5-10), 6: 279 / 212 (5),
@@ -67,6 +67,29 @@ def _block_diagonal_view(a: np.ndarray, N: int, n: int) -> np.ndarray:
     """Zero-copy (N, n, n) view of the diagonal n x n blocks of an (N n, N n) array."""
     s0, s1 = a.strides
     return as_strided(a, shape=(N, n, n), strides=(n * (s0 + s1), s0, s1), writeable=False)
+
+
+def chunk_plan(model, N: int, K: int) -> list:
+    """N stages in balanced chunks of at most K: [(first stage, size k, (model, data, outs))], with per
+    distinct size k the horizon model of k copies (the model itself for k = 1), one Data and its
+    ``computeRNEADerivatives`` output buffers outs = (tau, dtau_dq, dtau_dv, M), checked not to move
+    between calls (the callers read them by address)."""
+    n_chunks = math.ceil(N / K)
+    sizes = [N // n_chunks + (1 if c < N % n_chunks else 0) for c in range(n_chunks)]
+    per_size, plan, i0 = {}, [], 0
+    for k in sizes:
+        if k not in per_size:
+            m = model if k == 1 else horizon_model(model, k)
+            d = m.createData()
+            q, z = pin.neutral(m), np.zeros(m.nv)
+            outs = (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z))
+            again = (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z))
+            if any(x.ctypes.data != y.ctypes.data for x, y in zip(outs, again)):
+                raise RuntimeError("Pinocchio's output buffers move between calls")  # pragma: no cover
+            per_size[k] = (m, d, outs)
+        plan.append((i0, k, per_size[k]))
+        i0 += k
+    return plan
 
 
 class RNEADerivativesStack:
@@ -118,20 +141,9 @@ class RNEADerivativesStack:
         self.M = np.zeros((N, nv, nv)).transpose(0, 2, 1)
         # the inputs are copied into these first, so that the per-chunk views are built once
         self._Qin, self._Vin, self._Ain = np.zeros((N, self.nq)), np.zeros((N, nv)), np.zeros((N, nv))
-        n_chunks = math.ceil(N / K)
-        sizes = [N // n_chunks + (1 if c < N % n_chunks else 0) for c in range(n_chunks)]  # balanced
-        per_size = {}  # chunk size -> (model, data, output buffers): one Data per distinct size
         self._chunks = []
-        i0 = 0
-        for k in sizes:
-            if k not in per_size:
-                m = model if k == 1 else horizon_model(model, k)
-                d = m.createData()
-                q, z = pin.neutral(m), np.zeros(m.nv)
-                outs = (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z))
-                check_table(copy_table([(x, x) for x in outs]), (d.tau, *pin.computeRNEADerivatives(m, d, q, z, z)))
-                per_size[k] = (m, d, outs)
-            m, d, (tau_d, dq_d, dv_d, M_d) = per_size[k]
+        plan = chunk_plan(model, N, K)
+        for i0, k, (m, d, (tau_d, dq_d, dv_d, M_d)) in plan:
             pairs = []
             for j in range(k):  # stage i0 + j is copy j of the chunk's model: diagonal block j
                 b = slice(j * nv, (j + 1) * nv)
@@ -141,8 +153,7 @@ class RNEADerivativesStack:
             rows = slice(i0, i0 + k)
             self._chunks.append((m, d, self._Qin[rows].reshape(-1), self._Vin[rows].reshape(-1),
                                  self._Ain[rows].reshape(-1), copy_table(pairs)))
-            i0 += k
-        self._per_size = per_size  # keeps the Data (the tables hold addresses into them) alive
+        self._per_size = plan  # keeps the Data (the tables hold addresses into them) alive
         gather(self._chunks[0][5])  # compile (or load from the cache) now
 
     def __reduce_ex__(self, protocol):

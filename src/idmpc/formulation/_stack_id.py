@@ -32,13 +32,13 @@ It reads the formulation's ``fast``, ``_fused``, ``_fused_T``, ``passive``, ``np
 
 from __future__ import annotations
 
-
 import numba
 import numpy as np
 import pinocchio as pin
 from numba import njit
 
 from ._stack_kernels import _f64_pointer
+from .base import kernel_offsets
 from .stage_dynamics import auto_chunk, chunk_plan
 
 #: columns of a stage descriptor row (addresses, strides in elements)
@@ -206,16 +206,7 @@ class FusedIDResidual:
         hit = self._offsets.get(key)
         if hit is not None and hit[0] is c and hit[1] is cT:
             return hit[2]
-        N, nv = self.N, self.nv
-        R = N if any(x is not None and np.ndim(x) == 2 for x in c.values()) else 1
-        C = np.zeros((R, 4, nv))
-        for j, k in enumerate("qvau"):
-            if c.get(k) is not None:
-                C[:, j] = c[k]
-        CT = np.zeros((2, nv))
-        for j, k in enumerate("qv"):
-            if cT.get(k) is not None:
-                CT[j] = cT[k]
+        C, CT = kernel_offsets(c, cT, self.N, self.nv)
         out = (np.ascontiguousarray(C[:, 3]), C, CT)
         if len(self._offsets) > 8:
             self._offsets.clear()

@@ -11,6 +11,21 @@ import pinocchio as pin
 from ..problem import Problem
 
 
+def kernel_offsets(c: dict, cT: dict, N: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled residuals' cost offsets from the fused ones (by variable, None when zero): C (R, 4, nv)
+    of q, v, a, u (R = N if one varies over the stages, else 1) and CT (2, nv) of the terminal q, v."""
+    R = N if any(x is not None and np.ndim(x) == 2 for x in c.values()) else 1
+    C = np.zeros((R, 4, nv))
+    for j, k in enumerate("qvau"):
+        if c.get(k) is not None:
+            C[:, j] = c[k]
+    CT = np.zeros((2, nv))
+    for j, k in enumerate("qv"):
+        if cT.get(k) is not None:
+            CT[j] = cT[k]
+    return C, CT
+
+
 @dataclass
 class Trajectory:
     """A rolled-out horizon, for diagnostics and logs (not used on the hot path)."""

@@ -67,7 +67,7 @@ from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ._fd_kernels import residual_diagonal, rollout_start
 from .aba_stack import ABADerivativesStack
-from .base import Formulation, Trajectory
+from .base import Formulation, Trajectory, kernel_offsets
 
 #: nv up to which the costate system is solved by one banded triangular solve (else N - 1 products).
 #: Measured on the n-link arms with N = 50 (interleaved medians per residual): the band is
@@ -259,17 +259,7 @@ class ForwardDynamicsFormulation(Formulation):
         cqT, cvT = cT.get("q"), cT.get("v")
         cqvT = None if cqT is None and cvT is None else np.concatenate(
             [np.zeros(nv) if x is None else x for x in (cqT, cvT)])
-        # the kernel's offsets: C (R, 4, nv) of q, v, a, tau (R = N if any varies, else 1), CT (2, nv)
-        R = N if any(x is not None and x.ndim == 2 for x in c.values()) else 1
-        Ck = np.zeros((R, 4, nv))
-        for j, k in enumerate("qvau"):
-            if c.get(k) is not None:
-                Ck[:, j] = c[k]
-        CTk = np.zeros((2, nv))
-        for j, k in enumerate("qv"):
-            if cT.get(k) is not None:
-                CTk[j] = cT[k]
-        return c, cT, cqv, cqvT, (Ck, CTk)
+        return c, cT, cqv, cqvT, kernel_offsets(c, cT, N, nv)  # the kernel's: C (R, 4, nv) of q, v, a, tau; CT
 
     def _grad(self, fused, var, x, c, out):
         """Cost gradient in ``var`` at the (K, n) stack x with offsets c, written into ``out``."""

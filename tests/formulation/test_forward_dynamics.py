@@ -43,6 +43,18 @@ def test_aba_stack_derivatives(n, passive):
         np.testing.assert_allclose(stack.Minv[i], stack.Minv[i].T, atol=1e-12)
 
 
+def _check_rollout(m, d, stack, q0, v0, T, dtau):
+    """The stack's rollout (copies of its Q, V) equals a loop of aba and pin.integrate (1e-12 relative)."""
+    Q, V = (x.copy() for x in stack.rollout(q0, v0, T, dtau))
+    q, v = q0.copy(), v0.copy()
+    for i in range(T.shape[0]):
+        a = pin.aba(m, d, q, v, T[i]).copy()
+        assert _rel(stack.a[i], a) < 1e-12
+        q, v = pin.integrate(m, q, v * dtau), v + a * dtau
+        assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
+    return Q, V
+
+
 def test_aba_stack_rollout_matches_loop():
     rng = np.random.default_rng(0)
     r = idmpc.planar_arm(4)
@@ -50,14 +62,7 @@ def test_aba_stack_rollout_matches_loop():
     N, dtau = 5, 0.03
     q0, v0 = rng.standard_normal((2, 4))
     T = rng.standard_normal((N, 4))
-    stack = ABADerivativesStack(m, N)
-    Q, V = stack.rollout(q0, v0, T, dtau)
-    q, v = q0.copy(), v0.copy()
-    for i in range(N):
-        a = pin.aba(m, d, q, v, T[i]).copy()
-        assert _rel(stack.a[i], a) < 1e-12
-        q, v = pin.integrate(m, q, v * dtau), v + a * dtau
-        assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
+    _check_rollout(m, d, ABADerivativesStack(m, N), q0, v0, T, dtau)
 
 
 def test_aba_stack_rollout_buffers_and_compute_agree():
@@ -328,13 +333,7 @@ def test_aba_stack_lie_group_rollout_and_compute():
     v0 = rng.standard_normal(r.nv)
     T = rng.standard_normal((N, r.nv))
     stack, ref = ABADerivativesStack(m, N), ABADerivativesStack(m, N)
-    Q, V = (x.copy() for x in stack.rollout(q0, v0, T, dtau))
-    q, v = q0.copy(), v0.copy()
-    for i in range(N):
-        a = pin.aba(m, d, q, v, T[i]).copy()
-        assert _rel(stack.a[i], a) < 1e-12
-        q, v = pin.integrate(m, q, v * dtau), v + a * dtau
-        assert _rel(Q[i + 1], q) < 1e-12 and _rel(V[i + 1], v) < 1e-12
+    Q, V = _check_rollout(m, d, stack, q0, v0, T, dtau)
     ref.compute(Q[:N], V[:N], T)
     for name in ("a", "dq", "dv", "Minv"):
         np.testing.assert_allclose(getattr(stack, name), getattr(ref, name), rtol=1e-13, atol=1e-13)

@@ -57,7 +57,7 @@ def _reference(b):
     return {"dX": st.dX, "dW": st.dW, "lam": st.lam, "nu": st.nu, "E": E, "sq": np.sum(E * E)}
 
 
-def _fast(b, ws=None):
+def _fast(b, ws=None, u_con=()):
     N, nv = b.u.shape
     nx, nw, nr = 2 * nv, b.Cw.shape[2], b.Cw.shape[1]
     if ws is None:
@@ -66,7 +66,8 @@ def _fast(b, ws=None):
     diag_w, diag_u = bool(np.array_equal(b.Dww, np.diag(dww))), bool(np.array_equal(b.Wu, np.diag(wu)))
     out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
-    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c,
+    u_con = np.asarray(u_con, dtype=np.int64)
+    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, u_con, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
     return out, (diag_w, diag_u)
 
@@ -130,3 +131,22 @@ def test_rank_deficient_constraint_raises(how):
 def test_workspace_rejects_nr_not_below_nw():
     with pytest.raises(ValueError, match="nr < nw"):
         sqp_workspace(3, 8, 4, 4)
+
+
+@pytest.mark.parametrize("diag", [True, False])
+def test_weighted_constraint_rows_of_ju_are_left_out_exactly(diag):
+    """As the solver builds them: the constraint's first rows are Ju's passive rows (C_x, C_w, c = u_p),
+    and Wu weighs those rows too (ANYmal's Q_u). Their rows of G = Ju T vanish on null(C_w), so the step
+    that leaves them out of the factor rows (u_con, diagonal Wu) equals the reference that keeps them;
+    with a non-diagonal Wu the kernel keeps them (the same comparison)."""
+    rng = np.random.default_rng(11)
+    N, nv, nf, nr, n_p = 4, 9, 6, 12, 6
+    b = _blocks(rng, N, nv, nf, nr, diag=diag)
+    nx = 2 * nv
+    b.u[:] = rng.standard_normal(b.u.shape)
+    b.Cx[:, :n_p] = b.Ju[:, :n_p, :nx]
+    b.Cw[:, :n_p] = b.Ju[:, :n_p, nx:]
+    b.c[:, :n_p] = b.u[:, :n_p]
+    assert np.all(np.diag(b.Wu)[:n_p] > 0)
+    out, _ = _fast(b, u_con=np.arange(n_p))
+    _assert_equal(out, _reference(b))

@@ -87,6 +87,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
         e((ns, ns)),  # Qss
         e((nv, nv)),  # Pvv: the v-block of the next stage's P
         e(nu, i64),  # ueff: the rows of Ju with a weight
+        e(nu, i64),  # ufac: those of them in the factor rows
         e(nu * nu),  # Wue (flat): Wu on those rows
         e(nx), e(nx), e(nx), e(nx), e(nx),  # sv, gcx, lk, lk2, qx
         e(nx + nw),  # zv: (dx, dw) of a stage
@@ -273,13 +274,16 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 
 @njit(cache=True, fastmath=_FM)
-def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c, d0, d, dt, nv,
+def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx, Cw, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
     The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw),
+    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``u_con``: the rows of Ju that
+    are also rows of the constraint (the passive torques S̄ᵀ u: C_x, C_w and c hold them), whose rows
+    of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed Hessian and
+    gradient and are left out of the factor rows (they still enter the multipliers); ``Ju`` (N, nu, nx + nw),
     C_w (N, nr, nw), C_x (N, nr, nx), c (N, nr) the stage constraints, ``ws`` = :func:`sqp_workspace`
     (N, nx, nw, nr, nu), allocated once. Raises ``np.linalg.LinAlgError`` if a stage's C_w is
     (numerically) rank deficient or a condensed Hessian Q_ss is not positive definite.
@@ -302,7 +306,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
       rounding, and nothing relies on its symmetry).
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, Jb, Gk, Gz, X1, X2, Y1, Y1w,
-     Qsx, Qss, Pvv, ueff, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
+     Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
     N, nr, nw = Cw.shape
     nx = Ax.shape[1]
     nuj = Ju.shape[1]
@@ -321,6 +325,18 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
             ueff[nue] = u
             nue += 1
     Wue = Wue_flat[:nue * nue].reshape((nue, nue))
+    # the factor rows of G = Ju T: with a diagonal Wu, not the constraint's rows (G_c = 0 on null(C_w):
+    # C_w, C_x hold them, and their f0 = Ju_c,w kc meets a zero row of Omega G): ufac[:nuf]
+    nuf = 0
+    for a in range(nue):
+        skip = False
+        if diag_u:
+            for r in range(u_con.shape[0]):
+                if u_con[r] == ueff[a]:
+                    skip = True
+        if not skip:
+            ufac[nuf] = ueff[a]
+            nuf += 1
     if not diag_u:
         for a in range(nue):
             for b in range(nue):
@@ -369,12 +385,12 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
-        for a in range(nue):
-            u = ueff[a]
+        for a in range(nuf):
+            u = ufac[a]
             for m in range(nr):
                 Jb[a, m] = Ju[i, u, nx + basic[i, m]]
-        _mm(Jb[:nue], KB[i], Gk[:nue])  # Jw [Kc, kc]
-        _mm(Jb[:nue], ZB[i], Gz[:nue])  # Jw Z - Jw_N
+        _mm(Jb[:nuf], KB[i], Gk[:nuf])  # Jw [Kc, kc]
+        _mm(Jb[:nuf], ZB[i], Gz[:nuf])  # Jw Z - Jw_N
         for a in range(nx):  # gradient [g_x + Kcᵀ g_w; Zᵀ g_w] + Fᵀ Omega f0 (the basic rows' terms with F's)
             gcx[a] = g[i, a]
         for l in range(ns):
@@ -433,8 +449,8 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
                     X1[nx + j, a] *= dt
             nF = nw
         base = nF  # the rows of G = Ju T
-        for a in range(nue):
-            u = ueff[a]
+        for a in range(nuf):
+            u = ufac[a]
             row = nx + nF
             if diag_u:
                 w = wu[u]
@@ -459,7 +475,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, Ju, g, HT, gT, Ax, Cx, Cw, c
                     Y1[nv + nF, l] = Ju[i, u, nx + nonb[i, l]] + Gz[a, l]
             fv[nF] = Gk[a, nx]  # Jw kc
             nF += 1
-        if not diag_u and nue > 0:
+        if not diag_u and nuf > 0:
             _mm(Wue, X1[nx + base:nx + nF], X2[nx + base:nx + nF])
             _mm(Wue, Y1[nv + base:nv + nF], Y1w[base:nF])
             for rho in range(base, nF):

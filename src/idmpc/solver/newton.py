@@ -1152,7 +1152,7 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c, b.d0,
+        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, self._passive_idx, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c, b.d0,
                       b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),

@@ -57,7 +57,7 @@ from ..problem.contacts import (
 )
 from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
 from ..utils.timing import median_call_time
-from .common import machine_line, timing_stats_ms, write_json
+from .common import FloorSampler, machine_line, timing_stats_ms, write_json
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +81,8 @@ WEIGHTS_REASON = (
     "(Gauss-Newton, 7.5 s).")
 #: the base is considered fallen below this height [m]
 FALL_HEIGHT = 0.3
+#: Newton: the floor's stage calls are timed every this many updates during the run (outside them)
+FLOOR_EVERY = 250
 
 
 @dataclass
@@ -163,34 +165,35 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     Qq, Qv, Qa, Qu, Qf = paper_weights()
     base = np.asarray(q0[:3], dtype=float).copy()
 
-    last = {}  # the controllers ask for q_ref and v_ref at the same times: yaw() once per time grid
-
-    def yaw(t, s=settings):
-        """theta_ref (42) and its rate (43) at the times t (K,)."""
-        key = t.tobytes()
-        if last.get("key") != key:
-            on = (t >= s.t1) & (t <= s.t1 + s.t2)
-            w = 2.0 * math.pi / s.period
-            ph = w * (t - s.t1)
-            last["key"], last["value"] = key, (np.where(on, s.y_ref * np.sin(ph), 0.0),
-                                               np.where(on, s.y_ref * w * np.cos(ph), 0.0))
-        return last["value"]
-
     q_template = np.concatenate([base, [0.0, 0.0, 0.0, 1.0], STANDING_JOINTS])
+    last = {"key": None}  # the controllers ask for q_ref and v_ref at the same times: computed once per time grid
+
+    def references(t, s=settings):
+        """(q_ref, v_ref) at the times t (K,): theta_ref (42) in the base quaternion, its rate (43) in v_ref
+        (read-only arrays, shared by the two callables)."""
+        key = t.tobytes()
+        if last["key"] != key:
+            K = len(t)
+            w = 2.0 * math.pi / s.period
+            ph = w * (np.clip(t, s.t1, s.t1 + s.t2) - s.t1)
+            on = (t >= s.t1) & (t <= s.t1 + s.t2)
+            q = np.empty((K, 19))
+            q[:] = q_template
+            v = np.zeros((K, 18))
+            half = 0.5 * s.y_ref * np.sin(ph) * on
+            q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
+            v[:, 5] = s.y_ref * w * np.cos(ph) * on
+            q.flags.writeable = v.flags.writeable = False
+            last["key"], last["q"], last["v"] = key, q, v
+        return last["q"], last["v"]
 
     @vectorized
     def q_ref(t):
-        half = 0.5 * yaw(t)[0]
-        q = np.empty((len(t), 19))
-        q[:] = q_template
-        q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
-        return q
+        return references(t)[0]
 
     @vectorized
     def v_ref(t):
-        v = np.zeros((len(t), 18))
-        v[:, 5] = yaw(t)[1]
-        return v
+        return references(t)[1]
 
     if settings.weights == "paper":
         u_ref, f_ref = None, None
@@ -410,6 +413,10 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
                    **({} if timing.get("stage_line_search_s") is None else {
                        # beside the floor, not in it: the Pinocchio calls of one line-search trial per stage
                        "stage_line_search_us": timing["stage_line_search_s"] * 1e6,
+                       # t(stage) is the median of the samples taken during the run (every FLOOR_EVERY
+                       # updates); the same calls timed once after the run, for comparison
+                       "stage_pinocchio_samples": timing["stage_pinocchio_samples"],
+                       "stage_pinocchio_after_run_us": timing["stage_pinocchio_after_run_s"] * 1e6,
                        "pinocchio_per_update_ms": evals * settings.N * (
                            timing["stage_pinocchio_s"] + timing["stage_line_search_s"]) * 1e3})},
         "targets": targets,
@@ -461,6 +468,20 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = record_post
+    floor = None
+    if settings.controller == "newton":  # the floor sampled during the run (as the swing-up's), outside the updates
+
+        def measure():
+            q, v = controller._xhat
+            return controller.stage_call_time(q, v, controller.A[0], controller.F[0], repeats=40)
+        floor = FloorSampler(None, every=FLOOR_EVERY, measure=measure)
+
+        def sample_floor(k, plant, user=watch_user):
+            if k > 0:
+                floor(k, plant)
+            if user is not None:
+                user(k, plant)
+        watch_user = sample_floor
     watch = _ContactWatch(plant, watch_user)
     meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
             "base_height_ref": float(q0[2]), "q0": q0.tolist()}
@@ -485,7 +506,9 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     # one stage's Pinocchio calls and one residual, timed in the same process after the run
     qs, vs = (run.q[-1], run.v[-1]) if len(run) else (q0, v0)
     if settings.controller == "newton":
-        timing = {"stage_pinocchio_s": controller.stage_call_time(qs, vs, controller.A[0], controller.F[0]),
+        after = controller.stage_call_time(qs, vs, controller.A[0], controller.F[0])
+        timing = {"stage_pinocchio_s": floor.seconds if floor.samples else after,
+                  "stage_pinocchio_samples": len(floor.samples), "stage_pinocchio_after_run_s": after,
                   "residual_s": None,
                   "stage_line_search_s": controller.line_search_call_time(qs, vs, controller.A[0], controller.F[0])}
     else:

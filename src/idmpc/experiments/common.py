@@ -54,15 +54,20 @@ class FloorSampler:
     sample, so machine drift hits the updates and the floor alike.
     """
 
-    def __init__(self, call, every: int = 500, repeats: int = 200, stages: int = 1):
+    def __init__(self, call, every: int = 500, repeats: int = 200, stages: int = 1, measure=None):
         import time as _t
         self._clock = _t.perf_counter
         self.call, self.every, self.repeats = call, every, repeats
         #: stages evaluated by one call (a horizon model of K copies): the floor is per stage
         self.stages = int(stages)
+        #: instead of timing ``call``: a function returning one sample (s per stage) itself
+        self.measure = measure
         self.samples: list[float] = []
 
     def sample(self) -> None:
+        if self.measure is not None:
+            self.samples.append(float(self.measure()))
+            return
         clock, call = self._clock, self.call
         times = np.empty(self.repeats)
         for i in range(self.repeats):

@@ -452,11 +452,12 @@ def interpolate_rows(Y, delta, n_last, first_col, out):  # pragma: no cover - co
 
 
 @njit(cache=True)
-def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, F, p_ref, k_v, k_q, psi):  # pragma: no cover - compiled
-    """Psi (20) of point contacts after ``forwardKinematics(q, v, a)`` on each stage's Data (oMi
-    [R col-major | t] at addr[i, 8], the joints' local v and a as contiguous 6-vectors at vaddr[i],
-    aaddr[i]). In the joint frame the point p_l moves at v_l + w x p_l with classical acceleration
-    a_l + dw x p_l + w x (v_l + w x p_l), rotated to the world. (F: the forces, for their row count.)
+def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, F, p_ref, k_v, k_q, psi):  # pragma: no cover
+    """Psi (20) of point contacts after ``forwardKinematics(q)`` and ``rnea`` on each stage's Data (oMi
+    [R col-major | t] at addr[i, 8]; RNEA's local joint velocities v and accelerations a_gf = a - X g
+    (gravity ``grav`` folded in) as contiguous 6-vectors at vaddr[i], aaddr[i]). In the joint frame the
+    point p_l moves at v_l + w x p_l with classical acceleration a_l + dw x p_l + w x (v_l + w x p_l),
+    rotated to the world, where a_l = a_gf + (Rᵀ g, 0) adds g. (F: the forces, for their row count.)
     """
     N = F.shape[0]
     nc = cj.shape[0]
@@ -478,8 +479,8 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, F, p_ref, k_v, k_q, psi): 
             for r in range(3):  # R[r, k] = oM[o + 3 k + r]
                 R0, R1, R2 = oM[o + r], oM[o + 3 + r], oM[o + 6 + r]
                 pw = oM[o + 9 + r] + R0 * pl[0] + R1 * pl[1] + R2 * pl[2]
-                psi[i, row + r] = (R0 * ap0 + R1 * ap1 + R2 * ap2 + k_v * (R0 * vp0 + R1 * vp1 + R2 * vp2)
-                                   + k_q * (pw - p_ref[c, r]))
+                psi[i, row + r] = (R0 * ap0 + R1 * ap1 + R2 * ap2 + grav[r]
+                                   + k_v * (R0 * vp0 + R1 * vp1 + R2 * vp2) + k_q * (pw - p_ref[c, r]))
 
 
 @njit(cache=True)

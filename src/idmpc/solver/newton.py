@@ -467,7 +467,7 @@ _TINY = 1e-14
 
 class _ContactLinearization:
     """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place; and u, Psi
-    alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q, v, a)`` and ``rnea``).
+    alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
 
     Per stage only ``forwardKinematics`` (the placements, for the joint-local fext of the
     world-aligned forces) and ``computeRNEADerivatives`` with fext; the rest is two compiled
@@ -513,23 +513,26 @@ class _ContactLinearization:
         for j in range(1, nJ):
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
-        # the joints' local velocities and accelerations (the values' forwardKinematics(q, v, a))
+        # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
         self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self.datas], dtype=np.int64)
-        self.aaddr = np.array([sixvector_base(d.a, nJ, "data.a") for d in self.datas], dtype=np.int64)
+        self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self.datas], dtype=np.int64)
+        self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations)."""
+        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per stage
+        ``forwardKinematics(q)`` (the placements) and ``rnea`` with fext, whose joint velocities and
+        accelerations give Psi."""
         m, N = self.model, self.N
         fk, rnea = pin.forwardKinematics, pin.rnea
         datas, fexts = self.datas, self.fexts
-        for d, q, v, a in zip(datas, Q, V, A):
-            fk(m, d, q, v, a)
-        psi = np.empty((N, self.nf))
-        contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, F, p_ref, float(k_v),
-                       float(k_q), psi)
+        for d, q in zip(datas, Q):
+            fk(m, d, q)
         _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
         for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
             rnea(m, d, q, v, a, fx)
+        psi = np.empty((N, self.nf))
+        contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, self.grav, F, p_ref,
+                       float(k_v), float(k_q), psi)
         u = np.empty((N, self.nv))
         gather_vectors(self.addr, 0, u)  # each Data's tau (address table column 0)
         return u, psi
@@ -1402,7 +1405,7 @@ class NewtonRiccati:
 
         Not part of issue 6's floor (:meth:`stage_call_time`); reported beside it, because
         every iteration evaluates at least one trial point: with contacts
-        ``forwardKinematics(q, v, a)`` and ``rnea`` with fext, else the share of one stage of ``rnea`` on
+        ``forwardKinematics(q)`` and ``rnea`` with fext, else the share of one stage of ``rnea`` on
         the horizon model of the values' chunk; on a Lie group one N-th of the retraction's
         ``integrate`` and of the defects' ``integrate`` and ``difference`` on the horizon model.
         """
@@ -1413,7 +1416,7 @@ class NewtonRiccati:
             fext = self._timing_fext(f)
 
             def stage():
-                pin.forwardKinematics(m, d, q, v, a)
+                pin.forwardKinematics(m, d, q)
                 pin.rnea(m, d, q, v, a, fext)
 
             t = median_call_time(stage, repeats)

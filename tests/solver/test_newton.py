@@ -341,6 +341,21 @@ def test_line_search_values_equal_the_derivative_stack(rng):
     np.testing.assert_allclose(st.control(Q[1], V[1], A[1], F[1]), ul[1], rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("case", ["arm", "coordinates"])
+def test_update_torque_is_inverse_dynamics_at_the_measured_state(case, rng):
+    """(33): the torque update() returns is ID(x̂, a_0, f_0) of the iterate it keeps, whether it comes from
+    the line search's evaluation at the accepted full step (node 0 = x̂) or from its own evaluation."""
+    s, X, A, F, q, v, t = _iterate_of(case, rng, N=4)
+    s.init(t, q, v)
+    for k in range(1, 4):
+        tk = t + 0.002 * k
+        qk = q if case == "arm" else pin.integrate(s.model, q, 0.01 * k * np.ones(s.nv))
+        u = s.update(tk, qk, v)
+        ref = s.stages.control(np.asarray(qk, dtype=float), v, s.A[0], s.F[0] if s.nf else None)
+        np.testing.assert_allclose(u, ref, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(ref).max()))
+        assert s.info.step_size == 1.0
+
+
 def test_agrees_with_cgmres_on_anymal_standing():
     """(c) ANYmal standing on four point contacts, floating base, during the twist's reference (t = 2.5 s),
     from a perturbed state: Gauss-Newton and Newton-GMRES (C/GMRES's solve) reach the same KKT point.

@@ -175,14 +175,14 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
         if last["key"] != key:
             K = len(t)
             w = 2.0 * math.pi / s.period
-            ph = w * (np.clip(t, s.t1, s.t1 + s.t2) - s.t1)
+            ph = w * (t - s.t1)
             on = (t >= s.t1) & (t <= s.t1 + s.t2)
             q = np.empty((K, 19))
             q[:] = q_template
             v = np.zeros((K, 18))
-            half = 0.5 * s.y_ref * np.sin(ph) * on
+            half = (0.5 * s.y_ref) * np.sin(ph) * on
             q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
-            v[:, 5] = s.y_ref * w * np.cos(ph) * on
+            v[:, 5] = (s.y_ref * w) * np.cos(ph) * on
             q.flags.writeable = v.flags.writeable = False
             last["key"], last["q"], last["v"] = key, q, v
         return last["q"], last["v"]

@@ -110,6 +110,25 @@ def fused_gradient(X, A, U, F, Ju, W, w, flags, offs, nq, nv, g):  # pragma: no 
 
 
 @njit(cache=True)
+def reference_offsets(r, W, w, diag, offs, slot):  # pragma: no cover - compiled
+    """A time-varying fused term's part of the offsets: offs[:, slot, :n] += W r_i (c_i = sum_j W_j r_j(t_i));
+    returns its constant sum_i 0.5 r_iᵀ W r_i (``w``: W's diagonal, used when ``diag``)."""
+    K, n = r.shape
+    out = 0.0
+    for i in range(K):
+        for a in range(n):
+            if diag:
+                wr = w[a] * r[i, a]
+            else:
+                wr = 0.0
+                for b in range(n):
+                    wr += W[a, b] * r[i, b]
+            offs[i, slot, a] += wr
+            out += 0.5 * r[i, a] * wr
+    return out
+
+
+@njit(cache=True)
 def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, W, w, flags, offs, nq):  # pragma: no cover - compiled
     """sum_i sum_k (y1 - y0)ᵀ (W (y0 + y1)/2 - c_i): the fused terms' exact change between two points
     (K = A0.shape[0] stages; X0, X1 may have more rows; the tables as :func:`fused_gradient`'s)."""
@@ -155,9 +174,11 @@ def stage_constraints(Ju, Jpsi, u, psi, passive, nx, Cx, Cw, c):  # pragma: no c
 
 
 @njit(cache=True)
-def lie_dynamics_jacobian(Jd, J0, J1, dt, Ax):  # pragma: no cover - compiled
-    """Ax = [[Jd J0, dt Jd J1], [0, I]] (the Jacobian of (31)-(32) in x_i on a Lie group)."""
-    N, nv = J0.shape[0], J0.shape[1]
+def lie_dynamics_jacobian(Jd, J01, dt, Ax):  # pragma: no cover - compiled
+    """Ax = [[Jd J0, dt Jd J1], [0, I]] (the Jacobian of (31)-(32) in x_i on a Lie group; J01[i] = (J0, J1)
+    of Pinocchio's dIntegrate)."""
+    N, nv = J01.shape[0], J01.shape[2]
+    J0, J1 = J01[:, 0], J01[:, 1]
     for i in range(N):
         for r in range(2 * nv):
             for j in range(2 * nv):

@@ -134,6 +134,7 @@ from ._newton_assembly import (
     lie_dynamics_jacobian,
     pack_torque_jacobian,
     penalty,
+    reference_offsets,
     stage_constraints,
     update_penalties,
 )
@@ -465,6 +466,24 @@ _VALUES_MODEL_SIZE = 256
 _TINY = 1e-14
 
 
+class _Rows:
+    """A persistent (K, n) buffer and the list of its row views, for the per-stage Pinocchio loops.
+
+    Iterating a numpy array creates a view per row (~65 ns each, three per stage in a loop over q, v, a);
+    the loops iterate this list instead, the stack copied into the buffer once per call (:meth:`load`).
+    """
+
+    __slots__ = ("buf", "rows")
+
+    def __init__(self, K: int, n: int):
+        self.buf = np.empty((K, n))
+        self.rows = list(self.buf)
+
+    def load(self, a) -> list:
+        np.copyto(self.buf, a)
+        return self.rows
+
+
 class _ContactLinearization:
     """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place; and u, Psi
     alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
@@ -514,6 +533,7 @@ class _ContactLinearization:
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
         # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
+        self._q, self._v, self._a = _Rows(N, m.nq), _Rows(N, robot.nv), _Rows(N, robot.nv)
         self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self.datas], dtype=np.int64)
         self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self.datas], dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
@@ -525,6 +545,7 @@ class _ContactLinearization:
         m, N = self.model, self.N
         fk, rnea = pin.forwardKinematics, pin.rnea
         datas, fexts = self.datas, self.fexts
+        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
         for d, q in zip(datas, Q):
             fk(m, d, q)
         _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
@@ -542,16 +563,18 @@ class _ContactLinearization:
         m, N, nv, nf = self.model, self.N, self.nv, self.nf
         fk, rnea_d = pin.forwardKinematics, pin.computeRNEADerivatives
         datas, fexts = self.datas, self.fexts
+        Q, Vr, Ar = self._q.load(Q), self._v.load(V), self._a.load(A)
         for d, q in zip(datas, Q):
             fk(m, d, q)
         _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
-        for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
+        for d, q, v, a, fx in zip(datas, Q, Vr, Ar, fexts):
             rnea_d(m, d, q, v, a, fx)
         nz = 3 * nv + nf
         u, psi = np.empty((N, nv)), np.empty((N, nf))
         Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
         contact_linearization(self.addr, self.dq_rows, m.njoints, self.cj, self.p_loc, self.sup, self.nsup,
-                              self.root, V, A, F, p_ref, float(k_v), float(k_q), u, Ju, Jpsi, psi)
+                              self.root, self._v.buf, self._a.buf, F, p_ref, float(k_v), float(k_q), u, Ju, Jpsi,
+                              psi)
         return u, psi, Ju, Jpsi
 
     def _agrees(self, cd: ContactDynamicsStack) -> bool:
@@ -656,9 +679,9 @@ class _StageFunctions:
             Ju = np.empty((N, nv, nz))
             pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
             return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
-        Ju = np.zeros((N, nv, nz))
         if self.lin is not None:
             return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
+        Ju = np.zeros((N, nv, nz))
         cd = self.cd
         cd.compute(Q, V, A, F)
         psi = np.empty((N, nf))
@@ -739,6 +762,10 @@ class NewtonRiccati:
         self._Ax_cache: tuple | None = None
         self._big_models: dict = {}
         self._diagonals: dict = {}
+        # the per-stage loops' row buffers (_Rows): the dynamics' q_i, q_{i+1}, dtau v_i, q_i (+) dtau v_i,
+        # and the configuration terms' q by number of rows
+        self._dyn_rows = (_Rows(N, nq), _Rows(N, nq), _Rows(N, nv), _Rows(N, nq))
+        self._q_rows: dict = {}
         self._no_stage = (np.zeros((0, nv)), np.zeros((0, nf)), np.zeros((0, nv + nf)))
         self._stage_index = np.arange(N + 1, dtype=float)
         self._ws_key, self._ws = None, None  # sqp_step's workspace
@@ -761,6 +788,7 @@ class NewtonRiccati:
         self.t = 0.0
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
+        self._trial_values: tuple | None = None  # (X, A, F, u) of the last line-search evaluation
         self._plan: tuple | None = None  # what the references need once (_reference_plan)
         self._diag_key = None
         self.info: NewtonUpdateInfo | None = None
@@ -839,21 +867,18 @@ class NewtonRiccati:
                 rc.ref[key] = r[N:]
         if varying:
             rc.offs, rc.offsT = offs0.copy(), offsT0.copy()
-            for key, weight, slot, n, terminal in varying:
-                r = rc.ref[key]
-                Wr = weight.apply(r)
-                (rc.offsT if terminal else rc.offs)[:, slot, :n] += Wr
+            for key, W, wd, diag, slot, terminal in varying:
                 if terminal:
-                    rc.constT += 0.5 * float(np.vdot(r, Wr))
+                    rc.constT += reference_offsets(rc.ref[key], W, wd, diag, rc.offsT, slot)
                 else:
-                    rc.const += 0.5 * float(np.vdot(r, Wr))
+                    rc.const += reference_offsets(rc.ref[key], W, wd, diag, rc.offs, slot)
         self._ref_cache = rc
         return rc
 
     def _reference_plan(self, ti):
         """What :meth:`_refs` needs that does not depend on t: the constant references (by term), the
         time-varying reference callables (each evaluated once per t for all its terms), the time-varying
-        fused terms (key, weight, slot in VARS, size, terminal?) and the offsets and constants of the
+        fused terms (key, W, its diagonal, diagonal?, slot in VARS, terminal?) and the offsets and constants of the
         constant fused terms."""
         N = self.N
         const_refs, callables = {}, {}
@@ -876,7 +901,10 @@ class NewtonRiccati:
                 slot = VARS.index(tm.variable)
                 n = self._dims[slot]
                 if tm.time_varying:
-                    varying.append((id(tm), tm.weight, slot, n, terminal))
+                    wd = tm.weight.diag
+                    varying.append((id(tm), np.ascontiguousarray(tm.weight.matrix, dtype=float),
+                                    np.zeros(n) if wd is None else np.ascontiguousarray(wd, dtype=float),
+                                    wd is not None, slot, terminal))
                     continue
                 r = const_refs[id(tm)]
                 Wr = tm.weight.apply(r)
@@ -910,24 +938,21 @@ class NewtonRiccati:
         m = self.model
         d0[:nv] = pin.difference(m, X[0, :nq], qh)
         # integrate and difference of all stages in one call each, on the horizon model of N copies
-        Q0, Q1 = np.ascontiguousarray(X[:N, :nq]), np.ascontiguousarray(X[1:, :nq])
-        dV = dtau * X[:N, nq:]
+        rq0, rq1, rdv, rqn = self._dyn_rows
+        Q0r, Q1r, dVr = rq0.load(X[:N, :nq]), rq1.load(X[1:, :nq]), rdv.rows
+        np.multiply(X[:N, nq:], dtau, out=rdv.buf)
         big = self._big_model(N)
-        qn = pin.integrate(big, Q0.reshape(-1), dV.reshape(-1))
-        d[:, :nv] = pin.difference(big, Q1.reshape(-1), qn).reshape(N, nv)
+        qn = pin.integrate(big, rq0.buf.reshape(-1), rdv.buf.reshape(-1))
+        d[:, :nv] = pin.difference(big, rq1.buf.reshape(-1), qn).reshape(N, nv)
         if not jac:
             return d0, d, None
-        qn = qn.reshape(N, nq)
+        qnr = rqn.load(qn.reshape(N, nq))
         dDiff, dInt, ARG1 = pin.dDifference, pin.dIntegrate, pin.ARG1
-        J0, J1, Jd = [], [], []  # stacked by one np.array each: a third faster than copying row by row
-        for q0, dv, q1, qi in zip(Q0, dV, Q1, qn):
-            a, b = dInt(m, q0, dv)
-            J0.append(a)
-            J1.append(b)
-            Jd.append(dDiff(m, q1, qi, ARG1))
-        J0, J1, Jd = np.array(J0), np.array(J1), np.array(Jd)
+        # stacked by one np.array each ((N, 2, nv, nv): the pairs of dIntegrate), faster than copying row by row
+        J01 = np.array([dInt(m, q0, dv) for q0, dv in zip(Q0r, dVr)])
+        Jd = np.array([dDiff(m, q1, qi, ARG1) for q1, qi in zip(Q1r, qnr)])
         Ax = np.empty((N, 2 * nv, 2 * nv))
-        lie_dynamics_jacobian(Jd, J0, J1, float(dtau), Ax)
+        lie_dynamics_jacobian(Jd, J01, float(dtau), Ax)
         return d0, d, Ax
 
     def _diagonal(self, tm) -> np.ndarray:
@@ -936,6 +961,13 @@ class NewtonRiccati:
         if d is None:
             d = self._diagonals[id(tm)] = np.ascontiguousarray(np.diag(tm.weight.matrix))
         return d
+
+    def _rows(self, Q) -> list:
+        """The rows of Q (K, nq) as a list of views of a buffer kept per K (:class:`_Rows`)."""
+        r = self._q_rows.get(len(Q))
+        if r is None:
+            r = self._q_rows[len(Q)] = _Rows(len(Q), self.nq)
+        return r.load(Q)
 
     def _big_model(self, K: int):
         """The horizon model of K copies (``integrate`` and ``difference`` of K nodes in one call), once per K."""
@@ -1020,7 +1052,7 @@ class NewtonRiccati:
         for tm in terms:
             if tm.mode == "coordinates":  # through the tangent map, compiled
                 tmap = pin.tangentMap
-                R = np.array([tmap(m, qi) for qi in Q])
+                R = np.array([tmap(m, qi) for qi in self._rows(Q)])
                 J += coordinate_terms(Q, np.ascontiguousarray(rc.ref[id(tm)]), tm.weight.matrix, self._diagonal(tm),
                                       tm.weight.diag is not None, R, g, D)
                 continue
@@ -1081,6 +1113,7 @@ class NewtonRiccati:
             dJ += self._lie_change(rc, self._lie_terms_T, X[N:, :nq], Xn[N:, :nq])
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
         pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
+        self._trial_values = (Xn, An, Fn, un)  # u_0 there is (33)'s torque when x_0 = x̂ (update's full step)
         return dJ + pen_new - pen_old, pen_new
 
     def _lie_change(self, rc, terms, Q0, Q1) -> float:
@@ -1319,8 +1352,25 @@ class NewtonRiccati:
         self.n_updates += 1
         self.info = NewtonUpdateInfo(residual_norm=kkt0, iterations=len(self.history), step_size=alpha,
                                      line_search_failed=failed, components=comps0)
-        self.u = self.control(q, v)
+        self.u = self._torque_of_trial(q, v)
+        if self.u is None:
+            self.u = self.control(q, v)
         return self.u
+
+    def _torque_of_trial(self, q, v):
+        """(33) from the last line-search evaluation when it was at the accepted iterate and its node 0 is
+        x̂ (a full step satisfies the linearised initial condition, x_0 ⊕ (x̂ ⊖ x_0) = x̂, to rounding):
+        u_0 = ID(x̂, a_0, f_0) was computed there. Else None."""
+        tv = self._trial_values
+        self._trial_values = None
+        if tv is None or tv[0] is not self.X or tv[1] is not self.A or tv[2] is not self.F:
+            return None
+        x0 = tv[0][0]
+        nq = self.nq
+        tol = 1e-12
+        if not (np.abs(x0[:nq] - q).max() <= tol and np.abs(x0[nq:] - v).max() <= tol):
+            return None
+        return tv[3][0].copy()
 
     def kkt_after_update(self) -> dict:
         """The KKT error's blocks at the solution the last update left (at its t and x̂): the optimality

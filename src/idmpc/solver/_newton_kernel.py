@@ -41,6 +41,7 @@ from ._newton_assembly import pack_torque_jacobian
 #: numba fastmath flags of the step (no "nnan"/"ninf": a NaN must reach the caller's checks)
 _FM = {"reassoc", "contract", "nsz", "arcp"}
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
+_PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest entry
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
 
 
@@ -76,6 +77,8 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
         e((nr, nw)),  # Uc: the compacted [U_N, L^{-1}] of the backward pass
         e(nw, i64),  # pos: position of w_j in basic (>= 0) or -1 - its position in nonb
         e(max(nr, 1)),  # rscale: the rows' scales of the rank test
+        e(nw, i64),  # cnt: the columns' nonzero counts in C_w (the pivots' preference)
+        e(nw),  # cmax: the columns' largest entries in C_w (the pivots' scaling)
         e((nu, nr)),  # Jb: Ju's basic w columns on the weighted rows
         e((nu, nx + 1)),  # Gk = Jb KB
         e((nu, ns)),  # Gz = Jb ZB
@@ -150,12 +153,17 @@ def _lower_solve(L, B, n, m):  # pragma: no cover - compiled
 
 
 @njit(cache=True, fastmath=_FM)
-def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale):  # pragma: no cover - compiled
+def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt, cmax):  # pragma: no cover
     """Stage i's constraint C_w w + C_x x + c = 0: Gauss-Jordan elimination of [C_w, I] with column pivoting.
 
-    Row k's pivot is its largest entry (partial pivoting of C_wᵀ: the columns already chosen are zero
-    in it), so that |U[k, j]| <= |U[k, k]| in C_w[:, perm] = L [U_B, U_N]; the forward pass leaves
-    [U, L^{-1}] (only the lower L^{-1} is touched). The backward pass on the compacted [U_N, L^{-1}]
+    Row k's pivot: with the columns scaled by their largest entries in C_w (``cmax``), among its entries
+    of at least _PIVOT_TAU times its largest (threshold pivoting of the equilibrated C_wᵀ: the columns
+    already chosen are zero in it), the one whose column has the fewest nonzeros in C_w (``cnt``), the
+    largest of those on a tie; so |U[k, j]| / cmax_j <= |U[k, k]| / (_PIVOT_TAU cmax_k) in C_w[:, perm] =
+    L [U_B, U_N]. The preference keeps the elimination sparse: a floating base's passive rows take a
+    contact force (whose columns only they fill), the contact rows a joint of their own leg, and the
+    eliminations skip the rows with a zero in the pivot's column (on a dense C_w of balanced columns it
+    is partial pivoting). The forward pass leaves [U, L^{-1}] (only the lower L^{-1} is touched). The backward pass on the compacted [U_N, L^{-1}]
     leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]: ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and
     KB = -Binv [C_x, c] (BLAS). On the rows (basic; nonb), w = [KB (x, 1) + ZB s; s]. A pivot below
     _RANK_RTOL times its row's scale (its largest entry, or the largest entry eliminated from it,
@@ -179,14 +187,34 @@ def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale
         Cr[r, nx] = -c[i, r]
     for j in range(nw):
         pos[j] = -1
+        n = 0
+        cj = 0.0
+        for r in range(nr):
+            a = abs(Cw[i, r, j])
+            if a != 0.0:
+                n += 1
+            if a > cj:
+                cj = a
+        cnt[j] = n
+        cmax[j] = 1.0 / cj if cj > 0.0 else 0.0  # (its inverse)
     for k in range(nr):
-        jm = 0
-        am = abs(Aw[k, 0])
-        for j in range(1, nw):
+        am = 0.0
+        sm = 0.0
+        for j in range(nw):
             a = abs(Aw[k, j])
-            if a > am:
+            if a > am:  # (a NaN entry is never a pivot: it propagates to the caller's checks)
                 am = a
-                jm = j
+            a *= cmax[j]
+            if a > sm:
+                sm = a
+        jm = 0
+        bm = -1.0
+        cm = nr + 1
+        lim = _PIVOT_TAU * sm
+        for j in range(nw):
+            a = abs(Aw[k, j]) * cmax[j]
+            if a >= lim and a > 0.0 and (cnt[j] < cm or (cnt[j] == cm and a > bm)):
+                jm, bm, cm = j, a, cnt[j]
         if not am > _RANK_RTOL * rscale[k]:  # also a zero row, and NaN
             raise np.linalg.LinAlgError("C_w of stage " + str(i) + " is rank deficient (its constraint row "
                                         + str(k) + " depends on the rows before it)")
@@ -305,7 +333,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx
     * P is not symmetrised (the reference averages it with its transpose; here it stays symmetric to
       rounding, and nothing relies on its symmetry).
     """
-    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, Jb, Gk, Gz, X1, X2, Y1, Y1w,
+    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2, Y1, Y1w,
      Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
     N, nr, nw = Cw.shape
     nx = Ax.shape[1]
@@ -353,7 +381,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx
     for i in range(N - 1, -1, -1):
         # ---- null space of C_w
         if nr > 0:
-            _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale)
+            _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt, cmax)
         else:
             for j in range(nw):
                 nonb[i, j] = j

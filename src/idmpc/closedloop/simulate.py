@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import time as _time
 
@@ -58,6 +59,14 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
         bar = tqdm(total=n, unit="upd", desc=f"closed loop ({plant.name})", mininterval=0.5, leave=False)
     passive = robot.passive_dofs
     clock = _time.perf_counter
+    # what exists now (models, Datas, the controller's buffers) lives through the run: moved out of the
+    # cyclic garbage collector's generations, so that its collections during the loop only look at
+    # what the loop allocates (a full collection over a process with Pinocchio, MuJoCo and numba
+    # loaded otherwise lands on some updates); undone at the end. Not nested: an outer freeze stands.
+    frozen = gc.get_freeze_count() == 0
+    if frozen:
+        gc.collect()
+        gc.freeze()
     try:
         for k in range(n):
             t = t0 + k * sampling_period
@@ -94,6 +103,8 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
         run = rec.to_log(meta)
         raise ClosedLoopError(str(e), run, e) from e
     finally:
+        if frozen:
+            gc.unfreeze()
         if bar is not None:
             bar.close()
     return rec.to_log(meta)

@@ -178,19 +178,20 @@ def lie_dynamics_jacobian(Jd, J01, dt, Ax):  # pragma: no cover - compiled
     """Ax = [[Jd J0, dt Jd J1], [0, I]] (the Jacobian of (31)-(32) in x_i on a Lie group; J01[i] = (J0, J1)
     of Pinocchio's dIntegrate)."""
     N, nv = J01.shape[0], J01.shape[2]
-    J0, J1 = J01[:, 0], J01[:, 1]
     for i in range(N):
+        A = Ax[i]
         for r in range(2 * nv):
             for j in range(2 * nv):
-                Ax[i, r, j] = 0.0
+                A[r, j] = 0.0
         for r in range(nv):
-            Ax[i, nv + r, nv + r] = 1.0
+            A[nv + r, nv + r] = 1.0
             for k in range(nv):
                 dk = Jd[i, r, k]
                 if dk != 0.0:
+                    ek = dt * dk
                     for j in range(nv):
-                        Ax[i, r, j] += dk * J0[i, k, j]
-                        Ax[i, r, nv + j] += dt * dk * J1[i, k, j]
+                        A[r, j] += dk * J01[i, 0, k, j]
+                        A[r, nv + j] += ek * J01[i, 1, k, j]
 
 
 @njit(cache=True)

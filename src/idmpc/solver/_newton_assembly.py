@@ -291,6 +291,9 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
     smax = sup.shape[1]
     Jp = np.empty((smax, 3))
     fJ = np.empty((smax, 3))
+    p = np.empty(3)  # one contact's world point and its body's world spatial velocity and acceleration
+    ov = np.empty(6)
+    oa = np.empty(6)
     for i in range(N):
         t_ = numba.carray(_f64_ptr(addr[i, 0]), (nv,))
         dq = numba.carray(_f64_ptr(addr[i, 1]), (nv * nv,))
@@ -324,11 +327,11 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
             o = 12 * j
             # the contact point in the world; the body's world spatial velocity and acceleration
             pl = p_loc[c]
-            p = np.empty(3)
             for r in range(3):
                 p[r] = oM[o + 9 + r] + oM[o + r] * pl[0] + oM[o + 3 + r] * pl[1] + oM[o + 6 + r] * pl[2]
-            ov = np.zeros(6)
-            oa = np.zeros(6)
+            for r in range(6):
+                ov[r] = 0.0
+                oa[r] = 0.0
             ns = nsup[c]
             for s in range(ns):
                 k = sup[c, s]

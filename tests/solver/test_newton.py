@@ -345,15 +345,25 @@ def test_line_search_values_equal_the_derivative_stack(rng):
 def test_update_torque_is_inverse_dynamics_at_the_measured_state(case, rng):
     """(33): the torque update() returns is ID(x̂, a_0, f_0) of the iterate it keeps, whether it comes from
     the line search's evaluation at the accepted full step (node 0 = x̂) or from its own evaluation."""
+    pin.seed(7)
     s, X, A, F, q, v, t = _iterate_of(case, rng, N=4)
     s.init(t, q, v)
-    for k in range(1, 4):
+    reused = []
+    trial_torque = s._torque_of_trial
+
+    def spy(q_, v_):
+        u_ = trial_torque(q_, v_)
+        reused.append(u_ is not None)
+        return u_
+    s._torque_of_trial = spy
+    for k in range(1, 6):
         tk = t + 0.002 * k
         qk = q if case == "arm" else pin.integrate(s.model, q, 0.01 * k * np.ones(s.nv))
         u = s.update(tk, qk, v)
         ref = s.stages.control(np.asarray(qk, dtype=float), v, s.A[0], s.F[0] if s.nf else None)
         np.testing.assert_allclose(u, ref, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(ref).max()))
-        assert s.info.step_size == 1.0
+        assert reused[-1] == (s.info.step_size == 1.0)  # a full step reuses the evaluation, a shorter one not
+    assert any(reused)
 
 
 def test_agrees_with_cgmres_on_anymal_standing():

@@ -1096,9 +1096,9 @@ class NewtonRiccati:
         """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints) at the linearisation point."""
         return penalty(rho[0], b.d0, rho[1], b.d, rho[2], b.c, self._all_rows, self._no_psi)
 
-    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old) -> tuple[float, float]:
+    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old, alpha) -> tuple[float, float]:
         """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint);
-        pen_old: the penalty at the linearisation point."""
+        pen_old: the penalty at the linearisation point; (Xn, An, Fn): the trial point at step size alpha."""
         N, nq = self.N, self.nq
         rc = self._refs(b.t)
         dtau = rc.dtau
@@ -1113,7 +1113,7 @@ class NewtonRiccati:
             dJ += self._lie_change(rc, self._lie_terms_T, X[N:, :nq], Xn[N:, :nq])
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
         pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
-        self._trial_values = (Xn, An, Fn, un)  # u_0 there is (33)'s torque when x_0 = x̂ (update's full step)
+        self._trial_values = (Xn, An, Fn, un, alpha)  # u_0 there is (33)'s torque after a full step
         return dJ + pen_new - pen_old, pen_new
 
     def _lie_change(self, rc, terms, Q0, Q1) -> float:
@@ -1150,13 +1150,13 @@ class NewtonRiccati:
             # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an
             # O(1) cost): the merit cannot judge the step, take it whole (as Ipopt's tiny-step rule)
             Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, 1.0)
-            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
+            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, 1.0)
             return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
                                                     rho_increased=grew)
         if D < 0.0 and math.isfinite(D):
             for _ in range(s.max_backtracks):
                 Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, alpha)
-                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen)
+                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, alpha)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
                     return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,
                                                             rho_increased=grew)
@@ -1358,17 +1358,13 @@ class NewtonRiccati:
         return self.u
 
     def _torque_of_trial(self, q, v):
-        """(33) from the last line-search evaluation when it was at the accepted iterate and its node 0 is
-        x̂ (a full step satisfies the linearised initial condition, x_0 ⊕ (x̂ ⊖ x_0) = x̂, to rounding):
-        u_0 = ID(x̂, a_0, f_0) was computed there. Else None."""
+        """(33) from the last line-search evaluation when it was the accepted iterate at a full step: the
+        step satisfies the linearised initial condition, dx_0 = x̂ ⊖ x_0, so that its node 0 is
+        x_0 ⊕ (x̂ ⊖ x_0) = x̂ to rounding and u_0 = ID(x̂, a_0, f_0) was computed there (checked by
+        tests/solver/test_newton.py). Else None."""
         tv = self._trial_values
         self._trial_values = None
-        if tv is None or tv[0] is not self.X or tv[1] is not self.A or tv[2] is not self.F:
-            return None
-        x0 = tv[0][0]
-        nq = self.nq
-        tol = 1e-12
-        if not (np.abs(x0[:nq] - q).max() <= tol and np.abs(x0[nq:] - v).max() <= tol):
+        if tv is None or tv[4] != 1.0 or tv[0] is not self.X or tv[1] is not self.A or tv[2] is not self.F:
             return None
         return tv[3][0].copy()
 

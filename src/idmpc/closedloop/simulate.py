@@ -39,6 +39,11 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
 
     If the controller diverges, raises :class:`ClosedLoopError` carrying the
     log of the run so far (``error.log``): nothing computed is lost.
+
+    During the loop the objects that existed before it are frozen out of Python's
+    cyclic garbage collector (``gc.freeze``, undone at the end), so that its
+    collections only scan what the loop allocates; a real-time loop of your own
+    benefits from the same (``gc.collect(); gc.freeze()`` after the set-up).
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be positive, got {duration}")

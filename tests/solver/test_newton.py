@@ -346,7 +346,7 @@ def test_update_torque_is_inverse_dynamics_at_the_measured_state(case, rng):
     """(33): the torque update() returns is ID(x̂, a_0, f_0) of the iterate it keeps, whether it comes from
     the line search's evaluation at the accepted full step (node 0 = x̂) or from its own evaluation."""
     pin.seed(7)
-    s, X, A, F, q, v, t = _iterate_of(case, rng, N=4)
+    s, _X, _A, _F, q, v, t = _iterate_of(case, rng, N=4)
     s.init(t, q, v)
     reused = []
     trial_torque = s._torque_of_trial

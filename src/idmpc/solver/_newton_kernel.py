@@ -193,7 +193,7 @@ def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale
             a = abs(Cw[i, r, j])
             if a != 0.0:
                 n += 1
-            if a > cj:
+            if a > cj:  # noqa: PLR1730 - comparisons, not max(): a NaN entry is skipped, never a pivot
                 cj = a
         cnt[j] = n
         cmax[j] = 1.0 / cj if cj > 0.0 else 0.0  # (its inverse)
@@ -202,10 +202,10 @@ def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale
         sm = 0.0
         for j in range(nw):
             a = abs(Aw[k, j])
-            if a > am:  # (a NaN entry is never a pivot: it propagates to the caller's checks)
+            if a > am:  # noqa: PLR1730 - a NaN entry is never a pivot: it propagates to the caller's checks
                 am = a
             a *= cmax[j]
-            if a > sm:
+            if a > sm:  # noqa: PLR1730 - as above
                 sm = a
         jm = 0
         bm = -1.0

@@ -5,6 +5,8 @@ the problems are random but well posed (positive weights, full-rank C_w with nr 
 of the 4-link arm and of a floating base in contact.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -41,9 +43,11 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     Ax[:, :nv, nv:] = dtau * np.eye(nv) + 0.001 * rng.standard_normal((N, nv, nv))
     Ax[:, nv:, nv:] = np.eye(nv)
     Cw = rng.standard_normal((N, nr, nw))
+    g, HT, gT = rng.standard_normal((N, nz)), _spd(rng, nx), rng.standard_normal(nx)
+    Cx = rng.standard_normal((N, nr, nx))
     return KKTBlocks(
-        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=rng.standard_normal((N, nz)), HT=_spd(rng, nx),
-        gT=rng.standard_normal(nx), Ax=Ax, Cx=rng.standard_normal((N, nr, nx)), Cw=Cw, c=rng.standard_normal((N, nr)),
+        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=g, HT=HT, gT=gT, Ax=Ax,
+        Jc=np.concatenate([Cx, Cw], axis=2), u_con=np.zeros(0, dtype=np.int64), c=rng.standard_normal((N, nr)),
         d0=0.1 * rng.standard_normal(nx), d=0.1 * rng.standard_normal((N, nx)), Ju=rng.standard_normal((N, nv, nz)),
         u=np.zeros((N, nv)), cost=0.0)
 
@@ -57,7 +61,7 @@ def _reference(b):
     return {"dX": st.dX, "dW": st.dW, "lam": st.lam, "nu": st.nu, "E": E, "sq": np.sum(E * E)}
 
 
-def _fast(b, ws=None, u_con=()):
+def _fast(b, ws=None):
     N, nv = b.u.shape
     nx, nw, nr = 2 * nv, b.Cw.shape[2], b.Cw.shape[1]
     if ws is None:
@@ -66,8 +70,7 @@ def _fast(b, ws=None, u_con=()):
     diag_w, diag_u = bool(np.array_equal(b.Dww, np.diag(dww))), bool(np.array_equal(b.Wu, np.diag(wu)))
     out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
-    u_con = np.asarray(u_con, dtype=np.int64)
-    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, u_con, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c,
+    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Ax, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
     return out, (diag_w, diag_u)
 
@@ -115,7 +118,7 @@ def test_sqp_step_equals_the_numpy_reference(case):
 def test_rank_deficient_constraint_raises(how):
     rng = np.random.default_rng(1)
     b = _blocks(rng, 4, 9, 6, 12)
-    C = b.Cw[2]
+    C = b.Jc[2, :, 18:]  # C_w of stage 2 (nx = 18)
     if how == "duplicate row":
         C[5] = C[1]
     elif how == "zero row":
@@ -142,11 +145,10 @@ def test_weighted_constraint_rows_of_ju_are_left_out_exactly(diag):
     rng = np.random.default_rng(11)
     N, nv, nf, nr, n_p = 4, 9, 6, 12, 6
     b = _blocks(rng, N, nv, nf, nr, diag=diag)
-    nx = 2 * nv
     b.u[:] = rng.standard_normal(b.u.shape)
-    b.Cx[:, :n_p] = b.Ju[:, :n_p, :nx]
-    b.Cw[:, :n_p] = b.Ju[:, :n_p, nx:]
+    b = replace(b, u_con=np.arange(n_p), Jc=np.ascontiguousarray(b.Jc[:, n_p:]))
     b.c[:, :n_p] = b.u[:, :n_p]
+    np.testing.assert_array_equal(b.C[:, :n_p], b.Ju[:, :n_p])
     assert np.all(np.diag(b.Wu)[:n_p] > 0)
-    out, _ = _fast(b, u_con=np.arange(n_p))
+    out, _ = _fast(b)
     _assert_equal(out, _reference(b))

@@ -152,25 +152,16 @@ def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, W, w, flags, offs, nq):  # prag
 
 
 @njit(cache=True)
-def stage_constraints(Ju, Jpsi, u, psi, passive, nx, Cx, Cw, c):  # pragma: no cover - compiled
-    """[S̄ᵀ u_i; Psi_i] and their Jacobians split in x (first nx columns of z) and w."""
-    N, nz = Ju.shape[0], Ju.shape[2]
+def stage_constraints(u, psi, passive, c):  # pragma: no cover - compiled
+    """c_i = [S̄ᵀ u_i; Psi_i] (their Jacobians are Ju's passive rows and Jpsi, read in place by the step)."""
+    N = u.shape[0]
     npas = passive.shape[0]
     nf = psi.shape[1]
     for i in range(N):
         for r in range(npas):
-            p = passive[r]
-            c[i, r] = u[i, p]
-            for j in range(nx):
-                Cx[i, r, j] = Ju[i, p, j]
-            for j in range(nx, nz):
-                Cw[i, r, j - nx] = Ju[i, p, j]
+            c[i, r] = u[i, passive[r]]
         for r in range(nf):
             c[i, npas + r] = psi[i, r]
-            for j in range(nx):
-                Cx[i, npas + r, j] = Jpsi[i, r, j]
-            for j in range(nx, nz):
-                Cw[i, npas + r, j - nx] = Jpsi[i, r, j]
 
 
 @njit(cache=True)

@@ -152,9 +152,20 @@ def _lower_solve(L, B, n, m):  # pragma: no cover - compiled
             B[r, j] *= inv
 
 
+@njit(cache=True, inline="always")
+def _constraint_row(Ju, u_con, Jc, i, r):  # pragma: no cover - compiled
+    """Row r of stage i's constraint Jacobian [C_x, C_w]: Ju's row u_con[r], else Jc's row r - len(u_con)."""
+    n_u = u_con.shape[0]
+    return Ju[i, u_con[r]] if r < n_u else Jc[i, r - n_u]
+
+
 @njit(cache=True, fastmath=_FM)
-def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt, cmax):  # pragma: no cover
+def _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt,
+                cmax):  # pragma: no cover - compiled
     """Stage i's constraint C_w w + C_x x + c = 0: Gauss-Jordan elimination of [C_w, I] with column pivoting.
+
+    The rows of [C_x, C_w] are Ju's rows u_con (the passive torques) and Jc's (the contacts' Psi):
+    :func:`_constraint_row`.
 
     Row k's pivot: with the columns scaled by their largest entries in C_w (``cmax``), among its entries
     of at least _PIVOT_TAU times its largest (threshold pivoting of the equilibrated C_wᵀ: the columns
@@ -163,19 +174,20 @@ def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale
     L [U_B, U_N]. The preference keeps the elimination sparse: a floating base's passive rows take a
     contact force (whose columns only they fill), the contact rows a joint of their own leg, and the
     eliminations skip the rows with a zero in the pivot's column (on a dense C_w of balanced columns it
-    is partial pivoting). The forward pass leaves [U, L^{-1}] (only the lower L^{-1} is touched). The backward pass on the compacted [U_N, L^{-1}]
-    leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]: ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and
+    is partial pivoting). The forward pass leaves [U, L^{-1}] (only the lower L^{-1} is touched). The
+    backward pass on the compacted [U_N, L^{-1}] leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]: ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and
     KB = -Binv [C_x, c] (BLAS). On the rows (basic; nonb), w = [KB (x, 1) + ZB s; s]. A pivot below
     _RANK_RTOL times its row's scale (its largest entry, or the largest entry eliminated from it,
     whichever is larger) is a rank deficiency.
     """
-    nr, nw = Cw.shape[1], Cw.shape[2]
-    nx = Cx.shape[2]
+    nr = c.shape[1]
+    nw = Ju.shape[2] - nx
     ns = nw - nr
     for r in range(nr):
+        row = _constraint_row(Ju, u_con, Jc, i, r)
         s = 0.0
         for j in range(nw):
-            a = Cw[i, r, j]
+            a = row[nx + j]
             Aw[r, j] = a
             s = max(s, abs(a))
         for j in range(nr):
@@ -183,14 +195,14 @@ def _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale
         Aw[r, nw + r] = 1.0
         rscale[r] = s
         for j in range(nx):
-            Cr[r, j] = -Cx[i, r, j]
+            Cr[r, j] = -row[j]
         Cr[r, nx] = -c[i, r]
     for j in range(nw):
         pos[j] = -1
         n = 0
         cj = 0.0
         for r in range(nr):
-            a = abs(Cw[i, r, j])
+            a = abs(Aw[r, j])
             if a != 0.0:
                 n += 1
             if a > cj:  # noqa: PLR1730 - comparisons, not max(): a NaN entry is skipped, never a pivot
@@ -302,18 +314,18 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 
 @njit(cache=True, fastmath=_FM)
-def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx, Cw, c, d0, d, dt, nv,
+def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
     The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``u_con``: the rows of Ju that
-    are also rows of the constraint (the passive torques S̄ᵀ u: C_x, C_w and c hold them), whose rows
-    of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed Hessian and
-    gradient and are left out of the factor rows (they still enter the multipliers); ``Ju`` (N, nu, nx + nw),
-    C_w (N, nr, nw), C_x (N, nr, nx), c (N, nr) the stage constraints, ``ws`` = :func:`sqp_workspace`
-    (N, nx, nw, nr, nu), allocated once. Raises ``np.linalg.LinAlgError`` if a stage's C_w is
+    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The stage
+    constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
+    passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi):
+    Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed
+    Hessian and gradient and are left out of the factor rows (they still enter the multipliers).
+    ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. Raises ``np.linalg.LinAlgError`` if a stage's C_w is
     (numerically) rank deficient or a condensed Hessian Q_ss is not positive definite.
 
     * Null space (:func:`_null_space`): Gauss-Jordan elimination of [C_w, I] with column pivoting
@@ -335,8 +347,9 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2, Y1, Y1w,
      Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
-    N, nr, nw = Cw.shape
+    N, nr = c.shape
     nx = Ax.shape[1]
+    nw = Ju.shape[2] - nx
     nuj = Ju.shape[1]
     ns = nw - nr
     # the rows of Ju that carry a weight (a zero row of Wu contributes nothing to Gᵀ Wu G)
@@ -381,7 +394,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx
     for i in range(N - 1, -1, -1):
         # ---- null space of C_w
         if nr > 0:
-            _null_space(i, Cw, Cx, c, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt, cmax)
+            _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt, cmax)
         else:
             for j in range(nw):
                 nonb[i, j] = j
@@ -403,8 +416,9 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, g, HT, gT, Ax, Cx
             lk2[a] = dt * g[i, a]
         for m in range(nr):
             cm = -dt * mu[m]
+            row = _constraint_row(Ju, u_con, Jc, i, m)
             for a in range(nx):
-                lk2[a] += cm * Cx[i, m, a]
+                lk2[a] += cm * row[a]
         for r in range(nx):
             lr = lk[r]
             if lr != 0.0:

@@ -240,8 +240,9 @@ class KKTBlocks:
 
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
     stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (formed only on request, :attr:`H`); ``HT``, ``gT``: those of phi in x_N. ``Cx``, ``Cw``,
-    ``c``: the stage constraints [S̄ᵀ u_i; Psi_i] and their Jacobians in x and
+    (formed only on request, :attr:`H`); ``HT``, ``gT``: those of phi in x_N. ``c``: the stage
+    constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows ``u_con`` of ``Ju`` (the
+    passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw` split them in x and
     w = (a, f). ``Ax``: the dynamics' Jacobian in x_i (the a-columns are dtau on
     the v rows: B = dtau B̃). ``d0 = x̂ ⊖ x_0`` and ``d[i]``, with
     dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
@@ -259,14 +260,29 @@ class KKTBlocks:
     HT: np.ndarray  # (nx, nx)
     gT: np.ndarray  # (nx,)
     Ax: np.ndarray  # (N, nx, nx)
-    Cx: np.ndarray  # (N, nr, nx)
-    Cw: np.ndarray  # (N, nr, nw)
+    Jc: np.ndarray  # (N, nr - len(u_con), nz)
+    u_con: np.ndarray  # (n_P,) int64: the rows of Ju in the constraint, before Jc's
     c: np.ndarray  # (N, nr)
     d0: np.ndarray  # (nx,)
     d: np.ndarray  # (N, nx)
     Ju: np.ndarray  # (N, nv, nz)
     u: np.ndarray  # (N, nv)
     cost: float
+
+    @property
+    def C(self) -> np.ndarray:
+        """(N, nr, nz): the stage constraints' Jacobian [C_x, C_w] (formed on request)."""
+        return np.concatenate([self.Ju[:, self.u_con], self.Jc], axis=1)
+
+    @property
+    def Cx(self) -> np.ndarray:
+        """(N, nr, nx)."""
+        return self.C[:, :, :self.Ax.shape[1]]
+
+    @property
+    def Cw(self) -> np.ndarray:
+        """(N, nr, nw)."""
+        return self.C[:, :, self.Ax.shape[1]:]
 
     @property
     def H(self) -> np.ndarray:
@@ -1079,12 +1095,11 @@ class NewtonRiccati:
         if self._lie_terms_T:
             HT = HT.copy()
             J += self._configuration_terms(self._lie_terms_T, X[N:, :nq], rc, gT[None], HT[None])
-        nr = self.nr
-        Cx, Cw, c = np.empty((N, nr, nx)), np.empty((N, nr, self.nw)), np.empty((N, nr))
-        stage_constraints(Ju, Jpsi, u, psi, self._passive_idx, nx, Cx, Cw, c)
+        c = np.empty((N, self.nr))
+        stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
-        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Cx=Cx,
-                         Cw=Cw, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Jc=Jpsi,
+                         u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
@@ -1215,7 +1230,7 @@ class NewtonRiccati:
         into a workspace allocated once.
         """
         N, nv, nw, nx = self.N, self.nv, self.nw, self.nx
-        nr = b.Cw.shape[1]
+        nr = b.c.shape[1]
         if self._ws_key != (N, nr):
             self._ws = sqp_workspace(N, nx, nw, nr, b.Ju.shape[1])
             self._ws_key = (N, nr)
@@ -1231,7 +1246,7 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, self._passive_idx, b.Ju, b.g, b.HT, b.gT, b.Ax, b.Cx, b.Cw, b.c, b.d0,
+        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Ax, b.c, b.d0,
                       b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),

@@ -742,17 +742,6 @@ def sixvector_base(items, nJ: int, what: str, writeable: bool = False) -> int:
     return base
 
 
-def se3_base(placements, nJ: int, what: str = "oMi") -> int:
-    """The address of nJ Pinocchio SE3 (``data.oMi``) stored as one contiguous array of [R (column-major) | t]
-    (12 float64 each), else :class:`_LayoutError` naming ``what``."""
-    rot = [placements[j].rotation for j in range(nJ)]
-    base = rot[0].ctypes.data
-    if (rot[0].strides != (8, 24) or placements[0].translation.ctypes.data - base != 72
-            or any(rot[j].ctypes.data - base != 96 * j for j in range(nJ))):
-        raise _LayoutError(f"{what} is not a contiguous array of [R | t]")
-    return base
-
-
 def _address_table(model, datas, fexts, nv):
     """(N, 10) addresses of each stage's buffers, checked, and whether dtau_dq, dtau_dv are row-major.
 
@@ -784,7 +773,12 @@ def _address_table(model, datas, fexts, nv):
         for k, a in enumerate(arrs):
             addr[i, k] = a.ctypes.data
         # oMi: SE3 objects stored contiguously, rotation column-major then translation (12 float64)
-        addr[i, _OMI] = se3_base(d.oMi, nJ)
+        rot = [d.oMi[j].rotation for j in range(nJ)]
+        base = rot[0].ctypes.data
+        if (rot[0].strides != (8, 24) or d.oMi[0].translation.ctypes.data - base != 72
+                or any(rot[j].ctypes.data - base != 96 * j for j in range(nJ))):
+            raise _LayoutError("oMi is not a contiguous array of [R | t]")
+        addr[i, _OMI] = base
         addr[i, _FEXT] = sixvector_base(fx, nJ, "fext", writeable=True)
     _check_aliasing(model, datas[0], fexts[0], addr[0], nv)
     return addr, bool(dq_rows)

@@ -107,7 +107,6 @@ from ..formulation._id_kernels import (
     _address_table,
     _joint_forces,
     _LayoutError,
-    se3_base,
     sixvector_base,
     stage_datas,
 )
@@ -551,70 +550,28 @@ class _ContactLinearization:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
         # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
         self._q, self._v, self._a = _Rows(N, m.nq), _Rows(N, robot.nv), _Rows(N, robot.nv)
+        self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self.datas], dtype=np.int64)
+        self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self.datas], dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
-        self._values_chunks(m, N, robot.nv)
-
-    def _values_chunks(self, m, N: int, nv: int) -> None:
-        """The values' Pinocchio calls on horizon models: balanced chunks of at most _VALUES_MODEL_SIZE // nv
-        stages, each its own model of k copies (the model itself for k = 1), Data and fext vector, so that
-        one ``forwardKinematics`` and one ``rnea`` evaluate k stages; and the kernels' address table of
-        every stage in them (copy c of a chunk: its joints j at c (nJ - 1) + j, its tau at c nv)."""
-        nJ = m.njoints
-        K = max(1, min(N, _VALUES_MODEL_SIZE // nv))
-        n_chunks = math.ceil(N / K)
-        sizes = [N // n_chunks + (1 if c < N % n_chunks else 0) for c in range(n_chunks)]
-        models: dict = {}
-        self.vchunks = []
-        self.vaddr_tab = np.zeros((N, 10), dtype=np.int64)
-        self.vaddr = np.zeros(N, dtype=np.int64)  # the joints' local velocities and accelerations with
-        self.aaddr = np.zeros(N, dtype=np.int64)  # gravity (a_gf), as RNEA leaves them
-        s0 = 0
-        for k in sizes:
-            big = models.get(k)
-            if big is None:
-                big = models[k] = m if k == 1 else horizon_model(m, k)
-            bd = big.createData()
-            bfx = pin.StdVec_Force()
-            for _ in range(big.njoints):
-                bfx.append(pin.Force.Zero())
-            nB = big.njoints
-            oM, fx = se3_base(bd.oMi, nB, "the values' oMi"), sixvector_base(bfx, nB, "fext", writeable=True)
-            vb, ab = sixvector_base(bd.v, nB, "data.v"), sixvector_base(bd.a_gf, nB, "data.a_gf")
-            pin.rnea(big, bd, pin.neutral(big), np.zeros(big.nv), np.zeros(big.nv), bfx)
-            tb = bd.tau.ctypes.data
-            pin.rnea(big, bd, pin.neutral(big), np.zeros(big.nv), np.zeros(big.nv), bfx)
-            if bd.tau.strides != (8,) or bd.tau.ctypes.data != tb:  # (the values are checked by _agrees)
-                raise _LayoutError("data.tau of the values' horizon model moves")
-            for c in range(k):
-                i, off = s0 + c, c * (nJ - 1)
-                self.vaddr_tab[i, 0] = tb + 8 * nv * c
-                self.vaddr_tab[i, 8] = oM + 96 * off
-                self.vaddr_tab[i, 9] = fx + 48 * off
-                self.vaddr[i] = vb + 48 * off
-                self.aaddr[i] = ab + 48 * off
-            # the stages' rows of the row buffers, flat: the horizon model's q, v, a
-            flat = tuple(r.buf[s0:s0 + k].reshape(-1) for r in (self._q, self._v, self._a))
-            self.vchunks.append((big, bd, bfx, *flat))
-            s0 += k
 
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per chunk of stages
-        (:meth:`_values_chunks`) one ``forwardKinematics(q)`` (the placements) and one ``rnea`` with fext
-        on its horizon model, whose joint velocities and accelerations give Psi."""
+        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per stage
+        ``forwardKinematics(q)`` (the placements) and ``rnea`` with fext, whose joint velocities and
+        accelerations give Psi."""
         m, N = self.model, self.N
         fk, rnea = pin.forwardKinematics, pin.rnea
-        self._q.load(Q), self._v.load(V), self._a.load(A)
-        chunks, tab = self.vchunks, self.vaddr_tab
-        for big, bd, _, qf, _, _ in chunks:
-            fk(big, bd, qf)
-        _joint_forces(F, tab, m.njoints, self.cj, self.ci, self.cf, 0)
-        for big, bd, bfx, qf, vf, af in chunks:
-            rnea(big, bd, qf, vf, af, bfx)
+        datas, fexts = self.datas, self.fexts
+        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
+        for d, q in zip(datas, Q):
+            fk(m, d, q)
+        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
+        for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
+            rnea(m, d, q, v, a, fx)
         psi = np.empty((N, self.nf))
-        contact_values(tab, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, self.grav, F, p_ref,
+        contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, self.grav, F, p_ref,
                        float(k_v), float(k_q), psi)
         u = np.empty((N, self.nv))
-        gather_vectors(tab, 0, u)  # the stages' tau (address table column 0)
+        gather_vectors(self.addr, 0, u)  # each Data's tau (address table column 0)
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
@@ -1508,17 +1465,15 @@ class NewtonRiccati:
         """Median time (s) per stage of the Pinocchio calls of one line-search trial at (q, v, a, f).
 
         Not part of issue 6's floor (:meth:`stage_call_time`); reported beside it, because
-        every iteration evaluates at least one trial point: the share of one stage of the values'
-        calls on the horizon model of their first chunk (with contacts ``forwardKinematics(q)`` and
-        ``rnea`` with fext, :meth:`_ContactLinearization.values`; else ``rnea``); on a Lie group one
-        N-th of the retraction's ``integrate`` and of the defects' ``integrate`` and ``difference`` on
-        the horizon model.
+        every iteration evaluates at least one trial point: with contacts
+        ``forwardKinematics(q)`` and ``rnea`` with fext, else the share of one stage of ``rnea`` on
+        the horizon model of the values' chunk; on a Lie group one N-th of the retraction's
+        ``integrate`` and of the defects' ``integrate`` and ``difference`` on the horizon model.
         """
+        m, d = self.model, self.robot.create_data()
         q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
         N = self.N
-        lin = self.stages.lin if self.nf else None
-        if self.nf and lin is None:  # the numpy stack's path: per stage
-            m, d = self.model, self.robot.create_data()
+        if self.nf:
             fext = self._timing_fext(f)
 
             def stage():
@@ -1526,20 +1481,6 @@ class NewtonRiccati:
                 pin.rnea(m, d, q, v, a, fext)
 
             t = median_call_time(stage, repeats)
-        elif self.nf:
-            big = lin.vchunks[0][0]
-            K, nJ = big.nq // self.nq, self.model.njoints
-            bd = big.createData()
-            one, bfx = self._timing_fext(f), pin.StdVec_Force()
-            for j in range(big.njoints):  # copy c's joint j is c (nJ - 1) + j
-                bfx.append(one[(j - 1) % (nJ - 1) + 1] if j else one[0])
-            Qb, Vb, Ab = np.tile(q, K), np.tile(v, K), np.tile(a, K)
-
-            def chunk():
-                pin.forwardKinematics(big, bd, Qb)
-                pin.rnea(big, bd, Qb, Vb, Ab, bfx)
-
-            t = median_call_time(chunk, repeats) / K
         else:
             st = self.stages
             K = st._K

@@ -351,8 +351,8 @@ def test_update_torque_is_inverse_dynamics_at_the_measured_state(case, rng):
     reused = []
     trial_torque = s._torque_of_trial
 
-    def spy(q_, v_):
-        u_ = trial_torque(q_, v_)
+    def spy():
+        u_ = trial_torque()
         reused.append(u_ is not None)
         return u_
     s._torque_of_trial = spy

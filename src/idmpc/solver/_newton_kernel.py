@@ -41,7 +41,7 @@ from ._newton_assembly import pack_torque_jacobian
 #: numba fastmath flags of the step (no "nnan"/"ninf": a NaN must reach the caller's checks)
 _FM = {"reassoc", "contract", "nsz", "arcp"}
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
-_PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest entry
+_PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
 
 
@@ -175,10 +175,10 @@ def _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, 
     contact force (whose columns only they fill), the contact rows a joint of their own leg, and the
     eliminations skip the rows with a zero in the pivot's column (on a dense C_w of balanced columns it
     is partial pivoting). The forward pass leaves [U, L^{-1}] (only the lower L^{-1} is touched). The
-    backward pass on the compacted [U_N, L^{-1}] leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]: ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and
-    KB = -Binv [C_x, c] (BLAS). On the rows (basic; nonb), w = [KB (x, 1) + ZB s; s]. A pivot below
-    _RANK_RTOL times its row's scale (its largest entry, or the largest entry eliminated from it,
-    whichever is larger) is a rank deficiency.
+    backward pass on the compacted [U_N, L^{-1}] leaves C_B^{-1} [C_N, I], C_B = C_w[:, basic]:
+    ZB = -C_B^{-1} C_N, Binv = C_B^{-1}, and KB = -Binv [C_x, c] (BLAS). On the rows (basic; nonb),
+    w = [KB (x, 1) + ZB s; s]. A pivot below _RANK_RTOL times its row's scale (its largest entry, or
+    the largest entry eliminated from it, whichever is larger) is a rank deficiency.
     """
     nr = c.shape[1]
     nw = Ju.shape[2] - nx
@@ -325,8 +325,9 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
     passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi):
     Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed
     Hessian and gradient and are left out of the factor rows (they still enter the multipliers).
-    ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. Raises ``np.linalg.LinAlgError`` if a stage's C_w is
-    (numerically) rank deficient or a condensed Hessian Q_ss is not positive definite.
+    ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. Raises
+    ``np.linalg.LinAlgError`` if a stage's C_w is (numerically) rank deficient or a condensed Hessian
+    Q_ss is not positive definite.
 
     * Null space (:func:`_null_space`): Gauss-Jordan elimination of [C_w, I] with column pivoting
       gives C_B^{-1}, the basis Z = [-C_B^{-1} C_N; I] and the particular solution [Kc, kc] =
@@ -345,8 +346,9 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
     * P is not symmetrised (the reference averages it with its transpose; here it stays symmetric to
       rounding, and nothing relies on its symmetry).
     """
-    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2, Y1, Y1w,
-     Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv, fv) = ws
+    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
+     Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
+     fv) = ws
     N, nr = c.shape
     nx = Ax.shape[1]
     nw = Ju.shape[2] - nx

@@ -804,7 +804,7 @@ class NewtonRiccati:
         self.t = 0.0
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
-        self._trial_values: tuple | None = None  # (X, A, F, u) of the last line-search evaluation
+        self._trial_values: tuple | None = None  # (X, A, F, u, alpha) of the last line-search evaluation
         self._plan: tuple | None = None  # what the references need once (_reference_plan)
         self._diag_key = None
         self.info: NewtonUpdateInfo | None = None
@@ -894,8 +894,8 @@ class NewtonRiccati:
     def _reference_plan(self, ti):
         """What :meth:`_refs` needs that does not depend on t: the constant references (by term), the
         time-varying reference callables (each evaluated once per t for all its terms), the time-varying
-        fused terms (key, W, its diagonal, diagonal?, slot in VARS, terminal?) and the offsets and constants of the
-        constant fused terms."""
+        fused terms (key, W, its diagonal, diagonal?, slot in VARS, terminal?) and the offsets and
+        constants of the constant fused terms."""
         N = self.N
         const_refs, callables = {}, {}
         for terms, K, terminal in ((self.problem.stage_cost, N, False), (self.problem.terminal_cost, 1, True)):
@@ -1367,12 +1367,12 @@ class NewtonRiccati:
         self.n_updates += 1
         self.info = NewtonUpdateInfo(residual_norm=kkt0, iterations=len(self.history), step_size=alpha,
                                      line_search_failed=failed, components=comps0)
-        self.u = self._torque_of_trial(q, v)
+        self.u = self._torque_of_trial()
         if self.u is None:
             self.u = self.control(q, v)
         return self.u
 
-    def _torque_of_trial(self, q, v):
+    def _torque_of_trial(self):
         """(33) from the last line-search evaluation when it was the accepted iterate at a full step: the
         step satisfies the linearised initial condition, dx_0 = x̂ ⊖ x_0, so that its node 0 is
         x_0 ⊕ (x̂ ⊖ x_0) = x̂ to rounding and u_0 = ID(x̂, a_0, f_0) was computed there (checked by

@@ -78,6 +78,9 @@ def test_anymal_stands_and_twists_under_newton(tmp_path):
     assert 0 < tm["stage_line_search_us"] < tm["stage_pinocchio_us"]  # fk + rnea against fk + RNEA derivatives
     assert tm["pinocchio_per_update_ms"] == pytest.approx(
         settings.N * (tm["stage_pinocchio_us"] + tm["stage_line_search_us"]) * 1e-3)
+    # the floor: sampled every FLOOR_EVERY updates during the run (1040 updates: 4 samples)
+    assert tm["stage_pinocchio_samples"] == (len(range(exp.FLOOR_EVERY, 1040, exp.FLOOR_EVERY)))
+    assert tm["stage_pinocchio_after_run_us"] > 0
     run = Log.load(s["files"]["log"])
     assert "kkt_after_update" in run.extra and len(run) == 1040
     assert s["files"]["json"].endswith("anymal_default_newton.json")
@@ -88,3 +91,17 @@ def test_newton_settings_are_checked():
         exp.AnymalSettings(controller="ddp")
     with pytest.raises(ValueError, match="newton_iterations"):
         exp.AnymalSettings(newton_iterations=0)
+
+
+def test_floor_sampler_takes_a_measure_and_its_median():
+    """FloorSampler with ``measure``: a sample every ``every`` steps is what the measure returns (s per
+    stage), the floor their median; without samples it takes one."""
+    from idmpc.experiments.common import FloorSampler
+    values = iter([3.0, 1.0, 2.0, 9.0])
+    f = FloorSampler(None, every=2, measure=lambda: next(values))
+    for k in range(6):
+        f(k)
+    assert f.samples == [3.0, 1.0, 2.0]
+    assert f.seconds == 2.0
+    g = FloorSampler(None, measure=lambda: 5.0)
+    assert g.seconds == 5.0 and g.samples == [5.0]

@@ -1,0 +1,119 @@
+"""In-process A/B of the Newton/Riccati update on ANYmal: a git revision against the working tree.
+
+This machine's speed drifts by up to 1.8x over minutes (BENCHMARKS.md), so two runs at different times
+cannot compare a change of a few percent. Here both versions run in one process, on the same states,
+their updates interleaved and paired:
+
+1. the revision's ``src/idmpc`` is extracted (``git archive``) as a second package, ``idmpc_base``;
+2. a closed-loop run of the working tree's controller (MuJoCo, default settings) captures every 10th
+   update's warm start (t_prev, t, x̂, X, A, F);
+3. each version's controller replays every captured update from that warm start, alternating the order,
+   ``--reps`` times.
+
+It prints the median update time of each and the median of the paired ratios new/base (the number to
+read), and the largest difference between the two versions' torques. Usage, from the repository root::
+
+    .venv/bin/python tools/ab_newton.py --base f315c2c
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import io
+import json
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def extract(rev: str, into: Path) -> None:
+    """The revision's src/idmpc as the package ``idmpc_base`` in ``into`` (its absolute imports renamed)."""
+    data = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "src/idmpc"], check=True,
+                          capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    pkg = into / "idmpc_base"
+    (into / "src" / "idmpc").rename(pkg)
+    for f in pkg.rglob("*.py"):
+        text = f.read_text()
+        new = re.sub(r"\b(from|import) idmpc\.", r"\1 idmpc_base.", text)
+        if new != text:
+            f.write_text(new)
+
+
+def capture(duration: float, every: int = 10):
+    """Warm starts of a closed-loop run of the working tree's controller: (q0, [(t_prev, t, q, v, X, A, F)])."""
+    from idmpc.closedloop import simulate
+    from idmpc.closedloop.mujoco_anymal import anymal_plant
+    from idmpc.experiments.anymal import AnymalSettings, build, initial_state
+    from idmpc.robot import anymal
+    robot = anymal()
+    plant = anymal_plant(robot)
+    s = AnymalSettings(controller="newton", duration=duration)
+    q0, v0 = initial_state(plant, robot, s.settle)
+    controller = build(s, q0, robot)[3]
+    snaps = []
+    update = controller.update
+
+    def recording(t, q, v):
+        if round(t / s.sampling_period) % every == 0:
+            c = controller
+            snaps.append((c.t, t, q.copy(), v.copy(), c.X.copy(), c.A.copy(), c.F.copy()))
+        return update(t, q, v)
+    controller.update = recording
+    simulate(plant, controller, q0, v0, s.duration, s.sampling_period)
+    plant.close()
+    return q0, snaps
+
+
+def controller_of(pkg: str, q0):
+    exp = importlib.import_module(pkg + ".experiments.anymal")
+    robot = importlib.import_module(pkg + ".robot").anymal()
+    c = exp.build(exp.AnymalSettings(controller="newton"), q0, robot)[3]
+    c.init(0.0, q0, np.zeros(robot.nv))
+    return c
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--base", required=True, help="git revision to compare the working tree with")
+    p.add_argument("--duration", type=float, default=3.0, help="closed-loop run that captures the states [s]")
+    p.add_argument("--reps", type=int, default=3, help="replays of every captured state per version")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        extract(args.base, Path(tmp))
+        sys.path.insert(0, tmp)
+        q0, snaps = capture(args.duration)
+        snaps = snaps[20:]  # past the start-up
+        cs = {"base": controller_of("idmpc_base", q0), "new": controller_of("idmpc", q0)}
+        times = {k: [] for k in cs}
+        clock = time.perf_counter
+        for r in range(args.reps + 1):  # the first pass warms up (numba's compilation of the copy included)
+            for j, (tp, t, q, v, X, A, F) in enumerate(snaps):
+                for k in (("base", "new") if (j + r) % 2 else ("new", "base")):
+                    c = cs[k]
+                    c.t, c.X, c.A, c.F = tp, X.copy(), A.copy(), F.copy()
+                    c._ref_cache = None
+                    t0 = clock()
+                    c.update(t, q, v)
+                    if r:
+                        times[k].append(clock() - t0)
+        b, n = np.array(times["base"]), np.array(times["new"])
+        print(json.dumps({"base": args.base, "updates": len(b), "base_median_us": float(np.median(b) * 1e6),
+                          "new_median_us": float(np.median(n) * 1e6),
+                          "paired_median_ratio_new_over_base": float(np.median(n / b)),
+                          "last_torque_difference": float(np.abs(cs["base"].u - cs["new"].u).max())}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

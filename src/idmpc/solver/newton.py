@@ -554,19 +554,25 @@ class _ContactLinearization:
         self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self.datas], dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
+    def _stage_calls(self, Q, V, A, F, call) -> None:
+        """The per-stage Pinocchio calls on each stage's Data: ``forwardKinematics(q)`` (the placements),
+        the joint-local fext of the world-aligned forces F, then ``call(model, data, q, v, a, fext)``
+        (``rnea`` for the values, ``computeRNEADerivatives`` for the linearisation)."""
+        m, datas = self.model, self.datas
+        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
+        fk = pin.forwardKinematics
+        for d, q in zip(datas, Q):
+            fk(m, d, q)
+        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
+        for d, q, v, a, fx in zip(datas, Q, V, A, self.fexts):
+            call(m, d, q, v, a, fx)
+
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per stage
         ``forwardKinematics(q)`` (the placements) and ``rnea`` with fext, whose joint velocities and
         accelerations give Psi."""
         m, N = self.model, self.N
-        fk, rnea = pin.forwardKinematics, pin.rnea
-        datas, fexts = self.datas, self.fexts
-        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
-        for d, q in zip(datas, Q):
-            fk(m, d, q)
-        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
-        for d, q, v, a, fx in zip(datas, Q, V, A, fexts):
-            rnea(m, d, q, v, a, fx)
+        self._stage_calls(Q, V, A, F, pin.rnea)
         psi = np.empty((N, self.nf))
         contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, self.grav, F, p_ref,
                        float(k_v), float(k_q), psi)
@@ -577,14 +583,7 @@ class _ContactLinearization:
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
         m, N, nv, nf = self.model, self.N, self.nv, self.nf
-        fk, rnea_d = pin.forwardKinematics, pin.computeRNEADerivatives
-        datas, fexts = self.datas, self.fexts
-        Q, Vr, Ar = self._q.load(Q), self._v.load(V), self._a.load(A)
-        for d, q in zip(datas, Q):
-            fk(m, d, q)
-        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
-        for d, q, v, a, fx in zip(datas, Q, Vr, Ar, fexts):
-            rnea_d(m, d, q, v, a, fx)
+        self._stage_calls(Q, V, A, F, pin.computeRNEADerivatives)
         nz = 3 * nv + nf
         u, psi = np.empty((N, nv)), np.empty((N, nf))
         Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))

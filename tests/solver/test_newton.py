@@ -404,7 +404,7 @@ def test_agrees_with_cgmres_on_anymal_standing():
 
 
 def test_in_place_contact_path_equals_the_stack(rng):
-    """u, Psi and their Jacobians read in place from one Data per stage (compiled) equal the numpy
+    """u, Psi and their Jacobians read in place from the one Data the stages share (compiled) equal the numpy
     ContactDynamicsStack path with the compiled contact Jacobians, and the line search's values too."""
     s, X, A, F, *_ = _iterate_of("coordinates", rng, N=4)
     st = s.stages

@@ -96,16 +96,16 @@ def _rollout(Us, v0, q0, dtau, A, V, Vd, Q, vector_space):
 
 
 @njit(cache=True)
-def _joint_forces(Us, addr, nJ, cj, ci, cf, of):
-    """fext of every stage from the world-aligned forces f_i and the joint placements oMi.
+def _joint_forces(Us, addr, nJ, cj, ci, cf, of, i0=0, i1=-1):
+    """fext of stages i0 to i1 (default: every stage) from the world-aligned forces f_i and the joint
+    placements oMi.
 
     Contact c on joint j = cj[c], at p_local in it: f_l = R_j^T f_w, the moment
     p_local x f_l (+ R_j^T tau_w for a surface contact); summed per joint.
     ci[c] = (row of f_w in f, row of tau_w or -1); cf[c, :3] = p_local.
     """
-    N = Us.shape[0]
     nc = cj.shape[0]
-    for i in range(N):
+    for i in range(i0, Us.shape[0] if i1 < 0 else i1):
         oM = _buf(addr[i, _OMI], 12 * nJ)
         fx = _buf(addr[i, _FEXT], 6 * nJ)
         for c in range(nc):

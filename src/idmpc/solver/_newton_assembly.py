@@ -259,11 +259,11 @@ def _x3(a0, a1, a2, b0, b1, b2):
 
 @njit(cache=True)
 def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F, p_ref, k_v, k_q, tau,
-                          Ju, Jpsi, psi):  # pragma: no cover - compiled
-    """u, Ju = dID/d(q, v, a, f) (world-aligned forces), Baumgarte's Psi (20) and its Jacobian, per stage,
-    read in place from each stage's Pinocchio ``Data`` after ``computeRNEADerivatives`` (with fext).
+                          Ju, Jpsi, psi, i0, i1):  # pragma: no cover - compiled
+    """u, Ju = dID/d(q, v, a, f) (world-aligned forces), Baumgarte's Psi (20) and its Jacobian at stages
+    i0 to i1, read in place from the stage's Pinocchio ``Data`` after ``computeRNEADerivatives`` (with fext).
 
-    ``addr`` (N, 10): the buffers' addresses (:func:`idmpc.formulation._id_kernels._address_table`:
+    ``addr`` (N, 10): the buffers' addresses of stage i's Data (:func:`idmpc.formulation._id_kernels._address_table`:
     tau, dtau_dq, dtau_dv, M, J, dJ, dAdq, dAdv column-major, oMi [R col-major | t], fext).
     Contact c on joint cj[c] at p_loc[c]; sup[c, :nsup[c]] the dofs of its support; root[k] = 1 on the
     dofs of a root joint. Every non-root joint has one dof, so that Pinocchio's dAdv, dAdq give the
@@ -276,7 +276,7 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
     da_p/dv = Av_lin - p x Av_ang - v_p x J_ang + w x J_p, and dID/dq gains -J_pᵀ [f]x J_ang
     (RNEA's derivatives hold fext fixed in the joint frames).
     """
-    N, nv = V.shape
+    nv = V.shape[1]
     nc = cj.shape[0]
     nz = Ju.shape[2]
     smax = sup.shape[1]
@@ -285,7 +285,7 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
     p = np.empty(3)  # one contact's world point and its body's world spatial velocity and acceleration
     ov = np.empty(6)
     oa = np.empty(6)
-    for i in range(N):
+    for i in range(i0, i1):
         t_ = numba.carray(_f64_ptr(addr[i, 0]), (nv,))
         dq = numba.carray(_f64_ptr(addr[i, 1]), (nv * nv,))
         dv = numba.carray(_f64_ptr(addr[i, 2]), (nv * nv,))
@@ -468,16 +468,21 @@ def interpolate_rows(Y, delta, n_last, first_col, out):  # pragma: no cover - co
 
 
 @njit(cache=True)
-def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, F, p_ref, k_v, k_q, psi):  # pragma: no cover
-    """Psi (20) of point contacts after ``forwardKinematics(q)`` and ``rnea`` on each stage's Data (oMi
-    [R col-major | t] at addr[i, 8]; RNEA's local joint velocities v and accelerations a_gf = a - X g
-    (gravity ``grav`` folded in) as contiguous 6-vectors at vaddr[i], aaddr[i]). In the joint frame the
-    point p_l moves at v_l + w x p_l with classical acceleration a_l + dw x p_l + w x (v_l + w x p_l),
-    rotated to the world, where a_l = a_gf + (Rᵀ g, 0) adds g. (F: the forces, for their row count.)
+def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, tau, psi, i0,
+                   i1):  # pragma: no cover - compiled
+    """u (RNEA's tau, at addr[i, 0]) and Psi (20) of point contacts at stages i0 to i1, after
+    ``forwardKinematics(q)`` and ``rnea`` on the stage's Data (oMi [R col-major | t] at addr[i, 8]; RNEA's
+    local joint velocities v and accelerations a_gf = a - X g (gravity ``grav`` folded in) as contiguous
+    6-vectors at vaddr[i], aaddr[i]). In the joint frame the point p_l moves at v_l + w x p_l with
+    classical acceleration a_l + dw x p_l + w x (v_l + w x p_l), rotated to the world, where
+    a_l = a_gf + (Rᵀ g, 0) adds g.
     """
-    N = F.shape[0]
     nc = cj.shape[0]
-    for i in range(N):
+    nv = tau.shape[1]
+    for i in range(i0, i1):
+        t_ = numba.carray(_f64_ptr(addr[i, 0]), (nv,))
+        for a in range(nv):
+            tau[i, a] = t_[a]
         oM = numba.carray(_f64_ptr(addr[i, 8]), (12 * nJ,))
         vl = numba.carray(_f64_ptr(vaddr[i]), (6 * nJ,))
         al = numba.carray(_f64_ptr(aaddr[i]), (6 * nJ,))
@@ -593,16 +598,6 @@ def euclidean_step(X, dX, A, F, dW, alpha, nq, lie, Xn, An, Fn):  # pragma: no c
             An[i, r] = A[i, r] + alpha * dW[i, r]
         for r in range(nf):
             Fn[i, r] = F[i, r] + alpha * dW[i, nv + r]
-
-
-@njit(cache=True)
-def gather_vectors(addr, col, out):  # pragma: no cover - compiled
-    """out[i] = the out.shape[1] float64 at address addr[i, col] (a buffer of stage i's Data, e.g. tau)."""
-    N, n = out.shape
-    for i in range(N):
-        x = numba.carray(_f64_ptr(addr[i, col]), (n,))
-        for r in range(n):
-            out[i, r] = x[r]
 
 
 @njit(cache=True)

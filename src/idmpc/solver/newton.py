@@ -129,7 +129,6 @@ from ._newton_assembly import (
     euclidean_step,
     fused_change,
     fused_gradient,
-    gather_vectors,
     interpolate_rows,
     lie_dynamics_jacobian,
     pack_torque_jacobian,
@@ -501,16 +500,18 @@ class _Rows:
 
 
 class _ContactLinearization:
-    """u, Ju, Psi, Jpsi of point contacts with one Pinocchio ``Data`` per stage, read in place; and u, Psi
-    alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
+    """u, Ju, Psi, Jpsi of point contacts on one Pinocchio ``Data`` that every stage reuses, read in place;
+    and u, Psi alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
 
-    Per stage only ``forwardKinematics`` (the placements, for the joint-local fext of the
-    world-aligned forces) and ``computeRNEADerivatives`` with fext; the rest is two compiled
-    calls over the horizon (``_joint_forces`` of the ID formulation's compiled path and
-    :func:`._newton_assembly.contact_linearization`) on the buffers' addresses. Built only when every
-    non-root joint has one dof and Pinocchio's storage has the layout the kernels read (else
-    :func:`build` returns None and :class:`ContactDynamicsStack` is used); checked against it at
-    construction.
+    Per stage: ``forwardKinematics`` (the placements, for the joint-local fext of the world-aligned
+    forces: ``_joint_forces`` of the ID formulation's compiled path), ``computeRNEADerivatives`` with
+    fext, then :func:`._newton_assembly.contact_linearization` on the Data's addresses, which copies
+    the stage's results into the (N, ...) stacks while the Data is still in cache. One Data rather than
+    one per stage: the N Data (30 kB each for ANYmal) do not stay in the core's cache between updates,
+    and measured in the closed loop the stage calls on N Data took 1.5-1.9x those on one (the shared
+    last-level cache is slow in this machine's slow phases). Built only when every non-root joint has one
+    dof and Pinocchio's storage has the layout the kernels read (else :func:`build` returns None and
+    :class:`ContactDynamicsStack` is used); checked against it at construction.
     """
 
     @classmethod
@@ -527,8 +528,11 @@ class _ContactLinearization:
         m = self.model = robot.model
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
-        self.datas, self.fexts = stage_datas(m, N)
-        self.addr, self.dq_rows = _address_table(m, self.datas, self.fexts, robot.nv)
+        datas, fexts = stage_datas(m, 1)
+        self.data, self.fext = datas[0], fexts[0]
+        # the one Data's addresses on every stage's row (the kernels read stage i's row)
+        addr, self.dq_rows = _address_table(m, datas, fexts, robot.nv)
+        self.addr = np.ascontiguousarray(np.repeat(addr, N, axis=0))
         nc = len(contacts)
         self.cj = np.array([c.joint_id for c in contacts], dtype=np.int64)
         self.p_loc = np.ascontiguousarray([c.placement.translation for c in contacts], dtype=float)
@@ -548,48 +552,49 @@ class _ContactLinearization:
         for j in range(1, nJ):
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
-        # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
         self._q, self._v, self._a = _Rows(N, m.nq), _Rows(N, robot.nv), _Rows(N, robot.nv)
-        self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self.datas], dtype=np.int64)
-        self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self.datas], dtype=np.int64)
+        # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
+        self.vaddr = np.full(N, sixvector_base(self.data.v, nJ, "data.v"), dtype=np.int64)
+        self.aaddr = np.full(N, sixvector_base(self.data.a_gf, nJ, "data.a_gf"), dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
-
-    def _stage_calls(self, Q, V, A, F, call) -> None:
-        """The per-stage Pinocchio calls on each stage's Data: ``forwardKinematics(q)`` (the placements),
-        the joint-local fext of the world-aligned forces F, then ``call(model, data, q, v, a, fext)``
-        (``rnea`` for the values, ``computeRNEADerivatives`` for the linearisation)."""
-        m, datas = self.model, self.datas
-        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
-        fk = pin.forwardKinematics
-        for d, q in zip(datas, Q):
-            fk(m, d, q)
-        _joint_forces(F, self.addr, m.njoints, self.cj, self.ci, self.cf, 0)
-        for d, q, v, a, fx in zip(datas, Q, V, A, self.fexts):
-            call(m, d, q, v, a, fx)
 
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per stage
         ``forwardKinematics(q)`` (the placements) and ``rnea`` with fext, whose joint velocities and
         accelerations give Psi."""
-        m, N = self.model, self.N
-        self._stage_calls(Q, V, A, F, pin.rnea)
-        psi = np.empty((N, self.nf))
-        contact_values(self.addr, self.vaddr, self.aaddr, m.njoints, self.cj, self.p_loc, self.grav, F, p_ref,
-                       float(k_v), float(k_q), psi)
-        u = np.empty((N, self.nv))
-        gather_vectors(self.addr, 0, u)  # each Data's tau (address table column 0)
+        m, d, fx, N = self.model, self.data, self.fext, self.N
+        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
+        addr, vaddr, aaddr, nJ, cj, ci, cf, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
+                                                           self.ci, self.cf, self.p_loc, self.grav)
+        k_v, k_q = float(k_v), float(k_q)
+        psi, u = np.empty((N, self.nf)), np.empty((N, self.nv))
+        fk, rnea = pin.forwardKinematics, pin.rnea
+        for i, (q, v, a) in enumerate(zip(Q, V, A)):
+            fk(m, d, q)
+            _joint_forces(F, addr, nJ, cj, ci, cf, 0, i, i + 1)
+            rnea(m, d, q, v, a, fx)
+            contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, u, psi, i, i + 1)
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
-        m, N, nv, nf = self.model, self.N, self.nv, self.nf
-        self._stage_calls(Q, V, A, F, pin.computeRNEADerivatives)
+        m, d, fx, N, nv, nf = self.model, self.data, self.fext, self.N, self.nv, self.nf
+        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
+        Vb, Ab = self._v.buf, self._a.buf
+        addr, dq_rows, nJ, cj, ci, cf, p_loc, sup, nsup, root = (self.addr, self.dq_rows, m.njoints, self.cj,
+                                                                 self.ci, self.cf, self.p_loc, self.sup,
+                                                                 self.nsup, self.root)
+        k_v, k_q = float(k_v), float(k_q)
         nz = 3 * nv + nf
         u, psi = np.empty((N, nv)), np.empty((N, nf))
         Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
-        contact_linearization(self.addr, self.dq_rows, m.njoints, self.cj, self.p_loc, self.sup, self.nsup,
-                              self.root, self._v.buf, self._a.buf, F, p_ref, float(k_v), float(k_q), u, Ju, Jpsi,
-                              psi)
+        fk, rnead = pin.forwardKinematics, pin.computeRNEADerivatives
+        for i, (q, v, a) in enumerate(zip(Q, V, A)):
+            fk(m, d, q)
+            _joint_forces(F, addr, nJ, cj, ci, cf, 0, i, i + 1)
+            rnead(m, d, q, v, a, fx)
+            contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, Vb, Ab, F, p_ref, k_v, k_q, u,
+                                  Ju, Jpsi, psi, i, i + 1)
         return u, psi, Ju, Jpsi
 
     def _agrees(self, cd: ContactDynamicsStack) -> bool:

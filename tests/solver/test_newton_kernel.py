@@ -46,7 +46,7 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     g, HT, gT = rng.standard_normal((N, nz)), _spd(rng, nx), rng.standard_normal(nx)
     Cx = rng.standard_normal((N, nr, nx))
     return KKTBlocks(
-        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=g, HT=HT, gT=gT, Ax=Ax,
+        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=g, HT=HT, gT=gT, Aq=np.ascontiguousarray(Ax[:, :nv]),
         Jc=np.concatenate([Cx, Cw], axis=2), u_con=np.zeros(0, dtype=np.int64), c=rng.standard_normal((N, nr)),
         d0=0.1 * rng.standard_normal(nx), d=0.1 * rng.standard_normal((N, nx)), Ju=rng.standard_normal((N, nv, nz)),
         u=np.zeros((N, nv)), cost=0.0)
@@ -70,7 +70,7 @@ def _fast(b, ws=None):
     diag_w, diag_u = bool(np.array_equal(b.Dww, np.diag(dww))), bool(np.array_equal(b.Wu, np.diag(wu)))
     out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
-    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Ax, b.c,
+    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
     return out, (diag_w, diag_u)
 

@@ -165,17 +165,15 @@ def stage_constraints(u, psi, passive, c):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def lie_dynamics_jacobian(Jd, J01, dt, Ax):  # pragma: no cover - compiled
-    """Ax = [[Jd J0, dt Jd J1], [0, I]] (the Jacobian of (31)-(32) in x_i on a Lie group; J01[i] = (J0, J1)
-    of Pinocchio's dIntegrate)."""
+def lie_dynamics_jacobian(Jd, J01, dt, Aq):  # pragma: no cover - compiled
+    """Aq = [Jd J0, dt Jd J1]: the q rows of the Jacobian of (31)-(32) in x_i on a Lie group (its v rows
+    are [0, I]; J01[i] = (J0, J1) of Pinocchio's dIntegrate)."""
     N, nv = J01.shape[0], J01.shape[2]
     for i in range(N):
-        A = Ax[i]
-        for r in range(2 * nv):
+        A = Aq[i]
+        for r in range(nv):
             for j in range(2 * nv):
                 A[r, j] = 0.0
-        for r in range(nv):
-            A[nv + r, nv + r] = 1.0
             for k in range(nv):
                 dk = Jd[i, r, k]
                 if dk != 0.0:
@@ -568,17 +566,16 @@ def pack_torque_jacobian(dq, dv, M, Ju):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def euclidean_dynamics_jacobian(dt, Ax):  # pragma: no cover - compiled
-    """Ax = [[I, dt I], [0, I]] (the Jacobian of (31)-(32) in x_i on a vector space)."""
-    N, nx = Ax.shape[0], Ax.shape[1]
-    nv = nx // 2
+def euclidean_dynamics_jacobian(dt, Aq):  # pragma: no cover - compiled
+    """Aq = [I, dt I]: the q rows of the Jacobian of (31)-(32) in x_i on a vector space (its v rows are
+    [0, I])."""
+    N, nv = Aq.shape[0], Aq.shape[1]
     for i in range(N):
-        for r in range(nx):
-            for c in range(nx):
-                Ax[i, r, c] = 0.0
-            Ax[i, r, r] = 1.0
         for r in range(nv):
-            Ax[i, r, nv + r] = dt
+            for c in range(2 * nv):
+                Aq[i, r, c] = 0.0
+            Aq[i, r, r] = 1.0
+            Aq[i, r, nv + r] = dt
 
 
 @njit(cache=True)

@@ -314,13 +314,14 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 
 @njit(cache=True, fastmath=_FM)
-def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax, c, d0, d, dt, nv,
+def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
     The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The stage
+    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The
+    dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
     constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
     passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi):
     Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed
@@ -350,7 +351,7 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
      Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
      fv) = ws
     N, nr = c.shape
-    nx = Ax.shape[1]
+    nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
     nuj = Ju.shape[1]
     ns = nw - nr
@@ -421,11 +422,13 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
             row = _constraint_row(Ju, u_con, Jc, i, m)
             for a in range(nx):
                 lk2[a] += cm * row[a]
-        for r in range(nx):
+        for r in range(nv):  # Axᵀ lk, Ax = [Aq; 0, I]
             lr = lk[r]
             if lr != 0.0:
                 for a in range(nx):
-                    lk2[a] += lr * Ax[i, r, a]
+                    lk2[a] += lr * Aq[i, r, a]
+        for r in range(nv, nx):
+            lk2[r] += lk[r]
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
@@ -533,9 +536,12 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
                 for l in range(ns):
                     gcs[l] += cf * Y1w[rho, l]
         # ---- condensed dynamics: Ap = A + B Kc, sv = P (d + B kc) + p, Za = B̃ Z (a moves v), dt Za
-        for r in range(nx):
+        for r in range(nv):
             for b in range(nx):
-                X1[r, b] = Ax[i, r, b]
+                X1[r, b] = Aq[i, r, b]
+                X1[nv + r, b] = 0.0
+            X1[nv + r, nv + r] = 1.0
+        for r in range(nx):
             sv[r] = d[i, r]  # dp, for now
         for j in range(nv):
             m = pos[j]
@@ -628,13 +634,13 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Ax
             dW[i, basic[i, m]] = acc
         for l in range(ns):
             dW[i, nonb[i, l]] = -S[l]
-        for r in range(nx):
+        for r in range(nv):
             acc = d[i, r]
             for b in range(nx):
-                acc += Ax[i, r, b] * dX[i, b]
+                acc += Aq[i, r, b] * dX[i, b]
             dX[i + 1, r] = acc
         for j in range(nv):
-            dX[i + 1, nv + j] += dt * dW[i, j]
+            dX[i + 1, nv + j] = d[i, nv + j] + dX[i, nv + j] + dt * dW[i, j]
     for i in range(N + 1):
         for r in range(nx):
             acc = ps[i, r]

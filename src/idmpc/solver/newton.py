@@ -241,11 +241,11 @@ class KKTBlocks:
     (formed only on request, :attr:`H`); ``HT``, ``gT``: those of phi in x_N. ``c``: the stage
     constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows ``u_con`` of ``Ju`` (the
     passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw` split them in x and
-    w = (a, f). ``Ax``: the dynamics' Jacobian in x_i (the a-columns are dtau on
-    the v rows: B = dtau B̃). ``d0 = x̂ ⊖ x_0`` and ``d[i]``, with
-    dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
+    w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
+    (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
+    and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
     ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dxx`` without Lie-group
-    configuration terms, ``Ax`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
+    configuration terms, ``Aq`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
     read them, do not write them.
     """
 
@@ -257,7 +257,7 @@ class KKTBlocks:
     g: np.ndarray  # (N, nz)
     HT: np.ndarray  # (nx, nx)
     gT: np.ndarray  # (nx,)
-    Ax: np.ndarray  # (N, nx, nx)
+    Aq: np.ndarray  # (N, nv, nx)
     Jc: np.ndarray  # (N, nr - len(u_con), nz)
     u_con: np.ndarray  # (n_P,) int64: the rows of Ju in the constraint, before Jc's
     c: np.ndarray  # (N, nr)
@@ -268,6 +268,15 @@ class KKTBlocks:
     cost: float
 
     @property
+    def Ax(self) -> np.ndarray:
+        """(N, nx, nx): the dynamics' Jacobian in x_i, [Aq; 0, I] (formed on request)."""
+        N, nv, nx = self.Aq.shape
+        A = np.zeros((N, nx, nx))
+        A[:, :nv] = self.Aq
+        A[:, nv:, nv:] = np.eye(nx - nv)
+        return A
+
+    @property
     def C(self) -> np.ndarray:
         """(N, nr, nz): the stage constraints' Jacobian [C_x, C_w] (formed on request)."""
         return np.concatenate([self.Ju[:, self.u_con], self.Jc], axis=1)
@@ -275,12 +284,12 @@ class KKTBlocks:
     @property
     def Cx(self) -> np.ndarray:
         """(N, nr, nx)."""
-        return self.C[:, :, :self.Ax.shape[1]]
+        return self.C[:, :, :self.Aq.shape[2]]
 
     @property
     def Cw(self) -> np.ndarray:
         """(N, nr, nw)."""
-        return self.C[:, :, self.Ax.shape[1]:]
+        return self.C[:, :, self.Aq.shape[2]:]
 
     @property
     def H(self) -> np.ndarray:
@@ -940,7 +949,8 @@ class NewtonRiccati:
         return X[:, :nq], X[:, nq:]
 
     def _dynamics(self, dtau, X, A, xhat, jac: bool):
-        """Defects (d0 = x̂ ⊖ x_0, d (N, nx)) and, with jac, the Jacobians Ax (N, nx, nx) of (31)-(32)."""
+        """Defects (d0 = x̂ ⊖ x_0, d (N, nx)) and, with jac, the q rows Aq (N, nv, nx) of the Jacobians of
+        (31)-(32) (their v rows are [0, I])."""
         N, nv, nq = self.N, self.nv, self.nq
         qh, vh = xhat
         d = np.empty((N, 2 * nv))
@@ -950,7 +960,7 @@ class NewtonRiccati:
         if not self.lie:
             if jac:  # constant for a given dtau (which changes with t while T(t) grows)
                 if self._Ax_cache is None or self._Ax_cache[0] != dtau:
-                    Ax = np.empty((N, 2 * nv, 2 * nv))
+                    Ax = np.empty((N, nv, 2 * nv))
                     euclidean_dynamics_jacobian(float(dtau), Ax)
                     self._Ax_cache = (dtau, Ax)
                 Ax = self._Ax_cache[1]
@@ -971,7 +981,7 @@ class NewtonRiccati:
         # stacked by one np.array each ((N, 2, nv, nv): the pairs of dIntegrate), faster than copying row by row
         J01 = np.array([dInt(m, q0, dv) for q0, dv in zip(Q0r, dVr)])
         Jd = np.array([dDiff(m, q1, qi, ARG1) for q1, qi in zip(Q1r, qnr)])
-        Ax = np.empty((N, 2 * nv, 2 * nv))
+        Ax = np.empty((N, nv, 2 * nv))
         lie_dynamics_jacobian(Jd, J01, float(dtau), Ax)
         return d0, d, Ax
 
@@ -1059,7 +1069,7 @@ class NewtonRiccati:
         c = np.empty((N, self.nr))
         stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
-        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Ax=Ax, Jc=Jpsi,
+        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Ax, Jc=Jpsi,
                          u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
@@ -1207,7 +1217,7 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Ax, b.c, b.d0,
+        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c, b.d0,
                       b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),

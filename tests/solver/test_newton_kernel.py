@@ -25,7 +25,7 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v)."""
     nx, nw = 2 * nv, nv + nf
     nz = nx + nw
-    Dxx = np.stack([_spd(rng, nx) for _ in range(N)])
+    Dq, Dv = np.stack([_spd(rng, nv) for _ in range(N)]), _spd(rng, nv)  # Dxx_i = blkdiag(Dq_i, Dv)
     if diag:
         Dww = np.diag(rng.uniform(0.01, 0.2, nw))
         Wu = np.diag(rng.uniform(0.5, 1.5, nv))
@@ -46,7 +46,7 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     g, HT, gT = rng.standard_normal((N, nz)), _spd(rng, nx), rng.standard_normal(nx)
     Cx = rng.standard_normal((N, nr, nx))
     return KKTBlocks(
-        t=0.0, dtau=dtau, Dxx=Dxx, Dww=Dww, Wu=Wu, g=g, HT=HT, gT=gT, Aq=np.ascontiguousarray(Ax[:, :nv]),
+        t=0.0, dtau=dtau, Dq=Dq, Dv=Dv, Dww=Dww, Wu=Wu, g=g, HT=HT, gT=gT, Aq=np.ascontiguousarray(Ax[:, :nv]),
         Jc=np.concatenate([Cx, Cw], axis=2), u_con=np.zeros(0, dtype=np.int64), c=rng.standard_normal((N, nr)),
         d0=0.1 * rng.standard_normal(nx), d=0.1 * rng.standard_normal((N, nx)), Ju=rng.standard_normal((N, nv, nz)),
         u=np.zeros((N, nv)), cost=0.0)
@@ -70,7 +70,7 @@ def _fast(b, ws=None):
     diag_w, diag_u = bool(np.array_equal(b.Dww, np.diag(dww))), bool(np.array_equal(b.Wu, np.diag(wu)))
     out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
-    out["sq"] = sqp_step(b.Dxx, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
+    out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
     return out, (diag_w, diag_u)
 

@@ -505,7 +505,8 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, tau
 @njit(cache=True)
 def coordinate_terms(Q, ref, W, w, diag, R, g, Dxx):  # pragma: no cover - compiled
     """A configuration cost on the coordinates of a Lie group, r = q - q_ref, through the tangent map
-    R = dq/dtangent (K, nq, nv): g[:, :nv] += Rᵀ W r, Dxx[:, :nv, :nv] += Rᵀ W R (Gauss-Newton);
+    R = dq/dtangent (K, nq, nv): g[:, :nv] += Rᵀ W r, Dxx[:, :nv, :nv] += Rᵀ W R (Gauss-Newton; Dxx: the
+    stages' Dq (K, nv, nv) or the terminal HT);
     returns sum 0.5 rᵀ W r."""
     K, nq, nv = R.shape
     val = 0.0

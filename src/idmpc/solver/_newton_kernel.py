@@ -314,12 +314,12 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 
 @njit(cache=True, fastmath=_FM)
-def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
+def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
-    The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
+    The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dq_i, Dv, Dww) + Ju_iᵀ Wu Ju_i
     (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The
     dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
     constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
@@ -604,9 +604,11 @@ def sqp_step(Dxx, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq
                 X2[row + l, b] = v
                 qx[b] -= dt * yl * v
         _mm(X1[:row + ns].T, X2[:row + ns], Ps[i])  # Apᵀ P Ap + dt (Hxx - Dxx) - dt Yxᵀ Yx
+        for a in range(nv):  # + dt Dxx, Dxx = blkdiag(Dq, Dv)
+            for b in range(nv):
+                Ps[i, a, b] += dt * Dq[i, a, b]
+                Ps[i, nv + a, nv + b] += dt * Dv[a, b]
         for a in range(nx):
-            for b in range(nx):
-                Ps[i, a, b] += dt * Dxx[i, a, b]
             ps[i, a] = qx[a]
         for a in range(nv):
             for b in range(nv):

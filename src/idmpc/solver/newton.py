@@ -237,21 +237,22 @@ class KKTBlocks:
     """The linearisation at an iterate. Stage variables z_i = (dq_i, dv_i, da_i, df_i) (tangent).
 
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
-    stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i
-    (formed only on request, :attr:`H`); ``HT``, ``gT``: those of phi in x_N. ``c``: the stage
+    stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i, Dxx_i =
+    blkdiag(Dq_i, Dv) (formed only on request, :attr:`H`, :attr:`Dxx`); ``HT``, ``gT``: those of phi in x_N. ``c``: the stage
     constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows ``u_con`` of ``Ju`` (the
     passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw` split them in x and
     w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
     (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
     and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
-    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dxx`` without Lie-group
+    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dq`` without Lie-group
     configuration terms, ``Aq`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
     read them, do not write them.
     """
 
     t: float
     dtau: float
-    Dxx: np.ndarray  # (N, nx, nx)
+    Dq: np.ndarray  # (N, nv, nv)
+    Dv: np.ndarray  # (nv, nv)
     Dww: np.ndarray  # (nw, nw)
     Wu: np.ndarray  # (nv, nv)
     g: np.ndarray  # (N, nz)
@@ -266,6 +267,15 @@ class KKTBlocks:
     Ju: np.ndarray  # (N, nv, nz)
     u: np.ndarray  # (N, nv)
     cost: float
+
+    @property
+    def Dxx(self) -> np.ndarray:
+        """(N, nx, nx): blkdiag(Dq_i, Dv) (formed on request)."""
+        N, nv = self.Dq.shape[:2]
+        D = np.zeros((N, 2 * nv, 2 * nv))
+        D[:, :nv, :nv] = self.Dq
+        D[:, nv:, nv:] = self.Dv
+        return D
 
     @property
     def Ax(self) -> np.ndarray:
@@ -802,8 +812,7 @@ class NewtonRiccati:
         W = {var: (self._fused[var].W if var in self._fused else zero) for var in ("q", "v", "a", "u")}
         W["f"] = self._fused["f"].W if "f" in self._fused else np.zeros((nf, nf))
         # the constant blocks of the Gauss-Newton factors: blkdiag(W_q, W_v) and blkdiag(W_a, W_f)
-        self._Dxx0 = np.zeros((nx, nx))
-        self._Dxx0[:nv, :nv], self._Dxx0[nv:, nv:] = W["q"], W["v"]
+        self._Dq0, self._Dv = np.ascontiguousarray(W["q"], dtype=float), np.ascontiguousarray(W["v"], dtype=float)
         self._Dww = np.zeros((nw, nw))
         self._Dww[:nv, :nv], self._Dww[nv:, nv:] = W["a"], W["f"]
         self._Wu = W["u"]
@@ -1052,11 +1061,11 @@ class NewtonRiccati:
         g = np.empty((N, self.nz))
         J = fused_gradient(X, A, u, F, Ju, *self._tab, rc.offs, nq, nv, g) + rc.const
         if self._lie_terms:
-            Dxx = np.empty((N, nx, nx))
-            Dxx[:] = self._Dxx0
-            J += self._configuration_terms(self._lie_terms, Qs, rc, g, Dxx)
+            Dq = np.empty((N, nv, nv))
+            Dq[:] = self._Dq0
+            J += self._configuration_terms(self._lie_terms, Qs, rc, g, Dq)
         else:
-            Dxx = self._Dxx_const()
+            Dq = self._Dq_const()
         J *= dtau
         gt = np.empty((1, self.nz))
         Ad, Ud, Fd, Jd = self._terminal_dummies
@@ -1069,12 +1078,13 @@ class NewtonRiccati:
         c = np.empty((N, self.nr))
         stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
-        return KKTBlocks(t=t, dtau=dtau, Dxx=Dxx, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Ax, Jc=Jpsi,
+        return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Ax, Jc=Jpsi,
                          u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
-        g[:, :nv] and their Gauss-Newton Hessian R_qᵀ W R_q to D[:, :nv, :nv]; returns their value
+        g[:, :nv] and their Gauss-Newton Hessian R_qᵀ W R_q to D[:, :nv, :nv] (D: the stages' Dq or the
+        terminal HT); returns their value
         (stage terms per unit time, or the terminal ones with K = 1)."""
         nv, m = self.nv, self.model
         J = 0.0
@@ -1095,14 +1105,13 @@ class NewtonRiccati:
             J += 0.5 * float(np.sum(rW * r))
         return J
 
-    def _Dxx_const(self):
-        """(N, nx, nx) copies of blkdiag(W_q, W_v) (no Lie-group configuration terms), once (shared: not to be
-        written)."""
-        if getattr(self, "_Dxx_stack", None) is None:
-            D = np.empty((self.N, self.nx, self.nx))
-            D[:] = self._Dxx0
-            self._Dxx_stack = D
-        return self._Dxx_stack
+    def _Dq_const(self):
+        """(N, nv, nv) copies of W_q (no Lie-group configuration terms), once (shared: not to be written)."""
+        if getattr(self, "_Dq_stack", None) is None:
+            D = np.empty((self.N, self.nv, self.nv))
+            D[:] = self._Dq0
+            self._Dq_stack = D
+        return self._Dq_stack
 
     def _retract(self, X, dX, alpha):
         """X ⊕ alpha dX, node by node (integrate on q, + on v)."""
@@ -1217,7 +1226,7 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dxx, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c, b.d0,
+        sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c, b.d0,
                       b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),

@@ -14,6 +14,11 @@ It prints the median update time of each and the median of the paired ratios new
 read), and the largest difference between the two versions' torques. Usage, from the repository root::
 
     .venv/bin/python tools/ab_newton.py --base f315c2c
+
+With ``--in-loop`` the two controllers run instead in one closed loop (MuJoCo, default settings): the
+working tree's drives the plant, the revision's updates at the same times and measured states from its
+own warm starts, the two in alternating order, each update timed and paired with the other's at the same
+step. The replays above run the updates back to back; this keeps MuJoCo's steps between them, as in a run.
 """
 
 from __future__ import annotations
@@ -83,15 +88,57 @@ def controller_of(pkg: str, q0):
     return c
 
 
+def in_loop(duration: float) -> dict:
+    """Both controllers in one closed loop (see the module docstring): {"base": [s], "new": [s]} per step."""
+    from idmpc.closedloop import simulate
+    from idmpc.closedloop.mujoco_anymal import anymal_plant
+    from idmpc.experiments.anymal import AnymalSettings, build, initial_state
+    from idmpc.robot import anymal
+    robot = anymal()
+    plant = anymal_plant(robot)
+    s = AnymalSettings(controller="newton", duration=duration)
+    q0, v0 = initial_state(plant, robot, s.settle)
+    new = build(s, q0, robot)[3]
+    base = controller_of("idmpc_base", q0)
+    base.init(0.0, q0, v0)
+    times = {"base": [], "new": []}
+    clock = time.perf_counter
+    update_new, update_base = new.update, base.update
+    k = [0]
+
+    def both(t, q, v):
+        k[0] += 1
+        order = (("base", update_base), ("new", update_new)) if k[0] % 2 else (("new", update_new),
+                                                                               ("base", update_base))
+        out = {}
+        for name, update in order:
+            t0 = clock()
+            out[name] = update(t, q, v)
+            times[name].append(clock() - t0)
+        return out["new"]
+    new.update = both
+    simulate(plant, new, q0, v0, s.duration, s.sampling_period)
+    plant.close()
+    return {key: val[50:] for key, val in times.items()}  # past the start-up
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", required=True, help="git revision to compare the working tree with")
     p.add_argument("--duration", type=float, default=3.0, help="closed-loop run that captures the states [s]")
     p.add_argument("--reps", type=int, default=3, help="replays of every captured state per version")
+    p.add_argument("--in-loop", action="store_true", help="both controllers in one closed loop instead of replays")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         extract(args.base, Path(tmp))
         sys.path.insert(0, tmp)
+        if args.in_loop:
+            times = in_loop(args.duration)
+            b, n = np.array(times["base"]), np.array(times["new"])
+            print(json.dumps({"base": args.base, "mode": "in-loop", "updates": len(b),
+                              "base_median_us": float(np.median(b) * 1e6), "new_median_us": float(np.median(n) * 1e6),
+                              "paired_median_ratio_new_over_base": float(np.median(n / b))}, indent=1))
+            return 0
         q0, snaps = capture(args.duration)
         snaps = snaps[20:]  # past the start-up
         cs = {"base": controller_of("idmpc_base", q0), "new": controller_of("idmpc", q0)}

@@ -48,9 +48,10 @@ _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones b
 def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> tuple:
     """Allocate the workspace of :func:`sqp_step` once: a tuple of arrays (none needs initialising).
 
-    ``nu``: the rows of Ju (default nx // 2 = nv). Per stage it keeps the null-space factors, the
-    Cholesky factors of the Riccati step and the value function; the rest is one stage's scratch
-    (ANYmal, N = 20: 27 kB per stage, P 10 kB of it, and 0.12 MB of scratch, 0.65 MB in all).
+    ``nu``: the rows of Ju (default nx // 2 = nv). Per stage it keeps the null-space factors and the
+    Cholesky factors of the Riccati step; the value function (P, p) only for the stage in hand and the
+    next (the costates come from the QP's stationarity, not from P); the rest is one stage's scratch
+    (ANYmal, N = 20: 16 kB per stage and 0.13 MB of scratch, 0.45 MB in all).
     """
     if not 0 <= nr < nw:
         raise ValueError(f"sqp_workspace: need 0 <= nr < nw (got nr={nr}, nw={nw})")
@@ -69,8 +70,8 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
         e((N, ns, ns)),  # Lz: Cholesky factor of Zᵀ Z
         e((N, ns, ns)),  # Lq: Cholesky factor of Q_ss
         e((N, ns, nx + 1)),  # Yc = Lq^{-1} [Q_sx, q_s]
-        e((N + 1, nx, nx)),  # P
-        e((N + 1, nx)),  # p
+        e((2, nx, nx)),  # P_i, P_{i+1} (the recursion's value function, in turns)
+        e((2, nx)),  # p_i, p_{i+1}
         # one stage
         e((nr, nw + nr)),  # Aw: elimination of [C_w, I]
         e((nr, nx + 1)),  # Cr = -[C_x, c]
@@ -344,6 +345,9 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     * One backward sweep: stage i's null space, its KKT-residual costate and its Riccati step; the
       rollout then needs neither Ap nor K: s = K dx + k = -Lq^{-T} Yc (dx, 1),
       dw = Kc dx + kc + Z s, dx_{i+1} = A dx + d + dt B̃ dw.
+    * One backward pass for the QP's multipliers: nu_i by least squares on its stationarity in w_i
+      (exact at its solution), and the costate lam_i from its stationarity in x_i, which equals the
+      recursion's P_i dx_i + p_i: P is kept for two stages only (10 kB each for ANYmal, instead of N + 1).
     * P is not symmetrised (the reference averages it with its transpose; here it stays symmetric to
       rounding, and nothing relies on its symmetry).
     """
@@ -387,8 +391,8 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 Wue[a, b] = Wu[ueff[a], ueff[b]]
     for a in range(nx):
         for b in range(nx):
-            Ps[N, a, b] = HT[a, b]
-        ps[N, a] = gT[a]
+            Ps[N & 1, a, b] = HT[a, b]
+        ps[N & 1, a] = gT[a]
         lk[a] = gT[a]
     for a in range(nv):
         for b in range(nv):
@@ -561,14 +565,14 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 Y1[j, -1 - m] = 1.0
                 Y1[row, -1 - m] = dt
         for r in range(nx):
-            acc = ps[i + 1, r]
+            acc = ps[(i + 1) & 1, r]
             for b in range(nx):
-                acc += Ps[i + 1, r, b] * sv[b]
+                acc += Ps[(i + 1) & 1, r, b] * sv[b]
             qx[r] = acc
         for r in range(nx):
             sv[r] = qx[r]
         # ---- Riccati
-        _mm(Ps[i + 1], X1[:nx], X2[:nx])  # M = P Ap
+        _mm(Ps[(i + 1) & 1], X1[:nx], X2[:nx])  # M = P Ap
         _mm(Y1[:nv + nF].T, X2[nv:nx + nF], Qsx)  # Zaᵀ (P Ap)_v + Hsx
         _mm(Pvv, Y1[:nv], Y1w[nF:nF + nv])  # P_vv Za
         _mm(Y1[nv:2 * nv + nF].T, Y1w[:nF + nv], Qss)  # Hss (- the free rows' weights) + dt Zaᵀ P_vv Za
@@ -603,16 +607,17 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 X1[row + l, b] = -dt * v
                 X2[row + l, b] = v
                 qx[b] -= dt * yl * v
-        _mm(X1[:row + ns].T, X2[:row + ns], Ps[i])  # Apᵀ P Ap + dt (Hxx - Dxx) - dt Yxᵀ Yx
+        Pi = Ps[i & 1]  # P_i (P_{i+1} read above: two buffers)
+        _mm(X1[:row + ns].T, X2[:row + ns], Pi)  # Apᵀ P Ap + dt (Hxx - Dxx) - dt Yxᵀ Yx
         for a in range(nv):  # + dt Dxx, Dxx = blkdiag(Dq, Dv)
             for b in range(nv):
-                Ps[i, a, b] += dt * Dq[i, a, b]
-                Ps[i, nv + a, nv + b] += dt * Dv[a, b]
+                Pi[a, b] += dt * Dq[i, a, b]
+                Pi[nv + a, nv + b] += dt * Dv[a, b]
         for a in range(nx):
-            ps[i, a] = qx[a]
+            ps[i & 1, a] = qx[a]
         for a in range(nv):
             for b in range(nv):
-                Pvv[a, b] = Ps[i, nv + a, nv + b]
+                Pvv[a, b] = Pi[nv + a, nv + b]
     # ---- forward rollout: s = K dx + k = -Lq^{-T} Yc (dx, 1), w = Kc dx + kc + Z s, dx' = A dx + d + dt B̃ w
     for a in range(nx):
         dX[0, a] = d0[a]
@@ -643,53 +648,77 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
             dX[i + 1, r] = acc
         for j in range(nv):
             dX[i + 1, nv + j] = d[i, nv + j] + dX[i, nv + j] + dt * dW[i, j]
-    for i in range(N + 1):
-        for r in range(nx):
-            acc = ps[i, r]
-            for b in range(nx):
-                acc += Ps[i, r, b] * dX[i, b]
-            lam[i, r] = acc
-    # ---- the QP's stage multipliers: least squares on the stationarity in w
-    if nr > 0:
-        for i in range(N):
-            for b in range(nx):
-                zv[b] = dX[i, b]
-            for j in range(nw):
-                zv[nx + j] = dW[i, j]
+    # ---- costates and the QP's stage multipliers, backwards (the recursion kept only two P): the QP's
+    # stationarity in w_i, e_i = g_w + (H dz)_w + B̃ᵀ lam_{i+1} = C_wᵀ mu (exact at its solution), gives
+    # nu_i = -dt mu by least squares; its stationarity in x_i the costate (= P_i dx_i + p_i)
+    # lam_i = dt (g_x + (H dz)_x) + C_xᵀ nu_i + Axᵀ lam_{i+1}, H = blkdiag(Dq, Dv, Dww) + Juᵀ Wu Ju
+    for r in range(nx):
+        acc = gT[r]
+        for b in range(nx):
+            acc += HT[r, b] * dX[N, b]
+        lam[N, r] = acc
+    for i in range(N - 1, -1, -1):
+        for b in range(nx):
+            zv[b] = dX[i, b]
+        for j in range(nw):
+            zv[nx + j] = dW[i, j]
+        for a in range(nue):
+            u = ueff[a]
+            acc = 0.0
+            for b in range(nx + nw):
+                acc += Ju[i, u, b] * zv[b]
+            ru[a] = acc
+        if diag_u:
             for a in range(nue):
-                u = ueff[a]
+                uv[a] = wu[ueff[a]] * ru[a]
+        else:
+            for a in range(nue):
                 acc = 0.0
-                for b in range(nx + nw):
-                    acc += Ju[i, u, b] * zv[b]
-                ru[a] = acc
-            if diag_u:
-                for a in range(nue):
-                    uv[a] = wu[ueff[a]] * ru[a]
-            else:
-                for a in range(nue):
-                    acc = 0.0
-                    for b in range(nue):
-                        acc += Wue[a, b] * ru[b]
-                    uv[a] = acc
-            if diag_w:
-                for j in range(nw):
-                    ev[j] = g[i, nx + j] + dww[j] * dW[i, j]
-            else:
-                for j in range(nw):
-                    acc = g[i, nx + j]
-                    for k in range(nw):
-                        acc += Dww[j, k] * dW[i, k]
-                    ev[j] = acc
-            for a in range(nue):
-                ca = uv[a]
-                u = ueff[a]
-                for j in range(nw):
-                    ev[j] += ca * Ju[i, u, nx + j]
-            for j in range(nv):
-                ev[j] += lam[i + 1, nv + j]
-            _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
-            for m in range(nr):
-                nu[i, m] = -dt * mu[m]
+                for b in range(nue):
+                    acc += Wue[a, b] * ru[b]
+                uv[a] = acc
+        if diag_w:
+            for j in range(nw):
+                ev[j] = g[i, nx + j] + dww[j] * dW[i, j]
+        else:
+            for j in range(nw):
+                acc = g[i, nx + j]
+                for k in range(nw):
+                    acc += Dww[j, k] * dW[i, k]
+                ev[j] = acc
+        for a in range(nv):  # g_x + blkdiag(Dq, Dv) dx
+            acc, acc2 = g[i, a], g[i, nv + a]
+            for b in range(nv):
+                acc += Dq[i, a, b] * dX[i, b]
+                acc2 += Dv[a, b] * dX[i, nv + b]
+            qx[a], qx[nv + a] = acc, acc2
+        for a in range(nue):  # + Juᵀ Wu Ju dz
+            ca = uv[a]
+            row = Ju[i, ueff[a]]
+            for b in range(nx):
+                qx[b] += ca * row[b]
+            for j in range(nw):
+                ev[j] += ca * row[nx + j]
+        for j in range(nv):
+            ev[j] += lam[i + 1, nv + j]
+        _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
+        for b in range(nx):
+            lk2[b] = dt * qx[b]
+        for m in range(nr):
+            nu[i, m] = -dt * mu[m]
+            cm = -dt * mu[m]
+            row = _constraint_row(Ju, u_con, Jc, i, m)
+            for b in range(nx):
+                lk2[b] += cm * row[b]
+        for r in range(nv):  # Axᵀ lam_{i+1}, Ax = [Aq; 0, I]
+            lr = lam[i + 1, r]
+            if lr != 0.0:
+                for b in range(nx):
+                    lk2[b] += lr * Aq[i, r, b]
+        for r in range(nv, nx):
+            lk2[r] += lam[i + 1, r]
+        for b in range(nx):
+            lam[i, b] = lk2[b]
     return sq
 
 

@@ -165,22 +165,22 @@ def stage_constraints(u, psi, passive, c):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def lie_dynamics_jacobian(Jd, J01, dt, Aq):  # pragma: no cover - compiled
-    """Aq = [Jd J0, dt Jd J1]: the q rows of the Jacobian of (31)-(32) in x_i on a Lie group (its v rows
-    are [0, I]; J01[i] = (J0, J1) of Pinocchio's dIntegrate)."""
-    N, nv = J01.shape[0], J01.shape[2]
-    for i in range(N):
-        A = Aq[i]
-        for r in range(nv):
-            for j in range(2 * nv):
-                A[r, j] = 0.0
-            for k in range(nv):
-                dk = Jd[i, r, k]
-                if dk != 0.0:
-                    ek = dt * dk
-                    for j in range(nv):
-                        A[r, j] += dk * J01[i, 0, k, j]
-                        A[r, nv + j] += ek * J01[i, 1, k, j]
+def lie_dynamics_rows(Jd, J0, J1, dt, Aq, i):  # pragma: no cover - compiled
+    """Aq[i] = [Jd J0, dt Jd J1]: the q rows of the Jacobian of (31)-(32) in x_i on a Lie group (its v rows
+    are [0, I]; J0, J1 of Pinocchio's dIntegrate, Jd of its dDifference), one stage per call (the loop
+    over the stages makes the Pinocchio calls; stacking their results would cost more than these calls)."""
+    nv = J0.shape[0]
+    A = Aq[i]
+    for r in range(nv):
+        for j in range(2 * nv):
+            A[r, j] = 0.0
+        for k in range(nv):
+            dk = Jd[r, k]
+            if dk != 0.0:
+                ek = dt * dk
+                for j in range(nv):
+                    A[r, j] += dk * J0[k, j]
+                    A[r, nv + j] += ek * J1[k, j]
 
 
 @njit(cache=True)

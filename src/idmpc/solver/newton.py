@@ -130,7 +130,7 @@ from ._newton_assembly import (
     fused_change,
     fused_gradient,
     interpolate_rows,
-    lie_dynamics_jacobian,
+    lie_dynamics_rows,
     pack_torque_jacobian,
     penalty,
     reference_offsets,
@@ -986,12 +986,11 @@ class NewtonRiccati:
         if not jac:
             return d0, d, None
         qnr = rqn.load(qn.reshape(N, nq))
-        dDiff, dInt, ARG1 = pin.dDifference, pin.dIntegrate, pin.ARG1
-        # stacked by one np.array each ((N, 2, nv, nv): the pairs of dIntegrate), faster than copying row by row
-        J01 = np.array([dInt(m, q0, dv) for q0, dv in zip(Q0r, dVr)])
-        Jd = np.array([dDiff(m, q1, qi, ARG1) for q1, qi in zip(Q1r, qnr)])
+        dDiff, dInt, ARG1, rows, dt = pin.dDifference, pin.dIntegrate, pin.ARG1, lie_dynamics_rows, float(dtau)
         Ax = np.empty((N, nv, 2 * nv))
-        lie_dynamics_jacobian(Jd, J01, float(dtau), Ax)
+        for i, (q0, dv, q1, qi) in enumerate(zip(Q0r, dVr, Q1r, qnr)):
+            J0, J1 = dInt(m, q0, dv)
+            rows(dDiff(m, q1, qi, ARG1), J0, J1, dt, Ax, i)
         return d0, d, Ax
 
     def _diagonal(self, tm) -> np.ndarray:

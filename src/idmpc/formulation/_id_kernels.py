@@ -96,16 +96,16 @@ def _rollout(Us, v0, q0, dtau, A, V, Vd, Q, vector_space):
 
 
 @njit(cache=True)
-def _joint_forces(Us, addr, nJ, cj, ci, cf, of, i0=0, i1=-1):
-    """fext of stages i0 to i1 (default: every stage) from the world-aligned forces f_i and the joint
-    placements oMi.
+def _joint_forces(Us, addr, nJ, cj, ci, cf, of, i0, i1):
+    """fext of stages i0 to i1 from the world-aligned forces f_i and the joint placements oMi (i0, i1
+    without defaults: numba's dispatch of an omitted argument costs ~60 us).
 
     Contact c on joint j = cj[c], at p_local in it: f_l = R_j^T f_w, the moment
     p_local x f_l (+ R_j^T tau_w for a surface contact); summed per joint.
     ci[c] = (row of f_w in f, row of tau_w or -1); cf[c, :3] = p_local.
     """
     nc = cj.shape[0]
-    for i in range(i0, Us.shape[0] if i1 < 0 else i1):
+    for i in range(i0, i1):
         oM = _buf(addr[i, _OMI], 12 * nJ)
         fx = _buf(addr[i, _FEXT], 6 * nJ)
         for c in range(nc):
@@ -667,7 +667,7 @@ class ContactResidualKernels:
                 q = integrate(m, q, vd)
                 qs.append(q)
         addr = self.addr
-        _joint_forces(Us, addr, m.njoints, self.cj, self.ci, self.cf, self.nv)
+        _joint_forces(Us, addr, m.njoints, self.cj, self.ci, self.cf, self.nv, 0, Us.shape[0])
         rnea_d = pin.computeRNEADerivatives
         if vs:
             for d, q, v, a, fx in zip(datas, qs, self.V_rows, self.A_rows, self.fexts):
@@ -722,13 +722,15 @@ def _weights(f, n):
 def stage_datas(model, N: int):
     """(datas, fexts): one ``Data`` and one zero fext vector per stage, for reading in place by
     :func:`_address_table`'s addresses."""
-    datas, fexts = [model.createData() for _ in range(N)], []
-    for _ in range(N):
-        fx = pin.StdVec_Force()
-        for _ in range(model.njoints):
-            fx.append(pin.Force.Zero())
-        fexts.append(fx)
-    return datas, fexts
+    return [model.createData() for _ in range(N)], [zero_fext(model) for _ in range(N)]
+
+
+def zero_fext(model):
+    """A zero fext vector (one Force per joint), for writing at :func:`sixvector_base`'s address."""
+    fx = pin.StdVec_Force()
+    for _ in range(model.njoints):
+        fx.append(pin.Force.Zero())
+    return fx
 
 
 def sixvector_base(items, nJ: int, what: str, writeable: bool = False) -> int:
@@ -739,6 +741,17 @@ def sixvector_base(items, nJ: int, what: str, writeable: bool = False) -> int:
     if (vec[0].strides != (8,) or (writeable and not vec[0].flags.writeable)
             or any(x.ctypes.data - base != 48 * j for j, x in enumerate(vec))):
         raise _LayoutError(f"{what} is not a contiguous array of 6-vectors")
+    return base
+
+
+def se3_array_base(items, n: int, what: str) -> int:
+    """The address of n Pinocchio SE3 (``data.oMi``) stored as one contiguous array of [R (column-major) | t]
+    (12 float64 each), else :class:`_LayoutError` naming ``what``."""
+    rot = [items[j].rotation for j in range(n)]
+    base = rot[0].ctypes.data
+    if (rot[0].strides != (8, 24) or items[0].translation.ctypes.data - base != 72
+            or any(rot[j].ctypes.data - base != 96 * j for j in range(n))):
+        raise _LayoutError(f"{what} is not a contiguous array of [R | t]")
     return base
 
 
@@ -772,13 +785,7 @@ def _address_table(model, datas, fexts, nv):
         dq_rows = rows
         for k, a in enumerate(arrs):
             addr[i, k] = a.ctypes.data
-        # oMi: SE3 objects stored contiguously, rotation column-major then translation (12 float64)
-        rot = [d.oMi[j].rotation for j in range(nJ)]
-        base = rot[0].ctypes.data
-        if (rot[0].strides != (8, 24) or d.oMi[0].translation.ctypes.data - base != 72
-                or any(rot[j].ctypes.data - base != 96 * j for j in range(nJ))):
-            raise _LayoutError("oMi is not a contiguous array of [R | t]")
-        addr[i, _OMI] = base
+        addr[i, _OMI] = se3_array_base(d.oMi, nJ, "oMi")
         addr[i, _FEXT] = sixvector_base(fx, nJ, "fext", writeable=True)
     _check_aliasing(model, datas[0], fexts[0], addr[0], nv)
     return addr, bool(dq_rows)

@@ -104,11 +104,15 @@ import numpy as np
 import pinocchio as pin
 
 from ..formulation._id_kernels import (
+    _FEXT,
+    _OMI,
     _address_table,
     _joint_forces,
     _LayoutError,
+    se3_array_base,
     sixvector_base,
     stage_datas,
+    zero_fext,
 )
 from ..formulation.contact_kinematics import ContactDynamicsStack
 from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
@@ -522,15 +526,16 @@ class _ContactLinearization:
     """u, Ju, Psi, Jpsi of point contacts on one Pinocchio ``Data`` that every stage reuses, read in place;
     and u, Psi alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
 
-    Per stage: ``forwardKinematics`` (the placements, for the joint-local fext of the world-aligned
-    forces: ``_joint_forces`` of the ID formulation's compiled path), ``computeRNEADerivatives`` with
-    fext, then :func:`._newton_assembly.contact_linearization` on the Data's addresses, which copies
-    the stage's results into the (N, ...) stacks while the Data is still in cache. One Data rather than
-    one per stage: the N Data (30 kB each for ANYmal) do not stay in the core's cache between updates,
-    and measured in the closed loop the stage calls on N Data took 1.5-1.9x those on one (the shared
-    last-level cache is slow in this machine's slow phases). Built only when every non-root joint has one
-    dof and Pinocchio's storage has the layout the kernels read (else :func:`build` returns None and
-    :class:`ContactDynamicsStack` is used); checked against it at construction.
+    First, for all stages at once: the placements by ``forwardKinematics`` on horizon models of K
+    copies (one call per K stages, :meth:`_placements`), then the joint-local fext of the world-aligned
+    forces (``_joint_forces`` of the ID formulation's compiled path). Then per stage
+    ``computeRNEADerivatives`` with fext and :func:`._newton_assembly.contact_linearization` on the
+    Data's addresses, which copies the stage's results into the (N, ...) stacks while the Data is still
+    in cache. One Data rather than one per stage: the N Data (30 kB each for ANYmal) do not stay in
+    the core's cache between updates, and measured in the closed loop the stage calls on N Data took
+    1.5-1.9x those on one. Built only when every non-root joint has one dof and Pinocchio's storage has
+    the layout the kernels read (else :func:`build` returns None and :class:`ContactDynamicsStack` is
+    used); checked against it at construction.
     """
 
     @classmethod
@@ -548,10 +553,22 @@ class _ContactLinearization:
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
         datas, fexts = stage_datas(m, 1)
-        self.data, self.fext = datas[0], fexts[0]
-        # the one Data's addresses on every stage's row (the kernels read stage i's row)
+        self.data = datas[0]
         addr, self.dq_rows = _address_table(m, datas, fexts, robot.nv)
-        self.addr = np.ascontiguousarray(np.repeat(addr, N, axis=0))
+        # the placements: horizon models of K copies (their Data hold (K nv)² matrices: K nv <= 256)
+        chunks = -(-N // max(1, min(N, _VALUES_MODEL_SIZE // robot.nv)))
+        self.K = K = -(-N // chunks)
+        self.big = horizon_model(m, K)
+        self.big_datas = [self.big.createData() for _ in range(chunks)]
+        self._Qb = np.tile(pin.neutral(m), (chunks, K))  # the unused copies of the last chunk stay neutral
+        # stage i's row: the one Data's addresses, its own fext and its placements in copy i % K of its chunk
+        self.fexts = [fexts[0]] + [zero_fext(m) for _ in range(N - 1)]
+        self.addr = np.repeat(addr, N, axis=0)
+        bases = [se3_array_base(bd.oMi, self.big.njoints, "the horizon model's oMi") for bd in self.big_datas]
+        for i in range(N):
+            c, k = divmod(i, K)
+            self.addr[i, _OMI] = bases[c] + 96 * k * (nJ - 1)
+            self.addr[i, _FEXT] = sixvector_base(self.fexts[i], nJ, "fext", writeable=True)
         nc = len(contacts)
         self.cj = np.array([c.joint_id for c in contacts], dtype=np.int64)
         self.p_loc = np.ascontiguousarray([c.placement.translation for c in contacts], dtype=float)
@@ -577,40 +594,50 @@ class _ContactLinearization:
         self.aaddr = np.full(N, sixvector_base(self.data.a_gf, nJ, "data.a_gf"), dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
+    def _placements(self, Q, F) -> list:
+        """The stages' placements (``forwardKinematics`` on the horizon models) and fext of the forces F;
+        returns the rows of q."""
+        K, nq, N, big, Qb = self.K, self.model.nq, self.N, self.big, self._Qb
+        rows = self._q.load(Q)
+        Q = self._q.buf
+        fk = pin.forwardKinematics
+        for c, bd in enumerate(self.big_datas):
+            n = min(K, N - c * K)
+            Qb[c, :n * nq] = Q[c * K:c * K + n].reshape(-1)
+            fk(big, bd, Qb[c])
+        _joint_forces(F, self.addr, self.model.njoints, self.cj, self.ci, self.cf, 0, 0, N)
+        return rows
+
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): per stage
-        ``forwardKinematics(q)`` (the placements) and ``rnea`` with fext, whose joint velocities and
-        accelerations give Psi."""
-        m, d, fx, N = self.model, self.data, self.fext, self.N
-        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
-        addr, vaddr, aaddr, nJ, cj, ci, cf, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
-                                                           self.ci, self.cf, self.p_loc, self.grav)
+        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): the placements,
+        then per stage ``rnea`` with fext, whose joint velocities and accelerations give Psi."""
+        m, d, N = self.model, self.data, self.N
+        Q = self._placements(Q, F)
+        V, A = self._v.load(V), self._a.load(A)
+        addr, vaddr, aaddr, nJ, cj, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
+                                                   self.p_loc, self.grav)
         k_v, k_q = float(k_v), float(k_q)
         psi, u = np.empty((N, self.nf)), np.empty((N, self.nv))
-        fk, rnea = pin.forwardKinematics, pin.rnea
-        for i, (q, v, a) in enumerate(zip(Q, V, A)):
-            fk(m, d, q)
-            _joint_forces(F, addr, nJ, cj, ci, cf, 0, i, i + 1)
+        rnea = pin.rnea
+        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
             rnea(m, d, q, v, a, fx)
             contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, u, psi, i, i + 1)
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
-        m, d, fx, N, nv, nf = self.model, self.data, self.fext, self.N, self.nv, self.nf
-        Q, V, A = self._q.load(Q), self._v.load(V), self._a.load(A)
+        m, d, N, nv, nf = self.model, self.data, self.N, self.nv, self.nf
+        Q = self._placements(Q, F)
+        V, A = self._v.load(V), self._a.load(A)
         Vb, Ab = self._v.buf, self._a.buf
-        addr, dq_rows, nJ, cj, ci, cf, p_loc, sup, nsup, root = (self.addr, self.dq_rows, m.njoints, self.cj,
-                                                                 self.ci, self.cf, self.p_loc, self.sup,
-                                                                 self.nsup, self.root)
+        addr, dq_rows, nJ, cj, p_loc, sup, nsup, root = (self.addr, self.dq_rows, m.njoints, self.cj, self.p_loc,
+                                                         self.sup, self.nsup, self.root)
         k_v, k_q = float(k_v), float(k_q)
         nz = 3 * nv + nf
         u, psi = np.empty((N, nv)), np.empty((N, nf))
         Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
-        fk, rnead = pin.forwardKinematics, pin.computeRNEADerivatives
-        for i, (q, v, a) in enumerate(zip(Q, V, A)):
-            fk(m, d, q)
-            _joint_forces(F, addr, nJ, cj, ci, cf, 0, i, i + 1)
+        rnead = pin.computeRNEADerivatives
+        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
             rnead(m, d, q, v, a, fx)
             contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, Vb, Ab, F, p_ref, k_v, k_q, u,
                                   Ju, Jpsi, psi, i, i + 1)

@@ -15,10 +15,12 @@ read), and the largest difference between the two versions' torques. Usage, from
 
     .venv/bin/python tools/ab_newton.py --base f315c2c
 
-With ``--in-loop`` the two controllers run instead in one closed loop (MuJoCo, default settings): the
-working tree's drives the plant, the revision's updates at the same times and measured states from its
-own warm starts, the two in alternating order, each update timed and paired with the other's at the same
-step. The replays above run the updates back to back; this keeps MuJoCo's steps between them, as in a run.
+With ``--in-loop`` the two controllers take turns in one closed loop instead (MuJoCo, default settings):
+blocks of 100 updates each, handing the warm start over at every turn; each block's median (past its
+first 10 updates) of the working tree's is compared with the mean of its two neighbours'. Only one
+controller works at a time, as in a run, with MuJoCo's steps between its updates. The replays above run
+the two back to back, each evicting the other's data from the caches: they favour the version with the
+smaller memory footprint (measured: a change that replays 0.90 ran at 1.0-1.1 in full runs).
 """
 
 from __future__ import annotations
@@ -88,8 +90,9 @@ def controller_of(pkg: str, q0):
     return c
 
 
-def in_loop(duration: float) -> dict:
-    """Both controllers in one closed loop (see the module docstring): {"base": [s], "new": [s]} per step."""
+def in_loop(duration: float, block: int = 100, skip: int = 10) -> list:
+    """The two controllers in one closed loop, taking turns (see the module docstring): the median update
+    time of each block of ``block`` updates past its first ``skip``, as [(version, median s)]."""
     from idmpc.closedloop import simulate
     from idmpc.closedloop.mujoco_anymal import anymal_plant
     from idmpc.experiments.anymal import AnymalSettings, build, initial_state
@@ -101,25 +104,31 @@ def in_loop(duration: float) -> dict:
     new = build(s, q0, robot)[3]
     base = controller_of("idmpc_base", q0)
     base.init(0.0, q0, v0)
-    times = {"base": [], "new": []}
+    cs = {"base": (base, base.update), "new": (new, new.update)}
+    blocks, times = [], []
     clock = time.perf_counter
-    update_new, update_base = new.update, base.update
-    k = [0]
+    state = {"k": 0, "active": "new"}
 
-    def both(t, q, v):
-        k[0] += 1
-        order = (("base", update_base), ("new", update_new)) if k[0] % 2 else (("new", update_new),
-                                                                               ("base", update_base))
-        out = {}
-        for name, update in order:
-            t0 = clock()
-            out[name] = update(t, q, v)
-            times[name].append(clock() - t0)
-        return out["new"]
-    new.update = both
+    def taking_turns(t, q, v):
+        k = state["k"]
+        state["k"] += 1
+        if k and k % block == 0:  # hand over the warm start
+            blocks.append((state["active"], float(np.median(times[skip:]))))
+            times.clear()
+            prev = cs[state["active"]][0]
+            state["active"] = "base" if state["active"] == "new" else "new"
+            c = cs[state["active"]][0]
+            c.t, c.X, c.A, c.F = prev.t, prev.X.copy(), prev.A.copy(), prev.F.copy()
+            c._ref_cache = None
+        update = cs[state["active"]][1]
+        t0 = clock()
+        u = update(t, q, v)
+        times.append(clock() - t0)
+        return u
+    new.update = taking_turns
     simulate(plant, new, q0, v0, s.duration, s.sampling_period)
     plant.close()
-    return {key: val[50:] for key, val in times.items()}  # past the start-up
+    return blocks[1:]  # past the start-up
 
 
 def main(argv=None) -> int:
@@ -133,11 +142,14 @@ def main(argv=None) -> int:
         extract(args.base, Path(tmp))
         sys.path.insert(0, tmp)
         if args.in_loop:
-            times = in_loop(args.duration)
-            b, n = np.array(times["base"]), np.array(times["new"])
-            print(json.dumps({"base": args.base, "mode": "in-loop", "updates": len(b),
-                              "base_median_us": float(np.median(b) * 1e6), "new_median_us": float(np.median(n) * 1e6),
-                              "paired_median_ratio_new_over_base": float(np.median(n / b))}, indent=1))
+            blocks = in_loop(args.duration)
+            # each block of the working tree's against the mean of its neighbours (the revision's)
+            ratios = [blocks[j][1] / (0.5 * (blocks[j - 1][1] + blocks[j + 1][1]))
+                      for j in range(1, len(blocks) - 1) if blocks[j][0] == "new"]
+            med = {v: float(np.median([m for name, m in blocks if name == v]) * 1e6) for v in ("base", "new")}
+            print(json.dumps({"base": args.base, "mode": "in-loop", "blocks": len(blocks),
+                              "base_median_us": med["base"], "new_median_us": med["new"],
+                              "paired_median_ratio_new_over_base": float(np.median(ratios))}, indent=1))
             return 0
         q0, snaps = capture(args.duration)
         snaps = snaps[20:]  # past the start-up

@@ -103,7 +103,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
     )
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _mm(A, B, C):  # pragma: no cover - compiled
     """C = A B: BLAS (np.dot into C) but for the tiniest products (loops)."""
     n, m = A.shape
@@ -119,7 +119,7 @@ def _mm(A, B, C):  # pragma: no cover - compiled
         np.dot(A, B, C)
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _chol(A, L, n, i, what):  # pragma: no cover - compiled
     """L Lᵀ = (A + Aᵀ)/2, L lower with its strict upper part zeroed (A may be L itself); what: for the error."""
     for j in range(n):
@@ -140,7 +140,7 @@ def _chol(A, L, n, i, what):  # pragma: no cover - compiled
             L[r, j] = 0.0
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _lower_solve(L, B, n, m):  # pragma: no cover - compiled
     """B[:n, :m] <- L^{-1} B (forward substitution by rows)."""
     for r in range(n):
@@ -160,7 +160,7 @@ def _constraint_row(Ju, u_con, Jc, i, r):  # pragma: no cover - compiled
     return Ju[i, u_con[r]] if r < n_u else Jc[i, r - n_u]
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, pos, rscale, cnt,
                 cmax):  # pragma: no cover - compiled
     """Stage i's constraint C_w w + C_x x + c = 0: Gauss-Jordan elimination of [C_w, I] with column pivoting.
@@ -273,7 +273,7 @@ def _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, 
     _mm(Binv[i], Cr, KB[i])
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: no cover - compiled
     """For a stationarity e in w: Ev = its projection on null(C_w), mu = (C_w C_wᵀ)^{-1} C_w e.
 
@@ -314,7 +314,7 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
             mu[a] += Binv[i, m, a] * tm
 
 
-@njit(cache=True, fastmath=_FM)
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E

@@ -1464,8 +1464,9 @@ class NewtonRiccati:
         """Median time (s) of the Pinocchio calls one stage of :meth:`linearize` makes, at (q, v, a, f).
 
         The floor of issue 6 is N times this. The calls: with contacts
-        ``forwardKinematics`` and ``computeRNEADerivatives`` with fext, else
-        ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and ``dDifference``
+        ``computeRNEADerivatives`` with fext and one K-th of the ``forwardKinematics`` on the horizon
+        model of K copies that gives the placements of K stages (``forwardKinematics`` per stage on the
+        numpy fallback path), else ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and ``dDifference``
         of the dynamics (32), one N-th of the ``integrate`` and ``difference`` that
         the linearisation makes for all stages at once on the horizon model of N
         copies, and, per configuration cost term, ``tangentMap`` or ``dDifference``.
@@ -1482,10 +1483,12 @@ class NewtonRiccati:
         nterms = len(self._lie_terms)
         coords = [tm.mode == "coordinates" for tm in self._lie_terms]
         contacts = bool(self.nf)
+        lin = self.stages.lin if contacts else None
 
         def stage():
             if contacts:
-                pin.forwardKinematics(m, d, q)
+                if lin is None:
+                    pin.forwardKinematics(m, d, q)
                 pin.computeRNEADerivatives(m, d, q, v, a, fext)
             else:
                 pin.computeRNEADerivatives(m, d, q, v, a)
@@ -1498,7 +1501,7 @@ class NewtonRiccati:
                     else:
                         pin.dDifference(m, ref, q, pin.ARG1)
 
-        t = median_call_time(stage, repeats)
+        t = median_call_time(stage, repeats) + self._placement_call_time(q, repeats)
         if lie:
             N = self.N
             big = self._big_model(N)
@@ -1510,12 +1513,23 @@ class NewtonRiccati:
             t += median_call_time(horizon, repeats) / N
         return t
 
+    def _placement_call_time(self, q, repeats: int) -> float:
+        """One K-th of the time of ``forwardKinematics`` on the compiled contact path's horizon model of K
+        copies (the placements of K stages), at q; 0 without it (no contacts, or the numpy fallback)."""
+        lin = self.stages.lin if self.nf else None
+        if lin is None:
+            return 0.0
+        if getattr(self, "_timing_big_data", None) is None:
+            self._timing_big_data = lin.big.createData()
+        Qb, bd = np.tile(q, lin.K), self._timing_big_data
+        return median_call_time(lambda: pin.forwardKinematics(lin.big, bd, Qb), repeats) / lin.K
+
     def line_search_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
         """Median time (s) per stage of the Pinocchio calls of one line-search trial at (q, v, a, f).
 
         Not part of issue 6's floor (:meth:`stage_call_time`); reported beside it, because
-        every iteration evaluates at least one trial point: with contacts
-        ``forwardKinematics(q)`` and ``rnea`` with fext, else the share of one stage of ``rnea`` on
+        every iteration evaluates at least one trial point: with contacts ``rnea`` with fext and the
+        placements (as in :meth:`stage_call_time`), else the share of one stage of ``rnea`` on
         the horizon model of the values' chunk; on a Lie group one N-th of the retraction's
         ``integrate`` and of the defects' ``integrate`` and ``difference`` on the horizon model.
         """
@@ -1525,11 +1539,15 @@ class NewtonRiccati:
         if self.nf:
             fext = self._timing_fext(f)
 
-            def stage():
-                pin.forwardKinematics(m, d, q)
-                pin.rnea(m, d, q, v, a, fext)
+            if self.stages.lin is None:
+                def stage():
+                    pin.forwardKinematics(m, d, q)
+                    pin.rnea(m, d, q, v, a, fext)
+            else:
+                def stage():
+                    pin.rnea(m, d, q, v, a, fext)
 
-            t = median_call_time(stage, repeats)
+            t = median_call_time(stage, repeats) + self._placement_call_time(q, repeats)
         else:
             st = self.stages
             K = st._K

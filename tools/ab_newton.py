@@ -17,10 +17,15 @@ read), and the largest difference between the two versions' torques. Usage, from
 
 With ``--in-loop`` the two controllers take turns in one closed loop instead (MuJoCo, default settings):
 blocks of 100 updates each, handing the warm start over at every turn; each block's median (past its
-first 10 updates) of the working tree's is compared with the mean of its two neighbours'. Only one
-controller works at a time, as in a run, with MuJoCo's steps between its updates. The replays above run
-the two back to back, each evicting the other's data from the caches: they favour the version with the
-smaller memory footprint (measured: a change that replays 0.90 ran at 1.0-1.1 in full runs).
+first 10 updates) of the working tree's is compared with the mean of its two neighbours'.
+
+Both in-process modes hold the two controllers in one process, which favours the version with the smaller
+memory footprint: in the fifth session a set of changes measured 0.90 in replays and 0.92 in turns, but
+0.975 and 1.008 in alternating full runs. ``--runs K`` is that measure, the one to trust for a claim:
+K pairs of full ``idmpc anymal --controller newton --duration D`` runs (D = ``--duration``, default 3 s
+here too), the revision's (extracted as ``idmpc`` on its own path) and the working tree's alternating,
+each in its own process; it prints each run's median update time and floor ratio, and the median of
+the pairs' ratios. About 20 s per pair at 3 s.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import argparse
 import importlib
 import io
 import json
+import os
 import re
 import subprocess
 import sys
@@ -131,13 +137,48 @@ def in_loop(duration: float, block: int = 100, skip: int = 10) -> list:
     return blocks[1:]  # past the start-up
 
 
+def full_runs(rev_src: Path, pairs: int, duration: float) -> dict:
+    """``pairs`` alternating pairs of full ANYmal runs (revision at ``rev_src``, working tree): per run
+    (median update s, median update / floor)."""
+    out = {"base": [], "new": []}
+    for _ in range(pairs):
+        for name, src in (("base", rev_src), ("new", ROOT / "src")):
+            with tempfile.TemporaryDirectory() as d:
+                code = "import sys; from idmpc.cli import main; sys.exit(main())"
+                env = {**os.environ, "PYTHONPATH": str(src)}
+                subprocess.run([sys.executable, "-c", code, "anymal", "--controller", "newton", "--duration",
+                                str(duration), "--out", d, "--no-progress"], env=env, check=False,
+                               capture_output=True)
+                summary = json.loads((Path(d) / "anymal_default_newton.json").read_text())
+            out[name].append((summary["update_time_ms"]["median"] * 1e-3,
+                              summary["timing"]["median_update_over_floor"]))
+            print(name, f"{out[name][-1][0] * 1e3:.3f} ms", f"{out[name][-1][1]:.2f}x", file=sys.stderr)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", required=True, help="git revision to compare the working tree with")
     p.add_argument("--duration", type=float, default=3.0, help="closed-loop run that captures the states [s]")
     p.add_argument("--reps", type=int, default=3, help="replays of every captured state per version")
     p.add_argument("--in-loop", action="store_true", help="both controllers in one closed loop instead of replays")
+    p.add_argument("--runs", type=int, default=0, metavar="K", help="K pairs of alternating full runs instead")
     args = p.parse_args(argv)
+    if args.runs:
+        with tempfile.TemporaryDirectory() as tmp:
+            data = subprocess.run(["git", "-C", str(ROOT), "archive", args.base, "src/idmpc"], check=True,
+                                  capture_output=True).stdout
+            with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+                tar.extractall(tmp, filter="data")
+            runs = full_runs(Path(tmp) / "src", args.runs, args.duration)
+        b, n = np.array(runs["base"]), np.array(runs["new"])
+        print(json.dumps({"base": args.base, "mode": "full runs", "pairs": args.runs, "duration_s": args.duration,
+                          "base_median_ms": float(np.median(b[:, 0]) * 1e3),
+                          "new_median_ms": float(np.median(n[:, 0]) * 1e3),
+                          "base_floor_ratio_median": float(np.median(b[:, 1])),
+                          "new_floor_ratio_median": float(np.median(n[:, 1])),
+                          "paired_median_ratio_new_over_base": float(np.median(n[:, 0] / b[:, 0]))}, indent=1))
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         extract(args.base, Path(tmp))
         sys.path.insert(0, tmp)

@@ -23,6 +23,9 @@ from numba import njit
 
 from ..formulation._id_kernels import _f64_ptr
 
+#: numba fastmath flags of the contact kernel (as the step's: no "nnan"/"ninf", a NaN must reach the checks)
+_FM = {"reassoc", "contract", "nsz", "arcp"}
+
 #: the fused variables' order in the kernels' tuples
 VARS = ("q", "v", "a", "u", "f")
 
@@ -255,7 +258,7 @@ def _x3(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F, p_ref, k_v, k_q, tau,
                           Ju, Jpsi, psi, i0, i1):  # pragma: no cover - compiled
     """u, Ju = dID/d(q, v, a, f) (world-aligned forces), Baumgarte's Psi (20) and its Jacobian at stages

@@ -403,13 +403,16 @@ def test_agrees_with_cgmres_on_anymal_standing():
     np.testing.assert_allclose(s.contact_error(X[3, :19]), f.contact_error(X[3, :19]), atol=1e-15)
 
 
-def test_in_place_contact_path_equals_the_stack(rng):
+@pytest.mark.parametrize("N, K, chunks", [(4, 4, 1), (37, 19, 2)])
+def test_in_place_contact_path_equals_the_stack(N, K, chunks, rng):
     """u, Psi and their Jacobians read in place from the one Data the stages share (compiled) equal the numpy
-    ContactDynamicsStack path with the compiled contact Jacobians, and the line search's values too."""
-    s, X, A, F, *_ = _iterate_of("coordinates", rng, N=4)
+    ContactDynamicsStack path with the compiled contact Jacobians, and the line search's values too; with
+    the placements from one horizon model of K copies, or from two, the last padded with a neutral copy."""
+    s, X, A, F, *_ = _iterate_of("coordinates", rng, N=N)
     st = s.stages
     assert st.lin is not None
-    Q, V = np.ascontiguousarray(X[:4, :s.nq]), np.ascontiguousarray(X[:4, s.nq:])
+    assert (st.lin.K, len(st.lin.big_datas)) == (K, chunks)
+    Q, V = np.ascontiguousarray(X[:N, :s.nq]), np.ascontiguousarray(X[:N, s.nq:])
     fast = st.linearize(Q, V, A, F)
     fast_values = st.values(Q, V, A, F)
     lin, st.lin = st.lin, None
@@ -422,6 +425,23 @@ def test_in_place_contact_path_equals_the_stack(rng):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
     for a, b in zip(fast_values, ref_values):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("case", ["arm", "coordinates"])
+def test_floor_timings_run_on_the_calls_the_linearisation_makes(case, rng):
+    """The floor's and the line search's per-stage timings (issue 6) run and are positive; on the compiled
+    contact path they include the placements' share of forwardKinematics on the horizon model (the arm
+    has none)."""
+    s, X, A, F, q, v, _ = _iterate_of(case, rng, N=5)
+    f = F[0] if s.nf else None
+    for t in (s.stage_call_time(q, v, A[0], f, repeats=3), s.line_search_call_time(q, v, A[0], f, repeats=3)):
+        assert np.isfinite(t) and t > 0.0
+    placement = s._placement_call_time(q, 3)
+    if case == "arm":
+        assert placement == 0.0
+    else:
+        assert s.stages.lin is not None and s.stages.lin.K == 5
+        assert placement > 0.0
 
 
 @pytest.mark.parametrize("delta", [0.0001, 0.3, 1.0, 2.5, 3.0, 3.7, 10.0, -0.4])

@@ -432,7 +432,7 @@ def test_floor_timings_run_on_the_calls_the_linearisation_makes(case, rng):
     """The floor's and the line search's per-stage timings (issue 6) run and are positive; on the compiled
     contact path they include the placements' share of forwardKinematics on the horizon model (the arm
     has none)."""
-    s, X, A, F, q, v, _ = _iterate_of(case, rng, N=5)
+    s, _X, A, F, q, v, _ = _iterate_of(case, rng, N=5)
     f = F[0] if s.nf else None
     for t in (s.stage_call_time(q, v, A[0], f, repeats=3), s.line_search_call_time(q, v, A[0], f, repeats=3)):
         assert np.isfinite(t) and t > 0.0

@@ -532,8 +532,9 @@ class _ContactLinearization:
     ``computeRNEADerivatives`` with fext and :func:`._newton_assembly.contact_linearization` on the
     Data's addresses, which copies the stage's results into the (N, ...) stacks while the Data is still
     in cache. One Data rather than one per stage: the N Data (30 kB each for ANYmal) do not stay in
-    the core's cache between updates, and measured in the closed loop the stage calls on N Data took
-    1.5-1.9x those on one. Built only when every non-root joint has one dof and Pinocchio's storage has
+    the core's cache between updates (in the closed loop, with another process streaming memory, the
+    20 stages' calls took 328-414 us on 20 Data, 216-229 us on one; in alternating full runs this
+    session's memory changes together gained 2-4 %, BENCHMARKS.md). Built only when every non-root joint has one dof and Pinocchio's storage has
     the layout the kernels read (else :func:`build` returns None and :class:`ContactDynamicsStack` is
     used); checked against it at construction.
     """

@@ -23,7 +23,8 @@ from numba import njit
 
 from ..formulation._id_kernels import _f64_ptr
 
-#: numba fastmath flags of the contact kernel (as the step's: no "nnan"/"ninf", a NaN must reach the checks)
+#: numba fastmath flags of the contact kernel and of the step (_newton_kernel): no "nnan"/"ninf", a NaN must
+#: reach the caller's checks
 _FM = {"reassoc", "contract", "nsz", "arcp"}
 
 #: the fused variables' order in the kernels' tuples

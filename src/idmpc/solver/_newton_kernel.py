@@ -36,10 +36,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._newton_assembly import pack_torque_jacobian
+from ._newton_assembly import (  # _FM: numba fastmath flags (NaN kept)
+    _FM,
+    pack_torque_jacobian,
+)
 
-#: numba fastmath flags of the step (no "nnan"/"ninf": a NaN must reach the caller's checks)
-_FM = {"reassoc", "contract", "nsz", "arcp"}
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
 _PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
@@ -158,6 +159,28 @@ def _constraint_row(Ju, u_con, Jc, i, r):  # pragma: no cover - compiled
     """Row r of stage i's constraint Jacobian [C_x, C_w]: Ju's row u_con[r], else Jc's row r - len(u_con)."""
     n_u = u_con.shape[0]
     return Ju[i, u_con[r]] if r < n_u else Jc[i, r - n_u]
+
+
+@njit(cache=True, inline="always")
+def _costate(i, h, mu, nr, lam1, Ju, u_con, Jc, Aq, dt, out):  # pragma: no cover - compiled
+    """out = dt h + C_xᵀ (-dt mu) + Axᵀ lam1 at stage i (Ax = [Aq; 0, I], the rows of C_x by
+    :func:`_constraint_row`): the costate from the stationarity in x_i, h its gradient part (first nx
+    entries), mu[:nr] the least-squares multipliers (out must not be lam1)."""
+    nv, nx = Aq.shape[1], Aq.shape[2]
+    for a in range(nx):
+        out[a] = dt * h[a]
+    for m in range(nr):
+        cm = -dt * mu[m]
+        row = _constraint_row(Ju, u_con, Jc, i, m)
+        for a in range(nx):
+            out[a] += cm * row[a]
+    for r in range(nv):
+        lr = lam1[r]
+        if lr != 0.0:
+            for a in range(nx):
+                out[a] += lr * Aq[i, r, a]
+    for r in range(nv, nx):
+        out[r] += lam1[r]
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
@@ -419,20 +442,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for j in range(nw):
             E[i, j] = Ev[j]
             sq += Ev[j] * Ev[j]
-        for a in range(nx):
-            lk2[a] = dt * g[i, a]
-        for m in range(nr):
-            cm = -dt * mu[m]
-            row = _constraint_row(Ju, u_con, Jc, i, m)
-            for a in range(nx):
-                lk2[a] += cm * row[a]
-        for r in range(nv):  # Axᵀ lk, Ax = [Aq; 0, I]
-            lr = lk[r]
-            if lr != 0.0:
-                for a in range(nx):
-                    lk2[a] += lr * Aq[i, r, a]
-        for r in range(nv, nx):
-            lk2[r] += lk[r]
+        _costate(i, g[i], mu, nr, lk, Ju, u_con, Jc, Aq, dt, lk2)
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
@@ -702,23 +712,9 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for j in range(nv):
             ev[j] += lam[i + 1, nv + j]
         _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
-        for b in range(nx):
-            lk2[b] = dt * qx[b]
         for m in range(nr):
             nu[i, m] = -dt * mu[m]
-            cm = -dt * mu[m]
-            row = _constraint_row(Ju, u_con, Jc, i, m)
-            for b in range(nx):
-                lk2[b] += cm * row[b]
-        for r in range(nv):  # Axᵀ lam_{i+1}, Ax = [Aq; 0, I]
-            lr = lam[i + 1, r]
-            if lr != 0.0:
-                for b in range(nx):
-                    lk2[b] += lr * Aq[i, r, b]
-        for r in range(nv, nx):
-            lk2[r] += lam[i + 1, r]
-        for b in range(nx):
-            lam[i, b] = lk2[b]
+        _costate(i, qx, mu, nr, lam[i + 1], Ju, u_con, Jc, Aq, dt, lam[i])
     return sq
 
 

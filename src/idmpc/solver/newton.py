@@ -242,10 +242,10 @@ class KKTBlocks:
 
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
     stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i, Dxx_i =
-    blkdiag(Dq_i, Dv) (formed only on request, :attr:`H`, :attr:`Dxx`); ``HT``, ``gT``: those of phi in x_N. ``c``: the stage
-    constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows ``u_con`` of ``Ju`` (the
-    passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw` split them in x and
-    w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
+    blkdiag(Dq_i, Dv) (formed only on request, :attr:`H`, :attr:`Dxx`); ``HT``, ``gT``: those of phi
+    in x_N. ``c``: the stage constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows
+    ``u_con`` of ``Ju`` (the passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw`
+    split them in x and w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
     (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
     and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
     ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dq`` without Lie-group
@@ -534,9 +534,9 @@ class _ContactLinearization:
     in cache. One Data rather than one per stage: the N Data (30 kB each for ANYmal) do not stay in
     the core's cache between updates (in the closed loop, with another process streaming memory, the
     20 stages' calls took 328-414 us on 20 Data, 216-229 us on one; in alternating full runs this
-    session's memory changes together gained 2-4 %, BENCHMARKS.md). Built only when every non-root joint has one dof and Pinocchio's storage has
-    the layout the kernels read (else :func:`build` returns None and :class:`ContactDynamicsStack` is
-    used); checked against it at construction.
+    session's memory changes together gained 2-4 %, BENCHMARKS.md). Built only when every non-root
+    joint has one dof and Pinocchio's storage has the layout the kernels read (else :func:`build`
+    returns None and :class:`ContactDynamicsStack` is used); checked against it at construction.
     """
 
     @classmethod
@@ -826,7 +826,7 @@ class NewtonRiccati:
         self._all_rows = np.arange(self.nr, dtype=np.int64)
         self._no_psi = np.zeros((N, 0))
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
-        self._Ax_cache: tuple | None = None
+        self._Aq_cache: tuple | None = None
         self._big_models: dict = {}
         self._diagonals: dict = {}
         # the per-stage loops' row buffers (_Rows): the dynamics' q_i, q_{i+1}, dtau v_i, q_i (+) dtau v_i,
@@ -993,15 +993,15 @@ class NewtonRiccati:
         d = np.empty((N, 2 * nv))
         d0 = np.empty(2 * nv)
         euclidean_defects(X, A, vh, qh, float(dtau), nq, self.lie, d0, d)
-        Ax = None
+        Aq = None
         if not self.lie:
             if jac:  # constant for a given dtau (which changes with t while T(t) grows)
-                if self._Ax_cache is None or self._Ax_cache[0] != dtau:
-                    Ax = np.empty((N, nv, 2 * nv))
-                    euclidean_dynamics_jacobian(float(dtau), Ax)
-                    self._Ax_cache = (dtau, Ax)
-                Ax = self._Ax_cache[1]
-            return d0, d, Ax
+                if self._Aq_cache is None or self._Aq_cache[0] != dtau:
+                    Aq = np.empty((N, nv, 2 * nv))
+                    euclidean_dynamics_jacobian(float(dtau), Aq)
+                    self._Aq_cache = (dtau, Aq)
+                Aq = self._Aq_cache[1]
+            return d0, d, Aq
         m = self.model
         d0[:nv] = pin.difference(m, X[0, :nq], qh)
         # integrate and difference of all stages in one call each, on the horizon model of N copies
@@ -1015,11 +1015,11 @@ class NewtonRiccati:
             return d0, d, None
         qnr = rqn.load(qn.reshape(N, nq))
         dDiff, dInt, ARG1, rows, dt = pin.dDifference, pin.dIntegrate, pin.ARG1, lie_dynamics_rows, float(dtau)
-        Ax = np.empty((N, nv, 2 * nv))
+        Aq = np.empty((N, nv, 2 * nv))
         for i, (q0, dv, q1, qi) in enumerate(zip(Q0r, dVr, Q1r, qnr)):
             J0, J1 = dInt(m, q0, dv)
-            rows(dDiff(m, q1, qi, ARG1), J0, J1, dt, Ax, i)
-        return d0, d, Ax
+            rows(dDiff(m, q1, qi, ARG1), J0, J1, dt, Aq, i)
+        return d0, d, Aq
 
     def _diagonal(self, tm) -> np.ndarray:
         """The diagonal of a configuration term's weight matrix, contiguous, once per term."""
@@ -1104,9 +1104,9 @@ class NewtonRiccati:
             J += self._configuration_terms(self._lie_terms_T, X[N:, :nq], rc, gT[None], HT[None])
         c = np.empty((N, self.nr))
         stage_constraints(u, psi, self._passive_idx, c)
-        d0, d, Ax = self._dynamics(dtau, X, A, (q, v), jac=True)
-        return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Ax, Jc=Jpsi,
-                         u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+        d0, d, Aq = self._dynamics(dtau, X, A, (q, v), jac=True)
+        return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Aq,
+                         Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
@@ -1253,8 +1253,8 @@ class NewtonRiccati:
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c, b.d0,
-                      b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
+        sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
+                      b.d0, b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
@@ -1453,9 +1453,7 @@ class NewtonRiccati:
 
     def _timing_fext(self, f):
         """The fext of the timing loops: on each contact joint the force f[:3] (ones without f), else zero."""
-        fext = pin.StdVec_Force()
-        for _ in range(self.model.njoints):
-            fext.append(pin.Force.Zero())
+        fext = zero_fext(self.model)
         f3 = np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3)
         for c in self.problem.contacts:
             fext[c.joint_id] = pin.Force(np.r_[f3, np.zeros(3)])
@@ -1467,8 +1465,8 @@ class NewtonRiccati:
         The floor of issue 6 is N times this. The calls: with contacts
         ``computeRNEADerivatives`` with fext and one K-th of the ``forwardKinematics`` on the horizon
         model of K copies that gives the placements of K stages (``forwardKinematics`` per stage on the
-        numpy fallback path), else ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and ``dDifference``
-        of the dynamics (32), one N-th of the ``integrate`` and ``difference`` that
+        numpy fallback path), else ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and
+        ``dDifference`` of the dynamics (32), one N-th of the ``integrate`` and ``difference`` that
         the linearisation makes for all stages at once on the horizon model of N
         copies, and, per configuration cost term, ``tangentMap`` or ``dDifference``.
         The line search's evaluations and the compiled algebra are what the floor

@@ -48,12 +48,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def extract(rev: str, into: Path) -> None:
-    """The revision's src/idmpc as the package ``idmpc_base`` in ``into`` (its absolute imports renamed)."""
+def archive(rev: str, into: Path) -> Path:
+    """The revision's src/idmpc extracted into ``into``; returns its src folder (``into / "src"``)."""
     data = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "src/idmpc"], check=True,
                           capture_output=True).stdout
     with tarfile.open(fileobj=io.BytesIO(data)) as tar:
         tar.extractall(into, filter="data")
+    return into / "src"
+
+
+def extract(rev: str, into: Path) -> None:
+    """The revision's src/idmpc as the package ``idmpc_base`` in ``into`` (its absolute imports renamed)."""
+    archive(rev, into)
     pkg = into / "idmpc_base"
     (into / "src" / "idmpc").rename(pkg)
     for f in pkg.rglob("*.py"):
@@ -166,11 +172,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.runs:
         with tempfile.TemporaryDirectory() as tmp:
-            data = subprocess.run(["git", "-C", str(ROOT), "archive", args.base, "src/idmpc"], check=True,
-                                  capture_output=True).stdout
-            with tarfile.open(fileobj=io.BytesIO(data)) as tar:
-                tar.extractall(tmp, filter="data")
-            runs = full_runs(Path(tmp) / "src", args.runs, args.duration)
+            runs = full_runs(archive(args.base, Path(tmp)), args.runs, args.duration)
         b, n = np.array(runs["base"]), np.array(runs["new"])
         print(json.dumps({"base": args.base, "mode": "full runs", "pairs": args.runs, "duration_s": args.duration,
                           "base_median_ms": float(np.median(b[:, 0]) * 1e3),

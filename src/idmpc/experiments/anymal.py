@@ -470,13 +470,13 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
         watch_user = record_post
     floor = None
     if settings.controller == "newton":  # the floor sampled during the run (as the swing-up's), between updates
-        floor = FloorSampler(None, every=FLOOR_EVERY)
+        def measure():  # at the plant's state, the iterate's a_0 and f_0
+            q, v = plant.state()
+            return controller.stage_call_time(q, v, controller.A[0], controller.F[0], repeats=40)
+        floor = FloorSampler(None, every=FLOOR_EVERY, measure=measure)
 
         def sample_floor(k, plant, user=watch_user):
-            if k > 0 and k % FLOOR_EVERY == 0:  # at the plant's state, the iterate's a_0 and f_0
-                q, v = plant.state()
-                floor.measure = lambda: controller.stage_call_time(q, v, controller.A[0], controller.F[0],
-                                                                   repeats=40)
+            if k > 0:
                 floor(k, plant)
             if user is not None:
                 user(k, plant)

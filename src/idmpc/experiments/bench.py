@@ -35,7 +35,6 @@ import logging
 import math
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
@@ -534,86 +533,3 @@ def run(args) -> int:
         log.error("bench: every cell diverged")
         return 1
     return 0
-
-
-# ---------------------------------------------------------------------- swing-up: ID vs Ipopt
-def swingup_timing_comparison(updates: int = 200, t0: float = 0.0, ipopt_settings=None, progress: bool = False) -> dict:
-    """Per-update time of C/GMRES (ID) and IpoptMPC on the 4-link swing-up (Section 4.1).
-
-    Both run in closed loop on their own PinocchioPlant from the hanging pose at ``t0``,
-    interleaved update by update (alternating which goes first), with the paper's settings:
-    N = 30, Tf = 1.5, alpha = 1, 1 ms sampling, C/GMRES kmax = 5, Ipopt tol 0.005 with L-BFGS.
-    Returns mean and median ms per update of each and the ratio ID / Ipopt.
-    """
-    from ..solver.ipopt import IpoptMPC, IpoptSettings
-
-    robot = planar_arm(4, passive=[3])
-    problem = quadratic_problem(robot, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=30, Tf=1.5, alpha=1.0))
-    dt = 1e-3
-    q0, v0 = np.array([-math.pi, 0.0, 0.0, 0.0]), np.zeros(4)
-    ctrls = {"id": CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(kmax=5, sampling_period=dt)),
-             "ipopt": IpoptMPC(problem, ipopt_settings or IpoptSettings(), sampling_period=dt)}
-    plants = {k: PinocchioPlant(robot, dt=2.5e-4) for k in ctrls}
-    times = {k: [] for k in ctrls}
-    extra = {"ipopt_iterations": [], "ipopt_residual": [], "id_residual": []}
-    failed = {}
-    for k, c in ctrls.items():
-        plants[k].reset(q0, v0, t0)
-        c.init(t0, q0, v0)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=updates, unit="upd", desc="swing-up ID vs Ipopt", mininterval=0.5)
-    try:
-        for n in range(updates):
-            t = t0 + n * dt
-            names = ["id", "ipopt"] if n % 2 == 0 else ["ipopt", "id"]
-            for k in names:
-                if k in failed:
-                    continue
-                q, v = plants[k].state()
-                try:
-                    s = time.perf_counter()
-                    u = ctrls[k].update(t, q, v)
-                    times[k].append(time.perf_counter() - s)
-                except SolverDivergedError as e:
-                    failed[k] = str(e)
-                    continue
-                plants[k].step(u, dt)
-                if k == "ipopt":
-                    extra["ipopt_iterations"].append(ctrls[k].info.iterations)
-                    extra["ipopt_residual"].append(ctrls[k].info.residual_norm)
-                else:
-                    extra["id_residual"].append(ctrls[k].info.residual_norm)
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-    out = {"updates": updates, "t0": t0, "failed": failed}
-    for k in ctrls:
-        ts = np.array(times[k]) * 1e3
-        out[f"{k}_mean_ms"] = float(ts.mean()) if ts.size else None
-        out[f"{k}_median_ms"] = float(np.median(ts)) if ts.size else None
-        out[f"{k}_updates"] = int(ts.size)
-    if out["id_mean_ms"] and out["ipopt_mean_ms"]:
-        out["ratio_id_over_ipopt_mean"] = out["id_mean_ms"] / out["ipopt_mean_ms"]
-        out["ratio_id_over_ipopt_median"] = out["id_median_ms"] / out["ipopt_median_ms"]
-    out["ipopt_iterations_mean"] = float(np.mean(extra["ipopt_iterations"])) if extra["ipopt_iterations"] else None
-    out["ipopt_residual_max"] = float(np.max(extra["ipopt_residual"])) if extra["ipopt_residual"] else None
-    out["id_residual_max"] = float(np.max(extra["id_residual"])) if extra["id_residual"] else None
-    out["final_q"] = {k: plants[k].state()[0].tolist() for k in ctrls}
-    return out
-
-
-def main(argv=None) -> int:  # pragma: no cover - convenience: python -m idmpc.experiments.bench
-    parser = argparse.ArgumentParser(prog="idmpc")
-    sub = parser.add_subparsers(dest="command", required=True)
-    add_parser(sub)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr)
-    return args.func(args)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

@@ -1,6 +1,7 @@
 """Solver layer: C/GMRES and its GMRES, a Gauss-Newton/Riccati solver, the Ipopt baseline (solver.ipopt)."""
 
-from .cgmres import CGMRES, CGMRESSettings, SolverDivergedError, SolveResult, UpdateInfo
+from .base import SolverDivergedError, SolveResult
+from .cgmres import CGMRES, CGMRESSettings, UpdateInfo
 from .gmres import gmres
 from .newton import NewtonRiccati, NewtonSettings
 

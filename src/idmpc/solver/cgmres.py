@@ -25,18 +25,10 @@ import numpy as np
 import pinocchio as pin
 
 from ..formulation import Formulation
+from .base import SettingsCheck, SolverDivergedError, SolveResult
 from .gmres import gmres
 
 log = logging.getLogger(__name__)
-
-
-class SolverDivergedError(RuntimeError):
-    """The solution blew up: NaN, or an optimality error above the stated bound."""
-
-    def __init__(self, message: str, time: float | None = None, update: int | None = None,
-                 residual_norm: float | None = None):
-        super().__init__(message)
-        self.time, self.update, self.residual_norm = time, update, residual_norm
 
 
 @dataclass(frozen=True)
@@ -64,20 +56,12 @@ class CGMRESSettings:
     record_components: bool = False
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"C/GMRES settings: {name} {why}, got {getattr(self, name)!r}")
-        if isinstance(self.kmax, bool) or not isinstance(self.kmax, (int, np.integer)) or self.kmax < 1:
-            bad("kmax", "must be an integer >= 1")
-        for name in ("h", "sampling_period", "init_tol", "max_residual"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
-                bad(name, "must be a positive number")
-        if self.zeta is not None and not (math.isfinite(self.zeta) and self.zeta > 0):
-            bad("zeta", "must be positive (or None for 1 / sampling_period)")
-        if self.delay is not None and not (math.isfinite(self.delay) and self.delay >= 0):
-            bad("delay", "must be nonnegative")
-        if self.init_max_iter < 0:
-            bad("init_max_iter", "must be >= 0")
+        check = SettingsCheck(self, "C/GMRES")
+        check.integer("kmax", 1)
+        check.positive("h", "sampling_period", "init_tol", "max_residual")
+        check.positive("zeta", optional=True)
+        check.nonnegative("delay", optional=True)
+        check.integer("init_max_iter", 0)
 
     @property
     def zeta_value(self) -> float:
@@ -87,17 +71,6 @@ class CGMRESSettings:
         d = asdict(self)
         d["zeta"] = self.zeta_value
         return d
-
-
-@dataclass
-class SolveResult:
-    """What :meth:`CGMRES.solve` and :meth:`CGMRES.init` return (scipy-style)."""
-
-    U: np.ndarray
-    converged: bool
-    iterations: int
-    residual_norm: float
-    message: str = ""
 
 
 @dataclass

@@ -50,7 +50,7 @@ from ..formulation.aba_stack import ABADerivativesStack
 from ..formulation.base import Trajectory
 from ..formulation.forward_dynamics import ForwardDynamicsFormulation
 from ..problem import Problem
-from .cgmres import SolverDivergedError
+from .base import SettingsCheck, SolverDivergedError
 
 log = logging.getLogger(__name__)
 
@@ -85,22 +85,18 @@ class IpoptSettings:
     options: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"Ipopt settings: {name} {why}, got {getattr(self, name)!r}")
-        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
-            bad("tol", "must be a positive number")
-        for name in ("max_iter", "init_max_iter"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                bad(name, "must be an integer >= 1")
-        if isinstance(self.print_level, bool) or not isinstance(self.print_level, int) or not 0 <= self.print_level <= 12:
-            bad("print_level", "must be an integer in 0..12")
-        if self.hessian_approximation != "limited-memory":
-            bad("hessian_approximation", "must be 'limited-memory' (no exact Hessian is provided)")
-        if self.max_cpu_time is not None and not (math.isfinite(self.max_cpu_time) and self.max_cpu_time > 0):
-            bad("max_cpu_time", "must be positive (or None)")
+        check = SettingsCheck(self, "Ipopt")
+        check.positive("tol")
+        check.integer("max_iter", 1)
+        check.integer("init_max_iter", 1)
+        check.choice("print_level", tuple(range(13)), "must be an integer in 0..12")
+        if isinstance(self.print_level, bool):
+            check.bad("print_level", "must be an integer in 0..12")
+        check.choice("hessian_approximation", ("limited-memory",),
+                     "must be 'limited-memory' (no exact Hessian is provided)")
+        check.positive("max_cpu_time", optional=True)
         if not isinstance(self.options, dict):
-            bad("options", "must be a dict of Ipopt options")
+            check.bad("options", "must be a dict of Ipopt options")
 
     def as_dict(self) -> dict:
         return asdict(self)

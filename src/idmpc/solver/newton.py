@@ -142,7 +142,7 @@ from ._newton_assembly import (
     update_penalties,
 )
 from ._newton_kernel import contact_jacobians, sqp_step, sqp_workspace
-from .cgmres import SolverDivergedError, SolveResult
+from .base import SettingsCheck, SolverDivergedError, SolveResult
 
 __all__ = [
     "Condensed",
@@ -183,30 +183,15 @@ class NewtonSettings:
     max_kkt: float = 1e6
 
     def __post_init__(self):
-        def bad(name, why):
-            raise ValueError(f"Newton settings: {name} {why}, got {getattr(self, name)!r}")
-
-        def is_int(x):
-            return not isinstance(x, bool) and isinstance(x, (int, np.integer))
-
-        if not is_int(self.max_iter_per_update) or self.max_iter_per_update < 1:
-            bad("max_iter_per_update", "must be an integer >= 1")
-        if not is_int(self.max_iter) or self.max_iter < 0:
-            bad("max_iter", "must be an integer >= 0")
-        if not is_int(self.max_backtracks) or self.max_backtracks < 1:
-            bad("max_backtracks", "must be an integer >= 1")
-        for name in ("tol", "sampling_period", "max_kkt", "rho_min"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0):
-                bad(name, "must be a positive number")
-        if not (0.0 < self.armijo < 0.5):
-            bad("armijo", "must be in (0, 0.5)")
-        if not (0.0 < self.backtrack < 1.0):
-            bad("backtrack", "must be in (0, 1)")
-        if not (math.isfinite(self.rho_factor) and self.rho_factor > 1.0):
-            bad("rho_factor", "must be > 1")
-        if self.hessian != "gauss-newton":
-            bad("hessian", "must be 'gauss-newton' (the only Hessian implemented)")
+        check = SettingsCheck(self, "Newton")
+        check.integer("max_iter_per_update", 1)
+        check.integer("max_iter", 0)
+        check.integer("max_backtracks", 1)
+        check.positive("tol", "sampling_period", "max_kkt", "rho_min")
+        check.within("armijo", 0.0, 0.5)
+        check.within("backtrack", 0.0, 1.0)
+        check.within("rho_factor", 1.0)
+        check.choice("hessian", ("gauss-newton",), "must be 'gauss-newton' (the only Hessian implemented)")
 
 
 @dataclass

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 from .closedloop.log import Log  # noqa: E402
 
 
-def _save(fig, path: str | Path) -> Path:
+def save_figure(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
@@ -47,4 +47,4 @@ def plot_arm_run(log: Log, path: str | Path, title: str = "", passive_dofs=()) -
     if title:
         ax[0].set_title(title)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

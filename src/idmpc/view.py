@@ -32,12 +32,13 @@ import html
 import json
 import logging
 import os
-import re
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+
+from .closedloop.log import robot_from_log
 
 logger = logging.getLogger(__name__)
 
@@ -49,41 +50,6 @@ _BLUE = np.array([0.25, 0.45, 0.8, 1.0])
 _GREY = np.array([0.55, 0.55, 0.58, 1.0])
 _BLACK = np.array([0.12, 0.12, 0.12, 1.0])
 _WHITE = np.array([0.95, 0.95, 0.95, 1.0])
-
-
-# ---------------------------------------------------------------------- robot of a log
-def robot_from_log(log):
-    """The idmpc robot a log was made with, from ``log.meta``.
-
-    * ``meta["experiment"] == "swingup"`` (or ``meta["robot"]`` like ``"arm4"``):
-      the planar arm with ``log.q.shape[1]`` links, passive joints from
-      ``meta["passive_dofs"]`` (else ``meta["settings"]["passive"]``, 1-based,
-      else the tip);
-    * ``"anymal"`` (experiment or robot name): ANYmal B.
-
-    Raises ``ValueError`` when the log says neither: pass the robot explicitly.
-    """
-    meta = getattr(log, "meta", None) or {}
-    experiment = str(meta.get("experiment", "")).lower()
-    name = str(meta.get("robot", "")).lower()
-    nq = int(np.asarray(log.q).shape[1])
-    if experiment == "anymal" or name.startswith("anymal"):
-        from .robot import anymal
-        robot = anymal()
-        if robot.nq != nq:
-            raise ValueError(f"the log has nq = {nq}, ANYmal has {robot.nq}")
-        return robot
-    if experiment in ("swingup", "bench") or re.fullmatch(r"arm\d*", name):
-        from .robot import planar_arm
-        if "passive_dofs" in meta:
-            passive = [int(i) for i in meta["passive_dofs"]]
-        elif isinstance(meta.get("settings"), dict) and "passive" in meta["settings"]:
-            passive = [int(j) - 1 for j in meta["settings"]["passive"]]
-        else:
-            passive = [nq - 1]
-        return planar_arm(nq, passive=passive)
-    raise ValueError(f"cannot tell the robot of this log (meta experiment={meta.get('experiment')!r}, "
-                     f"robot={meta.get('robot')!r}); pass the robot explicitly")
 
 
 # ---------------------------------------------------------------------- geometry

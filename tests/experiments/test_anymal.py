@@ -96,7 +96,7 @@ def test_newton_settings_are_checked():
 def test_floor_sampler_takes_a_measure_and_its_median():
     """FloorSampler with ``measure``: a sample every ``every`` steps is what the measure returns (s per
     stage), the floor their median; without samples it takes one."""
-    from idmpc.experiments.common import FloorSampler
+    from idmpc.experiments.floors import FloorSampler
     values = iter([3.0, 1.0, 2.0, 9.0])
     f = FloorSampler(None, every=2, measure=lambda: next(values))
     for k in range(6):

@@ -6,6 +6,7 @@ import json
 import pytest
 
 from idmpc.experiments import bench
+from idmpc.experiments.floors import id_stage_calls
 
 CELL_KEYS = {"n_joints", "n_passive", "id_ms", "fd_ms", "id_floor_ms", "fd_floor_ms", "id_diverged",
              "fd_diverged", "id_median_ms", "fd_median_ms", "reason"}
@@ -96,12 +97,12 @@ def test_id_stage_calls():
 
     r = planar_arm(4)
     f = InverseDynamicsFormulation(quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.1, 0.01, Horizon(N=50)))
-    backend, K = bench.id_stage_calls(f)
+    backend, K = id_stage_calls(f)
     assert K == f.dyn.chunk == 10 and backend == "chunked"
     from idmpc.formulation._stack_id import FusedIDResidual
 
     f.__dict__["_fused_id"] = FusedIDResidual(f, chunk=5)  # what the fused path sets up on first use
-    assert bench.id_stage_calls(f) == ("fused (K = 5)", 5)
+    assert id_stage_calls(f) == ("fused (K = 5)", 5)
 
 
 def test_newton_column(tmp_path):

@@ -53,9 +53,9 @@ def make(kind, rng, N=3):
     qt = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
     f.set_contact_targets(qt)
     # move the targets away from any configuration used below
-    f._p_ref = f._p_ref + rng.standard_normal(f._p_ref.shape) * 0.1
-    if f._R_ref is not None:
-        f._R_ref = np.array([R @ pin.exp3(rng.standard_normal(3) * 0.2) for R in f._R_ref])
+    f.targets.p_ref = f.targets.p_ref + rng.standard_normal(f.targets.p_ref.shape) * 0.1
+    if f.targets.R_ref is not None:
+        f.targets.R_ref = np.array([R @ pin.exp3(rng.standard_normal(3) * 0.2) for R in f.targets.R_ref])
     return robot, problem, f
 
 
@@ -76,9 +76,9 @@ def ref_psi(robot, f, q, v, a):
         M = data.oMf[fid]
         vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
         acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        out.append(acc.linear + KV * vel.linear + KQ * (M.translation - f._p_ref[k]))
+        out.append(acc.linear + KV * vel.linear + KQ * (M.translation - f.targets.p_ref[k]))
         if c.dim == 6:
-            E = M.rotation @ f._R_ref[s].T
+            E = M.rotation @ f.targets.R_ref[s].T
             err = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
             out.append(acc.angular + KV * vel.angular + KQ * err)
             s += 1

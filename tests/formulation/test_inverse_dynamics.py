@@ -16,7 +16,13 @@ import pytest
 
 from idmpc import planar_arm
 from idmpc.formulation import InverseDynamicsFormulation
-from idmpc.problem import Cost, Horizon, Problem, TorqueEqualityConstraint, quadratic_problem
+from idmpc.problem import (
+    Cost,
+    Horizon,
+    Problem,
+    TorqueEqualityConstraint,
+    quadratic_problem,
+)
 from idmpc.utils import numdiff
 from tests.conftest import floating_arm
 
@@ -265,12 +271,12 @@ def _contact_case(kind, rng, N=5):
 
 @pytest.mark.parametrize("kind", ["point", "surface", "same-joint", "vector-space"])
 def test_compiled_contact_residual_matches_numpy(kind, rng):
-    """formulation/_id_kernels.py against the whole-horizon numpy residual (itself checked against (23) above)."""
+    """The compiled contact residual against the whole-horizon numpy residual (itself checked against (23) above)."""
     _, problem, state = _contact_case(kind, rng)
     f = InverseDynamicsFormulation(problem)
     assert f._kern is not None
     f.set_contact_targets(state()[0])
-    f._p_ref = f._p_ref + 0.1 * rng.standard_normal(f._p_ref.shape)
+    f.targets.p_ref = f.targets.p_ref + 0.1 * rng.standard_normal(f.targets.p_ref.shape)
     for _ in range(3):
         q0, v0 = state()
         U = rng.standard_normal(f.dim)
@@ -303,8 +309,8 @@ def test_compiled_contact_residual_anymal(rng):
 def test_compiled_contact_path_falls_back_outside_its_scope(rng):
     """Multi-dof non-root joints, Lie-group difference costs, full weights and constraints keep the numpy path."""
     from idmpc.problem.contacts import Baumgarte, PointContact
-    from tests.formulation.test_contact_kinematics import spherical_robot
     from tests.formulation.test_contacts import contact_robot
+    from tests.stage.test_contact_kinematics import spherical_robot
 
     def problem(robot, stage, constraints=()):
         return Problem(robot, stage, Cost(terminal=True).velocity(0.1), Horizon(N=3, Tf=0.3, alpha=None),

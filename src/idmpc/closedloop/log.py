@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,3 +79,37 @@ class LogRecorder:
                    u_applied=self.u_applied[:k].copy(), optimality_error=self.optimality_error[:k].copy(),
                    update_time=self.update_time[:k].copy(), extra={n: a[:k].copy() for n, a in self.extra.items()},
                    meta=dict(meta or {}))
+
+
+def robot_from_log(log):
+    """The idmpc robot a log was made with, from ``log.meta``.
+
+    * ``meta["experiment"] == "swingup"`` (or ``meta["robot"]`` like ``"arm4"``):
+      the planar arm with ``log.q.shape[1]`` links, passive joints from
+      ``meta["passive_dofs"]`` (else ``meta["settings"]["passive"]``, 1-based,
+      else the tip);
+    * ``"anymal"`` (experiment or robot name): ANYmal B.
+
+    Raises ``ValueError`` when the log says neither: pass the robot explicitly.
+    """
+    meta = getattr(log, "meta", None) or {}
+    experiment = str(meta.get("experiment", "")).lower()
+    name = str(meta.get("robot", "")).lower()
+    nq = int(np.asarray(log.q).shape[1])
+    if experiment == "anymal" or name.startswith("anymal"):
+        from ..robot import anymal
+        robot = anymal()
+        if robot.nq != nq:
+            raise ValueError(f"the log has nq = {nq}, ANYmal has {robot.nq}")
+        return robot
+    if experiment in ("swingup", "bench") or re.fullmatch(r"arm\d*", name):
+        from ..robot import planar_arm
+        if "passive_dofs" in meta:
+            passive = [int(i) for i in meta["passive_dofs"]]
+        elif isinstance(meta.get("settings"), dict) and "passive" in meta["settings"]:
+            passive = [int(j) - 1 for j in meta["settings"]["passive"]]
+        else:
+            passive = [nq - 1]
+        return planar_arm(nq, passive=passive)
+    raise ValueError(f"cannot tell the robot of this log (meta experiment={meta.get('experiment')!r}, "
+                     f"robot={meta.get('robot')!r}); pass the robot explicitly")

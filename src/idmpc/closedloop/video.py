@@ -275,7 +275,7 @@ def render_log_video(log, robot=None, path="video.mp4", fps: float = 30, width: 
     """Replay a saved log in a MuJoCo plant and render it; returns the path written.
 
     ``log`` is a :class:`~idmpc.closedloop.log.Log` or the path of one (.npz).
-    ``robot`` defaults to the robot the log names (see :func:`idmpc.view.robot_from_log`);
+    ``robot`` defaults to the robot the log names (see :func:`idmpc.closedloop.log.robot_from_log`);
     ``plant`` to :func:`plant_for_robot`. Each rendered frame is a logged state
     put into the plant with ``reset`` (no dynamics). ``t_start``/``t_end`` crop
     the replay. Rows with a non-finite state (a diverged run) end the replay.
@@ -286,7 +286,7 @@ def render_log_video(log, robot=None, path="video.mp4", fps: float = 30, width: 
     if len(log) == 0:
         raise ValueError("the log is empty: nothing to render")
     if robot is None:
-        from ..view import robot_from_log
+        from .log import robot_from_log
         robot = robot_from_log(log)
     if log.q.shape[1] != robot.nq or log.v.shape[1] != robot.nv:
         raise ValueError(f"log has nq={log.q.shape[1]}, nv={log.v.shape[1]}; robot {robot.name!r} has "

@@ -1,7 +1,8 @@
 """Experiment 4.3: whole-body twisting of ANYmal on four point contacts, C/GMRES (ID), MuJoCo plant.
 
-The problem is the paper's (44) with Table 3 and the NOTES.md fixes (Q_u on all
-18 components; Baumgarte Psi = psi_a + k_v psi_v + k_q psi; T = 5 s), on the
+The problem is the paper's (44) with Table 3, where Q_u = 1e-4 I has 18 components (u has n_v = 18;
+the paper prints I_16), Baumgarte's Psi = psi_a + k_v psi_v + k_q psi, and the twist's period
+T = 5 s (the paper leaves it implicit: y_v,ref = 0.15 = 2 pi y_ref / T with y_ref = 0.12), on the
 configuration coordinates (quaternion as numbers, gradient mapped to the tangent
 space). Its terminal cost, which the paper does not state, repeats the q and v terms.
 
@@ -57,12 +58,13 @@ from ..problem.contacts import (
 )
 from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
 from ..utils.timing import median_call_time
-from .common import FloorSampler, machine_line, timing_stats_ms, write_json
+from .common import machine_line, timing_stats_ms, write_json
+from .floors import FloorSampler, NewtonFloor
 
 log = logging.getLogger(__name__)
 
 WEIGHTS = ("default", "paper")
-#: the closed-loop controllers: the paper's C/GMRES, or the Gauss-Newton/Riccati real-time iteration (issue 6)
+#: the closed-loop controllers: the paper's C/GMRES, or the Gauss-Newton/Riccati real-time iteration
 CONTROLLERS = ("cgmres", "newton")
 #: base position weights of the default, times the paper's Q_q,base[:3] = (1, 1, 10)
 DEFAULT_BASE_POSITION_SCALE = 100.0
@@ -87,7 +89,7 @@ FLOOR_EVERY = 250
 
 @dataclass
 class AnymalSettings:
-    """Settings of experiment 4.3; the defaults are the paper's (Section 4.3, NOTES.md)."""
+    """Settings of experiment 4.3; the defaults are the paper's (Section 4.3)."""
 
     N: int = 20
     kmax: int = 400
@@ -107,7 +109,7 @@ class AnymalSettings:
     #: seconds the plant settles under a joint PD plus gravity-compensating torques before the run (0: start
     #: as is). The contact targets are taken from the settled state: started as is, the feet sink 0.23 mm
     #: into MuJoCo's soft floor, k_q psi then asks for a constant upward foot acceleration, which the plant
-    #: realises as extra leg thrust, and the base rises (measured: 1.5 cm/s).
+    #: realises as extra leg thrust, and the base rises.
     settle: float = 0.5
     #: "cgmres" (the paper's) or "newton" (Gauss-Newton/Riccati, ``newton_iterations`` per update)
     controller: str = "cgmres"
@@ -152,7 +154,7 @@ class AnymalSettings:
 
 
 def paper_weights():
-    """Table 3 (with Q_u on 18 components, NOTES.md): (Qq (19,), Qv (18,), Qa (18,), Qu (18,), Qf (12,))."""
+    """Table 3 (with Q_u on all 18 components of u): (Qq (19,), Qv (18,), Qa (18,), Qu (18,), Qf (12,))."""
     Qq = np.concatenate([[1.0, 1.0, 10.0, 100.0, 100.0, 100.0, 100.0], np.full(12, 0.1)])
     Qv = np.concatenate([np.full(6, 10.0), np.full(12, 0.1)])
     Qa = np.concatenate([np.full(6, 0.1), np.full(12, 0.01)])
@@ -308,8 +310,7 @@ class _ContactWatch:
 def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
     """Time (s) of one stage's Pinocchio calls of the residual, and of one whole residual evaluation.
 
-    The stage's calls, as the residual makes them (formulation/_id_kernels.py, or the numpy path of
-    formulation/contact_kinematics.py and formulation/inverse_dynamics.py): forwardKinematics (the
+    The stage's calls, as the residual makes them (the compiled contact residual of the ID formulation, or its numpy path): forwardKinematics (the
     contact bodies' rotations for the world-aligned forces), computeRNEADerivatives with fext,
     the integrate of the rollout (32) and the one dDifference of the costates (24)-(25); their
     arguments prepared outside the timed loop, as the residual prepares them (v_i dtau in one kernel).
@@ -372,10 +373,14 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
     hz = float(np.max(np.abs(z - z_ref))) if n else float("nan")
     stats = timing_stats_ms(run.update_time)
     newton = settings.controller == "newton"
-    # the floor: (kmax + 3) N t(stage) for C/GMRES (issue 4), N t(stage) per Gauss-Newton iteration (issue 6)
+    # the floor: (kmax + 3) N t(stage) for C/GMRES, N t(stage) per Gauss-Newton iteration
     evals = settings.newton_iterations if newton else settings.kmax + 3
     floor_ms = evals * settings.N * timing["stage_pinocchio_s"] * 1e3
-    if newton:  # issue 6's closed-loop targets are tighter
+    trials = timing.get("line_search_trials")
+    if newton and trials is not None and timing.get("stage_line_search_s") is not None:
+        # a Newton iteration's floor also counts the Pinocchio calls of each line-search trial point made
+        floor_ms += float(np.mean(trials)) * settings.N * timing["stage_line_search_s"] * 1e3
+    if newton:  # the Newton solver's closed-loop targets are tighter
         targets = {"max_base_height_error": 0.02, "yaw_amplitude_ratio": [0.9, 1.1], "yaw_tracking_rms": 0.02,
                    "max_foot_slip": 0.02}
     else:
@@ -406,19 +411,20 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
                    "residual_ms": timing["residual_s"] * 1e3 if timing.get("residual_s") is not None else None,
                    "residual_floor_ms": settings.N * timing["stage_pinocchio_s"] * 1e3,
                    "update_floor_ms": floor_ms,
-                   "floor": (f"{evals} x N x t(stage)" + (" (Gauss-Newton iterations per update)" if newton
-                                                          else " (kmax + 3 residual evaluations)")),
+                   "floor": (f"N x ({evals} t(stage) + mean trials x t(line-search stage))" if newton
+                             else f"{evals} x N x t(stage) (kmax + 3 residual evaluations)"),
                    "median_update_over_floor": (stats["median"] / floor_ms) if stats["median"] else None,
                    "paper_update_ms": 83.0,
                    **({} if timing.get("stage_line_search_s") is None else {
-                       # beside the floor, not in it: the Pinocchio calls of one line-search trial per stage
+                       # the Pinocchio calls of one line-search trial point per stage, and the trials per update
                        "stage_line_search_us": timing["stage_line_search_s"] * 1e6,
+                       "line_search_trials_mean": (float(np.mean(trials)) if trials else None),
+                       "line_search_trials_max": (int(np.max(trials)) if trials else None),
                        # t(stage) is the median of the samples taken during the run (every FLOOR_EVERY
                        # updates); the same calls timed once after the run, for comparison
                        "stage_pinocchio_samples": timing["stage_pinocchio_samples"],
                        "stage_pinocchio_after_run_us": timing["stage_pinocchio_after_run_s"] * 1e6,
-                       "pinocchio_per_update_ms": evals * settings.N * (
-                           timing["stage_pinocchio_s"] + timing["stage_line_search_s"]) * 1e3})},
+                       "pinocchio_per_update_ms": floor_ms})},
         "targets": targets,
         "weights_reason": WEIGHTS_REASON if settings.weights == "default" else "the paper's (44) and Table 3",
         "references": {"u_ref": None if refs["u_ref"] is None else np.asarray(refs["u_ref"]).tolist(),
@@ -460,19 +466,22 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = grab
-    post_kkt = []
+    post_kkt, trials = [], []
     if settings.controller == "newton":  # the KKT error after each update, outside the timed update
 
         def record_post(k, plant, user=watch_user):
             post_kkt.append(controller.kkt_after_update()["total"])
+            trials.append(controller.info.trials)
             if user is not None:
                 user(k, plant)
         watch_user = record_post
     floor = None
     if settings.controller == "newton":  # the floor sampled during the run (as the swing-up's), between updates
+        newton_floor = NewtonFloor(controller)
+
         def measure():  # at the plant's state, the iterate's a_0 and f_0
             q, v = plant.state()
-            return controller.stage_call_time(q, v, controller.A[0], controller.F[0], repeats=40)
+            return newton_floor.stage(q, v, controller.A[0], controller.F[0], repeats=40)
         floor = FloorSampler(None, every=FLOOR_EVERY, measure=measure)
 
         def sample_floor(k, plant, user=watch_user):
@@ -505,11 +514,12 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     # one stage's Pinocchio calls and one residual, timed in the same process after the run
     qs, vs = (run.q[-1], run.v[-1]) if len(run) else (q0, v0)
     if settings.controller == "newton":
-        after = controller.stage_call_time(qs, vs, controller.A[0], controller.F[0])
+        after = newton_floor.stage(qs, vs, controller.A[0], controller.F[0])
         timing = {"stage_pinocchio_s": floor.seconds if floor.samples else after,
                   "stage_pinocchio_samples": len(floor.samples), "stage_pinocchio_after_run_s": after,
                   "residual_s": None,
-                  "stage_line_search_s": controller.line_search_call_time(qs, vs, controller.A[0], controller.F[0])}
+                  "stage_line_search_s": newton_floor.line_search(qs, vs, controller.A[0], controller.F[0]),
+                  "line_search_trials": trials}
     else:
         U = controller.U.reshape(formulation.N, formulation.nx)
         timing = stage_pinocchio_time(formulation, qs, vs, np.ascontiguousarray(U[0, :robot.nv]),

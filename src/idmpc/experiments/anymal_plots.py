@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..plotting import _save, plt
+from ..plotting import plt, save_figure
 
 
 def snapshot_times(settings) -> list[float]:
@@ -35,7 +35,7 @@ def plot_anymal_base(log, path: str | Path, settings) -> Path:
     ax[2].set_xlabel("time [s]")
     fig.suptitle(f"ANYmal twisting, C/GMRES (ID), {settings.weights} weights")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_anymal_residuals(log, path: str | Path) -> Path:
@@ -53,7 +53,7 @@ def plot_anymal_residuals(log, path: str | Path) -> Path:
     ax.set_xlabel("time [s]")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def save_snapshots(frames: dict, stem: str | Path) -> list[Path]:

@@ -18,10 +18,9 @@ update (the plant step and the bookkeeping are outside).
 
 The floor counts the calls the stage evaluation actually makes: where the ID
 residual evaluates K stages per call on a horizon model of K copies
-(:mod:`idmpc.formulation.stage_dynamics`, "chunked"), t(call) is the time of that
+(:mod:`idmpc.stage.dynamics`, "chunked"), t(call) is the time of that
 call over K, sampled the same way (a K-copy call costs less than K single calls,
-so the single-call floor, also reported as ``id_floor_single_ms``, would flatter
-ID by up to ~15 % at small n_J).
+so the single-call floor, also reported as ``id_floor_single_ms``, would flatter ID).
 
 Outputs: Markdown tables beside the paper's, a log-log PNG of time against n_J,
 and a JSON file. See :func:`run_bench`.
@@ -45,10 +44,11 @@ from ..argtypes import int_list as _int_list
 from ..closedloop import ClosedLoopError, PinocchioPlant
 from ..formulation import InverseDynamicsFormulation
 from ..formulation.forward_dynamics import ForwardDynamicsFormulation
-from ..formulation.stage_dynamics import horizon_model
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
 from ..solver import CGMRES, CGMRESSettings, SolverDivergedError
+from ..stage import horizon_model
+from .floors import id_stage_calls, stages_per_call
 
 log = logging.getLogger(__name__)
 
@@ -169,21 +169,6 @@ class CallSampler:
         return out
 
 
-def id_stage_calls(formulation) -> tuple[str, int]:
-    """(backend, K): how the ID residual calls computeRNEADerivatives, K stages per call.
-
-    The fused vector-space path (:mod:`idmpc.formulation._stack_id`), when the formulation
-    uses it, is set up by its first fast residual (C/GMRES's ``init``)."""
-    fused = formulation.__dict__.get("_fused_id")
-    if fused:
-        return f"fused (K = {fused.chunk})", int(fused.chunk)
-    dyn = formulation.dyn
-    backend = getattr(dyn, "backend", "per_stage")
-    if backend == "stacked":
-        return backend, int(formulation.N)
-    return backend, int(getattr(dyn, "chunk", 1))
-
-
 def measure_call_times(model: pin.Model, repetitions: int = 400, rng=None) -> dict:
     """Median per-call seconds of computeRNEADerivatives and computeABADerivatives,
     interleaved (one call of each, in alternating order, per repetition), in one go."""
@@ -284,7 +269,6 @@ def bench_cell(n_joints: int, n_passive: int, updates: int, bar=None, newton: bo
     evals = s["kmax"] + 3
     floors = {"id": evals * s["N"] * calls["rnea_stage_s"], "fd": evals * s["N"] * calls["aba_derivatives_s"]}
     if newton:
-        from .common import stages_per_call
         nl = loops[2]
         k_newton = stages_per_call(nl.controller) if nl is not None else 1
         # N x the stage's call: the sampled K-copy call when Newton's stack makes the same, else single calls

@@ -12,7 +12,8 @@ from ..closedloop import ClosedLoopError, PinocchioPlant, simulate
 from ..plotting import plot_arm_run
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
-from .common import FloorSampler, machine_line, stage_call, stages_per_call, timing_stats_ms, write_json
+from .common import machine_line, timing_stats_ms, write_json
+from .floors import FloorSampler, NewtonFloor, stage_call, stages_per_call
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +107,8 @@ def make_plant(robot, settings: SwingupSettings):
     return PinocchioPlant(robot)
 
 
-def summarize(run, settings: SwingupSettings, robot, failure: str | None = None, floor: FloorSampler | None = None) -> dict:
+def summarize(run, settings: SwingupSettings, robot, failure: str | None = None, floor: FloorSampler | None = None,
+              line_search=None) -> dict:
     """The JSON summary of a swing-up run."""
     t = run.t
     last = t >= (t[-1] - 1.0 + 1e-9) if len(t) else np.zeros(0, bool)
@@ -127,25 +129,33 @@ def summarize(run, settings: SwingupSettings, robot, failure: str | None = None,
                              "max": float(np.max(err)) if len(err) else None,
                              "final": float(err[-1]) if len(err) else None},
         "n_updates": int(len(t)),
-        **_floor_entry(run, settings, floor),
+        **_floor_entry(run, settings, floor, line_search),
         "simulated_time": float(t[-1] + settings.sampling_period) if len(t) else 0.0,
         "settings": asdict(settings),
         "machine": machine_line(),
     }
 
 
-def _floor_entry(run, settings, floor) -> dict:
-    """The floor of the update, measured during the run: (kmax + 3) N t(stage call) for C/GMRES,
-    N t(stage call) for one Gauss-Newton iteration (issue 6)."""
+def _floor_entry(run, settings, floor, line_search=None) -> dict:
+    """The floor of the update, measured during the run: (kmax + 3) N t(stage call) for C/GMRES; for a
+    Gauss-Newton iteration N (t(stage call) + mean trials x t(line-search stage)), every Pinocchio call
+    the iteration makes (``line_search`` = (seconds per stage of one trial point, trials per update))."""
     if floor is None or floor.call is None or settings.controller == "ipopt":
         return {}
     stage = floor.seconds
     evaluations = settings.kmax + 3 if settings.controller == "cgmres" else 1
     floor_ms = evaluations * settings.N * stage * 1e3
+    extra = {}
+    if line_search is not None:
+        t_trial, trials = line_search
+        mean_trials = float(np.mean(trials)) if len(trials) else 0.0
+        floor_ms += mean_trials * settings.N * t_trial * 1e3
+        extra = {"line_search_call_us": t_trial * 1e6, "line_search_trials_mean": mean_trials,
+                 "line_search_trials_max": int(np.max(trials)) if len(trials) else 0}
     med = float(np.median(run.update_time)) * 1e3 if len(run) else float("nan")
     return {"floor_ms": floor_ms, "stage_call_us": stage * 1e6, "stages_per_call": floor.stages,
             "stage_call": "computeRNEADerivatives" if settings.formulation == "id" else "computeABADerivatives",
-            "median_update_over_floor": med / floor_ms}
+            **extra, "median_update_over_floor": med / floor_ms}
 
 
 def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", json_path: str | Path | None = None,
@@ -167,6 +177,7 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
             "passive_dofs": robot.passive_dofs.tolist()}
     failure = None
     floor = FloorSampler(None)
+    trials = []
 
     def step_hook(k, p):
         if floor.call is None:  # after the controller's init: how its stage loop calls Pinocchio
@@ -174,6 +185,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
             floor.call, floor.stages = stage_call(robot, "id" if settings.controller == "newton" else
                                                   settings.formulation, K), K
         floor(k, p)
+        if settings.controller == "newton":
+            trials.append(controller.info.trials)
         if on_step is not None:
             on_step(k, p)
 
@@ -193,7 +206,11 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
                  "newton": f"{settings.links}-link swing-up, Gauss-Newton/Riccati (ID)"}[settings.controller]
         files["figure"] = str(plot_arm_run(run, out_dir / f"{tag}.png", title=title + f", {settings.simulator}",
                                            passive_dofs=robot.passive_dofs))
-    summary = summarize(run, settings, robot, failure, floor)
+    line_search = None
+    if settings.controller == "newton" and len(run):
+        t_trial = NewtonFloor(controller).line_search(run.q[-1], run.v[-1], controller.A[0])
+        line_search = (t_trial, trials)
+    summary = summarize(run, settings, robot, failure, floor, line_search)
     summary["files"] = files
     json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
     summary["files"]["json"] = str(json_path)

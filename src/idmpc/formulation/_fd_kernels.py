@@ -6,7 +6,7 @@ Symbols as in :mod:`.forward_dynamics`: stage rows ``X[i] = [q_i, v_i, a_i]``
 
 :func:`rollout_stage` is what one stage of the rollout (B12)-(B13) does after its
 ``computeABADerivatives`` call: the copies of Pinocchio's outputs (through the
-address table of :mod:`._stack_kernels`) and the explicit Euler step, in one
+address table of :mod:`idmpc.stage.buffers`) and the explicit Euler step, in one
 call instead of five numpy calls.
 
 :func:`residual_diagonal` is everything of the residual after the rollout for
@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._stack_kernels import gather
+from ..stage.buffers import gather
 
 
 @njit(cache=True, nogil=True)

@@ -11,19 +11,19 @@ then (layout, strides, aliasing). The kernels are
 
 1. :func:`_rollout`: a_i contiguous, (31) v_{i+1} = v_i + a_i dtau, v_i dtau, and
    on a vector space (32) q_{i+1} = q_i + v_i dtau;
-2. :func:`_joint_forces`: the joint-local ``fext`` of the world-aligned contact
+2. :func:`joint_forces`: the joint-local ``fext`` of the world-aligned contact
    forces f_i from the placements ``oMi`` that ``forwardKinematics`` filled;
 3. :func:`_assemble`: everything else of the TPBVP, stage by stage and contact by
    contact: beta (29); the contact kinematics p, v_p, a_p and the products of
    Baumgarte's Psi (20) and of the world-aligned force correction of dID/dq with
    the kinematic derivatives (without forming them, as
-   :meth:`.contact_kinematics.ContactDynamicsStack.products`); the cost gradients
+   :meth:`idmpc.stage.ContactDynamicsStack.products`); the cost gradients
    (the coordinate configuration cost through the free flyer's tangent map); the
    costates lambda (24)-(25) (the free flyer's as a reverse sum of world wrenches,
    :meth:`.inverse_dynamics.InverseDynamicsFormulation._free_flyer_lambdas`) and
    gamma (26)-(27); and the rows (28), (30), (20), (21) of F.
 
-The maths is that of :mod:`.contact_kinematics` and :mod:`.inverse_dynamics`
+The maths is that of :mod:`idmpc.stage.contact_kinematics` and :mod:`.inverse_dynamics`
 (whose numpy path stays the reference, and the fallback): see their docstrings
 for the identities used. This path needs every non-root joint with one dof
 (Pinocchio's ``dAdq``, ``dAdv`` then give the kinematic derivatives), a vector
@@ -34,44 +34,31 @@ formulation keeps the numpy path.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 
-import numba
 import numpy as np
 import pinocchio as pin
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
+
+from ..stage.buffers import (
+    DADQ,
+    DADV,
+    DJAC,
+    DQ,
+    DV,
+    JAC,
+    MASS,
+    OMI,
+    TAU,
+    LayoutError,
+    address_table,
+    cross3,
+    joint_forces,
+    stage_datas,
+    view_at,
+)
 
 log = logging.getLogger(__name__)
-
-#: the Eigen buffers of one Data read by the kernels, in the order of the address table
-_BUFFERS = ("tau", "dtau_dq", "dtau_dv", "M", "J", "dJ", "dAdq", "dAdv")
-_TAU, _DQ, _DV, _M, _J, _DJ, _DADQ, _DADV, _OMI, _FEXT = range(10)
-
-
-@intrinsic
-def _f64_ptr(typingctx, addr):
-    """The float64 pointer at an integer address (Pinocchio's Eigen storage)."""
-    if not isinstance(addr, types.Integer):
-        return None
-    sig = types.CPointer(types.float64)(addr)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
-
-    return sig, codegen
-
-
-@njit(cache=True, inline="always")
-def _buf(addr, n):
-    """n float64 at address addr, as a 1-D array (no copy)."""
-    return numba.carray(_f64_ptr(addr), (n,))
-
-
-@njit(cache=True, inline="always")
-def _cross(a0, a1, a2, b0, b1, b2):
-    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
 # ---------------------------------------------------------------------------------------- kernels
@@ -95,53 +82,12 @@ def _rollout(Us, v0, q0, dtau, A, V, Vd, Q, vector_space):
                 Q[i + 1, k] = Q[i, k] + Vd[i, k]
 
 
-@njit(cache=True)
-def _joint_forces(Us, addr, nJ, cj, ci, cf, of, i0, i1):
-    """fext of stages i0 to i1 from the world-aligned forces f_i and the joint placements oMi (i0, i1
-    without defaults: numba's dispatch of an omitted argument costs ~60 us).
-
-    Contact c on joint j = cj[c], at p_local in it: f_l = R_j^T f_w, the moment
-    p_local x f_l (+ R_j^T tau_w for a surface contact); summed per joint.
-    ci[c] = (row of f_w in f, row of tau_w or -1); cf[c, :3] = p_local.
-    """
-    nc = cj.shape[0]
-    for i in range(i0, i1):
-        oM = _buf(addr[i, _OMI], 12 * nJ)
-        fx = _buf(addr[i, _FEXT], 6 * nJ)
-        for c in range(nc):
-            j = cj[c]
-            for r in range(6):
-                fx[6 * j + r] = 0.0
-        for c in range(nc):
-            j = cj[c]
-            o = 12 * j  # R column-major, then the translation
-            lo = of + ci[c, 0]
-            f0, f1, f2 = Us[i, lo], Us[i, lo + 1], Us[i, lo + 2]
-            l0 = oM[o] * f0 + oM[o + 1] * f1 + oM[o + 2] * f2  # R^T f
-            l1 = oM[o + 3] * f0 + oM[o + 4] * f1 + oM[o + 5] * f2
-            l2 = oM[o + 6] * f0 + oM[o + 7] * f1 + oM[o + 8] * f2
-            m0, m1, m2 = _cross(cf[c, 0], cf[c, 1], cf[c, 2], l0, l1, l2)
-            if ci[c, 1] >= 0:
-                ao = of + ci[c, 1]
-                t0, t1, t2 = Us[i, ao], Us[i, ao + 1], Us[i, ao + 2]
-                m0 += oM[o] * t0 + oM[o + 1] * t1 + oM[o + 2] * t2
-                m1 += oM[o + 3] * t0 + oM[o + 4] * t1 + oM[o + 5] * t2
-                m2 += oM[o + 6] * t0 + oM[o + 7] * t1 + oM[o + 8] * t2
-            b = 6 * j
-            fx[b] += l0
-            fx[b + 1] += l1
-            fx[b + 2] += l2
-            fx[b + 3] += m0
-            fx[b + 4] += m1
-            fx[b + 5] += m2
-
-
 @njit(cache=True, inline="always")
 def _yx(y, m, out):
     """out = y^T X(m) for the motion m = (u, w), X(m) = [[w]x, [u]x; 0, [w]x]: (y1 x w, y1 x u + y2 x w)."""
-    a0, a1, a2 = _cross(y[0], y[1], y[2], m[3], m[4], m[5])
-    b0, b1, b2 = _cross(y[0], y[1], y[2], m[0], m[1], m[2])
-    c0, c1, c2 = _cross(y[3], y[4], y[5], m[3], m[4], m[5])
+    a0, a1, a2 = cross3(y[0], y[1], y[2], m[3], m[4], m[5])
+    b0, b1, b2 = cross3(y[0], y[1], y[2], m[0], m[1], m[2])
+    c0, c1, c2 = cross3(y[3], y[4], y[5], m[3], m[4], m[5])
     out[0], out[1], out[2] = a0, a1, a2
     out[3], out[4], out[5] = b0 + c0, b1 + c1, b2 + c2
 
@@ -252,15 +198,15 @@ def _assemble(Us, A, V, Q, JP, addr, meta, idx, cj, ci, cf, tree, p_ref, R_ref, 
     JX = np.zeros((nJ, 6))
     CO = np.zeros((nJ, 5, 6))
     for i in range(N):
-        tau = _buf(addr[i, _TAU], nv)
-        dq = _buf(addr[i, _DQ], nv * nv)
-        dv = _buf(addr[i, _DV], nv * nv)
-        M = _buf(addr[i, _M], nv * nv)
-        J = _buf(addr[i, _J], 6 * nv)
-        dJ = _buf(addr[i, _DJ], 6 * nv)
-        dAdq = _buf(addr[i, _DADQ], 6 * nv)
-        dAdv = _buf(addr[i, _DADV], 6 * nv)
-        oM = _buf(addr[i, _OMI], 12 * nJ)
+        tau = view_at(addr[i, TAU], nv)
+        dq = view_at(addr[i, DQ], nv * nv)
+        dv = view_at(addr[i, DV], nv * nv)
+        M = view_at(addr[i, MASS], nv * nv)
+        J = view_at(addr[i, JAC], 6 * nv)
+        dJ = view_at(addr[i, DJAC], 6 * nv)
+        dAdq = view_at(addr[i, DADQ], 6 * nv)
+        dAdv = view_at(addr[i, DADV], 6 * nv)
+        oM = view_at(addr[i, OMI], 12 * nJ)
         Fi = F[i]
         Hqi = Hq[i]
         Hvi = Hv[i]
@@ -335,12 +281,12 @@ def _assemble(Us, A, V, Q, JP, addr, meta, idx, cj, ci, cf, tree, p_ref, R_ref, 
             w0, w1, w2 = ov[3], ov[4], ov[5]
             aw0, aw1, aw2 = oa[3], oa[4], oa[5]
             # v_p = u + w x p; a_p = au + aw x p + w x v_p; J_p beta = (J beta)_lin - p x (J beta)_ang
-            c0, c1, c2 = _cross(w0, w1, w2, p0, p1, p2)
+            c0, c1, c2 = cross3(w0, w1, w2, p0, p1, p2)
             vp0, vp1, vp2 = ov[0] + c0, ov[1] + c1, ov[2] + c2
-            c0, c1, c2 = _cross(aw0, aw1, aw2, p0, p1, p2)
-            d0, d1, d2 = _cross(w0, w1, w2, vp0, vp1, vp2)
+            c0, c1, c2 = cross3(aw0, aw1, aw2, p0, p1, p2)
+            d0, d1, d2 = cross3(w0, w1, w2, vp0, vp1, vp2)
             ap0, ap1, ap2 = oa[0] + c0 + d0, oa[1] + c1 + d1, oa[2] + c2 + d2
-            c0, c1, c2 = _cross(p0, p1, p2, Jx[3], Jx[4], Jx[5])
+            c0, c1, c2 = cross3(p0, p1, p2, Jx[3], Jx[4], Jx[5])
             jb0, jb1, jb2 = Jx[0] - c0, Jx[1] - c1, Jx[2] - c2
             lo = ci[c, 0]
             e0, e1, e2 = Us[i, oe + lo], Us[i, oe + lo + 1], Us[i, oe + lo + 2]
@@ -356,21 +302,21 @@ def _assemble(Us, A, V, Q, JP, addr, meta, idx, cj, ci, cf, tree, p_ref, R_ref, 
             # on the slots (d ov/dq, d oa/dq, d oa/dv, J), with L(y) = (y, p x y):
             # cAQ = L(el), cVQ = L(el x w + k_v el) + (0, v_p x el),
             # cJJ = L(el x aw + (el x w) x w + k_v el x w + k_q el) + (0, f x J_p beta)
-            z0, z1, z2 = _cross(e0, e1, e2, w0, w1, w2)
+            z0, z1, z2 = cross3(e0, e1, e2, w0, w1, w2)
             y10, y11, y12 = z0 + k_v * e0, z1 + k_v * e1, z2 + k_v * e2
-            a0, a1, a2 = _cross(e0, e1, e2, aw0, aw1, aw2)
-            b0, b1, b2 = _cross(z0, z1, z2, w0, w1, w2)
+            a0, a1, a2 = cross3(e0, e1, e2, aw0, aw1, aw2)
+            b0, b1, b2 = cross3(z0, z1, z2, w0, w1, w2)
             y20 = a0 + b0 + k_v * z0 + k_q * e0
             y21 = a1 + b1 + k_v * z1 + k_q * e1
             y22 = a2 + b2 + k_v * z2 + k_q * e2
             cAQ[0], cAQ[1], cAQ[2] = e0, e1, e2
-            cAQ[3], cAQ[4], cAQ[5] = _cross(p0, p1, p2, e0, e1, e2)
-            vx0, vx1, vx2 = _cross(vp0, vp1, vp2, e0, e1, e2)
-            c0, c1, c2 = _cross(p0, p1, p2, y10, y11, y12)
+            cAQ[3], cAQ[4], cAQ[5] = cross3(p0, p1, p2, e0, e1, e2)
+            vx0, vx1, vx2 = cross3(vp0, vp1, vp2, e0, e1, e2)
+            c0, c1, c2 = cross3(p0, p1, p2, y10, y11, y12)
             cVQ[0], cVQ[1], cVQ[2] = y10, y11, y12
             cVQ[3], cVQ[4], cVQ[5] = c0 + vx0, c1 + vx1, c2 + vx2
-            c0, c1, c2 = _cross(p0, p1, p2, y20, y21, y22)
-            d0, d1, d2 = _cross(fl0, fl1, fl2, jb0, jb1, jb2)
+            c0, c1, c2 = cross3(p0, p1, p2, y20, y21, y22)
+            d0, d1, d2 = cross3(fl0, fl1, fl2, jb0, jb1, jb2)
             cJJ[0], cJJ[1], cJJ[2] = y20, y21, y22
             cJJ[3], cJJ[4], cJJ[5] = c0 + d0, c1 + d1, c2 + d2
             s_idx = ci[c, 2]
@@ -393,7 +339,7 @@ def _assemble(Us, A, V, Q, JP, addr, meta, idx, cj, ci, cf, tree, p_ref, R_ref, 
                 de0 = 0.5 * (tr * r0 - (E[0, 0] * r0 + E[1, 0] * r1 + E[2, 0] * r2))
                 de1 = 0.5 * (tr * r1 - (E[0, 1] * r0 + E[1, 1] * r1 + E[2, 1] * r2))
                 de2 = 0.5 * (tr * r2 - (E[0, 2] * r0 + E[1, 2] * r1 + E[2, 2] * r2))
-                d0, d1, d2 = _cross(t0, t1, t2, Jx[3], Jx[4], Jx[5])
+                d0, d1, d2 = cross3(t0, t1, t2, Jx[3], Jx[4], Jx[5])
                 cAQ[3] += r0
                 cAQ[4] += r1
                 cAQ[5] += r2
@@ -502,14 +448,14 @@ def _assemble(Us, A, V, Q, JP, addr, meta, idx, cj, ci, cf, tree, p_ref, R_ref, 
             m0 = R[0, 0] * t6[3] + R[0, 1] * t6[4] + R[0, 2] * t6[5]
             m1 = R[1, 0] * t6[3] + R[1, 1] * t6[4] + R[1, 2] * t6[5]
             m2 = R[2, 0] * t6[3] + R[2, 1] * t6[4] + R[2, 2] * t6[5]
-            c0, c1, c2 = _cross(x0, x1, x2, l0, l1, l2)
+            c0, c1, c2 = cross3(x0, x1, x2, l0, l1, l2)
             S[0] += l0
             S[1] += l1
             S[2] += l2
             S[3] += m0 + c0
             S[4] += m1 + c1
             S[5] += m2 + c2
-            c0, c1, c2 = _cross(x0, x1, x2, S[0], S[1], S[2])
+            c0, c1, c2 = cross3(x0, x1, x2, S[0], S[1], S[2])
             n0, n1, n2 = S[3] - c0, S[4] - c1, S[5] - c2
             for r in range(3):  # kappa_k = M_{k+1}^-1 . w_k
                 kap[r] = R[0, r] * S[0] + R[1, r] * S[1] + R[2, r] * S[2]
@@ -559,7 +505,7 @@ class ContactResidualKernels:
             return None
         try:
             k = cls(f)
-        except _LayoutError as e:
+        except LayoutError as e:
             log.info("compiled contact residual not used: %s", e)
             return None
         return k
@@ -574,7 +520,7 @@ class ContactResidualKernels:
         nJ = m.njoints
         # one Data and fext per stage, Pinocchio's buffers addressed directly
         self.datas, self.fexts = stage_datas(m, N)
-        self.addr, dq_rows = _address_table(m, self.datas, self.fexts, nv)
+        self.addr, dq_rows = address_table(m, self.datas, self.fexts, nv)
         # buffers and their per-stage rows (the arguments of the Pinocchio calls)
         self.A = np.zeros((N, nv))
         self.V = np.zeros((N + 1, nv))
@@ -606,7 +552,7 @@ class ContactResidualKernels:
         self.tree = np.concatenate([np.array(list(m.parents), dtype=np.int64), np.array(list(m.idx_vs), dtype=np.int64),
                                     np.array(list(m.nvs), dtype=np.int64), active])
         if any(m.parents[j] >= j for j in range(1, nJ)):
-            raise _LayoutError("joints not in topological order")
+            raise LayoutError("joints not in topological order")
         self._R_ref0 = np.zeros((1, 3, 3))
         # indices and sizes
         passive = np.asarray(f.passive, dtype=np.int64)
@@ -667,7 +613,7 @@ class ContactResidualKernels:
                 q = integrate(m, q, vd)
                 qs.append(q)
         addr = self.addr
-        _joint_forces(Us, addr, m.njoints, self.cj, self.ci, self.cf, self.nv, 0, Us.shape[0])
+        joint_forces(Us, addr, m.njoints, self.cj, self.ci, self.cf, self.nv, 0, Us.shape[0])
         rnea_d = pin.computeRNEADerivatives
         if vs:
             for d, q, v, a, fx in zip(datas, qs, self.V_rows, self.A_rows, self.fexts):
@@ -684,10 +630,6 @@ class ContactResidualKernels:
         _assemble(Us, A, V, Q, JP, addr, self.meta, self.idx, self.cj, self.ci, self.cf, self.tree, p_ref,
                   self._R_ref0 if R_ref is None else R_ref, self.wts, offs, kvq, dtau, F)
         return F.reshape(-1)
-
-
-class _LayoutError(RuntimeError):
-    pass
 
 
 def _cost_support(f):
@@ -719,108 +661,3 @@ def _weights(f, n):
     return W
 
 
-def stage_datas(model, N: int):
-    """(datas, fexts): one ``Data`` and one zero fext vector per stage, for reading in place by
-    :func:`_address_table`'s addresses."""
-    return [model.createData() for _ in range(N)], [zero_fext(model) for _ in range(N)]
-
-
-def zero_fext(model):
-    """A zero fext vector (one Force per joint), for writing at :func:`sixvector_base`'s address."""
-    fx = pin.StdVec_Force()
-    for _ in range(model.njoints):
-        fx.append(pin.Force.Zero())
-    return fx
-
-
-def sixvector_base(items, nJ: int, what: str, writeable: bool = False) -> int:
-    """The address of nJ Pinocchio Motions or Forces (``data.v``, ``data.a``, an fext vector) stored as one
-    contiguous array of 6-vectors, else :class:`_LayoutError` naming ``what``."""
-    vec = [items[j].vector for j in range(nJ)]
-    base = vec[0].ctypes.data
-    if (vec[0].strides != (8,) or (writeable and not vec[0].flags.writeable)
-            or any(x.ctypes.data - base != 48 * j for j, x in enumerate(vec))):
-        raise _LayoutError(f"{what} is not a contiguous array of 6-vectors")
-    return base
-
-
-def se3_array_base(items, n: int, what: str) -> int:
-    """The address of n Pinocchio SE3 (``data.oMi``) stored as one contiguous array of [R (column-major) | t]
-    (12 float64 each), else :class:`_LayoutError` naming ``what``."""
-    rot = [items[j].rotation for j in range(n)]
-    base = rot[0].ctypes.data
-    if (rot[0].strides != (8, 24) or items[0].translation.ctypes.data - base != 72
-            or any(rot[j].ctypes.data - base != 96 * j for j in range(n))):
-        raise _LayoutError(f"{what} is not a contiguous array of [R | t]")
-    return base
-
-
-def _address_table(model, datas, fexts, nv):
-    """(N, 10) addresses of each stage's buffers, checked, and whether dtau_dq, dtau_dv are row-major.
-
-    The kernels read J, dJ, dAdq, dAdv column-major (column k at 6 k), M as a symmetric matrix,
-    dtau_dq and dtau_dv row- or column-major, oMi as contiguous [R (column-major) | t] and fext as
-    contiguous 6-vectors; anything else raises :class:`_LayoutError`.
-    """
-    nJ = model.njoints
-    N = len(datas)
-    addr = np.zeros((N, 10), dtype=np.int64)
-    shapes = [(nv,), (nv, nv), (nv, nv), (nv, nv), (6, nv), (6, nv), (6, nv), (6, nv)]
-    row, col = (nv * 8, 8), (8, nv * 8)
-    dq_rows = None
-    for i, (d, fx) in enumerate(zip(datas, fexts)):
-        arrs = [getattr(d, name) for name in _BUFFERS]
-        for name, a, shp in zip(_BUFFERS, arrs, shapes):
-            if a.shape != shp or a.dtype != np.float64 or not a.flags.writeable:
-                raise _LayoutError(f"data.{name} is {a.shape} {a.dtype}")
-        if arrs[0].strides != (8,) or arrs[3].strides not in (row, col):
-            raise _LayoutError("tau or M strides")
-        if any(a.strides != (8, 48) for a in arrs[4:]):
-            raise _LayoutError("J, dJ, dAdq or dAdv is not column-major")
-        if arrs[1].strides != arrs[2].strides or arrs[1].strides not in (row, col):
-            raise _LayoutError("dtau_dq, dtau_dv strides")
-        rows = arrs[1].strides == row
-        if dq_rows is not None and rows != dq_rows:
-            raise _LayoutError("layouts differ between Data")
-        dq_rows = rows
-        for k, a in enumerate(arrs):
-            addr[i, k] = a.ctypes.data
-        addr[i, _OMI] = se3_array_base(d.oMi, nJ, "oMi")
-        addr[i, _FEXT] = sixvector_base(fx, nJ, "fext", writeable=True)
-    _check_aliasing(model, datas[0], fexts[0], addr[0], nv)
-    return addr, bool(dq_rows)
-
-
-def _check_aliasing(model, d, fx, addr, nv):
-    """What the kernels do, checked: fext written at its address reaches RNEA, and the results are read at
-    the addresses of the buffers (which the calls neither move nor copy)."""
-    nJ = model.njoints
-    rng = np.random.default_rng(0)
-    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
-    v, a = rng.standard_normal(nv), rng.standard_normal(nv)
-    phi = rng.standard_normal((nJ, 6))
-    phi[0] = 0.0
-    fview = _raw(addr[_FEXT], 6 * nJ)
-    fview[:] = phi.reshape(-1)
-    pin.forwardKinematics(model, d, q)
-    out = pin.computeRNEADerivatives(model, d, q, v, a, fx)
-    ok = all(o.ctypes.data == addr[k] for o, k in zip(out, (_DQ, _DV, _M)))
-    ok &= all(getattr(d, name).ctypes.data == addr[k] for k, name in enumerate(_BUFFERS))
-    ok &= d.oMi[0].rotation.ctypes.data == addr[_OMI]
-    rd = model.createData()
-    ref = pin.rnea(model, rd, q, v, a, pin.StdVec_Force([pin.Force(p) for p in phi]))
-    ok &= bool(np.allclose(_raw(addr[_TAU], nv), ref, rtol=1e-12, atol=1e-12))
-    ok &= bool(np.array_equal(_raw(addr[_DQ], nv * nv), out[0].reshape(-1, order="A")))
-    ok &= bool(np.array_equal(d.M, d.M.T))  # read as symmetric
-    pin.forwardKinematics(model, rd, q)
-    H = np.array([rd.oMi[j].homogeneous[:3] for j in range(nJ)])
-    got = _raw(addr[_OMI], 12 * nJ).reshape(nJ, 4, 3).transpose(0, 2, 1)
-    ok &= bool(np.allclose(got, H, rtol=0, atol=1e-12))
-    fview[:] = 0.0
-    if not ok:
-        raise _LayoutError("Pinocchio's buffers move, or fext is copied")
-
-
-def _raw(address, n):
-    """n float64 at an address, as a numpy array (for the checks)."""
-    return np.ctypeslib.as_array((ctypes.c_double * n).from_address(int(address)))

@@ -8,13 +8,13 @@ weights, in three kinds of calls:
    v_{i+1} = v_i + a_i dtau, q_{i+1} = q_i + v_i dtau and the part of (29) that
    does not depend on u_i, b_i = S̄ nu_i - c_u,i;
 2. per chunk of K stages, one ``computeRNEADerivatives`` on a horizon model of K
-   copies (:func:`.stage_dynamics.horizon_model`; K = 1: the robot's model) and
+   copies (:func:`idmpc.stage.horizon_model`; K = 1: the robot's model) and
    one compiled call (:func:`_stage`) that, while Pinocchio's outputs are still in
    the cache, forms beta_i = L_u^T + S̄ nu_i = W_u u_i + b_i (29) and the three
    stage products the residual needs, beta_i^T ID_q,i, beta_i^T ID_v,i and
    beta_i^T M_i (the terms of (25), (27), (28)). Nothing nv x nv is stored: the
    stage's derivative matrices are read in place (through raw addresses, see
-   :mod:`._stack_kernels`) and overwritten by the next call;
+   :mod:`idmpc.stage.buffers`) and overwritten by the next call;
 3. one compiled call after the loop (:func:`_post`): the costates
    lambda (24)-(25) and gamma (26)-(27) as reverse recursions and the residual
    rows (28) and (21).
@@ -37,9 +37,9 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from ._stack_kernels import _f64_pointer
+from ..stage.buffers import f64_pointer
+from ..stage.dynamics import auto_chunk, chunk_plan
 from .base import kernel_offsets
-from .stage_dynamics import auto_chunk, chunk_plan
 
 #: columns of a stage descriptor row (addresses, strides in elements)
 _D_TAU, _D_DQ, _D_DV, _D_M = 0, 1, 2, 3
@@ -82,11 +82,11 @@ def _stage(desc):
     beta = np.empty(nv)
     acc = np.empty(nv)
     for s in range(desc.shape[0]):
-        tau = numba.carray(_f64_pointer(desc[s, _D_TAU]), (nv,))
-        u = numba.carray(_f64_pointer(desc[s, _D_TAU_OUT]), (nv,))
-        b = numba.carray(_f64_pointer(desc[s, _D_B]), (nv,))
-        wu = numba.carray(_f64_pointer(desc[s, _D_WU]), (nv,))
-        H = numba.carray(_f64_pointer(desc[s, _D_H]), (3 * nv,))
+        tau = numba.carray(f64_pointer(desc[s, _D_TAU]), (nv,))
+        u = numba.carray(f64_pointer(desc[s, _D_TAU_OUT]), (nv,))
+        b = numba.carray(f64_pointer(desc[s, _D_B]), (nv,))
+        wu = numba.carray(f64_pointer(desc[s, _D_WU]), (nv,))
+        H = numba.carray(f64_pointer(desc[s, _D_H]), (3 * nv,))
         for r in range(nv):
             u[r] = tau[r]
             beta[r] = wu[r] * tau[r] + b[r]
@@ -100,20 +100,20 @@ def _stage(desc):
                     acc[c] = 0.0
                 for r in range(nv):
                     br = beta[r]
-                    row = numba.carray(_f64_pointer(base + 8 * r * s0), (nv,))
+                    row = numba.carray(f64_pointer(base + 8 * r * s0), (nv,))
                     for c in range(nv):
                         acc[c] += br * row[c]
                 for c in range(nv):
                     H[o + c] = acc[c]
             elif s0 == 1:  # column-major: H[c] = beta . D[:, c]
                 for c in range(nv):
-                    col = numba.carray(_f64_pointer(base + 8 * c * s1), (nv,))
+                    col = numba.carray(f64_pointer(base + 8 * c * s1), (nv,))
                     t = 0.0
                     for r in range(nv):
                         t += beta[r] * col[r]
                     H[o + c] = t
             else:
-                D = numba.carray(_f64_pointer(base), ((nv - 1) * (s0 + s1) + 1,))
+                D = numba.carray(f64_pointer(base), ((nv - 1) * (s0 + s1) + 1,))
                 for c in range(nv):
                     t = 0.0
                     for r in range(nv):

@@ -6,9 +6,9 @@ every stage i, ``a_i = FD(q_i, v_i, tau_i)`` and its derivatives
 ``pin.computeABADerivatives`` call per stage gives all four (the acceleration is
 left in ``data.ddq``).
 
-Only the per-stage backend exists: a stacked horizon model (see
-:mod:`.stage_dynamics`) was measured to be much slower for ABA derivatives,
-whose cost on the horizon model grows with the square of N * nv.
+Only the per-stage backend exists: on a stacked horizon model (see
+:mod:`idmpc.stage.dynamics`) the cost of ABA derivatives grows with the square of
+N * nv.
 
 Unlike RNEA in the inverse-dynamics formulation, the forward dynamics sits
 *inside* the rollout (a_i depends on q_i, v_i, which depend on a_{i-1}), so
@@ -16,15 +16,13 @@ Unlike RNEA in the inverse-dynamics formulation, the forward dynamics sits
 derivatives in the same loop; :meth:`ABADerivativesStack.compute` evaluates
 at given states (multiple shooting).
 
-Hot-loop layout (measured): on a vector space the rollout keeps one row
-``[q_i, v_i, a_i]`` per stage; after its Pinocchio call a stage makes one compiled
-call (:func:`._fd_kernels.rollout_stage`, ~0.3 us) that copies ``data.ddq`` and
-the three derivative matrices into the stacks (through an address table, see
-:mod:`._stack_kernels`) and takes the Euler step into the next row. It replaced
-four ``np.copyto`` and one ``np.dot`` per stage (~3 us). One Data per stage
-(Pinocchio returns views of its buffers, so no copy would be needed) was measured
-slower for every nv: the N Data objects evict each other from the caches and
-each Pinocchio call slows down more than the copies cost.
+Hot-loop layout: on a vector space the rollout keeps one row ``[q_i, v_i, a_i]``
+per stage; after its Pinocchio call a stage makes one compiled call
+(:func:`._fd_kernels.rollout_stage`) that copies ``data.ddq`` and the three
+derivative matrices into the stacks (through an address table, see
+:mod:`idmpc.stage.buffers`) and takes the Euler step into the next row. One Data
+serves all stages: N Data would evict each other from the caches, and each
+Pinocchio call would slow down more than the copies cost.
 """
 
 from __future__ import annotations
@@ -32,8 +30,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from ..stage.buffers import check_table, copy_table, gather
 from ._fd_kernels import rollout_stage
-from ._stack_kernels import check_table, copy_table, gather
 
 
 class ABADerivativesStack:

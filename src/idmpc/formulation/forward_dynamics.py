@@ -21,7 +21,7 @@ The residual is the gradient of the reduced Lagrangian
 J + sum_i mu_i^T C_i dtau with respect to u_i, divided by dtau, stacked with C_i.
 With the stage sensitivities l_x = L_x + C_x^T mu (x in q, v, a, tau) and
 A_q, A_v, M^-1 the ABA derivatives, the costates of (B17) follow from the
-adjoint of the rollout (this is (B19)-(B27) with the typos of NOTES.md fixed):
+adjoint of the rollout (this is (B19)-(B27); (B26) prints v_{i-1} where v_{N-1} is meant):
 
     lambda_N = phi_q,  gamma_N = phi_v,
     w_i = l_a,i + gamma_{i+1},
@@ -69,10 +69,8 @@ from ._fd_kernels import residual_diagonal, rollout_start
 from .aba_stack import ABADerivativesStack
 from .base import Formulation, Trajectory, kernel_offsets
 
-#: nv up to which the costate system is solved by one banded triangular solve (else N - 1 products).
-#: Measured on the n-link arms with N = 50 (interleaved medians per residual): the band is
-#: ~10 us faster at nv = 4, the two are within noise at nv = 6, the loop ties or wins by ~25 us
-#: at nv = 8, and wins by ~65 us (6 %) at nv = 16 and ~300 us (10 %) at nv = 32.
+#: nv up to which the costate system is solved by one banded triangular solve (else N - 1 products,
+#: which are faster for larger nv)
 COSTATE_BAND_MAX_NV = 6
 
 

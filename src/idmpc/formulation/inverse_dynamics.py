@@ -12,7 +12,7 @@ paper's TPBVP:
 
 * rollout (31)-(32): v_{i+1} = v_i + a_i dtau, q_{i+1} = q_i ⊕ v_i dtau;
 * u_i = ID(q_i, v_i, a_i, f_i) (19) by RNEA;
-* beta_i = L_u^T + S̄ nu_i + C_u^T mu_i (29, with the typo of NOTES.md fixed);
+* beta_i = L_u^T + S̄ nu_i + C_u^T mu_i (29; the paper prints S̄ᵀ v_i where the multiplier S̄ nu_i is meant);
 * costates lambda (24)-(25) and gamma (26)-(27), backwards, with the contact
   terms Psi_q^T eta_i and Psi_v^T eta_i;
 * F = [(28) L_a^T + gamma_{i+1} + M_i beta_i + Psi_a^T eta_i + C_a^T mu_i ;
@@ -25,13 +25,13 @@ Pinocchio calls, each stage on its own ``Data`` read in place, and all the algeb
 below in three numba kernels (checked against the numpy path at construction).
 Otherwise, and as the reference (:meth:`InverseDynamicsFormulation._residual_numpy`),
 the per-stage Pinocchio work is done by
-:class:`.contact_kinematics.ContactDynamicsStack` (forward kinematics and RNEA
+:class:`idmpc.stage.ContactDynamicsStack` (forward kinematics and RNEA
 derivatives with the contact forces; the contact bodies' kinematic derivatives are
 rebuilt from RNEA's J and dJ for the whole horizon) and the rest is whole-horizon
-numpy; without contacts, by :class:`.stage_dynamics.RNEADerivativesStack`.
+numpy; without contacts, by :class:`idmpc.stage.RNEADerivativesStack`.
 
 The per-stage Pinocchio work is one ``computeRNEADerivatives`` call per stage
-(or one call on the horizon model, see :mod:`.stage_dynamics`); everything else
+(or one call on the horizon model, see :mod:`idmpc.stage.dynamics`); everything else
 is one numpy operation over the whole horizon. On a vector-space robot the
 costate recursions are reverse cumulative sums; on a Lie group (floating base)
 they use the Jacobians of delta through ``pin.dDifference``. With one free flyer
@@ -50,12 +50,12 @@ import pinocchio as pin
 from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
-from ..robot.robot import _VECTOR_SPACE_JOINTS as _VECTOR_JOINTS
+from ..robot.robot import VECTOR_SPACE_JOINTS
+from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack
+from ..stage.contact_kinematics import cross
 from ._id_kernels import ContactResidualKernels
 from ._stack_id import fused_residual
 from .base import Formulation, Trajectory
-from .contact_kinematics import ContactDynamicsStack, _cross
-from .stage_dynamics import RNEADerivativesStack
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +131,8 @@ class InverseDynamicsFormulation(Formulation):
             self.dyn = self.cdyn
             k = problem.baumgarte
             self.k_v, self.k_q = float(k.k_v), float(k.k_q)
-            self._p_ref = None  # contact targets, fixed by set_contact_targets or at the first residual
-            self._R_ref = None
+            # the contact targets of (10), fixed by set_contact_targets or at the first residual
+            self.targets = ContactTargets(r, self.contacts)
             self._coef = np.zeros((N, 3, len(self.contacts), 4, 6))
         else:
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
@@ -149,18 +149,18 @@ class InverseDynamicsFormulation(Formulation):
         self._psel = slice(int(p[0]), int(p[0]) + p.size) if contiguous else p
         self._lam = np.zeros((N, nv))
         # tangent dofs of the Lie-group joints (free flyer, spherical, ...) and of the vector-space ones
-        lie = [k for j in r.model.joints[1:] if j.shortname() not in _VECTOR_JOINTS
+        lie = [k for j in r.model.joints[1:] if j.shortname() not in VECTOR_SPACE_JOINTS
                for k in range(j.idx_v, j.idx_v + j.nv)]
         self._lie_dofs = np.array(lie, dtype=int)
         self._vec_dofs = np.array([k for k in range(nv) if k not in set(lie)], dtype=int)
         # one free flyer as the only Lie-group joint: (its dof slice, its configuration slice)
-        lie_joints = [j for j in r.model.joints[1:] if j.shortname() not in _VECTOR_JOINTS]
+        lie_joints = [j for j in r.model.joints[1:] if j.shortname() not in VECTOR_SPACE_JOINTS]
         self._ff = None
         if len(lie_joints) == 1 and lie_joints[0].shortname() == "JointModelFreeFlyer":
             j = lie_joints[0]
             self._ff = (slice(j.idx_v, j.idx_v + 6), slice(j.idx_q, j.idx_q + 7))
             # configuration index of each vector-space dof (nq = nv on those joints)
-            cfg = {k: jj.idx_q + (k - jj.idx_v) for jj in r.model.joints[1:] if jj.shortname() in _VECTOR_JOINTS
+            cfg = {k: jj.idx_q + (k - jj.idx_v) for jj in r.model.joints[1:] if jj.shortname() in VECTOR_SPACE_JOINTS
                    for k in range(jj.idx_v, jj.idx_v + jj.nv)}
             self._vec_cfg = np.array([cfg[k] for k in self._vec_dofs], dtype=int)
         # Fast path (vector-space robot, Euclidean costs, no general constraint):
@@ -211,54 +211,25 @@ class InverseDynamicsFormulation(Formulation):
         """
         if not self.nf:
             raise ValueError("the problem has no contacts")
-        placements = None
-        if any(c.target is None for c in self.contacts):
-            if q is None:
-                raise ValueError("some contacts have no target: give the configuration q to measure them at")
-            data = self.robot.create_data()
-            pin.forwardKinematics(self.robot.model, data, np.asarray(q, dtype=float))
-            placements = [data.oMi[c.joint_id] * c.placement for c in self.contacts]
-        p, R = [], []
-        for k, c in enumerate(self.contacts):
-            if c.target is None:
-                M = placements[k]
-                p.append(M.translation.copy())
-                if c.dim == 6:
-                    R.append(M.rotation.copy())
-            elif c.dim == 3:
-                p.append(np.asarray(c.target, dtype=float))
-            else:
-                p.append(c.target.translation.copy())
-                R.append(c.target.rotation.copy())
-        self._p_ref = np.array(p)
-        self._R_ref = np.array(R) if R else None
-        log.info("contact targets fixed: %s", {c.name: p_.round(5).tolist() for c, p_ in zip(self.contacts, p)})
+        self.targets.fix(q)
+        log.info("contact targets fixed: %s",
+                 {c.name: p_.round(5).tolist() for c, p_ in zip(self.contacts, self.targets.p_ref)})
 
     def reset_contact_targets(self) -> None:
         """Forget the contact targets: the next residual fixes them from its initial state."""
         if self.nf:
-            self._p_ref = self._R_ref = None
+            self.targets.reset()
 
     @property
     def contact_targets(self):
         """(p_ref (nc, 3), R_ref (n_surface, 3, 3) or None), or None before they are fixed."""
-        return None if not self.nf or self._p_ref is None else (self._p_ref, self._R_ref)
+        return None if not self.nf or not self.targets.fixed else (self.targets.p_ref, self.targets.R_ref)
 
     def contact_error(self, q: np.ndarray) -> np.ndarray:
         """The original contact constraint psi(q) (10) at a configuration: (nc,) stacked, world-aligned."""
-        if self.contact_targets is None:
+        if not self.nf:
             raise ValueError("the contact targets are not fixed yet")
-        data = self._data
-        pin.forwardKinematics(self.robot.model, data, np.asarray(q, dtype=float))
-        out, s = [], 0
-        for k, c in enumerate(self.contacts):
-            M = data.oMi[c.joint_id] * c.placement
-            out.append(M.translation - self._p_ref[k])
-            if c.dim == 6:
-                E = M.rotation @ self._R_ref[s].T
-                out.append(0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]))
-                s += 1
-        return np.concatenate(out)
+        return self.targets.error(q)
 
     def state_derivative(self, U, q, v, tau):
         """FD(q, v, tau, f_0): with contacts, the planned contact forces f_0 act as external forces.
@@ -299,7 +270,6 @@ class InverseDynamicsFormulation(Formulation):
         el = eta[:, lr]  # (N, nc, 3)
         fl = fw[:, lr]
         Jpb, Jab = cd.point_jacobian_times(beta)
-        cross = _cross
 
         z = cross(el, w)
         vxe = cross(vp, el)
@@ -323,11 +293,11 @@ class InverseDynamicsFormulation(Formulation):
         Ff = np.empty((N, self.nf))
         Ff[:, lr] = -Jpb
         psi = np.empty((N, self.nf))
-        psi[:, lr] = ap + k_v * vp + k_q * (p - self._p_ref[None])
+        psi[:, lr] = ap + k_v * vp + k_q * (p - self.targets.p_ref[None])
         if cd.any_surface:
             s, ar = cd.surface, cd.ang_rows
             er, tw = eta[:, ar], fw[:, ar]
-            psi_R, D = cd.rotation_error(self._R_ref)
+            psi_R, D = cd.rotation_error(self.targets.R_ref)
             C[:, 0, s, AQ, 3:] += er
             C[:, 0, s, VQ, 3:] += k_v * er
             C[:, 0, s, JJ, 3:] += k_q * np.einsum("ncji,ncj->nci", D, er) + cross(tw, Jab[:, s])
@@ -478,7 +448,7 @@ class InverseDynamicsFormulation(Formulation):
 
     def _residual_compiled(self, U, t, q0, v0):
         """The residual by :class:`._id_kernels.ContactResidualKernels` (same maths as :meth:`_residual_numpy`)."""
-        if self._p_ref is None:
+        if not self.targets.fixed:
             self.set_contact_targets(q0)
         key = ("idk", t)
         hit = self._ref_cache.get(key)
@@ -488,19 +458,20 @@ class InverseDynamicsFormulation(Formulation):
             self._ref_cache[key] = hit
         Us = np.asarray(U, dtype=float).reshape(self.N, self.nx)
         return self._kern.residual(Us, hit[0], hit[1], np.asarray(q0, dtype=float), np.asarray(v0, dtype=float),
-                                   self._p_ref, self._R_ref, self._kvq)
+                                   self.targets.p_ref, self.targets.R_ref, self._kvq)
 
     def _check_kernels(self) -> None:
         """The compiled residual against the numpy one at a random point (random contact targets); on a
         mismatch (another Pinocchio or binding behaving differently) keep the numpy path."""
         m = self.robot.model
         rng = np.random.default_rng(7)
-        saved = self._p_ref, self._R_ref
+        tg = self.targets
+        saved = tg.p_ref, tg.R_ref
         q0 = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
         v0 = rng.standard_normal(self.nv)
-        self._p_ref = rng.standard_normal((len(self.contacts), 3))
+        tg.p_ref = rng.standard_normal((len(self.contacts), 3))
         ns = sum(c.dim == 6 for c in self.contacts)
-        self._R_ref = np.array([pin.exp3(rng.standard_normal(3)) for _ in range(ns)]) if ns else None
+        tg.R_ref = np.array([pin.exp3(rng.standard_normal(3)) for _ in range(ns)]) if ns else None
         U = 0.5 * rng.standard_normal(self.dim)
         t = 0.5
         try:
@@ -512,7 +483,7 @@ class InverseDynamicsFormulation(Formulation):
                 log.warning("compiled contact residual failed (%s: %s): not used", type(e).__name__, e)
                 err = np.inf
         finally:
-            self._p_ref, self._R_ref = saved
+            tg.p_ref, tg.R_ref = saved
             self._ref_cache.clear()
         if not err <= 1e-10:
             if np.isfinite(err):
@@ -534,7 +505,7 @@ class InverseDynamicsFormulation(Formulation):
         nf, on, om = self.nf, self._on, self._om
         dyn = self.dyn
         if nf:
-            if self._p_ref is None:
+            if not self.targets.fixed:
                 self.set_contact_targets(q0)
             fw, eta = Us[:, nv:nv + nf], Us[:, nv + nf:nv + 2 * nf]
             dyn.compute(Qs, Vs, a, fw)
@@ -713,9 +684,9 @@ class InverseDynamicsFormulation(Formulation):
         G[N - 1, :, 0] = phi_q[vs][:3]
         G[N - 1, :, 1] = phi_q[vs][3:]
         W = np.matmul(R, G)  # R f_lin, R f_ang
-        W[:, :, 1] += _cross(pos, W[:, :, 0])
+        W[:, :, 1] += cross(pos, W[:, :, 0])
         W = np.cumsum(W[::-1], axis=0)[::-1]  # w_k
-        W[:, :, 1] -= _cross(pos, W[:, :, 0])
+        W[:, :, 1] -= cross(pos, W[:, :, 0])
         K = np.matmul(np.swapaxes(R, 1, 2), W)  # kappa[k] = M_{k+1}^-1 . w_k
         kap = np.concatenate([K[:, :, 0], K[:, :, 1]], axis=1)
         return np.linalg.solve(np.swapaxes(Jp, 1, 2), kap[..., None])[..., 0]

@@ -14,7 +14,7 @@ variable of the inverse-dynamics formulation. Conventions used throughout idmpc:
   orientation), which is the rotation-vector error to first order.
   ``psi_v`` is the world-aligned velocity (linear; angular) of the contact point,
   ``psi_a`` its *classical* (not spatial) acceleration.
-* **Baumgarte's stabilised constraint** (NOTES.md): ``Psi = psi_a + k_v psi_v + k_q psi = 0``,
+* **Baumgarte's stabilised constraint**: ``Psi = psi_a + k_v psi_v + k_q psi = 0``,
   a second-order decay of the contact error; :class:`Baumgarte` holds the gains.
 
 Targets (``p_ref``, ``R_ref``) are given by the user, or fixed by the formulation
@@ -36,7 +36,8 @@ __all__ = ["Contact", "PointContact", "SurfaceContact", "Baumgarte", "gravity_fo
 
 @dataclass(frozen=True)
 class Baumgarte:
-    """Gains of ``Psi = psi_a + k_v psi_v + k_q psi`` (NOTES.md; the paper's (12) misnames them).
+    """Gains of ``Psi = psi_a + k_v psi_v + k_q psi`` (the paper's (12) names them k_v, k_a; Section 4.3's k_v = 20,
+    k_q = 400 fit this form).
 
     The defaults are the paper's (Section 4.3): natural frequency sqrt(k_q) = 20 rad/s,
     damping ratio k_v / (2 sqrt(k_q)) = 0.5.

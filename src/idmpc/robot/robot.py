@@ -7,14 +7,14 @@ The robot never holds a ``Data``: every consumer creates its own with
 from __future__ import annotations
 
 import math
-
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-_VECTOR_SPACE_JOINTS = (
+#: Pinocchio joint types whose configuration space is a vector space (q_next = q + v dt)
+VECTOR_SPACE_JOINTS = (
     "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
     "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
     "JointModelTranslation",
@@ -69,7 +69,7 @@ class Robot:
         self.S_bar[self.passive_dofs, np.arange(self.passive_dofs.size)] = 1.0
         self.S = np.zeros((self.actuated_dofs.size, model.nv))
         self.S[np.arange(self.actuated_dofs.size), self.actuated_dofs] = 1.0
-        self.is_vector_space = all(j.shortname() in _VECTOR_SPACE_JOINTS for j in model.joints[1:])
+        self.is_vector_space = all(j.shortname() in VECTOR_SPACE_JOINTS for j in model.joints[1:])
 
     # ------------------------------------------------------------------ constructors
     @classmethod

@@ -1,4 +1,4 @@
-"""Timing of short calls: the floors of the benchmarks (DEVELOPERS.md) are built from these."""
+"""Timing of short calls: the floors of the benchmarks are built from these."""
 
 from __future__ import annotations
 

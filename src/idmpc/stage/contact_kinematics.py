@@ -3,7 +3,7 @@
 Per stage only Pinocchio calls run, their results copied into stacks; all the
 algebra is whole-horizon numpy (:class:`ContactDynamicsStack`). This is the numpy
 path of the contact residual, its reference; the compiled path of
-:mod:`._id_kernels` does the same maths without the copies, in numba.
+:mod:`idmpc.formulation._id_kernels` does the same maths without the copies, in numba.
 
 Per stage i (``per_stage`` backend, one ``Data``):
 
@@ -19,8 +19,9 @@ Per stage i (``per_stage`` backend, one ``Data``):
    stacks (:meth:`ContactDynamicsStack._derivatives`), and only its products with
    coefficients are formed (:meth:`ContactDynamicsStack.products`).
 
-Everything else is derived from these world quantities (no LOCAL_WORLD_ALIGNED
-getter: NOTES.md). For a point ``p`` on a body with ``ov = (u, w)``, ``oa = (au, aw)``:
+Everything else is derived from these world quantities (not Pinocchio's
+frame-acceleration derivatives in LOCAL_WORLD_ALIGNED, which are not the derivatives of the
+world-aligned velocity or classical acceleration). For a point ``p`` on a body with ``ov = (u, w)``, ``oa = (au, aw)``:
 
 * ``v_p = u + w x p``; classical acceleration ``a_p = au + aw x p + w x v_p``;
 * ``dp/dq = J_lin - [p]x J_ang =: J_p`` (also ``dv_p/dv`` and ``da_p/da``);
@@ -54,7 +55,7 @@ def _levi_civita() -> np.ndarray:
 _EPS = _levi_civita()
 
 
-def _cross(a, b):
+def cross(a, b):
     """a x b for stacks of 3-vectors (last axis), broadcasting: the outer products times the Levi-Civita map.
 
     Three numpy calls whatever the stack's shape (the componentwise formula takes ten).
@@ -231,7 +232,7 @@ class ContactDynamicsStack:
         Rj = R_joint[:, self._jidx]  # (N, nc, 3, 3)
         f_w = F[:, self.lin_rows]  # (N, nc, 3)
         f_l = np.matmul(f_w[..., None, :], Rj)[..., 0, :]  # R^T f
-        ang = _cross(self.p_local[None], f_l)
+        ang = cross(self.p_local[None], f_l)
         if self.any_surface:
             t_w = F[:, self.ang_rows]
             ang[:, self.surface] += np.einsum("ncji,ncj->nci", Rj[:, self.surface], t_w)
@@ -351,8 +352,8 @@ class ContactDynamicsStack:
         self.R = np.matmul(Rj, self.R_local[None]) if self.any_surface else None
         ov, oa = self.ov, self.oa
         self.w, self.aw = ov[..., 3:], oa[..., 3:]
-        self.vp = ov[..., :3] + _cross(self.w, self.p)
-        self.ap = oa[..., :3] + _cross(self.aw, self.p) + _cross(self.w, self.vp)
+        self.vp = ov[..., :3] + cross(self.w, self.p)
+        self.ap = oa[..., :3] + cross(self.aw, self.p) + cross(self.w, self.vp)
 
     def dual_x(self, m: np.ndarray, y: np.ndarray) -> np.ndarray:
         """X(m)^T y for stacks of motions m and 6-vectors y (last axis, broadcasting)."""
@@ -410,7 +411,7 @@ class ContactDynamicsStack:
     def point_jacobian_times(self, x: np.ndarray) -> np.ndarray:
         """(J_p x, J_ang x) for a stack x (N, nv): (N, nc, 3) each."""
         Jx = np.matmul(self.JdJ[:, :, :self.nv], (x[:, None, :] * self._mask2).swapaxes(1, 2)).swapaxes(1, 2)
-        return Jx[..., :3] - _cross(self.p, Jx[..., 3:]), Jx[..., 3:]
+        return Jx[..., :3] - cross(self.p, Jx[..., 3:]), Jx[..., 3:]
 
     def rotation_error(self, R_ref: np.ndarray):
         """psi_R = vee(E - E^T)/2 with E = R R_ref^T, and D = d psi_R / d theta_world = (tr(E) I - E)/2."""

@@ -26,9 +26,9 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    bodies' kinematic derivatives give dPsi/d(q, v, a). Per stage only the Pinocchio
    calls are made (with contacts on one ``Data`` per stage, whose buffers compiled
    kernels read in place: :class:`_ContactLinearization`; else, or as the fallback,
-   :class:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack`); cost
+   :class:`~idmpc.stage.ContactDynamicsStack`); cost
    gradients, the Gauss-Newton factors and the constraint rows are assembled by a
-   few compiled calls over the horizon (``_newton_assembly``), and ``integrate`` /
+   few compiled calls over the horizon (:mod:`.assembly`), and ``integrate`` /
    ``difference`` of all nodes are one call each on the horizon model of N copies.
    On a Lie group the dynamics (32) are
    linearised with the Jacobians of integrate and difference:
@@ -57,9 +57,9 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    lambda_i = P_i dx_i + p_i (dynamics and initial state) and nu_i (stage
    constraints, by least squares on the stationarity in w_i). The w-blocks are
    scaled by 1/dtau, so the recursion stays defined at dtau = 0 (T(0) = 0 when
-   alpha is set). Chosen by measurement over a banded factorisation of the whole
+   alpha is set). Rather than a banded factorisation of the whole
    KKT matrix: the recursion costs O(N) small dense products and runs compiled
-   (:func:`._newton_kernel.sqp_step`, numba, with the null space and the KKT
+   (:func:`.kernel.sqp_step`, numba, with the null space and the KKT
    error in the same call), where a banded LU of the (N (4 nv + n_f))-sized
    system would be O(N) too but with a band ~3x wider and no compiled path.
 4. **Line search**: backtracking (Armijo) on the l1 merit function
@@ -69,9 +69,8 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    multiplier y_j (lambda or nu; rho never decreases within one solve or update).
    Per-row penalties keep the merit exact (rho_j > |y_j*|) without charging the
    Baumgarte rows, whose multipliers are ~1e-4, at the rate of the costates (~1):
-   measured on ANYmal from rest at t = 2.5 s, one rho for all rows accepted steps of
-   1/64 to 1/16 (the k_q-amplified second-order violation of Psi) and took 30
-   iterations to reduce the KKT error 3x. Its directional
+   with one rho for all rows, the k_q-amplified second-order violation of Psi forces short
+   steps on a legged robot. Its directional
    derivative along the SQP step is D = ∇Jᵀdz - sum_j rho_j |h_j| < 0; a step is accepted
    only if the merit change (the cost change computed as a difference, exact for
    the quadratic terms: sum Δxᵀ ∇J(midpoint)) is <= armijo * alpha * D < 0. If no
@@ -103,28 +102,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from ..formulation._id_kernels import (
-    _FEXT,
-    _OMI,
-    _address_table,
-    _joint_forces,
-    _LayoutError,
-    se3_array_base,
-    sixvector_base,
-    stage_datas,
-    zero_fext,
-)
-from ..formulation.contact_kinematics import ContactDynamicsStack
-from ..formulation.stage_dynamics import RNEADerivativesStack, horizon_model
-from ..problem import Problem
-from ..problem.contacts import SurfaceContact, contact_placements
-from ..problem.costs import FusedQuadratic
-from ..utils.timing import median_call_time
-from ._newton_assembly import (
+from ...problem import Problem
+from ...problem.contacts import SurfaceContact
+from ...problem.costs import FusedQuadratic
+from ...stage import RowBuffer, StageModel, horizon_model
+from ..base import SettingsCheck, SolverDivergedError, SolveResult
+from .assembly import (
     VARS,
     constraint_norms,
-    contact_linearization,
-    contact_values,
     coordinate_change,
     coordinate_terms,
     directional,
@@ -135,26 +120,15 @@ from ._newton_assembly import (
     fused_gradient,
     interpolate_rows,
     lie_dynamics_rows,
-    pack_torque_jacobian,
     penalty,
     reference_offsets,
     stage_constraints,
     update_penalties,
 )
-from ._newton_kernel import contact_jacobians, sqp_step, sqp_workspace
-from .base import SettingsCheck, SolverDivergedError, SolveResult
+from .kernel import sqp_step, sqp_workspace
+from .kkt import KKTBlocks, RiccatiStep
 
-__all__ = [
-    "Condensed",
-    "IterationRecord",
-    "KKTBlocks",
-    "NewtonRiccati",
-    "NewtonSettings",
-    "NewtonUpdateInfo",
-    "RiccatiStep",
-    "condense",
-    "riccati_step",
-]
+__all__ = ["IterationRecord", "NewtonRiccati", "NewtonSettings", "NewtonUpdateInfo"]
 
 
 @dataclass(frozen=True)
@@ -204,6 +178,7 @@ class NewtonUpdateInfo:
     step_size: float = float("nan")  # last accepted step length (nan: none accepted)
     line_search_failed: bool = False
     components: dict | None = None
+    trials: int = 0  # line-search trial points evaluated in this update, over its iterations
 
 
 @dataclass
@@ -219,253 +194,7 @@ class IterationRecord:
     accepted: bool
     tiny: bool = False  # taken by the tiny-step rule (the predicted decrease is below the merit's rounding)
     rho_increased: bool = True  # some row's penalty grew at this iteration (the merit function changed)
-
-
-@dataclass
-class KKTBlocks:
-    """The linearisation at an iterate. Stage variables z_i = (dq_i, dv_i, da_i, df_i) (tangent).
-
-    ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
-    stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i, Dxx_i =
-    blkdiag(Dq_i, Dv) (formed only on request, :attr:`H`, :attr:`Dxx`); ``HT``, ``gT``: those of phi
-    in x_N. ``c``: the stage constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows
-    ``u_con`` of ``Ju`` (the passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw`
-    split them in x and w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
-    (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
-    and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
-    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dq`` without Lie-group
-    configuration terms, ``Aq`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
-    read them, do not write them.
-    """
-
-    t: float
-    dtau: float
-    Dq: np.ndarray  # (N, nv, nv)
-    Dv: np.ndarray  # (nv, nv)
-    Dww: np.ndarray  # (nw, nw)
-    Wu: np.ndarray  # (nv, nv)
-    g: np.ndarray  # (N, nz)
-    HT: np.ndarray  # (nx, nx)
-    gT: np.ndarray  # (nx,)
-    Aq: np.ndarray  # (N, nv, nx)
-    Jc: np.ndarray  # (N, nr - len(u_con), nz)
-    u_con: np.ndarray  # (n_P,) int64: the rows of Ju in the constraint, before Jc's
-    c: np.ndarray  # (N, nr)
-    d0: np.ndarray  # (nx,)
-    d: np.ndarray  # (N, nx)
-    Ju: np.ndarray  # (N, nv, nz)
-    u: np.ndarray  # (N, nv)
-    cost: float
-
-    @property
-    def Dxx(self) -> np.ndarray:
-        """(N, nx, nx): blkdiag(Dq_i, Dv) (formed on request)."""
-        N, nv = self.Dq.shape[:2]
-        D = np.zeros((N, 2 * nv, 2 * nv))
-        D[:, :nv, :nv] = self.Dq
-        D[:, nv:, nv:] = self.Dv
-        return D
-
-    @property
-    def Ax(self) -> np.ndarray:
-        """(N, nx, nx): the dynamics' Jacobian in x_i, [Aq; 0, I] (formed on request)."""
-        N, nv, nx = self.Aq.shape
-        A = np.zeros((N, nx, nx))
-        A[:, :nv] = self.Aq
-        A[:, nv:, nv:] = np.eye(nx - nv)
-        return A
-
-    @property
-    def C(self) -> np.ndarray:
-        """(N, nr, nz): the stage constraints' Jacobian [C_x, C_w] (formed on request)."""
-        return np.concatenate([self.Ju[:, self.u_con], self.Jc], axis=1)
-
-    @property
-    def Cx(self) -> np.ndarray:
-        """(N, nr, nx)."""
-        return self.C[:, :, :self.Aq.shape[2]]
-
-    @property
-    def Cw(self) -> np.ndarray:
-        """(N, nr, nw)."""
-        return self.C[:, :, self.Aq.shape[2]:]
-
-    @property
-    def H(self) -> np.ndarray:
-        """(N, nz, nz): the stage Hessians blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i."""
-        N, nx = self.Dxx.shape[:2]
-        nz = self.Ju.shape[2]
-        H = np.matmul(np.swapaxes(self.Ju, 1, 2), np.matmul(self.Wu, self.Ju))
-        H[:, :nx, :nx] += self.Dxx
-        H[:, nx:, nx:] += self.Dww
-        assert H.shape == (N, nz, nz)
-        return H
-
-
-@dataclass
-class Condensed:
-    """A stage after eliminating its constraint rows: w = Kc x + kc + Z s.
-
-    ``Hc``, ``gc``: the stage's Hessian and gradient (per unit time) in (x, s);
-    ``Pnu = -(C_w C_wᵀ)^{-1} C_w``, so that nu/dtau = Pnu e for a stationarity e in w.
-    """
-
-    Z: np.ndarray  # (N, nw, ns)
-    Kc: np.ndarray  # (N, nw, nx)
-    kc: np.ndarray  # (N, nw)
-    Hc: np.ndarray  # (N, nx + ns, nx + ns)
-    gc: np.ndarray  # (N, nx + ns)
-    Pnu: np.ndarray  # (N, nr, nw)
-
-
-@dataclass
-class RiccatiStep:
-    """The SQP step and the QP multipliers: lam[i] of x_i's constraint (lam[0]: x_0 = x̂), nu[i] of stage i's."""
-
-    dX: np.ndarray  # (N+1, nx) tangent
-    dW: np.ndarray  # (N, nw) = (da, df)
-    lam: np.ndarray  # (N+1, nx)
-    nu: np.ndarray  # (N, nr)
-    K: np.ndarray = field(repr=False, default=None)  # (N, ns, nx) feedback gains
-    k: np.ndarray = field(repr=False, default=None)  # (N, ns)
-
-
-def condense(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Cw: np.ndarray, c: np.ndarray) -> Condensed:
-    """Eliminate the stage-wise constraint C_x x + C_w w + c = 0 (C_w full row rank) by its null space.
-
-    With the QR factorisation C_wᵀ = [Q1 Z] [R; 0] (batched over the stages),
-    C_w⁺ = Q1 R^{-T}, w = -C_w⁺ (C_x x + c) + Z s. A barrier for inequality
-    constraints is to be added to H and g before calling this.
-    """
-    N, nr, nw = Cw.shape
-    nx = Cx.shape[2]
-    if nr:
-        Qf, Rf = np.linalg.qr(np.swapaxes(Cw, 1, 2), mode="complete")
-        Q1, Z = Qf[:, :, :nr], Qf[:, :, nr:]
-        Rt = np.swapaxes(Rf[:, :nr, :], 1, 2)  # R^T, lower triangular
-        rhs = np.concatenate([Cx, c[:, :, None]], axis=2)
-        sol = np.linalg.solve(Rt, rhs)  # R^{-T} [C_x, c]
-        Kkc = -np.matmul(Q1, sol)
-        Kc, kc = Kkc[:, :, :nx], Kkc[:, :, nx]
-        Pnu = -np.linalg.solve(Rf[:, :nr, :], np.swapaxes(Q1, 1, 2))
-    else:
-        Z = np.broadcast_to(np.eye(nw), (N, nw, nw))
-        Kc, kc = np.zeros((N, nw, nx)), np.zeros((N, nw))
-        Pnu = np.zeros((N, 0, nw))
-    ns = Z.shape[2]
-    T = np.zeros((N, nx + nw, nx + ns))
-    T[:, :nx, :nx] = np.eye(nx)
-    T[:, nx:, :nx] = Kc
-    T[:, nx:, nx:] = Z
-    Tt = np.swapaxes(T, 1, 2)
-    Hc = np.matmul(Tt, np.matmul(H, T))
-    go = g + np.matmul(H[:, :, nx:], kc[:, :, None])[:, :, 0]
-    gc = np.matmul(Tt, go[:, :, None])[:, :, 0]
-    return Condensed(Z=np.ascontiguousarray(Z), Kc=np.ascontiguousarray(Kc), kc=np.ascontiguousarray(kc),
-                     Hc=Hc, gc=gc, Pnu=Pnu)
-
-
-def _riccati_numpy(Ap, BZ, Hxx, Hwx, Hww, gx, gw, dp, PT, pT, dt, d0, K, k, Ps, ps, dX, S):
-    """The recursion of :func:`riccati_step` (numpy)."""
-    N, nx = Ap.shape[0], Ap.shape[1]
-    P, p = PT.copy(), pT.copy()
-    Ps[N], ps[N] = P, p
-    for i in range(N - 1, -1, -1):
-        Api, BZi = Ap[i], BZ[i]
-        PA = P @ Api
-        s = P @ dp[i] + p
-        BtP = BZi.T @ P
-        Qxx = dt * Hxx[i] + Api.T @ PA
-        Qwx = Hwx[i] + BtP @ Api
-        Qww = Hww[i] + dt * (BtP @ BZi)
-        qx = dt * gx[i] + Api.T @ s
-        qw = gw[i] + BZi.T @ s
-        sol = np.linalg.solve(Qww, np.column_stack([Qwx, qw]))
-        K[i], k[i] = -sol[:, :nx], -sol[:, nx]
-        QwxT = Qwx.T
-        P = Qxx + dt * (QwxT @ K[i])
-        P = 0.5 * (P + P.T)
-        p = qx + dt * (QwxT @ k[i])
-        Ps[i], ps[i] = P, p
-    dX[0] = d0
-    for i in range(N):
-        S[i] = K[i] @ dX[i] + k[i]
-        dX[i + 1] = Ap[i] @ dX[i] + dt * (BZ[i] @ S[i]) + dp[i]
-
-
-def riccati_step(b: KKTBlocks, cd: Condensed) -> RiccatiStep:
-    """Backward Riccati recursion and forward rollout of the SQP step of the condensed LQ problem.
-
-    Scaled by 1/dtau in the s-blocks: Qss/dtau = H_ss + dtau (B̃Z)ᵀ P (B̃Z), with
-    B = dtau B̃, B̃ = [0; I] (a moves v), so that the recursion is defined at dtau = 0.
-    This numpy code is the reference of the compiled :meth:`NewtonRiccati.step`.
-    """
-    N, nv = b.u.shape
-    nx = 2 * nv
-    dt = b.dtau
-    ns = cd.Z.shape[2]
-    Ap = b.Ax.copy()
-    Ap[:, nv:, :] += dt * cd.Kc[:, :nv]  # A' = A + B Kc
-    BZ = np.zeros((N, nx, ns))
-    BZ[:, nv:, :] = cd.Z[:, :nv]  # B̃ Z
-    dp = b.d.copy()
-    dp[:, nv:] += dt * cd.kc[:, :nv]  # d' = d + B kc
-    Hc, gc = cd.Hc, cd.gc
-    Hxx = np.ascontiguousarray(Hc[:, :nx, :nx])
-    Hwx = np.ascontiguousarray(Hc[:, nx:, :nx])
-    Hww = np.ascontiguousarray(Hc[:, nx:, nx:])
-    gx, gw = np.ascontiguousarray(gc[:, :nx]), np.ascontiguousarray(gc[:, nx:])
-    Ps = np.empty((N + 1, nx, nx))
-    ps = np.empty((N + 1, nx))
-    K = np.empty((N, ns, nx))
-    k = np.empty((N, ns))
-    dX = np.empty((N + 1, nx))
-    S = np.empty((N, ns))
-    _riccati_numpy(Ap, BZ, Hxx, Hwx, Hww, gx, gw, dp, np.ascontiguousarray(b.HT), np.ascontiguousarray(b.gT), float(dt),
-        np.ascontiguousarray(b.d0), K, k, Ps, ps, dX, S)
-    dW = (np.matmul(cd.Kc, dX[:N, :, None])[:, :, 0] + cd.kc + np.matmul(cd.Z, S[:, :, None])[:, :, 0])
-    lam = np.matmul(Ps, dX[:, :, None])[:, :, 0] + ps
-    # nu from the stationarity in w_i: dt (H_w dz + g_w + B̃ᵀ lam_{i+1}) + C_wᵀ nu = 0
-    dZ = np.concatenate([dX[:N], dW], axis=1)
-    e = np.matmul(b.H[:, nx:, :], dZ[:, :, None])[:, :, 0] + b.g[:, nx:]
-    e[:, :nv] += lam[1:, nv:]
-    nu = dt * np.matmul(cd.Pnu, e[:, :, None])[:, :, 0]
-    return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu, K=K, k=k)
-
-
-def kkt_residual(b: KKTBlocks, cd: Condensed) -> tuple[np.ndarray, dict]:
-    """The KKT residual with least-squares multipliers of the current iterate (see the module docstring).
-
-    Returns the stacked vector [stationarity in w / dtau, d0, defects, stage constraints]
-    and the norms of its blocks.
-    """
-    N, nv = b.u.shape
-    nx = 2 * nv
-    dt = b.dtau
-    g = b.g
-    nw = g.shape[1] - nx
-    lam = b.gT.copy()
-    E = np.empty((N, nw))
-    CxT = np.swapaxes(b.Cx, 1, 2)
-    AxT = np.swapaxes(b.Ax, 1, 2)
-    gw = g[:, nx:]
-    for i in range(N - 1, -1, -1):
-        e = gw[i].copy()
-        e[:nv] += lam[nv:]
-        E[i] = e
-        hx = g[i, :nx] + CxT[i] @ (cd.Pnu[i] @ e)
-        lam = dt * hx + AxT[i] @ lam
-    # stationarity residual: the part of e not absorbed by C_wᵀ nu, Z Zᵀ e
-    Zt_e = np.matmul(np.swapaxes(cd.Z, 1, 2), E[:, :, None])
-    Rw = np.matmul(cd.Z, Zt_e)[:, :, 0]
-    r = np.concatenate([Rw.ravel(), b.d0, b.d.ravel(), b.c.ravel()])
-    comps = {"total": float(np.linalg.norm(r)), "stationarity": float(np.linalg.norm(Rw)),
-             "dynamics": float(np.sqrt(b.d0 @ b.d0 + np.sum(b.d * b.d)))}
-    npass = b.c.shape[1] - (nw - nv)
-    comps["passive_torque"] = float(np.linalg.norm(b.c[:, :npass]))
-    if nw > nv:
-        comps["contact"] = float(np.linalg.norm(b.c[:, npass:]))
-    return r, comps
+    trials: int = 0  # trial points the line search evaluated (the Pinocchio calls of each count in the floor)
 
 
 @dataclass
@@ -482,277 +211,8 @@ class _References:
     constT: float = 0.0
 
 
-#: K nv up to which the values' horizon model of K copies is built (its Data holds (K nv)² matrices)
-_VALUES_MODEL_SIZE = 256
-
 #: relative size of a predicted merit decrease below which the line search cannot judge a step
 _TINY = 1e-14
-
-
-class _Rows:
-    """A persistent (K, n) buffer and the list of its row views, for the per-stage Pinocchio loops.
-
-    Iterating a numpy array creates a view per row (~65 ns each, three per stage in a loop over q, v, a);
-    the loops iterate this list instead, the stack copied into the buffer once per call (:meth:`load`).
-    """
-
-    __slots__ = ("buf", "rows")
-
-    def __init__(self, K: int, n: int):
-        self.buf = np.empty((K, n))
-        self.rows = list(self.buf)
-
-    def load(self, a) -> list:
-        np.copyto(self.buf, a)
-        return self.rows
-
-
-class _ContactLinearization:
-    """u, Ju, Psi, Jpsi of point contacts on one Pinocchio ``Data`` that every stage reuses, read in place;
-    and u, Psi alone (:meth:`values`: the line search's evaluations, ``forwardKinematics(q)`` and ``rnea``).
-
-    First, for all stages at once: the placements by ``forwardKinematics`` on horizon models of K
-    copies (one call per K stages, :meth:`_placements`), then the joint-local fext of the world-aligned
-    forces (``_joint_forces`` of the ID formulation's compiled path). Then per stage
-    ``computeRNEADerivatives`` with fext and :func:`._newton_assembly.contact_linearization` on the
-    Data's addresses, which copies the stage's results into the (N, ...) stacks while the Data is still
-    in cache. One Data rather than one per stage: the N Data (30 kB each for ANYmal) do not stay in
-    the core's cache between updates (in the closed loop, with another process streaming memory, the
-    20 stages' calls took 328-414 us on 20 Data, 216-229 us on one; in alternating full runs this
-    session's memory changes together gained 2-4 %, BENCHMARKS.md). Built only when every non-root
-    joint has one dof and Pinocchio's storage has the layout the kernels read (else :func:`build`
-    returns None and :class:`ContactDynamicsStack` is used); checked against it at construction.
-    """
-
-    @classmethod
-    def build(cls, robot, contacts, N: int, reference: ContactDynamicsStack):
-        if not reference._one_dof:
-            return None
-        try:
-            lin = cls(robot, contacts, N)
-        except _LayoutError:
-            return None
-        return lin if lin._agrees(reference) else None
-
-    def __init__(self, robot, contacts, N: int):
-        m = self.model = robot.model
-        self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
-        nJ = m.njoints
-        datas, fexts = stage_datas(m, 1)
-        self.data = datas[0]
-        addr, self.dq_rows = _address_table(m, datas, fexts, robot.nv)
-        # the placements: horizon models of K copies (their Data hold (K nv)² matrices: K nv <= 256)
-        chunks = -(-N // max(1, min(N, _VALUES_MODEL_SIZE // robot.nv)))
-        self.K = K = -(-N // chunks)
-        self.big = horizon_model(m, K)
-        self.big_datas = [self.big.createData() for _ in range(chunks)]
-        self._Qb = np.tile(pin.neutral(m), (chunks, K))  # the unused copies of the last chunk stay neutral
-        # stage i's row: the one Data's addresses, its own fext and its placements in copy i % K of its chunk
-        self.fexts = [fexts[0]] + [zero_fext(m) for _ in range(N - 1)]
-        self.addr = np.repeat(addr, N, axis=0)
-        bases = [se3_array_base(bd.oMi, self.big.njoints, "the horizon model's oMi") for bd in self.big_datas]
-        for i in range(N):
-            c, k = divmod(i, K)
-            self.addr[i, _OMI] = bases[c] + 96 * k * (nJ - 1)
-            self.addr[i, _FEXT] = sixvector_base(self.fexts[i], nJ, "fext", writeable=True)
-        nc = len(contacts)
-        self.cj = np.array([c.joint_id for c in contacts], dtype=np.int64)
-        self.p_loc = np.ascontiguousarray([c.placement.translation for c in contacts], dtype=float)
-        self.ci = np.full((nc, 3), -1, dtype=np.int64)
-        self.ci[:, 0] = 3 * np.arange(nc)
-        self.cf = np.zeros((nc, 12))
-        self.cf[:, :3] = self.p_loc
-        sups = []
-        for j in self.cj:
-            dofs = [k for i in m.supports[int(j)][1:] for k in range(m.idx_vs[i], m.idx_vs[i] + m.nvs[i])]
-            sups.append(dofs)
-        self.sup = np.zeros((nc, max(len(x) for x in sups)), dtype=np.int64)
-        self.nsup = np.array([len(x) for x in sups], dtype=np.int64)
-        for c, dofs in enumerate(sups):
-            self.sup[c, :len(dofs)] = dofs
-        self.root = np.zeros(robot.nv, dtype=np.int64)
-        for j in range(1, nJ):
-            if m.parents[j] == 0:
-                self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
-        self._q, self._v, self._a = _Rows(N, m.nq), _Rows(N, robot.nv), _Rows(N, robot.nv)
-        # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
-        self.vaddr = np.full(N, sixvector_base(self.data.v, nJ, "data.v"), dtype=np.int64)
-        self.aaddr = np.full(N, sixvector_base(self.data.a_gf, nJ, "data.a_gf"), dtype=np.int64)
-        self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
-
-    def _placements(self, Q, F) -> list:
-        """The stages' placements (``forwardKinematics`` on the horizon models) and fext of the forces F;
-        returns the rows of q."""
-        K, nq, N, big, Qb = self.K, self.model.nq, self.N, self.big, self._Qb
-        rows = self._q.load(Q)
-        Q = self._q.buf
-        fk = pin.forwardKinematics
-        for c, bd in enumerate(self.big_datas):
-            n = min(K, N - c * K)
-            Qb[c, :n * nq] = Q[c * K:c * K + n].reshape(-1)
-            fk(big, bd, Qb[c])
-        _joint_forces(F, self.addr, self.model.njoints, self.cj, self.ci, self.cf, 0, 0, N)
-        return rows
-
-    def values(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): the placements,
-        then per stage ``rnea`` with fext, whose joint velocities and accelerations give Psi."""
-        m, d, N = self.model, self.data, self.N
-        Q = self._placements(Q, F)
-        V, A = self._v.load(V), self._a.load(A)
-        addr, vaddr, aaddr, nJ, cj, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
-                                                   self.p_loc, self.grav)
-        k_v, k_q = float(k_v), float(k_q)
-        psi, u = np.empty((N, self.nf)), np.empty((N, self.nv))
-        rnea = pin.rnea
-        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
-            rnea(m, d, q, v, a, fx)
-            contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, u, psi, i, i + 1)
-        return u, psi
-
-    def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
-        m, d, N, nv, nf = self.model, self.data, self.N, self.nv, self.nf
-        Q = self._placements(Q, F)
-        V, A = self._v.load(V), self._a.load(A)
-        Vb, Ab = self._v.buf, self._a.buf
-        addr, dq_rows, nJ, cj, p_loc, sup, nsup, root = (self.addr, self.dq_rows, m.njoints, self.cj, self.p_loc,
-                                                         self.sup, self.nsup, self.root)
-        k_v, k_q = float(k_v), float(k_q)
-        nz = 3 * nv + nf
-        u, psi = np.empty((N, nv)), np.empty((N, nf))
-        Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
-        rnead = pin.computeRNEADerivatives
-        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
-            rnead(m, d, q, v, a, fx)
-            contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, Vb, Ab, F, p_ref, k_v, k_q, u,
-                                  Ju, Jpsi, psi, i, i + 1)
-        return u, psi, Ju, Jpsi
-
-    def _agrees(self, cd: ContactDynamicsStack) -> bool:
-        """The same u, Psi, Ju, Jpsi as the numpy stack and the compiled Jacobians at random states."""
-        m, N, nv, nf = self.model, self.N, self.nv, self.nf
-        rng = np.random.default_rng(2)
-        Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(N)])
-        V, A, F = rng.standard_normal((N, nv)), rng.standard_normal((N, nv)), rng.standard_normal((N, nf))
-        p_ref = rng.standard_normal((len(self.cj), 3))
-        k_v, k_q = 3.0, 7.0
-        got = self.linearize(Q, V, A, F, p_ref, k_v, k_q)
-        cd.compute(Q, V, A, F)
-        nz = 3 * nv + nf
-        Ju, Jpsi, psi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz)), np.empty((N, nf))
-        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
-                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
-                          F, p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
-        ref = (cd.tau, psi, Ju, Jpsi)
-        got += self.values(Q, V, A, F, p_ref, k_v, k_q)
-        ref += (cd.tau, psi)
-        return all(np.allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))
-                   for a, b in zip(got, ref))
-
-
-class _StageFunctions:
-    """u_i = ID(q_i, v_i, a_i, f_i) and Psi_i over the horizon, with their Jacobians in z_i.
-
-    Without contacts: :class:`RNEADerivativesStack` (and one ``rnea`` on the horizon
-    model for values). With point contacts: :class:`ContactDynamicsStack`, whose
-    world kinematic derivatives of the contact bodies give, for a point p with
-    ``ov = (u, w)``, ``oa = (au, aw)`` (see formulation/contact_kinematics.py):
-    J_p = J_lin - [p]x J_ang, dv_p/dq = Vq_lin - [p]x Vq_ang + [w]x J_p,
-    da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
-    da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p, dv_p/dv = da_p/da = J_p,
-    and dID/dq gains -J_pᵀ [f]x J_ang (the forces are world-aligned; RNEA's
-    derivatives hold them fixed in the joint frames).
-    """
-
-    def __init__(self, problem: Problem, N: int):
-        robot = problem.robot
-        self.robot, self.N = robot, N
-        self.nv, self.nq = robot.nv, robot.nq
-        self.contacts = problem.contacts
-        self.nc = len(self.contacts)
-        self.nf = problem.n_contact
-        if self.nc:
-            bg = problem.baumgarte
-            self.k_v, self.k_q = float(bg.k_v), float(bg.k_q)
-            self.cd = ContactDynamicsStack(robot, self.contacts, N)
-            self.cd1 = ContactDynamicsStack(robot, self.contacts, 1)
-            # the compiled path on one Data per stage when Pinocchio's storage allows it (else the stack)
-            self.lin = _ContactLinearization.build(robot, self.contacts, N, self.cd)
-            self.lin1 = _ContactLinearization.build(robot, self.contacts, 1, self.cd1)
-        else:
-            self.dyn = RNEADerivativesStack(robot.model, N)
-            # values by rnea in chunks of K stages on a horizon model of K copies (its Data holds
-            # (K nv)² matrices: K nv <= 256, as the stacked RNEA backend)
-            self._K = K = max(1, min(N, _VALUES_MODEL_SIZE // robot.nv))
-            self._big = horizon_model(robot.model, K)
-            self._big_data = self._big.createData()
-            self._u = np.empty((N, robot.nv))
-            self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
-        self._data = robot.create_data()
-        self.p_ref: np.ndarray | None = None
-
-    def set_targets(self, q: np.ndarray) -> None:
-        """Contact targets: the user's, else the contact points at ``q`` (as the ID formulation)."""
-        pl = contact_placements(self.robot, self.contacts, q)
-        self.p_ref = np.array([pl[k].translation.copy() if c.target is None else np.asarray(c.target, dtype=float)
-                               for k, c in enumerate(self.contacts)])
-
-    def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
-        """(u (N, nv), Psi (N, nf)) at the N stages."""
-        N, nv = self.N, self.nv
-        if not self.nc:
-            K, big, bd, u = self._K, self._big, self._big_data, self._u
-            Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
-            for s in range(0, N, K):
-                e = min(s + K, N)
-                if e - s == K:
-                    u[s:e] = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(
-                        K, nv)
-                else:
-                    m, d = self.robot.model, self._data
-                    for i in range(s, e):
-                        u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
-            return u.copy(), np.zeros((N, 0))
-        if self.lin is not None:
-            return self.lin.values(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
-        cd = self.cd
-        cd.compute(Q, V, A, F)
-        psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
-        return cd.tau.copy(), psi.reshape(N, self.nf)
-
-    def linearize(self, Q, V, A, F):
-        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
-        N, nv, nf = self.N, self.nv, self.nf
-        nz = 3 * nv + nf
-        if not self.nc:
-            dyn = self.dyn
-            dyn.compute(Q, V, A)
-            Ju = np.empty((N, nv, nz))
-            pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
-            return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
-        if self.lin is not None:
-            return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
-        Ju = np.zeros((N, nv, nz))
-        cd = self.cd
-        cd.compute(Q, V, A, F)
-        psi = np.empty((N, nf))
-        Jpsi = np.zeros((N, nf, nz))
-        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
-                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
-                          np.ascontiguousarray(F), self.p_ref, self.k_v, self.k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
-        return cd.tau.copy(), psi, Ju, Jpsi
-
-    def control(self, q, v, a0, f0) -> np.ndarray:
-        """(33): u = ID(q, v, a_0, f_0) at one state."""
-        if not self.nc:
-            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
-        a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
-        if self.lin1 is not None:
-            return self.lin1.values(q[None], v[None], a0, f0, self.p_ref, self.k_v, self.k_q)[0][0]
-        cd = self.cd1
-        cd.compute(q[None], v[None], a0, f0)
-        return cd.tau[0].copy()
 
 
 class NewtonRiccati:
@@ -785,7 +245,7 @@ class NewtonRiccati:
         self.passive = r.passive_dofs
         self.np_ = r.n_passive
         self.model = r.model
-        self.stages = _StageFunctions(problem, N)
+        self.stages = StageModel(problem, N)
         # costs: Euclidean terms fused per variable; configuration terms on a Lie group kept apart
         self._fused, self._fused_T, self._lie_terms, self._lie_terms_T = {}, {}, [], []
         for var in ("q", "v", "a", "u", "f"):
@@ -802,7 +262,7 @@ class NewtonRiccati:
                 self._fused_T[var] = FusedQuadratic(terms)
         nx, nw = 2 * nv, nv + nf
         self.nx, self.nw, self.nz = nx, nw, nx + nw
-        # the compiled assembly's tables (solver/_newton_assembly.py)
+        # the compiled assembly's tables (.assembly)
         self._dims = (nv, nv, nv, nv, nf)
         self._tab = self._weight_tables(self._fused)
         self._tabT = self._weight_tables(self._fused_T)
@@ -814,9 +274,9 @@ class NewtonRiccati:
         self._Aq_cache: tuple | None = None
         self._big_models: dict = {}
         self._diagonals: dict = {}
-        # the per-stage loops' row buffers (_Rows): the dynamics' q_i, q_{i+1}, dtau v_i, q_i (+) dtau v_i,
+        # the per-stage loops' row buffers (RowBuffer): the dynamics' q_i, q_{i+1}, dtau v_i, q_i (+) dtau v_i,
         # and the configuration terms' q by number of rows
-        self._dyn_rows = (_Rows(N, nq), _Rows(N, nq), _Rows(N, nv), _Rows(N, nq))
+        self._dyn_rows = (RowBuffer(N, nq), RowBuffer(N, nq), RowBuffer(N, nv), RowBuffer(N, nq))
         self._q_rows: dict = {}
         self._no_stage = (np.zeros((0, nv)), np.zeros((0, nf)), np.zeros((0, nv + nf)))
         self._stage_index = np.arange(N + 1, dtype=float)
@@ -1014,10 +474,10 @@ class NewtonRiccati:
         return d
 
     def _rows(self, Q) -> list:
-        """The rows of Q (K, nq) as a list of views of a buffer kept per K (:class:`_Rows`)."""
+        """The rows of Q (K, nq) as a list of views of a buffer kept per K (:class:`~idmpc.stage.RowBuffer`)."""
         r = self._q_rows.get(len(Q))
         if r is None:
-            r = self._q_rows[len(Q)] = _Rows(len(Q), self.nq)
+            r = self._q_rows[len(Q)] = RowBuffer(len(Q), self.nq)
         return r.load(Q)
 
     def _big_model(self, K: int):
@@ -1063,7 +523,7 @@ class NewtonRiccati:
         nv, N, nx, nq = self.nv, self.N, self.nx, self.nq
         F = np.zeros((N, self.nf)) if F is None else np.ascontiguousarray(F, dtype=float)
         if self.nf and self.stages.p_ref is None:
-            self.stages.set_targets(q)
+            self.stages.targets.fix(q)
         rc = self._refs(t)
         dtau = rc.dtau
         X, A = np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(A, dtype=float)
@@ -1202,23 +662,24 @@ class NewtonRiccati:
             Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, 1.0)
             dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, 1.0)
             return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
-                                                    rho_increased=grew)
+                                                    rho_increased=grew, trials=1)
+        trials = 0
         if D < 0.0 and math.isfinite(D):
-            for _ in range(s.max_backtracks):
+            for trials in range(1, s.max_backtracks + 1):
                 Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, alpha)
                 dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, alpha)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
                     return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,
-                                                            rho_increased=grew)
+                                                            rho_increased=grew, trials=trials)
                 alpha *= s.backtrack
-        return X, A, F, rho, IterationRecord(kkt, merit, merit, rmax, 0.0, False, rho_increased=grew)
+        return X, A, F, rho, IterationRecord(kkt, merit, merit, rmax, 0.0, False, rho_increased=grew, trials=trials)
 
     def step(self, b: KKTBlocks) -> tuple[RiccatiStep, dict]:
         """The SQP step (compiled null space, condensation and Riccati recursion) and the KKT error's blocks.
 
         The same as ``riccati_step(b, condense(...))`` and ``kkt_residual`` (their
         numpy code is the reference, with a QR null space), in one compiled call
-        (:func:`._newton_kernel.sqp_step`: a pivoted elimination of C_w per stage)
+        (:func:`.kernel.sqp_step`: a pivoted elimination of C_w per stage)
         into a workspace allocated once.
         """
         N, nv, nw, nx = self.N, self.nv, self.nw, self.nx
@@ -1308,7 +769,7 @@ class NewtonRiccati:
         A = np.zeros((self.N, self.nv))
         F = np.zeros((self.N, self.nf))
         if self.nf:
-            from ..problem.contacts import gravity_forces
+            from ...problem.contacts import gravity_forces
             F[:] = gravity_forces(self.robot, self.problem.contacts)
         return self.pack(X, A, F)
 
@@ -1320,7 +781,7 @@ class NewtonRiccati:
         """
         q0, v0 = self.robot.check_state(q0, v0)
         if self.nf:
-            self.stages.set_targets(q0)
+            self.stages.targets.fix(q0)
         if U0 is None:
             U0 = self.initial_guess(q0, v0)
         res = self.solve(t0, q0, v0, U0=U0)
@@ -1401,7 +862,8 @@ class NewtonRiccati:
         self._xhat = (q, v)
         self.n_updates += 1
         self.info = NewtonUpdateInfo(residual_norm=kkt0, iterations=len(self.history), step_size=alpha,
-                                     line_search_failed=failed, components=comps0)
+                                     line_search_failed=failed, components=comps0,
+                                     trials=sum(rec.trials for rec in self.history))
         self.u = self._torque_of_trial()
         if self.u is None:
             self.u = self.control(q, v)
@@ -1431,124 +893,9 @@ class NewtonRiccati:
 
     def contact_error(self, q) -> np.ndarray:
         """The original contact constraint psi(q) (10) at a configuration: (n_f,), world-aligned."""
-        if self.stages.p_ref is None:
+        if not self.stages.targets.fixed:
             raise ValueError("the contact targets are not fixed yet (init fixes them)")
-        pl = contact_placements(self.robot, self.problem.contacts, np.asarray(q, dtype=float))
-        return np.concatenate([M.translation - p for M, p in zip(pl, self.stages.p_ref)])
-
-    def _timing_fext(self, f):
-        """The fext of the timing loops: on each contact joint the force f[:3] (ones without f), else zero."""
-        fext = zero_fext(self.model)
-        f3 = np.asarray(f, dtype=float)[:3] if f is not None else np.ones(3)
-        for c in self.problem.contacts:
-            fext[c.joint_id] = pin.Force(np.r_[f3, np.zeros(3)])
-        return fext
-
-    def stage_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
-        """Median time (s) of the Pinocchio calls one stage of :meth:`linearize` makes, at (q, v, a, f).
-
-        The floor of issue 6 is N times this. The calls: with contacts
-        ``computeRNEADerivatives`` with fext and one K-th of the ``forwardKinematics`` on the horizon
-        model of K copies that gives the placements of K stages (``forwardKinematics`` per stage on the
-        numpy fallback path), else ``computeRNEADerivatives``; on a Lie group ``dIntegrate`` and
-        ``dDifference`` of the dynamics (32), one N-th of the ``integrate`` and ``difference`` that
-        the linearisation makes for all stages at once on the horizon model of N
-        copies, and, per configuration cost term, ``tangentMap`` or ``dDifference``.
-        The line search's evaluations and the compiled algebra are what the floor
-        leaves out.
-        """
-        m, d = self.model, self.robot.create_data()
-        q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
-        fext = self._timing_fext(f)
-        dv = 0.01 * v
-        q1 = pin.integrate(m, q, dv)
-        ref = pin.neutral(m)
-        lie = self.lie
-        nterms = len(self._lie_terms)
-        coords = [tm.mode == "coordinates" for tm in self._lie_terms]
-        contacts = bool(self.nf)
-        lin = self.stages.lin if contacts else None
-
-        def stage():
-            if contacts:
-                if lin is None:
-                    pin.forwardKinematics(m, d, q)
-                pin.computeRNEADerivatives(m, d, q, v, a, fext)
-            else:
-                pin.computeRNEADerivatives(m, d, q, v, a)
-            if lie:
-                pin.dIntegrate(m, q, dv)
-                pin.dDifference(m, q1, q, pin.ARG1)
-                for j in range(nterms):
-                    if coords[j]:
-                        pin.tangentMap(m, q)
-                    else:
-                        pin.dDifference(m, ref, q, pin.ARG1)
-
-        t = median_call_time(stage, repeats) + self._placement_call_time(q, repeats)
-        if lie:
-            N = self.N
-            big = self._big_model(N)
-            Qb, dVb, Q1b = np.tile(q, N), np.tile(dv, N), np.tile(q1, N)
-
-            def horizon():
-                pin.difference(big, Q1b, pin.integrate(big, Qb, dVb))
-
-            t += median_call_time(horizon, repeats) / N
-        return t
-
-    def _placement_call_time(self, q, repeats: int) -> float:
-        """One K-th of the time of ``forwardKinematics`` on the compiled contact path's horizon model of K
-        copies (the placements of K stages), at q; 0 without it (no contacts, or the numpy fallback)."""
-        lin = self.stages.lin if self.nf else None
-        if lin is None:
-            return 0.0
-        if getattr(self, "_timing_big_data", None) is None:
-            self._timing_big_data = lin.big.createData()
-        Qb, bd = np.tile(q, lin.K), self._timing_big_data
-        return median_call_time(lambda: pin.forwardKinematics(lin.big, bd, Qb), repeats) / lin.K
-
-    def line_search_call_time(self, q, v, a, f=None, repeats: int = 200) -> float:
-        """Median time (s) per stage of the Pinocchio calls of one line-search trial at (q, v, a, f).
-
-        Not part of issue 6's floor (:meth:`stage_call_time`); reported beside it, because
-        every iteration evaluates at least one trial point: with contacts ``rnea`` with fext and the
-        placements (as in :meth:`stage_call_time`), else the share of one stage of ``rnea`` on
-        the horizon model of the values' chunk; on a Lie group one N-th of the retraction's
-        ``integrate`` and of the defects' ``integrate`` and ``difference`` on the horizon model.
-        """
-        m, d = self.model, self.robot.create_data()
-        q, v, a = (np.asarray(x, dtype=float) for x in (q, v, a))
-        N = self.N
-        if self.nf:
-            fext = self._timing_fext(f)
-
-            if self.stages.lin is None:
-                def stage():
-                    pin.forwardKinematics(m, d, q)
-                    pin.rnea(m, d, q, v, a, fext)
-            else:
-                def stage():
-                    pin.rnea(m, d, q, v, a, fext)
-
-            t = median_call_time(stage, repeats) + self._placement_call_time(q, repeats)
-        else:
-            st = self.stages
-            K = st._K
-            Qb, Vb, Ab = np.tile(q, K), np.tile(v, K), np.tile(a, K)
-            t = median_call_time(lambda: pin.rnea(st._big, st._big_data, Qb, Vb, Ab), repeats) / K
-        if self.lie:
-            big, big1 = self._big_model(N), self._big_model(N + 1)
-            dv = 0.01 * v
-            Qb, dVb, Q1 = np.tile(q, N), np.tile(dv, N), np.tile(q, N + 1)
-            dV1 = np.tile(dv, N + 1)
-
-            def horizon():
-                pin.integrate(big1, Q1, dV1)
-                pin.difference(big, Qb, pin.integrate(big, Qb, dVb))
-
-            t += median_call_time(horizon, repeats) / N
-        return t
+        return self.stages.targets.error(q)
 
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) at the measured state."""

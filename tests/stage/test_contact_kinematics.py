@@ -12,10 +12,10 @@ import pinocchio as pin
 import pytest
 
 from idmpc.formulation import InverseDynamicsFormulation
-from idmpc.formulation.contact_kinematics import VQ, ContactDynamicsStack, _cross
 from idmpc.problem import Cost, Horizon, Problem
 from idmpc.problem.contacts import Baumgarte, PointContact, SurfaceContact
 from idmpc.robot import Robot
+from idmpc.stage.contact_kinematics import VQ, ContactDynamicsStack, cross
 from tests.formulation.test_contacts import OFFSET, contact_robot
 
 TOL = 1e-12
@@ -109,7 +109,7 @@ def test_per_element_fallback_matches_views(rng):
 def test_cross():
     rng = np.random.default_rng(3)
     a, b = rng.standard_normal((5, 4, 3)), rng.standard_normal((4, 3))
-    assert np.allclose(_cross(a, b), np.cross(a, b), rtol=0, atol=1e-15)
+    assert np.allclose(cross(a, b), np.cross(a, b), rtol=0, atol=1e-15)
     assert VQ == 0
 
 

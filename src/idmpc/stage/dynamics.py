@@ -7,7 +7,7 @@ Three interchangeable backends, chosen by measurement (BENCHMARKS.md):
 
 ``"per_stage"``
     one Pinocchio call per stage; its four results are copied into the stacks by
-    one compiled call per stage (:mod:`._stack_kernels`: ~0.2 us, against ~0.5 us
+    one compiled call per stage (:mod:`.buffers`: ~0.2 us, against ~0.5 us
     for each of the four ``np.copyto`` it replaced).
 ``"chunked"``
     one *horizon model* of K independent copies of the robot per call, so that
@@ -30,7 +30,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.lib.stride_tricks import as_strided
 
-from ._stack_kernels import copy_table, gather
+from .buffers import copy_table, gather
 
 #: "auto": stages per Pinocchio call by nv. Measured on the n-link arms, N = 50, medians of
 #: interleaved stage loops (us; K = 1 / best K): nv = 4: 206 / 141 (K = 5-10), 6: 279 / 212 (5),

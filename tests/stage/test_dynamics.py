@@ -5,8 +5,8 @@ import pinocchio as pin
 import pytest
 
 from idmpc import planar_arm
-from idmpc.formulation._stack_kernels import check_table, copy_table, gather
-from idmpc.formulation.stage_dynamics import RNEADerivativesStack, auto_chunk, horizon_model
+from idmpc.stage import RNEADerivativesStack, auto_chunk, horizon_model
+from idmpc.stage.buffers import check_table, copy_table, gather
 from idmpc.utils import numdiff
 from tests.conftest import floating_arm
 

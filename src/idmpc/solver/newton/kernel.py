@@ -1,12 +1,10 @@
 """The compiled core of one Gauss-Newton iteration: null space, condensation, Riccati recursion, KKT residual.
 
-One call per iteration (:func:`sqp_step`) replaces some 40 whole-horizon numpy
-calls, a batched QR and a Python loop over the stages (a numpy call costs
-~1-2 us here whatever its size). It computes what
-:func:`idmpc.solver.newton.condense`, :func:`~idmpc.solver.newton.riccati_step`
-and :func:`~idmpc.solver.newton.kkt_residual` compute (their numpy code, with a
-QR null space, is the reference; tests/solver/test_newton.py and
-tests/solver/test_newton_kernel.py check that they agree), finding each stage's
+One call per iteration (:func:`sqp_step`), so that the per-call overhead of numpy
+(the same whatever the size) is paid once. It computes what
+:func:`.kkt.condense`, :func:`.kkt.riccati_step` and :func:`.kkt.kkt_residual`
+compute (their numpy code, with a QR null space, is the reference; the tests
+check that they agree), finding each stage's
 null space by a pivoted Gauss-Jordan elimination inside the kernel, in a
 workspace allocated once by :func:`sqp_workspace` (no temporary arrays; the
 products of two matrices go to BLAS by np.dot into the workspace, the rest are
@@ -29,17 +27,14 @@ Per stage i (notation of solver/newton.py; w = (a, f), s the null-space variable
   stationarity residual Z Zᵀ e_i (the orthogonal projection of e_i on null(C_w)).
 
 Also here: the contact Jacobians of the numpy fallback path (:func:`contact_jacobians`, from
-:attr:`~idmpc.formulation.contact_kinematics.ContactDynamicsStack.mats`).
+:attr:`~idmpc.stage.ContactDynamicsStack.mats`).
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from ._newton_assembly import (  # _FM: numba fastmath flags (NaN kept)
-    _FM,
-    pack_torque_jacobian,
-)
+from ...stage.kernels import FASTMATH as _FM
 
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
 _PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
@@ -716,74 +711,3 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
             nu[i, m] = -dt * mu[m]
         _costate(i, qx, mu, nr, lam[i + 1], Ju, u_con, Jc, Aq, dt, lam[i])
     return sq
-
-
-@njit(cache=True)
-def _cross_rows(x, M, out, sign):  # pragma: no cover - compiled
-    """out += sign [x]x M for a 3-vector x and a (3, n) M."""
-    n = M.shape[1]
-    for k in range(n):
-        m0, m1, m2 = M[0, k], M[1, k], M[2, k]
-        out[0, k] += sign * (x[1] * m2 - x[2] * m1)
-        out[1, k] += sign * (x[2] * m0 - x[0] * m2)
-        out[2, k] += sign * (x[0] * m1 - x[1] * m0)
-
-
-@njit(cache=True)
-def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju, Jpsi, psi):  # pragma: no cover
-    """Ju = dID/d(q, v, a, f) with world-aligned forces and Baumgarte's Psi (20) with its Jacobian.
-
-    ``mats`` (N, nc, 4, 6, nv): the world kinematic derivatives of the contact bodies
-    (d ov/dq, d oa/dq, d oa/dv, J; formulation/contact_kinematics.py). For a point p with
-    ``ov = (u, w)``, ``oa = (au, aw)``: J_p = J_lin - [p]x J_ang,
-    dv_p/dq = Vq_lin - [p]x Vq_ang + [w]x J_p,
-    da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
-    da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p; dID/dq gains -sum_c J_pᵀ [f_c]x J_ang
-    (RNEA's derivatives hold fext fixed in the joint frames).
-    """
-    N, nc = mats.shape[0], mats.shape[1]
-    nv = mats.shape[4]
-    Jp = np.empty((3, nv))
-    dvq = np.empty((3, nv))
-    daq = np.empty((3, nv))
-    dav = np.empty((3, nv))
-    fJ = np.empty((3, nv))
-    pack_torque_jacobian(dq, dv, M, Ju)  # the f columns are all written below
-    for i in range(N):
-        for c in range(nc):
-            J = mats[i, c, 3]
-            Vq = mats[i, c, 0]
-            Aq = mats[i, c, 1]
-            Av = mats[i, c, 2]
-            Jang = J[3:]
-            for r in range(3):
-                for k in range(nv):
-                    Jp[r, k] = J[r, k]
-                    dvq[r, k] = Vq[r, k]
-                    daq[r, k] = Aq[r, k]
-                    dav[r, k] = Av[r, k]
-                    fJ[r, k] = 0.0
-            pc, wc, awc, vpc = p[i, c], w[i, c], aw[i, c], vp[i, c]
-            _cross_rows(pc, Jang, Jp, -1.0)
-            _cross_rows(pc, Vq[3:], dvq, -1.0)
-            _cross_rows(wc, Jp, dvq, 1.0)
-            _cross_rows(pc, Aq[3:], daq, -1.0)
-            _cross_rows(awc, Jp, daq, 1.0)
-            _cross_rows(vpc, Vq[3:], daq, -1.0)
-            _cross_rows(wc, dvq, daq, 1.0)
-            _cross_rows(pc, Av[3:], dav, -1.0)
-            _cross_rows(vpc, Jang, dav, -1.0)
-            _cross_rows(wc, Jp, dav, 1.0)
-            fc = F[i, 3 * c:3 * c + 3]
-            _cross_rows(fc, Jang, fJ, 1.0)
-            for r in range(3):
-                row = 3 * c + r
-                psi[i, row] = ap[i, c, r] + k_v * vpc[r] + k_q * (pc[r] - p_ref[c, r])
-                for k in range(nv):
-                    Jpsi[i, row, k] = daq[r, k] + k_v * dvq[r, k] + k_q * Jp[r, k]
-                    Jpsi[i, row, nv + k] = dav[r, k] + k_v * Jp[r, k]
-                    Jpsi[i, row, 2 * nv + k] = Jp[r, k]
-                    Ju[i, k, 3 * nv + row] = -Jp[r, k]
-            for a in range(nv):  # -J_pᵀ [f]x J_ang
-                for b in range(nv):
-                    Ju[i, a, b] -= Jp[0, a] * fJ[0, b] + Jp[1, a] * fJ[1, b] + Jp[2, a] * fJ[2, b]

@@ -92,7 +92,7 @@ def _iterate_of(case, rng, N=3):
         F = rng.standard_normal((N, s.nf))
         q = pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq))
         v = rng.standard_normal(robot.nv)
-        s.stages.set_targets(pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)))
+        s.stages.targets.fix(pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)))
     return s, X, A, F, q, v, 0.3
 
 
@@ -389,7 +389,7 @@ def test_agrees_with_cgmres_on_anymal_standing():
     cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
     assert cg.converged, cg.message
     s = NewtonRiccati(problem)
-    s.stages.set_targets(q0)
+    s.stages.targets.fix(q0)
     res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
     assert res.converged and res.iterations <= 8, res.message
     X, A, F = s.unpack(res.U)
@@ -425,23 +425,6 @@ def test_in_place_contact_path_equals_the_stack(N, K, chunks, rng):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
     for a, b in zip(fast_values, ref_values):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
-
-
-@pytest.mark.parametrize("case", ["arm", "coordinates"])
-def test_floor_timings_run_on_the_calls_the_linearisation_makes(case, rng):
-    """The floor's and the line search's per-stage timings (issue 6) run and are positive; on the compiled
-    contact path they include the placements' share of forwardKinematics on the horizon model (the arm
-    has none)."""
-    s, _X, A, F, q, v, _ = _iterate_of(case, rng, N=5)
-    f = F[0] if s.nf else None
-    for t in (s.stage_call_time(q, v, A[0], f, repeats=3), s.line_search_call_time(q, v, A[0], f, repeats=3)):
-        assert np.isfinite(t) and t > 0.0
-    placement = s._placement_call_time(q, 3)
-    if case == "arm":
-        assert placement == 0.0
-    else:
-        assert s.stages.lin is not None and s.stages.lin.K == 5
-        assert placement > 0.0
 
 
 @pytest.mark.parametrize("delta", [0.0001, 0.3, 1.0, 2.5, 3.0, 3.7, 10.0, -0.4])
@@ -510,7 +493,7 @@ def test_time_varying_references_cost_and_gradient(rng):
                                   rng.standard_normal(nv)]) for _ in range(N + 1)])
     A, F = rng.standard_normal((N, nv)), rng.standard_normal((N, s.nf))
     q = pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq))
-    s.stages.set_targets(q)
+    s.stages.targets.fix(q)
     for t in (0.2, 1.3):
         b = s.linearize(t, X, A, q, np.zeros(nv), F)
         assert b.cost == pytest.approx(s.cost(t, X, A, F), rel=1e-12)

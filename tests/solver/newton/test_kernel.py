@@ -1,6 +1,6 @@
 """The compiled step sqp_step (null space from C_w inside the kernel) against the numpy reference.
 
-The reference is condense / riccati_step / kkt_residual of solver/newton.py (QR of C_wᵀ, numpy);
+The reference is condense / riccati_step / kkt_residual of solver/newton/kkt.py (QR of C_wᵀ, numpy);
 the problems are random but well posed (positive weights, full-rank C_w with nr < nw), in the shapes
 of the 4-link arm and of a floating base in contact.
 """
@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from idmpc.solver._newton_kernel import sqp_step, sqp_workspace
 from idmpc.solver.newton import KKTBlocks, condense, kkt_residual, riccati_step
+from idmpc.solver.newton.kernel import sqp_step, sqp_workspace
 
 RTOL = 1e-9
 

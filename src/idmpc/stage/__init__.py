@@ -1,0 +1,19 @@
+"""The stage layer: the inverse-dynamics problem's per-stage functions, written once for every solver.
+
+* :class:`StageModel` (:mod:`.model`): u = ID(q, v, a, f) (19), Baumgarte's contact rows (20)
+  and their Jacobians over a batch of stages; the numpy reference of the same equations is
+  :class:`ContactDynamicsStack` (:mod:`.contact_kinematics`) and :class:`RNEADerivativesStack`
+  (:mod:`.dynamics`);
+* :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
+* :mod:`.kernels`: the compiled stage functions; :mod:`.buffers`: Pinocchio's storage read in
+  place by compiled kernels.
+"""
+
+from .buffers import zero_fext
+from .contact_kinematics import ContactDynamicsStack
+from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
+from .model import ContactLinearization, RowBuffer, StageModel
+from .targets import ContactTargets
+
+__all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
+           "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]

@@ -73,11 +73,13 @@ def test_anymal_stands_and_twists_under_newton(tmp_path):
     # measured: KKT error median ~4e-3 before an update (new x̂, shifted horizon), ~1e-6 after it
     assert s["kkt_after_update"]["median"] < 1e-2 * s["optimality_error"]["total"]["mean"]
     assert {"total", "stationarity", "dynamics", "passive_torque", "contact"} <= set(s["optimality_error"])
-    assert s["timing"]["floor"].startswith("1 x N")
+    assert s["timing"]["floor"].startswith("N x (1 t(stage) + mean trials")
     tm = s["timing"]
     assert 0 < tm["stage_line_search_us"] < tm["stage_pinocchio_us"]  # fk + rnea against fk + RNEA derivatives
-    assert tm["pinocchio_per_update_ms"] == pytest.approx(
-        settings.N * (tm["stage_pinocchio_us"] + tm["stage_line_search_us"]) * 1e-3)
+    # one linearisation per update, and each line-search trial point's Pinocchio calls
+    assert 0 < tm["line_search_trials_mean"] <= tm["line_search_trials_max"]  # 0 where a step needs none
+    assert tm["pinocchio_per_update_ms"] == pytest.approx(settings.N * (
+        tm["stage_pinocchio_us"] + tm["line_search_trials_mean"] * tm["stage_line_search_us"]) * 1e-3)
     # the floor: sampled every FLOOR_EVERY updates during the run (1040 updates: 4 samples)
     assert tm["stage_pinocchio_samples"] == (len(range(exp.FLOOR_EVERY, 1040, exp.FLOOR_EVERY)))
     assert tm["stage_pinocchio_after_run_us"] > 0

@@ -6,9 +6,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from idmpc.closedloop.mujoco_plant import MujocoPlant, mjmodel_from_robot, mujoco
+from idmpc.closedloop.mujoco_plant import (FLOOR_GEOM, CollisionGeom, FloorContact, MujocoPlant, mjmodel_from_robot,
+                                           mujoco)
 from idmpc.closedloop.pinocchio_plant import PinocchioPlant
-from idmpc.robot import Robot, planar_arm
+from idmpc.robot import EXAMPLE_ROBOTS, Robot, load, planar_arm
 
 # Both plants integrate with RK4 (MuJoCo at 0.5 ms, Pinocchio at 0.1 ms), so they differ
 # only by truncation and rounding errors. Measured after the runs below: 2e-12 on the
@@ -122,7 +123,8 @@ def test_bad_torque_and_duration_raise():
 
 def test_time_and_reset():
     plant = MujocoPlant(planar_arm(2), timestep=1e-3, integrator="Euler")
-    assert plant.describe() == {"plant": "mujoco", "timestep": 1e-3, "integrator": "Euler", "contacts": False}
+    assert plant.describe() == {"plant": "mujoco", "timestep": 1e-3, "integrator": "Euler", "contacts": False,
+                                "effort_limits": False, "joint_limits": False}
     plant.reset(np.array([0.2, -0.1]), np.array([0.3, 0.0]), time=1.5)
     plant.step(np.zeros(2), 0.003)
     assert plant.time == pytest.approx(1.503)
@@ -155,12 +157,13 @@ def test_unsupported_joint_raises():
     model = pin.Model()
     jid = model.addJoint(0, pin.JointModelSpherical(), pin.SE3.Identity(), "ball")
     model.appendBodyToJoint(jid, pin.Inertia.FromBox(1.0, 0.1, 0.1, 0.5), pin.SE3.Identity())
-    with pytest.raises(ValueError, match="JointModelSpherical"):
+    with pytest.raises(ValueError, match="joint 'ball' of robot 'robot' has type JointModelSpherical, which "
+                                         "mjmodel_from_robot does not support; supported: JointModelRX"):
         mjmodel_from_robot(Robot(model))
     model = pin.Model()
     jid = model.addJoint(0, pin.JointModelRUBY(), pin.SE3.Identity(), "wheel")
     model.appendBodyToJoint(jid, pin.Inertia.FromBox(1.0, 0.1, 0.1, 0.5), pin.SE3.Identity())
-    with pytest.raises(ValueError, match="JointModelRUBY"):
+    with pytest.raises(ValueError, match="joint 'wheel' .* has type JointModelRUBY .a URDF 'continuous' joint"):
         MujocoPlant(Robot(model))
 
 
@@ -181,3 +184,227 @@ def test_render_arm():
     assert image.std() > 5.0  # not blank
     plant.close()
     plant.close()  # idempotent
+
+
+# ---------------------------------------------------------------------- limits, floor, contact frames
+def _limited_arm(effort=3.0) -> Robot:
+    model = planar_arm(4).model.copy()
+    model.effortLimit = np.full(4, effort)
+    return Robot(model, passive=[3], name="limited_arm")
+
+
+def test_motors_clip_to_the_effort_limits_as_the_pinocchio_plant_does():
+    robot = _limited_arm(3.0)
+    m = mjmodel_from_robot(robot)
+    assert m.actuator_ctrllimited.all() and m.actuator_forcelimited.all()
+    np.testing.assert_array_equal(m.actuator_ctrlrange, [[-3.0, 3.0]] * 3)
+    np.testing.assert_array_equal(m.actuator_forcerange, [[-3.0, 3.0]] * 3)
+    q0, v0 = np.array([0.3, -0.5, 0.8, -0.2]), np.zeros(4)
+    u = np.array([10.0, -1.0, -7.0, 5.0])
+    mj, pn = MujocoPlant(robot), PinocchioPlant(robot)
+    assert mj.describe()["effort_limits"] and pn.describe()["effort_limits"]
+    for plant in (mj, pn):
+        plant.reset(q0, v0)
+        plant.step(u, 1e-3)
+        np.testing.assert_array_equal(plant.applied_tau, [3.0, -1.0, -3.0, 0.0])
+    q_mj, v_mj = _run(mj, q0, v0, u, 0.3)
+    q_pin, v_pin = _run(pn, q0, v0, u, 0.3)
+    assert np.abs(q_mj - q_pin).max() < STATE_TOL and np.abs(v_mj - v_pin).max() < STATE_TOL
+    # unclipped, the same torque gives another motion
+    q_free, _ = _run(MujocoPlant(robot, effort_limits=False), q0, v0, u, 0.3)
+    assert np.abs(q_free - q_mj).max() > 1e-2
+    free = MujocoPlant(robot, effort_limits=False)
+    free.step(u, 1e-3)
+    np.testing.assert_array_equal(free.applied_tau, [10.0, -1.0, -7.0, 0.0])
+
+
+def test_joint_ranges_from_the_position_limits():
+    model = planar_arm(2).model.copy()
+    model.lowerPositionLimit = np.array([-0.5, -np.finfo(float).max])
+    model.upperPositionLimit = np.array([0.5, 1.0])  # joint2: one-sided, so not limited
+    robot = Robot(model, name="ranged_arm")
+    m = mjmodel_from_robot(robot, joint_limits=True)
+    np.testing.assert_array_equal(m.jnt_limited, [1, 0])
+    np.testing.assert_array_equal(m.jnt_range[0], [-0.5, 0.5])
+    assert not mjmodel_from_robot(robot).jnt_limited.any()  # off by default
+    u = np.array([30.0, 0.0])  # drives joint1 against its upper limit
+    q0, v0 = np.array([0.0, 0.0]), np.zeros(2)
+    limited = MujocoPlant(robot, joint_limits=True)
+    assert limited.describe()["joint_limits"]
+    q_lim, _ = _run(limited, q0, v0, u, 0.5)
+    q_free, _ = _run(MujocoPlant(robot), q0, v0, u, 0.5)
+    assert q_free[0] > 1.0
+    assert 0.45 < q_lim[0] < 0.52  # at the limit (MuJoCo's limits are slightly soft)
+
+
+def test_model_of_a_manipulator_matches_pinocchio():
+    robot = load("ur5")
+    m = mjmodel_from_robot(robot, joint_limits=True)
+    np.testing.assert_array_equal(m.actuator_ctrlrange[:, 1], robot.effort_limit)
+    np.testing.assert_array_equal(m.jnt_range[:, 0], robot.position_limits[0])
+    rng = np.random.default_rng(3)
+    q0 = rng.uniform(-1.0, 1.0, size=6)
+    v0 = rng.normal(size=6)
+    u = rng.uniform(-0.5, 0.5, size=6) * robot.effort_limit
+    plant = MujocoPlant(robot, joint_limits=True)
+    q_mj, v_mj = _run(plant, q0, v0, u, 0.2)
+    q_pin, v_pin = _run(PinocchioPlant(robot), q0, v0, u, 0.2)
+    assert np.abs(q_mj - q0).max() > 0.05
+    assert np.abs(q_mj - q_pin).max() < STATE_TOL and np.abs(v_mj - v_pin).max() < STATE_TOL
+
+
+def _solo_standing(robot, radius):
+    q = robot.neutral()
+    q[7:] = SOLO_STANDING
+    data = robot.create_data()
+    pin.framesForwardKinematics(robot.model, data, q)
+    q[2] = radius - min(data.oMf[robot.frame_id(f)].translation[2] for f in EXAMPLE_ROBOTS["solo12"].feet)
+    return q
+
+
+#: Solo12's "standing" pose of example-robot-data's SRDF (FL, FR, HL, HR; each HAA, HFE, KFE)
+SOLO_STANDING = np.array([0.1, 0.8, -1.6, -0.1, 0.8, -1.6, 0.1, -0.8, 1.6, -0.1, -0.8, 1.6])
+
+
+@pytest.fixture(scope="module")
+def solo():
+    return load("solo12")
+
+
+def test_quadruped_in_free_fall_matches_pinocchio(solo):
+    contacts = FloorContact(EXAMPLE_ROBOTS["solo12"].feet, radius=0.015, friction=0.8)
+    plant = MujocoPlant(solo, contacts=contacts)
+    m = plant.mjmodel
+    assert m.nu == 12 and not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    pin_mass = sum(solo.model.inertias[j].mass for j in range(1, solo.model.njoints))
+    assert m.body_mass.sum() == pytest.approx(pin_mass, rel=1e-14)
+    rng = np.random.default_rng(5)
+    q0 = _solo_standing(solo, 0.015)
+    q0[2] += 3.0  # far above the floor: no contact within 0.2 s
+    q0[3:7] = pin.Quaternion(pin.exp3(rng.normal(size=3) * 0.3)).coeffs()
+    q0[7:] += rng.uniform(-0.3, 0.3, size=12)
+    v0 = rng.normal(size=18) * 0.1
+    u = np.zeros(18)
+    u[6:] = rng.uniform(-0.1, 0.1, size=12)  # Solo's lower legs are light: 0.1 N m spins them at 30 rad/s
+    q_mj, v_mj = _run(plant, q0, v0, u, 0.2)
+    assert plant.mjdata.ncon == 0
+    q_pin, v_pin = _run(PinocchioPlant(solo), q0, v0, u, 0.2)
+    assert q0[2] - q_mj[2] > 0.1  # it fell
+    assert np.abs(pin.difference(solo.model, q_pin, q_mj)).max() < STATE_TOL
+    assert np.abs(v_mj - v_pin).max() < STATE_TOL
+
+
+def test_quadruped_stands_on_its_feet(solo):
+    feet = EXAMPLE_ROBOTS["solo12"].feet
+    radius = 0.015
+    plant = MujocoPlant(solo, integrator="implicitfast", contacts=FloorContact(feet, radius=radius))
+    m, d = plant.mjmodel, plant.mjdata
+    geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f) for f in feet]
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
+    assert min(geoms) >= 0 and floor >= 0
+    q0 = _solo_standing(solo, radius)
+    plant.reset(q0, np.zeros(18))
+    data = solo.create_data()
+    pin.framesForwardKinematics(solo.model, data, q0)
+    for f, g in zip(feet, geoms):  # the spheres are centred at the contact frames
+        np.testing.assert_allclose(d.geom_xpos[g], data.oMf[solo.frame_id(f)].translation, atol=1e-12)
+    start = d.geom_xpos[geoms].copy()
+    kp, kd = 5.0, 0.1
+    for _ in range(1000):
+        q, v = plant.state()
+        u = np.zeros(18)
+        u[6:] = kp * (SOLO_STANDING - q[7:]) - kd * v[6:]
+        plant.step(u, 1e-3)
+    q, v = plant.state()
+    assert np.abs(v).max() < 1e-2  # at rest
+    assert q[2] > 0.5 * q0[2]  # on its feet, not on its belly
+    sink = radius - d.geom_xpos[geoms, 2]
+    assert sink.max() < 3e-3
+    assert np.linalg.norm((d.geom_xpos[geoms] - start)[:, :2], axis=1).max() < 5e-3
+    touching = {int(c.geom[0]) ^ int(c.geom[1]) ^ floor for c in d.contact[:d.ncon]}
+    assert touching == set(geoms)  # only the feet touch the floor
+
+
+def test_contact_settings_reach_the_model(solo):
+    contacts = FloorContact(EXAMPLE_ROBOTS["solo12"].feet, radius=0.02, friction=0.6, condim=4, cone="pyramidal",
+                            noslip_iterations=3,
+                            body_geoms=[CollisionGeom("base_link", "box", (0.1, 0.05, 0.02), name="trunk")])
+    plant = MujocoPlant(solo, contacts=contacts)
+    m = plant.mjmodel
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL and m.opt.noslip_iterations == 3
+    for name in EXAMPLE_ROBOTS["solo12"].feet + (FLOOR_GEOM,):
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+        assert m.geom_friction[g, 0] == 0.6 and m.geom_condim[g] == 4
+    trunk = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "trunk")
+    np.testing.assert_array_equal(m.geom_size[trunk], [0.1, 0.05, 0.02])
+    assert m.geom_contype[trunk] and not (m.geom_contype[trunk] & m.geom_conaffinity[trunk])  # floor only
+    desc = plant.describe()
+    assert desc["contacts"] and desc["contact_settings"] == contacts.describe()
+    assert desc["contact_settings"]["friction"] == 0.6 and desc["contact_settings"]["cone"] == "pyramidal"
+    # the default cone is elliptic: mu bounds the norm of the tangential force, as in the controller's cone
+    default = mjmodel_from_robot(solo, contacts=FloorContact(EXAMPLE_ROBOTS["solo12"].feet))
+    assert default.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+
+
+@pytest.mark.parametrize("name", ["go1", "panda"])
+def test_other_robots_build(name):
+    robot = load(name)
+    feet = EXAMPLE_ROBOTS[name].feet
+    plant = MujocoPlant(robot, contacts=FloorContact(feet) if feet else None, joint_limits=True)
+    m = plant.mjmodel
+    assert (m.nq, m.nv, m.nu) == (robot.nq, robot.nv, robot.n_actuated)
+    assert m.body_mass.sum() == pytest.approx(sum(robot.model.inertias[j].mass
+                                                  for j in range(1, robot.model.njoints)), rel=1e-14)
+    np.testing.assert_array_equal(m.actuator_ctrlrange[:, 1], robot.effort_limit[robot.actuated_dofs])
+    assert m.jnt_limited.sum() == robot.n_actuated
+    q = robot.neutral()
+    plant.reset(q, np.zeros(robot.nv))
+    data = robot.create_data()
+    pin.framesForwardKinematics(robot.model, data, q)
+    for f in feet:
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f)
+        np.testing.assert_allclose(plant.mjdata.geom_xpos[g], data.oMf[robot.frame_id(f)].translation, atol=1e-12)
+    plant.step(np.zeros(robot.nv), 1e-3)  # it steps
+
+
+def test_missing_contact_frame_is_named(solo):
+    with pytest.raises(ValueError, match=r"contact frame 'FL_FOOOT' is not a frame of robot 'solo12'; "
+                                         r"similar frames: FL_FOOT"):
+        MujocoPlant(solo, contacts=FloorContact(("FL_FOOOT",)))
+    with pytest.raises(ValueError, match=r"contact frame 'left_toe' is not a frame of robot 'solo12'; "
+                                         r"some frames: root_joint, .* \(\d+ frames in all\)"):
+        mjmodel_from_robot(solo, contacts=FloorContact(("left_toe",)))
+    with pytest.raises(ValueError, match="contact frame 'hull' is not a frame"):
+        mjmodel_from_robot(solo, contacts=FloorContact((), body_geoms=[CollisionGeom("hull", "sphere", (0.1,))]))
+
+
+def test_continuous_urdf_joint_is_refused(tmp_path):
+    urdf = tmp_path / "wheel.urdf"
+    inertial = ('<inertial><mass value="1"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>'
+                '</inertial>')
+    urdf.write_text(f'<robot name="cart"><link name="base">{inertial}</link><link name="wheel">{inertial}</link>'
+                    '<joint name="axle" type="continuous"><parent link="base"/><child link="wheel"/>'
+                    '<axis xyz="0 1 0"/></joint></robot>')
+    robot = Robot.from_urdf(urdf)
+    with pytest.raises(ValueError, match=r"joint 'axle' of robot 'wheel' has type JointModelRUBY "
+                                         r"\(a URDF 'continuous' joint"):
+        MujocoPlant(robot)
+
+
+def test_bad_contact_settings():
+    with pytest.raises(ValueError, match="condim must be 1, 3, 4 or 6, got 2"):
+        FloorContact(("a",), condim=2)
+    with pytest.raises(ValueError, match="friction must be positive, got -1"):
+        FloorContact(("a",), friction=-1.0)
+    with pytest.raises(ValueError, match="cone must be 'elliptic' or 'pyramidal', got 'round'"):
+        FloorContact(("a",), cone="round")
+    with pytest.raises(TypeError, match="frames must be a sequence of frame names, got the string 'FL_FOOT'"):
+        FloorContact("FL_FOOT")
+    with pytest.raises(ValueError, match="a box takes 3 positive size"):
+        CollisionGeom("base", "box", (0.1,))
+    with pytest.raises(ValueError, match="a capsule, and only a capsule, needs to_frame"):
+        CollisionGeom("base", "capsule", (0.1,))
+    with pytest.raises(ValueError, match="shape must be one of sphere, capsule, box, got 'cone'"):
+        CollisionGeom("base", "cone", (0.1,))
+    with pytest.raises(ValueError, match="they cannot be applied to a given mjmodel"):
+        MujocoPlant(planar_arm(2), mjmodel=mjmodel_from_robot(planar_arm(2)), joint_limits=True)

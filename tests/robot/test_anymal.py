@@ -6,8 +6,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from idmpc.closedloop.mujoco_anymal import FLOOR_GEOM, anymal_contact_settings, anymal_mjmodel, anymal_plant
-from idmpc.closedloop.mujoco_plant import mujoco
+from idmpc.closedloop.mujoco_anymal import (FLOOR_GEOM, anymal_contact_settings, anymal_contacts, anymal_mjmodel,
+                                            anymal_plant)
+from idmpc.closedloop.mujoco_plant import mjmodel_from_robot, mujoco
 from idmpc.robot.anymal import (FOOT_FRAMES, FOOT_RADIUS, JOINT_NAMES, STANDING_JOINTS, anymal, anymal_urdf_path,
                                 standing_configuration)
 
@@ -69,6 +70,10 @@ def test_mujoco_model_matches(plant, robot):
     pin_mass = sum(robot.model.inertias[j].mass for j in range(1, robot.model.njoints))
     assert m.body_mass.sum() == pytest.approx(pin_mass, rel=1e-12)
     assert not m.jnt_limited.any() and not m.dof_damping.any() and not m.dof_armature.any()
+    # the motors saturate at the URDF's effort limits (80 N m)
+    assert m.actuator_ctrllimited.all()
+    np.testing.assert_array_equal(m.actuator_ctrlrange, np.outer(robot.effort_limit[6:], [-1.0, 1.0]))
+    assert robot.effort_limit[6:].max() == 80.0
     np.testing.assert_array_equal(m.geom_size[_foot_geoms(plant), 0], FOOT_RADIUS)
     desc = plant.describe()
     assert desc["plant"] == "mujoco" and desc["contacts"]
@@ -126,9 +131,8 @@ def test_free_fall_accelerations_match(plant, robot):
     R = pin.Quaternion(q[3:7]).toRotationMatrix()
     _, acc = plant.to_mujoco(q, a_pin)
     acc[:3] += R @ np.cross(v[3:6], v[:3])
-    # the base inertia differs by 1e-6 kg m^2 (the URDF's invalid dummy inertia is cleaned for MuJoCo):
-    # measured 4e-5 here, 1e-13 once the same cleaning is applied to the Pinocchio model
-    np.testing.assert_allclose(plant.mjdata.qacc, acc, rtol=0, atol=1e-4)
+    # the plant's masses and inertias are Pinocchio's: only rounding differs (measured 9e-13)
+    np.testing.assert_allclose(plant.mjdata.qacc, acc, rtol=0, atol=1e-10)
     np.testing.assert_allclose(plant.force_from_mujoco(plant.mjdata.qfrc_actuator), tau, atol=1e-12)
 
 
@@ -157,16 +161,31 @@ def test_stands_under_joint_pd(robot):
     plant.close()
 
 
+def test_plant_is_the_generic_model_with_anymal_s_configuration(robot):
+    generic = mjmodel_from_robot(robot, 5e-4, "implicitfast", contacts=anymal_contacts())
+    m = anymal_mjmodel(robot)
+    assert (m.nbody, m.ngeom, m.nu) == (generic.nbody, generic.ngeom, generic.nu)
+    for field in ("body_mass", "body_inertia", "geom_size", "geom_friction", "geom_contype", "actuator_ctrlrange"):
+        np.testing.assert_array_equal(getattr(m, field), getattr(generic, field))
+    collide = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom) if m.geom_contype[g]}
+    assert collide == set(FOOT_FRAMES) | {FLOOR_GEOM, "base_box"} | {
+        f"{leg}_{part}" for leg in ("LF", "LH", "RF", "RH") for part in ("hip", "thigh", "knee")}
+
+
 def test_settings_are_used():
     m = anymal_mjmodel(timestep=1e-3, foot_radius=0.02, friction=0.7, noslip_iterations=5, cone="pyramidal")
     assert m.opt.timestep == 1e-3 and m.opt.noslip_iterations == 5
     assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
     foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FOOT_FRAMES[0])
     assert m.geom_size[foot, 0] == 0.02 and m.geom_friction[foot, 0] == 0.7
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="cone must be 'elliptic' or 'pyramidal', got 'round'"):
         anymal_contact_settings(cone="round")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="radius must be positive, got -1.0"):
         anymal_contact_settings(foot_radius=-1.0)
+    with pytest.raises(ValueError, match="timestep must be positive, got 0.0"):
+        anymal_contact_settings(timestep=0.0)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'radius'"):
+        anymal_contact_settings(radius=0.02)
 
 
 def test_render(plant):

@@ -69,3 +69,34 @@ def test_check_state_errors():
 def test_from_model_rejects_other_types():
     with pytest.raises(TypeError, match="pinocchio.Model"):
         Robot("not a model")
+
+
+def test_limits_of_a_model_without_any_are_infinite():
+    r = planar_arm(3)
+    assert np.isposinf(r.effort_limit).all() and r.effort_limit.shape == (3,)
+    assert np.isposinf(r.velocity_limit).all()
+    lower, upper = r.position_limits
+    assert np.isneginf(lower).all() and np.isposinf(upper).all()
+    assert not r.has_effort_limits
+
+
+def test_limits_are_pinocchio_s_with_none_as_inf():
+    model = planar_arm(3).model.copy()
+    model.effortLimit = np.array([5.0, 0.0, np.inf])
+    model.velocityLimit = np.array([2.0, 3.0, 0.0])
+    model.lowerPositionLimit = np.array([-1.0, -np.finfo(float).max, 0.0])
+    model.upperPositionLimit = np.array([1.0, 2.0, np.finfo(float).max])
+    r = Robot(model, passive=[0])
+    np.testing.assert_array_equal(r.effort_limit, [5.0, np.inf, np.inf])  # 0 is "unspecified"
+    np.testing.assert_array_equal(r.velocity_limit, [2.0, 3.0, np.inf])
+    lower, upper = r.position_limits
+    np.testing.assert_array_equal(lower, [-1.0, -np.inf, 0.0])  # a zero position limit is a limit
+    np.testing.assert_array_equal(upper, [1.0, 2.0, np.inf])
+    assert not r.has_effort_limits  # joint 0, the only limited one, is passive
+    assert Robot(model).has_effort_limits
+
+
+def test_floating_base_has_no_limits():
+    r = floating_arm()
+    assert np.isposinf(r.effort_limit[:6]).all()
+    assert np.isneginf(r.position_limits[0][:7]).all()

@@ -2,8 +2,10 @@
 
 :func:`mjmodel_from_robot` mirrors the kinematic tree of a Pinocchio model in a
 ``mujoco.MjModel`` (same joint placements, axes, body inertias and gravity, no
-damping, friction or collisions, motors only on the actuated degrees of
-freedom). :class:`MujocoPlant` drives any MuJoCo model whose joints carry the
+damping or joint friction, motors only on the actuated degrees of freedom,
+limited to the robot's effort limits), optionally on a floor with contact
+spheres at named contact frames (:class:`FloorContact`) and with the robot's
+joint ranges. :class:`MujocoPlant` drives any MuJoCo model whose joints carry the
 Pinocchio joint names, converting states between the two conventions:
 
 ==============  ===================================  ==========================================
@@ -21,8 +23,10 @@ rotated the same way), so power is the same in both conventions.
 from __future__ import annotations
 
 import copy
+import difflib
 import logging
 import os
+from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -35,7 +39,7 @@ from .plant import Plant  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["mjmodel_from_robot", "MujocoPlant", "INTEGRATORS"]
+__all__ = ["mjmodel_from_robot", "MujocoPlant", "FloorContact", "CollisionGeom", "FLOOR_GEOM", "INTEGRATORS"]
 
 #: integrator names accepted by :func:`mjmodel_from_robot` and :class:`MujocoPlant`
 INTEGRATORS = {
@@ -55,6 +59,15 @@ _AXES = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "Join
          "JointModelPX": (1.0, 0.0, 0.0), "JointModelPY": (0.0, 1.0, 0.0), "JointModelPZ": (0.0, 0.0, 1.0)}
 _REVOLUTE = ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned")
 _PRISMATIC = ("JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned")
+
+_CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+_SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG, "pgs": mujoco.mjtSolver.mjSOL_PGS}
+
+#: name of the floor geom of models with a :class:`FloorContact`
+FLOOR_GEOM = "floor"
+# collision bits: the floor collides with robot geoms, robot geoms not with each other
+_FLOOR_TYPE, _FLOOR_AFFINITY = 1, 2
+_ROBOT_TYPE, _ROBOT_AFFINITY = 2, 1
 
 #: largest offscreen image the models built here can render
 MAX_RENDER_SIZE = (1920, 1080)
@@ -82,35 +95,180 @@ def se3_to_pos_quat(placement: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
     return placement.translation.copy(), quat / np.linalg.norm(quat)
 
 
-def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "RK4") -> mujoco.MjModel:
+@dataclass(frozen=True)
+class CollisionGeom:
+    """A robot geom that collides with the floor (never with the robot's other geoms).
+
+    It sits on the body of the joint that carries Pinocchio frame ``frame``,
+    positioned in that frame. ``shape`` is ``"sphere"`` (``size = (radius,)``,
+    centred at ``pos``), ``"box"`` (``size`` = the three half sizes, centred at
+    ``pos``) or ``"capsule"`` (``size = (radius,)``, from the frame's origin to
+    the origin of ``to_frame``, taken at the neutral configuration: a point
+    fixed on the body, e.g. the next joint's origin).
+    """
+
+    frame: str
+    shape: str
+    size: tuple[float, ...]
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    to_frame: str | None = None
+    name: str | None = None
+    rgba: tuple[float, float, float, float] = (0.55, 0.55, 0.58, 1.0)
+
+    def __post_init__(self):
+        sizes = {"sphere": 1, "capsule": 1, "box": 3}
+        if self.shape not in sizes:
+            raise ValueError(f"collision geom on {self.frame!r}: shape must be one of {', '.join(sizes)}, "
+                             f"got {self.shape!r}")
+        size = tuple(float(x) for x in np.atleast_1d(self.size))
+        if len(size) != sizes[self.shape] or not all(np.isfinite(x) and x > 0 for x in size):
+            raise ValueError(f"collision geom on {self.frame!r}: a {self.shape} takes {sizes[self.shape]} "
+                             f"positive size(s), got {self.size}")
+        if (self.shape == "capsule") != (self.to_frame is not None):
+            raise ValueError(f"collision geom on {self.frame!r}: a capsule, and only a capsule, needs to_frame")
+        object.__setattr__(self, "size", size)
+
+
+@dataclass(frozen=True)
+class FloorContact:
+    """A floor (the plane ``z = 0``) and contact spheres at the robot's contact frames.
+
+    Each frame of ``frames`` gets a sphere of radius ``radius`` *centred at* the
+    frame (named after it), so the point the controller constrains is where the
+    plant's contact is. Contacts have friction coefficient ``friction`` (the
+    controller's ``mu``: with ``cone="elliptic"`` the cone is
+    ``||f_t|| <= mu f_n``), ``condim`` 3 (point contact with sliding friction;
+    1 is frictionless, 4 and 6 add torsional and rolling friction). The sphere
+    has priority over the floor, so its friction and solver parameters are used.
+    ``body_geoms`` are further geoms colliding with the floor (the links, so a
+    fall shows as a contact of the body with the floor).
+
+    The solver settings default to stiff, nearly rigid contacts, as the
+    controller assumes: ``solref`` (0.004 s, 1.0), a time constant five times
+    shorter than MuJoCo's default (stable for timesteps up to 2 ms), ``solimp``
+    (0.95, 0.99, 1 mm, 0.5, 2), Newton's solver with 100 iterations and
+    tolerance 1e-10, and ``noslip_iterations`` 20 of MuJoCo's no-slip
+    post-processing, which removes the creep of soft sticking contacts.
+    """
+
+    frames: tuple[str, ...] = ()
+    radius: float = 0.01
+    friction: float = 1.0
+    condim: int = 3
+    solref: tuple[float, float] = (0.004, 1.0)
+    solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    cone: str = "elliptic"
+    impratio: float = 1.0
+    solver: str = "Newton"
+    iterations: int = 100
+    tolerance: float = 1e-10
+    noslip_iterations: int = 20
+    noslip_tolerance: float = 1e-10
+    body_geoms: tuple[CollisionGeom, ...] = ()
+
+    def __post_init__(self):
+        if isinstance(self.frames, str):
+            raise TypeError(f"frames must be a sequence of frame names, got the string {self.frames!r}")
+        object.__setattr__(self, "frames", tuple(str(f) for f in self.frames))
+        object.__setattr__(self, "body_geoms", tuple(self.body_geoms))
+        for label in ("radius", "friction", "impratio", "tolerance", "noslip_tolerance"):
+            value = getattr(self, label)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{label} must be positive, got {value}")
+        if self.condim not in (1, 3, 4, 6):
+            raise ValueError(f"condim must be 1, 3, 4 or 6, got {self.condim}")
+        if int(self.noslip_iterations) < 0 or int(self.iterations) < 1:
+            raise ValueError("noslip_iterations must be >= 0 and iterations >= 1")
+        solref = tuple(float(x) for x in self.solref)
+        solimp = tuple(float(x) for x in self.solimp)
+        if len(solref) != 2 or len(solimp) != 5:
+            raise ValueError(f"solref has 2 numbers and solimp 5, got {solref} and {solimp}")
+        object.__setattr__(self, "solref", solref)
+        object.__setattr__(self, "solimp", solimp)
+        if self.cone.lower() not in _CONES:
+            raise ValueError(f"cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        if self.solver.lower() not in _SOLVERS:
+            raise ValueError(f"solver must be 'Newton', 'CG' or 'PGS', got {self.solver!r}")
+        for geom in self.body_geoms:
+            if not isinstance(geom, CollisionGeom):
+                raise TypeError(f"body_geoms must be CollisionGeom, got {type(geom).__name__}")
+
+    def describe(self) -> dict:
+        """The settings as a JSON-friendly dict."""
+        return {
+            "floor": "plane z = 0",
+            "contact_frames": list(self.frames),
+            "foot_radius": float(self.radius),
+            "foot_geom": "sphere centred at the contact frame",
+            "condim": int(self.condim),
+            "friction": float(self.friction),
+            "solref": list(self.solref),
+            "solimp": list(self.solimp),
+            "cone": self.cone.lower(),
+            "impratio": float(self.impratio),
+            "solver": self.solver,
+            "iterations": int(self.iterations),
+            "tolerance": float(self.tolerance),
+            "noslip_iterations": int(self.noslip_iterations),
+            "noslip_tolerance": float(self.noslip_tolerance),
+            "collisions": ("contact spheres" + (" and " + ", ".join(g.name or g.frame for g in self.body_geoms)
+                                                 if self.body_geoms else "")
+                           + " with the floor only; no self-collision"),
+        }
+
+
+def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "RK4", *,
+                       contacts: FloorContact | None = None, effort_limits: bool = True,
+                       joint_limits: bool = False) -> mujoco.MjModel:
     """Build a MuJoCo model mirroring the Pinocchio kinematic tree of ``robot``.
 
     Each Pinocchio joint becomes a MuJoCo body placed at the joint placement,
     carrying a hinge (``RX``/``RY``/``RZ``/``RevoluteUnaligned``) or slide
     (``PX``/``PY``/``PZ``/``PrismaticUnaligned``) joint of the same name and axis
-    and the joint's spatial inertia (mass, centre of mass, full inertia matrix).
-    A free-flyer root joint with identity placement becomes a free joint.
-    Gravity is ``model.gravity``; joints have no damping, friction or limits
-    (Pinocchio's ABA has none) and ``model.armature`` is copied (ABA uses it).
-    Geoms are visual only: no contact at all (the arm swings through itself).
-    Motors, gear 1 and unlimited range, sit only on ``robot.actuated_dofs``.
+    and the joint's spatial inertia (mass, centre of mass, full inertia matrix),
+    so masses and inertias are Pinocchio's. A free-flyer root joint with
+    identity placement becomes a free joint. Gravity is ``model.gravity``;
+    joints have no damping or friction (Pinocchio's ABA has none) and
+    ``model.armature`` is copied (ABA uses it). Motors, gear 1, sit only on
+    ``robot.actuated_dofs``.
 
-    Raises ``ValueError`` for any other joint type.
+    * ``effort_limits``: each motor's control and force range is
+      ``robot.effort_limit`` (unlimited where the robot has none);
+    * ``joint_limits``: hinge and slide joints with finite
+      ``robot.position_limits`` (both bounds) get that range; else no joint is limited;
+    * ``contacts``: a floor and contact spheres (:class:`FloorContact`); without
+      it, contact is disabled and every geom is visual (an arm swings through itself).
+
+    Raises ``ValueError`` for any other joint type, and for a contact frame the
+    robot does not have.
     """
     if not isinstance(robot, Robot):
         raise TypeError(f"robot must be an idmpc Robot, got {type(robot).__name__}")
+    if contacts is not None and not isinstance(contacts, FloorContact):
+        raise TypeError(f"contacts must be a FloorContact, got {type(contacts).__name__}")
     timestep = _check_timestep(timestep)
     integ = integrator_enum(integrator)
     model = robot.model
+    _check_joints(robot)
+    contact_frames = [] if contacts is None else [_contact_frame(robot, f) for f in contacts.frames]
+    if contacts is not None:
+        for geom in contacts.body_geoms:
+            _contact_frame(robot, geom.frame)
+            if geom.to_frame is not None:
+                _contact_frame(robot, geom.to_frame)
 
     spec = mujoco.MjSpec()
     spec.modelname = robot.name
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     spec.compiler.autolimits = False
+    spec.compiler.degree = False  # joint ranges in radians, as Pinocchio's
     spec.option.timestep = timestep
     spec.option.integrator = integ
     spec.option.gravity = np.asarray(model.gravity.linear, dtype=float).copy()
-    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    if contacts is None:
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    else:
+        _set_contact_options(spec.option, contacts)
     spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=[0.75, 0.82, 0.9], rgb2=[0.35, 0.4, 0.5],
@@ -125,7 +283,14 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
     for frame in model.frames:
         if frame.type == pin.FrameType.OP_FRAME and frame.parentJoint > 0:
             children[frame.parentJoint].append(frame.placement.translation.copy())
+    for fid in contact_frames:  # the link reaches the contact sphere
+        frame = model.frames[fid]
+        end = frame.placement.translation.copy()
+        if frame.parentJoint > 0 and np.linalg.norm(end) > contacts.radius:
+            children[frame.parentJoint].append(end * (1.0 - contacts.radius / np.linalg.norm(end)))
 
+    effort = robot.effort_limit
+    lower, upper = robot.position_limits
     bodies = {0: spec.worldbody}
     actuated = set(int(i) for i in robot.actuated_dofs)
     colors = ([0.85, 0.45, 0.1, 1.0], [0.25, 0.45, 0.8, 1.0])
@@ -136,13 +301,6 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
         parent = bodies[model.parents[j]]
         placement = model.jointPlacements[j]
         inertia = model.inertias[j]
-        if kind == "JointModelFreeFlyer":
-            if model.parents[j] != 0 or not placement.isIdentity(1e-12):
-                raise ValueError(f"joint {name!r}: a free flyer is supported only as the root joint with an "
-                                 "identity placement")
-        elif kind not in _REVOLUTE + _PRISMATIC:
-            raise ValueError(f"joint {name!r} has type {kind}, which mjmodel_from_robot does not support; "
-                             f"supported: {', '.join(_REVOLUTE + _PRISMATIC)} and a root free flyer")
         pos, quat = se3_to_pos_quat(placement)
         body = parent.add_body(name=name, pos=pos, quat=quat)
         mass = float(inertia.mass)
@@ -160,20 +318,119 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
                 axis = np.asarray(jm.extract().axis, dtype=float)
                 axis = axis / np.linalg.norm(axis)
             jtype = mujoco.mjtJoint.mjJNT_HINGE if kind in _REVOLUTE else mujoco.mjtJoint.mjJNT_SLIDE
-            body.add_joint(name=name, type=jtype, axis=np.asarray(axis, dtype=float),
-                           limited=mujoco.mjtLimited.mjLIMITED_FALSE,
-                           actfrclimited=mujoco.mjtLimited.mjLIMITED_FALSE,
-                           armature=float(model.armature[jm.idx_v]))
+            lo, hi = float(lower[jm.idx_q]), float(upper[jm.idx_q])
+            limited = joint_limits and np.isfinite(lo) and np.isfinite(hi)
+            joint = body.add_joint(name=name, type=jtype, axis=np.asarray(axis, dtype=float),
+                                   limited=mujoco.mjtLimited.mjLIMITED_TRUE if limited
+                                   else mujoco.mjtLimited.mjLIMITED_FALSE,
+                                   actfrclimited=mujoco.mjtLimited.mjLIMITED_FALSE,
+                                   armature=float(model.armature[jm.idx_v]))
+            if limited:
+                joint.range = [lo, hi]
             if jm.idx_v in actuated:
-                spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
-                                  gear=[1.0, 0, 0, 0, 0, 0],
-                                  ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE,
-                                  forcelimited=mujoco.mjtLimited.mjLIMITED_FALSE)
+                limit = float(effort[jm.idx_v])
+                bounded = effort_limits and np.isfinite(limit)
+                flag = mujoco.mjtLimited.mjLIMITED_TRUE if bounded else mujoco.mjtLimited.mjLIMITED_FALSE
+                actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                                             gear=[1.0, 0, 0, 0, 0, 0], ctrllimited=flag, forcelimited=flag)
+                if bounded:
+                    actuator.ctrlrange = [-limit, limit]
+                    actuator.forcerange = [-limit, limit]
         _add_link_visual(body, children[j], inertia, colors[(j - 1) % 2], name)
         bodies[j] = body
+    if contacts is not None:
+        _add_floor(spec, contacts, model.names[1])
+        _add_contact_geoms(robot, bodies, contacts, contact_frames)
     mjmodel = spec.compile()
-    logger.debug("built MuJoCo model %r: nq=%d nv=%d nu=%d", robot.name, mjmodel.nq, mjmodel.nv, mjmodel.nu)
+    logger.debug("built MuJoCo model %r: nq=%d nv=%d nu=%d ngeom=%d", robot.name, mjmodel.nq, mjmodel.nv,
+                 mjmodel.nu, mjmodel.ngeom)
     return mjmodel
+
+
+def _check_joints(robot: Robot) -> None:
+    model = robot.model
+    for j in range(1, model.njoints):
+        kind, name = model.joints[j].shortname(), model.names[j]
+        if kind == "JointModelFreeFlyer":
+            if model.parents[j] != 0 or not model.jointPlacements[j].isIdentity(1e-12):
+                raise ValueError(f"joint {name!r}: a free flyer is supported only as the root joint with an "
+                                 "identity placement")
+        elif kind not in _REVOLUTE + _PRISMATIC:
+            hint = (" (a URDF 'continuous' joint: Pinocchio parametrizes it by (cos, sin); give it limits to make "
+                    "it revolute)") if kind.startswith("JointModelRU") else ""
+            raise ValueError(f"joint {name!r} of robot {robot.name!r} has type {kind}{hint}, which "
+                             f"mjmodel_from_robot does not support; supported: {', '.join(_REVOLUTE + _PRISMATIC)} "
+                             "and a root free flyer")
+
+
+def _contact_frame(robot: Robot, name: str) -> int:
+    """Frame id of ``name``, or a ``ValueError`` naming it and some frames the robot has."""
+    model = robot.model
+    if model.existFrame(name):
+        return model.getFrameId(name)
+    names = [f.name for f in model.frames if f.name != "universe"]
+    close = difflib.get_close_matches(name, names, n=6, cutoff=0.5)
+    some = close or names[:8]
+    more = "" if len(some) == len(names) else f" ({len(names)} frames in all)"
+    raise ValueError(f"contact frame {name!r} is not a frame of robot {robot.name!r}; "
+                     f"{'similar' if close else 'some'} frames: {', '.join(some)}{more}")
+
+
+def _set_contact_options(option, contacts: FloorContact) -> None:
+    option.cone = _CONES[contacts.cone.lower()]
+    option.solver = _SOLVERS[contacts.solver.lower()]
+    option.iterations = int(contacts.iterations)
+    option.tolerance = float(contacts.tolerance)
+    option.noslip_iterations = int(contacts.noslip_iterations)
+    option.noslip_tolerance = float(contacts.noslip_tolerance)
+    option.impratio = float(contacts.impratio)
+
+
+def _add_floor(spec, contacts: FloorContact, root: str) -> None:
+    spec.visual.quality.shadowsize = 8192
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.32, 0.36, 0.42], rgb2=[0.22, 0.25, 0.3], width=512, height=512,
+                     mark=mujoco.mjtMark.mjMARK_EDGE, markrgb=[0.6, 0.6, 0.6])
+    material = spec.add_material(name="grid", texrepeat=[4.0, 4.0], texuniform=True, reflectance=0.1)
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
+    spec.worldbody.add_light(name="spot", pos=[0.0, -2.0, 3.0], dir=[0.0, 0.6, -1.0], diffuse=[0.4, 0.4, 0.4],
+                             targetbody=root, castshadow=False)
+    spec.worldbody.add_geom(name=FLOOR_GEOM, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0.0, 0.0, 0.05],
+                            material="grid", contype=_FLOOR_TYPE, conaffinity=_FLOOR_AFFINITY,
+                            condim=contacts.condim, friction=[contacts.friction, 0.005, 0.0001],
+                            solref=list(contacts.solref), solimp=list(contacts.solimp))
+
+
+def _add_contact_geoms(robot: Robot, bodies: dict, contacts: FloorContact, contact_frames: list[int]) -> None:
+    """The contact spheres and the body geoms, on the bodies of their frames' joints."""
+    model = robot.model
+    data = robot.create_data()
+    pin.framesForwardKinematics(model, data, robot.neutral())
+    physics = dict(contype=_ROBOT_TYPE, conaffinity=_ROBOT_AFFINITY, condim=contacts.condim,
+                   friction=[contacts.friction, 0.005, 0.0001], solref=list(contacts.solref),
+                   solimp=list(contacts.solimp), group=1)
+    for fid in contact_frames:
+        frame = model.frames[fid]
+        bodies[frame.parentJoint].add_geom(name=frame.name, type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                                           pos=frame.placement.translation.copy(), size=[contacts.radius, 0, 0],
+                                           rgba=[0.12, 0.12, 0.12, 1.0], priority=1, **physics)
+    for k, geom in enumerate(contacts.body_geoms):
+        frame = model.frames[model.getFrameId(geom.frame)]
+        in_joint = frame.placement  # frame -> its joint's body
+        name = geom.name or f"{geom.frame}_{geom.shape}{k}"
+        common = dict(name=name, rgba=list(geom.rgba), **physics)
+        body = bodies[frame.parentJoint]
+        if geom.shape == "capsule":
+            oMi = data.oMi[frame.parentJoint]
+            end = (oMi.inverse() * data.oMf[model.getFrameId(geom.to_frame)]).translation
+            body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[*in_joint.translation, *end],
+                          size=[geom.size[0], 0, 0], **common)
+        else:
+            pos = in_joint.act(np.asarray(geom.pos, dtype=float))
+            _, quat = se3_to_pos_quat(in_joint)
+            shape = mujoco.mjtGeom.mjGEOM_SPHERE if geom.shape == "sphere" else mujoco.mjtGeom.mjGEOM_BOX
+            size = list(geom.size) + [0.0] * (3 - len(geom.size))
+            body.add_geom(type=shape, pos=pos, quat=quat, size=size, **common)
 
 
 def _add_link_visual(body, ends: list[np.ndarray], inertia: pin.Inertia, rgba, name: str) -> None:
@@ -212,14 +469,21 @@ class MujocoPlant(Plant):
         MuJoCo's step and integrator. ``None`` keeps those of ``mjmodel``, or
         ``5e-4`` s and ``"RK4"`` when the model is built here.
     mjmodel:
-        A MuJoCo model to drive (e.g. a contact model); by default one is built
-        by :func:`mjmodel_from_robot`. It is copied, not modified.
+        A MuJoCo model to drive; by default one is built by
+        :func:`mjmodel_from_robot`. It is copied, not modified.
     contact_settings:
-        Description of the contact model, reported by :meth:`describe`.
+        Description of the contact model, reported by :meth:`describe`
+        (default: that of ``contacts``).
+    contacts, effort_limits, joint_limits:
+        The floor and contact spheres, and which limits the built model
+        enforces; see :func:`mjmodel_from_robot` (by default: no contact, the
+        motors limited to ``robot.effort_limit``, no joint limit). Only for a
+        model built here.
 
     The torque ``u`` of :meth:`step` (size ``nv``, Pinocchio order) is held for
-    the whole duration; only its actuated components reach the motors, and
-    :attr:`applied_tau` is MuJoCo's ``qfrc_actuator`` in Pinocchio's order.
+    the whole duration; only its actuated components reach the motors, clipped
+    to the motors' ranges, and :attr:`applied_tau` is MuJoCo's
+    ``qfrc_actuator`` (what the motors produced, after clipping) in Pinocchio's order.
     MuJoCo's automatic reset on divergence is disabled: a diverging simulation
     raises ``RuntimeError`` instead of silently restarting.
     """
@@ -227,12 +491,19 @@ class MujocoPlant(Plant):
     name = "mujoco"
 
     def __init__(self, robot: Robot, timestep: float | None = None, integrator: str | None = None,
-                 mjmodel: mujoco.MjModel | None = None, contact_settings: dict | None = None):
+                 mjmodel: mujoco.MjModel | None = None, contact_settings: dict | None = None, *,
+                 contacts: FloorContact | None = None, effort_limits: bool = True, joint_limits: bool = False):
         super().__init__(robot)
         if mjmodel is None:
             mjmodel = mjmodel_from_robot(robot, 5e-4 if timestep is None else timestep,
-                                         "RK4" if integrator is None else integrator)
+                                         "RK4" if integrator is None else integrator, contacts=contacts,
+                                         effort_limits=effort_limits, joint_limits=joint_limits)
+            if contact_settings is None and contacts is not None:
+                contact_settings = contacts.describe()
         else:
+            if contacts is not None or not effort_limits or joint_limits:
+                raise ValueError("contacts, effort_limits and joint_limits describe a model built here; "
+                                 "they cannot be applied to a given mjmodel")
             if not isinstance(mjmodel, mujoco.MjModel):
                 raise TypeError(f"mjmodel must be a mujoco.MjModel, got {type(mjmodel).__name__}")
             mjmodel = copy.deepcopy(mjmodel)
@@ -411,6 +682,8 @@ class MujocoPlant(Plant):
         contacts = not (opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)) and any(
             self.mjmodel.geom_contype[g] or self.mjmodel.geom_conaffinity[g] for g in range(self.mjmodel.ngeom))
         out["contacts"] = bool(contacts)
+        out["effort_limits"] = bool(self.mjmodel.actuator_ctrllimited.any() or self.mjmodel.actuator_forcelimited.any())
+        out["joint_limits"] = bool(self.mjmodel.jnt_limited.any())
         if contacts:
             out["solver"] = {
                 "solver": mujoco.mjtSolver(opt.solver).name,

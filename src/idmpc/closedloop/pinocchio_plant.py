@@ -16,11 +16,17 @@ class PinocchioPlant(Plant):
     ``ceil(duration / dt)`` equal sub-steps of at most ``dt`` seconds (default
     0.1 ms). Configurations are advanced with ``pin.integrate``, so floating
     bases work; for vector-space models this is exactly RK4.
+
+    With ``effort_limits`` (the default), the actuated torques are clipped to
+    ``robot.effort_limit`` before they are applied, as a motor saturates (and as
+    the MuJoCo plant's motor ranges do); a robot without effort limits has
+    infinite ones, so clipping changes nothing there. :attr:`applied_tau` is
+    the torque applied, after clipping.
     """
 
     name = "pinocchio"
 
-    def __init__(self, robot: Robot, dt: float = 1e-4):
+    def __init__(self, robot: Robot, dt: float = 1e-4, effort_limits: bool = True):
         super().__init__(robot)
         if not np.isfinite(dt) or dt <= 0:
             raise ValueError(f"integration step dt must be positive, got {dt}")
@@ -30,6 +36,8 @@ class PinocchioPlant(Plant):
         self.v = np.zeros(robot.nv)
         self._mask = np.zeros(robot.nv)
         self._mask[robot.actuated_dofs] = 1.0
+        self.effort_limits = bool(effort_limits)
+        self._limit = robot.effort_limit if self.effort_limits else np.full(robot.nv, np.inf)
 
     def reset(self, q, v, time: float = 0.0) -> None:
         self.q, self.v = (x.copy() for x in self.robot.check_state(q, v, "plant reset"))
@@ -37,7 +45,7 @@ class PinocchioPlant(Plant):
         self.applied_tau = np.zeros(self.robot.nv)
 
     def step(self, u, duration: float) -> None:
-        tau = self._check_torque(u) * self._mask
+        tau = np.clip(self._check_torque(u), -self._limit, self._limit) * self._mask
         self.applied_tau = tau
         n = max(1, int(np.ceil(duration / self.dt - 1e-9)))
         h = duration / n
@@ -60,4 +68,5 @@ class PinocchioPlant(Plant):
         return self.q.copy(), self.v.copy()
 
     def describe(self) -> dict:
-        return {"plant": self.name, "integrator": "RK4 (Lie group)", "dt": self.dt}
+        limited = bool(np.isfinite(self._limit[self.robot.actuated_dofs]).any())
+        return {"plant": self.name, "integrator": "RK4 (Lie group)", "dt": self.dt, "effort_limits": limited}

@@ -1,22 +1,19 @@
 """ANYmal B (Section 4.3) from example-robot-data's URDF.
 
-example-robot-data 6.0 is installed as a cmeel package without a Python
-loader: its files live under ``<site-packages>/cmeel.prefix/share/example-robot-data``.
-Only the kinematics and inertias are loaded (no geometry, so the ``package://``
-meshes are not needed).
+The URDF comes from example-robot-data (see :mod:`idmpc.robot.library`); only
+the kinematics and inertias are loaded.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import logging
-import sys
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
+from .library import EXAMPLE_ROBOTS, example_robot_urdf
 from .robot import Robot
 
 logger = logging.getLogger(__name__)
@@ -24,14 +21,12 @@ logger = logging.getLogger(__name__)
 __all__ = ["anymal_urdf_path", "anymal", "standing_configuration", "FOOT_FRAMES", "LEGS", "JOINT_NAMES",
            "STANDING_JOINTS", "FOOT_RADIUS"]
 
-_URDF_RELATIVE = Path("share/example-robot-data/robots/anymal_b_simple_description/robots/anymal.urdf")
-
 #: legs in Pinocchio's joint order
 LEGS = ("LF", "LH", "RF", "RH")
 #: the 12 leg joints in Pinocchio's order (each leg: HAA, HFE, KFE)
 JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEGS for j in ("HAA", "HFE", "KFE"))
 #: the foot frames, the controller's contact points
-FOOT_FRAMES = ("LF_FOOT", "LH_FOOT", "RF_FOOT", "RH_FOOT")
+FOOT_FRAMES = EXAMPLE_ROBOTS["anymal"].feet
 #: joint reference of Table 3 (LF, LH, RF, RH; each HAA, HFE, KFE)
 STANDING_JOINTS = np.array([0.0315, 0.4, -0.806, 0.0315, -0.4, 0.806,
                             -0.0315, 0.4, -0.806, -0.0315, -0.4, 0.806])
@@ -42,26 +37,7 @@ FOOT_RADIUS = 0.01
 
 def anymal_urdf_path() -> Path:
     """Path of example-robot-data's ``anymal.urdf`` (ANYmal B, simple description)."""
-    roots: list[Path] = []
-    spec = importlib.util.find_spec("cmeel")
-    if spec is not None and spec.submodule_search_locations:
-        for loc in spec.submodule_search_locations:
-            roots.append(Path(loc).parent / "cmeel.prefix")
-    for entry in sys.path:
-        if entry:
-            roots.append(Path(entry) / "cmeel.prefix")
-    roots.append(Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-                 / "site-packages" / "cmeel.prefix")
-    tried = []
-    for root in roots:
-        path = root / _URDF_RELATIVE
-        if path.is_file():
-            return path
-        if str(path) not in tried:
-            tried.append(str(path))
-    raise FileNotFoundError(
-        "ANYmal URDF of example-robot-data not found; install it with `pip install example-robot-data` "
-        "(6.x, a cmeel package). Looked for:\n  " + "\n  ".join(tried))
+    return example_robot_urdf(EXAMPLE_ROBOTS["anymal"].urdf)
 
 
 def anymal(name: str = "anymal") -> Robot:

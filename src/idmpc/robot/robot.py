@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+#: limits at or above this are Pinocchio's "none" (it stores ``DBL_MAX``)
+_NO_LIMIT = 1e300
+
 #: Pinocchio joint types whose configuration space is a vector space (q_next = q + v dt)
 VECTOR_SPACE_JOINTS = (
     "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
@@ -112,6 +115,43 @@ class Robot:
     def neutral(self) -> np.ndarray:
         return pin.neutral(self.model)
 
+    # ------------------------------------------------------------------ limits
+    @property
+    def effort_limit(self) -> np.ndarray:
+        """Torque (force) limit of each degree of freedom, shape ``(nv,)``, ``inf`` where there is none.
+
+        Pinocchio's ``model.effortLimit``, read from the URDF's ``<limit effort=...>``.
+        A joint without a limit (Pinocchio stores ``DBL_MAX``), with a zero limit
+        (URDFs write 0 for "unspecified") or a non-finite one gets ``inf``, as does
+        the free-flyer base. The limit is symmetric: ``|u_i| <= effort_limit[i]``.
+        """
+        return _unbounded(self.model.effortLimit, zero_is_none=True)
+
+    @property
+    def velocity_limit(self) -> np.ndarray:
+        """Velocity limit of each degree of freedom, shape ``(nv,)``, ``inf`` where there is none.
+
+        Pinocchio's ``model.velocityLimit`` (the URDF's ``<limit velocity=...>``);
+        missing, zero and non-finite limits are ``inf``, as for :attr:`effort_limit`.
+        """
+        return _unbounded(self.model.velocityLimit, zero_is_none=True)
+
+    @property
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper configuration limits, each of shape ``(nq,)``, ``-inf``/``inf`` where there is none.
+
+        Pinocchio's ``model.lowerPositionLimit`` and ``model.upperPositionLimit``
+        (the URDF's ``<limit lower upper>``); ``DBL_MAX`` (no limit) and
+        non-finite entries become infinite. The base of a floating robot has none.
+        """
+        return (-_unbounded(-np.asarray(self.model.lowerPositionLimit, dtype=float)),
+                _unbounded(self.model.upperPositionLimit))
+
+    @property
+    def has_effort_limits(self) -> bool:
+        """Whether some actuated degree of freedom has a finite :attr:`effort_limit`."""
+        return bool(np.isfinite(self.effort_limit[self.actuated_dofs]).any())
+
     # ------------------------------------------------------------------ checks
     def check_state(self, q, v, what: str = "state") -> tuple[np.ndarray, np.ndarray]:
         """Return ``(q, v)`` as float arrays, or raise ``ValueError`` naming the problem."""
@@ -156,6 +196,16 @@ class Robot:
     def __repr__(self) -> str:
         passive = [self.joint_names[j - 1] for j in self.passive_joints]
         return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, passive={passive})"
+
+
+def _unbounded(values, zero_is_none: bool = False) -> np.ndarray:
+    """``values`` as floats with Pinocchio's "no limit" (``DBL_MAX``, non-finite, or 0 if asked) as ``inf``."""
+    out = np.array(values, dtype=float)
+    none = ~np.isfinite(out) | (out >= _NO_LIMIT)
+    if zero_is_none:
+        none |= out == 0.0
+    out[none] = np.inf
+    return out
 
 
 def as_index_list(values: Sequence[int] | None) -> list[int]:

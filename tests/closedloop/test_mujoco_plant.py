@@ -408,3 +408,9 @@ def test_bad_contact_settings():
         CollisionGeom("base", "cone", (0.1,))
     with pytest.raises(ValueError, match="they cannot be applied to a given mjmodel"):
         MujocoPlant(planar_arm(2), mjmodel=mjmodel_from_robot(planar_arm(2)), joint_limits=True)
+
+
+def test_a_contact_time_constant_below_two_timesteps_is_reported(solo, caplog):
+    with caplog.at_level("WARNING", logger="idmpc.closedloop.mujoco_plant"):
+        mjmodel_from_robot(solo, timestep=4e-3, contacts=FloorContact(EXAMPLE_ROBOTS["solo12"].feet))
+    assert "solref time constant 0.004 s is below 2 x timestep = 0.008 s" in caplog.text

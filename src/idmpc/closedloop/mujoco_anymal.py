@@ -11,14 +11,10 @@ has none). The standing pose is :func:`idmpc.robot.anymal.standing_configuration
 
 from __future__ import annotations
 
-import logging
-
 from ..robot import Robot
 from ..robot.anymal import FOOT_FRAMES, FOOT_RADIUS, LEGS, anymal
-from .mujoco_plant import FLOOR_GEOM, CollisionGeom, FloorContact, MujocoPlant, integrator_enum, mjmodel_from_robot
-from .mujoco_plant import mujoco
-
-logger = logging.getLogger(__name__)
+from .mujoco_plant import (FLOOR_GEOM, CollisionGeom, FloorContact, MujocoPlant, _check_timestep, integrator_enum,
+                           mjmodel_from_robot, mujoco)
 
 __all__ = ["anymal_mjmodel", "anymal_plant", "anymal_contacts", "anymal_contact_settings", "FLOOR_GEOM",
            "foot_geom_names"]
@@ -65,17 +61,10 @@ def anymal_contact_settings(timestep: float = 5e-4, integrator: str = "implicitf
     ``timestep`` 0.5 ms; ``integrator`` ``"implicitfast"`` (MuJoCo's
     recommended integrator with contacts; there is no joint damping, so it is
     semi-implicit Euler here); ``contacts`` go to :func:`anymal_contacts`.
-    With ``timestep`` above 2 ms, ``solref[0]`` falls below MuJoCo's floor and
-    a warning is logged (MuJoCo then uses 2 x ``timestep``).
     """
-    timestep = float(timestep)
+    timestep = _check_timestep(timestep)
     integrator_enum(integrator)
     settings = anymal_contacts(**contacts)
-    if timestep <= 0 or timestep != timestep:
-        raise ValueError(f"timestep must be positive, got {timestep}")
-    if 0 < settings.solref[0] < 2 * timestep:
-        logger.warning("solref time constant %g s is below 2 x timestep = %g s: MuJoCo will use %g s",
-                       settings.solref[0], 2 * timestep, 2 * timestep)
     return {"timestep": timestep, "integrator": integrator, **settings.describe(),
             "joint_limits": False, "effort_limits": True}
 
@@ -89,7 +78,6 @@ def anymal_mjmodel(robot: Robot | None = None, timestep: float = 5e-4, integrato
     and the floor is the geom :data:`FLOOR_GEOM`.
     """
     robot = anymal() if robot is None else robot
-    anymal_contact_settings(timestep, integrator, **contacts)  # checks and warns
     return mjmodel_from_robot(robot, timestep, integrator, contacts=anymal_contacts(**contacts),
                               effort_limits=True, joint_limits=False)
 

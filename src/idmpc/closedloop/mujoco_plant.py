@@ -145,7 +145,8 @@ class FloorContact:
 
     The solver settings default to stiff, nearly rigid contacts, as the
     controller assumes: ``solref`` (0.004 s, 1.0), a time constant five times
-    shorter than MuJoCo's default (stable for timesteps up to 2 ms), ``solimp``
+    shorter than MuJoCo's default (MuJoCo needs at least 2 timesteps: above a
+    2 ms step a warning is logged and MuJoCo uses 2 timesteps), ``solimp``
     (0.95, 0.99, 1 mm, 0.5, 2), Newton's solver with 100 iterations and
     tolerance 1e-10, and ``noslip_iterations`` 20 of MuJoCo's no-slip
     post-processing, which removes the creep of soft sticking contacts.
@@ -269,6 +270,9 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
         spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     else:
         _set_contact_options(spec.option, contacts)
+        if 0 < contacts.solref[0] < 2 * timestep:
+            logger.warning("solref time constant %g s is below 2 x timestep = %g s: MuJoCo will use %g s",
+                           contacts.solref[0], 2 * timestep, 2 * timestep)
     spec.visual.global_.offwidth, spec.visual.global_.offheight = MAX_RENDER_SIZE
     spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, rgb1=[0.75, 0.82, 0.9], rgb2=[0.35, 0.4, 0.5],

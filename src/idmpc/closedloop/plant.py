@@ -4,7 +4,8 @@ A plant holds the true state of the robot. The controller only ever sees the
 measured ``(q, v)`` returned by :meth:`Plant.state`, in Pinocchio's conventions
 (configuration as Pinocchio's coordinate vector, velocity in Pinocchio's tangent
 space). Torques are generalized torques of size ``nv``; a plant applies only
-their actuated components (passive joints have no motor) and records in
+their actuated components (passive joints have no motor), saturated at the
+robot's effort limits where it enforces them, and records in
 :attr:`Plant.applied_tau` the generalized torque its actuators really produced.
 """
 

@@ -414,3 +414,43 @@ def test_a_contact_time_constant_below_two_timesteps_is_reported(solo, caplog):
     with caplog.at_level("WARNING", logger="idmpc.closedloop.mujoco_plant"):
         mjmodel_from_robot(solo, timestep=4e-3, contacts=FloorContact(EXAMPLE_ROBOTS["solo12"].feet))
     assert "solref time constant 0.004 s is below 2 x timestep = 0.008 s" in caplog.text
+
+
+def _puck() -> Robot:
+    """A flat free-flying slab with contact frames at four corners of its mid-plane (and a small motor)."""
+    model = pin.Model()
+    model.name = "puck"
+    base = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root_joint")
+    model.appendBodyToJoint(base, pin.Inertia.FromBox(2.0, 0.4, 0.4, 0.04), pin.SE3.Identity())
+    slider = model.addJoint(base, pin.JointModelPZ(), pin.SE3.Identity(), "slider")
+    model.appendBodyToJoint(slider, pin.Inertia.FromBox(0.01, 0.02, 0.02, 0.02), pin.SE3.Identity())
+    for k, (x, y) in enumerate([(0.2, 0.2), (0.2, -0.2), (-0.2, 0.2), (-0.2, -0.2)]):
+        model.addFrame(pin.Frame(f"c{k}", base, 0, pin.SE3(np.eye(3), np.array([x, y, 0.0])),
+                                 pin.FrameType.OP_FRAME))
+    return Robot(model, name="puck")
+
+
+@pytest.mark.parametrize("cone, ratio, diagonal, slides", [
+    ("elliptic", 0.95, False, False), ("elliptic", 0.95, True, False), ("elliptic", 1.05, False, True),
+    ("elliptic", 1.05, True, True), ("pyramidal", 0.95, True, True)])
+def test_friction_coefficient_is_the_cone_s_mu(cone, ratio, diagonal, slides):
+    """A horizontal push of ``ratio`` mu m g slides the slab iff ratio > 1, in every direction (elliptic cone);
+    MuJoCo's pyramidal cone, |f_x| + |f_y| <= mu f_n, already gives way to a diagonal push below mu m g."""
+    robot, mu, radius = _puck(), 0.5, 0.01
+    plant = MujocoPlant(robot, integrator="implicitfast",
+                        contacts=FloorContact([f"c{k}" for k in range(4)], radius=radius, friction=mu, cone=cone))
+    q0 = robot.neutral()
+    q0[2] = radius
+    plant.reset(q0, np.zeros(robot.nv))
+    weight = plant.mjmodel.body_mass.sum() * 9.81
+    direction = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0) if diagonal else np.array([1.0, 0.0, 0.0])
+    for k in range(500):
+        if k == 100:  # settled
+            start = plant.state()[0][:2]
+            plant.mjdata.xfrc_applied[1, :3] = ratio * mu * weight * direction
+        q, v = plant.state()
+        u = np.zeros(robot.nv)
+        u[6] = -50.0 * q[7] - v[6]
+        plant.step(u, 1e-3)
+    moved = np.linalg.norm(plant.state()[0][:2] - start)
+    assert (moved > 1e-2) if slides else (moved < 1e-5)

@@ -253,6 +253,79 @@ def test_model_of_a_manipulator_matches_pinocchio():
     assert np.abs(q_mj - q_pin).max() < STATE_TOL and np.abs(v_mj - v_pin).max() < STATE_TOL
 
 
+def _mujoco_qacc(plant, robot, q, v, a) -> np.ndarray:
+    """MuJoCo's ``qacc`` of Pinocchio's ``dv/dt = a`` at ``(q, v)``.
+
+    On a free flyer ``qvel = A(q) v`` with ``A = diag(R, I)``, so
+    ``qacc = A a + (dA/dt) v`` with ``(dA/dt) v = [R (omega x v_lin), 0]``.
+    """
+    _, acc = plant.to_mujoco(q, a)
+    if robot.model.joints[1].shortname() == "JointModelFreeFlyer":  # the builder's root, at MuJoCo dof 0
+        R = pin.Quaternion(q[3:7]).toRotationMatrix()
+        acc[:3] += R @ np.cross(v[3:6], v[:3])
+    return acc
+
+
+@pytest.mark.parametrize("name", ["solo12", "go1", "panda", "ur5"])
+def test_masses_inertias_and_accelerations_match_pinocchio(name):
+    robot = load(name)
+    model = robot.model
+    feet = EXAMPLE_ROBOTS[name].feet
+    plant = MujocoPlant(robot, contacts=FloorContact(feet) if feet else None)
+    m, d = plant.mjmodel, plant.mjdata
+    # body by body: mass, centre of mass and inertia about it (MuJoCo stores principal axes and moments)
+    for j in range(1, model.njoints):
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, model.names[j])
+        inertia = model.inertias[j]
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.body_iquat[b])
+        R = R.reshape(3, 3)
+        assert m.body_mass[b] == pytest.approx(inertia.mass, rel=1e-14)
+        np.testing.assert_allclose(m.body_ipos[b], inertia.lever, rtol=0, atol=1e-14)
+        scale = np.abs(inertia.inertia).max()
+        np.testing.assert_allclose(R @ np.diag(m.body_inertia[b]) @ R.T, inertia.inertia, rtol=0, atol=1e-13 * scale)
+    # accelerations at random states and torques, away from the floor (in free fall for the quadrupeds)
+    lower, upper = robot.position_limits
+    lower, upper = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)
+    rng = np.random.default_rng(11)
+    data = robot.create_data()
+    actuator_dof = [model.joints[model.getJointId(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, a))].idx_v
+                    for a in range(m.nu)]
+    worst = 0.0
+    for _ in range(3):
+        q = pin.randomConfiguration(model, lower, upper)
+        if feet:
+            q[:3] = [0.0, 0.0, 3.0]
+        v = rng.normal(size=robot.nv)
+        tau = np.zeros(robot.nv)
+        tau[robot.actuated_dofs] = rng.uniform(-0.2, 0.2, size=robot.n_actuated) * np.minimum(
+            robot.effort_limit[robot.actuated_dofs], 10.0)
+        plant.reset(q, v)
+        d.ctrl[:] = tau[actuator_dof]
+        mujoco.mj_forward(m, d)
+        assert d.ncon == 0
+        expected = _mujoco_qacc(plant, robot, q, v, pin.aba(model, data, q, v, tau))
+        worst = max(worst, np.abs(d.qacc - expected).max() / max(1.0, np.abs(expected).max()))
+        np.testing.assert_allclose(plant.force_from_mujoco(d.qfrc_actuator), tau, rtol=0, atol=1e-12)
+    # only rounding differs: measured at most 1e-13 relative to the largest acceleration
+    print("WORST", name, worst)
+    assert worst < 1e-10
+
+
+def test_arm_falls_as_in_the_pinocchio_plant():
+    robot = load("panda")
+    lower, upper = robot.position_limits
+    q0 = 0.5 * (lower + upper) + 0.2 * (upper - lower) * np.random.default_rng(2).uniform(-1, 1, size=robot.nq)
+    v0 = np.zeros(robot.nv)
+    u = np.zeros(robot.nv)  # no torque: the arm falls under gravity
+    # the Pinocchio plant has no joint range, so neither has this MuJoCo plant (the fingers would reach theirs)
+    plant = MujocoPlant(robot)
+    q_mj, v_mj = _run(plant, q0, v0, u, 0.2)
+    q_pin, v_pin = _run(PinocchioPlant(robot), q0, v0, u, 0.2)
+    assert np.abs(q_mj - q0).max() > 0.05  # it fell
+    assert np.abs(q_mj - q_pin).max() < STATE_TOL and np.abs(v_mj - v_pin).max() < STATE_TOL
+
+
 def _solo_standing(robot, radius):
     q = robot.neutral()
     q[7:] = SOLO_STANDING
@@ -323,6 +396,17 @@ def test_quadruped_stands_on_its_feet(solo):
     assert np.linalg.norm((d.geom_xpos[geoms] - start)[:, :2], axis=1).max() < 5e-3
     touching = {int(c.geom[0]) ^ int(c.geom[1]) ^ floor for c in d.contact[:d.ncon]}
     assert touching == set(geoms)  # only the feet touch the floor
+    # at rest the floor carries the weight: the contact forces sum to m g, upwards, with no net tangential part
+    total = np.zeros(3)
+    for i in range(d.ncon):
+        f = np.zeros(6)
+        mujoco.mj_contactForce(m, d, i, f)  # in the contact frame, whose rows are the normal and tangents
+        on_robot = 1.0 if d.contact[i].geom[0] == floor else -1.0  # the force geom 1 exerts on geom 2
+        total += on_robot * d.contact[i].frame.reshape(3, 3).T @ f[:3]
+    weight = sum(solo.model.inertias[j].mass for j in range(1, solo.model.njoints)) * np.linalg.norm(
+        solo.model.gravity.linear)
+    assert total[2] == pytest.approx(weight, rel=1e-3)  # measured: 1e-4 below m g (the residual motion)
+    assert np.abs(total[:2]).max() < 1e-3 * weight
 
 
 def test_contact_settings_reach_the_model(solo):

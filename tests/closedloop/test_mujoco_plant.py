@@ -475,7 +475,40 @@ def test_continuous_urdf_joint_is_refused(tmp_path):
         MujocoPlant(robot)
 
 
+def _two_joint_urdf(tmp_path, second: str):
+    """A URDF chain base -hinge-> a -<second>-> b."""
+    inertial = ('<inertial><mass value="1"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>'
+                '</inertial>')
+    urdf = tmp_path / f"{second}.urdf"
+    urdf.write_text(f'<robot name="bot"><link name="base">{inertial}</link><link name="a">{inertial}</link>'
+                    f'<link name="b">{inertial}</link>'
+                    '<joint name="hinge" type="revolute"><parent link="base"/><child link="a"/><axis xyz="0 1 0"/>'
+                    '<limit effort="1" velocity="1" lower="-1" upper="1"/></joint>'
+                    f'<joint name="odd" type="{second}"><parent link="a"/><child link="b"/>'
+                    '<origin xyz="0 0 0.5"/><axis xyz="0 0 1"/></joint></robot>')
+    return Robot.from_urdf(urdf, name="bot")
+
+
+def test_unsupported_urdf_joints_are_named_with_their_type(tmp_path):
+    with pytest.raises(ValueError, match=r"joint 'odd' of robot 'bot' has type JointModelPlanar \(a URDF 'planar' "
+                                         r"joint\), which mjmodel_from_robot does not support; supported: "
+                                         r"JointModelRX, .*PrismaticUnaligned and a root free flyer"):
+        MujocoPlant(_two_joint_urdf(tmp_path, "planar"))
+    with pytest.raises(ValueError, match=r"joint 'odd' of robot 'bot' has type JointModelFreeFlyer \(a URDF "
+                                         r"'floating' joint\), which mjmodel_from_robot supports only as the root "
+                                         r"joint with an identity placement"):
+        mjmodel_from_robot(_two_joint_urdf(tmp_path, "floating"))
+
+
+def test_a_urdf_without_the_contact_frames_is_named():
+    with pytest.raises(ValueError, match=r"contact frame 'FL_FOOT' is not a frame of robot 'panda'; some frames: "
+                                         r"panda_link0, .* \(\d+ frames in all\)"):
+        MujocoPlant(load("panda"), contacts=FloorContact(EXAMPLE_ROBOTS["solo12"].feet))
+
+
 def test_bad_contact_settings():
+    with pytest.raises(ValueError, match="contact frames listed more than once: FL_FOOT"):
+        FloorContact(("FL_FOOT", "HL_FOOT", "FL_FOOT"))
     with pytest.raises(ValueError, match="condim must be 1, 3, 4 or 6, got 2"):
         FloorContact(("a",), condim=2)
     with pytest.raises(ValueError, match="friction must be positive, got -1"):

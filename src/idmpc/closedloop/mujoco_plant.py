@@ -171,6 +171,9 @@ class FloorContact:
         if isinstance(self.frames, str):
             raise TypeError(f"frames must be a sequence of frame names, got the string {self.frames!r}")
         object.__setattr__(self, "frames", tuple(str(f) for f in self.frames))
+        repeated = sorted({f for f in self.frames if self.frames.count(f) > 1})
+        if repeated:  # one sphere per frame: a second would double the contact
+            raise ValueError(f"contact frames listed more than once: {', '.join(repeated)}")
         object.__setattr__(self, "body_geoms", tuple(self.body_geoms))
         for label in ("radius", "friction", "impratio", "tolerance", "noslip_tolerance"):
             value = getattr(self, label)
@@ -352,16 +355,23 @@ def mjmodel_from_robot(robot: Robot, timestep: float = 5e-4, integrator: str = "
 
 
 def _check_joints(robot: Robot) -> None:
+    """Raise a ``ValueError`` naming the first joint the builder cannot mirror, its type and the supported ones."""
     model = robot.model
     for j in range(1, model.njoints):
         kind, name = model.joints[j].shortname(), model.names[j]
         if kind == "JointModelFreeFlyer":
             if model.parents[j] != 0 or not model.jointPlacements[j].isIdentity(1e-12):
-                raise ValueError(f"joint {name!r}: a free flyer is supported only as the root joint with an "
-                                 "identity placement")
+                raise ValueError(f"joint {name!r} of robot {robot.name!r} has type {kind} (a URDF 'floating' "
+                                 "joint), which mjmodel_from_robot supports only as the root joint with an identity "
+                                 "placement")
         elif kind not in _REVOLUTE + _PRISMATIC:
-            hint = (" (a URDF 'continuous' joint: Pinocchio parametrizes it by (cos, sin); give it limits to make "
-                    "it revolute)") if kind.startswith("JointModelRU") else ""
+            if kind.startswith("JointModelRU"):
+                hint = (" (a URDF 'continuous' joint: Pinocchio parametrizes it by (cos, sin); give it limits to "
+                        "make it revolute)")
+            elif kind == "JointModelPlanar":
+                hint = " (a URDF 'planar' joint)"
+            else:
+                hint = ""
             raise ValueError(f"joint {name!r} of robot {robot.name!r} has type {kind}{hint}, which "
                              f"mjmodel_from_robot does not support; supported: {', '.join(_REVOLUTE + _PRISMATIC)} "
                              "and a root free flyer")

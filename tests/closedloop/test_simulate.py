@@ -1,12 +1,15 @@
-"""simulate(): the closed loop's bookkeeping (the plant and controller are the arm's)."""
+"""simulate(): the closed loop's bookkeeping (on the arm)."""
 
 import gc
 
 import numpy as np
+import pytest
 
 import idmpc
 from idmpc.closedloop import PinocchioPlant, simulate
+from idmpc.closedloop.mujoco_plant import MujocoPlant
 from idmpc.problem import Horizon, quadratic_problem
+from idmpc.robot import Robot
 from idmpc.solver.newton import NewtonRiccati, NewtonSettings
 
 
@@ -35,3 +38,30 @@ def test_an_outer_freeze_is_left_alone():
         assert gc.get_freeze_count() >= before
     finally:
         gc.unfreeze()
+
+
+class _ConstantTorque:
+    """A controller that always commands ``u``."""
+
+    def __init__(self, u):
+        self.u = np.asarray(u, dtype=float)
+        self.info = type("Info", (), {"residual_norm": 0.0, "gmres_residual": np.nan})()
+
+    def init(self, t, q, v):
+        pass
+
+    def update(self, t, q, v):
+        return self.u.copy()
+
+
+@pytest.mark.parametrize("plant_class", [PinocchioPlant, MujocoPlant], ids=["pinocchio", "mujoco"])
+def test_the_log_holds_the_applied_torque_after_the_plant_s_clipping(plant_class):
+    model = idmpc.planar_arm(3).model.copy()
+    model.effortLimit = np.array([2.0, 1.0, 0.5])
+    robot = Robot(model, passive=[2], name="limited_arm")
+    command = np.array([5.0, -0.4, 3.0])  # joint 1 above its limit, joint 2 within, joint 3 passive
+    run = simulate(plant_class(robot), _ConstantTorque(command), np.array([0.3, -0.2, 0.1]), np.zeros(3), 0.01,
+                   1e-3)
+    assert len(run) == 10 and run.meta["plant"]["effort_limits"]
+    np.testing.assert_array_equal(run.u, np.tile(command, (10, 1)))  # what the controller asked
+    np.testing.assert_array_equal(run.u_applied, np.tile([2.0, -0.4, 0.0], (10, 1)))  # what the motors gave

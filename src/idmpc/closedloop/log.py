@@ -19,7 +19,10 @@ class Log:
 
     ``q, v`` are the measured states the controller saw at ``t``; ``u`` the torque
     it commanded (nv, passive components included: the planned passive torque);
-    ``u_applied`` the generalized torque the plant's actuators really produced;
+    ``u_applied`` the generalized torque the plant's actuators really produced
+    (:attr:`Plant.applied_tau`: zero on passive joints, and saturated at the
+    effort limits where the plant enforces them, so a command above a limit is
+    logged at the limit);
     ``optimality_error`` |F| at each update; ``update_time`` the wall time of
     each update in seconds.
     """

@@ -17,7 +17,8 @@ from ..utils.jsonio import json_default
 class Log:
     """Time histories of a closed-loop run, one row per controller update.
 
-    ``q, v`` are the measured states the controller saw at ``t``; ``u`` the torque
+    ``q, v`` are the plant's states at ``t`` (what the controller saw, unless a
+    disturbance adds measurement noise: see :func:`~idmpc.closedloop.simulate`); ``u`` the torque
     it commanded (nv, passive components included: the planned passive torque);
     ``u_applied`` the generalized torque the plant's actuators really produced;
     ``optimality_error`` |F| at each update; ``update_time`` the wall time of

@@ -249,6 +249,7 @@ class MujocoPlant(Plant):
         self._build_maps()
         self._renderer: mujoco.Renderer | None = None
         self._camera: mujoco.MjvCamera | None = None
+        self._forces: dict[int, np.ndarray] = {}  # external forces: frame id -> force (world axes)
         self.reset(robot.neutral(), np.zeros(robot.nv))
 
     # ------------------------------------------------------------------ index maps
@@ -374,7 +375,8 @@ class MujocoPlant(Plant):
                 raise ValueError(f"plant reset: the base quaternion has norm {n}, expected 1")
             q[f.pin_q + 3:f.pin_q + 7] /= n
         d = self.mjdata
-        mujoco.mj_resetData(self.mjmodel, d)
+        mujoco.mj_resetData(self.mjmodel, d)  # clears xfrc_applied
+        self._forces.clear()
         d.qpos[:], d.qvel[:] = self.to_mujoco(q, v)
         d.time = float(time)
         mujoco.mj_forward(self.mjmodel, d)
@@ -424,6 +426,53 @@ class MujocoPlant(Plant):
         if self.contact_settings is not None:
             out["contact_settings"] = dict(self.contact_settings)
         return out
+
+    # ------------------------------------------------------------------ disturbances
+    def set_joint_friction(self, damping, coulomb) -> None:
+        """MuJoCo's joint ``damping`` and ``frictionloss`` (dry friction, with stiction) of each dof."""
+        damping, coulomb = (np.asarray(x, dtype=float) for x in (damping, coulomb))
+        for label, x in (("damping", damping), ("coulomb", coulomb)):
+            if x.shape != (self.robot.nv,) or not np.all(np.isfinite(x)) or np.any(x < 0):
+                raise ValueError(f"{label} must be {self.robot.nv} finite numbers >= 0, got {x}")
+        for f in self._free:
+            if np.any(damping[f.pin_v:f.pin_v + 6]) or np.any(coulomb[f.pin_v:f.pin_v + 6]):
+                raise ValueError("a free joint has no joint friction: its entries must be 0")
+        self.mjmodel.dof_damping[self._mj_v] = damping[self._pin_v]
+        self.mjmodel.dof_frictionloss[self._mj_v] = coulomb[self._pin_v]
+
+    def set_external_force(self, frame: int, force) -> None:
+        """MuJoCo's ``xfrc_applied`` on the body of the frame's parent joint: ``force`` and its moment about
+        the body's centre of mass, the moment arm taken at the call (held over the next :meth:`step`)."""
+        forces = self._forces
+        if force is None:
+            forces.pop(int(frame), None)
+        else:
+            force = np.asarray(force, dtype=float)
+            if force.shape != (3,) or not np.all(np.isfinite(force)):
+                raise ValueError(f"external force must be 3 finite numbers, got {force}")
+            forces[int(frame)] = force.copy()
+        d = self.mjdata
+        d.xfrc_applied[:] = 0.0
+        model = self.robot.model
+        for fid, f in forces.items():
+            fr = model.frames[fid]
+            b = self._joint_body(fr.parentJoint)
+            point = d.xpos[b] + d.xmat[b].reshape(3, 3) @ fr.placement.translation
+            d.xfrc_applied[b, :3] += f
+            d.xfrc_applied[b, 3:] += np.cross(point - d.xipos[b], f)
+
+    def _joint_body(self, joint: int) -> int:
+        """The MuJoCo body carrying Pinocchio joint ``joint`` (its joint at the body's origin)."""
+        mj = self.mjmodel
+        if joint == 0:
+            return 0
+        name = self.robot.model.names[joint]
+        jid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:  # the root free joint under another name (see _build_maps)
+            jid = next(j for j in range(mj.njnt) if mj.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE)
+        if np.any(np.abs(mj.jnt_pos[jid]) > 1e-12):
+            raise ValueError(f"the MuJoCo joint {name!r} is not at its body's origin")
+        return int(mj.jnt_bodyid[jid])
 
     # ------------------------------------------------------------------ rendering
     def default_camera(self) -> mujoco.MjvCamera:

@@ -50,6 +50,15 @@ class Plant(ABC):
     def close(self) -> None:  # pragma: no cover - default: nothing to release
         """Release resources (renderers, files)."""
 
+    def set_joint_friction(self, damping: np.ndarray, coulomb: np.ndarray) -> None:
+        """Viscous damping (N m s/rad) and Coulomb friction (N m) of each degree of freedom (size nv)."""
+        raise NotImplementedError(f"the {self.name} plant does not model joint friction")
+
+    def set_external_force(self, frame: int, force: np.ndarray | None) -> None:
+        """Apply ``force`` (N, world axes) at the origin of the frame ``frame`` (a frame id of
+        ``robot.model``) from now on; ``None`` removes it. :meth:`reset` removes every force."""
+        raise NotImplementedError(f"the {self.name} plant does not take external forces")
+
     def _check_torque(self, u: np.ndarray) -> np.ndarray:
         u = np.asarray(u, dtype=float)
         if u.shape != (self.robot.nv,):

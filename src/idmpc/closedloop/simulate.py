@@ -9,6 +9,7 @@ import time as _time
 import numpy as np
 
 from ..solver import SolverDivergedError
+from .disturbances import Disturbances, NoiseAndDelay, push_forces, push_frame
 from .log import Log, LogRecorder
 from .plant import Plant
 
@@ -26,7 +27,7 @@ class ClosedLoopError(RuntimeError):
 
 def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period: float,
              t0: float = 0.0, progress: bool = False, meta: dict | None = None,
-             on_step=None) -> Log:
+             on_step=None, disturbances: Disturbances | None = None) -> Log:
     """Run ``controller`` on ``plant`` from (q0, v0) for ``duration`` seconds.
 
     ``controller`` has ``init(t, q, v)``, ``update(t, q, v) -> u`` (nv torques) and,
@@ -40,6 +41,16 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
     If the controller diverges, raises :class:`ClosedLoopError` carrying the
     log of the run so far (``error.log``): nothing computed is lost.
 
+    ``disturbances`` (:class:`~idmpc.closedloop.disturbances.Disturbances`): the
+    controller sees the noisy measurement, its torque reaches the plant ``delay``
+    periods later, pushes act on the plant, and the plant's joint friction is set
+    here; the log's ``q, v`` are then the plant's true states, ``extra["q_measured"]``
+    and ``extra["v_measured"]`` what the controller saw (with noise),
+    ``extra["push_force"]`` the total push force (with pushes), and
+    ``meta["disturbances"]`` the settings and seed. A model mismatch is the plant's
+    own: build the plant from ``disturbances.plant_robot(robot)`` (or apply
+    ``disturbances.apply_to_mujoco(plant)``).
+
     During the loop the objects that existed before it are frozen out of Python's
     cyclic garbage collector (``gc.freeze``, undone at the end), so that its
     collections only scan what the loop allocates; a real-time loop of your own
@@ -52,10 +63,23 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
     robot = plant.robot
     q0, v0 = robot.check_state(q0, v0, "initial state")
     n = int(round(duration / sampling_period))
-    rec = LogRecorder(n, robot.nq, robot.nv, extra={"planned_passive_torque": (robot.n_passive,),
-                                                    "gmres_residual": ()})
+    d = Disturbances() if disturbances is None else disturbances
+    if not isinstance(d, Disturbances):
+        raise TypeError(f"disturbances must be a Disturbances, got {type(d).__name__}")
+    d.check(robot)
+    signal = NoiseAndDelay(d, robot)
+    extra = {"planned_passive_torque": (robot.n_passive,), "gmres_residual": ()}
+    if signal.noisy:
+        extra.update(q_measured=(robot.nq,), v_measured=(robot.nv,))
+    if d.pushes:
+        extra["push_force"] = (3,)
+    push_frames = {p.frame: push_frame(robot, p.frame) for p in d.pushes}
+    rec = LogRecorder(n, robot.nq, robot.nv, extra=extra)
     meta = dict(meta or {})
+    d.configure_plant(plant)
     meta.setdefault("plant", plant.describe())
+    if disturbances is not None:
+        meta["disturbances"] = d.to_dict()
     plant.reset(q0, v0, t0)
     controller.init(t0, q0, v0)
     bar = None
@@ -76,10 +100,21 @@ def simulate(plant: Plant, controller, q0, v0, duration: float, sampling_period:
         for k in range(n):
             t = t0 + k * sampling_period
             q, v = plant.state()
+            qm, vm = signal.measure(q, v)
             start = clock()
-            u = controller.update(t, q, v)
+            u = controller.update(t, qm, vm)
             elapsed = clock() - start
-            plant.step(u, sampling_period)
+            if push_frames:
+                by_frame: dict[int, np.ndarray] = {}
+                for frame, force in push_forces(d.pushes, t, sampling_period).items():
+                    by_frame[push_frames[frame]] = by_frame.get(push_frames[frame], 0.0) + force
+                for fid in set(push_frames.values()):
+                    plant.set_external_force(fid, by_frame.get(fid))
+                rec.extra["push_force"][k] = sum(by_frame.values(), np.zeros(3))
+            plant.step(signal.actuate(u), sampling_period)
+            if signal.noisy:
+                rec.extra["q_measured"][k] = qm
+                rec.extra["v_measured"][k] = vm
             rec.t[k] = t
             rec.q[k] = q
             rec.v[k] = v

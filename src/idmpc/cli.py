@@ -23,7 +23,7 @@ log = logging.getLogger("idmpc")
 
 #: modules that add a subcommand through ``add_parser(subparsers)`` and run it through ``run(args)``
 SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "idmpc.experiments.report",
-                      "idmpc.view")
+                      "idmpc.view", "idmpc.experiments.sweep")
 
 
 def _add_swingup(sub):
@@ -62,21 +62,28 @@ def _add_swingup(sub):
     p.add_argument("--out", default="out/swingup", help="output directory")
     p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .experiments.disturbance_options import add_disturbance_arguments
+    add_disturbance_arguments(p)
     p.set_defaults(func=_run_swingup)
 
 
 def _run_swingup(args) -> int:
-    from .experiments.swingup import SwingupSettings, run_swingup
+    from .experiments.disturbance_options import disturbances_from_args
+    from .experiments.swingup import SwingupSettings, make_robot, run_swingup
     passive = (args.links,) if args.passive is None else tuple(args.passive)
     try:
         settings = SwingupSettings(links=args.links, passive=passive, N=args.N, kmax=args.kmax, Tf=args.Tf,
                                    alpha=args.alpha, sampling_period=args.sampling_period, duration=args.duration,
                                    Qa=args.Qa, simulator=args.simulator, formulation=args.formulation,
                                    controller=args.controller, delay_compensation=args.delay_compensation)
+        disturbances = disturbances_from_args(args)
+        if disturbances is not None:
+            disturbances.check(make_robot(settings))
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2
-    summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress)
+    summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
+                          disturbances=disturbances)
     if args.video:
         from .closedloop.log import Log
         from .closedloop.video import render_log_video

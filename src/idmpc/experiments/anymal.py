@@ -59,6 +59,7 @@ from ..problem.contacts import (
 from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
 from ..utils.timing import median_call_time
 from .common import machine_line, timing_stats_ms, write_json
+from .disturbance_options import add_disturbance_arguments, disturbances_from_args
 from .floors import FloorSampler, NewtonFloor
 
 log = logging.getLogger(__name__)
@@ -439,11 +440,16 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
 
 
 def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", json_path: str | Path | None = None,
-               progress: bool = True, snapshots: bool = False, on_step=None) -> dict:
+               progress: bool = True, snapshots: bool = False, on_step=None, disturbances=None,
+               plot: bool = True) -> dict:
     """Run the twisting experiment in closed loop; write the log (.npz), Figs. 4-5 (.png), the JSON summary.
 
     ``snapshots=True`` also renders a few MuJoCo frames (Fig. 3). ``on_step(k, plant)``
-    is called after every plant step (e.g. to record a video). Returns the summary.
+    is called after every plant step (e.g. to record a video). ``disturbances``
+    (:class:`~idmpc.closedloop.disturbances.Disturbances`): the plant's model is
+    changed before it settles, the loop disturbed by the rest (push times count from
+    the start of the run, after the settling); the summary records them. ``plot=False``:
+    no figures. Returns the summary.
     """
     from ..closedloop.mujoco_anymal import anymal_plant
     from .anymal_plots import plot_anymal_base, plot_anymal_residuals, snapshot_times
@@ -451,6 +457,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     out_dir.mkdir(parents=True, exist_ok=True)
     robot = anymal()
     plant = anymal_plant(robot)
+    if disturbances is not None:
+        disturbances.apply_to_mujoco(plant)
     tag = f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
     q0, v0 = initial_state(plant, robot, settings.settle)
     robot, problem, formulation, controller, refs = build(settings, q0, robot)
@@ -496,7 +504,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     failure = None
     try:
         run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
-                       progress=progress, meta=meta, on_step=watch)
+                       progress=progress, meta=meta, on_step=watch, disturbances=disturbances)
     except ClosedLoopError as e:
         failure = str(e)
         run = e.log
@@ -530,7 +538,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
         if len(post_kkt) == len(run):
             run.extra["kkt_after_update"] = np.asarray(post_kkt)
     files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
-    if len(run):
+    if len(run) and plot:
         files["fig4"] = str(plot_anymal_base(run, out_dir / f"{tag}_fig4.png", settings))
         files["fig5"] = str(plot_anymal_residuals(run, out_dir / f"{tag}_fig5.png"))
     if frames:
@@ -538,6 +546,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
         files["snapshots"] = [str(p) for p in save_snapshots(frames, out_dir / f"{tag}_snapshot")]
     plant.close()
     summary = summarize(run, settings, robot, formulation, watch, failure, plant_desc, timing, refs)
+    if disturbances is not None:
+        summary["disturbances"] = disturbances.to_dict()
     if post_kkt:
         a = np.asarray(post_kkt)
         summary["kkt_after_update"] = {"mean": float(a.mean()), "median": float(np.median(a)),
@@ -587,6 +597,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_disturbance_arguments(p)
     p.set_defaults(func=run)
     return p
 
@@ -603,12 +614,15 @@ def run(args, on_step=None) -> int:
                                   controller=getattr(args, "controller", AnymalSettings.controller),
                                   newton_iterations=getattr(args, "newton_iterations",
                                                             AnymalSettings.newton_iterations))
+        disturbances = disturbances_from_args(args)
+        if disturbances is not None:
+            disturbances.check(anymal())
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2
     on_step = on_step or getattr(args, "on_step", None)
     summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
-                         snapshots=args.snapshots, on_step=on_step)
+                         snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
     keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
             "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
             "optimality_error", "kkt_after_update", "n_updates", "weights_reason", "files"]

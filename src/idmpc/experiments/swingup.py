@@ -72,9 +72,14 @@ class SwingupSettings:
         return q0, np.zeros(self.links)
 
 
+def make_robot(settings: SwingupSettings):
+    """The n-link arm of the settings (the controller's model)."""
+    return planar_arm(settings.links, passive=[j - 1 for j in settings.passive])
+
+
 def build(settings: SwingupSettings):
     """The robot, the problem (38)-(39) and the controller of the settings."""
-    robot = planar_arm(settings.links, passive=[j - 1 for j in settings.passive])
+    robot = make_robot(settings)
     horizon = Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha)
     problem = quadratic_problem(robot, np.zeros(robot.nq), settings.Qq, settings.Qv, settings.Qa, settings.R, horizon)
     controller = make_controller(problem, settings)
@@ -159,16 +164,18 @@ def _floor_entry(run, settings, floor, line_search=None) -> dict:
 
 
 def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", json_path: str | Path | None = None,
-                progress: bool = True, plot: bool = True, on_step=None) -> dict:
+                progress: bool = True, plot: bool = True, on_step=None, disturbances=None) -> dict:
     """Run the swing-up in closed loop; write the log (.npz), the figure (.png) and the JSON summary.
 
     Returns the summary. On divergence the log of the run so far is written too,
-    and the summary has ``success = False`` and ``failure`` set.
+    and the summary has ``success = False`` and ``failure`` set. ``disturbances``
+    (:class:`~idmpc.closedloop.disturbances.Disturbances`): the plant is built from
+    its mismatched model, the loop disturbed by the rest; the summary records them.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     robot, problem, controller = build(settings)
-    plant = make_plant(robot, settings)
+    plant = make_plant(robot if disturbances is None else disturbances.plant_robot(robot), settings)
     q0, v0 = settings.initial_state()
     # Ipopt solves the FD NLP, Newton the ID one
     formulation = {"ipopt": "fd", "newton": "id"}.get(settings.controller, settings.formulation)
@@ -192,7 +199,7 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
 
     try:
         run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
-                       progress=progress, meta=meta, on_step=step_hook)
+                       progress=progress, meta=meta, on_step=step_hook, disturbances=disturbances)
     except ClosedLoopError as e:
         failure = str(e)
         run = e.log
@@ -211,6 +218,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
         t_trial = NewtonFloor(controller).line_search(run.q[-1], run.v[-1], controller.A[0])
         line_search = (t_trial, trials)
     summary = summarize(run, settings, robot, failure, floor, line_search)
+    if disturbances is not None:
+        summary["disturbances"] = disturbances.to_dict()
     summary["files"] = files
     json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
     summary["files"]["json"] = str(json_path)

@@ -141,6 +141,65 @@ def test_cli(tmp_path, fakes):
     assert report.run(parser.parse_args(["report", "--out", str(tmp_path / "f")])) == 2
 
 
+def _sections(out: Path) -> dict:
+    """report.json's sections without wall times and without the note of side-by-side runs."""
+    data = json.loads((out / "report.json").read_text())
+    return {s["key"]: {**{k: v for k, v in s.items() if k != "seconds"},
+                       "notes": [n for n in s["notes"] if "--workers" not in n]} for s in data["sections"]}
+
+
+def test_workers_put_the_independent_pieces_on_the_pool_and_the_bench_after_them_alone(tmp_path, fakes,
+                                                                                          monkeypatch):
+    from idmpc.experiments import bench, pool
+    events = []
+    real_bench = bench.run_bench
+    monkeypatch.setattr(bench, "run_bench", lambda *a, **k: events.append("bench") or real_bench(*a, **k))
+
+    def backwards(fn, tasks, finish, workers=None, on_error=None, **kw):
+        """The pool's contract, here (the fakes live in this process), finishing last task first."""
+        events.append((workers, [t[0] for t in tasks], {t[3] for t in tasks}))
+        for i in reversed(range(len(tasks))):
+            finish(i, fn(*tasks[i]))
+
+    monkeypatch.setattr(pool, "run_tasks", backwards)
+    build_report(tmp_path / "serial", quick=True, progress=True)
+    pieces = ["fig1", "swingup_id", "swingup_fd", "swingup_ipopt", "anymal"]
+    assert events == [(1, pieces, {True}), "bench"]
+    events.clear()
+    text = build_report(tmp_path / "pool", quick=True, progress=True, workers=2).read_text()
+    (workers, names, progress), after = events
+    assert workers == 2 and sorted(names) == sorted(pieces) and names[0] == "anymal" and after == "bench"
+    assert progress == {False}  # no progress bars from the workers
+    assert "--workers 2" in text and "2 worker processes" in text
+    data = json.loads((tmp_path / "pool" / "report.json").read_text())
+    noted = [s["key"] for s in data["sections"] if any("measured beside other runs" in n for n in s["notes"])]
+    assert noted == ["timing41", "fig4"]
+    # the same page whatever order the pieces finished in
+    assert _sections(tmp_path / "pool") == _sections(tmp_path / "serial")
+
+
+def test_a_piece_runs_in_a_worker_process_and_comes_back_whole(tmp_path):
+    from idmpc.experiments.pool import run_tasks
+    done = {}
+    plan = report._PLAN[True]
+    run_tasks(report._job, [("fig1", str(tmp_path / "a"), plan, False), ("fig1", str(tmp_path / "b"), plan, False)],
+              lambda i, r: done.__setitem__(i, r), workers=2)
+    for i, root in enumerate(("a", "b")):
+        sections, results, seconds = done[i]
+        fig1 = sections["fig1"]
+        assert fig1.status == "ok", fig1.reason
+        assert [p for p, _ in fig1.figures] == ["fig1/arm4.png"] and (tmp_path / root / "fig1" / "arm4.png").is_file()
+        assert results == {} and seconds > 0
+
+
+def test_the_cli_refuses_zero_workers(capsys):
+    from idmpc.cli import main
+    assert main(["report", "--workers", "0"]) == 2
+    assert "--workers: must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
+        build_report("unused", workers=0)
+
+
 # ---------------------------------------------------------------------- the real thing
 @pytest.mark.slow
 def test_build_report_quick(tmp_path):
@@ -164,3 +223,4 @@ def test_build_report_quick(tmp_path):
         assert "anymal/" in text
     else:
         assert "not available" in text
+

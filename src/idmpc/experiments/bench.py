@@ -22,6 +22,12 @@ residual evaluates K stages per call on a horizon model of K copies
 call over K, sampled the same way (a K-copy call costs less than K single calls,
 so the single-call floor, also reported as ``id_floor_single_ms``, would flatter ID).
 
+The cells run one after the other in one process, never side by side on the
+process pool of ``idmpc sweep``: a cell's updates and its floor samples would
+then share the machine's cores, memory bandwidth and clock with another cell's,
+and the times, which are the benchmark's result, would depend on the number of
+workers.
+
 Outputs: Markdown tables beside the paper's, a log-log PNG of time against n_J,
 and a JSON file. See :func:`run_bench`.
 """

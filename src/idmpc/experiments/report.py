@@ -22,6 +22,15 @@ available: <reason>" entry; the page is still written.
 marked as such at the top of the page; it takes a few minutes on a 2-core
 machine.
 
+``workers`` > 1 (``idmpc report --workers N``) runs the pieces that do not
+depend on each other (Fig. 1, each of the three swing-ups, ANYmal) N at a time
+on the process pool of ``idmpc sweep`` (:mod:`idmpc.experiments.pool`), then
+the scaling benchmark alone: its times are compared with floors sampled in the
+same process, and a run on the other core would change both (on a 2-core
+machine, also the memory bandwidth and clock both share). The swing-ups' and
+ANYmal's times per update are then measured side by side, which the page says;
+the default, one worker, measures every run alone.
+
 Nothing existing is half-overwritten: everything is built in a temporary
 directory beside ``DIR``; then each top-level entry is moved into ``DIR``
 (an entry it replaces is renamed aside first and deleted after), the index
@@ -46,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..argtypes import positive_int
 from .bench import PAPER_FD, PAPER_ID, PAPER_NP  # the paper's Tables 1 and 2, kept once
 
 log = logging.getLogger(__name__)
@@ -168,53 +178,59 @@ def _rel(path, root: Path) -> str:
     return Path(path).resolve().relative_to(root.resolve()).as_posix()
 
 
-def _swingup_runs(root: Path, plan: dict, progress: bool, sections: dict, results: dict) -> None:
-    """Fig. 2 (ID), the FD and Ipopt runs and the 4.1 timing comparison."""
-    fig2 = sections["fig2"]
-    timing = sections["timing41"]
+#: the swing-up runs of Section 4.1: key, label, the settings that differ from the ID run's
+_SWINGUP_RUNS = (("id", "C/GMRES (ID)", {}), ("fd", "C/GMRES (FD)", {"formulation": "fd"}),
+                 ("ipopt", "Ipopt (FD)", {"controller": "ipopt"}))
+
+
+def _swingup_run(root: Path, plan: dict, progress: bool, key: str, fig2: _Section, results: dict) -> None:
+    """One swing-up run of Section 4.1 (``key`` of :data:`_SWINGUP_RUNS`): its Fig. 2 entries, video and result."""
+    from .swingup import SwingupSettings, run_swingup
+    label, kw = next((label, kw) for k, label, kw in _SWINGUP_RUNS if k == key)
+    duration = plan["ipopt_duration"] if key == "ipopt" else plan["swingup_duration"]
+    sub = f"swingup_{key}"
     try:
-        from .swingup import SwingupSettings, run_swingup
-    except Exception as e:  # ImportError or anything the import raised
-        for s in (fig2, timing):
-            _not_available(s, f"idmpc.experiments.swingup cannot be imported ({type(e).__name__}: {e})")
+        settings = SwingupSettings(duration=duration, **kw)
+    except Exception as e:
+        results[key] = {"available": False, "reason": f"{type(e).__name__}: {e}"}
+        fig2.notes.append(f"{label}: not available: {type(e).__name__}: {e}")
         return
-    runs = [("id", "C/GMRES (ID)", {}), ("fd", "C/GMRES (FD)", {"formulation": "fd"}),
-            ("ipopt", "Ipopt (FD)", {"controller": "ipopt"})]
-    for key, label, kw in runs:
-        duration = plan["ipopt_duration"] if key == "ipopt" else plan["swingup_duration"]
-        sub = f"swingup_{key}"
-        try:
-            settings = SwingupSettings(duration=duration, **kw)
-        except Exception as e:
-            results[key] = {"available": False, "reason": f"{type(e).__name__}: {e}"}
-            fig2.notes.append(f"{label}: not available: {type(e).__name__}: {e}")
-            continue
-        call = (f"run_swingup({_settings_call(SwingupSettings, settings)}, out_dir={sub!r}, "
-                f"progress={progress})")
-        start = time.perf_counter()
-        try:
-            summary = run_swingup(settings, out_dir=root / sub, progress=progress)
-        except Exception as e:
-            _note_failure(fig2, label, e)
-            results[key] = {"available": False, "reason": f"{type(e).__name__}: {e}"}
-            continue
-        elapsed = time.perf_counter() - start
-        results[key] = {"available": True, "summary": summary, "seconds": elapsed, "label": label}
-        fig2.commands.append(f"{label}: {call}  (CLI: {_swingup_cli(settings, sub)})")
-        files = summary.get("files", {})
-        verdict = ("swung up" if summary.get("success") else
-                   f"did not swing up{': ' + summary['failure'] if summary.get('failure') else ''}")
-        if files.get("figure"):
-            fig2.figures.append((_rel(files["figure"], root),
-                                 f"{label}, {settings.simulator}, {duration:g} s: {verdict}; final |q - q_ref| max "
-                                 f"{_fmt(summary.get('final_config_error'), 3)} rad"))
-        if files.get("log"):
-            _log_video(root, Path(files["log"]), root / sub / f"{sub}.mp4", plan["video_fps"], fig2,
-                       f"{label} swing-up ({duration:g} s, MuJoCo, replayed from the log)")
-            if key == "id":
-                _log_html(root, Path(files["log"]), root / sub / f"{sub}_3d.html", fig2,
-                          f"{label}: interactive 3-D view of the run (one self-contained HTML file)")
-    _timing_table(timing, results)
+    # the call shown leaves out progress: the bars change nothing computed, and a worker runs without them
+    call = f"run_swingup({_settings_call(SwingupSettings, settings)}, out_dir={sub!r})"
+    start = time.perf_counter()
+    try:
+        summary = run_swingup(settings, out_dir=root / sub, progress=progress)
+    except Exception as e:
+        _note_failure(fig2, label, e)
+        results[key] = {"available": False, "reason": f"{type(e).__name__}: {e}"}
+        return
+    elapsed = time.perf_counter() - start
+    results[key] = {"available": True, "summary": summary, "seconds": elapsed, "label": label}
+    fig2.commands.append(f"{label}: {call}  (CLI: {_swingup_cli(settings, sub)})")
+    files = summary.get("files", {})
+    verdict = ("swung up" if summary.get("success") else
+               f"did not swing up{': ' + summary['failure'] if summary.get('failure') else ''}")
+    if files.get("figure"):
+        fig2.figures.append((_rel(files["figure"], root),
+                             f"{label}, {settings.simulator}, {duration:g} s: {verdict}; final |q - q_ref| max "
+                             f"{_fmt(summary.get('final_config_error'), 3)} rad"))
+    if files.get("log"):
+        _log_video(root, Path(files["log"]), root / sub / f"{sub}.mp4", plan["video_fps"], fig2,
+                   f"{label} swing-up ({duration:g} s, MuJoCo, replayed from the log)")
+        if key == "id":
+            _log_html(root, Path(files["log"]), root / sub / f"{sub}_3d.html", fig2,
+                      f"{label}: interactive 3-D view of the run (one self-contained HTML file)")
+
+
+def _swingup_importable(sections: dict) -> bool:
+    """Whether the swing-up experiment imports; if not, Fig. 2 and the 4.1 timing are marked not available."""
+    try:
+        from .swingup import SwingupSettings, run_swingup  # noqa: F401
+    except Exception as e:  # ImportError or anything the import raised
+        for k in ("fig2", "timing41"):
+            _not_available(sections[k], f"idmpc.experiments.swingup cannot be imported ({type(e).__name__}: {e})")
+        return False
+    return True
 
 
 def _note_failure(section: _Section, label: str, e: BaseException) -> None:
@@ -285,7 +301,7 @@ def _bench(root: Path, plan: dict, progress: bool, section: _Section, fig: _Sect
         return
     joints, passive, updates = plan["bench_joints"], plan["bench_passive"], plan["bench_updates"]
     call = (f"run_bench(joints={tuple(joints)!r}, passive={tuple(passive)!r}, updates={updates}, out='bench', "
-            f"json_path='bench/bench.json', progress={progress})")
+            "json_path='bench/bench.json')")
     cli = (f"idmpc bench --joints {','.join(map(str, joints))} --passive {','.join(map(str, passive))} "
            f"--updates {updates} --out bench")
     try:
@@ -400,7 +416,7 @@ def _anymal(root: Path, plan: dict, progress: bool, sections: dict, results: dic
         recorder = None
         notes.append(f"video: not available: {type(e).__name__}: {e}")
     call = (f"run_anymal({_settings_call(AnymalSettings, settings) if dataclasses.is_dataclass(settings) else settings!r},"
-            f" out_dir='anymal', json_path='anymal/anymal.json', progress={progress}, snapshots=True, "
+            f" out_dir='anymal', json_path='anymal/anymal.json', snapshots=True, "
             f"on_step=VideoRecorder('anymal/anymal.mp4', {dt:g}, fps={plan['anymal_video_fps']}))")
     start = time.perf_counter()
     try:
@@ -603,6 +619,8 @@ def _page(sections: list, header: dict) -> tuple[str, str]:
                   + (f" <span class='na'>{html.escape(s.status)}</span>" if s.status != "ok" else "") + "</li>"
                   for s in sections)
     body = "\n".join(_section_html(s) for s in sections)
+    n = header.get("workers", 1)
+    workers = (f" ({n} worker processes for the independent runs; the scaling benchmark alone)" if n > 1 else "")
     html_page = f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>idmpc report{' (quick)' if quick else ''}</title>
 <style>{_CSS}</style></head><body>
@@ -614,7 +632,7 @@ rigid-body systems": every figure and table of Section 4 beside ours.</p>
 <tr><th>date</th><td style='text-align:left'>{html.escape(header['date'])}</td></tr>
 <tr><th>machine</th><td style='text-align:left'>{html.escape(header['machine'])}</td></tr>
 <tr><th>command</th><td style='text-align:left'><code>{html.escape(header['command'])}</code></td></tr>
-<tr><th>wall time</th><td style='text-align:left'>{header['seconds']:.0f} s</td></tr>
+<tr><th>wall time</th><td style='text-align:left'>{header['seconds']:.0f} s{workers}</td></tr>
 <tr><th>items not available</th><td style='text-align:left'>{len(missing)} of {len(sections)}</td></tr>
 </tbody></table>
 <ul>{toc}</ul>
@@ -626,7 +644,8 @@ rigid-body systems": every figure and table of Section 4 beside ours.</p>
         md += ["**QUICK MODE: short runs and few updates; not the paper's experiments. Run `idmpc report --out DIR` "
                "without --quick for those.**", ""]
     md += [f"- date: {header['date']}", f"- machine: {header['machine']}", f"- command: `{header['command']}`",
-           f"- wall time: {header['seconds']:.0f} s", f"- items not available: {len(missing)} of {len(sections)}", ""]
+           f"- wall time: {header['seconds']:.0f} s{workers}",
+           f"- items not available: {len(missing)} of {len(sections)}", ""]
     md += [_section_md(s) for s in sections]
     return html_page, "\n".join(md)
 
@@ -660,48 +679,136 @@ def _rewrite_paths(tmp: Path, out_dir: Path) -> None:
                 p.write_text(text.replace(old, new), encoding="utf-8")
 
 
-def build_report(out_dir, quick: bool = False, progress: bool = True, command: str | None = None) -> Path:
+# ---------------------------------------------------------------------- independent pieces
+#: the page's sections in order, with their titles
+_TITLES = {"fig1": "Fig. 1: the four-link arm with a passive joint",
+           "fig2": "Fig. 2: swing-up of the four-link arm (Section 4.1)",
+           "timing41": "Section 4.1: computation time per update, ID vs FD vs Ipopt",
+           "table12": "Tables 1 and 2: scaling with n_J and n_P (Section 4.2)",
+           "bench_fig": "Scaling benchmark: time per update against n_J",
+           "fig3": "Fig. 3: ANYmal's twisting motion, snapshots (Section 4.3)",
+           "fig4": "Fig. 4: ANYmal's base position and rotation, |F|",
+           "fig5": "Fig. 5: ANYmal's optimality error, by constraint",
+           "anymal_video": "ANYmal: video"}
+
+
+def _swingup_job(key: str):
+    def job(root, plan, progress, sections, results):
+        _swingup_run(root, plan, progress, key, sections["fig2"], results)
+    return job
+
+
+#: the pieces that do not depend on each other: the sections each fills (the first is timed) and the function
+_JOBS = {"fig1": (("fig1",), lambda root, plan, progress, sections, results: _arm_picture(root, sections["fig1"])),
+         **{f"swingup_{k}": (("fig2",), _swingup_job(k)) for k, _, _ in _SWINGUP_RUNS},
+         "anymal": (("fig3", "fig4", "fig5", "anymal_video"), lambda *a: _anymal(*a))}
+#: the order they are handed to a pool: the longest first, so that the last to start is a short one
+_POOL_ORDER = ("anymal", "swingup_ipopt", "swingup_id", "swingup_fd", "fig1")
+
+
+def _job(name: str, root: str, plan: dict, progress: bool) -> tuple[dict, dict, float]:
+    """Run the piece ``name`` of :data:`_JOBS` (in whatever process) into empty sections.
+
+    Returns those sections (what the piece adds to the page), its results and its wall time.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    keys, fn = _JOBS[name]
+    sections = {k: _Section(k, _TITLES[k]) for k in keys}
+    results: dict = {}
+    start = time.perf_counter()
+    try:
+        fn(Path(root), plan, progress, sections, results)
+    except Exception as e:  # a bug in one piece must not lose the page
+        _failed(sections[keys[0]], e)
+    return sections, results, time.perf_counter() - start
+
+
+def _merge(section: _Section, part: _Section) -> None:
+    """Add what a piece run elsewhere put in its copy of a section to the page's section."""
+    for name in ("notes", "figures", "videos", "links", "tables", "commands"):
+        getattr(section, name).extend(getattr(part, name))
+    if part.status != "ok" and section.status == "ok":
+        section.status, section.reason = part.status, part.reason
+
+
+def _run_jobs(names: list, root: Path, plan: dict, progress: bool, workers: int, sections: dict,
+              results: dict) -> None:
+    """Run the pieces ``names``: one after the other here, or ``workers`` at a time on the process pool.
+
+    Their contributions are merged in the order of ``names`` whatever order they finish in,
+    so the page does not depend on the number of workers. Progress bars only in this process.
+    """
+    from .pool import run_tasks
+    order = names if workers == 1 else [n for n in _POOL_ORDER if n in names]
+    done: dict = {}
+
+    def finish(i, out):
+        done[order[i]] = out
+
+    def error(i, e):  # the worker process died (its piece's own errors are caught in it)
+        keys = _JOBS[order[i]][0]
+        part = {k: _Section(k, _TITLES[k]) for k in keys}
+        _failed(part[keys[0]], e)
+        done[order[i]] = (part, {}, 0.0)
+
+    log.info("report: %s, %s", ", ".join(order), "in this process" if workers == 1 else f"{workers} at a time")
+    run_tasks(_job, [(n, str(root), plan, progress and workers == 1) for n in order], finish, workers=workers,
+              on_error=error)
+    for n in names:
+        part, res, seconds = done[n]
+        keys = _JOBS[n][0]
+        for k in keys:
+            _merge(sections[k], part[k])
+        sections[keys[0]].seconds += seconds
+        results.update(res)
+
+
+def build_report(out_dir, quick: bool = False, progress: bool = True, command: str | None = None,
+                 workers: int = 1) -> Path:
     """Run every experiment and write ``out_dir/index.html`` and ``out_dir/index.md``; returns the HTML path.
 
     ``quick`` runs short versions (see the module docstring). ``command`` is the
     command line shown on the page (default: the ``idmpc report`` command
-    equivalent to this call).
+    equivalent to this call). ``workers`` > 1 runs the independent pieces (Fig. 1,
+    each swing-up, ANYmal) on that many worker processes (the pool of ``idmpc
+    sweep``), then the scaling benchmark alone; the page notes that the times per
+    update of those runs were measured side by side.
     """
     from .common import machine_line, write_json
 
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     plan = dict(_PLAN[bool(quick)])
-    command = command or f"idmpc report --out {shlex.quote(str(out_dir))}{' --quick' if quick else ''}"
+    command = command or (f"idmpc report --out {shlex.quote(str(out_dir))}{' --quick' if quick else ''}"
+                          f"{f' --workers {workers}' if workers > 1 else ''}")
     start = time.perf_counter()
     date = _dt.datetime.now().astimezone().isoformat(timespec="seconds")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
-        sections = {k: _Section(k, t, paper=_PAPER_TEXT.get(k, "")) for k, t in (
-            ("fig1", "Fig. 1: the four-link arm with a passive joint"),
-            ("fig2", "Fig. 2: swing-up of the four-link arm (Section 4.1)"),
-            ("timing41", "Section 4.1: computation time per update, ID vs FD vs Ipopt"),
-            ("table12", "Tables 1 and 2: scaling with n_J and n_P (Section 4.2)"),
-            ("bench_fig", "Scaling benchmark: time per update against n_J"),
-            ("fig3", "Fig. 3: ANYmal's twisting motion, snapshots (Section 4.3)"),
-            ("fig4", "Fig. 4: ANYmal's base position and rotation, |F|"),
-            ("fig5", "Fig. 5: ANYmal's optimality error, by constraint"),
-            ("anymal_video", "ANYmal: video"))}
+        sections = {k: _Section(k, t, paper=_PAPER_TEXT.get(k, "")) for k, t in _TITLES.items()}
         results: dict = {}
-        steps = (("fig1", lambda: _arm_picture(tmp, sections["fig1"])),
-                 ("fig2", lambda: _swingup_runs(tmp, plan, progress, sections, results)),
-                 ("table12", lambda: _bench(tmp, plan, progress, sections["table12"], sections["bench_fig"], results)),
-                 ("fig3", lambda: _anymal(tmp, plan, progress, sections, results)))
-        for key, step in steps:
-            t0 = time.perf_counter()
-            log.info("report: %s", sections[key].title)
-            try:
-                step()
-            except Exception as e:  # a bug in one piece must not lose the page
-                _failed(sections[key], e)
-            sections[key].seconds = time.perf_counter() - t0
+        names = ["fig1"] + ([f"swingup_{k}" for k, _, _ in _SWINGUP_RUNS] if _swingup_importable(sections) else [])
+        names.append("anymal")
+        _run_jobs(names, tmp, plan, progress, workers, sections, results)
+        if sections["timing41"].status == "ok":
+            _timing_table(sections["timing41"], results)
+        if workers > 1:
+            for k in ("timing41", "fig4"):
+                sections[k].notes.append(
+                    f"Run with --workers {workers}: these runs went {workers} at a time, so their times per update "
+                    "were measured beside other runs of this report; --workers 1 measures them alone.")
+        # the scaling benchmark times updates against its floors: it runs alone, after every other piece
+        t0 = time.perf_counter()
+        log.info("report: %s", sections["table12"].title)
+        try:
+            _bench(tmp, plan, progress, sections["table12"], sections["bench_fig"], results)
+        except Exception as e:  # a bug in one piece must not lose the page
+            _failed(sections["table12"], e)
+        sections["table12"].seconds = time.perf_counter() - t0
         header = {"quick": bool(quick), "plan": plan, "date": date, "machine": machine_line(), "command": command,
-                  "seconds": time.perf_counter() - start}
+                  "workers": workers, "seconds": time.perf_counter() - start}
         ordered = list(sections.values())
         page, md = _page(ordered, header)
         _rewrite_paths(tmp, out_dir)
@@ -737,6 +844,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="out/report", help="output directory (created; entries replaced whole)")
     p.add_argument("--quick", action="store_true", help="short runs and few updates, marked on the page")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="worker processes for the runs that are independent (Fig. 1, the three swing-ups, ANYmal); "
+                        "their times per update are then measured side by side (noted on the page); the scaling "
+                        "benchmark always runs alone, after them")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
     return p
@@ -750,6 +861,7 @@ def run(args) -> int:
         return 2
     argv = sys.argv[1:]
     command = ("idmpc " + " ".join(shlex.quote(a) for a in argv)) if "report" in argv else None
-    index = build_report(out, quick=args.quick, progress=not args.no_progress, command=command)
+    index = build_report(out, quick=args.quick, progress=not args.no_progress, command=command,
+                         workers=getattr(args, "workers", 1))
     log.info("report: %s", index)
     return 0

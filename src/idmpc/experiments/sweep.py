@@ -27,13 +27,12 @@ import argparse
 import json
 import logging
 import math
-import multiprocessing
 import os
 import re
 import sys
 import time
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +41,7 @@ from ..argtypes import HelpFormatter as _Formatter
 from ..argtypes import positive_int as _positive_int
 from ..closedloop.disturbances import Disturbances, Push
 from .common import write_json
+from .pool import run_tasks
 
 log = logging.getLogger(__name__)
 
@@ -333,50 +333,14 @@ def run_sweep(spec: SweepSpec, out: str | Path, workers: int | None = None, sche
             bar.update(1)
 
     try:
-        if scheduler is not None:
-            _run_dask(pending, out, scheduler, finish)
-        elif (workers or os.cpu_count() or 1) == 1 or len(pending) <= 1:
-            for t in pending:
-                finish(run_trial(t, str(out)))
-        else:
-            _run_pool(pending, out, workers or os.cpu_count() or 1, finish)
+        run_tasks(run_trial, [(t, str(out)) for t in pending], lambda i, record: finish(record), workers=workers,
+                  scheduler=scheduler, keys=[f"idmpc-trial-{t['name']}" for t in pending])
     finally:
         if bar is not None:
             bar.close()
     results = tabulate(spec, [done[t["name"]] for t in trials if t["name"] in done])
     results["files"] = write_results(results, spec, out)
     return results
-
-
-def _run_pool(pending, out: Path, workers: int, finish) -> None:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    methods = multiprocessing.get_all_start_methods()
-    context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=context) as pool:
-        futures = [pool.submit(run_trial, t, str(out)) for t in pending]
-        try:
-            for f in as_completed(futures):
-                finish(f.result())
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
-
-
-def _run_dask(pending, out: Path, scheduler, finish) -> None:
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError:
-        raise ValueError("--scheduler needs dask.distributed: pip install 'idmpc[sweep]'") from None
-    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-    try:
-        futures = [client.submit(run_trial, t, str(out), key=f"idmpc-trial-{t['name']}", pure=False)
-                   for t in pending]
-        for f in as_completed(futures):
-            finish(f.result())
-    finally:
-        if client is not scheduler:
-            client.close()
 
 
 def tabulate(spec: SweepSpec, records: list[dict]) -> dict:

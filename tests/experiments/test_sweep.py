@@ -96,6 +96,15 @@ def test_a_killed_sweep_resumes_and_gives_the_same_table(tmp_path, monkeypatch):
     assert (tmp_path / "killed" / "sweep.png").is_file()
 
 
+def test_the_table_says_the_settings_and_the_disturbances_of_every_cell(tmp_path):
+    spec = _spec(axes=(Axis(("noise_q",), (1e-3,)),), fixed={"noise_v": 1e-2}, nominal=False, seeds=1)
+    run_sweep(spec, tmp_path, workers=1, progress=False)
+    text = (tmp_path / "results.md").read_text()
+    assert ("Settings: N=5, duration=0.05, links=2, simulator=pinocchio. In every cell: noise_v=0.01. "
+            "Noisy cells: 1 seed(s).") in text
+    assert "| cgmres | noise_q | 0.001 | 1 |" in text
+
+
 def test_an_out_dir_of_other_settings_is_refused(tmp_path):
     run_sweep(_spec(axes=(), seeds=1), tmp_path, workers=1, progress=False)
     with pytest.raises(ValueError, match="use another --out"):

@@ -366,7 +366,11 @@ def tabulate(spec: SweepSpec, records: list[dict]) -> dict:
 
 def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
     files = {"json": str(write_json(out / "results.json", results))}
-    lines = [f"# Sweep: {spec.experiment}", "", "| controller | disturbance | level | trials | successes | "
+    # the settings and the disturbances held in every cell: the table's levels alone do not say them
+    settings = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.settings.items())) or "the defaults"
+    fixed = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.fixed.items())) or "none"
+    lines = [f"# Sweep: {spec.experiment}", "", f"Settings: {settings}. In every cell: {fixed}. Noisy cells: "
+             f"{spec.seeds} seed(s).", "", "| controller | disturbance | level | trials | successes | "
              "success rate | 95 % Wilson interval |", "|---|---|---|---:|---:|---:|---|"]
     for c in results["cells"]:
         rate = "-" if c["success_rate"] is None else f"{c['success_rate']:.2f}"

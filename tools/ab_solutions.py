@@ -42,7 +42,10 @@ else:
     _, problem, _, controller, _ = ex.build(ex.AnymalSettings(controller=solver), q, robot)
     t = 0.3
 controller.init(t, q, v)                    # each solver's own initial solve, then converged further
-res = controller.solve(t, q, v, tol=tol, max_iter=200)
+if solver == "newton":
+    res = controller.solve(t, q, v, tol=tol, max_iter=200)
+else:                                       # Newton-GMRES with GMRES to the full dimension: exact steps
+    res = controller.solve(t, q, v, tol=tol, max_iter=50, kmax=controller.formulation.dim)
 np.save(out, res.U)
 print(json.dumps({"converged": bool(res.converged), "residual": float(res.residual_norm),
                   "iterations": int(res.iterations)}))
@@ -67,7 +70,7 @@ def main(argv=None) -> int:
     worst = 0.0
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        base = archive(args.base, d / "base")
+        base = archive(args.base, d)
         for problem in ("swingup", "anymal"):
             for solver in ("cgmres", "newton"):
                 runs = {name: solve(src, problem, solver, args.tol, d / f"{name}_{problem}_{solver}.npy")

@@ -98,3 +98,87 @@ def test_swingup_start_with_delay_compensation_tracks():
     s = CGMRES(InverseDynamicsFormulation(problem), kmax=5, delay_compensation=True)
     run = simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3)
     assert run.optimality_error.max() < 0.05
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"reconverge_residual": 0.0}, "reconverge_residual must be a positive number"),
+    ({"reconverge_residual": 1.0, "reconverge_tol": 2.0}, "reconverge_tol must be below reconverge_residual"),
+    ({"reconverge_max_iter": 0}, "reconverge_max_iter must be an integer >= 1"),
+])
+def test_bad_safeguard_settings(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CGMRESSettings(**kwargs)
+
+
+class _NoisyPlant:
+    """The plant with seeded Gaussian noise on the state it reports (the measurement)."""
+
+    def __init__(self, plant, sigma_q, sigma_v, seed):
+        self.plant, self.sigma_q, self.sigma_v = plant, sigma_q, sigma_v
+        self.rng = np.random.default_rng(seed)
+
+    def __getattr__(self, name):
+        return getattr(self.plant, name)
+
+    def state(self):
+        q, v = self.plant.state()
+        return q + self.sigma_q * self.rng.standard_normal(q.shape), v + self.sigma_v * self.rng.standard_normal(v.shape)
+
+
+def _pushed_run(settings, dv=5.0, at=99):
+    """0.3 s of the swing-up start with a velocity push of the plant after update ``at``."""
+    robot, problem = _arm_problem(N=15)
+    s = CGMRES(InverseDynamicsFormulation(problem), settings)
+    newton = []
+    update = s.update
+
+    def recording_update(t, q, v):
+        u = update(t, q, v)
+        newton.append(s.info.reconverge_iterations)
+        return u
+
+    s.update = recording_update
+
+    def push(k, plant):
+        if k == at:
+            q, v = plant.state()
+            plant.reset(q, v + dv * np.array([1.0, -1.0, 1.0, -1.0]), plant.time)
+
+    run = simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3,
+                   on_step=push)
+    return s, run, np.array(newton)
+
+
+def test_safeguard_reconverges_after_a_state_jump():
+    """A push of 5 rad/s makes |F| ~ 50 at the next update: Newton-GMRES re-converges it there, and
+    the continuation tracks again within a few updates; without the safeguard the continuation
+    alone takes tens of updates to bring |F| back below 0.5."""
+    s, run, newton = _pushed_run(CGMRESSettings(reconverge_residual=10.0, reconverge_tol=1e-3))
+    F = run.optimality_error
+    assert s.n_reconvergences == 1 and np.flatnonzero(newton).tolist() == [100]
+    assert F[100] <= 1e-3  # the solution the continuation goes on from
+    assert F[:100].max() < 0.05 and F[104:].max() < 0.05
+    plain, run, newton = _pushed_run(CGMRESSettings(reconverge_residual=None))
+    F = run.optimality_error
+    assert plain.n_reconvergences == 0 and not newton.any()
+    assert F[100] > 10.0 and F[101:110].min() > 0.5
+
+
+def test_safeguard_does_not_trigger_on_the_nominal_start():
+    robot, problem = _arm_problem(N=15)
+    s = CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(reconverge_residual=0.05))
+    simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3)
+    assert s.n_reconvergences == 0
+
+
+@pytest.mark.slow
+def test_swingup_holds_under_measurement_noise():
+    """The swing-up (N = 30, kmax = 5) with noise of 1e-3 rad on q and 1e-2 rad/s on v in the
+    measured state: each update's |F| jumps by ~0.3, and the continuation keeps it bounded without
+    the safeguard."""
+    robot, problem = _arm_problem(N=30)
+    s = CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(kmax=5))
+    plant = _NoisyPlant(PinocchioPlant(robot), 1e-3, 1e-2, seed=0)
+    run = simulate(plant, s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 3.0, 1e-3)
+    assert run.optimality_error.max() < 5.0
+    assert s.n_reconvergences == 0

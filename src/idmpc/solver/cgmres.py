@@ -6,8 +6,20 @@ track its solution with
     dF/dU · U̇ = -dF/dx · ẋ - dF/dt - zeta F,        U(t + Δt) = U(t) + U̇ Δt,
 
 where the products with the Jacobians are forward differences with increment h
-and U̇ comes from kmax GMRES iterations, warm-started at the previous U̇. One
-update costs kmax + 3 evaluations of F.
+and U̇ comes from kmax GMRES iterations. One update costs kmax + 3 evaluations of F.
+
+GMRES starts from the previous U̇ scaled by the c that minimises |b - c dF/dU U̇_prev|
+(the product is the one the initial residual needs anyway). Along a smooth state
+trajectory c is 1 and this is the usual warm start. When the measured state jumps
+(measurement noise, a push), U̇_prev is mostly the term that cancelled the previous
+F, which (36) has already applied: started from it unscaled, kmax iterations have
+to undo it, the part they leave behind stays in F, and F grows from update to
+update. The scaled start's initial residual is no larger than that of either the
+zero start or U̇_prev, and it costs two dot products.
+
+Safeguard: when |F| at an update exceeds ``reconverge_residual``, Newton-GMRES
+(:meth:`CGMRES.solve`) first re-converges F(U, x, t) = 0 at the measured state,
+and the continuation goes on from there.
 
 The solver follows jaxopt's shape: :meth:`CGMRES.init` returns the starting
 state (Newton-GMRES at t0), :meth:`CGMRES.update` advances one sampling period
@@ -39,8 +51,11 @@ class CGMRESSettings:
     sampling_period: Δt of (36). zeta: stabilisation of (35), default 1 / Δt.
     delay_compensation: apply (34) with t_app - t = ``delay`` (default one period).
     init_tol / init_max_iter: Newton-GMRES of the initial solution at t0, stopped
-    when |F| <= init_tol. max_residual: |F| above which an update raises
-    :class:`SolverDivergedError`. record_components: also keep the norms of the
+    when |F| <= init_tol. reconverge_residual: |F| above which an update first
+    re-converges the solution at the measured state by Newton-GMRES, to
+    reconverge_tol in at most reconverge_max_iter iterations (None: never).
+    max_residual: |F| above which an update raises :class:`SolverDivergedError`
+    (checked after the safeguard). record_components: also keep the norms of the
     residual's blocks at each update (``UpdateInfo.components``).
     """
 
@@ -52,16 +67,22 @@ class CGMRESSettings:
     delay: float | None = None
     init_tol: float = 1e-8
     init_max_iter: int = 50
+    reconverge_residual: float | None = 10.0
+    reconverge_tol: float = 1e-3
+    reconverge_max_iter: int = 10
     max_residual: float = 1e6
     record_components: bool = False
 
     def __post_init__(self):
         check = SettingsCheck(self, "C/GMRES")
         check.integer("kmax", 1)
-        check.positive("h", "sampling_period", "init_tol", "max_residual")
-        check.positive("zeta", optional=True)
+        check.positive("h", "sampling_period", "init_tol", "max_residual", "reconverge_tol")
+        check.positive("zeta", "reconverge_residual", optional=True)
         check.nonnegative("delay", optional=True)
         check.integer("init_max_iter", 0)
+        check.integer("reconverge_max_iter", 1)
+        if self.reconverge_residual is not None and self.reconverge_tol >= self.reconverge_residual:
+            check.bad("reconverge_tol", f"must be below reconverge_residual = {self.reconverge_residual!r}")
 
     @property
     def zeta_value(self) -> float:
@@ -81,6 +102,7 @@ class UpdateInfo:
     gmres_residual: float
     gmres_iterations: int
     components: dict | None = None  # block norms of F, with settings.record_components
+    reconverge_iterations: int = 0  # Newton-GMRES iterations of the safeguard at this update
 
 
 class CGMRES:
@@ -102,6 +124,7 @@ class CGMRES:
         self.u = np.zeros(self.robot.nv)  # last torque output
         self.t = 0.0
         self.n_updates = 0
+        self.n_reconvergences = 0  # updates at which the safeguard ran
         self.info: UpdateInfo | None = None
         self.n_evaluations = 0
         self._qshape, self._vshape = (self.robot.nq,), (self.robot.nv,)
@@ -186,6 +209,20 @@ class CGMRES:
         q, v = self._check_state(q, v)
         f, m, h = self.formulation, self.robot.model, s.h
         U = self.U
+        F0 = self._F(U, t, q, v)
+        fn = float(np.sqrt(F0 @ F0))
+        newton_iterations = 0
+        if s.reconverge_residual is not None and math.isfinite(fn) and fn > s.reconverge_residual:
+            # the safeguard (module docstring)
+            res = self.solve(t, q, v, U0=U, tol=s.reconverge_tol, max_iter=s.reconverge_max_iter)
+            log.debug("C/GMRES at t = %.4f s: |F| = %.3e > %.1e, re-converged by Newton-GMRES: %s",
+                      t, fn, s.reconverge_residual, res.message)
+            newton_iterations = res.iterations
+            if res.residual_norm < fn:
+                U = res.U
+                F0 = self._F(U, t, q, v)
+                fn = float(np.sqrt(F0 @ F0))
+            self.n_reconvergences += 1
         # ẋ from the input actually applied: the passive joints receive no torque.
         vdot = f.state_derivative(U, q, v, self.u * self._mask)
         if self.robot.is_vector_space:
@@ -194,9 +231,7 @@ class CGMRES:
             qh = pin.integrate(m, q, h * v)
         vh = v + h * vdot
         th = t + h
-        F0 = self._F(U, t, q, v)
         Fxt = self._F(U, th, qh, vh)
-        fn = float(np.sqrt(F0 @ F0))
         if not math.isfinite(fn) or fn > s.max_residual:
             raise SolverDivergedError(
                 f"C/GMRES diverged at t = {t:.4f} s (update {self.n_updates}): |F| = {fn:.3e}"
@@ -206,8 +241,16 @@ class CGMRES:
         inv_h = 1.0 / h
         # (35): right-hand side -zeta F - (F(U, x + h ẋ, t + h) - F) / h
         b = (-s.zeta_value) * F0 - (Fxt - F0) * inv_h
+        # warm start c U̇_prev with c = argmin |b - c A U̇_prev| (module docstring)
         Udot0 = self.Udot
-        r0 = b - (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
+        AUdot0 = (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
+        aa = float(AUdot0 @ AUdot0)
+        if aa > 0.0 and math.isfinite(aa):
+            c = float(AUdot0 @ b) / aa
+            Udot0 = c * Udot0
+            r0 = b - c * AUdot0
+        else:
+            Udot0, r0 = np.zeros_like(U), b
 
         def matvec(w):
             return (self._F(U + h * w, th, qh, vh) - Fxt) * inv_h
@@ -222,7 +265,8 @@ class CGMRES:
         self.t = t + s.sampling_period
         self.n_updates += 1
         self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k,
-                               components=f.split_residual_norms(F0) if s.record_components else None)
+                               components=f.split_residual_norms(F0) if s.record_components else None,
+                               reconverge_iterations=newton_iterations)
         self.u = self.control(q, v)
         return self.u
 

@@ -8,18 +8,36 @@ track its solution with
 where the products with the Jacobians are forward differences with increment h
 and U̇ comes from kmax GMRES iterations. One update costs kmax + 3 evaluations of F.
 
-GMRES starts from the previous U̇ scaled by the c that minimises |b - c dF/dU U̇_prev|
-(the product is the one the initial residual needs anyway). Along a smooth state
-trajectory c is 1 and this is the usual warm start. When the measured state jumps
-(measurement noise, a push), U̇_prev is mostly the term that cancelled the previous
-F, which (36) has already applied: started from it unscaled, kmax iterations have
-to undo it, the part they leave behind stays in F, and F grows from update to
-update. The scaled start's initial residual is no larger than that of either the
-zero start or U̇_prev, and it costs two dot products.
+Measured states. The continuation assumes that F(U, x, t) stays near 0: (35)
+follows the solution along the model's ẋ, and its -zeta F term removes what is
+left over. A measured state that jumps (measurement noise, a push, a model
+mismatch) moves F by dF/dx · δx, which no ẋ predicted, at every update; with
+zeta = 1 / Δt, (35)-(36) aim to cancel that jump within the next period.
 
-Safeguard: when |F| at an update exceeds ``reconverge_residual``, Newton-GMRES
-(:meth:`CGMRES.solve`) first re-converges F(U, x, t) = 0 at the measured state,
-and the continuation goes on from there.
+Warm start. GMRES starts from the previous U̇ scaled by the c that minimises
+|b - c dF/dU U̇_prev| (b the right-hand side of (35)). Along a smooth state
+trajectory c is 1 and this is the usual warm start. Under measurement noise the
+previous U̇ is mostly the term that cancelled the previous update's jump, which
+(36) has already applied, and the new jump is independent of it: started from it
+unscaled, kmax iterations have to undo it, the part they leave behind goes into
+U and so into F, and F grows from update to update (under noise of 1e-3 rad on q
+and 1e-2 rad/s on v, the swing-up's |F| passes 1e6 within a few seconds). With
+the scaled start c falls towards 0 when U̇_prev does not help, and the initial
+residual is no larger than that of either the zero start or U̇_prev. The product
+dF/dU U̇_prev is the one the initial residual needs anyway: the scaling costs two
+dot products and no evaluation of F.
+
+Safeguard. When |F| at an update exceeds ``reconverge_residual`` (the jump was
+too large for kmax iterations to follow), the update first re-converges
+F(U, x, t) = 0 at the measured state by Newton-GMRES (:meth:`CGMRES.solve`, to
+``reconverge_tol``, at most ``reconverge_max_iter`` iterations) and the
+continuation goes on from the re-converged U (kept only if its |F| is smaller).
+Below the threshold an update costs nothing more (|F| is computed anyway). At an
+update where it runs, each Newton iteration costs up to 5 restarts of up to
+min(dim U, 200) GMRES iterations, 2 evaluations of F each (central differences),
+plus up to 20 evaluations of its backtracking, and one more evaluation of F
+afterwards: hundreds of evaluations, against kmax + 3 for a plain update.
+``UpdateInfo.reconverge_iterations`` and ``CGMRES.n_reconvergences`` count it.
 
 The solver follows jaxopt's shape: :meth:`CGMRES.init` returns the starting
 state (Newton-GMRES at t0), :meth:`CGMRES.update` advances one sampling period
@@ -51,7 +69,9 @@ class CGMRESSettings:
     sampling_period: Δt of (36). zeta: stabilisation of (35), default 1 / Δt.
     delay_compensation: apply (34) with t_app - t = ``delay`` (default one period).
     init_tol / init_max_iter: Newton-GMRES of the initial solution at t0, stopped
-    when |F| <= init_tol. reconverge_residual: |F| above which an update first
+    when |F| <= init_tol. warm_start: GMRES's start at an update, "scaled" (c U̇_prev, module
+    docstring), "previous" (U̇_prev, the usual warm start) or "zero" (one evaluation of F fewer).
+    reconverge_residual: |F| above which an update first
     re-converges the solution at the measured state by Newton-GMRES, to
     reconverge_tol in at most reconverge_max_iter iterations (None: never).
     max_residual: |F| above which an update raises :class:`SolverDivergedError`
@@ -67,6 +87,7 @@ class CGMRESSettings:
     delay: float | None = None
     init_tol: float = 1e-8
     init_max_iter: int = 50
+    warm_start: str = "scaled"
     reconverge_residual: float | None = 10.0
     reconverge_tol: float = 1e-3
     reconverge_max_iter: int = 10
@@ -81,6 +102,7 @@ class CGMRESSettings:
         check.nonnegative("delay", optional=True)
         check.integer("init_max_iter", 0)
         check.integer("reconverge_max_iter", 1)
+        check.choice("warm_start", ("scaled", "previous", "zero"))
         if self.reconverge_residual is not None and self.reconverge_tol >= self.reconverge_residual:
             check.bad("reconverge_tol", f"must be below reconverge_residual = {self.reconverge_residual!r}")
 
@@ -103,6 +125,7 @@ class UpdateInfo:
     gmres_iterations: int
     components: dict | None = None  # block norms of F, with settings.record_components
     reconverge_iterations: int = 0  # Newton-GMRES iterations of the safeguard at this update
+    warm_start_scale: float = 1.0  # the c of GMRES's start c U̇_prev (module docstring)
 
 
 class CGMRES:
@@ -241,16 +264,17 @@ class CGMRES:
         inv_h = 1.0 / h
         # (35): right-hand side -zeta F - (F(U, x + h ẋ, t + h) - F) / h
         b = (-s.zeta_value) * F0 - (Fxt - F0) * inv_h
-        # warm start c U̇_prev with c = argmin |b - c A U̇_prev| (module docstring)
+        # GMRES's start c U̇_prev; "scaled": c = argmin |b - c A U̇_prev| (module docstring)
         Udot0 = self.Udot
-        AUdot0 = (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
-        aa = float(AUdot0 @ AUdot0)
-        if aa > 0.0 and math.isfinite(aa):
-            c = float(AUdot0 @ b) / aa
-            Udot0 = c * Udot0
-            r0 = b - c * AUdot0
+        if s.warm_start == "zero":
+            c, Udot0, r0 = 0.0, np.zeros_like(U), b
         else:
-            Udot0, r0 = np.zeros_like(U), b
+            AUdot0 = (self._F(U + h * Udot0, th, qh, vh) - Fxt) * inv_h
+            c = 1.0
+            if s.warm_start == "scaled":
+                aa = float(AUdot0 @ AUdot0)
+                c = float(AUdot0 @ b) / aa if aa > 0.0 and math.isfinite(aa) else 0.0
+            Udot0, r0 = (c * Udot0, b - c * AUdot0) if c != 0.0 else (np.zeros_like(U), b)
 
         def matvec(w):
             return (self._F(U + h * w, th, qh, vh) - Fxt) * inv_h
@@ -266,7 +290,7 @@ class CGMRES:
         self.n_updates += 1
         self.info = UpdateInfo(residual_norm=fn, gmres_residual=gres, gmres_iterations=k,
                                components=f.split_residual_norms(F0) if s.record_components else None,
-                               reconverge_iterations=newton_iterations)
+                               reconverge_iterations=newton_iterations, warm_start_scale=c)
         self.u = self.control(q, v)
         return self.u
 

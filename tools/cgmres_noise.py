@@ -3,8 +3,10 @@ Gaussian noise (sigma_q on q, sigma_v on v) through a small wrapper around the p
 
     PYTHONPATH=src python tools/cgmres_noise.py --seeds 0-19 --controller cgmres --sigma-q 1e-3 --sigma-v 1e-2
 
-Prints one line per seed (success, failure time, final errors, update-time statistics) and a
-summary; with --json, writes the per-seed summaries.
+Prints one line per seed (success by the swing-up summary's criterion, failure time, final errors,
+max |F|, update-time statistics, how often C/GMRES's re-convergence safeguard ran) and a summary;
+with --json, writes the per-seed summaries. --cgmres '{"warm_start": "previous"}' runs the
+unscaled warm start for comparison; --sigma-q 0 --sigma-v 0 the nominal run.
 """
 
 from __future__ import annotations
@@ -110,8 +112,10 @@ def main(argv=None):
         rows.append(summ)
     allt = np.concatenate(times) * 1e3
     ok = sum(r["success"] for r in rows)
+    fired = sum(r["extra"].get("n_reconvergences", 0) for r in rows)
     print(f"{ok}/{len(rows)} succeeded; update time over all runs: median {np.median(allt):.3f} ms, "
-          f"p99 {np.percentile(allt, 99):.3f} ms, max {allt.max():.3f} ms")
+          f"p99 {np.percentile(allt, 99):.3f} ms, max {allt.max():.3f} ms; the safeguard ran at {fired} of "
+          f"{len(allt)} updates")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, default=str, indent=1)

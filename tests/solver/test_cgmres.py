@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -101,12 +103,16 @@ def test_swingup_start_with_delay_compensation_tracks():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"reconverge_residual": 0.0}, "reconverge_residual must be a positive number"),
-    ({"reconverge_residual": 1.0, "reconverge_tol": 2.0}, "reconverge_tol must be below reconverge_residual"),
-    ({"reconverge_max_iter": 0}, "reconverge_max_iter must be an integer >= 1"),
+    ({"reconverge_residual": 0.0}, "C/GMRES settings: reconverge_residual must be a positive number (or None), got 0.0"),
+    ({"reconverge_residual": 1.0, "reconverge_tol": 2.0},
+     "C/GMRES settings: reconverge_tol must be below reconverge_residual = 1.0, got 2.0"),
+    ({"reconverge_tol": -1.0}, "C/GMRES settings: reconverge_tol must be a positive number, got -1.0"),
+    ({"reconverge_max_iter": 0}, "C/GMRES settings: reconverge_max_iter must be an integer >= 1, got 0"),
+    ({"warm_start": "last"},
+     "C/GMRES settings: warm_start must be one of 'scaled', 'previous', 'zero', got 'last'"),
 ])
 def test_bad_safeguard_settings(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=re.escape(message)):
         CGMRESSettings(**kwargs)
 
 
@@ -125,28 +131,39 @@ class _NoisyPlant:
         return q + self.sigma_q * self.rng.standard_normal(q.shape), v + self.sigma_v * self.rng.standard_normal(v.shape)
 
 
-def _pushed_run(settings, dv=5.0, at=99):
-    """0.3 s of the swing-up start with a velocity push of the plant after update ``at``."""
-    robot, problem = _arm_problem(N=15)
-    s = CGMRES(InverseDynamicsFormulation(problem), settings)
-    newton = []
+def _recorded(s):
+    """Each update's UpdateInfo, appended as ``s`` runs."""
+    infos = []
     update = s.update
 
     def recording_update(t, q, v):
         u = update(t, q, v)
-        newton.append(s.info.reconverge_iterations)
+        infos.append(s.info)
         return u
 
     s.update = recording_update
+    return infos
+
+
+def _start(settings, plant=None, duration=0.3, N=15, on_step=None):
+    robot, problem = _arm_problem(N=N)
+    s = CGMRES(InverseDynamicsFormulation(problem), settings)
+    infos = _recorded(s)
+    plant = plant(PinocchioPlant(robot, dt=5e-4)) if plant else PinocchioPlant(robot, dt=5e-4)
+    run = simulate(plant, s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), duration, 1e-3, on_step=on_step)
+    return s, run, infos
+
+
+def _pushed_run(settings, dv=5.0, at=99):
+    """0.3 s of the swing-up start with a velocity push of the plant after update ``at``."""
 
     def push(k, plant):
         if k == at:
             q, v = plant.state()
             plant.reset(q, v + dv * np.array([1.0, -1.0, 1.0, -1.0]), plant.time)
 
-    run = simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3,
-                   on_step=push)
-    return s, run, np.array(newton)
+    s, run, infos = _start(settings, on_step=push)
+    return s, run, np.array([i.reconverge_iterations for i in infos])
 
 
 def test_safeguard_reconverges_after_a_state_jump():
@@ -164,21 +181,60 @@ def test_safeguard_reconverges_after_a_state_jump():
     assert F[100] > 10.0 and F[101:110].min() > 0.5
 
 
-def test_safeguard_does_not_trigger_on_the_nominal_start():
-    robot, problem = _arm_problem(N=15)
-    s = CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(reconverge_residual=0.05))
-    simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3)
+def test_nominal_start_warm_start_is_the_previous_and_no_safeguard():
+    """Along the noise-free start the scaled warm start is the previous U̇ (c = 1 within a few %),
+    so it gives the torques of the plain warm start, and |F| never comes near a threshold of 0.05."""
+    s, run, infos = _start(CGMRESSettings(reconverge_residual=0.05))
+    c = np.array([i.warm_start_scale for i in infos])
     assert s.n_reconvergences == 0
+    assert np.percentile(np.abs(c[1:] - 1.0), 90) < 0.05  # update 0 starts from U̇ = 0
+    plain, plain_run, _ = _start(CGMRESSettings(warm_start="previous", reconverge_residual=None))
+    assert run.optimality_error.max() < 0.002 and plain_run.optimality_error.max() < 0.002
+    assert np.abs(run.u - plain_run.u).max() < 3e-3 * np.abs(plain_run.u).max()  # the same torques to 0.3 %
+
+
+def test_warm_start_scale_under_measurement_noise():
+    """Under noise the previous U̇ stops helping: c spreads away from 1, and |F| stays small."""
+    s, run, infos = _start(CGMRESSettings(), plant=lambda p: _NoisyPlant(p, 1e-3, 1e-2, seed=0))
+    c = np.array([i.warm_start_scale for i in infos])
+    assert s.n_reconvergences == 0
+    assert np.median(np.abs(c - 1.0)) > 0.3
+    assert run.optimality_error.max() < 1.0
+
+
+def test_zero_warm_start_tracks_worse_than_the_scaled_one():
+    """Starting GMRES from 0 loses what the previous U̇ knows along a smooth trajectory: kmax = 5
+    iterations leave |F| over ten times larger on the nominal start."""
+    s, run, infos = _start(CGMRESSettings(warm_start="zero"))
+    assert all(i.warm_start_scale == 0.0 for i in infos)
+    _, scaled_run, _ = _start(CGMRESSettings())
+    assert run.optimality_error.max() > 10 * scaled_run.optimality_error.max()
 
 
 @pytest.mark.slow
 def test_swingup_holds_under_measurement_noise():
     """The swing-up (N = 30, kmax = 5) with noise of 1e-3 rad on q and 1e-2 rad/s on v in the
-    measured state: each update's |F| jumps by ~0.3, and the continuation keeps it bounded without
-    the safeguard."""
-    robot, problem = _arm_problem(N=30)
-    s = CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(kmax=5))
-    plant = _NoisyPlant(PinocchioPlant(robot), 1e-3, 1e-2, seed=0)
-    run = simulate(plant, s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 3.0, 1e-3)
+    measured state: with the scaled warm start |F| stays bounded without the safeguard; with the
+    previous U̇ as the start, the same noise makes it diverge within 4 s."""
+    noisy = lambda p: _NoisyPlant(p, 1e-3, 1e-2, seed=0)  # noqa: E731
+    s, run, _ = _start(CGMRESSettings(kmax=5), plant=noisy, duration=4.0, N=30)
     assert run.optimality_error.max() < 5.0
     assert s.n_reconvergences == 0
+    with pytest.raises(ClosedLoopError, match="C/GMRES diverged"):
+        _start(CGMRESSettings(kmax=5, warm_start="previous", reconverge_residual=None), plant=noisy,
+               duration=4.0, N=30)
+
+
+@pytest.mark.slow
+def test_nominal_swingup_unchanged_by_the_safeguard():
+    """The noise-free swing-up (the experiment's settings, 7 s) ends upright by the summary's
+    criterion, and the safeguard never runs: its |F| stays far below the threshold."""
+    from idmpc.experiments.swingup import SwingupSettings, build, make_plant, summarize
+    settings = SwingupSettings(simulator="pinocchio", duration=7.0)
+    robot, problem, controller = build(settings)
+    assert controller.settings.reconverge_residual == 10.0
+    run = simulate(make_plant(robot, settings), controller, *settings.initial_state(), settings.duration,
+                   settings.sampling_period)
+    assert summarize(run, settings, robot)["success"]
+    assert controller.n_reconvergences == 0
+    assert run.optimality_error.max() < 0.1

@@ -36,7 +36,11 @@ Below the threshold an update costs nothing more (|F| is computed anyway). At an
 update where it runs, each Newton iteration costs up to 5 restarts of up to
 min(dim U, 200) GMRES iterations, 2 evaluations of F each (central differences),
 plus up to 20 evaluations of its backtracking, and one more evaluation of F
-afterwards: hundreds of evaluations, against kmax + 3 for a plain update.
+afterwards: hundreds of evaluations, against kmax + 3 for a plain update (the
+4-link swing-up, dim U = 150, after a jump of 1 rad/s on each joint's measured
+velocity: 3 iterations, 913 evaluations, the time of about 110 plain updates).
+It keeps the continuation from diverging after a large jump; it does not keep
+that update within a sampling period.
 ``UpdateInfo.reconverge_iterations`` and ``CGMRES.n_reconvergences`` count it.
 
 The solver follows jaxopt's shape: :meth:`CGMRES.init` returns the starting

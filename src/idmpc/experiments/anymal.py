@@ -234,9 +234,11 @@ def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
         controller = NewtonRiccati(problem, NewtonSettings(sampling_period=settings.sampling_period,
                                                            max_iter_per_update=settings.newton_iterations))
         return robot, problem, formulation, controller, refs
+    # no Newton-GMRES safeguard: the Baumgarte rows hold |F| near 0.3 all run long, and one re-convergence
+    # of this 960-dimensional U takes thousands of residuals, many sampling periods
     controller = CGMRES(formulation, CGMRESSettings(
         kmax=settings.kmax, h=settings.h, sampling_period=settings.sampling_period,
-        init_tol=settings.init_tol, record_components=True))
+        init_tol=settings.init_tol, record_components=True, reconverge_residual=None))
     return robot, problem, formulation, controller, refs
 
 

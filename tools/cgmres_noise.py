@@ -1,5 +1,5 @@
 """Swing-up under measurement noise, one seeded run per seed: the plant's measured state gets
-Gaussian noise (sigma_q on q, sigma_v on v) through a small wrapper around the plant.
+Gaussian noise (sigma_q on q, sigma_v on v), ``simulate``'s measurement-noise disturbance.
 
     PYTHONPATH=src python tools/cgmres_noise.py --seeds 0-19 --controller cgmres --sigma-q 1e-3 --sigma-v 1e-2
 
@@ -18,25 +18,9 @@ import time
 
 import numpy as np
 
-from idmpc.closedloop import ClosedLoopError, PinocchioPlant, simulate
+from idmpc.closedloop import ClosedLoopError, simulate
+from idmpc.closedloop.disturbances import Disturbances
 from idmpc.experiments.swingup import SwingupSettings, build, make_plant, summarize
-
-
-class NoisyPlant:
-    """A plant whose state() adds seeded Gaussian noise to the true (q, v)."""
-
-    def __init__(self, plant, sigma_q: float, sigma_v: float, seed: int):
-        self._plant = plant
-        self.sigma_q, self.sigma_v = float(sigma_q), float(sigma_v)
-        self.rng = np.random.default_rng(seed)
-
-    def __getattr__(self, name):
-        return getattr(self._plant, name)
-
-    def state(self):
-        q, v = self._plant.state()
-        return (q + self.sigma_q * self.rng.standard_normal(q.shape),
-                v + self.sigma_v * self.rng.standard_normal(v.shape))
 
 
 def run(seed, sigma_q, sigma_v, duration=10.0, controller="cgmres", settings_kwargs=None, cgmres_kwargs=None,
@@ -47,8 +31,7 @@ def run(seed, sigma_q, sigma_v, duration=10.0, controller="cgmres", settings_kwa
         from dataclasses import replace
         ctrl.settings = replace(ctrl.settings, **cgmres_kwargs)
     plant = make_plant(robot, s)
-    if sigma_q > 0 or sigma_v > 0:
-        plant = NoisyPlant(plant, sigma_q, sigma_v, seed)
+    noise = Disturbances(noise_q=sigma_q, noise_v=sigma_v, seed=seed)
     q0, v0 = s.initial_state()
     triggered = []  # (update index, Newton iterations) where the safeguard re-converged
     inner = ctrl.update
@@ -62,7 +45,7 @@ def run(seed, sigma_q, sigma_v, duration=10.0, controller="cgmres", settings_kwa
     ctrl.update = update
     failure = None
     try:
-        log = simulate(plant, ctrl, q0, v0, s.duration, s.sampling_period)
+        log = simulate(plant, ctrl, q0, v0, s.duration, s.sampling_period, disturbances=noise)
     except ClosedLoopError as e:
         failure, log = str(e), e.log
     summary = summarize(log, s, robot, failure)

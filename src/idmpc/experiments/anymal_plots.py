@@ -30,10 +30,12 @@ def plot_anymal_base(log, path: str | Path, settings) -> Path:
     ax[1].plot(t, q6, "k:", label="q6 reference")
     ax[1].set_ylabel("base quaternion")
     ax[1].legend(loc="best", fontsize=8, ncol=5)
+    newton = settings.controller == "newton"
     ax[2].semilogy(t, log.optimality_error)
-    ax[2].set_ylabel("|F|")
+    ax[2].set_ylabel("KKT error before the update" if newton else "|F|")
     ax[2].set_xlabel("time [s]")
-    fig.suptitle(f"ANYmal twisting, C/GMRES (ID), {settings.weights} weights")
+    solver = "Gauss-Newton/Riccati" if newton else "C/GMRES (ID)"
+    fig.suptitle(f"ANYmal twisting, {solver}, {settings.weights} weights")
     fig.tight_layout()
     return save_figure(fig, path)
 

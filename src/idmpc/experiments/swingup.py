@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..closedloop import ClosedLoopError, PinocchioPlant, simulate
+from ..closedloop import ClosedLoopError, DisturbanceCompensation, MomentumObserver, PinocchioPlant, simulate
 from ..plotting import plot_arm_run
 from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
@@ -43,6 +43,8 @@ class SwingupSettings:
     formulation: str = "id"
     controller: str = "cgmres"
     delay_compensation: bool = False
+    disturbance_estimate: bool = False  # offset-free: a momentum observer's estimate in the model (u = ID - d)
+    disturbance_time_constant: float = 0.1  # [s], the observer's
     q0: tuple[float, ...] | None = None  # default: hanging, [-pi, 0, ..., 0]
     extra: dict = field(default_factory=dict)
 
@@ -64,6 +66,12 @@ class SwingupSettings:
             raise ValueError(f"duration must be positive, got {self.duration}")
         if not (self.sampling_period > 0 and np.isfinite(self.sampling_period)):
             raise ValueError(f"sampling period must be positive, got {self.sampling_period}")
+        if self.disturbance_estimate and (self.controller == "ipopt" or
+                                          (self.controller == "cgmres" and self.formulation == "fd")):
+            raise ValueError("the disturbance estimate needs the inverse-dynamics model: controller 'cgmres' with "
+                             "formulation 'id', or 'newton'")
+        if not (self.disturbance_time_constant > 0 and np.isfinite(self.disturbance_time_constant)):
+            raise ValueError(f"disturbance time constant must be positive, got {self.disturbance_time_constant}")
 
     def initial_state(self):
         q0 = np.zeros(self.links) if self.q0 is None else np.asarray(self.q0, dtype=float)
@@ -98,6 +106,15 @@ def make_controller(problem, settings: SwingupSettings):
     return CGMRES(formulation, CGMRESSettings(kmax=settings.kmax, h=settings.h,
                                               sampling_period=settings.sampling_period,
                                               delay_compensation=settings.delay_compensation))
+
+
+def loop_controller(controller, robot, settings: SwingupSettings):
+    """What the closed loop runs: the controller, or with ``disturbance_estimate`` the controller fed by a
+    momentum observer's estimate of the disturbance."""
+    if not settings.disturbance_estimate:
+        return controller
+    observer = MomentumObserver(robot, settings.disturbance_time_constant, settings.sampling_period)
+    return DisturbanceCompensation(controller, observer)
 
 
 def make_plant(robot, settings: SwingupSettings):
@@ -191,7 +208,7 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
             on_step(k, p)
 
     try:
-        run = simulate(plant, controller, q0, v0, settings.duration, settings.sampling_period,
+        run = simulate(plant, loop_controller(controller, robot, settings), q0, v0, settings.duration, settings.sampling_period,
                        progress=progress, meta=meta, on_step=step_hook)
     except ClosedLoopError as e:
         failure = str(e)

@@ -137,6 +137,7 @@ class InverseDynamicsFormulation(Formulation):
         else:
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
+        self.disturbance: np.ndarray | None = None  # d of u = ID(q, v, a, f) - d (set_disturbance)
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -231,12 +232,32 @@ class InverseDynamicsFormulation(Formulation):
             raise ValueError("the contact targets are not fixed yet")
         return self.targets.error(q)
 
+    # ------------------------------------------------------------------ disturbance
+    def set_disturbance(self, d: np.ndarray | None) -> None:
+        """Model a constant generalized force ``d`` (nv,) acting on the robot besides its motors (None: none).
+
+        The stage torque becomes u_i = ID(q_i, v_i, a_i, f_i) - d: the passive rows (21) are
+        S̄ᵀ(ID - d) = 0, so the horizon predicts the disturbance on the passive joints too, and the
+        actuated torques compensate it. d is constant over the horizon, so no derivative changes; it
+        enters the residual through the torque cost, whose gradient W_u (ID - d) - c_u is the gradient
+        at ID with the offset c_u + W_u d, through the passive rows and the constraints C(q, v, a, u),
+        and the controls (33) and ẋ (:meth:`state_derivative`) see it too.
+        """
+        self.disturbance = None if d is None else self.robot.check_generalized_force(d, "disturbance")
+        self._ref_cache.clear()  # the torque cost's offsets of time_data
+
+    def _minus_disturbance(self, u: np.ndarray) -> np.ndarray:
+        """u - d (u itself without a disturbance)."""
+        return u if self.disturbance is None else u - self.disturbance
+
     def state_derivative(self, U, q, v, tau):
-        """FD(q, v, tau, f_0): with contacts, the planned contact forces f_0 act as external forces.
+        """FD(q, v, tau + d, f_0): with contacts, the planned contact forces f_0 act as external forces.
 
         Without them a standing robot's ẋ would be free fall, and through the
         k_v psi_v rows of (20) the continuation would see |F| ~ k_v g at every update.
         """
+        if self.disturbance is not None:
+            tau = tau + self.disturbance
         if not self.nf:
             return super().state_derivative(U, q, v, tau)
         fext = self._fext(q, U[self.nv:self.nv + self.nf])
@@ -352,6 +373,11 @@ class InverseDynamicsFormulation(Formulation):
         if self.fast:
             K0, K1, K2, Kc0, Kc1 = self._fast_parts
             fm = (K0 + dtau * K1 + (dtau * dtau) * K2, Kc0 + dtau * Kc1)
+        if self.disturbance is not None and "u" in self._fused:
+            # W_u (ID - d) - c_u = W_u ID - (c_u + W_u d)
+            cu = c.get("u")
+            Wd = self.disturbance @ self._fused["u"].W
+            c = {**c, "u": Wd if cu is None else cu + Wd}
         out = (dtau, ti, srefs, trefs, c, cT, fm)
         if len(self._ref_cache) > 8:
             self._ref_cache.clear()
@@ -443,8 +469,12 @@ class InverseDynamicsFormulation(Formulation):
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
         if self._kern is not None:
-            return self._residual_compiled(U, t, q0, v0)
-        return self._residual_numpy(U, t, q0, v0)
+            F = self._residual_compiled(U, t, q0, v0)
+        else:
+            F = self._residual_numpy(U, t, q0, v0)
+        if self.disturbance is not None and self.np_:
+            F.reshape(self.N, self.nx)[:, self._on:self._om] -= self.disturbance[self.passive]  # (21): S̄ᵀ(ID - d)
+        return F
 
     def _residual_compiled(self, U, t, q0, v0):
         """The residual by :class:`._id_kernels.ContactResidualKernels` (same maths as :meth:`_residual_numpy`)."""
@@ -520,7 +550,8 @@ class InverseDynamicsFormulation(Formulation):
             beta[:, self._psel] += Us[:, on:on + npp]
         cons = self.problem.constraints
         if cons:
-            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, u, Us[:, om:])
+            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, self._minus_disturbance(u),
+                                       Us[:, om:])
             if "u" in Cmu:
                 beta += Cmu["u"]
         # H_q,i and H_v,i: the stage terms of (25) and (27) over dtau, i = 1..N-1
@@ -693,12 +724,12 @@ class InverseDynamicsFormulation(Formulation):
 
     # ------------------------------------------------------------------ outputs
     def control(self, U, q, v):
-        """(33): u = ID(q, v, a_0, f_0) at the measured state."""
+        """(33): u = ID(q, v, a_0, f_0) - d at the measured state."""
         a0 = np.ascontiguousarray(U[:self.nv])
         if self.nf:
             fext = self._fext(q, U[self.nv:self.nv + self.nf])
-            return pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy()
-        return pin.rnea(self.robot.model, self._data, q, v, a0).copy()
+            return self._minus_disturbance(pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy())
+        return self._minus_disturbance(pin.rnea(self.robot.model, self._data, q, v, a0).copy())
 
     def first_acceleration(self, U, q, v):
         return U[:self.nv].copy()
@@ -714,6 +745,7 @@ class InverseDynamicsFormulation(Formulation):
                           for i in range(N)])
         else:
             u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
+        u = self._minus_disturbance(u)
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
         cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)

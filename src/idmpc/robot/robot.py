@@ -129,6 +129,15 @@ class Robot:
             raise ValueError(f"{what}: v contains NaN or inf: {v}")
         return q, v  # finite entries whose sum overflows
 
+    def check_generalized_force(self, f, what: str = "generalized force") -> np.ndarray:
+        """Return ``f`` as a float array of shape (nv,), or raise ``ValueError`` naming the problem."""
+        f = np.array(f, dtype=float)
+        if f.shape != (self.nv,):
+            raise ValueError(f"{what} must have shape ({self.nv},), got {f.shape}")
+        if not np.all(np.isfinite(f)):
+            raise ValueError(f"{what} contains NaN or inf: {f}")
+        return f
+
     def frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):
             known = ", ".join(f.name for f in self.model.frames)

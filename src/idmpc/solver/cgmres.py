@@ -226,6 +226,15 @@ class CGMRES:
         self.u = self.control(q, v)
         return self.u
 
+    def set_disturbance(self, d) -> None:
+        """The constant generalized disturbance d (nv,) of the model from the next update on, u = ID - d
+        (the formulation's ``set_disturbance``; None: none)."""
+        setter = getattr(self.formulation, "set_disturbance", None)
+        if setter is None:
+            raise TypeError(f"the {self.formulation.name!r} formulation does not take a disturbance "
+                            "(the inverse-dynamics one does)")
+        setter(d)
+
     def control(self, q, v) -> np.ndarray:
         """(33), or (34)+(33) with delay compensation, from the current solution."""
         s = self.settings

@@ -213,6 +213,11 @@ class StageModel:
     :class:`.contact_kinematics.ContactDynamicsStack` and :func:`.kernels.contact_jacobians`
     (the kinematic identities are in :mod:`.kernels`). The contact targets p_ref of (10) are
     ``targets`` (:class:`.targets.ContactTargets`).
+
+    ``disturbance`` (:meth:`set_disturbance`): a constant generalized force d (nv,) on the robot
+    besides its motors, or None; the stage torque is then u_i = ID(q_i, v_i, a_i, f_i) - d in
+    :meth:`values`, :meth:`linearize` and :meth:`control` (d is constant, so the Jacobians do not
+    change), and every row built from u (the passive rows, the torque cost, the constraints) sees it.
     """
 
     def __init__(self, problem: Problem, N: int):
@@ -241,6 +246,16 @@ class StageModel:
             self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
         self._data = robot.create_data()
         self.targets = ContactTargets(robot, self.contacts)
+        self.disturbance: np.ndarray | None = None
+
+    def set_disturbance(self, d) -> None:
+        """The constant generalized disturbance d (nv,) of u = ID - d (None: none); raises ``ValueError``
+        naming the problem when d is not a finite (nv,) vector."""
+        self.disturbance = None if d is None else self.robot.check_generalized_force(d, "disturbance")
+
+    def _minus_disturbance(self, u: np.ndarray) -> np.ndarray:
+        """u - d (u itself without a disturbance)."""
+        return u if self.disturbance is None else u - self.disturbance
 
     @property
     def p_ref(self) -> np.ndarray | None:
@@ -249,6 +264,20 @@ class StageModel:
 
     def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
+        u, psi = self._id_values(Q, V, A, F)
+        return self._minus_disturbance(u), psi
+
+    def linearize(self, Q, V, A, F):
+        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
+        u, psi, Ju, Jpsi = self._id_linearize(Q, V, A, F)
+        return self._minus_disturbance(u), psi, Ju, Jpsi
+
+    def control(self, q, v, a0, f0) -> np.ndarray:
+        """(33): u = ID(q, v, a_0, f_0) - d at one state."""
+        return self._minus_disturbance(self._id_control(q, v, a0, f0))
+
+    def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
+        """(ID (N, nv), Psi (N, nf)) of :meth:`values`."""
         N, nv = self.N, self.nv
         if not self.nc:
             K, big, bd, u = self.values_chunk, self.values_model, self.values_data, self._u
@@ -270,8 +299,8 @@ class StageModel:
         psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
         return cd.tau.copy(), psi.reshape(N, self.nf)
 
-    def linearize(self, Q, V, A, F):
-        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
+    def _id_linearize(self, Q, V, A, F):
+        """(ID, Psi, Ju, Jpsi) of :meth:`linearize`."""
         N, nv, nf = self.N, self.nv, self.nf
         nz = 3 * nv + nf
         if not self.nc:
@@ -292,8 +321,8 @@ class StageModel:
                           np.ascontiguousarray(F), self.p_ref, self.k_v, self.k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
         return cd.tau.copy(), psi, Ju, Jpsi
 
-    def control(self, q, v, a0, f0) -> np.ndarray:
-        """(33): u = ID(q, v, a_0, f_0) at one state."""
+    def _id_control(self, q, v, a0, f0) -> np.ndarray:
+        """ID(q, v, a_0, f_0) at one state."""
         if not self.nc:
             return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
         a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]

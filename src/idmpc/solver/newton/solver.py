@@ -897,7 +897,13 @@ class NewtonRiccati:
             raise ValueError("the contact targets are not fixed yet (init fixes them)")
         return self.stages.targets.error(q)
 
+    def set_disturbance(self, d) -> None:
+        """A constant generalized force d (nv,) on the robot besides its motors, from the next update on
+        (None: none): the stage torque becomes u_i = ID(q_i, v_i, a_i, f_i) - d, so the passive rows
+        S̄ᵀ(ID - d) = 0 predict d on the passive joints and the actuated torques compensate it."""
+        self.stages.set_disturbance(d)
+
     def control(self, q, v) -> np.ndarray:
-        """(33): u = ID(q, v, a_0, f_0) at the measured state."""
+        """(33): u = ID(q, v, a_0, f_0) - d at the measured state."""
         return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],
                                    self.F[0] if self.nf else None)

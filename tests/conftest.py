@@ -23,6 +23,16 @@ def floating_arm(n_links: int = 2) -> Robot:
     return Robot(m)
 
 
+def scaled_mass_robot(robot: Robot, scale: float) -> Robot:
+    """The robot on a copy of its model with every body's mass and rotational inertia times ``scale``
+    (same lever): a plant that the controller's model gets wrong."""
+    model = pin.Model(robot.model)
+    for j in range(1, model.njoints):
+        inertia = model.inertias[j]
+        model.inertias[j] = pin.Inertia(scale * inertia.mass, inertia.lever, scale * inertia.inertia)
+    return Robot(model, passive=[j - 1 for j in robot.passive_joints], name=f"{robot.name}-mass-x{scale:g}")
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -26,6 +26,19 @@ def test_bad_usage_exits_2(argv, tmp_path, capsys):
     assert main(argv + (["--out", str(tmp_path)] if argv and argv[0] == "swingup" else [])) == 2
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--controller", "ipopt"], "the disturbance estimate needs the inverse-dynamics model"),
+    (["--formulation", "fd"], "the disturbance estimate needs the inverse-dynamics model")])
+def test_disturbance_estimate_needs_the_id_model(argv, message, tmp_path, caplog):
+    assert main(["swingup", "--disturbance-estimate", *argv, "--out", str(tmp_path)]) == 2
+    assert message in caplog.text
+
+
+def test_bad_disturbance_time_constant_exits_2(tmp_path, capsys):
+    assert main(["swingup", "--disturbance-time-constant", "0", "--out", str(tmp_path)]) == 2
+    assert "--disturbance-time-constant" in capsys.readouterr().err
+
+
 def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys):
     js = tmp_path / "s.json"
     code = main(["swingup", "--simulator", "pinocchio", "--Qa", "0", "--duration", "2", "--out", str(tmp_path),
@@ -53,3 +66,15 @@ def test_short_swingup_json_keys(tmp_path, capsys):
     assert set(s["update_time_ms"]) == {"mean", "median", "p99", "max"}
     assert set(s["optimality_error"]) == {"mean", "max", "final"}
     assert s["n_updates"] == 200 and s["max_abs_passive_torque_applied"] == 0.0
+    assert s["settings"]["disturbance_estimate"] is False
+
+
+def test_short_swingup_with_the_disturbance_estimate(tmp_path, capsys):
+    js = tmp_path / "s.json"
+    code = main(["swingup", "--simulator", "pinocchio", "--controller", "newton", "--duration", "0.05",
+                 "--disturbance-estimate", "--disturbance-time-constant", "0.2", "--out", str(tmp_path),
+                 "--json", str(js), "--no-progress"])
+    assert code == 1  # too short to swing up
+    s = json.loads(js.read_text())
+    assert s["settings"]["disturbance_estimate"] is True and s["settings"]["disturbance_time_constant"] == 0.2
+    assert s["n_updates"] == 50 and s["failure"] is None

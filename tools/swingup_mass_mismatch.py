@@ -1,7 +1,9 @@
 """The swing-up on a Pinocchio plant whose link masses and inertias are scaled, with and without the
 disturbance estimate: the final angle error of each run (the swing-up summary's final_config_error).
 
-    PYTHONPATH=src python tools/swingup_mass_mismatch.py --controller newton --scale 1.1 --estimate
+    PYTHONPATH=src:. python tools/swingup_mass_mismatch.py --controller newton --scale 1.1 --estimate
+
+The plant's model is the tests' (tests/conftest.py: scaled_mass_robot).
 """
 
 from __future__ import annotations
@@ -10,26 +12,15 @@ import argparse
 import json
 import time
 
-import pinocchio as pin
-
 from idmpc.closedloop import PinocchioPlant, simulate
 from idmpc.closedloop.simulate import ClosedLoopError
 from idmpc.experiments.swingup import SwingupSettings, build, loop_controller, summarize
-from idmpc.robot import Robot
-
-
-def scaled_plant(robot: Robot, scale: float) -> PinocchioPlant:
-    """A Pinocchio plant on a copy of the robot's model with every body's mass and rotational inertia times scale."""
-    model = pin.Model(robot.model)
-    for j in range(1, model.njoints):
-        inertia = model.inertias[j]
-        model.inertias[j] = pin.Inertia(scale * inertia.mass, inertia.lever, scale * inertia.inertia)
-    return PinocchioPlant(Robot(model, passive=[j - 1 for j in robot.passive_joints], name=f"{robot.name}x{scale}"))
+from tests.conftest import scaled_mass_robot
 
 
 def run(settings: SwingupSettings, scale: float) -> dict:
     robot, _problem, controller = build(settings)
-    plant = scaled_plant(robot, scale)
+    plant = PinocchioPlant(scaled_mass_robot(robot, scale))
     q0, v0 = settings.initial_state()
     failure = None
     start = time.perf_counter()

@@ -56,6 +56,12 @@ def _add_swingup(sub):
     p.add_argument("--sampling-period", type=_positive_float, default=d.sampling_period, help="[s]")
     p.add_argument("--Qa", type=float, default=d.Qa, help="acceleration weight")
     p.add_argument("--delay-compensation", action="store_true", help="predict the state by (34) before (33)")
+    p.add_argument("--disturbance-estimate", action="store_true",
+                   help="offset-free control: a momentum observer estimates a constant generalized disturbance "
+                        "(model error) that the controller's model takes, u = ID - d (ID formulation, C/GMRES or "
+                        "newton)")
+    p.add_argument("--disturbance-time-constant", type=_positive_float, default=d.disturbance_time_constant,
+                   help="time constant of the disturbance estimate [s]")
     p.add_argument("--video", default=None, metavar="PATH",
                    help="also write an MP4 of the run (GIF where no encoder is available), rendered offscreen by "
                         "MuJoCo from the log")
@@ -72,7 +78,9 @@ def _run_swingup(args) -> int:
         settings = SwingupSettings(links=args.links, passive=passive, N=args.N, kmax=args.kmax, Tf=args.Tf,
                                    alpha=args.alpha, sampling_period=args.sampling_period, duration=args.duration,
                                    Qa=args.Qa, simulator=args.simulator, formulation=args.formulation,
-                                   controller=args.controller, delay_compensation=args.delay_compensation)
+                                   controller=args.controller, delay_compensation=args.delay_compensation,
+                                   disturbance_estimate=args.disturbance_estimate,
+                                   disturbance_time_constant=args.disturbance_time_constant)
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2

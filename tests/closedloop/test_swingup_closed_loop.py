@@ -7,7 +7,9 @@ dynamics), while the controller only uses RNEA (inverse dynamics).
 
 import pytest
 
-from idmpc.experiments.swingup import SwingupSettings, run_swingup
+from idmpc.closedloop import PinocchioPlant, simulate
+from idmpc.experiments.swingup import SwingupSettings, build, loop_controller, run_swingup, summarize
+from tests.conftest import scaled_mass_robot
 
 
 @pytest.mark.slow
@@ -32,3 +34,18 @@ def test_newton_swingup_ends_upright_pinocchio(tmp_path):
     assert summary["success"], summary
     assert summary["max_abs_passive_torque_applied"] == 0.0
     assert summary["floor_ms"] > 0 and summary["median_update_over_floor"] > 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", ["cgmres", "newton"])
+def test_swingup_with_heavier_links_ends_upright_with_the_disturbance_estimate(controller):
+    """Plant link masses and inertias 10 % above the model's: without the estimate both solvers settle
+    about 0.26 rad from upright; with it (u = ID - d̂, d̂ from the momentum observer) they end upright."""
+    s = SwingupSettings(simulator="pinocchio", controller=controller, duration=7.0, disturbance_estimate=True)
+    robot, _problem, inner = build(s)
+    plant = PinocchioPlant(scaled_mass_robot(robot, 1.1))
+    q0, v0 = s.initial_state()
+    run = simulate(plant, loop_controller(inner, robot, s), q0, v0, s.duration, s.sampling_period)
+    summary = summarize(run, s, robot)
+    assert summary["success"], summary
+    assert summary["max_abs_passive_torque_applied"] == 0.0

@@ -31,8 +31,8 @@ from tests.conftest import floating_arm
 RTOL = 1e-7
 
 
-def reduced_lagrangian(robot, U, dtau, q0, v0, N, w, qref, ctorque=None):
-    """Independent evaluation of (23) with the states eliminated."""
+def reduced_lagrangian(robot, U, dtau, q0, v0, N, w, qref, ctorque=None, d=None):
+    """Independent evaluation of (23) with the states eliminated; with a disturbance d, u = ID - d."""
     nv, npas = robot.nv, robot.n_passive
     m = 0 if ctorque is None else 1
     Us = U.reshape(N, nv + npas + m)
@@ -46,6 +46,8 @@ def reduced_lagrangian(robot, U, dtau, q0, v0, N, w, qref, ctorque=None):
     for i in range(N):
         a, nu, mu = Us[i, :nv], Us[i, nv:nv + npas], Us[i, nv + npas:]
         u = pin.rnea(robot.model, data, q, v, a).copy()
+        if d is not None:
+            u -= d
         e = qerr(q)
         L = 0.5 * (w["q"] * e) @ e + 0.5 * (w["v"] * v) @ v + 0.5 * (w["a"] * a) @ a + 0.5 * (w["u"] * u) @ u
         L += nu @ u[robot.passive_dofs]
@@ -58,13 +60,17 @@ def reduced_lagrangian(robot, U, dtau, q0, v0, N, w, qref, ctorque=None):
     return total + 0.5 * (w["q"] * e) @ e + 0.5 * (w["v"] * v) @ v
 
 
-def _check(robot, problem, w, qref, q0, v0, t, rng, ctorque=None, backend="auto"):
+def _check(robot, problem, w, qref, q0, v0, t, rng, ctorque=None, backend="auto", d=None, path=None):
     f = InverseDynamicsFormulation(problem, backend=backend)
+    if path == "numpy-fast":  # the vector-space fast path in numpy, not the fused one
+        f.__dict__["_fused_id"] = False
+    if d is not None:
+        f.set_disturbance(d)
     U = 0.5 * rng.standard_normal(f.dim)
     F = f.residual(U, t, q0, v0)
     h = problem.horizon
     dtau = (h.Tf if h.alpha is None else h.Tf * (1 - np.exp(-h.alpha * t))) / h.N  # T(t) of (37)
-    grad = numdiff(lambda x: reduced_lagrangian(robot, x, dtau, q0, v0, h.N, w, qref, ctorque), U)
+    grad = numdiff(lambda x: reduced_lagrangian(robot, x, dtau, q0, v0, h.N, w, qref, ctorque, d), U)
     scale = np.abs(grad).max()
     assert np.abs(grad - F * dtau).max() <= RTOL * scale, np.abs(grad - F * dtau).max() / scale
 
@@ -82,6 +88,57 @@ def test_residual_is_lagrangian_gradient_arm_with_passive_joint(backend, constra
     q0, v0 = rng.standard_normal(4), rng.standard_normal(4)
     _check(robot, problem, w, np.zeros(4), q0, v0, 0.8, rng, ctorque=(1, 0.3) if constrained else None,
            backend=backend)
+
+
+@pytest.mark.parametrize("path", ["fused", "numpy-fast", "constrained"])
+def test_residual_with_disturbance_is_lagrangian_gradient(path, rng):
+    """u = ID - d in the cost, the passive rows and C, on the fused, numpy fast and general paths."""
+    robot = planar_arm(4, passive=[3])
+    w = {"q": np.array([1.0, 2.0, 0.5, 1.5]), "v": 0.1, "a": 0.005, "u": np.array([1e-2, 2e-2, 5e-3, 1e-2])}
+    constrained = path == "constrained"
+    cons = [TorqueEqualityConstraint([1], 0.3)] if constrained else []
+    problem = quadratic_problem(robot, np.zeros(4), w["q"], w["v"], w["a"], w["u"], Horizon(N=6, Tf=1.5, alpha=1.0),
+                                constraints=cons)
+    d = 3.0 * rng.standard_normal(4)
+    q0, v0 = rng.standard_normal(4), rng.standard_normal(4)
+    _check(robot, problem, w, np.zeros(4), q0, v0, 0.8, rng, ctorque=(1, 0.3) if constrained else None, d=d,
+           path=path)
+
+
+def test_residual_with_disturbance_floating_base(rng):
+    """The Lie-group path with u = ID - d (d on the base's passive rows too)."""
+    robot = floating_arm(2)
+    qref = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    w = {"q": np.linspace(0.5, 2.0, robot.nv), "v": 0.2, "a": 0.05, "u": 1e-2}
+    stage = Cost().configuration(w["q"], qref).velocity(w["v"]).acceleration(w["a"]).torque(w["u"])
+    terminal = Cost(terminal=True).configuration(w["q"], qref).velocity(w["v"])
+    problem = Problem(robot, stage, terminal, Horizon(N=5, Tf=0.5, alpha=2.0))
+    q0 = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    _check(robot, problem, w, qref, q0, rng.standard_normal(robot.nv), 0.6, rng, d=rng.standard_normal(robot.nv))
+
+
+def test_disturbance_in_control_and_state_derivative(rng):
+    robot = planar_arm(3, passive=[2])
+    problem = quadratic_problem(robot, np.zeros(3), 1, 0.1, 0.01, 1e-3, Horizon(N=4, Tf=1.0, alpha=None))
+    f = InverseDynamicsFormulation(problem)
+    U = rng.standard_normal(f.dim)
+    q0, v0, tau, d = (rng.standard_normal(3) for _ in range(4))
+    data = robot.create_data()
+    u0 = pin.rnea(robot.model, data, q0, v0, U[:3]).copy()
+    F0 = f.residual(U, 0.5, q0, v0)
+    f.set_disturbance(d)
+    np.testing.assert_allclose(f.control(U, q0, v0), u0 - d, atol=1e-12)  # (33) with u = ID - d
+    np.testing.assert_allclose(f.state_derivative(U, q0, v0, tau), pin.aba(robot.model, data, q0, v0, tau + d),
+                               atol=1e-12)
+    tr = f.trajectory(U, 0.5, q0, v0)
+    np.testing.assert_allclose(tr.u[0], u0 - d, atol=1e-12)
+    assert not np.allclose(f.residual(U, 0.5, q0, v0), F0)
+    f.set_disturbance(None)
+    np.testing.assert_array_equal(f.residual(U, 0.5, q0, v0), F0)
+    for bad, message in ((np.zeros(2), r"disturbance must have shape \(3,\), got \(2,\)"),
+                         (np.array([0.0, np.nan, 0.0]), "disturbance contains NaN or inf")):
+        with pytest.raises(ValueError, match=message):
+            f.set_disturbance(bad)
 
 
 def test_fast_and_general_paths_agree(rng):
@@ -146,7 +203,7 @@ def _psi_world(model, data, fid, p_ref, R_ref, kv, kq, surface):
     return np.concatenate(out)
 
 
-def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w, refs, kv, kq):
+def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w, refs, kv, kq, d=None):
     """(23) with the states eliminated, contacts included, written with plain per-stage Pinocchio calls.
 
     Stage block (a, f, eta, nu); f world-aligned at the contact points; cost on q in
@@ -176,6 +233,8 @@ def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w,
                                                                              oMc.rotation.T @ ang))
             psi.append(_psi_world(model, data, fid, p_ref, R_ref, kv, kq, c.dim == 6))
         u = pin.rnea(model, data, q, v, a, pin.StdVec_Force(fext)).copy()
+        if d is not None:
+            u -= d
         eq, eu, ef = q - refs["q"], u - refs["u"], f - refs["f"]
         L = 0.5 * (w["q"] * eq) @ eq + 0.5 * (w["v"] * v) @ v + 0.5 * (w["a"] * a) @ a
         L += 0.5 * (w["u"] * eu) @ eu + 0.5 * (w["f"] * ef) @ ef
@@ -187,9 +246,11 @@ def reduced_lagrangian_contacts(robot, contacts, targets, U, dtau, q0, v0, N, w,
 
 
 @pytest.mark.parametrize("path", ["compiled", "numpy"])
-@pytest.mark.parametrize("surface", [False, True], ids=["point-contacts", "surface-contact"])
-def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, path, rng):
-    """ID residual with contacts (forces, Baumgarte rows, multipliers) on an SE(3) base, on both paths."""
+@pytest.mark.parametrize("surface, disturbed", [(False, False), (True, False), (False, True)],
+                         ids=["point-contacts", "surface-contact", "point-contacts-disturbance"])
+def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, disturbed, path, rng):
+    """ID residual with contacts (forces, Baumgarte rows, multipliers) on an SE(3) base, on both paths; with
+    a disturbance d, u = ID - d."""
     from idmpc.problem.contacts import Baumgarte, PointContact, SurfaceContact
     from tests.formulation.test_contacts import OFFSET, contact_robot
 
@@ -217,12 +278,14 @@ def test_residual_is_lagrangian_gradient_with_contacts_floating_base(surface, pa
     f.set_contact_targets(qt)
     p_ref, R_ref = f.contact_targets
     targets = [(p_ref[0], R_ref[0] if surface else None), (p_ref[1], None)]
+    d = rng.standard_normal(robot.nv) if disturbed else None
+    f.set_disturbance(d)
     t = 0.7
     U = 0.5 * rng.standard_normal(f.dim)
     F = f.residual(U, t, q0, v0)
     dtau = 0.4 * (1 - np.exp(-2.0 * t)) / N
     grad = numdiff(lambda x: reduced_lagrangian_contacts(robot, contacts, targets, x, dtau, q0, v0, N, w, refs,
-                                                         kv, kq), U)
+                                                         kv, kq, d), U)
     scale = np.abs(grad).max()
     err = np.abs(grad - F * dtau).max() / scale
     assert err <= RTOL, err

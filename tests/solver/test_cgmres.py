@@ -98,3 +98,14 @@ def test_swingup_start_with_delay_compensation_tracks():
     s = CGMRES(InverseDynamicsFormulation(problem), kmax=5, delay_compensation=True)
     run = simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 0.3, 1e-3)
     assert run.optimality_error.max() < 0.05
+
+
+def test_disturbance_needs_the_inverse_dynamics_formulation():
+    from idmpc.formulation.forward_dynamics import ForwardDynamicsFormulation
+    robot = planar_arm(2, passive=[1])
+    problem = quadratic_problem(robot, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=3, Tf=0.5))
+    with pytest.raises(TypeError, match="the 'fd' formulation does not take a disturbance"):
+        CGMRES(ForwardDynamicsFormulation(problem)).set_disturbance(np.zeros(2))
+    f = InverseDynamicsFormulation(problem)
+    CGMRES(f).set_disturbance(np.ones(2))
+    np.testing.assert_array_equal(f.disturbance, np.ones(2))

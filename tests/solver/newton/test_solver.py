@@ -246,13 +246,19 @@ def test_unsupported_problems():
         NewtonRiccati(p)
 
 
-def test_agrees_with_cgmres_at_a_fixed_state():
-    """(c) Gauss-Newton and Newton-GMRES on the ID formulation reach the same KKT point."""
-    _robot, problem = _arm4()
+@pytest.mark.parametrize("disturbed", [False, True], ids=["", "disturbance"])
+def test_agrees_with_cgmres_at_a_fixed_state(disturbed):
+    """(c) Gauss-Newton and Newton-GMRES on the ID formulation reach the same KKT point; with a disturbance d
+    in both models (u = ID - d), the passive torque S̄ᵀ(ID - d) of the solution vanishes."""
+    robot, problem = _arm4()
     f = InverseDynamicsFormulation(problem)
-    cg = CGMRES(f).solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
+    d = np.array([-1.5, 0.8, -0.6, 0.4]) if disturbed else None
+    cgmres = CGMRES(f)
+    cgmres.set_disturbance(d)
+    cg = cgmres.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
     assert cg.converged, cg.message
     s = NewtonRiccati(problem)
+    s.set_disturbance(d)
     s.X[:] = np.concatenate([Q_FIXED, V_FIXED])
     res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
     assert res.converged, res.message
@@ -264,8 +270,13 @@ def test_agrees_with_cgmres_at_a_fixed_state():
     np.testing.assert_allclose(X[:, :4], tr.q, atol=1e-8)
     np.testing.assert_allclose(X[:, 4:], tr.v, atol=1e-8)
     assert s.cost(1.0, X, A) == pytest.approx(tr.cost, rel=1e-10)
-    d0, d, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
-    assert max(np.abs(d0).max(), np.abs(d).max(), np.abs(c).max()) < 1e-10
+    d0, dd, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
+    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    data = robot.create_data()
+    ID = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
+    np.testing.assert_allclose(ID[:, 3], d[3] if disturbed else 0.0, atol=1e-9)
+    np.testing.assert_allclose(s.stages.control(Q_FIXED, V_FIXED, A[0], None), ID[0] - (d if disturbed else 0.0),
+                               atol=1e-9)  # (33)
 
 
 def test_gauss_newton_converges_linearly_fast():

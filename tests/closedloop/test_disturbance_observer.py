@@ -12,7 +12,12 @@ import pinocchio as pin
 import pytest
 
 from idmpc import planar_arm
-from idmpc.closedloop import DisturbanceCompensation, MomentumObserver, PinocchioPlant, simulate
+from idmpc.closedloop import (
+    DisturbanceCompensation,
+    MomentumObserver,
+    PinocchioPlant,
+    simulate,
+)
 from tests.conftest import floating_arm
 
 DT = 1e-3

@@ -8,7 +8,13 @@ dynamics), while the controller only uses RNEA (inverse dynamics).
 import pytest
 
 from idmpc.closedloop import PinocchioPlant, simulate
-from idmpc.experiments.swingup import SwingupSettings, build, loop_controller, run_swingup, summarize
+from idmpc.experiments.swingup import (
+    SwingupSettings,
+    build,
+    loop_controller,
+    run_swingup,
+    summarize,
+)
 from tests.conftest import scaled_mass_robot
 
 

@@ -208,8 +208,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
             on_step(k, p)
 
     try:
-        run = simulate(plant, loop_controller(controller, robot, settings), q0, v0, settings.duration, settings.sampling_period,
-                       progress=progress, meta=meta, on_step=step_hook)
+        run = simulate(plant, loop_controller(controller, robot, settings), q0, v0, settings.duration,
+                       settings.sampling_period, progress=progress, meta=meta, on_step=step_hook)
     except ClosedLoopError as e:
         failure = str(e)
         run = e.log

@@ -1,0 +1,61 @@
+"""StageModel: the stage torque u = ID - d with a constant generalized disturbance d."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from idmpc import planar_arm
+from idmpc.problem import Cost, Horizon, Problem
+from idmpc.stage import StageModel
+from tests.stage.test_contact_kinematics import contact_problem
+
+
+def _arm_problem(N=4):
+    robot = planar_arm(3, passive=[2])
+    stage = Cost().configuration(1.0, np.zeros(3)).velocity(0.1).acceleration(0.01).torque(1e-3)
+    return robot, Problem(robot, stage, Cost(terminal=True).velocity(0.1), Horizon(N=N, Tf=1.0, alpha=None))
+
+
+def _stages(robot, N, nf, rng):
+    Q = np.array([pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq)) for _ in range(N)])
+    return Q, rng.standard_normal((N, robot.nv)), rng.standard_normal((N, robot.nv)), rng.standard_normal((N, nf))
+
+
+@pytest.mark.parametrize("contacts", [False, True], ids=["no-contacts", "point-contacts"])
+def test_disturbance_offsets_the_stage_torque_only(contacts, rng):
+    """values, linearize and control return ID - d; Psi and the Jacobians are those without d."""
+    robot, problem = contact_problem(False) if contacts else _arm_problem()
+    N = problem.horizon.N
+    sm = StageModel(problem, N)
+    Q, V, A, F = _stages(robot, N, sm.nf, rng)
+    if contacts:
+        sm.targets.fix(Q[0])
+        assert sm.lin is not None  # the compiled contact path is the one exercised
+    u0, psi0 = sm.values(Q, V, A, F)
+    lin0 = sm.linearize(Q, V, A, F)
+    c0 = sm.control(Q[0], V[0], A[0], F[0] if sm.nf else None)
+    if not contacts:  # the torque itself against Pinocchio's rnea
+        data = robot.create_data()
+        np.testing.assert_allclose(u0, [pin.rnea(robot.model, data, *x) for x in zip(Q, V, A)], atol=1e-10)
+    d = rng.standard_normal(robot.nv)
+    sm.set_disturbance(d)
+    u, psi = sm.values(Q, V, A, F)
+    np.testing.assert_allclose(u, u0 - d, atol=1e-12)
+    np.testing.assert_array_equal(psi, psi0)
+    lin = sm.linearize(Q, V, A, F)
+    np.testing.assert_allclose(lin[0], lin0[0] - d, atol=1e-12)
+    for got, ref in zip(lin[1:], lin0[1:]):
+        np.testing.assert_array_equal(got, ref)
+    np.testing.assert_allclose(sm.control(Q[0], V[0], A[0], F[0] if sm.nf else None), c0 - d, atol=1e-12)
+    sm.set_disturbance(None)
+    np.testing.assert_array_equal(sm.values(Q, V, A, F)[0], u0)
+
+
+def test_disturbance_bad_input():
+    robot, problem = _arm_problem()
+    sm = StageModel(problem, 4)
+    for bad, message in ((np.zeros(2), r"disturbance must have shape \(3,\), got \(2,\)"),
+                         (np.array([0.0, np.inf, 0.0]), "disturbance contains NaN or inf")):
+        with pytest.raises(ValueError, match=message):
+            sm.set_disturbance(bad)
+    assert sm.disturbance is None

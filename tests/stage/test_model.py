@@ -7,6 +7,7 @@ import pytest
 from idmpc import planar_arm
 from idmpc.problem import Cost, Horizon, Problem
 from idmpc.stage import StageModel
+from idmpc.utils.numdiff import numdiff
 from tests.stage.test_contact_kinematics import contact_problem
 
 
@@ -49,6 +50,31 @@ def test_disturbance_offsets_the_stage_torque_only(contacts, rng):
     np.testing.assert_allclose(sm.control(Q[0], V[0], A[0], F[0] if sm.nf else None), c0 - d, atol=1e-12)
     sm.set_disturbance(None)
     np.testing.assert_array_equal(sm.values(Q, V, A, F)[0], u0)
+
+
+@pytest.mark.parametrize("contacts", [False, True], ids=["no-contacts", "point-contacts"])
+def test_jacobian_with_disturbance_matches_central_differences(contacts, rng):
+    """d is a constant parameter: Ju of u = ID - d against central differences of the one-stage u in
+    (q on its Lie group, v, a, f)."""
+    robot, problem = contact_problem(False) if contacts else _arm_problem()
+    N = problem.horizon.N
+    sm = StageModel(problem, N)
+    Q, V, A, F = _stages(robot, N, sm.nf, rng)
+    if contacts:
+        sm.targets.fix(Q[0])
+    sm.set_disturbance(rng.standard_normal(robot.nv))
+    _u, _psi, Ju, _Jpsi = sm.linearize(Q, V, A, F)
+    nv = robot.nv
+    for i in range(N):
+        f = F[i] if sm.nf else None
+        fd = [numdiff(lambda x: sm.control(x, V[i], A[i], f), Q[i], model=robot.model),
+              numdiff(lambda x: sm.control(Q[i], x, A[i], f), V[i]),
+              numdiff(lambda x: sm.control(Q[i], V[i], x, f), A[i])]
+        if sm.nf:
+            fd.append(numdiff(lambda x: sm.control(Q[i], V[i], A[i], x), F[i]))
+        fd = np.concatenate(fd, axis=1)
+        assert fd.shape == Ju[i].shape == (nv, 3 * nv + sm.nf)
+        np.testing.assert_allclose(Ju[i], fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
 def test_disturbance_bad_input():

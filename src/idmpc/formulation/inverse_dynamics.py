@@ -51,7 +51,7 @@ from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import VECTOR_SPACE_JOINTS
-from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack
+from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance
 from ..stage.contact_kinematics import cross
 from ._id_kernels import ContactResidualKernels
 from ._stack_id import fused_residual
@@ -137,7 +137,7 @@ class InverseDynamicsFormulation(Formulation):
         else:
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
-        self.disturbance: np.ndarray | None = None  # d of u = ID(q, v, a, f) - d (set_disturbance)
+        self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -233,22 +233,24 @@ class InverseDynamicsFormulation(Formulation):
         return self.targets.error(q)
 
     # ------------------------------------------------------------------ disturbance
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """d of u = ID - d (:class:`idmpc.stage.StageDisturbance`), None when there is none."""
+        return self._disturbance.value
+
     def set_disturbance(self, d: np.ndarray | None) -> None:
         """Model a constant generalized force ``d`` (nv,) acting on the robot besides its motors (None: none).
 
-        The stage torque becomes u_i = ID(q_i, v_i, a_i, f_i) - d: the passive rows (21) are
-        S̄ᵀ(ID - d) = 0, so the horizon predicts the disturbance on the passive joints too, and the
-        actuated torques compensate it. d is constant over the horizon, so no derivative changes; it
-        enters the residual through the torque cost, whose gradient W_u (ID - d) - c_u is the gradient
-        at ID with the offset c_u + W_u d, through the passive rows and the constraints C(q, v, a, u),
-        and the controls (33) and ẋ (:meth:`state_derivative`) see it too.
+        The stage torque becomes u_i = ID(q_i, v_i, a_i, f_i) - d (:class:`idmpc.stage.StageDisturbance`,
+        the Newton solver's too): the passive rows (21) are S̄ᵀ(ID - d) = 0, so the horizon predicts the
+        disturbance on the passive joints too, and the actuated torques compensate it. d is constant over
+        the horizon, so no derivative changes; it enters the residual through the torque cost, whose
+        gradient W_u (ID - d) - c_u is the gradient at ID with the offset c_u + W_u d, through the passive
+        rows and the constraints C(q, v, a, u), and the controls (33) and ẋ (:meth:`state_derivative`)
+        see it too.
         """
-        self.disturbance = None if d is None else self.robot.check_generalized_force(d, "disturbance")
+        self._disturbance.set(d)
         self._ref_cache.clear()  # the torque cost's offsets of time_data
-
-    def _minus_disturbance(self, u: np.ndarray) -> np.ndarray:
-        """u - d (u itself without a disturbance)."""
-        return u if self.disturbance is None else u - self.disturbance
 
     def state_derivative(self, U, q, v, tau):
         """FD(q, v, tau + d, f_0): with contacts, the planned contact forces f_0 act as external forces.
@@ -256,8 +258,7 @@ class InverseDynamicsFormulation(Formulation):
         Without them a standing robot's ẋ would be free fall, and through the
         k_v psi_v rows of (20) the continuation would see |F| ~ k_v g at every update.
         """
-        if self.disturbance is not None:
-            tau = tau + self.disturbance
+        tau = self._disturbance.acting_force(tau)
         if not self.nf:
             return super().state_derivative(U, q, v, tau)
         fext = self._fext(q, U[self.nv:self.nv + self.nf])
@@ -550,7 +551,7 @@ class InverseDynamicsFormulation(Formulation):
             beta[:, self._psel] += Us[:, on:on + npp]
         cons = self.problem.constraints
         if cons:
-            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, self._minus_disturbance(u),
+            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, self._disturbance.torque(u),
                                        Us[:, om:])
             if "u" in Cmu:
                 beta += Cmu["u"]
@@ -728,8 +729,8 @@ class InverseDynamicsFormulation(Formulation):
         a0 = np.ascontiguousarray(U[:self.nv])
         if self.nf:
             fext = self._fext(q, U[self.nv:self.nv + self.nf])
-            return self._minus_disturbance(pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy())
-        return self._minus_disturbance(pin.rnea(self.robot.model, self._data, q, v, a0).copy())
+            return self._disturbance.torque(pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy())
+        return self._disturbance.torque(pin.rnea(self.robot.model, self._data, q, v, a0).copy())
 
     def first_acceleration(self, U, q, v):
         return U[:self.nv].copy()
@@ -745,7 +746,7 @@ class InverseDynamicsFormulation(Formulation):
                           for i in range(N)])
         else:
             u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
-        u = self._minus_disturbance(u)
+        u = self._disturbance.torque(u)
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
         cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)

@@ -5,15 +5,18 @@
   :class:`ContactDynamicsStack` (:mod:`.contact_kinematics`) and :class:`RNEADerivativesStack`
   (:mod:`.dynamics`);
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
+* :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
+  stage torque, u = ID - d;
 * :mod:`.kernels`: the compiled stage functions; :mod:`.buffers`: Pinocchio's storage read in
   place by compiled kernels.
 """
 
 from .buffers import zero_fext
 from .contact_kinematics import ContactDynamicsStack
+from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
 from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]
+           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]

@@ -26,6 +26,7 @@ from .buffers import (
     zero_fext,
 )
 from .contact_kinematics import ContactDynamicsStack
+from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, horizon_model
 from .kernels import (
     contact_jacobians,
@@ -214,10 +215,11 @@ class StageModel:
     (the kinematic identities are in :mod:`.kernels`). The contact targets p_ref of (10) are
     ``targets`` (:class:`.targets.ContactTargets`).
 
-    ``disturbance`` (:meth:`set_disturbance`): a constant generalized force d (nv,) on the robot
-    besides its motors, or None; the stage torque is then u_i = ID(q_i, v_i, a_i, f_i) - d in
-    :meth:`values`, :meth:`linearize` and :meth:`control` (d is constant, so the Jacobians do not
-    change), and every row built from u (the passive rows, the torque cost, the constraints) sees it.
+    ``disturbance`` (:meth:`set_disturbance`, a :class:`.disturbance.StageDisturbance`): a constant
+    generalized force d (nv,) on the robot besides its motors, or None; the stage torque is then
+    u_i = ID(q_i, v_i, a_i, f_i) - d in :meth:`values`, :meth:`linearize` and :meth:`control` (d is
+    constant, so the Jacobians do not change), and every row built from u (the passive rows, the
+    torque cost, the constraints) sees it.
     """
 
     def __init__(self, problem: Problem, N: int):
@@ -246,16 +248,17 @@ class StageModel:
             self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
         self._data = robot.create_data()
         self.targets = ContactTargets(robot, self.contacts)
-        self.disturbance: np.ndarray | None = None
+        self._disturbance = StageDisturbance(robot)
+
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """d of u = ID - d, None when there is none."""
+        return self._disturbance.value
 
     def set_disturbance(self, d) -> None:
         """The constant generalized disturbance d (nv,) of u = ID - d (None: none); raises ``ValueError``
         naming the problem when d is not a finite (nv,) vector."""
-        self.disturbance = None if d is None else self.robot.check_generalized_force(d, "disturbance")
-
-    def _minus_disturbance(self, u: np.ndarray) -> np.ndarray:
-        """u - d (u itself without a disturbance)."""
-        return u if self.disturbance is None else u - self.disturbance
+        self._disturbance.set(d)
 
     @property
     def p_ref(self) -> np.ndarray | None:
@@ -265,16 +268,16 @@ class StageModel:
     def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
         u, psi = self._id_values(Q, V, A, F)
-        return self._minus_disturbance(u), psi
+        return self._disturbance.torque(u), psi
 
     def linearize(self, Q, V, A, F):
         """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
         u, psi, Ju, Jpsi = self._id_linearize(Q, V, A, F)
-        return self._minus_disturbance(u), psi, Ju, Jpsi
+        return self._disturbance.torque(u), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) - d at one state."""
-        return self._minus_disturbance(self._id_control(q, v, a0, f0))
+        return self._disturbance.torque(self._id_control(q, v, a0, f0))
 
     def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(ID (N, nv), Psi (N, nf)) of :meth:`values`."""

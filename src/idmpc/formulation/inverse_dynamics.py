@@ -138,6 +138,7 @@ class InverseDynamicsFormulation(Formulation):
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
         self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
+        self._d_passive = self._Wd = self._static_c_d = None  # set_disturbance's constants
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -251,6 +252,20 @@ class InverseDynamicsFormulation(Formulation):
         """
         self._disturbance.set(d)
         self._ref_cache.clear()  # the torque cost's offsets of time_data
+        # per-update constants of the residual: d on the passive rows, the torque cost's offset W_u d and,
+        # with time-invariant references, the offsets dict itself (one object per d, so the compiled
+        # residual's offset tables are built once per update, not once per call)
+        d = self._disturbance.value
+        self._d_passive = None if d is None or not self.np_ else d[self.passive].copy()
+        self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
+        self._static_c_d = None
+        if self._Wd is not None and not self._time_varying:
+            self._static_c_d = self._offset_torque_cost(self._static_c)
+
+    def _offset_torque_cost(self, c: dict) -> dict:
+        """The fused offsets with the torque cost's c_u + W_u d: W_u (ID - d) - c_u = W_u ID - (c_u + W_u d)."""
+        cu = c.get("u")
+        return {**c, "u": self._Wd if cu is None else cu + self._Wd}
 
     def state_derivative(self, U, q, v, tau):
         """FD(q, v, tau + d, f_0): with contacts, the planned contact forces f_0 act as external forces.
@@ -374,11 +389,8 @@ class InverseDynamicsFormulation(Formulation):
         if self.fast:
             K0, K1, K2, Kc0, Kc1 = self._fast_parts
             fm = (K0 + dtau * K1 + (dtau * dtau) * K2, Kc0 + dtau * Kc1)
-        if self.disturbance is not None and "u" in self._fused:
-            # W_u (ID - d) - c_u = W_u ID - (c_u + W_u d)
-            cu = c.get("u")
-            Wd = self.disturbance @ self._fused["u"].W
-            c = {**c, "u": Wd if cu is None else cu + Wd}
+        if self._Wd is not None:
+            c = self._static_c_d if self._static_c_d is not None else self._offset_torque_cost(c)
         out = (dtau, ti, srefs, trefs, c, cT, fm)
         if len(self._ref_cache) > 8:
             self._ref_cache.clear()
@@ -473,8 +485,8 @@ class InverseDynamicsFormulation(Formulation):
             F = self._residual_compiled(U, t, q0, v0)
         else:
             F = self._residual_numpy(U, t, q0, v0)
-        if self.disturbance is not None and self.np_:
-            F.reshape(self.N, self.nx)[:, self._on:self._om] -= self.disturbance[self.passive]  # (21): S̄ᵀ(ID - d)
+        if self._d_passive is not None:
+            F.reshape(self.N, self.nx)[:, self._on:self._om] -= self._d_passive  # (21): S̄ᵀ(ID - d)
         return F
 
     def _residual_compiled(self, U, t, q0, v0):

@@ -14,8 +14,8 @@ change p_k - p_{k-1} is the integral of the right-hand side, so that
 measures d without differentiating v (the momentum increment is exact, the quadrature
 of w is second order), and the estimate is its first-order filter, d̂_k = d̂_{k-1} +
 γ (e_k - d̂_{k-1}), γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T.
-M, C and g are Pinocchio's (``crba``, ``computeCoriolisMatrix``,
-``computeGeneralizedGravity``).
+p = M v is ``rnea(q, 0, v) - g`` (no M formed), C and g are Pinocchio's
+(``computeCoriolisMatrix``, ``computeGeneralizedGravity``).
 
 :class:`DisturbanceCompensation` wraps a controller that has ``set_disturbance(d)``
 (C/GMRES on the inverse-dynamics formulation, Gauss-Newton/Riccati): before each update
@@ -51,6 +51,7 @@ class MomentumObserver:
         self.gain = 1.0 - math.exp(-self.sampling_period / self.time_constant)
         self._data = robot.create_data()
         self.estimate = np.zeros(robot.nv)
+        self._zero = np.zeros(robot.nv)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (p, w) at the previous measurement
 
     def reset(self, d0=None) -> None:
@@ -61,11 +62,10 @@ class MomentumObserver:
     def _momentum_terms(self, q, v):
         """(p = M v, w = Cᵀ v - g) at (q, v)."""
         m, d = self.robot.model, self._data
-        M = pin.crba(m, d, q)
-        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        g = pin.computeGeneralizedGravity(m, d, q).copy()
+        p = pin.rnea(m, d, q, self._zero, v) - g  # RNEA(q, 0, a) = M a + g: M v without forming M
         C = pin.computeCoriolisMatrix(m, d, q, v)
-        g = pin.computeGeneralizedGravity(m, d, q)
-        return M @ v, C.T @ v - g
+        return p, C.T @ v - g
 
     def update(self, q, v, tau) -> np.ndarray:
         """The estimate after the measurement (q, v), ``tau`` the generalized torque applied since the previous one

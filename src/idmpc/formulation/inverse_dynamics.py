@@ -138,7 +138,7 @@ class InverseDynamicsFormulation(Formulation):
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
         self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
-        self._d_passive = self._Wd = self._static_c_d = None  # set_disturbance's constants
+        self._d_rows = self._Wd = self._static_c_d = None  # set_disturbance's constants
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -256,7 +256,11 @@ class InverseDynamicsFormulation(Formulation):
         # with time-invariant references, the offsets dict itself (one object per d, so the compiled
         # residual's offset tables are built once per update, not once per call)
         d = self._disturbance.value
-        self._d_passive = None if d is None or not self.np_ else d[self.passive].copy()
+        self._d_rows = None  # d on the passive rows (21) of F, zero elsewhere: one vector subtraction per call
+        if d is not None and self.np_:
+            rows = np.zeros((self.N, self.nx))
+            rows[:, self._on:self._om] = d[self.passive]
+            self._d_rows = rows.reshape(-1)
         self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
         self._static_c_d = None
         if self._Wd is not None and not self._time_varying:
@@ -485,8 +489,8 @@ class InverseDynamicsFormulation(Formulation):
             F = self._residual_compiled(U, t, q0, v0)
         else:
             F = self._residual_numpy(U, t, q0, v0)
-        if self._d_passive is not None:
-            F.reshape(self.N, self.nx)[:, self._on:self._om] -= self._d_passive  # (21): S̄ᵀ(ID - d)
+        if self._d_rows is not None:
+            F -= self._d_rows  # (21): S̄ᵀ(ID - d)
         return F
 
     def _residual_compiled(self, U, t, q0, v0):

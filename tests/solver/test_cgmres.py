@@ -238,3 +238,14 @@ def test_nominal_swingup_unchanged_by_the_safeguard():
     assert summarize(run, settings, robot)["success"]
     assert controller.n_reconvergences == 0
     assert run.optimality_error.max() < 0.1
+
+
+def test_disturbance_needs_the_inverse_dynamics_formulation():
+    from idmpc.formulation.forward_dynamics import ForwardDynamicsFormulation
+    robot = planar_arm(2, passive=[1])
+    problem = quadratic_problem(robot, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=3, Tf=0.5))
+    with pytest.raises(TypeError, match="the 'fd' formulation does not take a disturbance"):
+        CGMRES(ForwardDynamicsFormulation(problem)).set_disturbance(np.zeros(2))
+    f = InverseDynamicsFormulation(problem)
+    CGMRES(f).set_disturbance(np.ones(2))
+    np.testing.assert_array_equal(f.disturbance, np.ones(2))

@@ -51,7 +51,7 @@ from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import VECTOR_SPACE_JOINTS
-from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack
+from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance
 from ..stage.contact_kinematics import cross
 from ._id_kernels import ContactResidualKernels
 from ._stack_id import fused_residual
@@ -137,6 +137,8 @@ class InverseDynamicsFormulation(Formulation):
         else:
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
+        self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
+        self._d_rows = self._Wd = self._static_c_d = None  # set_disturbance's constants
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -231,12 +233,51 @@ class InverseDynamicsFormulation(Formulation):
             raise ValueError("the contact targets are not fixed yet")
         return self.targets.error(q)
 
+    # ------------------------------------------------------------------ disturbance
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """d of u = ID - d (:class:`idmpc.stage.StageDisturbance`), None when there is none."""
+        return self._disturbance.value
+
+    def set_disturbance(self, d: np.ndarray | None) -> None:
+        """Model a constant generalized force ``d`` (nv,) acting on the robot besides its motors (None: none).
+
+        The stage torque becomes u_i = ID(q_i, v_i, a_i, f_i) - d (:class:`idmpc.stage.StageDisturbance`,
+        the Newton solver's too): the passive rows (21) are S̄ᵀ(ID - d) = 0, so the horizon predicts the
+        disturbance on the passive joints too, and the actuated torques compensate it. d is constant over
+        the horizon, so no derivative changes; it enters the residual through the torque cost, whose
+        gradient W_u (ID - d) - c_u is the gradient at ID with the offset c_u + W_u d, through the passive
+        rows and the constraints C(q, v, a, u), and the controls (33) and ẋ (:meth:`state_derivative`)
+        see it too.
+        """
+        self._disturbance.set(d)
+        self._ref_cache.clear()  # the torque cost's offsets of time_data
+        # per-update constants of the residual: d on the passive rows, the torque cost's offset W_u d and,
+        # with time-invariant references, the offsets dict itself (one object per d, so the compiled
+        # residual's offset tables are built once per update, not once per call)
+        d = self._disturbance.value
+        self._d_rows = None  # d on the passive rows (21) of F, zero elsewhere: one vector subtraction per call
+        if d is not None and self.np_:
+            rows = np.zeros((self.N, self.nx))
+            rows[:, self._on:self._om] = d[self.passive]
+            self._d_rows = rows.reshape(-1)
+        self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
+        self._static_c_d = None
+        if self._Wd is not None and not self._time_varying:
+            self._static_c_d = self._offset_torque_cost(self._static_c)
+
+    def _offset_torque_cost(self, c: dict) -> dict:
+        """The fused offsets with the torque cost's c_u + W_u d: W_u (ID - d) - c_u = W_u ID - (c_u + W_u d)."""
+        cu = c.get("u")
+        return {**c, "u": self._Wd if cu is None else cu + self._Wd}
+
     def state_derivative(self, U, q, v, tau):
-        """FD(q, v, tau, f_0): with contacts, the planned contact forces f_0 act as external forces.
+        """FD(q, v, tau + d, f_0): with contacts, the planned contact forces f_0 act as external forces.
 
         Without them a standing robot's ẋ would be free fall, and through the
         k_v psi_v rows of (20) the continuation would see |F| ~ k_v g at every update.
         """
+        tau = self._disturbance.acting_force(tau)
         if not self.nf:
             return super().state_derivative(U, q, v, tau)
         fext = self._fext(q, U[self.nv:self.nv + self.nf])
@@ -352,6 +393,8 @@ class InverseDynamicsFormulation(Formulation):
         if self.fast:
             K0, K1, K2, Kc0, Kc1 = self._fast_parts
             fm = (K0 + dtau * K1 + (dtau * dtau) * K2, Kc0 + dtau * Kc1)
+        if self._Wd is not None:
+            c = self._static_c_d if self._static_c_d is not None else self._offset_torque_cost(c)
         out = (dtau, ti, srefs, trefs, c, cT, fm)
         if len(self._ref_cache) > 8:
             self._ref_cache.clear()
@@ -443,8 +486,12 @@ class InverseDynamicsFormulation(Formulation):
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
         if self._kern is not None:
-            return self._residual_compiled(U, t, q0, v0)
-        return self._residual_numpy(U, t, q0, v0)
+            F = self._residual_compiled(U, t, q0, v0)
+        else:
+            F = self._residual_numpy(U, t, q0, v0)
+        if self._d_rows is not None:
+            F -= self._d_rows  # (21): S̄ᵀ(ID - d)
+        return F
 
     def _residual_compiled(self, U, t, q0, v0):
         """The residual by :class:`._id_kernels.ContactResidualKernels` (same maths as :meth:`_residual_numpy`)."""
@@ -520,7 +567,8 @@ class InverseDynamicsFormulation(Formulation):
             beta[:, self._psel] += Us[:, on:on + npp]
         cons = self.problem.constraints
         if cons:
-            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, u, Us[:, om:])
+            C, Cmu = stack_constraints(self.problem.constraints, ti[:N], Qs, Vs, a, self._disturbance.torque(u),
+                                       Us[:, om:])
             if "u" in Cmu:
                 beta += Cmu["u"]
         # H_q,i and H_v,i: the stage terms of (25) and (27) over dtau, i = 1..N-1
@@ -693,12 +741,12 @@ class InverseDynamicsFormulation(Formulation):
 
     # ------------------------------------------------------------------ outputs
     def control(self, U, q, v):
-        """(33): u = ID(q, v, a_0, f_0) at the measured state."""
+        """(33): u = ID(q, v, a_0, f_0) - d at the measured state."""
         a0 = np.ascontiguousarray(U[:self.nv])
         if self.nf:
             fext = self._fext(q, U[self.nv:self.nv + self.nf])
-            return pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy()
-        return pin.rnea(self.robot.model, self._data, q, v, a0).copy()
+            return self._disturbance.torque(pin.rnea(self.robot.model, self._data, q, v, a0, fext).copy())
+        return self._disturbance.torque(pin.rnea(self.robot.model, self._data, q, v, a0).copy())
 
     def first_acceleration(self, U, q, v):
         return U[:self.nv].copy()
@@ -714,6 +762,7 @@ class InverseDynamicsFormulation(Formulation):
                           for i in range(N)])
         else:
             u = np.array([pin.rnea(self.robot.model, self._data, Q[i], V[i], a[i]) for i in range(N)])
+        u = self._disturbance.torque(u)
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
         cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)

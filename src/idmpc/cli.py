@@ -16,6 +16,9 @@ import sys
 from . import __version__
 from .argtypes import HelpFormatter as _Formatter
 from .argtypes import int_list as _int_list
+from .argtypes import nonnegative_float as _nonnegative_float
+from .argtypes import output_dir as _output_dir
+from .argtypes import output_file as _output_file
 from .argtypes import positive_float as _positive_float
 from .argtypes import positive_int as _positive_int
 
@@ -54,13 +57,13 @@ def _add_swingup(sub):
     p.add_argument("--Tf", type=_positive_float, default=d.Tf, help="final horizon length [s]")
     p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
     p.add_argument("--sampling-period", type=_positive_float, default=d.sampling_period, help="[s]")
-    p.add_argument("--Qa", type=float, default=d.Qa, help="acceleration weight")
+    p.add_argument("--Qa", type=_nonnegative_float, default=d.Qa, help="acceleration weight")
     p.add_argument("--delay-compensation", action="store_true", help="predict the state by (34) before (33)")
-    p.add_argument("--video", default=None, metavar="PATH",
+    p.add_argument("--video", type=_output_file, default=None, metavar="PATH",
                    help="also write an MP4 of the run (GIF where no encoder is available), rendered offscreen by "
                         "MuJoCo from the log")
-    p.add_argument("--out", default="out/swingup", help="output directory")
-    p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
+    p.add_argument("--out", type=_output_dir, default="out/swingup", help="output directory")
+    p.add_argument("--json", type=_output_file, default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_swingup)
 

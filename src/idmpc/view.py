@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from .argtypes import output_file as _output_file
 from .closedloop.log import robot_from_log
 
 logger = logging.getLogger(__name__)
@@ -379,7 +380,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "showing the robot of LOG moving as logged. Open it in any browser with WebGL.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("log", help="log file (.npz) written by a closed-loop run")
-    p.add_argument("--html", default=None, help="output HTML path (default: LOG with the suffix .html)")
+    p.add_argument("--html", type=_output_file, default=None, help="output HTML path (default: LOG with the suffix .html)")
     p.add_argument("--fps", type=float, default=30.0, help="animation frame rate")
     p.add_argument("--title", default=None, help="page title")
     p.set_defaults(func=run)
@@ -396,6 +397,11 @@ def run(args) -> int:
         logger.error("view: --fps must be positive, got %s", args.fps)
         return 2
     out = Path(args.html) if args.html else src.with_suffix(".html")
+    try:
+        _output_file(str(out))
+    except argparse.ArgumentTypeError as e:
+        logger.error("view: --html: %s", e)
+        return 2
     try:
         path = log_to_html(src, out, fps=args.fps, title=getattr(args, "title", None))
     except (ValueError, OSError, KeyError) as e:

@@ -5,12 +5,17 @@ from __future__ import annotations
 import json
 import os
 import re
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..utils.jsonio import json_default
+
+#: the arrays every log has, one row per update
+_ARRAYS = ("t", "q", "v", "u", "u_applied", "optimality_error", "update_time")
 
 
 @dataclass
@@ -41,7 +46,7 @@ class Log:
         """Write the log to ``path`` (.npz) atomically: a reader never sees half a file."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {k: getattr(self, k) for k in ("t", "q", "v", "u", "u_applied", "optimality_error", "update_time")}
+        arrays = {k: getattr(self, k) for k in _ARRAYS}
         arrays.update({f"extra__{k}": np.asarray(v) for k, v in self.extra.items()})
         arrays["meta_json"] = np.array(json.dumps(self.meta, default=json_default))
         tmp = path.with_name(path.name + ".tmp.npz")
@@ -51,12 +56,52 @@ class Log:
 
     @classmethod
     def load(cls, path: str | Path) -> Log:
-        with np.load(path, allow_pickle=False) as z:
-            extra = {k[len("extra__"):]: z[k] for k in z.files if k.startswith("extra__")}
-            meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
-            return cls(t=z["t"], q=z["q"], v=z["v"], u=z["u"], u_applied=z["u_applied"],
-                       optimality_error=z["optimality_error"], update_time=z["update_time"],
-                       extra=extra, meta=meta)
+        """Read a log written by :meth:`save`.
+
+        Never unpickles. A file that is not such a log (truncated, another format,
+        arrays missing, of the wrong shape or holding Python objects) raises
+        ``ValueError`` naming the file and what is wrong; a missing or unreadable
+        file raises ``OSError``.
+        """
+        path = Path(path)
+
+        def bad(why: str) -> ValueError:
+            return ValueError(f"{path} is not a log written by idmpc: {why}")
+
+        if not zipfile.is_zipfile(path):  # OSError here if it cannot be opened
+            raise bad("not an .npz (zip) archive; truncated, or another kind of file")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in _ARRAYS if k not in z.files]
+                if missing:
+                    raise bad(f"no {', '.join(repr(k) for k in missing)} array (it has {', '.join(z.files) or 'none'})")
+                arrays = {}
+                for k in z.files:
+                    try:
+                        arrays[k] = z[k]
+                    except ValueError as e:  # numpy refuses object arrays without allow_pickle
+                        why = ("holds Python objects (not loaded: that would unpickle it)" if "allow_pickle" in str(e)
+                               else f"cannot be read ({e})")
+                        raise bad(f"array {k!r} {why}") from None
+        except (zipfile.BadZipFile, zlib.error, EOFError) as e:
+            raise bad(f"the archive is damaged ({e})") from None
+        n = len(arrays["t"]) if arrays["t"].ndim == 1 else None  # the rows
+        for k in _ARRAYS:
+            a = arrays[k]
+            if not np.issubdtype(a.dtype, np.number):
+                raise bad(f"array {k!r} has dtype {a.dtype}, not numbers")
+            ndim = 2 if k in ("q", "v", "u", "u_applied") else 1
+            if a.ndim != ndim or len(a) != n:
+                raise bad(f"array {k!r} has shape {a.shape}, expected "
+                          + ("(n,)" if ndim == 1 else "(n, dimension)") + f" with n = {n} the length of 't'")
+        meta = {}
+        if "meta_json" in arrays:
+            try:
+                meta = json.loads(str(arrays["meta_json"]))
+            except json.JSONDecodeError as e:
+                raise bad(f"its metadata is not JSON ({e})") from None
+        extra = {k[len("extra__"):]: a for k, a in arrays.items() if k.startswith("extra__")}
+        return cls(**{k: arrays[k] for k in _ARRAYS}, extra=extra, meta=meta)
 
 
 class LogRecorder:

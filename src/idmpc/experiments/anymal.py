@@ -46,6 +46,8 @@ import numpy as np
 import pinocchio as pin
 
 from ..argtypes import HelpFormatter as _Formatter
+from ..argtypes import output_dir as _output_dir
+from ..argtypes import output_file as _output_file
 from ..argtypes import positive_float as _positive_float
 from ..argtypes import positive_int as _positive_int
 from ..closedloop import ClosedLoopError, simulate
@@ -583,8 +585,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
     p.add_argument("--kv", type=float, default=d.k_v, help="Baumgarte velocity gain k_v")
     p.add_argument("--kq", type=float, default=d.k_q, help="Baumgarte position gain k_q")
-    p.add_argument("--out", default="out/anymal", help="output directory")
-    p.add_argument("--json", default=None, help="JSON summary path (default: in --out)")
+    p.add_argument("--out", type=_output_dir, default="out/anymal", help="output directory")
+    p.add_argument("--json", type=_output_file, default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -41,6 +41,9 @@ import numpy as np
 import pinocchio as pin
 
 from ..argtypes import int_list as _int_list
+from ..argtypes import output_dir as _output_dir
+from ..argtypes import output_file as _output_file
+from ..argtypes import positive_int as _positive_int
 from ..closedloop import ClosedLoopError, PinocchioPlant
 from ..formulation import InverseDynamicsFormulation
 from ..formulation.forward_dynamics import ForwardDynamicsFormulation
@@ -491,10 +494,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="numbers of joints n_J, comma-separated")
     p.add_argument("--passive", type=_int_list, default=",".join(map(str, DEFAULT_PASSIVE)),
                    help="numbers of passive (tip-side) joints n_P, comma-separated; cells with n_P >= n_J are skipped")
-    p.add_argument("--updates", type=int, default=DEFAULT_UPDATES,
+    p.add_argument("--updates", type=_positive_int, default=DEFAULT_UPDATES,
                    help="timed closed-loop updates per formulation and cell")
-    p.add_argument("--out", default=DEFAULT_OUT, help="output directory (bench.md, bench.png, bench.json)")
-    p.add_argument("--json", default=None, help="JSON output path (default: OUT/bench.json)")
+    p.add_argument("--out", type=_output_dir, default=DEFAULT_OUT, help="output directory (bench.md, bench.png, bench.json)")
+    p.add_argument("--json", type=_output_file, default=None, help="JSON output path (default: OUT/bench.json)")
     p.add_argument("--controller", choices=("cgmres", "newton"), default="cgmres",
                    help="newton: add the Gauss-Newton/Riccati real-time iteration (1 iteration per update) "
                         "beside C/GMRES (ID) and C/GMRES (FD)")

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..argtypes import output_dir as _output_dir
 from .bench import PAPER_FD, PAPER_ID, PAPER_NP  # the paper's Tables 1 and 2, kept once
 
 log = logging.getLogger(__name__)
@@ -735,7 +736,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "and experiment 4.3 (ANYmal), and write one page with every figure and table of the paper "
                     "beside ours, videos included. --quick: short runs, a few minutes.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="out/report", help="output directory (created; entries replaced whole)")
+    p.add_argument("--out", type=_output_dir, default="out/report", help="output directory (created; entries replaced whole)")
     p.add_argument("--quick", action="store_true", help="short runs and few updates, marked on the page")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)

@@ -132,6 +132,9 @@ class CGMRES:
         self.t = float(t0)
         self.n_updates = 0
         self.u = self.formulation.control(self.U, q0, v0)
+        # GMRES of the updates' size on the identity: its kernels compiled (or loaded from numba's
+        # on-disk cache) and its workspace allocated here, not in the first update
+        gmres(lambda w: w, np.ones_like(self.U), np.zeros_like(self.U), self.settings.kmax)
         return res
 
     def solve(self, t: float, q, v, U0: np.ndarray | None = None, tol: float = 1e-8,

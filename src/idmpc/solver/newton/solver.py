@@ -790,8 +790,20 @@ class NewtonRiccati:
         self.n_updates = 0
         self.info = NewtonUpdateInfo(residual_norm=res.residual_norm, iterations=res.iterations,
                                      components=dict(self._last_components))
+        self._warm_up(t0, q0, v0)
         self.u = self.control(q0, v0)
         return res
+
+    def _warm_up(self, t0: float, q0, v0) -> None:
+        """Run once what :meth:`update` runs, so that its compiled kernels are compiled (or loaded from
+        numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
+        line search from there. The solution that :meth:`init` found is kept."""
+        X, A, F, t = self.X, self.A, self.F, self.t
+        self.shift(t0 + self.settings.sampling_period)
+        b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)
+        self._iterate(b, st, comps["total"], self.X, self.A, self.F, q0, v0, None)
+        self.X, self.A, self.F, self.t = X, A, F, t
+        self._trial_values = None
 
     def shift(self, t: float) -> None:
         """Warm start for time t: the previous solution at the fractional index j + (t - t_prev)/dtau."""

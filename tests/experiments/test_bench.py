@@ -51,7 +51,7 @@ def _parse(argv):
     return p.parse_args(argv)
 
 
-def test_cli_glue(tmp_path):
+def test_cli_glue(tmp_path, capsys, caplog):
     args = _parse(["bench", "--joints", "4", "--passive", "2", "--updates", "2", "--out", str(tmp_path),
                    "--no-progress"])
     assert args.joints == [4] and args.passive == [2] and args.func is bench.run
@@ -62,9 +62,13 @@ def test_cli_glue(tmp_path):
     assert defaults.out == "out/bench" and defaults.json is None
     # bad usage: no cell with n_P < n_J, or a bad update count
     assert bench.run(_parse(["bench", "--joints", "2", "--passive", "4", "--out", str(tmp_path), "--no-progress"])) == 2
-    assert bench.run(_parse(["bench", "--updates", "0", "--out", str(tmp_path), "--no-progress"])) == 2
-    with pytest.raises(SystemExit):
+    assert "bench: no cell with n_P < n_J in the grid" in caplog.text
+    with pytest.raises(SystemExit, match="2"):
+        _parse(["bench", "--updates", "0", "--out", str(tmp_path), "--no-progress"])
+    assert "argument --updates: must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="2"):
         _parse(["bench", "--joints", "a,b"])
+    assert "argument --joints: expected comma-separated integers, got 'a,b'" in capsys.readouterr().err
 
 
 def test_call_sampler_interleaves_and_counts():

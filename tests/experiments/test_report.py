@@ -132,13 +132,15 @@ def test_missing_pieces(tmp_path, monkeypatch):
     assert any("Table 1" in t and "31.8" in t for t in _tables(text))  # paper's values even without ours
 
 
-def test_cli(tmp_path, fakes):
+def test_cli(tmp_path, fakes, capsys):
     parser = argparse.ArgumentParser()
     report.add_parser(parser.add_subparsers())
     args = parser.parse_args(["report", "--out", str(tmp_path / "r"), "--quick", "--no-progress"])
     assert report.run(args) == 0 and (tmp_path / "r" / "index.html").is_file()
     (tmp_path / "f").write_text("x")
-    assert report.run(parser.parse_args(["report", "--out", str(tmp_path / "f")])) == 2
+    with pytest.raises(SystemExit, match="2"):
+        parser.parse_args(["report", "--out", str(tmp_path / "f")])
+    assert f"argument --out: '{tmp_path / 'f'}' exists and is not a directory" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------- the real thing

@@ -68,7 +68,9 @@ class Log:
         def bad(why: str) -> ValueError:
             return ValueError(f"{path} is not a log written by idmpc: {why}")
 
-        if not zipfile.is_zipfile(path):  # OSError here if it cannot be opened
+        with open(path, "rb") as fh:  # a missing or unreadable file: OSError naming it
+            is_zip = zipfile.is_zipfile(fh)
+        if not is_zip:
             raise bad("not an .npz (zip) archive; truncated, or another kind of file")
         try:
             with np.load(path, allow_pickle=False) as z:

@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -19,11 +20,65 @@ def test_help_lists_defaults(capsys):
     assert "(default: 30)" in out and "(default: mujoco)" in out
 
 
-@pytest.mark.parametrize("argv", [["swingup", "--N", "0"], ["swingup", "--kmax", "0"], ["swingup", "--Tf", "0"],
-                                  ["swingup", "--Tf", "-1"], ["swingup", "--simulator", "raisim"],
-                                  ["swingup", "--passive", "7"], ["swingup", "--passive", "1,2,3,4"], ["nope"], []])
-def test_bad_usage_exits_2(argv, tmp_path, capsys):
+def _errors(capsys, caplog) -> str:
+    """What a command told the user: argparse writes to stderr, the subcommands log (captured by pytest)."""
+    return capsys.readouterr().err + caplog.text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["swingup", "--N", "0"], "argument --N: must be >= 1, got 0"),
+    (["swingup", "--kmax", "0"], "argument --kmax: must be >= 1, got 0"),
+    (["swingup", "--Tf", "0"], "argument --Tf: must be a positive number, got 0"),
+    (["swingup", "--Tf", "-1"], "argument --Tf: must be a positive number, got -1"),
+    (["swingup", "--Qa", "-1"], "argument --Qa: must be a number >= 0, got -1"),
+    (["swingup", "--Qa", "nan"], "argument --Qa: must be a number >= 0, got nan"),
+    (["swingup", "--simulator", "raisim"], "argument --simulator: invalid choice: 'raisim'"),
+    (["swingup", "--passive", "7"], "passive joint 7 out of range 1..4"),
+    (["swingup", "--passive", "1,2,3,4"], "at least one joint must be actuated"),
+    (["nope"], "invalid choice: 'nope'"),
+    ([], "usage: idmpc"),
+])
+def test_bad_usage_exits_2_and_names_the_problem(argv, message, tmp_path, capsys, caplog):
     assert main(argv + (["--out", str(tmp_path)] if argv and argv[0] == "swingup" else [])) == 2
+    assert message in _errors(capsys, caplog)
+
+
+def _under_a_file(tmp_path):
+    """A path whose parent is a regular file: no one can create it, root included."""
+    (tmp_path / "plain").write_text("x")
+    return tmp_path / "plain" / "sub"
+
+
+@pytest.mark.parametrize("command", ["swingup", "report", "anymal", "bench"])
+def test_unwritable_out_exits_2_and_names_it(command, tmp_path, capsys, caplog):
+    out = _under_a_file(tmp_path)
+    assert main([command, "--out", str(out)]) == 2
+    err = _errors(capsys, caplog)
+    assert f"argument --out: cannot create the directory '{out}'" in err
+    assert f"'{tmp_path / 'plain'}' is a file, not a directory" in err
+    assert "Traceback" not in err
+    assert main([command, "--out", str(tmp_path / "plain")]) == 2
+    assert "exists and is not a directory" in _errors(capsys, caplog)
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root can write in a read-only directory")
+def test_read_only_out_exits_2_and_names_it(tmp_path, capsys, caplog):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        assert main(["swingup", "--out", str(ro / "run")]) == 2
+        assert f"'{ro}' is not writable" in _errors(capsys, caplog)
+    finally:
+        ro.chmod(0o700)
+
+
+def test_unwritable_json_exits_2_and_names_it(tmp_path, capsys, caplog):
+    js = _under_a_file(tmp_path) / "s.json"
+    assert main(["swingup", "--out", str(tmp_path), "--json", str(js)]) == 2
+    assert f"argument --json: cannot create the file '{js}'" in _errors(capsys, caplog)
+    assert main(["swingup", "--out", str(tmp_path), "--json", str(tmp_path)]) == 2
+    assert "is a directory, expected a file path" in _errors(capsys, caplog)
 
 
 def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys):

@@ -73,6 +73,28 @@ def test_cli_view(tmp_path):
     assert run(parser.parse_args(["view", str(bad_path), "--html", str(tmp_path / "b.html")])) == 2
 
 
+def test_cli_view_of_files_that_are_not_logs(tmp_path, capsys, caplog):
+    from idmpc.cli import main
+
+    truncated = _arm_log(0.2).save(tmp_path / "arm.npz")
+    truncated.write_bytes(truncated.read_bytes()[:1000])
+    assert main(["view", str(truncated)]) == 2
+    err = capsys.readouterr().err + caplog.text
+    assert f"{truncated} is not a log written by idmpc: not an .npz (zip) archive; truncated" in err
+    assert "Traceback" not in err and "BadZipFile" not in err
+    caplog.clear()
+    pickled = tmp_path / "objects.npz"
+    np.savez(pickled, a=np.array([{"a": 1}], dtype=object))
+    assert main(["view", str(pickled)]) == 2
+    err = capsys.readouterr().err + caplog.text
+    assert f"{pickled} is not a log written by idmpc: no 't'" in err
+    assert "allow_pickle" not in err and "unsafe" not in err
+    caplog.clear()
+    assert main(["view", str(tmp_path / "missing.npz")]) == 2
+    assert f"no such log file: {tmp_path / 'missing.npz'}" in capsys.readouterr().err + caplog.text
+    assert not list(tmp_path.glob("*.html"))
+
+
 def _count(image: np.ndarray, box) -> int:
     mask = np.ones(image.shape[:2], bool)
     for c, (lo, hi) in enumerate(box):

@@ -45,7 +45,7 @@ def test_references_and_yaw():
     assert Qq.shape == (19,) and Qu.shape == (18,) and Qf.shape == (12,)
 
 
-def test_cli_parser_and_bad_usage(tmp_path, capsys):
+def test_cli_parser_and_bad_usage(tmp_path, capsys, caplog):
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
     exp.add_parser(sub)
@@ -54,8 +54,10 @@ def test_cli_parser_and_bad_usage(tmp_path, capsys):
     assert not args.snapshots and not args.no_progress and args.json is None
     with pytest.raises(SystemExit):
         parser.parse_args(["anymal", "--weights", "other"])
+    assert "argument --weights: invalid choice: 'other'" in capsys.readouterr().err
     bad = parser.parse_args(["anymal", "--duration", "0.001", "--out", str(tmp_path)])
     assert exp.run(bad) == 2
+    assert "bad settings: duration 0.001 is not a multiple of the sampling period" in caplog.text
     with pytest.raises(ValueError, match="weights"):
         exp.AnymalSettings(weights="nope")
 

@@ -69,3 +69,16 @@ def test_check_state_errors():
 def test_from_model_rejects_other_types():
     with pytest.raises(TypeError, match="pinocchio.Model"):
         Robot("not a model")
+
+
+def test_from_urdf_names_a_missing_or_malformed_file(tmp_path):
+    missing = tmp_path / "nope.urdf"
+    with pytest.raises(FileNotFoundError, match=f"URDF not found: {missing}"):
+        Robot.from_urdf(missing)
+    with pytest.raises(FileNotFoundError, match=r"a directory"):
+        Robot.from_urdf(tmp_path)
+    for text in ('<robot name="x"><link name="a"></robot', "not xml at all", "<html></html>"):
+        bad = tmp_path / "bad.urdf"
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=f"cannot load the URDF {bad}"):
+            Robot.from_urdf(bad)

@@ -75,14 +75,20 @@ class Robot:
     @classmethod
     def from_urdf(cls, path: str | Path, passive: Iterable[int | str] = (), floating_base: bool = False,
                   name: str | None = None) -> Robot:
-        """Load a URDF; ``floating_base=True`` adds a free-flyer root joint (passive)."""
+        """Load a URDF; ``floating_base=True`` adds a free-flyer root joint (passive).
+
+        A missing file raises ``FileNotFoundError``, a file Pinocchio cannot read as a URDF
+        ``ValueError``; both name the file."""
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"URDF not found: {path}")
-        if floating_base:
-            model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
-        else:
-            model = pin.buildModelFromUrdf(str(path))
+            raise FileNotFoundError(f"URDF not found: {path}" + (" (a directory)" if path.is_dir() else ""))
+        try:
+            if floating_base:
+                model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer())
+            else:
+                model = pin.buildModelFromUrdf(str(path))
+        except (ValueError, RuntimeError) as e:  # Pinocchio's parser: malformed XML, not a URDF, unreadable
+            raise ValueError(f"cannot load the URDF {path}: {e}") from None
         return cls(model, passive=passive, name=name or path.stem)
 
     @classmethod

@@ -87,7 +87,7 @@ def test_cli_view_of_files_that_are_not_logs(tmp_path, capsys, caplog):
     np.savez(pickled, a=np.array([{"a": 1}], dtype=object))
     assert main(["view", str(pickled)]) == 2
     err = capsys.readouterr().err + caplog.text
-    assert f"{pickled} is not a log written by idmpc: no 't'" in err
+    assert f"{pickled} is not a log written by idmpc: it lacks the arrays 't', 'q'" in err
     assert "allow_pickle" not in err and "unsafe" not in err
     caplog.clear()
     assert main(["view", str(tmp_path / "missing.npz")]) == 2

@@ -56,8 +56,8 @@ def test_pickled_data_is_never_unpickled(tmp_path):
     # not a log at all: other arrays, one of Python objects
     other = tmp_path / "other.npz"
     np.savez(other, a=np.array([_TouchOnUnpickle(witness)], dtype=object))
-    with pytest.raises(ValueError, match=f"{other} is not a log written by idmpc: no 't', 'q'.* array "
-                                         r"\(it has a\)") as e:
+    with pytest.raises(ValueError, match=f"{other} is not a log written by idmpc: it lacks the arrays 't', 'q'.* "
+                                         r"\(it has 'a'\)") as e:
         Log.load(other)
     assert "allow_pickle" not in str(e.value) and "unsafe" not in str(e.value)
     # a log's arrays with Python objects in one of them

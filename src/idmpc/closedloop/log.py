@@ -76,7 +76,8 @@ class Log:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in _ARRAYS if k not in z.files]
                 if missing:
-                    raise bad(f"no {', '.join(repr(k) for k in missing)} array (it has {', '.join(z.files) or 'none'})")
+                    raise bad(f"it lacks the array{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))} "
+                              f"(it has {', '.join(map(repr, z.files)) or 'no arrays'})")
                 arrays = {}
                 for k in z.files:
                     try:

@@ -10,6 +10,7 @@ from idmpc.closedloop.log import Log
 from idmpc.experiments import anymal as exp
 
 
+@pytest.mark.slow
 def test_anymal_stands_half_a_second(tmp_path):
     """0.5 s of standing (the twist starts at t1 = 2 s), kmax = 10 for speed."""
     settings = exp.AnymalSettings(duration=0.5, kmax=10)
@@ -62,6 +63,7 @@ def test_cli_parser_and_bad_usage(tmp_path, capsys, caplog):
         exp.AnymalSettings(weights="nope")
 
 
+@pytest.mark.slow
 def test_anymal_stands_and_twists_under_newton(tmp_path):
     """Gauss-Newton/Riccati (one iteration per update) on the same problem: 0.5 s standing, then through
     the start of the twist to t = 2.6 s; the KKT error after each update is recorded outside the timing."""

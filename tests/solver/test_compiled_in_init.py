@@ -1,0 +1,78 @@
+"""The controllers' ``init`` compiles (or loads from numba's disk cache) every kernel their updates call:
+the first update of a closed loop pays no compilation. Checked in a fresh interpreter, where nothing was
+compiled before, by counting the compiled signatures of every numba function of idmpc."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = r'''
+import json, sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+
+
+def compiled():
+    return {f"{name}.{attr}": len(obj.signatures) for name, mod in list(sys.modules.items())
+            if name.startswith("idmpc") for attr, obj in list(vars(mod).items()) if isinstance(obj, CPUDispatcher)}
+
+
+def check(controller, q, v, dt, updates=5):
+    controller.init(0.0, q, v)
+    before = compiled()
+    for k in range(updates):
+        controller.update(k * dt, q, v)
+    after = compiled()
+    return {"new": sorted(k for k in after if after[k] > before.get(k, 0)),
+            "kernels": sum(1 for n in before.values() if n)}
+
+
+def case(which, name):
+    if which == "anymal":
+        from idmpc.experiments import anymal as exp
+        from idmpc.robot import anymal
+        robot = anymal()
+        q0 = exp.standing_configuration(robot=robot)
+        settings = exp.AnymalSettings(N=5, kmax=3, controller=name)
+        robot, _problem, _formulation, controller, _refs = exp.build(settings, q0, robot)
+        return check(controller, q0, np.zeros(robot.nv), settings.sampling_period)
+    from idmpc.experiments.swingup import SwingupSettings, build
+    settings = SwingupSettings(controller=name, N=10)
+    robot, _problem, controller = build(settings)
+    q0, v0 = settings.initial_state()
+    return check(controller, q0 + 0.1, v0, settings.sampling_period)
+
+
+print(json.dumps({name: case(sys.argv[1], name) for name in sys.argv[2:]}))
+'''
+
+
+def _run(*argv) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parents[2] / "src"),
+                                                      os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, *argv], capture_output=True, text=True, env=env,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _check(experiment: str) -> None:
+    """In one fresh interpreter (the imports paid once), C/GMRES then Newton."""
+    for controller, out in _run(experiment, "cgmres", "newton").items():
+        assert out["kernels"] > 0  # the check sees the compiled kernels
+        assert out["new"] == [], f"{experiment} {controller}: compiled in the updates, not in init: {out['new']}"
+
+
+def test_swingup_updates_compile_nothing():
+    _check("swingup")
+
+
+@pytest.mark.slow
+def test_anymal_updates_compile_nothing():
+    _check("anymal")

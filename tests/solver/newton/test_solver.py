@@ -506,3 +506,20 @@ def test_time_varying_references_cost_and_gradient(rng):
             dz = rng.standard_normal(grad.size)
             fd = numdiff(lambda e: np.array([s.cost(t, *_retract(s, X, A, F, e[0] * dz))]), np.zeros(1))[0, 0]
             assert grad @ dz == pytest.approx(fd, rel=1e-6, abs=1e-8)
+
+
+def test_warm_up_in_init_changes_nothing(monkeypatch):
+    """init's warm-up (one shift and line search, to compile the update's kernels there) leaves the
+    solution and every later update as they would be without it."""
+    def run():
+        _robot, problem = _arm4(N=10, alpha=1.0, Tf=1.5)
+        s = NewtonRiccati(problem)
+        s.init(0.0, Q_FIXED, V_FIXED)
+        start = (s.X.copy(), s.A.copy(), s.F.copy(), s.u.copy())
+        return start, np.array([s.update(k * 1e-3, Q_FIXED + 1e-3 * k, V_FIXED) for k in range(1, 20)])
+
+    (X, A, F, u0), us = run()
+    monkeypatch.setattr(NewtonRiccati, "_warm_up", lambda self, t0, q0, v0: None)
+    (X1, A1, F1, u01), us1 = run()
+    assert np.array_equal(X, X1) and np.array_equal(A, A1) and np.array_equal(F, F1) and np.array_equal(u0, u01)
+    assert np.array_equal(us, us1)

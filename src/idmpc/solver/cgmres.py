@@ -121,7 +121,10 @@ class CGMRES:
 
     # ------------------------------------------------------------------ API
     def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
-        """Initial solution at (t0, x0) by Newton-GMRES, to ``settings.init_tol``."""
+        """Initial solution at (t0, x0) by Newton-GMRES, to ``settings.init_tol``.
+
+        Also compiles (or loads from numba's on-disk cache) every kernel :meth:`update` calls,
+        so that the first update of a closed loop pays no compilation."""
         q0, v0 = self._check_state(q0, v0)
         res = self.solve(t0, q0, v0, U0=U0, tol=self.settings.init_tol, max_iter=self.settings.init_max_iter)
         if not res.converged:

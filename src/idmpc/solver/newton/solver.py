@@ -778,6 +778,7 @@ class NewtonRiccati:
 
         With contacts, the contact targets (when the contacts have none) are the
         contact points at q0, as the ID formulation fixes them.
+
         Ends with a warm-up (:meth:`_warm_up`) that compiles (or loads from numba's on-disk
         cache) the kernels :meth:`update` calls, so that the first update pays no compilation.
         """

@@ -10,6 +10,7 @@ from idmpc.closedloop.log import Log
 from idmpc.experiments import anymal as exp
 
 
+@pytest.mark.slow
 def test_anymal_stands_half_a_second(tmp_path):
     """0.5 s of standing (the twist starts at t1 = 2 s), kmax = 10 for speed."""
     settings = exp.AnymalSettings(duration=0.5, kmax=10)
@@ -45,7 +46,7 @@ def test_references_and_yaw():
     assert Qq.shape == (19,) and Qu.shape == (18,) and Qf.shape == (12,)
 
 
-def test_cli_parser_and_bad_usage(tmp_path, capsys):
+def test_cli_parser_and_bad_usage(tmp_path, capsys, caplog):
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")
     exp.add_parser(sub)
@@ -54,12 +55,15 @@ def test_cli_parser_and_bad_usage(tmp_path, capsys):
     assert not args.snapshots and not args.no_progress and args.json is None
     with pytest.raises(SystemExit):
         parser.parse_args(["anymal", "--weights", "other"])
+    assert "argument --weights: invalid choice: 'other'" in capsys.readouterr().err
     bad = parser.parse_args(["anymal", "--duration", "0.001", "--out", str(tmp_path)])
     assert exp.run(bad) == 2
+    assert "bad settings: duration 0.001 is not a multiple of the sampling period" in caplog.text
     with pytest.raises(ValueError, match="weights"):
         exp.AnymalSettings(weights="nope")
 
 
+@pytest.mark.slow
 def test_anymal_stands_and_twists_under_newton(tmp_path):
     """Gauss-Newton/Riccati (one iteration per update) on the same problem: 0.5 s standing, then through
     the start of the twist to t = 2.6 s; the KKT error after each update is recorded outside the timing."""

@@ -100,3 +100,16 @@ def test_floating_base_has_no_limits():
     r = floating_arm()
     assert np.isposinf(r.effort_limit[:6]).all()
     assert np.isneginf(r.position_limits[0][:7]).all()
+
+
+def test_from_urdf_names_a_missing_or_malformed_file(tmp_path):
+    missing = tmp_path / "nope.urdf"
+    with pytest.raises(FileNotFoundError, match=f"URDF not found: {missing}"):
+        Robot.from_urdf(missing)
+    with pytest.raises(FileNotFoundError, match=r"a directory"):
+        Robot.from_urdf(tmp_path)
+    for text in ('<robot name="x"><link name="a"></robot', "not xml at all", "<html></html>"):
+        bad = tmp_path / "bad.urdf"
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=f"cannot load the URDF {bad}"):
+            Robot.from_urdf(bad)

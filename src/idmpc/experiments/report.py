@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..argtypes import output_dir as _output_dir
 from ..argtypes import positive_int
 from .bench import PAPER_FD, PAPER_ID, PAPER_NP  # the paper's Tables 1 and 2, kept once
 
@@ -842,7 +843,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "and experiment 4.3 (ANYmal), and write one page with every figure and table of the paper "
                     "beside ours, videos included. --quick: short runs, a few minutes.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="out/report", help="output directory (created; entries replaced whole)")
+    p.add_argument("--out", type=_output_dir, default="out/report", help="output directory (created; entries replaced whole)")
     p.add_argument("--quick", action="store_true", help="short runs and few updates, marked on the page")
     p.add_argument("--workers", type=positive_int, default=1,
                    help="worker processes for the runs that are independent (Fig. 1, the three swing-ups, ANYmal); "

@@ -171,7 +171,10 @@ class CGMRES:
 
     # ------------------------------------------------------------------ API
     def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
-        """Initial solution at (t0, x0) by Newton-GMRES, to ``settings.init_tol``."""
+        """Initial solution at (t0, x0) by Newton-GMRES, to ``settings.init_tol``.
+
+        Also compiles (or loads from numba's on-disk cache) every kernel :meth:`update` calls,
+        so that the first update of a closed loop pays no compilation."""
         q0, v0 = self._check_state(q0, v0)
         res = self.solve(t0, q0, v0, U0=U0, tol=self.settings.init_tol, max_iter=self.settings.init_max_iter)
         if not res.converged:
@@ -182,6 +185,9 @@ class CGMRES:
         self.t = float(t0)
         self.n_updates = 0
         self.u = self.formulation.control(self.U, q0, v0)
+        # GMRES of the updates' size on the identity: its kernels compiled (or loaded from numba's
+        # on-disk cache) and its workspace allocated here, not in the first update
+        gmres(lambda w: w, np.ones_like(self.U), np.zeros_like(self.U), self.settings.kmax)
         return res
 
     def solve(self, t: float, q, v, U0: np.ndarray | None = None, tol: float = 1e-8,

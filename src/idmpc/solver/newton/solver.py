@@ -778,6 +778,9 @@ class NewtonRiccati:
 
         With contacts, the contact targets (when the contacts have none) are the
         contact points at q0, as the ID formulation fixes them.
+
+        Ends with a warm-up (:meth:`_warm_up`) that compiles (or loads from numba's on-disk
+        cache) the kernels :meth:`update` calls, so that the first update pays no compilation.
         """
         q0, v0 = self.robot.check_state(q0, v0)
         if self.nf:
@@ -790,8 +793,20 @@ class NewtonRiccati:
         self.n_updates = 0
         self.info = NewtonUpdateInfo(residual_norm=res.residual_norm, iterations=res.iterations,
                                      components=dict(self._last_components))
+        self._warm_up(t0, q0, v0)
         self.u = self.control(q0, v0)
         return res
+
+    def _warm_up(self, t0: float, q0, v0) -> None:
+        """Run once what :meth:`update` runs, so that its compiled kernels are compiled (or loaded from
+        numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
+        line search from there. The solution that :meth:`init` found is kept."""
+        X, A, F, t = self.X, self.A, self.F, self.t
+        self.shift(t0 + self.settings.sampling_period)
+        b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)
+        self._iterate(b, st, comps["total"], self.X, self.A, self.F, q0, v0, None)
+        self.X, self.A, self.F, self.t = X, A, F, t
+        self._trial_values = None
 
     def shift(self, t: float) -> None:
         """Warm start for time t: the previous solution at the fractional index j + (t - t_prev)/dtau."""

@@ -9,7 +9,17 @@ from pathlib import Path
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults in every option's help; descriptions keep their line breaks."""
+    """Defaults in every option's help; descriptions keep their line breaks.
+
+    An option whose help states its default itself, or whose default is empty (None, False, []), is left
+    as written: "(default: None)" would say nothing, or contradict the help's own default.
+    """
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.default is None or action.default is False or action.default == []:
+            return text
+        return super()._get_help_string(action)
 
 
 def int_list(text: str) -> list[int]:

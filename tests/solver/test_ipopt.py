@@ -93,3 +93,69 @@ def test_constraints_not_supported():
                           constraints=[TorqueEqualityConstraint([0], 0.0)])
     with pytest.raises(NotImplementedError):
         IpoptMPC(p)
+
+
+# ---------------------------------------------------------------------------- limits
+
+def _limited_arm():
+    """The swing-up arm with URDF-style limits: joint 1 effort 6 Nm, joint 2 unspecified (0), joint 3 none."""
+    r, p = _swingup_problem(N=10)
+    m = r.model
+    m.effortLimit = np.array([6.0, 0.0, np.finfo(float).max, 2.0])
+    m.lowerPositionLimit = np.array([-4.0, -0.3, -np.finfo(float).max, 0.0])
+    m.upperPositionLimit = np.array([4.0, 0.3, np.finfo(float).max, 0.0])
+    m.velocityLimit = np.array([np.inf, 1.5, 0.0, 8.0])
+    return r, p
+
+
+def test_limits_from_urdf_treat_zero_inf_and_huge_as_no_limit():
+    from idmpc.solver.ipopt import Limits
+    r, _ = _limited_arm()
+    L = Limits.of(r, torque_limits="urdf", joint_limits="urdf", velocity_limits="urdf")
+    assert np.array_equal(L.torque_upper, [6.0, np.inf, np.inf])  # the actuated dofs 0, 1, 2
+    assert np.array_equal(L.torque_lower, -L.torque_upper)
+    assert np.array_equal(L.position_lower, [-4.0, -0.3, -np.inf, -np.inf])  # (0, 0) on joint 4: unspecified
+    assert np.array_equal(L.position_upper, [4.0, 0.3, np.inf, np.inf])
+    assert np.array_equal(L.velocity_upper, [np.inf, 1.5, np.inf, 8.0])
+    assert L.any and not Limits.of(r).any
+
+
+def test_bad_limits_are_named():
+    r, p = _swingup_problem(N=4)
+    cases = [
+        ({"torque_limits": "effort"}, "torque_limits must be None, 'urdf', a positive number or 3 positive numbers"),
+        ({"torque_limits": [1.0, 2.0]}, r"torque_limits must be .* got shape \(2,\)"),
+        ({"torque_limits": [1.0, -2.0, 3.0]}, "torque_limits must be positive"),
+        ({"torque_limits": 0.0}, "torque_limits must be positive"),
+        ({"velocity_limits": [1.0, np.nan, 1.0, 1.0]}, "velocity_limits must be positive"),
+        ({"joint_limits": "yes"}, "joint_limits must be None, 'urdf' or a pair"),
+        ({"joint_limits": ([0.0] * 4, [1.0] * 3)}, r"joint_limits must be .* got shapes \(4,\) and \(3,\)"),
+        ({"joint_limits": ([0.0, 0.0, 2.0, 0.0], [1.0] * 4)}, "lower must be below upper, not at joint3"),
+        ({"joint_limits": 3.0}, "joint_limits must be None, 'urdf' or a pair"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(ValueError, match=message):
+            IpoptMPC(p, **kwargs)
+
+
+def test_tight_limits_are_respected():
+    """A solve from hanging: unlimited, the torques exceed 5 Nm and joint 2 swings past 0.2 rad."""
+    r, p = _swingup_problem(N=10)
+    q, v, t = np.array([-np.pi + 0.1, 0.0, 0.0, 0.0]), np.zeros(4), 0.5
+    free = IpoptMPC(p, IpoptSettings(max_iter=1000)).solve(t, q, v)
+    assert free.converged
+    act = r.actuated_dofs
+    assert np.abs(free.trajectory.u[:, act]).max() > 10.0
+    assert np.abs(free.trajectory.q[1:, 1]).max() > 0.3
+    lo, hi = np.full(4, -np.inf), np.full(4, np.inf)
+    lo[1], hi[1] = -0.2, 0.2
+    c = IpoptMPC(p, IpoptSettings(max_iter=1000), torque_limits=5.0, joint_limits=(lo, hi), velocity_limits=[np.inf, 2.0, np.inf, np.inf])
+    res = c.solve(t, q, v)
+    assert res.converged, res.info.status_msg
+    assert res.info.inf_pr < 1e-4  # Ipopt's constr_viol_tol
+    slack = 1e-6  # Ipopt relaxes bounds by bound_relax_factor (1e-8) relative
+    assert np.abs(res.trajectory.u[:, act]).max() <= 5.0 + slack
+    assert np.abs(res.trajectory.q[1:, 1]).max() <= 0.2 + slack
+    assert np.abs(res.trajectory.v[1:, 1]).max() <= 2.0 + slack
+    assert np.abs(res.trajectory.u[:, act]).max() > 4.9  # the torque limit is active
+    assert res.cost > free.cost

@@ -42,7 +42,7 @@ from __future__ import annotations
 import logging
 import math
 import time as _time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -57,6 +57,114 @@ log = logging.getLogger(__name__)
 #: Ipopt return statuses accepted as a usable solution (0 solved, 1 acceptable,
 #: -1 maximum iterations reached, -4 maximum CPU time reached)
 _USABLE_STATUS = (0, 1, -1, -4)
+
+#: a URDF limit at or beyond this magnitude is no limit (Pinocchio fills unspecified limits with the
+#: largest double)
+_NO_LIMIT = 1e10
+
+
+def _urdf_magnitudes(values) -> np.ndarray:
+    """Pinocchio's limit magnitudes with 0, inf, NaN and huge entries (URDF's "unspecified") as inf."""
+    lim = np.array(values, dtype=float)
+    return np.where(np.isfinite(lim) & (lim > 0) & (lim < _NO_LIMIT), lim, np.inf)
+
+
+def _symmetric_bounds(name: str, spec, urdf_values, labels: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(-limit, limit) from ``spec``: None, 'urdf', one positive number or one per label (inf: none)."""
+    n = len(labels)
+    usage = f"None, 'urdf', a positive number or {n} positive numbers (one per {', '.join(labels)}; inf: no limit)"
+    if spec is None:
+        lim = np.full(n, np.inf)
+    elif isinstance(spec, str):
+        if spec != "urdf":
+            raise ValueError(f"{name} must be {usage}, got {spec!r}")
+        lim = _urdf_magnitudes(urdf_values)
+    else:
+        try:
+            lim = np.array(spec, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be {usage}, got {spec!r}") from None
+        if lim.ndim == 0:
+            lim = np.full(n, float(lim))
+        if lim.shape != (n,):
+            raise ValueError(f"{name} must be {usage}, got shape {lim.shape}")
+        if np.any(np.isnan(lim)) or np.any(lim <= 0):
+            raise ValueError(f"{name} must be positive (inf: no limit), got {lim}")
+    return -lim, lim
+
+
+def _position_bounds(name: str, spec, model, labels: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) joint positions from ``spec``: None, 'urdf' or a pair of arrays (+-inf: none)."""
+    n = len(labels)
+    usage = f"None, 'urdf' or a pair (lower, upper) of {n} positions each (one per {', '.join(labels)}; +-inf: no limit)"
+    if spec is None:
+        return np.full(n, -np.inf), np.full(n, np.inf)
+    if isinstance(spec, str):
+        if spec != "urdf":
+            raise ValueError(f"{name} must be {usage}, got {spec!r}")
+        lo = np.array(model.lowerPositionLimit, dtype=float)
+        hi = np.array(model.upperPositionLimit, dtype=float)
+        lo[~np.isfinite(lo) | (lo <= -_NO_LIMIT)] = -np.inf
+        hi[~np.isfinite(hi) | (hi >= _NO_LIMIT)] = np.inf
+        unset = lo >= hi  # URDF's unspecified range (0, 0)
+        lo[unset], hi[unset] = -np.inf, np.inf
+        return lo, hi
+    try:
+        lo, hi = (np.array(b, dtype=float) for b in spec)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {usage}, got {spec!r}") from None
+    if lo.shape != (n,) or hi.shape != (n,):
+        raise ValueError(f"{name} must be {usage}, got shapes {lo.shape} and {hi.shape}")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise ValueError(f"{name} contains NaN: lower {lo}, upper {hi}")
+    bad = np.flatnonzero(lo >= hi)
+    if bad.size:
+        raise ValueError(f"{name}: lower must be below upper, not at {', '.join(labels[i] for i in bad)} "
+                         f"(lower {lo[bad]}, upper {hi[bad]})")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds of the NLP's variables: actuated torques (n_A), joint positions and velocities (n_v each).
+
+    ``+-inf`` entries are no bound. Built from the options of :class:`IpoptMPC` by :meth:`of`.
+    """
+
+    torque_lower: np.ndarray
+    torque_upper: np.ndarray
+    position_lower: np.ndarray
+    position_upper: np.ndarray
+    velocity_lower: np.ndarray
+    velocity_upper: np.ndarray
+
+    @classmethod
+    def of(cls, robot, torque_limits=None, joint_limits=None, velocity_limits=None) -> Limits:
+        """The limits of the options: None (no limit), 'urdf' (the model's effortLimit on the actuated
+        dofs, lower/upperPositionLimit, velocityLimit; 0, inf or huge entries are no limit) or arrays."""
+        m = robot.model
+        if joint_limits is not None and m.nq != m.nv:
+            raise ValueError("joint_limits need a robot whose configuration is a vector space (nq = nv)")
+        names = _dof_names(robot)
+        act = [names[i] for i in robot.actuated_dofs]
+        t_lo, t_hi = _symmetric_bounds("torque_limits", torque_limits, np.asarray(m.effortLimit)[robot.actuated_dofs],
+                                       act)
+        p_lo, p_hi = _position_bounds("joint_limits", joint_limits, m, names)
+        v_lo, v_hi = _symmetric_bounds("velocity_limits", velocity_limits, m.velocityLimit, names)
+        return cls(t_lo, t_hi, p_lo, p_hi, v_lo, v_hi)
+
+    @property
+    def any(self) -> bool:
+        return not all(np.all(np.isinf(getattr(self, f.name))) for f in fields(self))
+
+
+def _dof_names(robot) -> list[str]:
+    """One label per velocity dof: the joint's name, with the dof's index in a multi-dof joint."""
+    names = []
+    for jid, name in enumerate(robot.joint_names, start=1):
+        nv = robot.model.joints[jid].nv
+        names += [name] if nv == 1 else [f"{name}[{k}]" for k in range(nv)]
+    return names
 
 
 @dataclass(frozen=True)
@@ -126,6 +234,9 @@ class IpoptResult:
     rollout_cost: float  # the cost of the single-shooting rollout of the u_i (equal up to infeasibility)
     x: np.ndarray  # Ipopt's primal solution
     info: IpoptInfo
+    lam: np.ndarray  # the multipliers of the dynamics constraints
+    zl: np.ndarray  # the multipliers of the lower and upper variable bounds (zeros where unbounded)
+    zu: np.ndarray
 
     @property
     def converged(self) -> bool:
@@ -304,7 +415,8 @@ class IpoptMPC:
 
     name = "ipopt"
 
-    def __init__(self, problem: Problem, settings: IpoptSettings | None = None, sampling_period: float = 1e-3):
+    def __init__(self, problem: Problem, settings: IpoptSettings | None = None, sampling_period: float = 1e-3,
+                 torque_limits=None, joint_limits=None, velocity_limits=None):
         try:
             import cyipopt
         except ImportError as e:  # pragma: no cover - depends on the environment
@@ -321,10 +433,13 @@ class IpoptMPC:
         self.sampling_period = float(sampling_period)
         self.robot = problem.robot
         self.formulation = ForwardDynamicsFormulation(problem)  # references, rollout, Lie-group check
+        self.limits = Limits.of(self.robot, torque_limits, joint_limits, velocity_limits)
         self.nlp = _ShootingNLP(problem, self.formulation)
         self._ipopt = self._make_problem()
         self.x: np.ndarray | None = None
         self.lam: np.ndarray | None = None
+        self.zl: np.ndarray | None = None
+        self.zu: np.ndarray | None = None
         self.u = np.zeros(self.robot.nv)
         self.info: IpoptInfo | None = None
         self.n_updates = 0
@@ -332,7 +447,10 @@ class IpoptMPC:
     def _make_problem(self):
         nlp = self.nlp
         zeros = np.zeros(nlp.m)
-        p = self._cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=nlp, lb=None, ub=None, cl=zeros, cu=zeros)
+        L = self.limits
+        lb = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_lower, L.position_lower, L.velocity_lower)))
+        ub = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_upper, L.position_upper, L.velocity_upper)))
+        p = self._cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=nlp, lb=lb, ub=ub, cl=zeros, cu=zeros)
         s = self.settings
         p.add_option("tol", float(s.tol))
         p.add_option("hessian_approximation", s.hessian_approximation)
@@ -347,8 +465,13 @@ class IpoptMPC:
 
     # ------------------------------------------------------------------ API
     def solve(self, t: float, q, v, x0: np.ndarray | None = None, lam0: np.ndarray | None = None,
-              max_iter: int | None = None) -> IpoptResult:
-        """Solve the FHOCP at (t, q, v); from ``x0`` (default: the zero-torque rollout)."""
+              max_iter: int | None = None, zl0: np.ndarray | None = None,
+              zu0: np.ndarray | None = None) -> IpoptResult:
+        """Solve the FHOCP at (t, q, v); from ``x0`` (default: the zero-torque rollout).
+
+        ``lam0`` (constraint multipliers) and, with limits, ``zl0``/``zu0`` (bound multipliers) warm-start
+        the duals when ``warm_start_multipliers`` is set.
+        """
         q, v = self.robot.check_state(q, v)
         nlp, s = self.nlp, self.settings
         nlp.set_state(t, q, v)
@@ -361,7 +484,9 @@ class IpoptMPC:
         nlp.iterations = 0
         nlp.last_inf_pr = nlp.last_inf_du = math.inf
         start = _time.perf_counter()
-        x, info = p.solve(np.asarray(x0, dtype=float).copy(), lagrange=(lam0 if warm else []))
+        bounds = warm and self.limits.any and zl0 is not None and zu0 is not None
+        x, info = p.solve(np.asarray(x0, dtype=float).copy(), lagrange=(lam0 if warm else []),
+                          zl=(zl0 if bounds else []), zu=(zu0 if bounds else []))
         elapsed = _time.perf_counter() - start
         obj = float(info["obj_val"])
         inf = IpoptInfo(residual_norm=max(nlp.last_inf_pr, nlp.last_inf_du), gmres_residual=math.nan,
@@ -369,7 +494,6 @@ class IpoptMPC:
                         status_msg=info["status_msg"].decode() if isinstance(info["status_msg"], bytes)
                         else str(info["status_msg"]),
                         objective=obj, inf_pr=nlp.last_inf_pr, inf_du=nlp.last_inf_du, solve_time=elapsed)
-        self._last_lam = np.asarray(info["mult_g"], dtype=float)
         u, qs, vs = nlp.split(x)
         N, nv = nlp.N, nlp.nv
         Q = np.vstack([q, qs])
@@ -379,7 +503,9 @@ class IpoptMPC:
         nlp._evaluate(x)
         traj = Trajectory(t=nlp.ti.copy(), q=Q, v=V, a=nlp.dyn.a.copy(), u=tau, cost=obj)
         rollout_cost = self.formulation.trajectory(np.ascontiguousarray(u).reshape(-1), t, q, v).cost
-        return IpoptResult(trajectory=traj, cost=obj, rollout_cost=rollout_cost, x=x, info=inf)
+        return IpoptResult(trajectory=traj, cost=obj, rollout_cost=rollout_cost, x=x, info=inf,
+                           lam=np.asarray(info["mult_g"], dtype=float),
+                           zl=np.asarray(info["mult_x_L"], dtype=float), zu=np.asarray(info["mult_x_U"], dtype=float))
 
     def init(self, t0: float, q0, v0) -> IpoptResult:
         """First solve at (t0, x0) from the zero-torque rollout, with ``init_max_iter``."""
@@ -395,8 +521,9 @@ class IpoptMPC:
         """Solve at the measured (q, v), warm-started; returns the torque S^T u_0."""
         s = self.settings
         x0 = self.x if (s.warm_start and self.x is not None) else None
-        lam0 = self.lam if (s.warm_start and s.warm_start_multipliers and self.x is not None) else None
-        res = self.solve(t, q, v, x0=x0, lam0=lam0)
+        duals = s.warm_start and s.warm_start_multipliers and self.x is not None
+        res = self.solve(t, q, v, x0=x0, lam0=self.lam if duals else None,
+                         zl0=self.zl if duals else None, zu0=self.zu if duals else None)
         if res.info.status not in _USABLE_STATUS or not np.all(np.isfinite(res.x)):
             raise SolverDivergedError(
                 f"Ipopt failed at t = {t:.4f} s (update {self.n_updates}): status {res.info.status} "
@@ -407,7 +534,7 @@ class IpoptMPC:
 
     def _accept(self, res: IpoptResult):
         self.x = res.x.copy()
-        self.lam = self._last_lam.copy()
+        self.lam, self.zl, self.zu = res.lam.copy(), res.zl.copy(), res.zu.copy()
         self.info = res.info
         self.u = res.trajectory.u[0].copy()
 

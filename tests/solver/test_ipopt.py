@@ -127,7 +127,10 @@ def test_bad_limits_are_named():
         ({"torque_limits": [1.0, 2.0]}, r"torque_limits must be .* got shape \(2,\)"),
         ({"torque_limits": [1.0, -2.0, 3.0]}, "torque_limits must be positive"),
         ({"torque_limits": 0.0}, "torque_limits must be positive"),
-        ({"velocity_limits": [1.0, np.nan, 1.0, 1.0]}, "velocity_limits must be positive"),
+        ({"velocity_limits": [1.0, np.nan, 1.0, 1.0]}, "velocity_limits contains NaN"),
+        ({"torque_limits": np.nan}, "torque_limits contains NaN"),
+        ({"velocity_limits": [1.0, 2.0, 1.0]}, r"velocity_limits must be .* got shape \(3,\)"),
+        ({"joint_limits": ([0.0, np.nan, 0.0, 0.0], [1.0] * 4)}, "joint_limits contains NaN"),
         ({"joint_limits": "yes"}, "joint_limits must be None, 'urdf' or a pair"),
         ({"joint_limits": ([0.0] * 4, [1.0] * 3)}, r"joint_limits must be .* got shapes \(4,\) and \(3,\)"),
         ({"joint_limits": ([0.0, 0.0, 2.0, 0.0], [1.0] * 4)}, "lower must be below upper, not at joint3"),
@@ -159,3 +162,17 @@ def test_tight_limits_are_respected():
     assert np.abs(res.trajectory.v[1:, 1]).max() <= 2.0 + slack
     assert np.abs(res.trajectory.u[:, act]).max() > 4.9  # the torque limit is active
     assert res.cost > free.cost
+
+
+def test_updates_with_limits_warm_start_the_bound_multipliers():
+    """In closed-loop use the bound multipliers of one solve start the next: the bound stays respected and
+    the warm-started update converges in a few iterations."""
+    r, p = _swingup_problem(N=10)
+    q, v = np.array([-np.pi + 0.1, 0.0, 0.0, 0.0]), np.zeros(4)
+    c = IpoptMPC(p, IpoptSettings(), torque_limits=5.0)
+    res = c.init(0.5, q, v)
+    assert res.converged and np.abs(res.trajectory.u).max() > 4.9  # active
+    assert c.zl.shape == (c.nlp.n,) and np.all(c.zl >= 0) and np.any(c.zl > 0)
+    u = c.update(0.501, q + 1e-3, v)
+    assert c.info.status in (0, 1) and c.info.iterations <= 30, c.info
+    assert np.abs(u).max() <= 5.0 + 1e-6

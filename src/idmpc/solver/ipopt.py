@@ -88,7 +88,9 @@ def _symmetric_bounds(name: str, spec, urdf_values, labels: list[str]) -> tuple[
             lim = np.full(n, float(lim))
         if lim.shape != (n,):
             raise ValueError(f"{name} must be {usage}, got shape {lim.shape}")
-        if np.any(np.isnan(lim)) or np.any(lim <= 0):
+        if np.any(np.isnan(lim)):
+            raise ValueError(f"{name} contains NaN: {lim}")
+        if np.any(lim <= 0):
             raise ValueError(f"{name} must be positive (inf: no limit), got {lim}")
     return -lim, lim
 

@@ -32,3 +32,14 @@ def test_newton_swingup_ends_upright_pinocchio(tmp_path):
     assert summary["success"], summary
     assert summary["max_abs_passive_torque_applied"] == 0.0
     assert summary["floor_ms"] > 0 and summary["median_update_over_floor"] > 1.0
+
+
+@pytest.mark.slow
+def test_ipopt_swingup_settles_pinocchio(tmp_path):
+    """The Ipopt baseline on its defaults (the paper's tolerance) swings up and settles, as a user runs it
+    (``idmpc swingup --controller ipopt --simulator pinocchio``)."""
+    s = SwingupSettings(simulator="pinocchio", controller="ipopt")
+    summary = run_swingup(s, out_dir=tmp_path, progress=False, plot=False)
+    assert summary["success"], summary
+    assert summary["settings"]["controller"] == "ipopt"
+    assert summary["max_abs_passive_torque_applied"] == 0.0

@@ -52,6 +52,8 @@ def test_settings_validation():
         IpoptSettings(tol=-1.0)
     with pytest.raises(ValueError, match="max_iter"):
         IpoptSettings(max_iter=0)
+    with pytest.raises(ValueError, match="objective_scale must be a positive number"):
+        IpoptSettings(objective_scale=0.0)
 
 
 def test_one_swingup_horizon_against_cgmres_id():

@@ -23,7 +23,9 @@ with the acceleration term evaluated at a_i = FD(q_i, v_i, S^T u_i). On the
 feasible set this is exactly the penalty (40), 1/(2 dtau^2)|v_{i+1} - v_i|²_Qa,
 and it stays defined at T(t) = 0 (dtau = 0), where (40) is not. The Hessian is
 approximated by L-BFGS (``hessian_approximation="limited-memory"``), as the
-paper's BFGS; MUMPS replaces HSL MA57.
+paper's BFGS; MUMPS replaces HSL MA57. Ipopt sees the objective times N / Tf
+(``IpoptSettings.objective_scale``), so that ``tol`` bounds the stage's
+optimality conditions rather than dtau times them.
 
 Warm start: the previous primal solution, *not shifted*: the sampling period
 (1 ms) is much shorter than a stage (dtau = T/N = 50 ms on the swing-up), so a
@@ -180,7 +182,14 @@ class IpoptSettings:
     also pass the previous constraint multipliers (``warm_start_init_point=yes``).
     init_max_iter: iterations of the first solve in :meth:`IpoptMPC.init`.
     max_cpu_time: Ipopt's per-solve limit in seconds (None: no limit).
-    options: any further Ipopt options, name -> value.
+    objective_scale: Ipopt's ``obj_scaling_factor``; None: N / Tf, one over the final stage length. The
+    objective is sum_i L_i dtau + phi, so its gradient, and with it the dual infeasibility that Ipopt
+    compares with ``tol``, is dtau times the stage's optimality conditions (dH/du_i and the costate
+    equation). Unscaled, ``tol`` = 0.005 then accepts plans far from optimal near the upright, where
+    those conditions are small: the warm-started updates stop after one iteration while the plan's cost
+    grows, until the error crosses ``tol`` and a full re-solve makes the torque jump. Scaled by N / Tf,
+    ``tol`` applies to the stage's optimality conditions themselves (dtau = Tf / N on the full horizon).
+    options: any further Ipopt options, name -> value (they override the above).
     """
 
     tol: float = 0.005
@@ -192,6 +201,7 @@ class IpoptSettings:
     warm_start_multipliers: bool = True
     init_max_iter: int = 1000
     max_cpu_time: float | None = None
+    objective_scale: float | None = None
     options: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -205,6 +215,7 @@ class IpoptSettings:
         check.choice("hessian_approximation", ("limited-memory",),
                      "must be 'limited-memory' (no exact Hessian is provided)")
         check.positive("max_cpu_time", optional=True)
+        check.positive("objective_scale", optional=True)
         if not isinstance(self.options, dict):
             check.bad("options", "must be a dict of Ipopt options")
 
@@ -461,6 +472,9 @@ class IpoptMPC:
         p.add_option("sb", "yes")
         if s.max_cpu_time is not None:
             p.add_option("max_cpu_time", float(s.max_cpu_time))
+        horizon = self.problem.horizon
+        p.add_option("obj_scaling_factor", float(s.objective_scale if s.objective_scale is not None
+                                                 else horizon.N / horizon.Tf))
         for k, v in s.options.items():
             p.add_option(k, v)
         return p

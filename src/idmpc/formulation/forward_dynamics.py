@@ -63,7 +63,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dtbtrs
 
 from ..problem import Problem
-from ..problem.constraints import stack_constraints
+from ..stage.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ._fd_kernels import residual_diagonal, rollout_start
 from .aba_stack import ABADerivativesStack

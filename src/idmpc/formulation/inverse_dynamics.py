@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
-from ..problem.constraints import stack_constraints
+from ..stage.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import VECTOR_SPACE_JOINTS
 from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance

@@ -130,24 +130,3 @@ class TorqueEqualityConstraint(LinearEqualityConstraint):
         else:
             self.b = np.broadcast_to(np.asarray(value, dtype=float), (self.dim,)).copy()
         return super().bind(robot)
-
-
-def stack_constraints(constraints, t, q, v, a, u, mu):
-    """All constraints at the K stages and the products with their multipliers.
-
-    Returns ``C`` (K, m), the constraints stacked in order, and a dict
-    ``{x: C_x^T mu}`` of (K, n) arrays for the variables x in (q, v, a, u) that
-    some constraint depends on; ``mu`` is the (K, m) stack of multipliers.
-    """
-    C = np.concatenate([c.calc(t, q, v, a, u) for c in constraints], axis=1)
-    prods: dict[str, np.ndarray] = {}
-    k = 0
-    for c in constraints:
-        J = c.calc_diff(t, q, v, a, u)
-        mu_c = mu[:, k:k + c.dim]
-        for var in ("q", "v", "a", "u"):
-            if J.get(var) is not None:
-                p = np.einsum("kmi,km->ki", J[var], mu_c)
-                prods[var] = prods[var] + p if var in prods else p
-        k += c.dim
-    return C, prods

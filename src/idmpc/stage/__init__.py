@@ -4,6 +4,8 @@
   and their Jacobians over a batch of stages; the numpy reference of the same equations is
   :class:`ContactDynamicsStack` (:mod:`.contact_kinematics`) and :class:`RNEADerivativesStack`
   (:mod:`.dynamics`);
+* :func:`constraint_rows`, :func:`stack_constraints` (:mod:`.constraints`): the general equality
+  constraints C (22), their Jacobian in the stage variables and their products with multipliers;
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
@@ -12,6 +14,7 @@
 """
 
 from .buffers import zero_fext
+from .constraints import constraint_rows, constraint_values, stack_constraints
 from .contact_kinematics import ContactDynamicsStack
 from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
@@ -19,4 +22,5 @@ from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]
+           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "constraint_rows", "constraint_values",
+           "horizon_model", "stack_constraints", "zero_fext"]

@@ -11,6 +11,7 @@ from idmpc.formulation import InverseDynamicsFormulation
 from idmpc.problem import (
     Baumgarte,
     Cost,
+    EqualityConstraint,
     Horizon,
     PointContact,
     Problem,
@@ -42,6 +43,37 @@ def _random_iterate(s, rng, scale=0.5):
 def _arm4(N=10, alpha=None, Tf=1.0):
     robot = planar_arm(4, passive=[3])
     return robot, quadratic_problem(robot, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=N, Tf=Tf, alpha=alpha))
+
+
+class Coupling(EqualityConstraint):
+    """A user-written nonlinear constraint of the 4-link arm, in q, v, a and u (2 rows):
+    C_0 = a_1 + 0.5 sin(q_0) a_0 + 0.3 v_0 v_1 + 0.2 q_1² - 0.1 (a joint coupling) and
+    C_1 = u_0 - 0.5 u_1 - 0.3 sin(q_1) - 0.2 (a torque relation)."""
+
+    dim = 2
+    name = "coupling"
+
+    def calc(self, t, q, v, a, u):
+        return np.stack([a[:, 1] + 0.5 * np.sin(q[:, 0]) * a[:, 0] + 0.3 * v[:, 0] * v[:, 1] + 0.2 * q[:, 1] ** 2 - 0.1,
+                         u[:, 0] - 0.5 * u[:, 1] - 0.3 * np.sin(q[:, 1]) - 0.2], axis=1)
+
+    def calc_diff(self, t, q, v, a, u):
+        K, n = q.shape
+        J = {x: np.zeros((K, 2, n)) for x in "qvau"}
+        J["q"][:, 0, 0] = 0.5 * np.cos(q[:, 0]) * a[:, 0]
+        J["q"][:, 0, 1] = 0.4 * q[:, 1]
+        J["q"][:, 1, 1] = -0.3 * np.cos(q[:, 1])
+        J["v"][:, 0, 0], J["v"][:, 0, 1] = 0.3 * v[:, 1], 0.3 * v[:, 0]
+        J["a"][:, 0, 0], J["a"][:, 0, 1] = 0.5 * np.sin(q[:, 0]), 1.0
+        J["u"][:, 1, 0], J["u"][:, 1, 1], J["u"][:, 1, 2] = 1.0, -0.5, 0.0
+        return J
+
+
+def _coupled(N=10):
+    """The 4-link arm (joint 3 passive) with the user-written constraint :class:`Coupling`."""
+    robot = planar_arm(4, passive=[3])
+    return robot, quadratic_problem(robot, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=N, Tf=1.0, alpha=None),
+                                    constraints=[Coupling()])
 
 
 Q_FIXED = np.array([-2.0, 0.4, -0.3, 0.2])
@@ -76,8 +108,8 @@ def _contact_problem(N=3, mode="coordinates"):
 
 def _iterate_of(case, rng, N=3):
     """(solver, X, A, F, q, v, t): a random infeasible iterate of a small problem."""
-    if case == "arm":
-        robot, problem = _small(N)
+    if case in ("arm", "constraint"):
+        robot, problem = _small(N) if case == "arm" else _coupled(N)
         s = NewtonRiccati(problem)
         X, A = _random_iterate(s, rng)
         F = np.zeros((N, 0))
@@ -110,7 +142,7 @@ def _terms(s, var):
     return [tm for tm in s.problem.stage_cost if tm.variable == var]
 
 
-CASES = ["arm", "coordinates", "difference"]
+CASES = ["arm", "constraint", "coordinates", "difference"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -139,7 +171,7 @@ def test_kkt_blocks_match_finite_differences(case, rng):
     np.testing.assert_allclose(b.d, d, atol=1e-14)
     np.testing.assert_allclose(b.c, c, atol=1e-12)
     nr = b.c.shape[1]
-    assert nr == s.np_ + nf
+    assert nr == s.np_ + nf + s.problem.n_constraints
     Bfull = np.zeros((nx, nv + nf))
     Bfull[nv:, :nv] = b.dtau * np.eye(nv)
     Ws = [tm.weight.matrix for tm in _terms(s, "q")] + [
@@ -277,6 +309,67 @@ def test_agrees_with_cgmres_at_a_fixed_state(disturbed):
     np.testing.assert_allclose(ID[:, 3], d[3] if disturbed else 0.0, atol=1e-9)
     np.testing.assert_allclose(s.stages.control(Q_FIXED, V_FIXED, A[0], None), ID[0] - (d if disturbed else 0.0),
                                atol=1e-9)  # (33)
+
+
+def test_user_constraint_derivatives_match_finite_differences(rng):
+    """The user-written constraint's own Jacobians against central differences, each variable in turn."""
+    c = Coupling()
+    K, n = 3, 4
+    x = {k: rng.standard_normal((K, n)) for k in "qvau"}
+    J = c.calc_diff(None, x["q"], x["v"], x["a"], x["u"])
+    for var in "qvau":
+        for k in range(K):
+            def f(y, var=var, k=k):
+                xs = {key: val.copy() for key, val in x.items()}
+                xs[var][k] = y
+                return c.calc(None, xs["q"], xs["v"], xs["a"], xs["u"])[k]
+            np.testing.assert_allclose(J[var][k], numdiff(f, x[var][k]), rtol=1e-8, atol=1e-9)
+
+
+def test_agrees_with_cgmres_with_a_user_constraint():
+    """Gauss-Newton and Newton-GMRES on the ID formulation reach the same KKT point with the general
+    nonlinear constraint C(q, v, a, u) of :class:`Coupling` (rows after the passive torque), and C vanishes
+    along Newton's solution."""
+    robot, problem = _coupled()
+    s = NewtonRiccati(problem)
+    s.X[:] = np.concatenate([Q_FIXED, V_FIXED])
+    # measured: 44 iterations; the torque relation makes Gauss-Newton (the curvature of ID and C neglected)
+    # converge at a rate of ~0.75 per iteration (0.26 with the joint coupling alone)
+    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10, max_iter=100)
+    assert res.converged, res.message
+    assert s._last_components["constraint"] <= 1e-10
+    X, A = s.unpack(res.U)
+    f = InverseDynamicsFormulation(problem)
+    # Newton-GMRES (no globalisation) diverges from a = 0 on this problem: it starts from Newton's
+    # accelerations, perturbed, with zero multipliers (nu, mu), U = (a_i, nu_i, mu_i) stage by stage
+    U0 = np.zeros((s.N, f.nx))
+    U0[:, :4] = A + 1e-3 * np.cos(np.arange(A.size)).reshape(A.shape)
+    cg = CGMRES(f).solve(1.0, Q_FIXED, V_FIXED, U0=U0.ravel(), tol=1e-10, kmax=f.dim)
+    assert cg.converged, cg.message
+    a = f.unpack(cg.U)[0]
+    tr = f.trajectory(cg.U, 1.0, Q_FIXED, V_FIXED)
+    # measured: 2e-10 (a, |a| <= 21), 1e-11 (q), 3e-11 (v), 4e-11 (u_0); C/GMRES in 3 iterations
+    np.testing.assert_allclose(A, a, atol=1e-8)
+    np.testing.assert_allclose(X[:, :4], tr.q, atol=1e-8)
+    np.testing.assert_allclose(X[:, 4:], tr.v, atol=1e-8)
+    assert s.cost(1.0, X, A) == pytest.approx(tr.cost, rel=1e-10)
+    u0 = s.stages.control(Q_FIXED, V_FIXED, A[0], None)
+    np.testing.assert_allclose(u0, f.control(cg.U, Q_FIXED, V_FIXED), atol=1e-8)  # (33)
+    d0, dd, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
+    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    data = robot.create_data()
+    u = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
+    np.testing.assert_allclose(Coupling().calc(None, X[:-1, :4], X[:-1, 4:], A, u), 0.0, atol=1e-10)
+
+
+def test_too_many_constraint_rows():
+    """n_P + m > nv: the stage rows cannot be independent in w; the error names the counts."""
+    robot = planar_arm(3, passive=[2])
+    from idmpc.problem import TorqueEqualityConstraint
+    problem = quadratic_problem(robot, np.zeros(3), 1.0, 0.1, 0.005, 1e-4, Horizon(N=3, Tf=1.0, alpha=None),
+                                constraints=[TorqueEqualityConstraint([0, 1], 0.0), Coupling()])
+    with pytest.raises(ValueError, match="1 passive-torque rows and 4 constraint rows per stage exceed the 3"):
+        NewtonRiccati(problem)
 
 
 def test_gauss_newton_converges_linearly_fast():

@@ -26,8 +26,9 @@ class KKTBlocks:
     ``H``, ``g``: Gauss-Newton Hessian and gradient of L *per unit time* (the
     stage cost is dtau L), H by its factors H_i = blkdiag(Dxx_i, Dww) + Ju_iᵀ Wu Ju_i, Dxx_i =
     blkdiag(Dq_i, Dv) (formed only on request, :attr:`H`, :attr:`Dxx`); ``HT``, ``gT``: those of phi
-    in x_N. ``c``: the stage constraints [S̄ᵀ u_i; Psi_i], their Jacobians in z = (x, w) the rows
-    ``u_con`` of ``Ju`` (the passive torques) and ``Jc`` (N, nf, nz) (Psi's); :attr:`Cx`, :attr:`Cw`
+    in x_N. ``c``: the stage constraints [S̄ᵀ u_i; Psi_i; C_i], their Jacobians in z = (x, w) the rows
+    ``u_con`` of ``Ju`` (the passive torques) and ``Jc`` (N, nf + n_eq, nz) (Psi's, then those of the
+    ``n_eq`` general constraints C (22)); :attr:`Cx`, :attr:`Cw`
     split them in x and w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
     (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
     and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
@@ -54,6 +55,7 @@ class KKTBlocks:
     Ju: np.ndarray  # (N, nv, nz)
     u: np.ndarray  # (N, nv)
     cost: float
+    n_eq: int = 0  # the general constraints' rows, the last of c and Jc
 
     @property
     def Dxx(self) -> np.ndarray:
@@ -259,8 +261,11 @@ def kkt_residual(b: KKTBlocks, cd: Condensed) -> tuple[np.ndarray, dict]:
     r = np.concatenate([Rw.ravel(), b.d0, b.d.ravel(), b.c.ravel()])
     comps = {"total": float(np.linalg.norm(r)), "stationarity": float(np.linalg.norm(Rw)),
              "dynamics": float(np.sqrt(b.d0 @ b.d0 + np.sum(b.d * b.d)))}
-    npass = b.c.shape[1] - (nw - nv)
+    npass = b.c.shape[1] - (nw - nv) - b.n_eq
+    ncon = npass + nw - nv
     comps["passive_torque"] = float(np.linalg.norm(b.c[:, :npass]))
     if nw > nv:
-        comps["contact"] = float(np.linalg.norm(b.c[:, npass:]))
+        comps["contact"] = float(np.linalg.norm(b.c[:, npass:ncon]))
+    if b.n_eq:
+        comps["constraint"] = float(np.linalg.norm(b.c[:, ncon:]))
     return r, comps

@@ -1,8 +1,8 @@
 """A Newton-type solver with a Riccati recursion on the inverse-dynamics FHOCP.
 
 Same discretised problem as :class:`~idmpc.formulation.InverseDynamicsFormulation`
-(passive joints, point contacts with Baumgarte's constraint, the floating base on
-SE(3)), solved by multiple shooting and sequential quadratic programming:
+(passive joints, point contacts with Baumgarte's constraint, the general equality
+constraints C, the floating base on SE(3)), solved by multiple shooting and sequential quadratic programming:
 
 * decision variables: the states x_i = (q_i, v_i), i = 0..N (infeasible iterates
   are allowed), the accelerations a_i and the contact forces f_i, i = 0..N-1;
@@ -10,7 +10,8 @@ SE(3)), solved by multiple shooting and sequential quadratic programming:
 * equality constraints: x_0 = x̂ (the measured state), the dynamics (31)-(32)
   q_{i+1} = q_i ⊕ dtau v_i, v_{i+1} = v_i + dtau a_i, and per stage the
   passive torque S̄ᵀ ID(q_i, v_i, a_i, f_i) = 0 (21) and Baumgarte's contact
-  constraint Psi(q_i, v_i, a_i) = psi_a + k_v psi_v + k_q psi = 0 (20);
+  constraint Psi(q_i, v_i, a_i) = psi_a + k_v psi_v + k_q psi = 0 (20) and the general
+  equality constraints C(t_i, q_i, v_i, a_i, u_i) = 0 (22);
 * cost: sum_i L(t_i, q_i, v_i, a_i, u_i, f_i) dtau + phi(q_N, v_N) (15).
 
 Increments live in the tangent spaces: q ⊕ dq (``pinocchio.integrate``), so the
@@ -40,14 +41,16 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    paper's coordinate cost, dDifference for q ⊖ q_ref); the curvature of ID, Psi
    and the manifold is neglected (it vanishes at zero residuals and multipliers:
    Gauss-Newton converges linearly to the same KKT point).
-2. **Condense** each stage (:func:`condense`): the n_P + n_f rows
-   C_x dx + C_w w + c = 0 of the linearised passive torque and contact
-   constraint, with C_w = [S̄ᵀ M, -S̄ᵀ J_cᵀ; J_c, 0] of full row rank, are
+2. **Condense** each stage (:func:`condense`): the n_P + n_f + m rows
+   C_x dx + C_w w + c = 0 of the linearised passive torque, contact constraint
+   and general constraints (their Jacobian C_z = [Cq, Cv, Ca, 0] + Cu J_u by
+   :func:`~idmpc.stage.constraint_rows`), with
+   C_w = [S̄ᵀ M, -S̄ᵀ J_cᵀ; J_c, 0; Ca + Cu M, -Cu J_cᵀ] of full row rank, are
    eliminated by the null space of C_w: w = K_c dx + k_c + Z s (in the compiled
    step a pivoted Gauss-Jordan elimination of C_w per stage, Z = [-C_B^{-1} C_N; I];
    the numpy reference :func:`condense` uses a QR factorisation of C_wᵀ: the step
    does not depend on the basis). The stage then is an unconstrained
-   LQ stage in (dx, s), s of size nv + n_f - n_P - n_f = nv - n_P. **A barrier
+   LQ stage in (dx, s), s of size nv + n_f - n_P - n_f - m = nv - n_P - m. **A barrier
    term for inequality constraints (torque, joint and friction-cone limits) is
    added to the stage's H_i and g_i** (in (q, v, a, f), or through J_u for
    torque limits) **before this condensation**: nothing after it changes.
@@ -63,7 +66,7 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    error in the same call), where a banded LU of the (N (4 nv + n_f))-sized
    system would be O(N) too but with a band ~3x wider and no compiled path.
 4. **Line search**: backtracking (Armijo) on the l1 merit function
-   ``phi_rho(z) = J(z) + sum_j rho_j |h_j(z)|``, h = (x̂ ⊖ x_0, the defects, S̄ᵀ u_i, Psi_i)
+   ``phi_rho(z) = J(z) + sum_j rho_j |h_j(z)|``, h = (x̂ ⊖ x_0, the defects, S̄ᵀ u_i, Psi_i, C_i)
    row by row, with one penalty per constraint row
    ``rho_j = max(rho_j,prev, rho_factor * |y_j| + rho_min)`` from the row's QP
    multiplier y_j (lambda or nu; rho never decreases within one solve or update).
@@ -105,7 +108,7 @@ import pinocchio as pin
 from ...problem import Problem
 from ...problem.contacts import SurfaceContact
 from ...problem.costs import FusedQuadratic
-from ...stage import RowBuffer, StageModel, horizon_model
+from ...stage import RowBuffer, StageModel, constraint_rows, constraint_values, horizon_model
 from ..base import SettingsCheck, SolverDivergedError, SolveResult
 from .assembly import (
     VARS,
@@ -223,7 +226,8 @@ class NewtonRiccati:
     ``SolveResult.U`` packs them as ``concatenate([X.ravel(), A.ravel(), F.ravel()])``
     (:meth:`unpack`). ``history``: the :class:`IterationRecord` of the last solve or update.
     Point contacts only (a :class:`~idmpc.problem.contacts.SurfaceContact` raises
-    ``NotImplementedError``); general equality constraints C are not supported yet.
+    ``NotImplementedError``). The general equality constraints C (22) are stage rows after
+    [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -233,8 +237,6 @@ class NewtonRiccati:
             raise TypeError("pass either settings or keyword settings, not both")
         if not isinstance(problem, Problem):
             raise TypeError("problem must be an idmpc Problem")
-        if problem.constraints:
-            raise NotImplementedError("NewtonRiccati: general equality constraints C are not supported yet")
         if any(isinstance(c, SurfaceContact) for c in problem.contacts):
             raise NotImplementedError("NewtonRiccati: surface contacts are not supported yet (point contacts are)")
         r = problem.robot
@@ -245,6 +247,10 @@ class NewtonRiccati:
         self.passive = r.passive_dofs
         self.np_ = r.n_passive
         self.model = r.model
+        self.nC = problem.n_constraints
+        if self.np_ + self.nC > nv:
+            raise ValueError(f"NewtonRiccati: {self.np_} passive-torque rows and {self.nC} constraint rows per stage "
+                             f"exceed the {nv} accelerations: the stage constraints cannot be independent")
         self.stages = StageModel(problem, N)
         # costs: Euclidean terms fused per variable; configuration terms on a Lie group kept apart
         self._fused, self._fused_T, self._lie_terms, self._lie_terms_T = {}, {}, [], []
@@ -267,7 +273,7 @@ class NewtonRiccati:
         self._tab = self._weight_tables(self._fused)
         self._tabT = self._weight_tables(self._fused_T)
         self._passive_idx = np.asarray(self.passive, dtype=np.int64)
-        self.nr = len(self.passive) + nf
+        self.nr = len(self.passive) + nf + self.nC
         self._all_rows = np.arange(self.nr, dtype=np.int64)
         self._no_psi = np.zeros((N, 0))
         self._terminal_dummies = (np.zeros((1, nv)), np.zeros((1, nv)), np.zeros((1, nf)), np.zeros((1, nv, nx + nw)))
@@ -510,13 +516,21 @@ class NewtonRiccati:
         return self._cost(self._refs(t), self._stage_vars(X, A, F, u), X[self.N:])
 
     def constraints(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None):
-        """(x̂ ⊖ x_0, defects (N, nx), stage constraints [S̄ᵀ u_i, Psi_i] (N, n_P + n_f)) at an iterate."""
+        """(x̂ ⊖ x_0, defects (N, nx), stage constraints [S̄ᵀ u_i, Psi_i, C_i] (N, n_P + n_f + m)) at an iterate."""
         F = np.zeros((self.N, self.nf)) if F is None else F
         dtau, _ = self._times(t)
         d0, d, _ = self._dynamics(dtau, X, A, (q, v), jac=False)
         Q, V = self._split(X)
         u, psi = self.stages.values(Q[:self.N], V[:self.N], A, F)
+        psi = self._with_constraints(t, Q[:self.N], V[:self.N], A, u, psi)
         return d0, d, np.concatenate([u[:, self.passive], psi], axis=1)
+
+    def _with_constraints(self, t, Q, V, A, u, psi):
+        """[Psi_i, C_i] (N, n_f + m): the general constraints' values after the contact rows (Psi without C)."""
+        if not self.nC:
+            return psi
+        C = constraint_values(self.problem.constraints, self._refs(t).ti[:self.N], Q, V, A, u)
+        return np.concatenate([psi, C], axis=1)
 
     def linearize(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None) -> KKTBlocks:
         """The Gauss-Newton KKT blocks at the iterate (X, A, F) for the measured state (q, v)."""
@@ -529,6 +543,9 @@ class NewtonRiccati:
         X, A = np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(A, dtype=float)
         Qs, Vs = np.ascontiguousarray(X[:N, :nq]), np.ascontiguousarray(X[:N, nq:])
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
+        if self.nC:  # the general constraints' rows after the contact rows, in values and Jacobian
+            C, JC = constraint_rows(self.problem.constraints, rc.ti[:N], Qs, Vs, A, u, Ju)
+            psi, Jpsi = np.concatenate([psi, C], axis=1), np.concatenate([Jpsi, JC], axis=1)
         # the fused Euclidean terms: gradient in z (u through Ju) and value, one compiled call per part
         g = np.empty((N, self.nz))
         J = fused_gradient(X, A, u, F, Ju, *self._tab, rc.offs, nq, nv, g) + rc.const
@@ -551,7 +568,7 @@ class NewtonRiccati:
         stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Aq = self._dynamics(dtau, X, A, (q, v), jac=True)
         return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Aq,
-                         Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+                         Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J, n_eq=self.nC)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
@@ -613,6 +630,7 @@ class NewtonRiccati:
         rc = self._refs(b.t)
         dtau = rc.dtau
         un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
+        psi = self._with_constraints(b.t, Xn[:N, :nq], Xn[:N, nq:], An, un, psi)
         dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
         if self._lie_terms:
             dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])
@@ -704,6 +722,9 @@ class NewtonRiccati:
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
+        if self.nC:  # c2f holds the contact rows and then the general constraints' rows
+            c2f = float(np.sum(b.c[:, self.np_:self.np_ + self.nf] ** 2))
+            comps["constraint"] = math.sqrt(float(np.sum(b.c[:, self.np_ + self.nf:] ** 2)))
         if self.nf:
             comps["contact"] = math.sqrt(c2f)
         return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu), comps

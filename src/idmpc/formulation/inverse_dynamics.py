@@ -306,7 +306,7 @@ class InverseDynamicsFormulation(Formulation):
         cd = self.cdyn
         N = self.N
         k_v, k_q = self.k_v, self.k_q
-        p, w, aw, vp, ap = cd.p, cd.w, cd.aw, cd.vp, cd.ap
+        p, w, aw, vp = cd.p, cd.w, cd.aw, cd.vp
         lr = cd.lin_rows
         el = eta[:, lr]  # (N, nc, 3)
         fl = fw[:, lr]
@@ -333,12 +333,11 @@ class InverseDynamicsFormulation(Formulation):
         C[:, 2, :, JJ] = C[:, 0, :, AQ]
         Ff = np.empty((N, self.nf))
         Ff[:, lr] = -Jpb
-        psi = np.empty((N, self.nf))
-        psi[:, lr] = ap + k_v * vp + k_q * (p - self.targets.p_ref[None])
+        psi, rot = cd.baumgarte(self.targets.p_ref, self.targets.R_ref, k_v, k_q)
         if cd.any_surface:
             s, ar = cd.surface, cd.ang_rows
             er, tw = eta[:, ar], fw[:, ar]
-            psi_R, D = cd.rotation_error(self.targets.R_ref)
+            D = rot[1]
             C[:, 0, s, AQ, 3:] += er
             C[:, 0, s, VQ, 3:] += k_v * er
             C[:, 0, s, JJ, 3:] += k_q * np.einsum("ncji,ncj->nci", D, er) + cross(tw, Jab[:, s])
@@ -346,7 +345,6 @@ class InverseDynamicsFormulation(Formulation):
             C[:, 1, s, JJ, 3:] += k_v * er
             C[:, 2, s, JJ, 3:] += er
             Ff[:, ar] = -Jab[:, s]
-            psi[:, ar] = aw[:, s] + k_v * w[:, s] + k_q * psi_R
         prods = cd.products(C)
         return prods[:, 0], prods[:, 1], prods[:, 2], Ff, psi
 

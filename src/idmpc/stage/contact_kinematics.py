@@ -413,6 +413,19 @@ class ContactDynamicsStack:
         Jx = np.matmul(self.JdJ[:, :, :self.nv], (x[:, None, :] * self._mask2).swapaxes(1, 2)).swapaxes(1, 2)
         return Jx[..., :3] - cross(self.p, Jx[..., 3:]), Jx[..., 3:]
 
+    def baumgarte(self, p_ref: np.ndarray, R_ref: np.ndarray | None, k_v: float, k_q: float):
+        """Baumgarte's rows Psi (N, nf) (20) after :meth:`compute`: psi_a + k_v psi_v + k_q psi, the 3
+        point rows of every contact and the 3 rotation rows aw + k_v w + k_q psi_R of a surface contact;
+        and (psi_R, D) of :meth:`rotation_error` (None without surface contacts)."""
+        psi = np.empty((self.N, self.nf))
+        psi[:, self.lin_rows] = self.ap + k_v * self.vp + k_q * (self.p - p_ref[None])
+        rot = None
+        if self.any_surface:
+            s = self.surface
+            psi_R, _D = rot = self.rotation_error(R_ref)
+            psi[:, self.ang_rows] = self.aw[:, s] + k_v * self.w[:, s] + k_q * psi_R
+        return psi, rot
+
     def rotation_error(self, R_ref: np.ndarray):
         """psi_R = vee(E - E^T)/2 with E = R R_ref^T, and D = d psi_R / d theta_world = (tr(E) I - E)/2."""
         R = self.R[:, self.surface]

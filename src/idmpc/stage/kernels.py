@@ -252,7 +252,8 @@ def _cross_rows(x, M, out, sign):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju, Jpsi, psi):  # pragma: no cover
+def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, off, sidx, psi_R, D, Ju, Jpsi,
+                      psi):  # pragma: no cover
     """Ju = dID/d(q, v, a, f) with world-aligned forces and Baumgarte's Psi (20) with its Jacobian.
 
     ``mats`` (N, nc, 4, 6, nv): the world kinematic derivatives of the contact bodies
@@ -262,6 +263,13 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju,
     da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
     da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p; dID/dq gains -sum_c J_pᵀ [f_c]x J_ang
     (RNEA's derivatives hold fext fixed in the joint frames).
+
+    Contact c's rows in f and Psi start at ``off[c]``: 3 linear rows, and for a surface contact
+    (``sidx[c]`` >= 0, its index in ``psi_R`` (N, ns, 3) and ``D`` (N, ns, 3, 3) of
+    :meth:`.contact_kinematics.ContactDynamicsStack.rotation_error`) 3 rotation rows
+    Psi_R = aw + k_v w + k_q psi_R with the Jacobian [Aq_ang + k_v Vq_ang + k_q D J_ang,
+    Av_ang + k_v J_ang, J_ang]; its moment t adds -J_angᵀ to Ju's f columns and -J_angᵀ [t]x J_ang to
+    dID/dq.
     """
     N, nc = mats.shape[0], mats.shape[1]
     nv = mats.shape[4]
@@ -296,10 +304,11 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju,
             _cross_rows(pc, Av[3:], dav, -1.0)
             _cross_rows(vpc, Jang, dav, -1.0)
             _cross_rows(wc, Jp, dav, 1.0)
-            fc = F[i, 3 * c:3 * c + 3]
+            o = off[c]
+            fc = F[i, o:o + 3]
             _cross_rows(fc, Jang, fJ, 1.0)
             for r in range(3):
-                row = 3 * c + r
+                row = o + r
                 psi[i, row] = ap[i, c, r] + k_v * vpc[r] + k_q * (pc[r] - p_ref[c, r])
                 for k in range(nv):
                     Jpsi[i, row, k] = daq[r, k] + k_v * dvq[r, k] + k_q * Jp[r, k]
@@ -309,3 +318,20 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, Ju,
             for a in range(nv):  # -J_pᵀ [f]x J_ang
                 for b in range(nv):
                     Ju[i, a, b] -= Jp[0, a] * fJ[0, b] + Jp[1, a] * fJ[1, b] + Jp[2, a] * fJ[2, b]
+            s = sidx[c]
+            if s < 0:
+                continue
+            for r in range(3):  # the rotation rows and the moment's columns
+                row = o + 3 + r
+                psi[i, row] = awc[r] + k_v * wc[r] + k_q * psi_R[i, s, r]
+                for k in range(nv):
+                    DJ = D[i, s, r, 0] * Jang[0, k] + D[i, s, r, 1] * Jang[1, k] + D[i, s, r, 2] * Jang[2, k]
+                    Jpsi[i, row, k] = Aq[3 + r, k] + k_v * Vq[3 + r, k] + k_q * DJ
+                    Jpsi[i, row, nv + k] = Av[3 + r, k] + k_v * Jang[r, k]
+                    Jpsi[i, row, 2 * nv + k] = Jang[r, k]
+                    Ju[i, k, 3 * nv + row] = -Jang[r, k]
+                    fJ[r, k] = 0.0
+            _cross_rows(F[i, o + 3:o + 6], Jang, fJ, 1.0)
+            for a in range(nv):  # -J_angᵀ [t]x J_ang
+                for b in range(nv):
+                    Ju[i, a, b] -= Jang[0, a] * fJ[0, b] + Jang[1, a] * fJ[1, b] + Jang[2, a] * fJ[2, b]

@@ -75,7 +75,7 @@ class ContactLinearization:
 
     @classmethod
     def build(cls, robot, contacts, N: int, reference: ContactDynamicsStack):
-        if not reference._one_dof:
+        if not reference._one_dof or reference.any_surface:  # point contacts only
             return None
         try:
             lin = cls(robot, contacts, N)
@@ -188,11 +188,7 @@ class ContactLinearization:
         k_v, k_q = 3.0, 7.0
         got = self.linearize(Q, V, A, F, p_ref, k_v, k_q)
         cd.compute(Q, V, A, F)
-        nz = 3 * nv + nf
-        Ju, Jpsi, psi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz)), np.empty((N, nf))
-        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
-                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
-                          F, p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
+        psi, Ju, Jpsi = stack_jacobians(cd, F, p_ref, None, k_v, k_q)
         ref = (cd.tau, psi, Ju, Jpsi)
         got += self.values(Q, V, A, F, p_ref, k_v, k_q)
         ref += (cd.tau, psi)
@@ -200,16 +196,36 @@ class ContactLinearization:
                    for a, b in zip(got, ref))
 
 
+def stack_jacobians(cd: ContactDynamicsStack, F, p_ref, R_ref, k_v: float, k_q: float):
+    """(Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) from a computed :class:`ContactDynamicsStack`, point and
+    surface contacts (:func:`.kernels.contact_jacobians`; R_ref: the surface contacts' target orientations)."""
+    N, nv, nf = cd.N, cd.nv, cd.nf
+    nz = 3 * nv + nf
+    Ju, Jpsi, psi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz)), np.empty((N, nf))
+    off = np.ascontiguousarray(cd.lin_rows[:, 0], dtype=np.int64)
+    sidx = np.full(cd.nc, -1, dtype=np.int64)
+    sidx[cd.surface] = np.arange(int(cd.surface.sum()))
+    if cd.any_surface:
+        psi_R, D = cd.rotation_error(R_ref)
+    else:
+        psi_R, D = np.zeros((N, 0, 3)), np.zeros((N, 0, 3, 3))
+    contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
+                      np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
+                      np.ascontiguousarray(F, dtype=float), p_ref, k_v, k_q, cd.dq, cd.dv, cd.M, off, sidx,
+                      np.ascontiguousarray(psi_R), np.ascontiguousarray(D), Ju, Jpsi, psi)
+    return psi, Ju, Jpsi
+
+
 class StageModel:
     """The stage functions of the inverse-dynamics problem over N stages, with their Jacobians.
 
     Per stage i: the control u_i = ID(q_i, v_i, a_i, f_i) (19) with world-aligned contact
     forces f_i, and Baumgarte's contact rows Psi_i = psi_a + k_v psi_v + k_q psi (20) of the
-    point contacts; their Jacobians in z_i = (dq_i, dv_i, da_i, df_i) (tangent increments),
+    point and surface contacts (3 and 6 rows); their Jacobians in z_i = (dq_i, dv_i, da_i, df_i) (tangent increments),
     ``Ju = [dID/dq, dID/dv, M, -J_cᵀ]`` and ``Jpsi``. The passive rows S̄ᵀ u_i (21) are rows of u.
 
     Without contacts: :class:`.dynamics.RNEADerivativesStack` (and ``rnea`` on a horizon
-    model of K copies for the values). With point contacts: the compiled
+    model of K copies for the values). With point contacts only: the compiled
     :class:`ContactLinearization` where Pinocchio's storage allows it, else
     :class:`.contact_kinematics.ContactDynamicsStack` and :func:`.kernels.contact_jacobians`
     (the kinematic identities are in :mod:`.kernels`). The contact targets p_ref of (10) are
@@ -299,8 +315,7 @@ class StageModel:
             return self.lin.values(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
-        psi = cd.ap + self.k_v * cd.vp + self.k_q * (cd.p - self.p_ref[None])
-        return cd.tau.copy(), psi.reshape(N, self.nf)
+        return cd.tau.copy(), cd.baumgarte(self.p_ref, self.targets.R_ref, self.k_v, self.k_q)[0]
 
     def _id_linearize(self, Q, V, A, F):
         """(ID, Psi, Ju, Jpsi) of :meth:`linearize`."""
@@ -314,14 +329,9 @@ class StageModel:
             return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
         if self.lin is not None:
             return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
-        Ju = np.zeros((N, nv, nz))
         cd = self.cd
         cd.compute(Q, V, A, F)
-        psi = np.empty((N, nf))
-        Jpsi = np.zeros((N, nf, nz))
-        contact_jacobians(np.ascontiguousarray(cd.mats), np.ascontiguousarray(cd.p), np.ascontiguousarray(cd.w),
-                          np.ascontiguousarray(cd.aw), np.ascontiguousarray(cd.vp), np.ascontiguousarray(cd.ap),
-                          np.ascontiguousarray(F), self.p_ref, self.k_v, self.k_q, cd.dq, cd.dv, cd.M, Ju, Jpsi, psi)
+        psi, Ju, Jpsi = stack_jacobians(cd, F, self.p_ref, self.targets.R_ref, self.k_v, self.k_q)
         return cd.tau.copy(), psi, Ju, Jpsi
 
     def _id_control(self, q, v, a0, f0) -> np.ndarray:

@@ -90,11 +90,15 @@ def test_bad_settings(kwargs, message):
         NewtonSettings(**kwargs)
 
 
-def _contact_problem(N=3, mode="coordinates"):
-    """The floating arm of the contact tests on two point contacts, every cost term (ANYmal's shape)."""
-    from tests.formulation.test_contacts import contact_robot
+def _contact_problem(N=3, mode="coordinates", contacts="points"):
+    """The floating arm of the contact tests, every cost term (ANYmal's shape), on two point contacts
+    ("points"), a surface contact at the tip ("surface") or a point contact on the base and the surface
+    contact ("mixed": 9 contact rows in the 8 accelerations, C_w rank deficient, for the Jacobians only)."""
+    from tests.formulation.test_contacts import OFFSET, contact_robot
     robot = contact_robot()
-    contacts = [PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")]
+    contacts = {"points": [PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")],
+                "surface": [SurfaceContact("tip", offset=OFFSET)],
+                "mixed": [PointContact("corner"), SurfaceContact("tip", offset=OFFSET)]}[contacts]
     q_ref = pin.neutral(robot.model)
     nq_res = robot.nq if mode == "coordinates" else robot.nv
     Wq = np.linspace(0.5, 2.0, nq_res)
@@ -115,7 +119,9 @@ def _iterate_of(case, rng, N=3):
         F = np.zeros((N, 0))
         q, v = rng.standard_normal(robot.nv), rng.standard_normal(robot.nv)
     else:
-        robot, problem = _contact_problem(N, mode=case)
+        surface = case in ("surface", "mixed")
+        robot, problem = _contact_problem(N, mode="coordinates" if surface else case,
+                                          contacts=case if surface else "points")
         s = NewtonRiccati(problem)
         m = robot.model
         X = np.array([np.concatenate([pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)),
@@ -142,10 +148,10 @@ def _terms(s, var):
     return [tm for tm in s.problem.stage_cost if tm.variable == var]
 
 
-CASES = ["arm", "constraint", "coordinates", "difference"]
+CASES = ["arm", "constraint", "coordinates", "difference", "surface"]
 
 
-@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("case", [*CASES, "mixed"])
 def test_kkt_blocks_match_finite_differences(case, rng):
     """(a) the cost gradient, the stage constraints, the dynamics and the Gauss-Newton Hessian, against
     central differences of independent evaluations, configurations perturbed through pin.integrate.
@@ -270,12 +276,38 @@ def test_riccati_step_equals_dense_kkt_solve(case, rng):
         assert comps[key] == pytest.approx(value, rel=1e-9, abs=1e-14), key
 
 
-def test_unsupported_problems():
-    from tests.formulation.test_contacts import contact_robot
-    robot = contact_robot()
-    p = Problem(robot, Cost().velocity(1.0), Cost(terminal=True), Horizon(N=3), contacts=[SurfaceContact("tip")])
-    with pytest.raises(NotImplementedError, match="surface contacts"):
-        NewtonRiccati(p)
+def test_agrees_with_cgmres_with_a_surface_contact():
+    """Gauss-Newton and Newton-GMRES reach the same KKT point on the floating arm held by a surface contact
+    (6 rows, a 6-D wrench) at its tip and a point contact on its base, from a perturbed state."""
+    robot, problem = _contact_problem(N=6, contacts="surface")
+    m = robot.model
+    q0 = pin.neutral(m)
+    q = pin.integrate(m, q0, 0.02 * np.cos(np.arange(robot.nv)))
+    v = 0.1 * np.sin(np.arange(robot.nv))
+    t = 0.5
+    s = NewtonRiccati(problem)
+    s.stages.targets.fix(q0)
+    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
+    assert res.converged, res.message
+    X, A, F = s.unpack(res.U)
+    f = InverseDynamicsFormulation(problem)
+    f.set_contact_targets(q0)
+    assert s.contact_targets[1] is not None
+    np.testing.assert_allclose(s.contact_targets[1], f.targets.R_ref, atol=0.0)
+    cg = CGMRES(f).solve(t, q, v, tol=1e-10, kmax=f.dim)
+    assert cg.converged, cg.message
+    a, fo, *_ = f.unpack_all(cg.U)
+    tr = f.trajectory(cg.U, t, q, v)
+    # measured: 3e-11 (a), 4e-11 (f, |f| <= 42), 1e-12 (q), 6e-12 (v), 2e-11 (u_0); Newton in 5 iterations,
+    # C/GMRES in 4
+    assert F.shape == (6, 6)
+    np.testing.assert_allclose(A, a, atol=1e-8)
+    np.testing.assert_allclose(F, fo, atol=1e-8)
+    np.testing.assert_allclose(X[:, :robot.nq], tr.q, atol=1e-8)
+    np.testing.assert_allclose(X[:, robot.nq:], tr.v, atol=1e-8)
+    np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0]), f.control(cg.U, q, v), atol=1e-8)  # (33)
+    assert s.cost(t, X, A, F) == pytest.approx(tr.cost, rel=1e-10)
+    np.testing.assert_allclose(s.contact_error(X[3, :robot.nq]), f.contact_error(X[3, :robot.nq]), atol=1e-15)
 
 
 @pytest.mark.parametrize("disturbed", [False, True], ids=["", "disturbance"])

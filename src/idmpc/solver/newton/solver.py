@@ -1,7 +1,7 @@
 """A Newton-type solver with a Riccati recursion on the inverse-dynamics FHOCP.
 
 Same discretised problem as :class:`~idmpc.formulation.InverseDynamicsFormulation`
-(passive joints, point contacts with Baumgarte's constraint, the general equality
+(passive joints, point and surface contacts with Baumgarte's constraint, the general equality
 constraints C, the floating base on SE(3)), solved by multiple shooting and sequential quadratic programming:
 
 * decision variables: the states x_i = (q_i, v_i), i = 0..N (infeasible iterates
@@ -106,7 +106,6 @@ import numpy as np
 import pinocchio as pin
 
 from ...problem import Problem
-from ...problem.contacts import SurfaceContact
 from ...problem.costs import FusedQuadratic
 from ...stage import RowBuffer, StageModel, constraint_rows, constraint_values, horizon_model
 from ..base import SettingsCheck, SolverDivergedError, SolveResult
@@ -225,9 +224,9 @@ class NewtonRiccati:
     ``A`` (N, nv) = accelerations and ``F`` (N, n_f) = contact forces;
     ``SolveResult.U`` packs them as ``concatenate([X.ravel(), A.ravel(), F.ravel()])``
     (:meth:`unpack`). ``history``: the :class:`IterationRecord` of the last solve or update.
-    Point contacts only (a :class:`~idmpc.problem.contacts.SurfaceContact` raises
-    ``NotImplementedError``). The general equality constraints C (22) are stage rows after
-    [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
+    Point contacts (3 rows of Psi, a 3-D force) and surface contacts (6 rows, a 6-D wrench: force and
+    moment at the contact point, world-aligned). The general equality constraints C (22) are stage rows
+    after [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -237,8 +236,6 @@ class NewtonRiccati:
             raise TypeError("pass either settings or keyword settings, not both")
         if not isinstance(problem, Problem):
             raise TypeError("problem must be an idmpc Problem")
-        if any(isinstance(c, SurfaceContact) for c in problem.contacts):
-            raise NotImplementedError("NewtonRiccati: surface contacts are not supported yet (point contacts are)")
         r = problem.robot
         self.problem, self.settings, self.robot = problem, settings, r
         self.N, self.nv, self.nq = N, nv, nq = problem.horizon.N, r.nv, r.nq
@@ -345,8 +342,9 @@ class NewtonRiccati:
 
     @property
     def contact_targets(self):
-        """(p_ref (nc, 3), None) once fixed (as the ID formulation's), else None."""
-        return None if self.stages.p_ref is None else (self.stages.p_ref, None)
+        """(p_ref (nc, 3), R_ref (n_surface, 3, 3) or None) once fixed (as the ID formulation's), else None."""
+        tg = self.stages.targets
+        return None if tg.p_ref is None else (tg.p_ref, tg.R_ref)
 
     # ------------------------------------------------------------------ problem functions
     def _times(self, t: float):

@@ -85,3 +85,32 @@ def test_disturbance_bad_input():
         with pytest.raises(ValueError, match=message):
             sm.set_disturbance(bad)
     assert sm.disturbance is None
+
+
+def test_surface_contact_rows_match_central_differences(rng):
+    """A surface contact (6 rows, a wrench) before a point contact: Psi of values and of linearize agree
+    (the numpy stack's rows and the compiled kernel's), and Ju, Jpsi against central differences of the
+    stage's values in (q on its Lie group, v, a, f)."""
+    robot, problem = contact_problem(True)
+    N = problem.horizon.N
+    sm = StageModel(problem, N)
+    assert sm.lin is None and sm.nf == 9
+    Q, V, A, F = _stages(robot, N, sm.nf, rng)
+    sm.targets.fix(Q[0])
+    sm.targets.R_ref = sm.targets.R_ref @ pin.exp3(np.array([0.1, -0.2, 0.15]))  # a nonzero rotation error
+    u, psi, Ju, Jpsi = sm.linearize(Q, V, A, F)
+    u1, psi1 = sm.values(Q, V, A, F)
+    np.testing.assert_allclose(u1, u, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(psi1, psi, rtol=1e-12, atol=1e-12)
+    one = StageModel(problem, 1)
+    one.targets.p_ref, one.targets.R_ref = sm.targets.p_ref, sm.targets.R_ref
+    for i in range(N):
+        def rows(q, v, a, f):
+            u_, psi_ = one.values(q[None], v[None], a[None], f[None])
+            return np.concatenate([u_[0], psi_[0]])
+        fd = np.concatenate([numdiff(lambda x: rows(x, V[i], A[i], F[i]), Q[i], model=robot.model),
+                             numdiff(lambda x: rows(Q[i], x, A[i], F[i]), V[i]),
+                             numdiff(lambda x: rows(Q[i], V[i], x, F[i]), A[i]),
+                             numdiff(lambda x: rows(Q[i], V[i], A[i], x), F[i])], axis=1)
+        J = np.concatenate([Ju[i], Jpsi[i]])
+        np.testing.assert_allclose(J, fd, atol=1e-6 * max(1.0, np.abs(fd).max()))

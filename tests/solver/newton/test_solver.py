@@ -278,7 +278,7 @@ def test_riccati_step_equals_dense_kkt_solve(case, rng):
 
 def test_agrees_with_cgmres_with_a_surface_contact():
     """Gauss-Newton and Newton-GMRES reach the same KKT point on the floating arm held by a surface contact
-    (6 rows, a 6-D wrench) at its tip and a point contact on its base, from a perturbed state."""
+    (6 rows of Psi, a 6-D wrench) at its tip, from a perturbed state."""
     robot, problem = _contact_problem(N=6, contacts="surface")
     m = robot.model
     q0 = pin.neutral(m)
@@ -289,25 +289,36 @@ def test_agrees_with_cgmres_with_a_surface_contact():
     s.stages.targets.fix(q0)
     res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
     assert res.converged, res.message
-    X, A, F = s.unpack(res.U)
     f = InverseDynamicsFormulation(problem)
     f.set_contact_targets(q0)
     assert s.contact_targets[1] is not None
     np.testing.assert_allclose(s.contact_targets[1], f.targets.R_ref, atol=0.0)
     cg = CGMRES(f).solve(t, q, v, tol=1e-10, kmax=f.dim)
     assert cg.converged, cg.message
-    a, fo, *_ = f.unpack_all(cg.U)
-    tr = f.trajectory(cg.U, t, q, v)
     # measured: 3e-11 (a), 4e-11 (f, |f| <= 42), 1e-12 (q), 6e-12 (v), 2e-11 (u_0); Newton in 5 iterations,
     # C/GMRES in 4
+    X, _A, F = _assert_same_solution(s, f, res, cg, t, q, v)
     assert F.shape == (6, 6)
+    np.testing.assert_allclose(s.contact_error(X[3, :robot.nq]), f.contact_error(X[3, :robot.nq]), atol=1e-15)
+
+
+def _assert_same_solution(s, f, res, cg, t, q, v):
+    """Newton's (X, A, F) and C/GMRES's U at one KKT point: a, f, the trajectory and (33)'s u_0 to 1e-8, the
+    cost to 1e-10 relative; Newton's stage constraints and defects below 1e-10. Returns (X, A, F)."""
+    X, A, F = s._unpack3(res.U)
+    a, fo, *_ = f.unpack_all(cg.U)
+    tr = f.trajectory(cg.U, t, q, v)
+    nq = s.nq
     np.testing.assert_allclose(A, a, atol=1e-8)
     np.testing.assert_allclose(F, fo, atol=1e-8)
-    np.testing.assert_allclose(X[:, :robot.nq], tr.q, atol=1e-8)
-    np.testing.assert_allclose(X[:, robot.nq:], tr.v, atol=1e-8)
-    np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0]), f.control(cg.U, q, v), atol=1e-8)  # (33)
+    np.testing.assert_allclose(X[:, :nq], tr.q, atol=1e-8)
+    np.testing.assert_allclose(X[:, nq:], tr.v, atol=1e-8)
     assert s.cost(t, X, A, F) == pytest.approx(tr.cost, rel=1e-10)
-    np.testing.assert_allclose(s.contact_error(X[3, :robot.nq]), f.contact_error(X[3, :robot.nq]), atol=1e-15)
+    np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0] if s.nf else None), f.control(cg.U, q, v),
+                               atol=1e-8)  # (33)
+    d0, dd, c = s.constraints(t, X, A, q, v, F)  # Newton's solution is feasible
+    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    return X, A, F
 
 
 @pytest.mark.parametrize("disturbed", [False, True], ids=["", "disturbance"])
@@ -326,16 +337,8 @@ def test_agrees_with_cgmres_at_a_fixed_state(disturbed):
     s.X[:] = np.concatenate([Q_FIXED, V_FIXED])
     res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
     assert res.converged, res.message
-    X, A = s.unpack(res.U)
-    a = f.unpack(cg.U)[0]
-    tr = f.trajectory(cg.U, 1.0, Q_FIXED, V_FIXED)
     # measured: 8e-10 (a), 5e-11 (q), 2e-10 (v), 1e-14 (cost)
-    np.testing.assert_allclose(A, a, atol=1e-8)
-    np.testing.assert_allclose(X[:, :4], tr.q, atol=1e-8)
-    np.testing.assert_allclose(X[:, 4:], tr.v, atol=1e-8)
-    assert s.cost(1.0, X, A) == pytest.approx(tr.cost, rel=1e-10)
-    d0, dd, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
-    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    X, A, _F = _assert_same_solution(s, f, res, cg, 1.0, Q_FIXED, V_FIXED)
     data = robot.create_data()
     ID = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
     np.testing.assert_allclose(ID[:, 3], d[3] if disturbed else 0.0, atol=1e-9)
@@ -370,7 +373,7 @@ def test_agrees_with_cgmres_with_a_user_constraint():
     res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10, max_iter=100)
     assert res.converged, res.message
     assert s._last_components["constraint"] <= 1e-10
-    X, A = s.unpack(res.U)
+    A = s.unpack(res.U)[1]
     f = InverseDynamicsFormulation(problem)
     # Newton-GMRES (no globalisation) diverges from a = 0 on this problem: it starts from Newton's
     # accelerations, perturbed, with zero multipliers (nu, mu), U = (a_i, nu_i, mu_i) stage by stage
@@ -378,17 +381,8 @@ def test_agrees_with_cgmres_with_a_user_constraint():
     U0[:, :4] = A + 1e-3 * np.cos(np.arange(A.size)).reshape(A.shape)
     cg = CGMRES(f).solve(1.0, Q_FIXED, V_FIXED, U0=U0.ravel(), tol=1e-10, kmax=f.dim)
     assert cg.converged, cg.message
-    a = f.unpack(cg.U)[0]
-    tr = f.trajectory(cg.U, 1.0, Q_FIXED, V_FIXED)
     # measured: 2e-10 (a, |a| <= 21), 1e-11 (q), 3e-11 (v), 4e-11 (u_0); C/GMRES in 3 iterations
-    np.testing.assert_allclose(A, a, atol=1e-8)
-    np.testing.assert_allclose(X[:, :4], tr.q, atol=1e-8)
-    np.testing.assert_allclose(X[:, 4:], tr.v, atol=1e-8)
-    assert s.cost(1.0, X, A) == pytest.approx(tr.cost, rel=1e-10)
-    u0 = s.stages.control(Q_FIXED, V_FIXED, A[0], None)
-    np.testing.assert_allclose(u0, f.control(cg.U, Q_FIXED, V_FIXED), atol=1e-8)  # (33)
-    d0, dd, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
-    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    X, A, _F = _assert_same_solution(s, f, res, cg, 1.0, Q_FIXED, V_FIXED)
     data = robot.create_data()
     u = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
     np.testing.assert_allclose(Coupling().calc(None, X[:-1, :4], X[:-1, 4:], A, u), 0.0, atol=1e-10)

@@ -628,7 +628,8 @@ class NewtonRiccati:
         rc = self._refs(b.t)
         dtau = rc.dtau
         un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
-        psi = self._with_constraints(b.t, Xn[:N, :nq], Xn[:N, nq:], An, un, psi)
+        if self.nC:
+            psi = self._with_constraints(b.t, Xn[:N, :nq], Xn[:N, nq:], An, un, psi)
         dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
         if self._lie_terms:
             dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])

@@ -183,7 +183,7 @@ def _null_space(i, Ju, u_con, Jc, c, nx, basic, nonb, Binv, ZB, KB, Aw, Uc, Cr, 
                 cmax):  # pragma: no cover - compiled
     """Stage i's constraint C_w w + C_x x + c = 0: Gauss-Jordan elimination of [C_w, I] with column pivoting.
 
-    The rows of [C_x, C_w] are Ju's rows u_con (the passive torques) and Jc's (the contacts' Psi):
+    The rows of [C_x, C_w] are Ju's rows u_con (the passive torques) and Jc's (the contacts' Psi, then C's):
     :func:`_constraint_row`.
 
     Row k's pivot: with the columns scaled by their largest entries in C_w (``cmax``), among its entries
@@ -342,9 +342,10 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The
     dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
     constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
-    passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi):
-    Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add nothing to the condensed
-    Hessian and gradient and are left out of the factor rows (they still enter the multipliers).
+    passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi, then
+    the general constraints C): Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add
+    nothing to the condensed Hessian and gradient and are left out of the factor rows (they still enter
+    the multipliers).
     ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. Raises
     ``np.linalg.LinAlgError`` if a stage's C_w is (numerically) rank deficient or a condensed Hessian
     Q_ss is not positive definite.

@@ -514,7 +514,8 @@ class NewtonRiccati:
         return self._cost(self._refs(t), self._stage_vars(X, A, F, u), X[self.N:])
 
     def constraints(self, t: float, X: np.ndarray, A: np.ndarray, q, v, F: np.ndarray | None = None):
-        """(x̂ ⊖ x_0, defects (N, nx), stage constraints [S̄ᵀ u_i, Psi_i, C_i] (N, n_P + n_f + m)) at an iterate."""
+        """(x̂ ⊖ x_0, defects (N, nx), stage constraints [S̄ᵀ u_i, Psi_i, C_i] (N, n_P + n_f + m)) at an
+        iterate."""
         F = np.zeros((self.N, self.nf)) if F is None else F
         dtau, _ = self._times(t)
         d0, d, _ = self._dynamics(dtau, X, A, (q, v), jac=False)

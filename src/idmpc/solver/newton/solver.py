@@ -722,7 +722,7 @@ class NewtonRiccati:
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
-        if self.nC:  # c2f holds the contact rows and then the general constraints' rows
+        if self.nC:  # constraint_norms sums the contact and the general constraints' rows in c2f: apart here
             c2f = float(np.sum(b.c[:, self.np_:self.np_ + self.nf] ** 2))
             comps["constraint"] = math.sqrt(float(np.sum(b.c[:, self.np_ + self.nf:] ** 2)))
         if self.nf:

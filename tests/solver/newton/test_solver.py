@@ -11,6 +11,7 @@ from idmpc.formulation import InverseDynamicsFormulation
 from idmpc.problem import (
     Baumgarte,
     Cost,
+    EqualityConstraint,
     Horizon,
     PointContact,
     Problem,
@@ -44,6 +45,37 @@ def _arm4(N=10, alpha=None, Tf=1.0):
     return robot, quadratic_problem(robot, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=N, Tf=Tf, alpha=alpha))
 
 
+class Coupling(EqualityConstraint):
+    """A user-written nonlinear constraint of the 4-link arm, in q, v, a and u (2 rows):
+    C_0 = a_1 + 0.5 sin(q_0) a_0 + 0.3 v_0 v_1 + 0.2 q_1² - 0.1 (a joint coupling) and
+    C_1 = u_0 - 0.5 u_1 - 0.3 sin(q_1) - 0.2 (a torque relation)."""
+
+    dim = 2
+    name = "coupling"
+
+    def calc(self, t, q, v, a, u):
+        return np.stack([a[:, 1] + 0.5 * np.sin(q[:, 0]) * a[:, 0] + 0.3 * v[:, 0] * v[:, 1] + 0.2 * q[:, 1] ** 2 - 0.1,
+                         u[:, 0] - 0.5 * u[:, 1] - 0.3 * np.sin(q[:, 1]) - 0.2], axis=1)
+
+    def calc_diff(self, t, q, v, a, u):
+        K, n = q.shape
+        J = {x: np.zeros((K, 2, n)) for x in "qvau"}
+        J["q"][:, 0, 0] = 0.5 * np.cos(q[:, 0]) * a[:, 0]
+        J["q"][:, 0, 1] = 0.4 * q[:, 1]
+        J["q"][:, 1, 1] = -0.3 * np.cos(q[:, 1])
+        J["v"][:, 0, 0], J["v"][:, 0, 1] = 0.3 * v[:, 1], 0.3 * v[:, 0]
+        J["a"][:, 0, 0], J["a"][:, 0, 1] = 0.5 * np.sin(q[:, 0]), 1.0
+        J["u"][:, 1, 0], J["u"][:, 1, 1], J["u"][:, 1, 2] = 1.0, -0.5, 0.0
+        return J
+
+
+def _coupled(N=10):
+    """The 4-link arm (joint 3 passive) with the user-written constraint :class:`Coupling`."""
+    robot = planar_arm(4, passive=[3])
+    return robot, quadratic_problem(robot, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=N, Tf=1.0, alpha=None),
+                                    constraints=[Coupling()])
+
+
 Q_FIXED = np.array([-2.0, 0.4, -0.3, 0.2])
 V_FIXED = np.array([0.5, -0.2, 0.1, 0.3])
 
@@ -58,11 +90,15 @@ def test_bad_settings(kwargs, message):
         NewtonSettings(**kwargs)
 
 
-def _contact_problem(N=3, mode="coordinates"):
-    """The floating arm of the contact tests on two point contacts, every cost term (ANYmal's shape)."""
-    from tests.formulation.test_contacts import contact_robot
+def _contact_problem(N=3, mode="coordinates", contacts="points"):
+    """The floating arm of the contact tests, every cost term (ANYmal's shape), on two point contacts
+    ("points"), a surface contact at the tip ("surface") or a point contact on the base and the surface
+    contact ("mixed": 9 contact rows in the 8 accelerations, C_w rank deficient, for the Jacobians only)."""
+    from tests.formulation.test_contacts import OFFSET, contact_robot
     robot = contact_robot()
-    contacts = [PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")]
+    contacts = {"points": [PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")],
+                "surface": [SurfaceContact("tip", offset=OFFSET)],
+                "mixed": [PointContact("corner"), SurfaceContact("tip", offset=OFFSET)]}[contacts]
     q_ref = pin.neutral(robot.model)
     nq_res = robot.nq if mode == "coordinates" else robot.nv
     Wq = np.linspace(0.5, 2.0, nq_res)
@@ -76,14 +112,16 @@ def _contact_problem(N=3, mode="coordinates"):
 
 def _iterate_of(case, rng, N=3):
     """(solver, X, A, F, q, v, t): a random infeasible iterate of a small problem."""
-    if case == "arm":
-        robot, problem = _small(N)
+    if case in ("arm", "constraint"):
+        robot, problem = _small(N) if case == "arm" else _coupled(N)
         s = NewtonRiccati(problem)
         X, A = _random_iterate(s, rng)
         F = np.zeros((N, 0))
         q, v = rng.standard_normal(robot.nv), rng.standard_normal(robot.nv)
     else:
-        robot, problem = _contact_problem(N, mode=case)
+        surface = case in ("surface", "mixed")
+        robot, problem = _contact_problem(N, mode="coordinates" if surface else case,
+                                          contacts=case if surface else "points")
         s = NewtonRiccati(problem)
         m = robot.model
         X = np.array([np.concatenate([pin.randomConfiguration(m, -np.ones(robot.nq), np.ones(robot.nq)),
@@ -110,10 +148,10 @@ def _terms(s, var):
     return [tm for tm in s.problem.stage_cost if tm.variable == var]
 
 
-CASES = ["arm", "coordinates", "difference"]
+CASES = ["arm", "constraint", "coordinates", "difference", "surface"]
 
 
-@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("case", [*CASES, "mixed"])
 def test_kkt_blocks_match_finite_differences(case, rng):
     """(a) the cost gradient, the stage constraints, the dynamics and the Gauss-Newton Hessian, against
     central differences of independent evaluations, configurations perturbed through pin.integrate.
@@ -139,7 +177,7 @@ def test_kkt_blocks_match_finite_differences(case, rng):
     np.testing.assert_allclose(b.d, d, atol=1e-14)
     np.testing.assert_allclose(b.c, c, atol=1e-12)
     nr = b.c.shape[1]
-    assert nr == s.np_ + nf
+    assert nr == s.np_ + nf + s.problem.n_constraints
     Bfull = np.zeros((nx, nv + nf))
     Bfull[nv:, :nv] = b.dtau * np.eye(nv)
     Ws = [tm.weight.matrix for tm in _terms(s, "q")] + [
@@ -238,12 +276,49 @@ def test_riccati_step_equals_dense_kkt_solve(case, rng):
         assert comps[key] == pytest.approx(value, rel=1e-9, abs=1e-14), key
 
 
-def test_unsupported_problems():
-    from tests.formulation.test_contacts import contact_robot
-    robot = contact_robot()
-    p = Problem(robot, Cost().velocity(1.0), Cost(terminal=True), Horizon(N=3), contacts=[SurfaceContact("tip")])
-    with pytest.raises(NotImplementedError, match="surface contacts"):
-        NewtonRiccati(p)
+def test_agrees_with_cgmres_with_a_surface_contact():
+    """Gauss-Newton and Newton-GMRES reach the same KKT point on the floating arm held by a surface contact
+    (6 rows of Psi, a 6-D wrench) at its tip, from a perturbed state."""
+    robot, problem = _contact_problem(N=6, contacts="surface")
+    m = robot.model
+    q0 = pin.neutral(m)
+    q = pin.integrate(m, q0, 0.02 * np.cos(np.arange(robot.nv)))
+    v = 0.1 * np.sin(np.arange(robot.nv))
+    t = 0.5
+    s = NewtonRiccati(problem)
+    s.stages.targets.fix(q0)
+    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
+    assert res.converged, res.message
+    f = InverseDynamicsFormulation(problem)
+    f.set_contact_targets(q0)
+    assert s.contact_targets[1] is not None
+    np.testing.assert_allclose(s.contact_targets[1], f.targets.R_ref, atol=0.0)
+    cg = CGMRES(f).solve(t, q, v, tol=1e-10, kmax=f.dim)
+    assert cg.converged, cg.message
+    # measured: 3e-11 (a), 4e-11 (f, |f| <= 42), 1e-12 (q), 6e-12 (v), 2e-11 (u_0); Newton in 5 iterations,
+    # C/GMRES in 4
+    X, _A, F = _assert_same_solution(s, f, res, cg, t, q, v)
+    assert F.shape == (6, 6)
+    np.testing.assert_allclose(s.contact_error(X[3, :robot.nq]), f.contact_error(X[3, :robot.nq]), atol=1e-15)
+
+
+def _assert_same_solution(s, f, res, cg, t, q, v):
+    """Newton's (X, A, F) and C/GMRES's U at one KKT point: a, f, the trajectory and (33)'s u_0 to 1e-8, the
+    cost to 1e-10 relative; Newton's stage constraints and defects below 1e-10. Returns (X, A, F)."""
+    X, A, F = s._unpack3(res.U)
+    a, fo, *_ = f.unpack_all(cg.U)
+    tr = f.trajectory(cg.U, t, q, v)
+    nq = s.nq
+    np.testing.assert_allclose(A, a, atol=1e-8)
+    np.testing.assert_allclose(F, fo, atol=1e-8)
+    np.testing.assert_allclose(X[:, :nq], tr.q, atol=1e-8)
+    np.testing.assert_allclose(X[:, nq:], tr.v, atol=1e-8)
+    assert s.cost(t, X, A, F) == pytest.approx(tr.cost, rel=1e-10)
+    np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0] if s.nf else None), f.control(cg.U, q, v),
+                               atol=1e-8)  # (33)
+    d0, dd, c = s.constraints(t, X, A, q, v, F)  # Newton's solution is feasible
+    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    return X, A, F
 
 
 @pytest.mark.parametrize("disturbed", [False, True], ids=["", "disturbance"])
@@ -262,21 +337,65 @@ def test_agrees_with_cgmres_at_a_fixed_state(disturbed):
     s.X[:] = np.concatenate([Q_FIXED, V_FIXED])
     res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10)
     assert res.converged, res.message
-    X, A = s.unpack(res.U)
-    a = f.unpack(cg.U)[0]
-    tr = f.trajectory(cg.U, 1.0, Q_FIXED, V_FIXED)
     # measured: 8e-10 (a), 5e-11 (q), 2e-10 (v), 1e-14 (cost)
-    np.testing.assert_allclose(A, a, atol=1e-8)
-    np.testing.assert_allclose(X[:, :4], tr.q, atol=1e-8)
-    np.testing.assert_allclose(X[:, 4:], tr.v, atol=1e-8)
-    assert s.cost(1.0, X, A) == pytest.approx(tr.cost, rel=1e-10)
-    d0, dd, c = s.constraints(1.0, X, A, Q_FIXED, V_FIXED)
-    assert max(np.abs(d0).max(), np.abs(dd).max(), np.abs(c).max()) < 1e-10
+    X, A, _F = _assert_same_solution(s, f, res, cg, 1.0, Q_FIXED, V_FIXED)
     data = robot.create_data()
     ID = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
     np.testing.assert_allclose(ID[:, 3], d[3] if disturbed else 0.0, atol=1e-9)
     np.testing.assert_allclose(s.stages.control(Q_FIXED, V_FIXED, A[0], None), ID[0] - (d if disturbed else 0.0),
                                atol=1e-9)  # (33)
+
+
+def test_user_constraint_derivatives_match_finite_differences(rng):
+    """The user-written constraint's own Jacobians against central differences, each variable in turn."""
+    c = Coupling()
+    K, n = 3, 4
+    x = {k: rng.standard_normal((K, n)) for k in "qvau"}
+    J = c.calc_diff(None, x["q"], x["v"], x["a"], x["u"])
+    for var in "qvau":
+        for k in range(K):
+            def f(y, var=var, k=k):
+                xs = {key: val.copy() for key, val in x.items()}
+                xs[var][k] = y
+                return c.calc(None, xs["q"], xs["v"], xs["a"], xs["u"])[k]
+            np.testing.assert_allclose(J[var][k], numdiff(f, x[var][k]), rtol=1e-8, atol=1e-9)
+
+
+def test_agrees_with_cgmres_with_a_user_constraint():
+    """Gauss-Newton and Newton-GMRES on the ID formulation reach the same KKT point with the general
+    nonlinear constraint C(q, v, a, u) of :class:`Coupling` (rows after the passive torque), and C vanishes
+    along Newton's solution."""
+    robot, problem = _coupled()
+    s = NewtonRiccati(problem)
+    s.X[:] = np.concatenate([Q_FIXED, V_FIXED])
+    # measured: 44 iterations; the torque relation makes Gauss-Newton (the curvature of ID and C neglected)
+    # converge at a rate of ~0.75 per iteration (0.26 with the joint coupling alone)
+    res = s.solve(1.0, Q_FIXED, V_FIXED, tol=1e-10, max_iter=100)
+    assert res.converged, res.message
+    assert s._last_components["constraint"] <= 1e-10
+    A = s.unpack(res.U)[1]
+    f = InverseDynamicsFormulation(problem)
+    # Newton-GMRES (no globalisation) diverges from a = 0 on this problem: it starts from Newton's
+    # accelerations, perturbed, with zero multipliers (nu, mu), U = (a_i, nu_i, mu_i) stage by stage
+    U0 = np.zeros((s.N, f.nx))
+    U0[:, :4] = A + 1e-3 * np.cos(np.arange(A.size)).reshape(A.shape)
+    cg = CGMRES(f).solve(1.0, Q_FIXED, V_FIXED, U0=U0.ravel(), tol=1e-10, kmax=f.dim)
+    assert cg.converged, cg.message
+    # measured: 2e-10 (a, |a| <= 21), 1e-11 (q), 3e-11 (v), 4e-11 (u_0); C/GMRES in 3 iterations
+    X, A, _F = _assert_same_solution(s, f, res, cg, 1.0, Q_FIXED, V_FIXED)
+    data = robot.create_data()
+    u = np.array([pin.rnea(robot.model, data, X[i, :4], X[i, 4:], A[i]) for i in range(s.N)])
+    np.testing.assert_allclose(Coupling().calc(None, X[:-1, :4], X[:-1, 4:], A, u), 0.0, atol=1e-10)
+
+
+def test_too_many_constraint_rows():
+    """n_P + m > nv: the stage rows cannot be independent in w; the error names the counts."""
+    robot = planar_arm(3, passive=[2])
+    from idmpc.problem import TorqueEqualityConstraint
+    problem = quadratic_problem(robot, np.zeros(3), 1.0, 0.1, 0.005, 1e-4, Horizon(N=3, Tf=1.0, alpha=None),
+                                constraints=[TorqueEqualityConstraint([0, 1], 0.0), Coupling()])
+    with pytest.raises(ValueError, match="1 passive-torque rows and 4 constraint rows per stage exceed the 3"):
+        NewtonRiccati(problem)
 
 
 def test_gauss_newton_converges_linearly_fast():

@@ -1,4 +1,4 @@
-"""Problem layer: costs, constraints, horizon."""
+"""Problem layer: costs, equality constraints, inequality components, contacts, horizon."""
 
 from .constraints import (
            EqualityConstraint,
@@ -7,6 +7,15 @@ from .constraints import (
 )
 from .contacts import Baumgarte, PointContact, SurfaceContact
 from .costs import Cost, CostTerm, Weight, vectorized
+from .inequalities import (
+           FrictionCone,
+           Inequality,
+           InequalityConstraint,
+           JointPositionLimits,
+           JointVelocityLimits,
+           LinearInequality,
+           TorqueLimits,
+)
 from .problem import Horizon, Problem, quadratic_problem
 
 __all__ = [
@@ -14,12 +23,19 @@ __all__ = [
            "Cost",
            "CostTerm",
            "EqualityConstraint",
+           "FrictionCone",
            "Horizon",
+           "Inequality",
+           "InequalityConstraint",
+           "JointPositionLimits",
+           "JointVelocityLimits",
            "LinearEqualityConstraint",
+           "LinearInequality",
            "PointContact",
            "Problem",
            "SurfaceContact",
            "TorqueEqualityConstraint",
+           "TorqueLimits",
            "Weight",
            "quadratic_problem",
            "vectorized",

@@ -1,7 +1,7 @@
 """The finite-horizon optimal control problem (FHOCP), Section 3.1.
 
 ``Problem`` gathers what the user states: the robot, the stage cost L, the
-terminal cost phi, the equality constraints C, and the horizon
+terminal cost phi, the equality constraints C, the inequality components g <= 0 and the horizon
 T(t) = Tf (1 - exp(-alpha t)) of eq. (37) discretised in N steps.
 """
 
@@ -16,6 +16,7 @@ from ..robot import Robot
 from .constraints import EqualityConstraint
 from .contacts import Baumgarte, Contact, gravity_forces
 from .costs import Cost
+from .inequalities import InequalityConstraint
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,12 @@ class Problem:
     default :class:`~idmpc.problem.contacts.Baumgarte` () when there are contacts;
     giving it without contacts is an error. A contact-force cost term may take
     ``reference="gravity"``: the total weight split equally among the contacts.
+
+    ``inequalities``: components g(t_i, q_i, v_i, a_i, u_i, f_i) <= 0 imposed at every stage
+    (:mod:`~idmpc.problem.inequalities`: torque, joint position and velocity limits, friction
+    cones, the user's own), bound to the robot and the contacts here; ``n_inequalities`` is
+    their number of rows per stage. A solver that does not treat them raises
+    ``NotImplementedError`` rather than ignore them.
     """
 
     robot: Robot
@@ -60,6 +67,7 @@ class Problem:
     constraints: list[EqualityConstraint] = field(default_factory=list)
     contacts: list[Contact] = field(default_factory=list)
     baumgarte: Baumgarte | None = None
+    inequalities: list[InequalityConstraint] = field(default_factory=list)
 
     def __post_init__(self):
         if not isinstance(self.robot, Robot):
@@ -104,6 +112,23 @@ class Problem:
                 raise TypeError(f"constraints must be EqualityConstraint objects, got {type(c).__name__}")
             c.bind(self.robot)
         self.n_constraints = sum(c.dim for c in self.constraints)
+        if isinstance(self.inequalities, InequalityConstraint):
+            raise TypeError("inequalities must be a list of inequality components, got a single "
+                            f"{type(self.inequalities).__name__} (wrap it in a list)")
+        self.inequalities = list(self.inequalities)
+        names = set()
+        for g in self.inequalities:
+            if not isinstance(g, InequalityConstraint):
+                raise TypeError("inequalities must be inequality components (TorqueLimits, JointPositionLimits, "
+                                "JointVelocityLimits, FrictionCone, Inequality, LinearInequality), got "
+                                f"{type(g).__name__}")
+            if any(g is h for h in self.inequalities[:self.inequalities.index(g)]):
+                raise ValueError(f"inequality {g.name!r} is listed twice")
+            g.bind(self.robot, self.contacts)
+            if g.name in names:
+                raise ValueError(f"two inequalities are named {g.name!r}; give them distinct name=")
+            names.add(g.name)
+        self.n_inequalities = sum(g.dim for g in self.inequalities)
 
 
 def quadratic_problem(robot: Robot, q_ref, Qq, Qv, Qa, R, horizon: Horizon,

@@ -140,6 +140,10 @@ class CGMRES:
             settings = CGMRESSettings(**kwargs)
         elif kwargs:
             raise TypeError("pass either settings or keyword settings, not both")
+        ineq = getattr(getattr(formulation, "problem", None), "inequalities", ())
+        if ineq:
+            raise NotImplementedError("CGMRES: inequalities are not supported by C/GMRES yet (the problem has "
+                                      f"{', '.join(g.name for g in ineq)})")
         self.formulation = formulation
         self.settings = settings
         self.robot = formulation.robot

@@ -314,6 +314,9 @@ class IpoptMPC:
             raise TypeError("problem must be an idmpc Problem")
         if problem.constraints:
             raise NotImplementedError("IpoptMPC does not support general equality constraints C yet")
+        if problem.inequalities:
+            raise NotImplementedError("IpoptMPC: inequalities are not supported by IpoptMPC yet (the problem has "
+                                      f"{', '.join(g.name for g in problem.inequalities)})")
         if not (math.isfinite(sampling_period) and sampling_period > 0):
             raise ValueError(f"sampling period must be positive, got {sampling_period}")
         self.problem = problem

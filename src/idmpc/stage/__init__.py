@@ -4,6 +4,8 @@
   and their Jacobians over a batch of stages; the numpy reference of the same equations is
   :class:`ContactDynamicsStack` (:mod:`.contact_kinematics`) and :class:`RNEADerivativesStack`
   (:mod:`.dynamics`);
+* :class:`StageInequalities` (:mod:`.inequalities`): the problem's inequality components g <= 0
+  and their Jacobians in the stage's increments, the torque rows through StageModel's Ju;
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
@@ -15,8 +17,9 @@ from .buffers import zero_fext
 from .contact_kinematics import ContactDynamicsStack
 from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
+from .inequalities import StageInequalities
 from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]
+           "StageDisturbance", "StageInequalities", "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]

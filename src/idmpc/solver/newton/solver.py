@@ -223,7 +223,8 @@ class NewtonRiccati:
     ``SolveResult.U`` packs them as ``concatenate([X.ravel(), A.ravel(), F.ravel()])``
     (:meth:`unpack`). ``history``: the :class:`IterationRecord` of the last solve or update.
     Point contacts only (a :class:`~idmpc.problem.contacts.SurfaceContact` raises
-    ``NotImplementedError``); general equality constraints C are not supported yet.
+    ``NotImplementedError``); general equality constraints C and inequalities are not supported yet
+    (``NotImplementedError``).
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -235,6 +236,9 @@ class NewtonRiccati:
             raise TypeError("problem must be an idmpc Problem")
         if problem.constraints:
             raise NotImplementedError("NewtonRiccati: general equality constraints C are not supported yet")
+        if problem.inequalities:
+            raise NotImplementedError("NewtonRiccati: inequalities are not supported by NewtonRiccati yet (the problem "
+                                      f"has {', '.join(g.name for g in problem.inequalities)})")
         if any(isinstance(c, SurfaceContact) for c in problem.contacts):
             raise NotImplementedError("NewtonRiccati: surface contacts are not supported yet (point contacts are)")
         r = problem.robot

@@ -1,0 +1,70 @@
+"""The problem's inequality components g <= 0 at the N stages, with their Jacobians in z = (dq, dv, da, df).
+
+The components (:mod:`idmpc.problem.inequalities`) give g(t, q, v, a, u, f) and its
+partial Jacobians; in the inverse-dynamics problem the torque is not a variable but
+u = ID(q, v, a, f) - d (19), so the total Jacobian in the stage's increments
+z = (dq, dv, da, df) (tangent dq, as :class:`.model.StageModel`) is
+
+    G_z = [G_q, G_v, G_a, G_f] + G_u Ju,
+
+with ``Ju = [dID/dq, dID/dv, M, -J_cᵀ]`` the Jacobian that :meth:`.model.StageModel.linearize`
+returns (d is constant). Nothing of ID is differentiated here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..problem import Problem
+
+__all__ = ["StageInequalities"]
+
+
+class StageInequalities:
+    """g (N, m) and G_z (N, m, nz), nz = 3 nv + n_f, of the problem's inequalities over N stages.
+
+    Rows in the order of ``problem.inequalities``, each component's rows in its own order
+    (``row_names``); ``slices[j]`` are component j's rows. ``U`` and ``Ju`` are the stage
+    torques and their Jacobian from :class:`.model.StageModel` (``values`` / ``linearize``)
+    at the same (Q, V, A, F).
+    """
+
+    def __init__(self, problem: Problem, N: int):
+        self.problem, self.N = problem, N
+        self.components = list(problem.inequalities)
+        self.nv, self.nf = problem.robot.nv, problem.n_contact
+        self.nz = 3 * self.nv + self.nf
+        self.m = problem.n_inequalities
+        self.slices, k = [], 0
+        for g in self.components:
+            self.slices.append(slice(k, k + g.dim))
+            k += g.dim
+        self.row_names = [f"{g.name}: {r}" for g in self.components for r in g.row_names]
+        self.kinds = np.array([g.kind for g in self.components for _ in range(g.dim)], dtype=object)
+
+    def values(self, t, Q, V, A, U, F) -> np.ndarray:
+        """g at the stages, (K, m), K = len(A); ``t`` (K,) stage times."""
+        K = len(A)
+        F = np.zeros((K, 0)) if F is None or self.nf == 0 else F
+        if not self.components:
+            return np.zeros((K, 0))
+        t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
+        return np.concatenate([g.calc(t, Q, V, A, U, F) for g in self.components], axis=1)
+
+    def linearize(self, t, Q, V, A, U, F, Ju) -> tuple[np.ndarray, np.ndarray]:
+        """(g (K, m), G_z (K, m, nz)) with ``Ju`` (K, nv, nz) the Jacobian of u = ID - d in z."""
+        K, nv, nf = len(A), self.nv, self.nf
+        F = np.zeros((K, 0)) if F is None or nf == 0 else F
+        t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
+        G = np.empty((K, self.m))
+        Gz = np.zeros((K, self.m, self.nz))
+        cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, 3 * nv + nf)}
+        for g, rows in zip(self.components, self.slices):
+            G[:, rows] = g.calc(t, Q, V, A, U, F)
+            J = g.calc_diff(t, Q, V, A, U, F)
+            for x, c in cols.items():
+                if J.get(x) is not None:
+                    Gz[:, rows, c] += J[x]
+            if J.get("u") is not None:
+                Gz[:, rows] += np.matmul(J["u"], Ju)
+        return G, Gz

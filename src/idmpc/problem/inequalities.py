@@ -237,8 +237,8 @@ class TorqueLimits(_BoxLimits):
 class JointVelocityLimits(_BoxLimits):
     """``lower <= v_j <= upper`` on joint velocities (tangent dofs, passive joints included).
 
-    ``joints``: names or 0-based indices (default: every joint; a free-flyer base
-    has no limit). Defaults: the model's symmetric limits (the URDF's
+    ``joints``: names or 0-based indices (default: every joint but a floating base,
+    which can be named to bound its 6 velocities). Defaults: the model's symmetric limits (the URDF's
     ``<limit velocity>``, :attr:`idmpc.robot.Robot.velocity_limit`); ``limit`` /
     ``lower`` / ``upper`` as in :class:`TorqueLimits`. Only finite bounds get rows.
     """
@@ -252,8 +252,10 @@ class JointVelocityLimits(_BoxLimits):
         super().__init__(joints, lower, upper, limit, name)
 
     def _entries(self, robot):
-        jids = list(range(1, robot.model.njoints)) if self._joints_in is None else robot._resolve_joints(
-            self._joints_in)
+        if self._joints_in is None:
+            jids = list(range(2 if robot.floating_base else 1, robot.model.njoints))
+        else:
+            jids = robot._resolve_joints(self._joints_in)
         dofs, names = _joint_dofs(robot, jids)
         return dofs, names, dofs
 
@@ -551,7 +553,7 @@ class Inequality(InequalityConstraint):
     Marked with :func:`idmpc.problem.vectorized`, both take the K stages' stacks
     ((K,) times, (K, n) arrays) and return (K, m) and {x: (K, m, n_x)}.
     Both are checked at the neutral configuration and zero velocities when the problem
-    is built (shapes), and every evaluation is checked for NaN.
+    is built (shapes), and every evaluation is checked for NaN and inf.
     """
 
     kind = "user"
@@ -597,8 +599,9 @@ class Inequality(InequalityConstraint):
             g = np.array(rows)
         if self._bound and self.dim and g.shape[1] != self.dim:
             raise ValueError(f"{self.name}: fun returned {g.shape[1]} rows, expected {self.dim}")
-        if np.isnan(g).any():
-            raise ValueError(f"{self.name}: fun returned NaN at t = {float(t[np.isnan(g).any(axis=1)][0])}")
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"{self.name}: fun returned NaN or inf at t = "
+                             f"{float(t[~np.isfinite(g).all(axis=1)][0])}")
         return g
 
     def _jac(self, t, q, v, a, u, f) -> dict[str, np.ndarray | None]:
@@ -627,8 +630,8 @@ class Inequality(InequalityConstraint):
                 b = np.asarray(J[x], dtype=float)
                 if b.shape != want:
                     raise ValueError(f"{self.name}: the Jacobian in {x} must have shape {want}, got {b.shape}")
-                if np.isnan(b).any():
-                    raise ValueError(f"{self.name}: the Jacobian in {x} contains NaN")
+                if not np.all(np.isfinite(b)):
+                    raise ValueError(f"{self.name}: the Jacobian in {x} contains NaN or inf")
                 blocks.append(b)
             if all(b is None for b in blocks):
                 continue

@@ -117,12 +117,12 @@ class Problem:
                             f"{type(self.inequalities).__name__} (wrap it in a list)")
         self.inequalities = list(self.inequalities)
         names = set()
-        for g in self.inequalities:
+        for k, g in enumerate(self.inequalities):
             if not isinstance(g, InequalityConstraint):
                 raise TypeError("inequalities must be inequality components (TorqueLimits, JointPositionLimits, "
                                 "JointVelocityLimits, FrictionCone, Inequality, LinearInequality), got "
                                 f"{type(g).__name__}")
-            if any(g is h for h in self.inequalities[:self.inequalities.index(g)]):
+            if any(g is h for h in self.inequalities[:k]):
                 raise ValueError(f"inequality {g.name!r} is listed twice")
             g.bind(self.robot, self.contacts)
             if g.name in names:

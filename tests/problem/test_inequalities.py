@@ -370,7 +370,9 @@ def test_problem_validates_its_inequalities():
 def test_solvers_refuse_inequalities_rather_than_ignore_them():
     r = planar_arm(2)
     base = quadratic_problem(r, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=4, Tf=0.5, alpha=None))
-    p = Problem(r, base.stage_cost, base.terminal_cost, base.horizon, inequalities=[TorqueLimits(limit=5.0)])
+    p = quadratic_problem(r, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=4, Tf=0.5, alpha=None),
+                          inequalities=[TorqueLimits(limit=5.0)])
+    assert p.n_inequalities == 4
     with pytest.raises(NotImplementedError, match=r"inequalities are not supported by C/GMRES yet \(the problem has "
                                                   r"torque_limits\)"):
         CGMRES(InverseDynamicsFormulation(p))

@@ -118,3 +118,20 @@ def test_no_inequalities():
     G, Gz = si.linearize(np.zeros(4), np.zeros((4, 3)), z, z, z, None, np.zeros((4, 3, 9)))
     assert G.shape == (4, 0) and Gz.shape == (4, 0, 9)
     assert si.values(np.zeros(4), np.zeros((4, 3)), z, z, z, None).shape == (4, 0)
+
+
+def test_terminal_rows_are_the_state_components(rng):
+    """At x_N: the position and velocity limits only, G_x against central differences (q through pin.integrate)."""
+    robot, base = _cases("contacts")
+    problem = _with(base, [TorqueLimits(limit=3.0), JointPositionLimits(lower=-0.5, upper=0.5),
+                           JointVelocityLimits(limit=2.0), FrictionCone(0.5)])
+    si = StageInequalities(problem, problem.horizon.N)
+    assert [g.name for g in si.state_components] == ["position_limits", "velocity_limits"]
+    assert si.m_terminal == 8
+    q = pin.randomConfiguration(robot.model, -np.ones(robot.nq), np.ones(robot.nq))
+    v = rng.standard_normal(robot.nv)
+    G, Gx = si.terminal(0.2, q, v)
+    np.testing.assert_allclose(G, np.concatenate([q[7:] - 0.5, -0.5 - q[7:], v[6:] - 2.0, -2.0 - v[6:]]))
+    fd = np.concatenate([numdiff(lambda x: si.terminal(0.2, x, v)[0], q, model=robot.model),
+                         numdiff(lambda x: si.terminal(0.2, q, x)[0], v)], axis=1)
+    np.testing.assert_allclose(Gx, fd, atol=1e-8)

@@ -132,10 +132,10 @@ class Problem:
 
 
 def quadratic_problem(robot: Robot, q_ref, Qq, Qv, Qa, R, horizon: Horizon,
-                      terminal_Qq=None, terminal_Qv=None, constraints=()) -> Problem:
+                      terminal_Qq=None, terminal_Qv=None, constraints=(), inequalities=()) -> Problem:
     """The cost of (38)-(39): terminal 1/2|q - q_ref|²_Qq + 1/2|v|²_Qv and the stage
-    cost adding 1/2|a|²_Qa + 1/2|u|²_R."""
+    cost adding 1/2|a|²_Qa + 1/2|u|²_R; ``constraints`` and ``inequalities`` as in :class:`Problem`."""
     stage = Cost().configuration(Qq, q_ref).velocity(Qv).acceleration(Qa).torque(R)
     terminal = Cost(terminal=True).configuration(Qq if terminal_Qq is None else terminal_Qq, q_ref) \
         .velocity(Qv if terminal_Qv is None else terminal_Qv)
-    return Problem(robot, stage, terminal, horizon, list(constraints))
+    return Problem(robot, stage, terminal, horizon, list(constraints), inequalities=list(inequalities))

@@ -41,6 +41,9 @@ class StageInequalities:
             k += g.dim
         self.row_names = [f"{g.name}: {r}" for g in self.components for r in g.row_names]
         self.kinds = np.array([g.kind for g in self.components for _ in range(g.dim)], dtype=object)
+        # the components of the state alone, which also bound the terminal state x_N (:meth:`terminal`)
+        self.state_components = [g for g in self.components if set(g.variables) <= {"q", "v"}]
+        self.m_terminal = sum(g.dim for g in self.state_components)
 
     def values(self, t, Q, V, A, U, F) -> np.ndarray:
         """g at the stages, (K, m), K = len(A); ``t`` (K,) stage times."""
@@ -68,3 +71,22 @@ class StageInequalities:
             if J.get("u") is not None:
                 Gz[:, rows] += np.matmul(J["u"], Ju)
         return G, Gz
+
+    def terminal(self, t: float, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """(g (m_T,), G_x (m_T, 2 nv)) of the components of (q, v) alone at the terminal state (q_N, v_N),
+        G_x in (dq, dv) (tangent dq); the other components have no terminal rows."""
+        nv = self.nv
+        G, Gx = np.empty(self.m_terminal), np.zeros((self.m_terminal, 2 * nv))
+        Q, V = np.asarray(q, dtype=float)[None], np.asarray(v, dtype=float)[None]
+        z, f, tt = np.zeros((1, nv)), np.zeros((1, self.nf)), np.array([float(t)])
+        k = 0
+        for g in self.state_components:
+            rows = slice(k, k + g.dim)
+            G[rows] = g.calc(tt, Q, V, z, z, f)[0]
+            J = g.calc_diff(tt, Q, V, z, z, f)
+            if J.get("q") is not None:
+                Gx[rows, :nv] = J["q"][0]
+            if J.get("v") is not None:
+                Gx[rows, nv:] = J["v"][0]
+            k += g.dim
+        return G, Gx

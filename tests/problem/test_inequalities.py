@@ -257,7 +257,7 @@ def _bind_error(g, match, robot=None, contacts=None, exc=ValueError):
         _problem(robot, [g], contacts)
 
 
-@pytest.mark.parametrize("mu", [0.0, -0.3, float("nan"), float("inf"), [[0.5]], True])
+@pytest.mark.parametrize("mu", [0.0, -0.3, float("nan"), float("inf"), [[0.5]], True, "high", None])
 def test_friction_cone_rejects_bad_mu(mu):
     with pytest.raises(ValueError, match="mu must be a positive finite number"):
         FrictionCone(mu)
@@ -297,7 +297,8 @@ def test_box_limits_bad_input():
     _bind_error(TorqueLimits(limit=[1.0, -2.0]), "limit must be positive", robot=arm, contacts=[])
     _bind_error(JointVelocityLimits(upper=[1.0, 1.0, np.nan]), "upper contains NaN", robot=arm, contacts=[])
     _bind_error(JointPositionLimits(lower=[0.0, 1.0, 0.0], upper=0.5),
-                r"the lower limit is above the upper at joint2 \(1.0 > 0.5\)", robot=arm, contacts=[])
+                r"the lower limit must be below the upper, not at joint2 \(1.0 >= 0.5\)", robot=arm, contacts=[])
+    _bind_error(TorqueLimits(lower=[-1.0, 2.0], upper=2.0), r"not at joint2 \(2.0 >= 2.0\)", robot=arm, contacts=[])
     _bind_error(JointPositionLimits(["root"], lower=-1.0, upper=1.0), "joint 'root' has nq = 7, nv = 6")
     with pytest.raises(ValueError, match="either limit .* or lower/upper, not both"):
         TorqueLimits(limit=1.0, upper=2.0)

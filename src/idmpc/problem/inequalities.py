@@ -142,11 +142,11 @@ class _BoxLimits(InequalityConstraint):
                 lo = self._given(self._lower_in, n, "lower")
             if self._upper_in is not None:
                 up = self._given(self._upper_in, n, "upper")
-        bad = lo > up
+        bad = lo >= up  # an equal pair leaves no interior (fix a value by an equality constraint instead)
         if bad.any():
             j = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"{self.name}: the lower limit is above the upper at {names[j]} "
-                             f"({lo[j]} > {up[j]})")
+            raise ValueError(f"{self.name}: the lower limit must be below the upper, not at {names[j]} "
+                             f"({lo[j]} >= {up[j]})")
         iu, il = np.flatnonzero(np.isfinite(up)), np.flatnonzero(np.isfinite(lo))
         if iu.size + il.size == 0:
             raise ValueError(self._no_limits_message(robot))
@@ -336,7 +336,10 @@ class FrictionCone(InequalityConstraint):
                  min_normal_force: float = 0.0, normal=(0.0, 0.0, 1.0), name: str = "friction_cone"):
         super().__init__()
         self.name = name
-        mu_arr = np.asarray(mu, dtype=float) if not isinstance(mu, bool) else np.asarray(np.nan)
+        try:
+            mu_arr = np.asarray(mu, dtype=float) if not isinstance(mu, bool) else np.asarray(np.nan)
+        except (TypeError, ValueError):
+            mu_arr = np.asarray(np.nan)
         if mu_arr.ndim > 1 or not np.all(np.isfinite(mu_arr)) or np.any(mu_arr <= 0):
             raise ValueError(f"{name}: mu must be a positive finite number (or one per contact), got {mu!r}")
         self._mu_in = mu_arr

@@ -120,6 +120,7 @@ COMPONENTS = {
     "pyramid-6": lambda: FrictionCone([0.5, 0.9], ["corner", "tip"], facets=6),
     "exact": lambda: FrictionCone(0.6, cone="exact", min_normal_force=1.0),
     "exact-tilted": lambda: FrictionCone(0.6, cone="exact", normal=[0.3, -0.2, 1.0]),
+    "exact-reordered": lambda: FrictionCone([0.5, 0.8], ["corner", "tip"], cone="exact"),
     "user": _tip_height,
     "user-vectorized": lambda: Inequality(_speed_fun, vectorized(_speed_jac), variables=("v", "a", "f"),
                                           name="speed"),

@@ -59,6 +59,8 @@ class InequalityConstraint:
     name = "inequality"
     kind = "inequality"
     variables: tuple[str, ...] = ()
+    #: True when the Jacobian does not depend on the point (a linear g): the stage layer forms it once
+    constant_jacobian = False
 
     def __init__(self):
         self.row_names: list[str] = []
@@ -98,6 +100,7 @@ class _BoxLimits(InequalityConstraint):
 
     variable = "u"
     what = "limit"
+    constant_jacobian = True
 
     def __init__(self, joints, lower, upper, limit, name):
         super().__init__()
@@ -318,6 +321,9 @@ class FrictionCone(InequalityConstraint):
       (mu f_n - ||f_t|| >= 0). Its derivative is ``f_t / ||f_t||`` in the tangential
       components, undefined at f_t = 0, where the subgradient 0 is returned.
 
+    The pyramid's cross-section is (facets / 2 pi) sin(2 pi / facets) of the cone's:
+    64 % with 4 facets, 90 % with 8.
+
     Why the pyramid is the default: its rows are linear in f (a constant Jacobian, no
     curvature for the interior-point method to neglect), and it is conservative; the
     exact cone admits the forces the pyramid cuts off (up to 1 - cos(pi / facets) of mu,
@@ -424,22 +430,32 @@ class FrictionCone(InequalityConstraint):
                 self.row_names.append(f"{self.contact_names[c]} cone")
         self._A, self._b = A, b
         self._rows_per = rows_per
+        self.constant_jacobian = self.cone == "pyramid"
         return self
 
     def _forces(self, f):
-        """The selected contacts' forces, (K, nc, 3)."""
-        idx = self.offsets[:, None] + np.arange(3)[None]
-        return f[:, idx]
+        """The selected contacts' forces, (K nc, 3), stage-major (a view when they are consecutive in f)."""
+        o, nc = self.offsets, len(self.offsets)
+        if np.array_equal(o, o[0] + 3 * np.arange(nc)):
+            return f[:, o[0]:o[0] + 3 * nc].reshape(-1, 3)
+        return f[:, o[:, None] + np.arange(3)[None]].reshape(-1, 3)
 
     def calc(self, t, q, v, a, u, f):
         if self.cone == "pyramid":
             return f @ self._A.T + self._b
         g = f @ self._A.T + self._b  # the minimum normal force rows; the cone rows are overwritten
-        fc = self._forces(f)
-        ft = fc @ self.tangents  # (K, nc, 2)
-        fn = fc @ self.normal  # (K, nc)
-        g[:, 1::2] = np.sqrt(np.einsum("kci,kci->kc", ft, ft)) - self.mu * fn
+        ft, nt = self._tangential(f)
+        fn = self._forces(f) @ self.normal  # (K nc,)
+        g[:, 1::2] = (nt - self._mu_rows(len(f)) * fn).reshape(len(f), -1)
         return g
+
+    def _tangential(self, f):
+        """(f_t (K nc, 2), |f_t| (K nc,)) of the selected contacts, stage-major."""
+        ft = self._forces(f) @ self.tangents
+        return ft, np.hypot(ft[:, 0], ft[:, 1])
+
+    def _mu_rows(self, K):
+        return np.tile(self.mu, K)
 
     def calc_diff(self, t, q, v, a, u, f):
         K = len(f)
@@ -448,15 +464,11 @@ class FrictionCone(InequalityConstraint):
             out["f"] = np.broadcast_to(self._A, (K,) + self._A.shape)
             return out
         J = np.repeat(self._A[None], K, axis=0)
-        fc = self._forces(f)
-        ft = fc @ self.tangents
-        nt = np.sqrt(np.einsum("kci,kci->kc", ft, ft))
-        safe = np.where(nt > 0, nt, 1.0)
-        unit = np.where((nt > 0)[..., None], ft / safe[..., None], 0.0)  # the subgradient 0 at f_t = 0
-        grad = unit @ self.tangents.T - self.mu[None, :, None] * self.normal  # (K, nc, 3)
-        for c in range(len(self.offsets)):
-            o = self.offsets[c]
-            J[:, 2 * c + 1, o:o + 3] = grad[:, c]
+        ft, nt = self._tangential(f)
+        unit = ft / np.where(nt > 0, nt, 1.0)[:, None]  # f_t / |f_t|, and the subgradient 0 at f_t = 0
+        grad = unit @ self.tangents.T - self._mu_rows(K)[:, None] * self.normal  # (K nc, 3)
+        nc = len(self.offsets)
+        J[:, (2 * np.arange(nc) + 1)[:, None], self.offsets[:, None] + np.arange(3)] = grad.reshape(K, nc, 3)
         out["f"] = J
         return out
 
@@ -472,6 +484,7 @@ class LinearInequality(InequalityConstraint):
     """
 
     kind = "linear"
+    constant_jacobian = True
 
     def __init__(self, Aq=None, Av=None, Aa=None, Au=None, Af=None, b: np.ndarray | Callable | None = None,
                  name: str = "linear_inequality"):

@@ -44,6 +44,26 @@ class StageInequalities:
         # the components of the state alone, which also bound the terminal state x_N (:meth:`terminal`)
         self.state_components = [g for g in self.components if set(g.variables) <= {"q", "v"}]
         self.m_terminal = sum(g.dim for g in self.state_components)
+        self.cols = {"q": slice(0, self.nv), "v": slice(self.nv, 2 * self.nv), "a": slice(2 * self.nv, 3 * self.nv),
+                     "f": slice(3 * self.nv, self.nz)}
+        self._constant = [self._constant_blocks(g) if g.constant_jacobian else None for g in self.components]
+
+    def _constant_blocks(self, g):
+        """A constant Jacobian formed once: (the (q, v, a, f) blocks (m, nz), the u block): the u block as
+        (dofs, scales) when each of its rows has at most one nonzero (G_u Ju is then a scaled selection of Ju's
+        rows), as a matrix otherwise, None when g does not depend on u."""
+        robot = self.problem.robot
+        z = np.zeros((1, self.nv))
+        J = g.calc_diff(np.zeros(1), robot.neutral()[None], z, z, z, np.zeros((1, self.nf)))
+        C = np.zeros((g.dim, self.nz))
+        for x, c in self.cols.items():
+            if J.get(x) is not None:
+                C[:, c] = J[x][0]
+        Gu = None if J.get("u") is None else np.array(J["u"][0])
+        if Gu is not None and np.all((Gu != 0).sum(axis=1) <= 1):
+            dofs = np.argmax(Gu != 0, axis=1)
+            Gu = (dofs, Gu[np.arange(g.dim), dofs][:, None])
+        return C, Gu
 
     def values(self, t, Q, V, A, U, F) -> np.ndarray:
         """g at the stages, (K, m), K = len(A); ``t`` (K,) stage times."""
@@ -60,12 +80,20 @@ class StageInequalities:
         F = np.zeros((K, 0)) if F is None or nf == 0 else F
         t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
         G = np.empty((K, self.m))
-        Gz = np.zeros((K, self.m, self.nz))
-        cols = {"q": slice(0, nv), "v": slice(nv, 2 * nv), "a": slice(2 * nv, 3 * nv), "f": slice(3 * nv, 3 * nv + nf)}
-        for g, rows in zip(self.components, self.slices):
+        Gz = np.empty((K, self.m, self.nz))
+        for g, rows, const in zip(self.components, self.slices, self._constant):
             G[:, rows] = g.calc(t, Q, V, A, U, F)
+            if const is not None:
+                C, Gu = const
+                Gz[:, rows] = C
+                if isinstance(Gu, tuple):
+                    Gz[:, rows] += np.take(Ju, Gu[0], axis=1) * Gu[1]
+                elif Gu is not None:
+                    Gz[:, rows] += np.matmul(Gu, Ju)
+                continue
             J = g.calc_diff(t, Q, V, A, U, F)
-            for x, c in cols.items():
+            Gz[:, rows] = 0.0
+            for x, c in self.cols.items():
                 if J.get(x) is not None:
                     Gz[:, rows, c] += J[x]
             if J.get("u") is not None:

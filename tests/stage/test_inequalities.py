@@ -46,7 +46,10 @@ def _cases(which):
         ineq = [TorqueLimits(limit=[3.0, 4.0]), JointVelocityLimits(limit=2.0),
                 JointPositionLimits(lower=-0.5, upper=0.5), FrictionCone(0.6, name="pyramid"),
                 FrictionCone([0.4, 0.7], cone="exact", min_normal_force=1.0, name="cone"), _torque_squared(),
-                LinearInequality(Au=np.ones((1, 8)), Af=np.ones((1, 6)), b=[2.0])]
+                LinearInequality(Au=np.ones((1, 8)), Af=np.ones((1, 6)), b=[2.0]),
+                # one nonzero per u row: the chain rule as scaled rows of Ju
+                LinearInequality(Au=np.array([[0, 0, 0, 0, 0, 0, 2.0, 0], [0, 0, 0, 0, 0, 0, 0, -3.0]]),
+                                 Av=np.ones((2, 8)), b=[1.0, 2.0], name="scaled_torques")]
     else:
         robot = planar_arm(3, passive=[2])
         stage = Cost().configuration(1.0, np.zeros(3)).velocity(0.1).acceleration(0.01).torque(1e-3)

@@ -6,6 +6,8 @@
   (:mod:`.dynamics`);
 * :func:`constraint_rows`, :func:`stack_constraints` (:mod:`.constraints`): the general equality
   constraints C (22), their Jacobian in the stage variables and their products with multipliers;
+* :class:`StageInequalities` (:mod:`.inequalities`): the problem's inequality components g <= 0
+  and their Jacobians in the stage's increments, the torque rows through StageModel's Ju;
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
@@ -18,9 +20,10 @@ from .constraints import constraint_rows, constraint_values, stack_constraints
 from .contact_kinematics import ContactDynamicsStack
 from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
+from .inequalities import StageInequalities
 from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "constraint_rows", "constraint_values",
-           "horizon_model", "stack_constraints", "zero_fext"]
+           "StageDisturbance", "StageInequalities", "StageModel", "auto_chunk", "chunk_plan", "constraint_rows",
+           "constraint_values", "horizon_model", "stack_constraints", "zero_fext"]

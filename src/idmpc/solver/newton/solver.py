@@ -227,6 +227,7 @@ class NewtonRiccati:
     Point contacts (3 rows of Psi, a 3-D force) and surface contacts (6 rows, a 6-D wrench: force and
     moment at the contact point, world-aligned). The general equality constraints C (22) are stage rows
     after [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
+    Inequalities are not supported yet (``NotImplementedError``).
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -236,6 +237,9 @@ class NewtonRiccati:
             raise TypeError("pass either settings or keyword settings, not both")
         if not isinstance(problem, Problem):
             raise TypeError("problem must be an idmpc Problem")
+        if problem.inequalities:
+            raise NotImplementedError("NewtonRiccati: inequalities are not supported by NewtonRiccati yet (the problem "
+                                      f"has {', '.join(g.name for g in problem.inequalities)})")
         r = problem.robot
         self.problem, self.settings, self.robot = problem, settings, r
         self.N, self.nv, self.nq = N, nv, nq = problem.horizon.N, r.nv, r.nq

@@ -186,17 +186,25 @@ class CostTerm:
 
 
 class Cost:
-    """A sum of :class:`CostTerm`; a stage cost L or a terminal cost phi."""
+    """A sum of :class:`CostTerm` (quadratic in one variable, :attr:`terms`) and of task-space terms
+    (:class:`~idmpc.problem.task_costs.TaskCostTerm`, on the kinematics, :attr:`tasks`); a stage cost L
+    or a terminal cost phi. Iterating a Cost gives its :class:`CostTerm`."""
 
-    def __init__(self, terms: list[CostTerm] | None = None, terminal: bool = False):
+    def __init__(self, terms: list | None = None, terminal: bool = False):
         self.terminal = terminal
         self.terms: list[CostTerm] = []
+        self.tasks: list = []
         for t in terms or []:
             self.add(t)
 
-    def add(self, term: CostTerm) -> Cost:
+    def add(self, term) -> Cost:
+        from .task_costs import TaskCostTerm
+
+        if isinstance(term, TaskCostTerm):
+            self.tasks.append(term)
+            return self
         if not isinstance(term, CostTerm):
-            raise TypeError(f"expected a CostTerm, got {type(term).__name__}")
+            raise TypeError(f"expected a CostTerm or a task-space term, got {type(term).__name__}")
         if self.terminal and term.variable not in ("q", "v"):
             raise ValueError(f"a terminal cost phi(t, q, v) cannot have a {term.variable!r} term")
         self.terms.append(term)
@@ -218,7 +226,40 @@ class Cost:
     def contact_force(self, weight, reference: Reference = None) -> Cost:
         return self.add(CostTerm("f", weight, reference, name="contact_force"))
 
+    def frame_position(self, frame: str, weight, reference: Reference = None) -> Cost:
+        """0.5 |p_frame(q) - p_ref|²_W (:class:`~idmpc.problem.task_costs.FramePositionCost`)."""
+        from .task_costs import FramePositionCost
+
+        return self.add(FramePositionCost(frame, weight, reference))
+
+    def frame_placement(self, frame: str, weight, reference=None) -> Cost:
+        """0.5 |log6(M_ref⁻¹ M_frame(q))|²_W (:class:`~idmpc.problem.task_costs.FramePlacementCost`)."""
+        from .task_costs import FramePlacementCost
+
+        return self.add(FramePlacementCost(frame, weight, reference))
+
+    def frame_velocity(self, frame: str, weight, reference: Reference = None, part: str = "linear",
+                       reference_frame: str = "world_aligned") -> Cost:
+        """0.5 |v_frame(q, v) - v_ref|²_W (:class:`~idmpc.problem.task_costs.FrameVelocityCost`)."""
+        from .task_costs import FrameVelocityCost
+
+        return self.add(FrameVelocityCost(frame, weight, reference, part=part, reference_frame=reference_frame))
+
+    def center_of_mass(self, weight, reference: Reference = None) -> Cost:
+        """0.5 |c(q) - c_ref|²_W (:class:`~idmpc.problem.task_costs.CenterOfMassCost`)."""
+        from .task_costs import CenterOfMassCost
+
+        return self.add(CenterOfMassCost(weight, reference))
+
+    def center_of_mass_velocity(self, weight, reference: Reference = None) -> Cost:
+        """0.5 |ċ(q, v) - ċ_ref|²_W (:class:`~idmpc.problem.task_costs.CenterOfMassVelocityCost`)."""
+        from .task_costs import CenterOfMassVelocityCost
+
+        return self.add(CenterOfMassVelocityCost(weight, reference))
+
     def bind(self, robot, dims: dict[str, int]) -> Cost:
+        for term in self.tasks:
+            term.bind(robot)
         for term in self.terms:
             if term.variable not in dims:
                 raise ValueError(f"{term.name}: the problem has no variable {term.variable!r} "

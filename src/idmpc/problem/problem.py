@@ -67,7 +67,7 @@ class Problem:
         if not isinstance(self.horizon, Horizon):
             raise TypeError("horizon must be an idmpc Horizon")
         if not self.terminal_cost.terminal:
-            self.terminal_cost = Cost(self.terminal_cost.terms, terminal=True)
+            self.terminal_cost = Cost(self.terminal_cost.terms + self.terminal_cost.tasks, terminal=True)
         nv = self.robot.nv
         dims = {"q": nv, "v": nv, "a": nv, "u": nv}
         self.contacts = list(self.contacts)
@@ -104,6 +104,11 @@ class Problem:
                 raise TypeError(f"constraints must be EqualityConstraint objects, got {type(c).__name__}")
             c.bind(self.robot)
         self.n_constraints = sum(c.dim for c in self.constraints)
+
+    @property
+    def has_task_costs(self) -> bool:
+        """Whether the stage or terminal cost has task-space terms (:mod:`.task_costs`)."""
+        return bool(self.stage_cost.tasks or self.terminal_cost.tasks)
 
 
 def quadratic_problem(robot: Robot, q_ref, Qq, Qv, Qa, R, horizon: Horizon,

@@ -7,6 +7,8 @@
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
+* :class:`TaskSpaceCosts` (:mod:`.task_space`): the task-space cost terms' residuals, their Jacobians
+  and gradients over a batch of stages;
 * :mod:`.kernels`: the compiled stage functions; :mod:`.buffers`: Pinocchio's storage read in
   place by compiled kernels.
 """
@@ -17,6 +19,7 @@ from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
 from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
+from .task_space import StageKinematics, TaskSpaceCosts
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageModel", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]
+           "StageDisturbance", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]

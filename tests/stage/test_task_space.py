@@ -1,0 +1,159 @@
+"""The task-space cost terms: values and derivatives against central differences, bad input."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from idmpc import Robot, planar_arm
+from idmpc.problem import (
+    CenterOfMassCost,
+    CenterOfMassVelocityCost,
+    Cost,
+    FramePlacementCost,
+    FramePositionCost,
+    FrameVelocityCost,
+    Horizon,
+    Problem,
+    vectorized,
+)
+from idmpc.stage import TaskSpaceCosts
+from idmpc.utils.numdiff import numdiff
+from tests.conftest import floating_arm
+
+
+def floating_arm_with_tool() -> Robot:
+    """The floating arm of the tests with a tool frame, offset from the last joint."""
+    m = floating_arm(2).model
+    j = m.njoints - 1
+    parent = m.addJointFrame(j, 0)
+    m.addFrame(pin.Frame("tool", j, parent, pin.SE3(pin.rpy.rpyToMatrix(0.3, -0.2, 0.5), np.array([0.05, 0.0, 0.3])),
+                         pin.FrameType.OP_FRAME))
+    return Robot.from_model(m)
+
+
+def _placement_ref():
+    return pin.SE3(pin.rpy.rpyToMatrix(0.4, 0.1, -0.7), np.array([0.2, -0.1, 0.5]))
+
+
+def _terms(frame):
+    W6 = np.diag([1.0, 2.0, 3.0, 0.5, 0.7, 0.9])
+    A = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 0.5]])
+    return [
+        FramePositionCost(frame, A, np.array([0.3, -0.2, 0.4])),
+        FramePlacementCost(frame, W6, _placement_ref()),
+        FrameVelocityCost(frame, 2.0, np.array([0.1, 0.2, -0.3]), part="linear"),
+        FrameVelocityCost(frame, [1.0, 2.0, 3.0], np.array([0.4, 0.0, -0.1]), part="angular"),
+        FrameVelocityCost(frame, W6, np.arange(6.0) / 10, part="spatial", reference_frame="local"),
+        CenterOfMassCost(A, np.array([0.1, 0.0, 0.2])),
+        CenterOfMassVelocityCost(1.5, np.array([0.05, -0.1, 0.0])),
+    ]
+
+
+ROBOTS = {"planar_arm": (lambda: planar_arm(3), "tip"), "floating_arm": (floating_arm_with_tool, "tool")}
+
+
+@pytest.mark.parametrize("which", list(ROBOTS))
+@pytest.mark.parametrize("k", range(7), ids=["position", "placement", "linear_velocity", "angular_velocity",
+                                             "spatial_local_velocity", "com", "com_velocity"])
+def test_residual_jacobian_and_gradient_match_central_differences(which, k, rng):
+    make, frame = ROBOTS[which]
+    robot = make()
+    term = _terms(frame)[k].bind(robot)
+    tasks = TaskSpaceCosts(robot, [term])
+    m, nv = robot.model, robot.nv
+    q = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
+    v = rng.standard_normal(nv)
+    refs = tasks.references(np.zeros(1))
+
+    def res(q_, v_):
+        return tasks.evaluate(q_[None], v_[None], refs, jacobian=False)[1][0]
+
+    def val(q_, v_):
+        return tasks.value(q_[None], v_[None], refs)[0]
+
+    values, r, J = tasks.evaluate(q[None], v[None], refs)
+    # the value is 0.5 rᵀ W r of the residual
+    assert values[0] == pytest.approx(0.5 * r[0] @ term.weight.matrix @ r[0], rel=1e-14)
+    Jq = numdiff(lambda x: res(x, v), q, model=m)
+    Jv = numdiff(lambda x: res(q, x), v)
+    scale = max(1.0, float(np.abs(J).max()))
+    np.testing.assert_allclose(J[0, :, :nv], Jq, atol=1e-7 * scale)
+    np.testing.assert_allclose(J[0, :, nv:], Jv, atol=1e-7 * scale)
+    if not term.uses_velocity:
+        assert not np.any(J[0, :, nv:])
+    g = tasks.gradient(r, J)[0]
+    gq = numdiff(lambda x: val(x, v), q, model=m)
+    gv = numdiff(lambda x: val(q, x), v)
+    np.testing.assert_allclose(g, np.concatenate([gq, gv]), atol=1e-7 * max(1.0, float(np.abs(g).max())))
+
+
+def test_residual_values_by_hand():
+    """The residuals against the kinematics computed directly: position, the SE(3) log, the centre of mass."""
+    robot = planar_arm(3)
+    m, d = robot.model, robot.create_data()
+    q, v = np.array([0.3, -0.5, 0.8]), np.array([0.2, 0.1, -0.4])
+    fid = m.getFrameId("tip")
+    pin.forwardKinematics(m, d, q, v)
+    pin.updateFramePlacements(m, d)
+    M = d.oMf[fid]
+    M_ref = _placement_ref()
+    p_ref = np.array([0.3, -0.2, 0.4])
+    terms = [FramePositionCost("tip", 1.0, p_ref), FramePlacementCost("tip", 1.0, M_ref),
+             FrameVelocityCost("tip", 1.0), CenterOfMassCost(1.0), CenterOfMassVelocityCost(1.0)]
+    tasks = TaskSpaceCosts(robot, [t.bind(robot) for t in terms])
+    _, r, _ = tasks.evaluate(q[None], v[None], tasks.references(np.zeros(1)), jacobian=False)
+    c = pin.centerOfMass(m, robot.create_data(), q)
+    vlin = pin.getFrameVelocity(m, d, fid, pin.LOCAL_WORLD_ALIGNED).linear
+    dc = robot.create_data()
+    pin.centerOfMass(m, dc, q, v)
+    expect = np.concatenate([M.translation - p_ref, pin.log6(M_ref.inverse() * M).vector, vlin, c, dc.vcom[0]])
+    np.testing.assert_allclose(r[0], expect, atol=1e-12)
+    # at the reference placement the log vanishes
+    t = FramePlacementCost("tip", 1.0, M).bind(robot)
+    one = TaskSpaceCosts(robot, [t])
+    assert np.abs(one.evaluate(q[None], v[None], one.references(np.zeros(1)), jacobian=False)[1]).max() < 1e-12
+
+
+def test_time_varying_references():
+    """A callable reference is evaluated at each stage time; a vectorized one once for all of them;
+    a placement reference may be a callable returning SE3."""
+    robot = planar_arm(3)
+    times = np.array([0.0, 0.1, 0.25])
+
+    def circle(t):
+        return np.array([0.1 * np.cos(t), 0.1 * np.sin(t), 2.0])
+
+    @vectorized
+    def circle_v(t):
+        return np.stack([0.1 * np.cos(t), 0.1 * np.sin(t), 2.0 + 0 * t], axis=1)
+
+    a = FramePositionCost("tip", 1.0, circle).bind(robot)
+    b = FramePositionCost("tip", 1.0, circle_v).bind(robot)
+    c = FramePlacementCost("tip", 1.0, lambda t: pin.SE3(np.eye(3), circle(t))).bind(robot)
+    assert a.time_varying and b.vectorized
+    np.testing.assert_allclose(a.references(times), [circle(t) for t in times])
+    np.testing.assert_allclose(b.references(times), a.references(times))
+    np.testing.assert_allclose(c.references(times)[:, :3, 3], a.references(times))
+
+
+def test_unknown_frame_names_it_and_lists_known_frames():
+    robot = planar_arm(3)
+    stage = Cost().frame_position("gripper", 1.0).torque(1e-3)
+    with pytest.raises(ValueError, match=r"unknown frame 'gripper'.*known frames include: .*tip"):
+        Problem(robot, stage, Cost(terminal=True), Horizon(N=5, Tf=0.5, alpha=None))
+    with pytest.raises(ValueError, match="unknown frame 'hand'"):
+        FrameVelocityCost("hand", 1.0).bind(robot)
+
+
+@pytest.mark.parametrize("term, message", [
+    (lambda: FramePositionCost("tip", 1.0, np.zeros(2)), r"reference must have shape \(3,\)"),
+    (lambda: FramePositionCost("tip", [1.0, 2.0], None), "weight vector must have 3 entries"),
+    (lambda: FramePlacementCost("tip", 1.0, 2 * np.eye(4)), "rigid transform"),
+    (lambda: FramePositionCost("tip", 1.0, np.array([0.0, np.nan, 0.0])), "NaN"),
+    (lambda: FramePositionCost("tip", 1.0, lambda t: np.zeros(4)), r"shape \(3,\)"),
+    (lambda: FrameVelocityCost("tip", 1.0, part="twist"), "part must be one of"),
+    (lambda: FrameVelocityCost("tip", 1.0, reference_frame="world"), "reference_frame must be one of"),
+])
+def test_bad_terms(term, message):
+    with pytest.raises(ValueError, match=message):
+        term().bind(planar_arm(3))

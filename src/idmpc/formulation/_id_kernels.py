@@ -634,6 +634,8 @@ class ContactResidualKernels:
 
 def _cost_support(f):
     """None if every cost term has the form this path evaluates, else why not."""
+    if f.problem.has_task_costs:
+        return "task-space cost terms"
     for fused in (f._fused, f._fused_T):
         for var, term in fused.items():
             if term.w is None:

@@ -99,6 +99,9 @@ class ForwardDynamicsFormulation(Formulation):
     def __init__(self, problem: Problem, costate_solver: str = "auto"):
         super().__init__(problem)
         r = self.robot
+        if problem.has_task_costs:
+            raise NotImplementedError("ForwardDynamicsFormulation: task-space cost terms (frame, centre of mass) are "
+                                      "evaluated by the inverse-dynamics formulation and the Newton solver only")
         if not r.is_vector_space:
             raise NotImplementedError(
                 f"ForwardDynamicsFormulation supports vector-space robots only (revolute/prismatic joints); "

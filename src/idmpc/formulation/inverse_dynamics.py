@@ -51,7 +51,7 @@ from ..problem import Problem
 from ..problem.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import VECTOR_SPACE_JOINTS
-from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance
+from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance, TaskSpaceCosts
 from ..stage.contact_kinematics import cross
 from ._id_kernels import ContactResidualKernels
 from ._stack_id import fused_residual
@@ -146,6 +146,9 @@ class InverseDynamicsFormulation(Formulation):
         # Lie-group configuration terms (floating base) evaluated term by term.
         self._fused, self._other = _split_terms(problem.stage_cost, ("q", "v", "a", "u", "f"))
         self._fused_T, self._other_T = _split_terms(problem.terminal_cost, ("q", "v"))
+        # task-space terms (frame, centre of mass): their gradients Jᵀ W r in (q, v), per stage in numpy
+        self._tasks = TaskSpaceCosts.build(r, problem.stage_cost.tasks)
+        self._tasks_T = TaskSpaceCosts.build(r, problem.terminal_cost.tasks)
         p = self.passive
         contiguous = p.size > 0 and np.array_equal(p, np.arange(p[0], p[0] + p.size))
         self._psel = slice(int(p[0]), int(p[0]) + p.size) if contiguous else p
@@ -168,7 +171,7 @@ class InverseDynamicsFormulation(Formulation):
         # Fast path (vector-space robot, Euclidean costs, no general constraint):
         # closed-form rollout and costate sums as products with triangular matrices.
         self.fast = (self.vector_space and not problem.constraints and not self._other and not self._other_T
-                     and not nf)
+                     and not nf and not problem.has_task_costs)
         if self.fast:
             self._R = np.zeros((N + 2, nv))  # [a_0..a_{N-1}; v_0; q_0]
             self._XV = np.zeros((2 * (N + 1), nv))  # [v_0..v_N; q_0..q_N]
@@ -590,13 +593,15 @@ class InverseDynamicsFormulation(Formulation):
         g = self._stage_gradient("v", Vs[1:], rows, c, srefs)
         if g is not None:
             Hv += g
+        phi_q = self._terminal_gradient("q", Q[N], cT, trefs, None if Rb is None else Rb[N - 1])
+        phi_v = self._terminal_gradient("v", V[N], cT, trefs)
+        if self._tasks is not None or self._tasks_T is not None:
+            phi_q, phi_v = self._task_gradients(t, ti, Q, V, Hq, Hv, phi_q, phi_v)
         if cons:
             if "q" in Cmu:
                 Hq += Cmu["q"][1:]
             if "v" in Cmu:
                 Hv += Cmu["v"][1:]
-        phi_q = self._terminal_gradient("q", Q[N], cT, trefs, None if Rb is None else Rb[N - 1])
-        phi_v = self._terminal_gradient("v", V[N], cT, trefs)
         lam = self._lambdas(Q, phi_q, Hq, dtau)  # lam[k] = lambda_{k+1}
         F = np.empty((N, self.nx))
         Fa = F[:, :nv]
@@ -669,6 +674,47 @@ class InverseDynamicsFormulation(Formulation):
         if npp:
             F[:, nv:] = u[:, self._psel]  # (21)
         return F.reshape(-1)
+
+    def task_references(self, t, ti):
+        """The task-space terms' references at the stage times ti of t (stage, terminal), cached per t."""
+        key = ("tasks", t)
+        hit = self._ref_cache.get(key)
+        if hit is None:
+            N = self.N
+            hit = (None if self._tasks is None else self._tasks.references(ti[:N]),
+                   None if self._tasks_T is None else self._tasks_T.references(ti[N:]))
+            if len(self._ref_cache) > 8:
+                self._ref_cache.clear()
+            self._ref_cache[key] = hit
+        return hit
+
+    def _task_gradients(self, t, ti, Q, V, Hq, Hv, phi_q, phi_v):
+        """Add the stage task-space terms' gradients Jᵀ W r at stages 1..N-1 to Hq, Hv (in place), and return
+        (phi_q, phi_v) with the terminal ones' (the costates' terms of (24)-(27))."""
+        N, nv = self.N, self.nv
+        sref, tref = self.task_references(t, ti)
+        if self._tasks is not None and N > 1:
+            _, r, J = self._tasks.evaluate(Q[1:N], V[1:N], [x[1:] for x in sref])
+            g = self._tasks.gradient(r, J)
+            Hq += g[:, :nv]
+            Hv += g[:, nv:]
+        if self._tasks_T is not None:
+            _, r, J = self._tasks_T.evaluate(Q[N:], V[N:], tref)
+            g = self._tasks_T.gradient(r, J)[0]
+            phi_q, phi_v = phi_q + g[:nv], phi_v + g[nv:]
+        return phi_q, phi_v
+
+    def task_cost(self, t, Q, V) -> float:
+        """The task-space terms' part of J (15) on a rolled-out horizon: sum_i L_task dtau + phi_task."""
+        dtau, ti = self.stage_times(t)
+        sref, tref = self.task_references(t, ti)
+        N = self.N
+        J = 0.0
+        if self._tasks is not None:
+            J += float(self._tasks.value(Q[:N], V[:N], sref).sum()) * dtau
+        if self._tasks_T is not None:
+            J += float(self._tasks_T.value(Q[N:], V[N:], tref).sum())
+        return J
 
     def _lambdas(self, Q, phi_q, Hq, dtau):
         """lam[k] = lambda_{k+1}, k = 0..N-1, from (24)-(25). Consumes Hq."""
@@ -765,6 +811,8 @@ class InverseDynamicsFormulation(Formulation):
         u = self._disturbance.torque(u)
         X = {"q": Q[:N], "v": V[:N], "a": a, "u": u, "f": f}
         cost = self.horizon_cost(X, {"q": Q[N:], "v": V[N:]}, dtau, srefs, trefs)
+        if self.problem.has_task_costs:
+            cost += self.task_cost(t, Q, V)
         return Trajectory(t=ti, q=Q, v=V, a=a, u=u, cost=cost)
 
     def split_residual_norms(self, F):

@@ -31,7 +31,9 @@ class KKTBlocks:
     split them in x and w = (a, f). ``Aq``: the q rows of the dynamics' Jacobian in x_i, :attr:`Ax` = [Aq; 0, I]
     (v_{i+1} = v_i + dtau a_i: the a-columns are dtau on the v rows, B = dtau B̃). ``d0 = x̂ ⊖ x_0``
     and ``d[i]``, with dx_{i+1} = Ax dx_i + B da_i + d_i, the defects.
-    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``. Constant blocks (``Dq`` without Lie-group
+    ``Ju = dID/dz = [dID/dq, dID/dv, M, -J_cᵀ]``; with task-space cost terms (frame, centre of mass) their
+    residuals' Jacobians [J_q, J_v, 0, 0] follow as more factor rows, ``Wu`` = blkdiag(W_u, W_task)
+    (``task_cost``: those terms' stage and terminal values at the iterate). Constant blocks (``Dq`` without Lie-group
     configuration terms, ``Aq`` on a vector space, ``Dww``, ``Wu``) are shared between linearisations:
     read them, do not write them.
     """
@@ -41,7 +43,7 @@ class KKTBlocks:
     Dq: np.ndarray  # (N, nv, nv)
     Dv: np.ndarray  # (nv, nv)
     Dww: np.ndarray  # (nw, nw)
-    Wu: np.ndarray  # (nv, nv)
+    Wu: np.ndarray  # (nv (+ m_task), nv (+ m_task))
     g: np.ndarray  # (N, nz)
     HT: np.ndarray  # (nx, nx)
     gT: np.ndarray  # (nx,)
@@ -51,9 +53,10 @@ class KKTBlocks:
     c: np.ndarray  # (N, nr)
     d0: np.ndarray  # (nx,)
     d: np.ndarray  # (N, nx)
-    Ju: np.ndarray  # (N, nv, nz)
+    Ju: np.ndarray  # (N, nv (+ m_task), nz)
     u: np.ndarray  # (N, nv)
     cost: float
+    task_cost: tuple = (0.0, 0.0)  # the task-space terms' sum_i L_i (per unit time) and phi
 
     @property
     def Dxx(self) -> np.ndarray:

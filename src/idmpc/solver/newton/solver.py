@@ -105,7 +105,7 @@ import pinocchio as pin
 from ...problem import Problem
 from ...problem.contacts import SurfaceContact
 from ...problem.costs import FusedQuadratic
-from ...stage import RowBuffer, StageModel, horizon_model
+from ...stage import RowBuffer, StageModel, TaskSpaceCosts, horizon_model
 from ..base import SettingsCheck, SolverDivergedError, SolveResult
 from .assembly import (
     VARS,
@@ -209,6 +209,7 @@ class _References:
     offsT: np.ndarray | None = None
     const: float = 0.0  # the fused terms' constants (stage, terminal)
     constT: float = 0.0
+    tasks: tuple | None = None  # the task-space terms' references (stage, terminal), once asked for
 
 
 #: relative size of a predicted merit decrease below which the line search cannot judge a step
@@ -289,6 +290,15 @@ class NewtonRiccati:
         self._Dww = np.zeros((nw, nw))
         self._Dww[:nv, :nv], self._Dww[nv:, nv:] = W["a"], W["f"]
         self._Wu = W["u"]
+        # task-space terms (frame, centre of mass): their residuals' Jacobians are more Gauss-Newton factor
+        # rows under Ju's, weighted by blkdiag(W_u, W_task) (per stage in numpy, only when the problem has them)
+        self._tasks = TaskSpaceCosts.build(r, problem.stage_cost.tasks)
+        self._tasks_T = TaskSpaceCosts.build(r, problem.terminal_cost.tasks)
+        self._Wu_tasks = None
+        if self._tasks is not None:
+            mt = self._tasks.dim
+            self._Wu_tasks = np.zeros((nv + mt, nv + mt))
+            self._Wu_tasks[:nv, :nv], self._Wu_tasks[nv:, nv:] = self._Wu, self._tasks.W
         self._HT = np.zeros((nx, nx))
         for j, var in enumerate(("q", "v")):
             if var in self._fused_T:
@@ -495,12 +505,30 @@ class NewtonRiccati:
     def _cost(self, rc: _References, s, XN) -> float:
         J = sum(self._value(rc, f.terms, s[k]) for k, f in self._fused.items())
         J += self._value(rc, self._lie_terms, s["q"])
-        J *= rc.dtau
         QN, VN = self._split(XN)
+        ts, tT = self._task_values(rc, s["q"], s["v"], QN, VN)
+        J = (J + ts) * rc.dtau
         xN = {"q": QN, "v": VN}
         J += sum(self._value(rc, f.terms, xN[k]) for k, f in self._fused_T.items())
         J += self._value(rc, self._lie_terms_T, QN)
-        return J
+        return J + tT
+
+    def _task_refs(self, rc: _References) -> tuple:
+        """The task-space terms' references at the stage times of rc (stage, terminal), once per rc."""
+        if rc.tasks is None:
+            N = self.N
+            rc.tasks = (None if self._tasks is None else self._tasks.references(rc.ti[:N]),
+                        None if self._tasks_T is None else self._tasks_T.references(rc.ti[N:]))
+        return rc.tasks
+
+    def _task_values(self, rc: _References, Q, V, QN, VN) -> tuple[float, float]:
+        """(sum_i L_task(q_i, v_i) per unit time, phi_task(q_N, v_N)): the task-space terms' values."""
+        if self._tasks is None and self._tasks_T is None:
+            return 0.0, 0.0
+        sref, tref = self._task_refs(rc)
+        ts = 0.0 if self._tasks is None else float(self._tasks.value(Q, V, sref).sum())
+        tT = 0.0 if self._tasks_T is None else float(self._tasks_T.value(QN, VN, tref).sum())
+        return ts, tT
 
     def cost(self, t: float, X: np.ndarray, A: np.ndarray, F: np.ndarray | None = None) -> float:
         """J = sum_i L(t_i, q_i, v_i, a_i, ID(q_i, v_i, a_i, f_i), f_i) dtau + phi(t_N, q_N, v_N)."""
@@ -538,6 +566,16 @@ class NewtonRiccati:
             J += self._configuration_terms(self._lie_terms, Qs, rc, g, Dq)
         else:
             Dq = self._Dq_const()
+        Ju_f, Wu_f, task_cost = Ju, self._Wu, (0.0, 0.0)
+        if self._tasks is not None:  # gradient Jᵀ W r, and the rows J under Ju's (Gauss-Newton Jᵀ W J)
+            vals, rt, Jt = self._tasks.evaluate(Qs, Vs, self._task_refs(rc)[0])
+            g[:, :nx] += self._tasks.gradient(rt, Jt)
+            task_cost = (float(vals.sum()), 0.0)
+            J += task_cost[0]
+            Ju_f = np.zeros((N, nv + self._tasks.dim, self.nz))
+            Ju_f[:, :nv] = Ju
+            Ju_f[:, nv:, :nx] = Jt
+            Wu_f = self._Wu_tasks
         J *= dtau
         gt = np.empty((1, self.nz))
         Ad, Ud, Fd, Jd = self._terminal_dummies
@@ -547,11 +585,17 @@ class NewtonRiccati:
         if self._lie_terms_T:
             HT = HT.copy()
             J += self._configuration_terms(self._lie_terms_T, X[N:, :nq], rc, gT[None], HT[None])
+        if self._tasks_T is not None:
+            vals, rt, Jt = self._tasks_T.evaluate(X[N:, :nq], X[N:, nq:], self._task_refs(rc)[1])
+            gT += self._tasks_T.gradient(rt, Jt)[0]
+            HT = HT + Jt[0].T @ self._tasks_T.W @ Jt[0]
+            task_cost = (task_cost[0], float(vals.sum()))
+            J += task_cost[1]
         c = np.empty((N, self.nr))
         stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Aq = self._dynamics(dtau, X, A, (q, v), jac=True)
-        return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=self._Wu, g=g, HT=HT, gT=gT, Aq=Aq,
-                         Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju, u=u, cost=J)
+        return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=Wu_f, g=g, HT=HT, gT=gT, Aq=Aq,
+                         Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju_f, u=u, cost=J, task_cost=task_cost)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
@@ -616,11 +660,14 @@ class NewtonRiccati:
         dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
         if self._lie_terms:
             dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])
+        ts, tT = self._task_values(rc, Xn[:N, :nq], Xn[:N, nq:], Xn[N:, :nq], Xn[N:, nq:])
+        dJ += ts - b.task_cost[0]  # the task-space terms' change, as a difference of values
         dJ *= dtau
         Ad, Ud, Fd, _ = self._terminal_dummies
         dJ += fused_change(X[N:], Ad, Ud, Fd, Xn[N:], Ad, Ud, Fd, *self._tabT, rc.offsT, nq)
         if self._lie_terms_T:
             dJ += self._lie_change(rc, self._lie_terms_T, X[N:, :nq], Xn[N:, :nq])
+        dJ += tT - b.task_cost[1]
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
         pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
         self._trial_values = (Xn, An, Fn, un, alpha)  # u_0 there is (33)'s torque after a full step

@@ -133,3 +133,45 @@ def test_forward_dynamics_formulation_refuses_task_terms():
     _, problem = _tip_problem()
     with pytest.raises(NotImplementedError, match="task-space cost terms"):
         ForwardDynamicsFormulation(problem)
+
+
+@pytest.mark.slow
+def test_anymal_standing_with_a_centre_of_mass_target():
+    """ANYmal on four point contacts with task-space terms added to its standing cost (a centre-of-mass
+    target, the base's placement and velocity): the two solvers reach the same KKT point (the ID
+    formulation on its numpy contact path; ~20 s, most of it C/GMRES's finite-difference products)."""
+    from idmpc.experiments.anymal import AnymalSettings, build_problem
+    from idmpc.robot.anymal import anymal, standing_configuration
+    robot = anymal()
+    q0 = standing_configuration(robot=robot)
+    problem, _refs = build_problem(AnymalSettings(N=6), robot, q0)
+    m, d = robot.model, robot.create_data()
+    c0 = pin.centerOfMass(m, d, q0).copy()
+    pin.framesForwardKinematics(m, d, q0)
+    M0 = d.oMf[m.getFrameId("base")].copy()
+    M0.translation += np.array([0.0, 0.0, -0.02])
+    stage = Cost(list(problem.stage_cost)).center_of_mass(100.0, c0 + np.array([0.01, 0.0, -0.02])) \
+        .frame_placement("base", [10.0, 10.0, 10.0, 5.0, 5.0, 5.0], M0).frame_velocity("base", 1.0)
+    terminal = Cost(list(problem.terminal_cost), terminal=True).center_of_mass(100.0, c0)
+    problem = Problem(robot, stage, terminal, problem.horizon, contacts=problem.contacts,
+                      baumgarte=problem.baumgarte)
+    rng = np.random.default_rng(0)
+    q = q0.copy()
+    q[:3] += [0.005, -0.003, 0.004]
+    v = 0.05 * rng.standard_normal(18)
+    t = 2.5
+    f = InverseDynamicsFormulation(problem)
+    assert f._kern is None
+    f.set_contact_targets(q0)
+    cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
+    assert cg.converged, cg.message
+    s = NewtonRiccati(problem)
+    s.stages.targets.fix(q0)
+    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
+    assert res.converged, res.message
+    X, A, F = s.unpack(res.U)
+    a, fo, *_ = f.unpack_all(cg.U)
+    np.testing.assert_allclose(A, a, atol=1e-6)
+    np.testing.assert_allclose(F, fo, atol=1e-4)
+    np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0]),
+                               f.control(cg.U, q, v), atol=1e-4)

@@ -18,6 +18,10 @@ paper's TPBVP:
 * F = [(28) L_a^T + gamma_{i+1} + M_i beta_i + Psi_a^T eta_i + C_a^T mu_i ;
   (30) L_f^T + ID_f^T beta_i ; (20) Psi_i ; (21) S̄^T u_i ; (22) C_i].
 
+Task-space cost terms (frame position, placement and velocity, centre of mass,
+:mod:`idmpc.problem.task_costs`) enter L_q, L_v of stages 1..N-1 and phi_q, phi_v by their
+gradient Jᵀ W r (:class:`idmpc.stage.TaskSpaceCosts`), on the numpy path below.
+
 With contacts the residual is, whenever the problem is within its scope (every
 non-root joint with one dof, a vector space or one free flyer, no general C,
 diagonal costs), the compiled one of :mod:`._id_kernels`: per stage only the

@@ -8,6 +8,9 @@ serves the whole horizon.
 Weights are a scalar, a vector (diagonal) or a matrix (symmetric positive
 semidefinite). References are ``None`` (zero), an array, or a callable
 ``reference(t) -> array``.
+
+A :class:`Cost` also holds task-space terms (frame position, placement and velocity, centre of
+mass), whose residual is a function of the kinematics (:mod:`.task_costs`).
 """
 
 from __future__ import annotations

@@ -40,6 +40,11 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    paper's coordinate cost, dDifference for q ⊖ q_ref); the curvature of ID, Psi
    and the manifold is neglected (it vanishes at zero residuals and multipliers:
    Gauss-Newton converges linearly to the same KKT point).
+   Task-space cost terms (frame position, placement and velocity, centre of mass,
+   :mod:`idmpc.problem.task_costs`) add their gradient J_iᵀ W r_i and their Gauss-Newton
+   Hessian J_iᵀ W J_i: their residuals' Jacobians J_i in (dq_i, dv_i)
+   (:class:`~idmpc.stage.TaskSpaceCosts`) are appended to J_u,i as more factor rows, weighted by
+   blkdiag(W_u, W), so the compiled step takes them as it takes the torque's rows.
 2. **Condense** each stage (:func:`condense`): the n_P + n_f rows
    C_x dx + C_w w + c = 0 of the linearised passive torque and contact
    constraint, with C_w = [S̄ᵀ M, -S̄ᵀ J_cᵀ; J_c, 0] of full row rank, are

@@ -22,4 +22,5 @@ from .targets import ContactTargets
 from .task_space import StageKinematics, TaskSpaceCosts
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk", "chunk_plan", "horizon_model", "zero_fext"]
+           "StageDisturbance", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk", "chunk_plan",
+           "horizon_model", "zero_fext"]

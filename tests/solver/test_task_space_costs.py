@@ -10,6 +10,7 @@ from idmpc.closedloop import PinocchioPlant, simulate
 from idmpc.formulation import ForwardDynamicsFormulation, InverseDynamicsFormulation
 from idmpc.problem import Cost, Horizon, Problem, vectorized
 from idmpc.solver import CGMRES
+from idmpc.solver.cgmres import CGMRESSettings
 from idmpc.solver.newton import NewtonRiccati, NewtonSettings
 from idmpc.utils.numdiff import numdiff
 from tests.conftest import floating_arm
@@ -115,9 +116,15 @@ def test_newton_gradient_and_gauss_newton_hessian_of_the_task_terms():
     assert not np.any(b.Ju[:, nv:, 2 * nv:])
 
 
-def test_tip_reaches_the_target_in_closed_loop():
+@pytest.mark.parametrize("solver", ["newton", pytest.param("cgmres", marks=pytest.mark.slow)])
+def test_tip_reaches_the_target_in_closed_loop(solver):
+    """1.5 s at 500 Hz on the Pinocchio plant: the tip ends within 2 % of its initial distance (1.15 m) to
+    the target (measured: 1.1 cm with either solver; the C/GMRES run takes ~5 s)."""
     robot, problem = _tip_problem(N=10)
-    ctl = NewtonRiccati(problem, NewtonSettings(sampling_period=2e-3))
+    if solver == "newton":
+        ctl = NewtonRiccati(problem, NewtonSettings(sampling_period=2e-3))
+    else:
+        ctl = CGMRES(InverseDynamicsFormulation(problem), CGMRESSettings(sampling_period=2e-3, kmax=10))
     plant = PinocchioPlant(robot)
     q0 = np.array([0.3, -0.4, 0.5])
     log = simulate(plant, ctl, q0, np.zeros(3), duration=1.5, sampling_period=2e-3)
@@ -175,3 +182,19 @@ def test_anymal_standing_with_a_centre_of_mass_target():
     np.testing.assert_allclose(F, fo, atol=1e-4)
     np.testing.assert_allclose(s.stages.control(q, v, A[0], F[0]),
                                f.control(cg.U, q, v), atol=1e-4)
+
+
+def test_without_task_terms_the_compiled_paths_stay():
+    """A problem without task-space terms keeps the ID formulation's fast path and the Newton solver's
+    factors (no task rows); a terminal cost given as a stage Cost keeps its task terms."""
+    from idmpc.problem import quadratic_problem
+    robot = planar_arm(3)
+    p = quadratic_problem(robot, np.zeros(3), 1.0, 0.1, 0.01, 1e-3, Horizon(N=5, Tf=0.5, alpha=None))
+    assert not p.has_task_costs
+    assert InverseDynamicsFormulation(p).fast
+    s = NewtonRiccati(p)
+    assert s._tasks is None and s._tasks_T is None
+    b = s.linearize(0.0, s.X, s.A, Q0, V0)
+    assert b.Ju.shape[1] == 3 and b.Wu is s._Wu
+    p = Problem(robot, Cost().torque(1e-3), Cost().frame_position("tip", 1.0, TARGET), Horizon(N=5, Tf=0.5))
+    assert p.terminal_cost.terminal and len(p.terminal_cost.tasks) == 1 and p.has_task_costs

@@ -17,13 +17,26 @@ from .inequalities import (
            TorqueLimits,
 )
 from .problem import Horizon, Problem, quadratic_problem
+from .task_costs import (
+           CenterOfMassCost,
+           CenterOfMassVelocityCost,
+           FramePlacementCost,
+           FramePositionCost,
+           FrameVelocityCost,
+           TaskCostTerm,
+)
 
 __all__ = [
            "Baumgarte",
+           "CenterOfMassCost",
+           "CenterOfMassVelocityCost",
            "Cost",
            "CostTerm",
            "EqualityConstraint",
            "FrictionCone",
+           "FramePlacementCost",
+           "FramePositionCost",
+           "FrameVelocityCost",
            "Horizon",
            "Inequality",
            "InequalityConstraint",
@@ -34,6 +47,7 @@ __all__ = [
            "PointContact",
            "Problem",
            "SurfaceContact",
+           "TaskCostTerm",
            "TorqueEqualityConstraint",
            "TorqueLimits",
            "Weight",

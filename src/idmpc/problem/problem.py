@@ -75,7 +75,7 @@ class Problem:
         if not isinstance(self.horizon, Horizon):
             raise TypeError("horizon must be an idmpc Horizon")
         if not self.terminal_cost.terminal:
-            self.terminal_cost = Cost(self.terminal_cost.terms, terminal=True)
+            self.terminal_cost = Cost(self.terminal_cost.terms + self.terminal_cost.tasks, terminal=True)
         nv = self.robot.nv
         dims = {"q": nv, "v": nv, "a": nv, "u": nv}
         self.contacts = list(self.contacts)
@@ -129,6 +129,11 @@ class Problem:
                 raise ValueError(f"two inequalities are named {g.name!r}; give them distinct name=")
             names.add(g.name)
         self.n_inequalities = sum(g.dim for g in self.inequalities)
+
+    @property
+    def has_task_costs(self) -> bool:
+        """Whether the stage or terminal cost has task-space terms (:mod:`.task_costs`)."""
+        return bool(self.stage_cost.tasks or self.terminal_cost.tasks)
 
 
 def quadratic_problem(robot: Robot, q_ref, Qq, Qv, Qa, R, horizon: Horizon,

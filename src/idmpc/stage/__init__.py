@@ -11,6 +11,8 @@
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
+* :class:`TaskSpaceCosts` (:mod:`.task_space`): the task-space cost terms' residuals, their Jacobians
+  and gradients over a batch of stages;
 * :mod:`.kernels`: the compiled stage functions; :mod:`.buffers`: Pinocchio's storage read in
   place by compiled kernels.
 """
@@ -23,7 +25,8 @@ from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_mode
 from .inequalities import StageInequalities
 from .model import ContactLinearization, RowBuffer, StageModel
 from .targets import ContactTargets
+from .task_space import StageKinematics, TaskSpaceCosts
 
 __all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageInequalities", "StageModel", "auto_chunk", "chunk_plan", "constraint_rows",
-           "constraint_values", "horizon_model", "stack_constraints", "zero_fext"]
+           "StageDisturbance", "StageInequalities", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk",
+           "chunk_plan", "constraint_rows", "constraint_values", "horizon_model", "stack_constraints", "zero_fext"]

@@ -40,14 +40,22 @@ def positive_float(text: str) -> float:
     return x
 
 
-def positive_int(text: str) -> int:
+def _int_at_least(text: str, lowest: int) -> int:
     try:
         x = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    if x < lowest:
+        raise argparse.ArgumentTypeError(f"must be >= {lowest}, got {text}")
     return x
+
+
+def positive_int(text: str) -> int:
+    return _int_at_least(text, 1)
+
+
+def nonnegative_int(text: str) -> int:
+    return _int_at_least(text, 0)
 
 
 def nonnegative_float(text: str) -> float:

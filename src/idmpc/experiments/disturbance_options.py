@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from ..argtypes import nonnegative_int as _nonnegative_int
 from ..closedloop.disturbances import Disturbances, Push
 
 DESCRIPTION = (
@@ -21,16 +22,6 @@ def _numbers(text: str) -> float | tuple[float, ...]:
     if not values or any(not math.isfinite(x) or x < 0 for x in values):
         raise argparse.ArgumentTypeError(f"expected numbers >= 0, got {text!r}")
     return values[0] if len(values) == 1 else tuple(values)
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if x < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return x
 
 
 def _named_number(text: str) -> tuple[str, float]:
@@ -63,7 +54,7 @@ def add_disturbance_arguments(parser: argparse.ArgumentParser) -> None:
                    help="std of the configuration noise [rad or m], one number or one per degree of freedom (nv)")
     g.add_argument("--noise-v", type=_numbers, default=0.0, metavar="SIGMA[,...]",
                    help="std of the velocity noise [rad/s or m/s], one number or one per degree of freedom")
-    g.add_argument("--delay", type=_non_negative_int, default=0, metavar="K",
+    g.add_argument("--delay", type=_nonnegative_int, default=0, metavar="K",
                    help="sampling periods between a measurement and the torque computed from it reaching the plant")
     g.add_argument("--mass-scale", type=float, default=1.0, metavar="S",
                    help="the plant's link masses and inertias times S (the controller keeps the nominal model)")
@@ -78,7 +69,7 @@ def add_disturbance_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--push", type=_push, action="append", default=[], metavar="T,DUR,FX,FY,FZ[,FRAME]",
                    help="a force [N, world axes] at a frame's origin (default: the root body) from time T [s] for "
                         "DUR seconds (repeatable)")
-    g.add_argument("--disturbance-seed", type=_non_negative_int, default=0, metavar="SEED",
+    g.add_argument("--disturbance-seed", type=_nonnegative_int, default=0, metavar="SEED",
                    help="seed of the measurement noise")
 
 

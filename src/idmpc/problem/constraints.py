@@ -32,6 +32,41 @@ class EqualityConstraint:
         raise NotImplementedError
 
 
+def checked_rhs(name: str, b, dim: int):
+    """The right-hand side b of a linear constraint or inequality, checked: None, a constant of shape
+    (dim,) without NaN, or a callable b(t) returning that shape."""
+    if b is None:
+        return None
+    if callable(b):
+        b0 = np.asarray(b(0.0), dtype=float)
+        if b0.shape != (dim,):
+            raise ValueError(f"{name}: b(t) must return shape ({dim},), got {b0.shape}")
+        return b
+    b = np.asarray(b, dtype=float)
+    if b.shape != (dim,):
+        raise ValueError(f"{name}: b must have shape ({dim},), got {b.shape}")
+    if np.isnan(b).any():
+        raise ValueError(f"{name}: b contains NaN")
+    return b
+
+
+def linear_rows(name: str, A: dict, x: dict, b, t, dim: int) -> np.ndarray:
+    """sum_k x_k A_kᵀ - b(t) over the stages (K, dim): the values of a linear constraint or inequality."""
+    rhs = 0.0
+    if callable(b):
+        rhs = np.array([np.asarray(b(float(ti)), dtype=float) for ti in np.atleast_1d(t)])
+        if np.isnan(rhs).any():
+            raise ValueError(f"{name}: b(t) returned NaN")
+    elif b is not None:
+        rhs = b
+    K = len(next(x[k] for k, m in A.items() if m is not None))
+    out = -np.broadcast_to(rhs, (K, dim)).astype(float)
+    for k, m in A.items():
+        if m is not None:
+            out = out + x[k] @ m.T
+    return out
+
+
 class LinearEqualityConstraint(EqualityConstraint):
     """``C = Aq q + Av v + Aa a + Au u - b(t)`` on a vector-space robot.
 
@@ -63,31 +98,11 @@ class LinearEqualityConstraint(EqualityConstraint):
         for k, m in self.A.items():
             if m is not None and m.shape[1] != robot.nv:
                 raise ValueError(f"{self.name}: A{k} must have {robot.nv} columns, got {m.shape[1]}")
-        if self.b is not None and not callable(self.b):
-            b = np.asarray(self.b, dtype=float)
-            if b.shape != (self.dim,):
-                raise ValueError(f"{self.name}: b must have shape ({self.dim},), got {b.shape}")
-            self.b = b
-        elif callable(self.b):
-            b0 = np.asarray(self.b(0.0))
-            if b0.shape != (self.dim,):
-                raise ValueError(f"{self.name}: b(t) must return shape ({self.dim},), got {b0.shape}")
+        self.b = checked_rhs(self.name, self.b, self.dim)
         return self
 
-    def _rhs(self, t):
-        if self.b is None:
-            return 0.0
-        if callable(self.b):
-            return np.array([self.b(float(ti)) for ti in np.atleast_1d(t)])
-        return self.b
-
     def calc(self, t, q, v, a, u):
-        x = {"q": q, "v": v, "a": a, "u": u}
-        out = -np.broadcast_to(self._rhs(t), (len(a), self.dim)).astype(float)
-        for k, m in self.A.items():
-            if m is not None:
-                out = out + x[k] @ m.T
-        return out
+        return linear_rows(self.name, self.A, {"q": q, "v": v, "a": a, "u": u}, self.b, t, self.dim)
 
     def calc_diff(self, t, q, v, a, u):
         K = len(a)

@@ -32,6 +32,8 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 import pinocchio as pin
 
+from .constraints import checked_rhs, linear_rows
+
 __all__ = ["FrictionCone", "Inequality", "InequalityConstraint", "JointPositionLimits", "JointVelocityLimits",
            "LinearInequality", "TorqueLimits"]
 
@@ -522,36 +524,11 @@ class LinearInequality(InequalityConstraint):
         for k, m in self.A.items():
             if m is not None and m.shape[1] != self.sizes[k]:
                 raise ValueError(f"{self.name}: A{k} must have {self.sizes[k]} columns, got {m.shape[1]}")
-        if self.b is not None and not callable(self.b):
-            b = np.asarray(self.b, dtype=float)
-            if b.shape != (self.dim,):
-                raise ValueError(f"{self.name}: b must have shape ({self.dim},), got {b.shape}")
-            if np.isnan(b).any():
-                raise ValueError(f"{self.name}: b contains NaN")
-            self.b = b
-        elif callable(self.b):
-            b0 = np.asarray(self.b(0.0), dtype=float)
-            if b0.shape != (self.dim,):
-                raise ValueError(f"{self.name}: b(t) must return shape ({self.dim},), got {b0.shape}")
+        self.b = checked_rhs(self.name, self.b, self.dim)
         return self
 
-    def _rhs(self, t):
-        if self.b is None:
-            return 0.0
-        if callable(self.b):
-            b = np.array([np.asarray(self.b(float(ti)), dtype=float) for ti in np.atleast_1d(t)])
-            if np.isnan(b).any():
-                raise ValueError(f"{self.name}: b(t) returned NaN")
-            return b
-        return self.b
-
     def calc(self, t, q, v, a, u, f):
-        x = {"q": q, "v": v, "a": a, "u": u, "f": f}
-        out = -np.broadcast_to(self._rhs(t), (len(a), self.dim)).astype(float)
-        for k, m in self.A.items():
-            if m is not None:
-                out = out + x[k] @ m.T
-        return out
+        return linear_rows(self.name, self.A, {"q": q, "v": v, "a": a, "u": u, "f": f}, self.b, t, self.dim)
 
     def calc_diff(self, t, q, v, a, u, f):
         K = len(a)

@@ -178,3 +178,46 @@ def test_updates_with_limits_warm_start_the_bound_multipliers():
     u = c.update(0.501, q + 1e-3, v)
     assert c.info.status in (0, 1) and c.info.iterations <= 30, c.info
     assert np.abs(u).max() <= 5.0 + 1e-6
+
+
+# ---------------------------------------------------------------------------- the tolerance near the upright
+
+def _stage_optimality_error(c: IpoptMPC) -> float:
+    """max |grad_x L| / dtau of the controller's last solution, L = f + lam^T c - zl^T x + zu^T x with f
+    the unscaled objective: the stage's optimality conditions (dH/du_i, the costate equation), since
+    every entry of grad_x L is dtau times one of them."""
+    nlp = c.nlp
+    rows, cols = nlp.jacobianstructure()
+    jt_lam = np.zeros(nlp.n)
+    np.add.at(jt_lam, cols, nlp.jacobian(c.x) * c.lam[rows])
+    return float(np.abs(nlp.gradient(c.x) + jt_lam - c.zl + c.zu).max() / nlp.dtau)
+
+
+def _near_upright_updates(settings: IpoptSettings, duration: float):
+    """The swing-up controller in closed loop (Pinocchio plant) from a state near the upright at t = 3 s,
+    where the horizon is nearly full and the arm is after its swing-up: the stage optimality error of the
+    first solve and of every update."""
+    from idmpc.closedloop import PinocchioPlant, simulate
+    r, p = _swingup_problem()
+    c = IpoptMPC(p, settings, sampling_period=1e-3)
+    errors = []
+    run = simulate(PinocchioPlant(r), c, np.array([0.1, -0.1, 0.05, -0.1]), np.zeros(4), duration, 1e-3, t0=3.0,
+                   on_step=lambda k, plant: errors.append(_stage_optimality_error(c)))
+    return run, np.array(errors)
+
+
+@pytest.mark.parametrize("scale, within_tol", [(None, True), (1.0, False)])
+def test_tol_bounds_the_stage_optimality_conditions_near_upright(scale, within_tol):
+    """With the objective scaled by N / Tf (the default), tol = 0.005 bounds the stage's optimality
+    conditions, for every warm-started update near the upright. Unscaled (objective_scale = 1), the
+    objective sum L_i dtau makes tol bound dtau (about 0.05) times them: Ipopt accepts plans whose stage
+    optimality error drifts up to tol / dtau (about 0.1), the drift that made the swing-up's torque jump
+    near the upright instead of settling."""
+    s = IpoptSettings(objective_scale=scale)
+    run, errors = _near_upright_updates(s, duration=0.2)
+    assert len(errors) == 200
+    steady = errors[50:]  # after the first updates catch up with the plant
+    if within_tol:
+        assert steady.max() <= 2 * s.tol, steady.max()
+    else:  # unscaled, the check above fails: it catches the accepted plans far from optimal
+        assert steady.max() > 10 * s.tol, steady.max()

@@ -17,7 +17,7 @@ of the paper beside ours, the machine, the date and the command behind each
 item. A piece whose module is missing or whose run fails gets a "not
 available: <reason>" entry; the page is still written.
 
-``quick=True`` makes the same page from short runs (swing-ups of 1 to 2 s, a
+``quick=True`` makes the same page from short runs (swing-ups of 2 s, Ipopt for 0.3 s, a
 2 x 2 benchmark grid with few updates, 0.5 s of ANYmal with a small kmax),
 marked as such at the top of the page; it takes a few minutes on a 2-core
 machine.
@@ -73,7 +73,7 @@ _PLAN = {
     False: {"swingup_duration": 10.0, "ipopt_duration": 10.0, "bench_joints": (4, 8, 16, 24, 32),
             "bench_passive": (0, 2, 4, 6, 8), "bench_updates": 200, "anymal_duration": None, "anymal_kmax": None,
             "video_fps": 30, "anymal_video_fps": 20},
-    True: {"swingup_duration": 2.0, "ipopt_duration": 1.0, "bench_joints": (4, 8), "bench_passive": (0, 2),
+    True: {"swingup_duration": 2.0, "ipopt_duration": 0.3, "bench_joints": (4, 8), "bench_passive": (0, 2),
            "bench_updates": 20, "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 30, "anymal_video_fps": 20},
 }
 

@@ -48,14 +48,7 @@ def run_tasks(fn: Callable, tasks: Sequence[tuple], finish: Callable[[int, objec
         _run_dask(fn, tasks, finish, scheduler, keys, on_error)
     elif (workers or default_workers()) == 1 or len(tasks) == 1:
         for i, args in enumerate(tasks):
-            try:
-                result = fn(*args)
-            except Exception as e:
-                if on_error is None:
-                    raise
-                on_error(i, e)
-                continue
-            finish(i, result)
+            _deliver(i, lambda args=args: fn(*args), finish, on_error)
     else:
         _run_pool(fn, tasks, finish, min(workers or default_workers(), len(tasks)), on_error)
 
@@ -69,7 +62,7 @@ def _run_pool(fn, tasks, finish, workers: int, on_error) -> None:
         futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}
         try:
             for f in as_completed(futures):
-                _deliver(futures[f], f, finish, on_error)
+                _deliver(futures[f], f.result, finish, on_error)
         except BaseException:
             for f in futures:
                 f.cancel()
@@ -88,15 +81,16 @@ def _run_dask(fn, tasks, finish, scheduler, keys, on_error) -> None:
             kw = {"key": keys[i]} if keys is not None else {}
             futures[client.submit(fn, *args, pure=False, **kw)] = i
         for f in as_completed(list(futures)):
-            _deliver(futures[f], f, finish, on_error)
+            _deliver(futures[f], f.result, finish, on_error)
     finally:
         if client is not scheduler:
             client.close()
 
 
-def _deliver(i: int, future, finish, on_error) -> None:
+def _deliver(i: int, result_of, finish, on_error) -> None:
+    """finish(i, result_of()), or on_error(i, exception) if it raises (re-raised without on_error)."""
     try:
-        result = future.result()
+        result = result_of()
     except Exception as e:
         if on_error is None:
             raise

@@ -148,10 +148,15 @@ class Robot:
 
         Pinocchio's ``model.lowerPositionLimit`` and ``model.upperPositionLimit``
         (the URDF's ``<limit lower upper>``); ``DBL_MAX`` (no limit) and
-        non-finite entries become infinite. The base of a floating robot has none.
+        non-finite entries become infinite, and so does a coordinate whose lower
+        limit is not below its upper one (a URDF's unspecified range, (0, 0)): it
+        bounds nothing. The base of a floating robot has none.
         """
-        return (-_unbounded(-np.asarray(self.model.lowerPositionLimit, dtype=float)),
-                _unbounded(self.model.upperPositionLimit))
+        lower = -_unbounded(-np.asarray(self.model.lowerPositionLimit, dtype=float))
+        upper = _unbounded(self.model.upperPositionLimit)
+        unset = lower >= upper
+        lower[unset], upper[unset] = -np.inf, np.inf
+        return lower, upper
 
     @property
     def has_effort_limits(self) -> bool:

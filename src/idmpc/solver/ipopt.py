@@ -60,19 +60,9 @@ log = logging.getLogger(__name__)
 #: -1 maximum iterations reached, -4 maximum CPU time reached)
 _USABLE_STATUS = (0, 1, -1, -4)
 
-#: a URDF limit at or beyond this magnitude is no limit (Pinocchio fills unspecified limits with the
-#: largest double)
-_NO_LIMIT = 1e10
-
-
-def _urdf_magnitudes(values) -> np.ndarray:
-    """Pinocchio's limit magnitudes with 0, inf, NaN and huge entries (URDF's "unspecified") as inf."""
-    lim = np.array(values, dtype=float)
-    return np.where(np.isfinite(lim) & (lim > 0) & (lim < _NO_LIMIT), lim, np.inf)
-
-
 def _symmetric_bounds(name: str, spec, urdf_values, labels: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(-limit, limit) from ``spec``: None, 'urdf', one positive number or one per label (inf: none)."""
+    """(-limit, limit) from ``spec``: None, 'urdf' (``urdf_values``, the robot's limits, inf: none), one
+    positive number or one per label (inf: none)."""
     n = len(labels)
     usage = f"None, 'urdf', a positive number or {n} positive numbers (one per {', '.join(labels)}; inf: no limit)"
     if spec is None:
@@ -80,7 +70,7 @@ def _symmetric_bounds(name: str, spec, urdf_values, labels: list[str]) -> tuple[
     elif isinstance(spec, str):
         if spec != "urdf":
             raise ValueError(f"{name} must be {usage}, got {spec!r}")
-        lim = _urdf_magnitudes(urdf_values)
+        lim = np.array(urdf_values, dtype=float)
     else:
         try:
             lim = np.array(spec, dtype=float)
@@ -97,8 +87,9 @@ def _symmetric_bounds(name: str, spec, urdf_values, labels: list[str]) -> tuple[
     return -lim, lim
 
 
-def _position_bounds(name: str, spec, model, labels: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) joint positions from ``spec``: None, 'urdf' or a pair of arrays (+-inf: none)."""
+def _position_bounds(name: str, spec, urdf_limits, labels: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) joint positions from ``spec``: None, 'urdf' (``urdf_limits``, the robot's
+    (lower, upper), +-inf: none) or a pair of arrays (+-inf: none)."""
     n = len(labels)
     usage = f"None, 'urdf' or a pair (lower, upper) of {n} positions each (one per {', '.join(labels)}; +-inf: no limit)"
     if spec is None:
@@ -106,13 +97,7 @@ def _position_bounds(name: str, spec, model, labels: list[str]) -> tuple[np.ndar
     if isinstance(spec, str):
         if spec != "urdf":
             raise ValueError(f"{name} must be {usage}, got {spec!r}")
-        lo = np.array(model.lowerPositionLimit, dtype=float)
-        hi = np.array(model.upperPositionLimit, dtype=float)
-        lo[~np.isfinite(lo) | (lo <= -_NO_LIMIT)] = -np.inf
-        hi[~np.isfinite(hi) | (hi >= _NO_LIMIT)] = np.inf
-        unset = lo >= hi  # URDF's unspecified range (0, 0)
-        lo[unset], hi[unset] = -np.inf, np.inf
-        return lo, hi
+        return tuple(np.array(b, dtype=float) for b in urdf_limits)
     try:
         lo, hi = (np.array(b, dtype=float) for b in spec)
     except (TypeError, ValueError):
@@ -144,17 +129,16 @@ class Limits:
 
     @classmethod
     def of(cls, robot, torque_limits=None, joint_limits=None, velocity_limits=None) -> Limits:
-        """The limits of the options: None (no limit), 'urdf' (the model's effortLimit on the actuated
-        dofs, lower/upperPositionLimit, velocityLimit; 0, inf or huge entries are no limit) or arrays."""
-        m = robot.model
-        if joint_limits is not None and m.nq != m.nv:
+        """The limits of the options: None (no limit), 'urdf' (the robot's :attr:`~idmpc.robot.Robot.effort_limit`
+        on the actuated dofs, :attr:`~idmpc.robot.Robot.position_limits`, :attr:`~idmpc.robot.Robot.velocity_limit`)
+        or arrays."""
+        if joint_limits is not None and robot.nq != robot.nv:
             raise ValueError("joint_limits need a robot whose configuration is a vector space (nq = nv)")
         names = _dof_names(robot)
         act = [names[i] for i in robot.actuated_dofs]
-        t_lo, t_hi = _symmetric_bounds("torque_limits", torque_limits, np.asarray(m.effortLimit)[robot.actuated_dofs],
-                                       act)
-        p_lo, p_hi = _position_bounds("joint_limits", joint_limits, m, names)
-        v_lo, v_hi = _symmetric_bounds("velocity_limits", velocity_limits, m.velocityLimit, names)
+        t_lo, t_hi = _symmetric_bounds("torque_limits", torque_limits, robot.effort_limit[robot.actuated_dofs], act)
+        p_lo, p_hi = _position_bounds("joint_limits", joint_limits, robot.position_limits, names)
+        v_lo, v_hi = _symmetric_bounds("velocity_limits", velocity_limits, robot.velocity_limit, names)
         return cls(t_lo, t_hi, p_lo, p_hi, v_lo, v_hi)
 
     @property

@@ -14,6 +14,7 @@ from idmpc.solver.cgmres import CGMRESSettings
 from idmpc.solver.newton import NewtonRiccati, NewtonSettings
 from idmpc.utils.numdiff import numdiff
 from tests.conftest import floating_arm
+from tests.solver.newton.test_solver import solve_anymal_standing
 
 TARGET = np.array([1.2, 0.0, 1.9])  # reachable by the 3-link planar arm (moves in the x-z plane)
 Q0, V0 = np.array([0.3, -0.4, 0.5]), np.array([0.2, -0.1, 0.3])
@@ -162,20 +163,8 @@ def test_anymal_standing_with_a_centre_of_mass_target():
     terminal = Cost(list(problem.terminal_cost), terminal=True).center_of_mass(100.0, c0)
     problem = Problem(robot, stage, terminal, problem.horizon, contacts=problem.contacts,
                       baumgarte=problem.baumgarte)
-    rng = np.random.default_rng(0)
-    q = q0.copy()
-    q[:3] += [0.005, -0.003, 0.004]
-    v = 0.05 * rng.standard_normal(18)
-    t = 2.5
-    f = InverseDynamicsFormulation(problem)
-    assert f._kern is None
-    f.set_contact_targets(q0)
-    cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
-    assert cg.converged, cg.message
-    s = NewtonRiccati(problem)
-    s.stages.targets.fix(q0)
-    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
-    assert res.converged, res.message
+    assert InverseDynamicsFormulation(problem)._kern is None
+    s, f, res, cg, t, q, v = solve_anymal_standing(problem, q0)
     X, A, F = s.unpack(res.U)
     a, fo, *_ = f.unpack_all(cg.U)
     np.testing.assert_allclose(A, a, atol=1e-6)

@@ -496,6 +496,26 @@ def test_update_torque_is_inverse_dynamics_at_the_measured_state(case, rng):
     assert any(reused)
 
 
+def solve_anymal_standing(problem, q0):
+    """ANYmal's problem solved from a perturbed standing state at t = 2.5 s (during the twist's reference), by
+    Newton-GMRES (C/GMRES's solve, |F| 1e-9) and by Gauss-Newton (KKT 1e-10), the contact targets at q0 for
+    both. Returns (newton, formulation, newton's result, C/GMRES's result, t, q, v)."""
+    rng = np.random.default_rng(0)
+    q = q0.copy()
+    q[:3] += [0.005, -0.003, 0.004]
+    v = 0.05 * rng.standard_normal(problem.robot.nv)
+    t = 2.5
+    f = InverseDynamicsFormulation(problem)
+    f.set_contact_targets(q0)
+    cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
+    assert cg.converged, cg.message
+    s = NewtonRiccati(problem)
+    s.stages.targets.fix(q0)
+    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
+    assert res.converged, res.message
+    return s, f, res, cg, t, q, v
+
+
 def test_agrees_with_cgmres_on_anymal_standing():
     """(c) ANYmal standing on four point contacts, floating base, during the twist's reference (t = 2.5 s),
     from a perturbed state: Gauss-Newton and Newton-GMRES (C/GMRES's solve) reach the same KKT point.
@@ -505,23 +525,11 @@ def test_agrees_with_cgmres_on_anymal_standing():
     """
     from idmpc.experiments.anymal import AnymalSettings, build_problem
     from idmpc.robot.anymal import anymal, standing_configuration
-    settings = AnymalSettings(N=8)
     robot = anymal()
     q0 = standing_configuration(robot=robot)
-    rng = np.random.default_rng(0)
-    q = q0.copy()
-    q[:3] += [0.005, -0.003, 0.004]
-    v = 0.05 * rng.standard_normal(18)
-    problem, _refs = build_problem(settings, robot, q0)
-    t = 2.5
-    f = InverseDynamicsFormulation(problem)
-    f.set_contact_targets(q0)
-    cg = CGMRES(f).solve(t, q, v, tol=1e-9, kmax=200)
-    assert cg.converged, cg.message
-    s = NewtonRiccati(problem)
-    s.stages.targets.fix(q0)
-    res = s.solve(t, q, v, U0=s.initial_guess(q, v), tol=1e-10)
-    assert res.converged and res.iterations <= 8, res.message
+    problem, _refs = build_problem(AnymalSettings(N=8), robot, q0)
+    s, f, res, cg, t, q, v = solve_anymal_standing(problem, q0)
+    assert res.iterations <= 8, res.message
     X, A, F = s.unpack(res.U)
     a, fo, *_ = f.unpack_all(cg.U)
     tr = f.trajectory(cg.U, t, q, v)

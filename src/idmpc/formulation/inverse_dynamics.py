@@ -682,9 +682,7 @@ class InverseDynamicsFormulation(Formulation):
         key = ("tasks", t)
         hit = self._ref_cache.get(key)
         if hit is None:
-            N = self.N
-            hit = (None if self._tasks is None else self._tasks.references(ti[:N]),
-                   None if self._tasks_T is None else self._tasks_T.references(ti[N:]))
+            hit = TaskSpaceCosts.horizon_references(self._tasks, self._tasks_T, ti, self.N)
             if len(self._ref_cache) > 8:
                 self._ref_cache.clear()
             self._ref_cache[key] = hit

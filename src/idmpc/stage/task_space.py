@@ -123,6 +123,13 @@ class TaskSpaceCosts:
         """Per term, its references at the K times (K, *ref_shape)."""
         return [t.references(times) for t in self.terms]
 
+    @staticmethod
+    def horizon_references(stage: TaskSpaceCosts | None, terminal: TaskSpaceCosts | None, ti, N: int) -> tuple:
+        """(stage terms' references at the stage times ti[:N], terminal terms' at ti[N:]), each None without
+        such terms."""
+        return (None if stage is None else stage.references(ti[:N]),
+                None if terminal is None else terminal.references(ti[N:]))
+
     def evaluate(self, Q, V, refs, jacobian: bool = True):
         """(values (K,), r (K, m), J (K, m, 2 nv) or None) at the K stages (Q (K, nq), V (K, nv)) with the
         references ``refs`` (:meth:`references` at the stage times)."""

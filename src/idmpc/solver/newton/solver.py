@@ -529,9 +529,7 @@ class NewtonRiccati:
     def _task_refs(self, rc: _References) -> tuple:
         """The task-space terms' references at the stage times of rc (stage, terminal), once per rc."""
         if rc.tasks is None:
-            N = self.N
-            rc.tasks = (None if self._tasks is None else self._tasks.references(rc.ti[:N]),
-                        None if self._tasks_T is None else self._tasks_T.references(rc.ti[N:]))
+            rc.tasks = TaskSpaceCosts.horizon_references(self._tasks, self._tasks_T, rc.ti, self.N)
         return rc.tasks
 
     def _task_values(self, rc: _References, Q, V, QN, VN) -> tuple[float, float]:

@@ -20,8 +20,7 @@ trajectory c is 1 and this is the usual warm start. Under measurement noise the
 previous U̇ is mostly the term that cancelled the previous update's jump, which
 (36) has already applied, and the new jump is independent of it: started from it
 unscaled, kmax iterations have to undo it, the part they leave behind goes into
-U and so into F, and F grows from update to update (under noise of 1e-3 rad on q
-and 1e-2 rad/s on v, the swing-up's |F| passes 1e6 within a few seconds). With
+U and so into F, and F grows from update to update. With
 the scaled start c falls towards 0 when U̇_prev does not help, and the initial
 residual is no larger than that of either the zero start or U̇_prev. The product
 dF/dU U̇_prev is the one the initial residual needs anyway: the scaling costs two
@@ -36,9 +35,7 @@ Below the threshold an update costs nothing more (|F| is computed anyway). At an
 update where it runs, each Newton iteration costs up to 5 restarts of up to
 min(dim U, 200) GMRES iterations, 2 evaluations of F each (central differences),
 plus up to 20 evaluations of its backtracking, and one more evaluation of F
-afterwards: hundreds of evaluations, against kmax + 3 for a plain update (the
-4-link swing-up, dim U = 150, after a jump of 1 rad/s on each joint's measured
-velocity: 3 iterations, 913 evaluations, the time of about 110 plain updates).
+afterwards: hundreds of evaluations, against kmax + 3 for a plain update.
 It keeps the continuation from diverging after a large jump; it does not keep
 that update within a sampling period.
 ``UpdateInfo.reconverge_iterations`` and ``CGMRES.n_reconvergences`` count it.

@@ -139,7 +139,10 @@ class SweepSpec:
         text = path.read_text()
         try:
             if path.suffix == ".toml":
-                import tomllib
+                try:
+                    import tomllib
+                except ImportError:  # Python 3.10 (the project allows it) has no TOML reader
+                    raise ValueError(f"grid file {path}: TOML needs Python 3.11 or later; write it as JSON") from None
                 d = tomllib.loads(text)
             else:
                 d = json.loads(text)

@@ -71,7 +71,8 @@ def _fast(b, ws=None):
     out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
     out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
-                         b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws)
+                         b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws,
+                         b.g, b.gT)
     return out, (diag_w, diag_u)
 
 

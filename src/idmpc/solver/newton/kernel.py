@@ -334,7 +334,7 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
-             dX, dW, lam, nu, E, ws):  # pragma: no cover - compiled
+             dX, dW, lam, nu, E, ws, gr, gTr):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
@@ -346,7 +346,10 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     the general constraints C): Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add
     nothing to the condensed Hessian and gradient and are left out of the factor rows (they still enter
     the multipliers).
-    ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. Raises
+    ``ws`` = :func:`sqp_workspace` (N, nx, nw, nr, nu), allocated once. ``gr``, ``gTr``: the gradients
+    of the KKT residual (E and the least-squares costates); g, gT themselves but with inequality rows,
+    where the step's gradient carries the barrier's primal-dual terms and the residual's the
+    Lagrangian's Gᵀ zeta (:mod:`.interior_point`). Raises
     ``np.linalg.LinAlgError`` if a stage's C_w is (numerically) rank deficient or a condensed Hessian
     Q_ss is not positive definite.
 
@@ -412,7 +415,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for b in range(nx):
             Ps[N & 1, a, b] = HT[a, b]
         ps[N & 1, a] = gT[a]
-        lk[a] = gT[a]
+        lk[a] = gTr[a]
     for a in range(nv):
         for b in range(nv):
             Pvv[a, b] = HT[nv + a, nv + b]
@@ -431,14 +434,14 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         _chol(Lz[i], Lz[i], ns, i, "Z^T Z of the null-space basis")
         # ---- KKT residual of the iterate: the least-squares costates
         for j in range(nw):
-            ev[j] = g[i, nx + j]
+            ev[j] = gr[i, nx + j]
         for j in range(nv):
             ev[j] += lk[nv + j]
         _least_squares(i, ev, Ev, mu, ZB, basic, nonb, Lz, Binv, S, tv)
         for j in range(nw):
             E[i, j] = Ev[j]
             sq += Ev[j] * Ev[j]
-        _costate(i, g[i], mu, nr, lk, Ju, u_con, Jc, Aq, dt, lk2)
+        _costate(i, gr[i], mu, nr, lk, Ju, u_con, Jc, Aq, dt, lk2)
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics

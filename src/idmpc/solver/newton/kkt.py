@@ -59,6 +59,7 @@ class KKTBlocks:
     cost: float
     n_eq: int = 0  # the general constraints' rows, the last of c and Jc
     task_cost: tuple = (0.0, 0.0)  # the task-space terms' sum_i L_i (per unit time) and phi
+    ineq: object = None  # the inequality rows' linearisation (.interior_point.InequalityLinearization) or None
 
     @property
     def Dxx(self) -> np.ndarray:
@@ -131,6 +132,7 @@ class RiccatiStep:
     nu: np.ndarray  # (N, nr)
     K: np.ndarray = field(repr=False, default=None)  # (N, ns, nx) feedback gains
     k: np.ndarray = field(repr=False, default=None)  # (N, ns)
+    ineq: object = None  # the slack and dual steps (.interior_point.InequalityStep) with inequality rows
 
 
 def condense(H: np.ndarray, g: np.ndarray, Cx: np.ndarray, Cw: np.ndarray, c: np.ndarray) -> Condensed:

@@ -132,6 +132,7 @@ from .assembly import (
     stage_constraints,
     update_penalties,
 )
+from .interior_point import BarrierState, InteriorPoint
 from .kernel import sqp_step, sqp_workspace
 from .kkt import KKTBlocks, RiccatiStep
 
@@ -149,6 +150,15 @@ class NewtonSettings:
     the line search gives up. rho_factor, rho_min: the merit's per-row penalties
     rho_j >= rho_factor |y_j| + rho_min (y_j the row's QP multiplier). hessian: only "gauss-newton".
     max_kkt: KKT error above which an update raises :class:`SolverDivergedError`.
+
+    The interior-point method of the inequality rows (:mod:`.interior_point`): barrier_init, the barrier
+    parameter mu at the start of :meth:`NewtonRiccati.solve`, decreased (monotone Fiacco-McCormick, as
+    Ipopt's) to mu <- max(barrier_min, min(barrier_decrease mu, mu^1.5)) whenever the barrier problem's KKT
+    error is <= barrier_tol_factor mu; ``solve`` converges when mu = barrier_min, the KKT error is <= tol and
+    the complementarity max_j s_j zeta_j is <= complementarity_tol. barrier_realtime: the fixed mu of
+    :meth:`NewtonRiccati.update` (and the floor of the solve in :meth:`NewtonRiccati.init`, whose solution
+    the updates continue). fraction_to_boundary: tau of the fraction-to-boundary rule on the slack and dual
+    steps. slack_min: the smallest initial slack, s = max(-g, slack_min).
     """
 
     max_iter_per_update: int = 1
@@ -162,6 +172,14 @@ class NewtonSettings:
     sampling_period: float = 1e-3
     hessian: str = "gauss-newton"
     max_kkt: float = 1e6
+    barrier_init: float = 0.1
+    barrier_min: float = 1e-10
+    barrier_decrease: float = 0.2
+    barrier_tol_factor: float = 10.0
+    barrier_realtime: float = 1e-3
+    complementarity_tol: float = 1e-8
+    fraction_to_boundary: float = 0.995
+    slack_min: float = 1e-2
 
     def __post_init__(self):
         check = SettingsCheck(self, "Newton")
@@ -173,6 +191,15 @@ class NewtonSettings:
         check.within("backtrack", 0.0, 1.0)
         check.within("rho_factor", 1.0)
         check.choice("hessian", ("gauss-newton",), "must be 'gauss-newton' (the only Hessian implemented)")
+        check.positive("barrier_init", "barrier_min", "barrier_realtime", "complementarity_tol", "slack_min",
+                       "barrier_tol_factor")
+        check.within("barrier_decrease", 0.0, 1.0)
+        check.within("fraction_to_boundary", 0.0, 1.0)
+        if self.barrier_min > self.barrier_init:
+            check.bad("barrier_min", f"must not exceed barrier_init ({self.barrier_init!r})")
+        if self.barrier_min >= self.complementarity_tol:
+            check.bad("barrier_min", f"must be below complementarity_tol ({self.complementarity_tol!r}): at "
+                      "convergence s_j zeta_j is about barrier_min")
 
 
 @dataclass
@@ -202,6 +229,13 @@ class IterationRecord:
     tiny: bool = False  # taken by the tiny-step rule (the predicted decrease is below the merit's rounding)
     rho_increased: bool = True  # some row's penalty grew at this iteration (the merit function changed)
     trials: int = 0  # trial points the line search evaluated (the Pinocchio calls of each count in the floor)
+    # with inequality rows (.interior_point): the barrier parameter of the step, the smallest slack and dual
+    # and the complementarity max s_j zeta_j of the iterate after it, the duals' step length
+    mu: float = float("nan")
+    slack_min: float = float("nan")
+    dual_min: float = float("nan")
+    complementarity: float = float("nan")
+    step_dual: float = float("nan")
 
 
 @dataclass
@@ -233,7 +267,8 @@ class NewtonRiccati:
     Point contacts (3 rows of Psi, a 3-D force) and surface contacts (6 rows, a 6-D wrench: force and
     moment at the contact point, world-aligned). The general equality constraints C (22) are stage rows
     after [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
-    Inequalities are not supported yet (``NotImplementedError``).
+    The inequality components g <= 0 by a primal-dual interior-point method (:mod:`.interior_point`):
+    ``barrier`` holds the slacks and duals of the stored solution.
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -243,9 +278,6 @@ class NewtonRiccati:
             raise TypeError("pass either settings or keyword settings, not both")
         if not isinstance(problem, Problem):
             raise TypeError("problem must be an idmpc Problem")
-        if problem.inequalities:
-            raise NotImplementedError("NewtonRiccati: inequalities are not supported by NewtonRiccati yet (the problem "
-                                      f"has {', '.join(g.name for g in problem.inequalities)})")
         r = problem.robot
         self.problem, self.settings, self.robot = problem, settings, r
         self.N, self.nv, self.nq = N, nv, nq = problem.horizon.N, r.nv, r.nq
@@ -259,6 +291,12 @@ class NewtonRiccati:
             raise ValueError(f"NewtonRiccati: {self.np_} passive-torque rows and {self.nC} constraint rows per stage "
                              f"exceed the {nv} accelerations: the stage constraints cannot be independent")
         self.stages = StageModel(problem, N)
+        # the inequality rows by a primal-dual interior-point method (.interior_point); _barrier: the slacks and
+        # duals of the stored solution (init, update), _bs: those of the iterate in hand (solve, update)
+        self._ipm = InteriorPoint(problem, N, settings) if problem.inequalities else None
+        self._barrier: BarrierState | None = None
+        self._bs: BarrierState | None = None
+        self.last_barrier: BarrierState | None = None  # the slacks and duals at the end of the last solve
         # costs: Euclidean terms fused per variable; configuration terms on a Lie group kept apart
         self._fused, self._fused_T, self._lie_terms, self._lie_terms_T = {}, {}, [], []
         for var in ("q", "v", "a", "u", "f"):
@@ -358,6 +396,12 @@ class NewtonRiccati:
     def _unpack3(self, U):
         out = self.unpack(U)
         return out if self.nf else (out[0], out[1], np.zeros((self.N, 0)))
+
+    @property
+    def barrier(self) -> BarrierState | None:
+        """The slacks and duals of the stored solution (after :meth:`init`, :meth:`update`), None without
+        inequality rows."""
+        return self._barrier
 
     @property
     def contact_targets(self):
@@ -617,9 +661,10 @@ class NewtonRiccati:
         c = np.empty((N, self.nr))
         stage_constraints(u, psi, self._passive_idx, c)
         d0, d, Aq = self._dynamics(dtau, X, A, (q, v), jac=True)
+        ineq = None if self._ipm is None else self._ipm.linearize(rc.ti, Qs, Vs, A, u, F, Ju, X[N])
         return KKTBlocks(t=t, dtau=dtau, Dq=Dq, Dv=self._Dv, Dww=self._Dww, Wu=Wu_f, g=g, HT=HT, gT=gT, Aq=Aq,
                          Jc=Jpsi, u_con=self._passive_idx, c=c, d0=d0, d=d, Ju=Ju_f, u=u, cost=J, n_eq=self.nC,
-                         task_cost=task_cost)
+                         task_cost=task_cost, ineq=ineq)
 
     def _configuration_terms(self, terms, Q, rc, g, D) -> float:
         """Add the Lie-group configuration terms at the K rows of Q (K, nq): their gradient in dq to
@@ -674,7 +719,8 @@ class NewtonRiccati:
         """sum_j rho_j |h_j| over the rows (initial state, defects, stage constraints) at the linearisation point."""
         return penalty(rho[0], b.d0, rho[1], b.d, rho[2], b.c, self._all_rows, self._no_psi)
 
-    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old, alpha) -> tuple[float, float]:
+    def _merit_change(self, b: KKTBlocks, X, A, F, Xn, An, Fn, q, v, rho, pen_old, alpha,
+                      st: RiccatiStep | None = None) -> tuple[float, float]:
         """(phi_rho(new) - phi_rho(old), penalty(new)) with the cost change as sum Δxᵀ ∇J(midpoint);
         pen_old: the penalty at the linearisation point; (Xn, An, Fn): the trial point at step size alpha."""
         N, nq = self.N, self.nq
@@ -696,6 +742,12 @@ class NewtonRiccati:
         dJ += tT - b.task_cost[1]
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
         pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
+        if st is not None and st.ineq is not None:  # the barrier's change and the inequality rows' penalty
+            ipm, bs, ist = self._ipm, self._bs, st.ineq
+            sn, sTn = bs.s + alpha * ist.ds, bs.sT + alpha * ist.dsT
+            gn, gTn = ipm.values(rc.ti, Xn[:N, :nq], Xn[:N, nq:], An, un, Fn, Xn[N])
+            dJ += ipm.barrier(sn, sTn, bs.mu, dtau) - ipm.barrier(bs.s, bs.sT, bs.mu, dtau)
+            pen_new += ipm.penalty(rho[3], gn, sn, gTn, sTn, dtau)
         self._trial_values = (Xn, An, Fn, un, alpha)  # u_0 there is (33)'s torque after a full step
         return dJ + pen_new - pen_old, pen_new
 
@@ -722,33 +774,62 @@ class NewtonRiccati:
         s = self.settings
         first = rho is None
         if first:
-            rho = (np.empty(self.nx), np.empty((self.N, self.nx)), np.empty((self.N, self.nr)))
+            rho = (np.empty(self.nx), np.empty((self.N, self.nx)), np.empty((self.N, self.nr)),
+                   None if self._ipm is None else self._ipm.new_penalties())
         grew, rmax = update_penalties(st.lam, st.nu, rho[0], rho[1], rho[2], float(s.rho_factor), float(s.rho_min),
                                       first)
         pen = self._penalty_old(rho, b)
-        merit = b.cost + pen
-        D = directional(b.g, st.dX, st.dW, b.gT, float(b.dtau)) - pen
+        D = directional(b.g, st.dX, st.dW, b.gT, float(b.dtau))
         alpha = 1.0
+        ist, bs = st.ineq, self._bs
+        if ist is not None:  # the barrier and the inequality rows' penalties in the merit (.interior_point)
+            ipm, dt = self._ipm, float(b.dtau)
+            grew = ipm.update_penalties(rho[3], bs, ist, float(s.rho_factor), float(s.rho_min)) or grew
+            rmax = max(rmax, float(rho[3][0].max(initial=0.0)), float(rho[3][1].max(initial=0.0)))
+            pen += ipm.penalty(rho[3], b.ineq.g, bs.s, b.ineq.gT, bs.sT, dt)
+            D += ipm.directional(bs, ist, dt)
+            alpha = ist.alpha_p  # fraction to boundary: no trial point has a non-positive slack
+        merit = b.cost + pen + (0.0 if ist is None else self._ipm.barrier(bs.s, bs.sT, bs.mu, float(b.dtau)))
+        D -= pen
         if math.isfinite(D) and -D <= _TINY * (1.0 + abs(merit)):
             # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an
             # O(1) cost): the merit cannot judge the step, take it whole (as Ipopt's tiny-step rule)
-            Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, 1.0)
-            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, 1.0)
-            return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, 1.0, True, tiny=True,
-                                                    rho_increased=grew, trials=1)
+            Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, alpha)
+            dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, alpha, st)
+            return Xn, An, Fn, rho, self._record(kkt, merit, merit + dphi, rmax, alpha, True, st, tiny=True,
+                                                 rho_increased=grew, trials=1)
         trials = 0
         if D < 0.0 and math.isfinite(D):
             for trials in range(1, s.max_backtracks + 1):
                 Xn, An, Fn = self._trial(X, st.dX, A, F, st.dW, alpha)
-                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, alpha)
+                dphi, _ = self._merit_change(b, X, A, F, Xn, An, Fn, q, v, rho, pen, alpha, st)
                 if math.isfinite(dphi) and dphi <= s.armijo * alpha * D:
-                    return Xn, An, Fn, rho, IterationRecord(kkt, merit, merit + dphi, rmax, alpha, True,
-                                                            rho_increased=grew, trials=trials)
+                    return Xn, An, Fn, rho, self._record(kkt, merit, merit + dphi, rmax, alpha, True, st,
+                                                         rho_increased=grew, trials=trials)
                 alpha *= s.backtrack
-        return X, A, F, rho, IterationRecord(kkt, merit, merit, rmax, 0.0, False, rho_increased=grew, trials=trials)
+        return X, A, F, rho, self._record(kkt, merit, merit, rmax, 0.0, False, st, rho_increased=grew,
+                                          trials=trials)
 
-    def step(self, b: KKTBlocks) -> tuple[RiccatiStep, dict]:
+    def _record(self, kkt, merit, merit_new, rmax, alpha, accepted, st, **kw) -> IterationRecord:
+        """The iteration's record; with inequality rows, the slacks and duals advance to the accepted
+        step (the primal's length for the slacks, the duals' own, :meth:`.interior_point.InteriorPoint.advance`)
+        and the record reports them."""
+        rec = IterationRecord(kkt, merit, merit_new, rmax, alpha, accepted, **kw)
+        if st.ineq is not None:
+            bs = self._bs
+            if accepted:
+                bs = self._bs = self._ipm.advance(bs, st.ineq, alpha)
+            rec.mu, rec.slack_min, rec.dual_min = bs.mu, bs.slack_min, bs.dual_min
+            rec.complementarity = bs.complementarity
+            rec.step_dual = st.ineq.alpha_d if accepted else 0.0
+        return rec
+
+    def step(self, b: KKTBlocks, bs: BarrierState | None = None) -> tuple[RiccatiStep, dict]:
         """The SQP step (compiled null space, condensation and Riccati recursion) and the KKT error's blocks.
+
+        With inequality rows, the primal-dual step at the slacks and duals ``bs`` (default: those of the
+        iterate in hand), the barrier's terms condensed into the stage data first
+        (:meth:`.interior_point.InteriorPoint.augment`), the slack and dual steps in ``RiccatiStep.ineq``.
 
         The same as ``riccati_step(b, condense(...))`` and ``kkt_residual`` (their
         numpy code is the reference, with a QR null space), in one compiled call
@@ -757,23 +838,27 @@ class NewtonRiccati:
         """
         N, nv, nw, nx = self.N, self.nv, self.nw, self.nx
         nr = b.c.shape[1]
-        if self._ws_key != (N, nr):
-            self._ws = sqp_workspace(N, nx, nw, nr, b.Ju.shape[1])
-            self._ws_key = (N, nr)
+        Ju, Wu, g, gr, HT, gT, gTr = b.Ju, b.Wu, b.g, b.g, b.HT, b.gT, b.gT
+        if b.ineq is not None:  # the barrier's primal-dual terms (.interior_point): factor rows, gradients, HT
+            bs = self._bs if bs is None else bs
+            (Ju, Wu, g, gr, HT, gT, gTr), (ineq2, comp2) = self._ipm.augment(b, b.ineq, bs)
+        if self._ws_key != (N, nr, Ju.shape[1]):
+            self._ws = sqp_workspace(N, nx, nw, nr, Ju.shape[1])
+            self._ws_key = (N, nr, Ju.shape[1])
         dX = np.empty((N + 1, nx))
         dW = np.empty((N, nw))
         lam = np.empty((N + 1, nx))
         nu = np.empty((N, nr))
         E = np.empty((N, nw))
-        Dww, Wu = b.Dww, b.Wu
+        Dww = b.Dww
         key = (id(Dww), id(Wu))
         if self._diag_key != key:  # the weights' diagonals and whether they are diagonal, once per matrix
             dww, wu = np.ascontiguousarray(np.diag(Dww)), np.ascontiguousarray(np.diag(Wu))
             self._diag = (dww, bool(np.array_equal(Dww, np.diag(dww))), wu, bool(np.array_equal(Wu, np.diag(wu))))
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
-        sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
-                      b.d0, b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws)
+        sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, Ju, b.Jc, g, HT, gT, b.Aq, b.c,
+                      b.d0, b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws, gr, gTr)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
@@ -782,7 +867,12 @@ class NewtonRiccati:
             comps["constraint"] = math.sqrt(float(np.sum(b.c[:, self.np_ + self.nf:] ** 2)))
         if self.nf:
             comps["contact"] = math.sqrt(c2f)
-        return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu), comps
+        ist = None
+        if b.ineq is not None:  # the slack and dual steps; g + s and s zeta - mu in the KKT error
+            ist = self._ipm.recover(b.ineq, bs, dX, dW)
+            comps["total"] = math.sqrt(comps["total"] ** 2 + ineq2 + comp2)
+            comps["inequality"], comps["complementarity"] = math.sqrt(ineq2), math.sqrt(comp2)
+        return RiccatiStep(dX=dX, dW=dW, lam=lam, nu=nu, ineq=ist), comps
 
     def _linearize_kkt(self, t, X, A, F, q, v):
         b = self.linearize(t, X, A, q, v, F)
@@ -791,12 +881,18 @@ class NewtonRiccati:
 
     # ------------------------------------------------------------------ API
     def solve(self, t: float, q, v, tol: float | None = None, max_iter: int | None = None,
-              U0: np.ndarray | None = None) -> SolveResult:
+              U0: np.ndarray | None = None, barrier_floor: float | None = None) -> SolveResult:
         """Converge the FHOCP at fixed (t, x̂ = (q, v)) from U0 (default: the current solution).
 
         Stops when the KKT error is <= tol, after max_iter iterations, or when the
         line search finds no merit decrease (nothing is then accepted). Does not
         change the solver's stored solution (:meth:`init` does).
+
+        With inequality rows: slacks and duals start from the start point (s = max(-g, slack_min),
+        zeta = mu/s, mu = barrier_init); mu decreases (see :class:`NewtonSettings`) down to
+        ``barrier_floor`` (default ``settings.barrier_min``); converged when mu is there, the KKT error
+        (with s zeta - mu) is <= tol and, at barrier_min, max_j s_j zeta_j <= complementarity_tol. The
+        final slacks and duals are :attr:`last_barrier`.
         """
         s = self.settings
         q, v = self.robot.check_state(q, v)
@@ -814,29 +910,59 @@ class NewtonRiccati:
         rho = None
         it = 0
         msg = ""
-        while True:
-            b, st, comps = self._linearize_kkt(t, X, A, F, q, v)
-            kkt = comps["total"]
-            if not math.isfinite(kkt):
-                msg = "the KKT error is not finite"
-                break
-            if kkt <= tol:
-                break
-            if it >= max_iter:
-                break
-            X, A, F, rho, rec = self._iterate(b, st, kkt, X, A, F, q, v, rho)
-            self.history.append(rec)
-            if not rec.accepted:
-                msg = "line search found no merit decrease"
-                break
-            it += 1
-        converged = bool(kkt <= tol)
-        message = f"KKT error {kkt:.3e} after {it} Gauss-Newton iterations"
-        if not converged:
-            message += f" (tol {tol:.1e})" + (f": {msg}" if msg else "")
+        ipm, saved = self._ipm, self._bs
+        floor = float(s.barrier_min if barrier_floor is None else barrier_floor)
+        self._bs = None
+        try:
+            while True:
+                b = self.linearize(t, X, A, q, v, F)
+                if ipm is not None and self._bs is None:
+                    self._bs = ipm.start(b.ineq, max(float(s.barrier_init), floor))
+                st, comps = self.step(b)
+                kkt = comps["total"]
+                if ipm is not None:  # monotone barrier decrease: the barrier problem is solved to k_eps mu
+                    bs = self._bs
+                    while bs.mu > floor and kkt <= s.barrier_tol_factor * bs.mu:
+                        bs.mu = max(floor, min(s.barrier_decrease * bs.mu, bs.mu ** 1.5))
+                        rho = None  # a new merit function: its penalties start again
+                        st, comps = self.step(b)
+                        kkt = comps["total"]
+                if not math.isfinite(kkt):
+                    msg = "the KKT error is not finite"
+                    break
+                if self._converged(kkt, tol, floor):
+                    break
+                if it >= max_iter:
+                    break
+                X, A, F, rho, rec = self._iterate(b, st, kkt, X, A, F, q, v, rho)
+                self.history.append(rec)
+                if not rec.accepted:
+                    msg = "line search found no merit decrease"
+                    break
+                it += 1
+            converged = self._converged(kkt, tol, floor)
+            message = f"KKT error {kkt:.3e} after {it} Gauss-Newton iterations"
+            if ipm is not None:
+                message += f" (barrier mu {self._bs.mu:.1e}, complementarity {self._bs.complementarity:.1e})"
+            if not converged:
+                message += f" (tol {tol:.1e})" + (f": {msg}" if msg else "")
+            self.last_barrier = self._bs
+        finally:
+            self._bs = saved
         self._last_components = comps
         return SolveResult(U=self.pack(X, A, F), converged=converged, iterations=it, residual_norm=kkt,
                            message=message)
+
+    def _converged(self, kkt: float, tol: float, floor: float) -> bool:
+        """The stopping test of :meth:`solve`: KKT error <= tol and, with inequality rows, mu at its floor and
+        (at barrier_min) the complementarity below complementarity_tol."""
+        if not kkt <= tol:
+            return False
+        bs = self._bs
+        if bs is None:
+            return True
+        s = self.settings
+        return bs.mu <= floor and (floor > s.barrier_min or bs.complementarity <= s.complementarity_tol)
 
     def initial_guess(self, q0, v0) -> np.ndarray:
         """x_i = x0, a_i = 0 and, with contacts, the gravity-compensating forces of the problem's
@@ -850,7 +976,9 @@ class NewtonRiccati:
         return self.pack(X, A, F)
 
     def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
-        """Initial solution at (t0, x0): from U0, or from :meth:`initial_guess`, to settings.tol.
+        """Initial solution at (t0, x0): from U0, or from :meth:`initial_guess`, to settings.tol (with
+        inequality rows: of the barrier problem at the real-time mu, ``barrier_realtime``, which the updates
+        keep).
 
         With contacts, the contact targets (when the contacts have none) are the
         contact points at q0, as the ID formulation fixes them.
@@ -863,8 +991,10 @@ class NewtonRiccati:
             self.stages.targets.fix(q0)
         if U0 is None:
             U0 = self.initial_guess(q0, v0)
-        res = self.solve(t0, q0, v0, U0=U0)
+        res = self.solve(t0, q0, v0, U0=U0, barrier_floor=None if self._ipm is None else self.settings.barrier_realtime)
         self.X, self.A, self.F = (x.copy() for x in self._unpack3(res.U))
+        if self._ipm is not None:  # the updates continue the barrier problem at the real-time mu
+            self._barrier = self._bs = self.last_barrier.copy()
         self.t = float(t0)
         self.n_updates = 0
         self.info = NewtonUpdateInfo(residual_norm=res.residual_norm, iterations=res.iterations,
@@ -877,11 +1007,13 @@ class NewtonRiccati:
         """Run once what :meth:`update` runs, so that its compiled kernels are compiled (or loaded from
         numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
         line search from there. The solution that :meth:`init` found is kept."""
-        X, A, F, t = self.X, self.A, self.F, self.t
+        X, A, F, t, barrier = self.X, self.A, self.F, self.t, self._barrier
         self.shift(t0 + self.settings.sampling_period)
+        self._bs = self._barrier
         b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)
         self._iterate(b, st, comps["total"], self.X, self.A, self.F, q0, v0, None)
         self.X, self.A, self.F, self.t = X, A, F, t
+        self._barrier = self._bs = barrier
         self._trial_values = None
 
     def shift(self, t: float) -> None:
@@ -917,13 +1049,21 @@ class NewtonRiccati:
         F = np.empty_like(self.F)
         interpolate_rows(self.F, delta, N - 1, 0, F)
         self.X, self.A, self.F = X, A, F
+        if self._barrier is not None:  # the slacks and duals shift with the primal
+            self._barrier = self._ipm.shift(self._barrier, delta)
 
     def update(self, t: float, q, v) -> np.ndarray:
-        """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33)."""
+        """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33).
+
+        With inequality rows the slacks and duals are shifted with the primal and mu is fixed at
+        ``barrier_realtime``."""
         s = self.settings
         q, v = self.robot.check_state(q, v)
         self.shift(t)
         X, A, F = self.X, self.A, self.F
+        if self._ipm is not None:  # the real-time barrier: mu fixed (robotoc's real-time mode)
+            self._bs = self._barrier.copy()
+            self._bs.mu = float(s.barrier_realtime)
         self.history = []
         rho = None
         kkt0 = None
@@ -949,6 +1089,8 @@ class NewtonRiccati:
                 break
             alpha = rec.step_size
         self.X, self.A, self.F = X, A, F
+        if self._ipm is not None:
+            self._barrier = self._bs
         self.t = float(t)
         self._xhat = (q, v)
         self.n_updates += 1

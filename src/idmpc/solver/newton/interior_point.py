@@ -52,6 +52,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ...stage import StageInequalities
 from .assembly import interpolate_rows
@@ -114,6 +115,7 @@ class InequalityStep:
     dzT: np.ndarray
     alpha_p: float  # fraction-to-boundary bound on the primal step length
     alpha_d: float  # the duals' step length
+    dlog: float = 0.0  # sum over the stage rows of ds / s (the barrier's directional derivative, over -mu dtau)
 
 
 class InteriorPoint:
@@ -132,6 +134,7 @@ class InteriorPoint:
                 self.mask[0, rows] = False
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
+        self._no_rows = np.zeros(0)
 
     # ------------------------------------------------------------------ evaluation
     def linearize(self, ti, Q, V, A, U, F, Ju, xN) -> InequalityLinearization:
@@ -166,49 +169,47 @@ class InteriorPoint:
     # ------------------------------------------------------------------ the step
     def augment(self, b, lin: InequalityLinearization, bs: BarrierState):
         """The condensed stage data of the primal-dual step: (Ju with the rows sqrt(Sigma) G, Wu with unit
-        weights on them, the step's gradient, the residual's gradient, HT, the step's gT, the residual's gT)
-        and the squared norms (|g + s|², |s zeta - mu|²)."""
+        weights on them, the step's gradient g_J + Gᵀ (Sigma (g + s) + mu/s), the residual's gradient
+        g_J + Gᵀ zeta, HT + G_Tᵀ Sigma_T G_T, the step's gT, the residual's gT) and the squared norms
+        (|g + s|², |s zeta - mu|²). The stage part in one compiled call (:func:`_stage_terms`) into
+        buffers kept between calls (read them before the next call)."""
         mu = bs.mu
-        g = self._effective(lin.g, bs.s)
-        sig = bs.z / bs.s
-        rp = g + bs.s
-        Ju = np.concatenate([b.Ju, np.sqrt(sig)[:, :, None] * lin.G], axis=1)
-        nu = b.Wu.shape[0]
-        key = id(b.Wu)
+        N, nu, nz = b.Ju.shape
+        key = (id(b.Wu), nu, nz)
         if self._wu_cache is None or self._wu_cache[0] != key:
             W = np.zeros((nu + self.m, nu + self.m))
             W[:nu, :nu] = b.Wu
             W[nu:, nu:] = np.eye(self.m)
-            self._wu_cache = (key, b.Wu, W)  # b.Wu kept alive so that its id stays its own
-        Wu = self._wu_cache[2]
-        g_step = b.g + np.einsum("imz,im->iz", lin.G, sig * rp + mu / bs.s)
-        g_res = b.g + np.einsum("imz,im->iz", lin.G, bs.z)
-        rc = bs.s * bs.z - mu
+            # b.Wu kept alive so that its id stays its own; the buffers of the augmented stage data
+            self._wu_cache = (key, b.Wu, W, np.empty((N, nu + self.m, nz)), np.empty((N, nz)), np.empty((N, nz)))
+        _, _, Wu, Ju, g_step, g_res = self._wu_cache
+        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, Ju, g_step, g_res)
         HT, gT_step, gT_res = b.HT, b.gT, b.gT
-        rpT = lin.gT + bs.sT
-        rcT = bs.sT * bs.zT - mu
         if self.mT:
+            rpT = lin.gT + bs.sT
+            rcT = bs.sT * bs.zT - mu
             sigT = bs.zT / bs.sT
-            HT = b.HT + lin.GT.T @ (sigT[:, None] * lin.GT)
+            HT = np.ascontiguousarray(b.HT + lin.GT.T @ (sigT[:, None] * lin.GT))
             gT_step = b.gT + lin.GT.T @ (sigT * rpT + mu / bs.sT)
             gT_res = b.gT + lin.GT.T @ bs.zT
-        sq = (float(np.sum(rp * rp) + np.sum(rpT * rpT)), float(np.sum(rc * rc) + np.sum(rcT * rcT)))
-        return (np.ascontiguousarray(Ju), Wu, g_step, g_res, np.ascontiguousarray(HT), gT_step, gT_res), sq
+            rp2 += float(rpT @ rpT)
+            rc2 += float(rcT @ rcT)
+        return (Ju, Wu, g_step, g_res, HT, gT_step, gT_res), (rp2, rc2)
 
     def recover(self, lin: InequalityLinearization, bs: BarrierState, dX, dW) -> InequalityStep:
         """ds = -(g + s) - G dz, dzeta = (mu - s zeta - zeta ds) / s, row by row; the fraction-to-boundary
-        step lengths."""
+        step lengths (compiled for the stages, :func:`_stage_step`)."""
         N, nx, mu = self.N, self.nx, bs.mu
-        g = self._effective(lin.g, bs.s)
-        dz_all = np.concatenate([dX[:N], dW], axis=1)
-        ds = -(g + bs.s) - np.einsum("imz,iz->im", lin.G, dz_all)
-        dz = (mu - bs.s * bs.z - bs.z * ds) / bs.s
-        dsT = -(lin.gT + bs.sT) - lin.GT @ dX[N, :nx]
-        dzT = (mu - bs.sT * bs.zT - bs.zT * dsT) / bs.sT
         tau = float(self.settings.fraction_to_boundary)
-        ap = min(_boundary(bs.s, ds, tau), _boundary(bs.sT, dsT, tau))
-        ad = min(_boundary(bs.z, dz, tau), _boundary(bs.zT, dzT, tau))
-        return InequalityStep(ds=ds, dz=dz, dsT=dsT, dzT=dzT, alpha_p=ap, alpha_d=ad)
+        ds, dz = np.empty((N, self.m)), np.empty((N, self.m))
+        ap, ad, dlog = _stage_step(lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), dX, dW, tau, ds, dz)
+        dsT = dzT = self._no_rows
+        if self.mT:
+            dsT = -(lin.gT + bs.sT) - lin.GT @ dX[N, :nx]
+            dzT = (mu - bs.sT * bs.zT - bs.zT * dsT) / bs.sT
+            ap = min(ap, _boundary(bs.sT, dsT, tau))
+            ad = min(ad, _boundary(bs.zT, dzT, tau))
+        return InequalityStep(ds=ds, dz=dz, dsT=dsT, dzT=dzT, alpha_p=ap, alpha_d=ad, dlog=dlog)
 
     # ------------------------------------------------------------------ merit terms
     def new_penalties(self) -> tuple[np.ndarray, np.ndarray]:
@@ -216,33 +217,41 @@ class InteriorPoint:
 
     def update_penalties(self, rho, bs: BarrierState, st: InequalityStep, fac: float, lo: float) -> bool:
         """rho >= fac |zeta + dzeta| + lo in place (the rows' QP multipliers); returns whether one grew."""
-        grew = False
-        for r, z, dz in ((rho[0], bs.z, st.dz), (rho[1], bs.zT, st.dzT)):
-            v = fac * np.abs(z + dz) + lo
-            if r.size and bool(np.any(v > r)):
-                grew = True
-                np.maximum(r, v, out=r)
+        grew = _raise_penalties(rho[0].reshape(-1), bs.z.reshape(-1), st.dz.reshape(-1), fac, lo)
+        if self.mT:
+            grew = _raise_penalties(rho[1], bs.zT, st.dzT, fac, lo) or grew
         return grew
 
-    def barrier(self, s, sT, mu: float, dtau: float) -> float:
-        """-mu (dtau sum log s + sum log s_T)."""
-        return -mu * (dtau * float(np.sum(np.log(s))) + float(np.sum(np.log(sT))))
-
-    def penalty(self, rho, g, s, gT, sT, dtau: float) -> float:
-        """dtau sum rho |g + s| + sum rho_T |g_T + s_T| (stage 0's unimposed rows: zero)."""
-        return dtau * float(np.sum(rho[0] * np.abs(self._effective(g, s) + s))) + float(np.sum(rho[1] * np.abs(gT + sT)))
+    def merit_terms(self, rho, g, gT, bs: BarrierState, st: InequalityStep | None, alpha: float, dtau: float):
+        """(the barrier -mu (dtau sum log s + sum log s_T), the rows' penalty dtau sum rho |g + s| +
+        sum rho_T |g_T + s_T|) at the slacks s + alpha ds (``st`` None: at s), g the rows there
+        (stage 0's unimposed rows: no penalty)."""
+        ds = bs.s if st is None else st.ds
+        logs, pen = _log_and_penalty(rho[0], g, bs.s, ds, 0.0 if st is None else float(alpha), self.mask)
+        bar, pen = -bs.mu * dtau * logs, dtau * pen
+        if self.mT:
+            sT = bs.sT if st is None else bs.sT + alpha * st.dsT
+            bar -= bs.mu * float(np.sum(np.log(sT)))
+            pen += float(np.sum(rho[1] * np.abs(gT + sT)))
+        return bar, pen
 
     def directional(self, bs: BarrierState, st: InequalityStep, dtau: float) -> float:
         """The barrier's derivative along the step, -mu (dtau sum ds/s + sum ds_T/s_T)."""
-        return -bs.mu * (dtau * float(np.sum(st.ds / bs.s)) + float(np.sum(st.dsT / bs.sT)))
+        out = dtau * st.dlog
+        if self.mT:
+            out += float(np.sum(st.dsT / bs.sT))
+        return -bs.mu * out
 
     def advance(self, bs: BarrierState, st: InequalityStep, alpha: float) -> BarrierState:
-        """The slacks at the primal step length alpha, the duals at their own (alpha_d), safeguarded."""
-        s = bs.s + alpha * st.ds
-        sT = bs.sT + alpha * st.dsT
+        """The slacks at the primal step length alpha, the duals at their own (alpha_d), kept within
+        [mu / (kappa_Sigma s), kappa_Sigma mu / s]."""
         mu = bs.mu
-        z = np.clip(bs.z + st.alpha_d * st.dz, mu / (_KAPPA_SIGMA * s), _KAPPA_SIGMA * mu / s)
-        zT = np.clip(bs.zT + st.alpha_d * st.dzT, mu / (_KAPPA_SIGMA * sT), _KAPPA_SIGMA * mu / sT)
+        s, z = np.empty_like(bs.s), np.empty_like(bs.z)
+        _advance(bs.s, bs.z, st.ds, st.dz, float(alpha), float(st.alpha_d), float(mu), s, z)
+        sT, zT = bs.sT, bs.zT
+        if self.mT:
+            sT = bs.sT + alpha * st.dsT
+            zT = np.clip(bs.zT + st.alpha_d * st.dzT, mu / (_KAPPA_SIGMA * sT), _KAPPA_SIGMA * mu / sT)
         return BarrierState(s=s, z=z, sT=sT, zT=zT, mu=mu)
 
     # ------------------------------------------------------------------ warm start
@@ -263,3 +272,106 @@ def _boundary(x: np.ndarray, dx: np.ndarray, tau: float) -> float:
     if not np.any(neg):
         return 1.0
     return float(min(1.0, np.min(-tau * x[neg] / dx[neg])))
+
+
+@njit(cache=True)
+def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, Ju_out, g_step, g_res):  # pragma: no cover - compiled
+    """The stages' barrier terms: Ju_out = [Ju; sqrt(Sigma) G], g_step = g_J + Gᵀ (Sigma (g + s) + mu/s),
+    g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed rows); returns (|g + s|², |s zeta - mu|²)."""
+    N, nu, nz = Ju.shape
+    m = G.shape[1]
+    rp2 = 0.0
+    rc2 = 0.0
+    for i in range(N):
+        for a in range(nu):
+            for j in range(nz):
+                Ju_out[i, a, j] = Ju[i, a, j]
+        for j in range(nz):
+            g_step[i, j] = gJ[i, j]
+            g_res[i, j] = gJ[i, j]
+        for k in range(m):
+            si, zi = s[i, k], z[i, k]
+            gk = g[i, k] if mask[i, k] else -si
+            rp = gk + si
+            rc = si * zi - mu
+            rp2 += rp * rp
+            rc2 += rc * rc
+            sig = zi / si
+            sq = np.sqrt(sig)
+            c = sig * rp + mu / si
+            for j in range(nz):
+                Gj = G[i, k, j]
+                Ju_out[i, nu + k, j] = sq * Gj
+                g_step[i, j] += c * Gj
+                g_res[i, j] += zi * Gj
+    return rp2, rc2
+
+
+@njit(cache=True)
+def _stage_step(G, g, s, z, mask, mu, dX, dW, tau, ds, dz):  # pragma: no cover - compiled
+    """ds = -(g + s) - G (dx_i, dw_i), dzeta = (mu - s zeta - zeta ds)/s at the stages; returns the
+    fraction-to-boundary step lengths (slacks, duals) and sum ds/s."""
+    N, m = s.shape
+    nx = dX.shape[1]
+    nw = dW.shape[1]
+    ap = 1.0
+    ad = 1.0
+    dlog = 0.0
+    for i in range(N):
+        for k in range(m):
+            si, zi = s[i, k], z[i, k]
+            acc = -((g[i, k] if mask[i, k] else -si) + si)
+            for j in range(nx):
+                acc -= G[i, k, j] * dX[i, j]
+            for j in range(nw):
+                acc -= G[i, k, nx + j] * dW[i, j]
+            ds[i, k] = acc
+            d = (mu - si * zi - zi * acc) / si
+            dz[i, k] = d
+            dlog += acc / si
+            if acc < 0.0:
+                ap = min(ap, -tau * si / acc)
+            if d < 0.0:
+                ad = min(ad, -tau * zi / d)
+    return ap, ad, dlog
+
+
+@njit(cache=True)
+def _log_and_penalty(rho, g, s, ds, alpha, mask):  # pragma: no cover - compiled
+    """(sum log(s + alpha ds), sum rho |g + s + alpha ds|) over the stage rows (the unimposed: no penalty)."""
+    N, m = s.shape
+    lg = 0.0
+    pen = 0.0
+    for i in range(N):
+        for k in range(m):
+            sn = s[i, k] + alpha * ds[i, k]
+            lg += np.log(sn)
+            if mask[i, k]:
+                pen += rho[i, k] * abs(g[i, k] + sn)
+    return lg, pen
+
+
+@njit(cache=True)
+def _raise_penalties(rho, z, dz, fac, lo):  # pragma: no cover - compiled
+    """rho = max(rho, fac |z + dz| + lo) in place (flat); returns whether one grew."""
+    grew = False
+    for k in range(rho.shape[0]):
+        v = fac * abs(z[k] + dz[k]) + lo
+        if v > rho[k]:
+            rho[k] = v
+            grew = True
+    return grew
+
+
+@njit(cache=True)
+def _advance(s, z, ds, dz, alpha, alpha_d, mu, s_out, z_out):  # pragma: no cover - compiled
+    """s + alpha ds, and zeta + alpha_d dzeta kept within [mu / (kappa_Sigma s), kappa_Sigma mu / s]."""
+    N, m = s.shape
+    for i in range(N):
+        for k in range(m):
+            sn = s[i, k] + alpha * ds[i, k]
+            zn = z[i, k] + alpha_d * dz[i, k]
+            lo = mu / (_KAPPA_SIGMA * sn)
+            hi = _KAPPA_SIGMA * mu / sn
+            s_out[i, k] = sn
+            z_out[i, k] = min(max(zn, lo), hi)

@@ -297,6 +297,7 @@ class NewtonRiccati:
         self._barrier: BarrierState | None = None
         self._bs: BarrierState | None = None
         self.last_barrier: BarrierState | None = None  # the slacks and duals at the end of the last solve
+        self._barrier_old = 0.0  # the barrier term at the line search's linearisation point
         # costs: Euclidean terms fused per variable; configuration terms on a Lie group kept apart
         self._fused, self._fused_T, self._lie_terms, self._lie_terms_T = {}, {}, [], []
         for var in ("q", "v", "a", "u", "f"):
@@ -743,11 +744,11 @@ class NewtonRiccati:
         d0, d, _ = self._dynamics(dtau, Xn, An, (q, v), jac=False)
         pen_new = penalty(rho[0], d0, rho[1], d, rho[2], un, self._passive_idx, psi)
         if st is not None and st.ineq is not None:  # the barrier's change and the inequality rows' penalty
-            ipm, bs, ist = self._ipm, self._bs, st.ineq
-            sn, sTn = bs.s + alpha * ist.ds, bs.sT + alpha * ist.dsT
+            ipm = self._ipm
             gn, gTn = ipm.values(rc.ti, Xn[:N, :nq], Xn[:N, nq:], An, un, Fn, Xn[N])
-            dJ += ipm.barrier(sn, sTn, bs.mu, dtau) - ipm.barrier(bs.s, bs.sT, bs.mu, dtau)
-            pen_new += ipm.penalty(rho[3], gn, sn, gTn, sTn, dtau)
+            bar, pen_g = ipm.merit_terms(rho[3], gn, gTn, self._bs, st.ineq, alpha, dtau)
+            dJ += bar - self._barrier_old
+            pen_new += pen_g
         self._trial_values = (Xn, An, Fn, un, alpha)  # u_0 there is (33)'s torque after a full step
         return dJ + pen_new - pen_old, pen_new
 
@@ -786,10 +787,12 @@ class NewtonRiccati:
             ipm, dt = self._ipm, float(b.dtau)
             grew = ipm.update_penalties(rho[3], bs, ist, float(s.rho_factor), float(s.rho_min)) or grew
             rmax = max(rmax, float(rho[3][0].max(initial=0.0)), float(rho[3][1].max(initial=0.0)))
-            pen += ipm.penalty(rho[3], b.ineq.g, bs.s, b.ineq.gT, bs.sT, dt)
+            bar, pen_g = ipm.merit_terms(rho[3], b.ineq.g, b.ineq.gT, bs, None, 0.0, dt)
+            pen += pen_g
             D += ipm.directional(bs, ist, dt)
             alpha = ist.alpha_p  # fraction to boundary: no trial point has a non-positive slack
-        merit = b.cost + pen + (0.0 if ist is None else self._ipm.barrier(bs.s, bs.sT, bs.mu, float(b.dtau)))
+            self._barrier_old = bar
+        merit = b.cost + pen + (0.0 if ist is None else bar)
         D -= pen
         if math.isfinite(D) and -D <= _TINY * (1.0 + abs(merit)):
             # the predicted decrease is below the rounding of the merit's evaluation (KKT error ~1e-9 on an

@@ -17,9 +17,13 @@ joint position and velocity limits), as in robotoc's Riccati-based interior-poin
 
   **before the equality elimination** (:func:`.kkt.condense`, the compiled :func:`.kernel.sqp_step`):
   the step in (x, w) is the Riccati step of that LQ problem, unchanged otherwise. The compiled step
-  takes H by its factors; the term Gᵀ Sigma G enters as m more factor rows sqrt(Sigma) G under Ju's
-  with unit weight, exact (it is the same product) and with no change to the kernel: its cost grows
-  with the rows (few: two per torque limit, 5 per point contact's pyramid) and nothing else. At x_N the
+  takes H by its factors; the term Gᵀ Sigma G enters as more factor rows R under Ju's with unit
+  weight, Rᵀ R = Gᵀ Sigma G: exact (the same product) and with no change to the kernel, whose cost
+  grows with the number of factor rows and nothing else (a dense per-stage term instead would need
+  the kernel to take a per-stage Hessian block in every (q, v, a, f) block). R has fewer rows than G
+  where the structure allows (:func:`_factor_plan`): one per box-limited entry (its upper and lower rows
+  have opposite G), three per point contact's friction pyramid (the Cholesky factor of its 3 x 3 block
+  in the contact's force); ANYmal with pyramids and torque limits: 24 factor rows for 44 rows. At x_N the
   term is added to the terminal Hessian HT (dense, (2 nv)²) and gradient. After the Riccati step ds and
   dzeta are recovered row by row from the linearised rows (:meth:`InteriorPoint.recover`).
 * **the KKT error** (the stopping test) is the norm of [the stationarity of the Lagrangian with the
@@ -135,6 +139,8 @@ class InteriorPoint:
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)
+        self._plan = _factor_plan(self.ineq, nv)
+        self.n_factor = self._plan[4]
 
     # ------------------------------------------------------------------ evaluation
     def linearize(self, ti, Q, V, A, U, F, Ju, xN) -> InequalityLinearization:
@@ -176,14 +182,17 @@ class InteriorPoint:
         mu = bs.mu
         N, nu, nz = b.Ju.shape
         key = (id(b.Wu), nu, nz)
+        nfac = self.n_factor
         if self._wu_cache is None or self._wu_cache[0] != key:
-            W = np.zeros((nu + self.m, nu + self.m))
+            W = np.zeros((nu + nfac, nu + nfac))
             W[:nu, :nu] = b.Wu
-            W[nu:, nu:] = np.eye(self.m)
+            W[nu:, nu:] = np.eye(nfac)
             # b.Wu kept alive so that its id stays its own; the buffers of the augmented stage data
-            self._wu_cache = (key, b.Wu, W, np.empty((N, nu + self.m, nz)), np.empty((N, nz)), np.empty((N, nz)))
+            self._wu_cache = (key, b.Wu, W, np.empty((N, nu + nfac, nz)), np.empty((N, nz)), np.empty((N, nz)))
         _, _, Wu, Ju, g_step, g_res = self._wu_cache
-        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, Ju, g_step, g_res)
+        pa, pb, grows, gcols, _ = self._plan
+        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, pa, pb, grows, gcols, Ju,
+                                g_step, g_res)
         HT, gT_step, gT_res = b.HT, b.gT, b.gT
         if self.mT:
             rpT = lin.gT + bs.sT
@@ -274,12 +283,64 @@ def _boundary(x: np.ndarray, dx: np.ndarray, tau: float) -> float:
     return float(min(1.0, np.min(-tau * x[neg] / dx[neg])))
 
 
+def _factor_plan(ineq: StageInequalities, nv: int):
+    """How the rows' Gᵀ Sigma G enters as factor rows R (Rᵀ R = Gᵀ Sigma G), fewer than the rows where the
+    structure allows, exactly:
+
+    * the upper and lower rows of one entry of a box limit (torque, joint position and velocity) have
+      opposite G: one factor row sqrt(Sigma_upper + Sigma_lower) G_upper (``pa``, ``pb``; pb = -1: a row
+      on its own);
+    * a point contact's friction-pyramid rows (1 + facets of them) depend on its 3 force components only:
+      3 factor rows, the transposed Cholesky factor of their 3 x 3 Gᵀ Sigma G (``grows`` (groups, rows),
+      ``gcols`` (groups, 3): the z columns);
+    * any other row is its own factor row.
+
+    Returns (pa, pb, grows, gcols, the number of factor rows)."""
+    from ...problem.inequalities import FrictionCone, _BoxLimits
+    pa, pb, groups = [], [], []
+    for comp, sl in zip(ineq.components, ineq.slices):
+        k0 = sl.start
+        if isinstance(comp, _BoxLimits):
+            iu, il = list(comp._iu), list(comp._il)
+            lower = {e: j for j, e in enumerate(il)}
+            paired = set()
+            for j, e in enumerate(iu):
+                pa.append(k0 + j)
+                pb.append(k0 + len(iu) + lower[e] if e in lower else -1)
+                if e in lower:
+                    paired.add(lower[e])
+            for j in range(len(il)):
+                if j not in paired:
+                    pa.append(k0 + len(iu) + j)
+                    pb.append(-1)
+        elif isinstance(comp, FrictionCone) and comp._rows_per > 3:
+            rp = comp._rows_per
+            for c, off in enumerate(comp.offsets):
+                groups.append((k0 + c * rp + np.arange(rp), 3 * nv + off + np.arange(3)))
+        else:
+            pa += list(range(sl.start, sl.stop))
+            pb += [-1] * (sl.stop - sl.start)
+    width = max((len(r) for r, _ in groups), default=1)
+    grows = np.full((len(groups), width), -1, dtype=np.int64)
+    gcols = np.zeros((len(groups), 3), dtype=np.int64)
+    for k, (r, c) in enumerate(groups):
+        grows[k, :len(r)] = r
+        gcols[k] = c
+    return (np.asarray(pa, dtype=np.int64), np.asarray(pb, dtype=np.int64), grows, gcols,
+            len(pa) + 3 * len(groups))
+
+
 @njit(cache=True)
-def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, Ju_out, g_step, g_res):  # pragma: no cover - compiled
-    """The stages' barrier terms: Ju_out = [Ju; sqrt(Sigma) G], g_step = g_J + Gᵀ (Sigma (g + s) + mu/s),
-    g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed rows); returns (|g + s|², |s zeta - mu|²)."""
+def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, Ju_out, g_step,
+                 g_res):  # pragma: no cover - compiled
+    """The stages' barrier terms: Ju_out = [Ju; R] with Rᵀ R = Gᵀ Sigma G (the rows of :func:`_factor_plan`),
+    g_step = g_J + Gᵀ (Sigma (g + s) + mu/s), g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed
+    rows); returns (|g + s|², |s zeta - mu|²)."""
     N, nu, nz = Ju.shape
     m = G.shape[1]
+    npair = pa.shape[0]
+    ng, width = grows.shape
+    M = np.empty((3, 3))
     rp2 = 0.0
     rc2 = 0.0
     for i in range(N):
@@ -296,14 +357,52 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, Ju_out, g_step, g_res):  # pragma
             rc = si * zi - mu
             rp2 += rp * rp
             rc2 += rc * rc
-            sig = zi / si
-            sq = np.sqrt(sig)
-            c = sig * rp + mu / si
+            c = zi / si * rp + mu / si
             for j in range(nz):
                 Gj = G[i, k, j]
-                Ju_out[i, nu + k, j] = sq * Gj
-                g_step[i, j] += c * Gj
-                g_res[i, j] += zi * Gj
+                if Gj != 0.0:
+                    g_step[i, j] += c * Gj
+                    g_res[i, j] += zi * Gj
+        r = nu
+        for p in range(npair):
+            a = pa[p]
+            w = z[i, a] / s[i, a]
+            if pb[p] >= 0:
+                w += z[i, pb[p]] / s[i, pb[p]]
+            sq = np.sqrt(w)
+            for j in range(nz):
+                Ju_out[i, r, j] = sq * G[i, a, j]
+            r += 1
+        for q in range(ng):
+            for a in range(3):
+                for b in range(3):
+                    M[a, b] = 0.0
+            for t in range(width):
+                k = grows[q, t]
+                if k < 0:
+                    break
+                w = z[i, k] / s[i, k]
+                for a in range(3):
+                    ga = w * G[i, k, gcols[q, a]]
+                    for b in range(3):
+                        M[a, b] += ga * G[i, k, gcols[q, b]]
+            for a in range(3):  # Cholesky M = L Lᵀ in place (lower); a non-positive pivot: a zero column
+                acc = M[a, a]
+                for t in range(a):
+                    acc -= M[a, t] * M[a, t]
+                d = np.sqrt(acc) if acc > 0.0 else 0.0
+                M[a, a] = d
+                for b in range(a + 1, 3):
+                    acc = M[b, a]
+                    for t in range(a):
+                        acc -= M[b, t] * M[a, t]
+                    M[b, a] = acc / d if d > 0.0 else 0.0
+            for t in range(3):  # R = Lᵀ on the group's columns: row t of R is column t of L
+                for j in range(nz):
+                    Ju_out[i, r + t, j] = 0.0
+                for a in range(t, 3):
+                    Ju_out[i, r + t, gcols[q, a]] = M[a, t]
+            r += 3
     return rp2, rc2
 
 

@@ -74,22 +74,32 @@ class StageInequalities:
         t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
         return np.concatenate([g.calc(t, Q, V, A, U, F) for g in self.components], axis=1)
 
-    def linearize(self, t, Q, V, A, U, F, Ju) -> tuple[np.ndarray, np.ndarray]:
-        """(g (K, m), G_z (K, m, nz)) with ``Ju`` (K, nv, nz) the Jacobian of u = ID - d in z."""
+    def linearize(self, t, Q, V, A, U, F, Ju, out=None) -> tuple[np.ndarray, np.ndarray]:
+        """(g (K, m), G_z (K, m, nz)) with ``Ju`` (K, nv, nz) the Jacobian of u = ID - d in z.
+
+        ``out``: the (g, G_z) of an earlier call with the same K, filled again in place; the rows of
+        the components with a constant Jacobian that does not depend on u are not written again (the
+        caller may have changed them: they keep what it wrote)."""
         K, nv, nf = len(A), self.nv, self.nf
         F = np.zeros((K, 0)) if F is None or nf == 0 else F
         t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
-        G = np.empty((K, self.m))
-        Gz = np.empty((K, self.m, self.nz))
+        first = out is None
+        G, Gz = (np.empty((K, self.m)), np.empty((K, self.m, self.nz))) if first else out
         for g, rows, const in zip(self.components, self.slices, self._constant):
             G[:, rows] = g.calc(t, Q, V, A, U, F)
             if const is not None:
                 C, Gu = const
-                Gz[:, rows] = C
-                if isinstance(Gu, tuple):
-                    Gz[:, rows] += np.take(Ju, Gu[0], axis=1) * Gu[1]
-                elif Gu is not None:
-                    Gz[:, rows] += np.matmul(Gu, Ju)
+                if Gu is None:
+                    if first:
+                        Gz[:, rows] = C
+                elif isinstance(Gu, tuple) and not C.any():  # a scaled selection of Ju's rows
+                    np.multiply(np.take(Ju, Gu[0], axis=1), Gu[1], out=Gz[:, rows])
+                else:
+                    Gz[:, rows] = C
+                    if isinstance(Gu, tuple):
+                        Gz[:, rows] += np.take(Ju, Gu[0], axis=1) * Gu[1]
+                    else:
+                        Gz[:, rows] += np.matmul(Gu, Ju)
                 continue
             J = g.calc_diff(t, Q, V, A, U, F)
             Gz[:, rows] = 0.0

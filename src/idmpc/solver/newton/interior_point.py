@@ -83,19 +83,26 @@ class BarrierState:
     def copy(self) -> BarrierState:
         return BarrierState(self.s.copy(), self.z.copy(), self.sT.copy(), self.zT.copy(), float(self.mu))
 
+    def summary(self) -> tuple[float, float, float]:
+        """(smallest slack, smallest dual, the complementarity max_j s_j zeta_j) over all rows."""
+        a = _extremes(self.s.reshape(-1), self.z.reshape(-1))
+        if self.sT.size:
+            b = _extremes(self.sT, self.zT)
+            a = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]))
+        return a
+
     @property
     def complementarity(self) -> float:
         """max_j s_j zeta_j over all rows (0 without rows)."""
-        out = float(np.max(self.s * self.z)) if self.s.size else 0.0
-        return max(out, float(np.max(self.sT * self.zT))) if self.sT.size else out
+        return self.summary()[2]
 
     @property
     def slack_min(self) -> float:
-        return min(float(self.s.min()) if self.s.size else math.inf, float(self.sT.min()) if self.sT.size else math.inf)
+        return self.summary()[0]
 
     @property
     def dual_min(self) -> float:
-        return min(float(self.z.min()) if self.z.size else math.inf, float(self.zT.min()) if self.zT.size else math.inf)
+        return self.summary()[1]
 
 
 @dataclass
@@ -139,15 +146,25 @@ class InteriorPoint:
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)
+        self._lin_buffers = None
+        # whether stage 0's unimposed rows keep their zeros in the buffers (constant rows, not rewritten)
+        self._masked_constant = all(const is not None and const[1] is None
+                                    for g, const in zip(self.ineq.components, self.ineq._constant)
+                                    if set(g.variables) <= {"q", "v"})
         self._plan = _factor_plan(self.ineq, nv)
+        self._support = _row_support(self.ineq, nv)
         self.n_factor = self._plan[4]
 
     # ------------------------------------------------------------------ evaluation
     def linearize(self, ti, Q, V, A, U, F, Ju, xN) -> InequalityLinearization:
         """g, G at the N stages and at x_N (``ti`` (N + 1,) the stage times and t_N); Ju (N, nv, nz) the
         torque's Jacobian."""
-        g, G = self.ineq.linearize(ti[:self.N], Q, V, A, U, F, Ju)
-        if self._masked:
+        # into buffers kept from one linearisation to the next (the solver keeps one linearisation at a time):
+        # the constant rows are written once, and stage 0's unimposed rows zeroed once
+        first = self._lin_buffers is None
+        g, G = self.ineq.linearize(ti[:self.N], Q, V, A, U, F, Ju, out=self._lin_buffers)
+        self._lin_buffers = (g, G)
+        if self._masked and (first or not self._masked_constant):
             G[~self.mask] = 0.0
         nq = Q.shape[1]
         gT, GT = self.ineq.terminal(float(ti[self.N]), xN[:nq], xN[nq:])
@@ -191,8 +208,8 @@ class InteriorPoint:
             self._wu_cache = (key, b.Wu, W, np.empty((N, nu + nfac, nz)), np.empty((N, nz)), np.empty((N, nz)))
         _, _, Wu, Ju, g_step, g_res = self._wu_cache
         pa, pb, grows, gcols, _ = self._plan
-        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, pa, pb, grows, gcols, Ju,
-                                g_step, g_res)
+        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, pa, pb, grows, gcols,
+                                *self._support, Ju, g_step, g_res)
         HT, gT_step, gT_res = b.HT, b.gT, b.gT
         if self.mT:
             rpT = lin.gT + bs.sT
@@ -211,7 +228,8 @@ class InteriorPoint:
         N, nx, mu = self.N, self.nx, bs.mu
         tau = float(self.settings.fraction_to_boundary)
         ds, dz = np.empty((N, self.m)), np.empty((N, self.m))
-        ap, ad, dlog = _stage_step(lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), dX, dW, tau, ds, dz)
+        ap, ad, dlog = _stage_step(lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), dX, dW, tau, *self._support, ds,
+                                   dz)
         dsT = dzT = self._no_rows
         if self.mT:
             dsT = -(lin.gT + bs.sT) - lin.GT @ dX[N, :nx]
@@ -330,8 +348,25 @@ def _factor_plan(ineq: StageInequalities, nv: int):
             len(pa) + 3 * len(groups))
 
 
+def _row_support(ineq: StageInequalities, nv: int):
+    """The z columns where each row's G may be nonzero: (cols (m, w), counts (m,)); a count of nz: all.
+    A friction cone's rows: its contact's 3 force components; any other row: all columns."""
+    from ...problem.inequalities import FrictionCone
+    nz, m = ineq.nz, ineq.m
+    cols = np.tile(np.arange(nz, dtype=np.int64), (max(m, 1), 1))[:m]
+    counts = np.full(m, nz, dtype=np.int64)
+    for comp, sl in zip(ineq.components, ineq.slices):
+        if isinstance(comp, FrictionCone):
+            rp = comp._rows_per
+            for c, off in enumerate(comp.offsets):
+                for k in range(sl.start + c * rp, sl.start + (c + 1) * rp):
+                    cols[k, :3] = 3 * nv + off + np.arange(3)
+                    counts[k] = 3
+    return cols, counts
+
+
 @njit(cache=True)
-def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, Ju_out, g_step,
+def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, rcols, rn, Ju_out, g_step,
                  g_res):  # pragma: no cover - compiled
     """The stages' barrier terms: Ju_out = [Ju; R] with Rᵀ R = Gᵀ Sigma G (the rows of :func:`_factor_plan`),
     g_step = g_J + Gᵀ (Sigma (g + s) + mu/s), g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed
@@ -358,9 +393,15 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, Ju_out, g_s
             rp2 += rp * rp
             rc2 += rc * rc
             c = zi / si * rp + mu / si
-            for j in range(nz):
-                Gj = G[i, k, j]
-                if Gj != 0.0:
+            if rn[k] == nz:
+                for j in range(nz):
+                    Gj = G[i, k, j]
+                    g_step[i, j] += c * Gj
+                    g_res[i, j] += zi * Gj
+            else:
+                for t in range(rn[k]):
+                    j = rcols[k, t]
+                    Gj = G[i, k, j]
                     g_step[i, j] += c * Gj
                     g_res[i, j] += zi * Gj
         r = nu
@@ -407,7 +448,7 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, Ju_out, g_s
 
 
 @njit(cache=True)
-def _stage_step(G, g, s, z, mask, mu, dX, dW, tau, ds, dz):  # pragma: no cover - compiled
+def _stage_step(G, g, s, z, mask, mu, dX, dW, tau, rcols, rn, ds, dz):  # pragma: no cover - compiled
     """ds = -(g + s) - G (dx_i, dw_i), dzeta = (mu - s zeta - zeta ds)/s at the stages; returns the
     fraction-to-boundary step lengths (slacks, duals) and sum ds/s."""
     N, m = s.shape
@@ -420,10 +461,15 @@ def _stage_step(G, g, s, z, mask, mu, dX, dW, tau, ds, dz):  # pragma: no cover 
         for k in range(m):
             si, zi = s[i, k], z[i, k]
             acc = -((g[i, k] if mask[i, k] else -si) + si)
-            for j in range(nx):
-                acc -= G[i, k, j] * dX[i, j]
-            for j in range(nw):
-                acc -= G[i, k, nx + j] * dW[i, j]
+            if rn[k] == nx + nw:
+                for j in range(nx):
+                    acc -= G[i, k, j] * dX[i, j]
+                for j in range(nw):
+                    acc -= G[i, k, nx + j] * dW[i, j]
+            else:
+                for t in range(rn[k]):
+                    j = rcols[k, t]
+                    acc -= G[i, k, j] * (dX[i, j] if j < nx else dW[i, j - nx])
             ds[i, k] = acc
             d = (mu - si * zi - zi * acc) / si
             dz[i, k] = d
@@ -474,3 +520,16 @@ def _advance(s, z, ds, dz, alpha, alpha_d, mu, s_out, z_out):  # pragma: no cove
             hi = _KAPPA_SIGMA * mu / sn
             s_out[i, k] = sn
             z_out[i, k] = min(max(zn, lo), hi)
+
+
+@njit(cache=True)
+def _extremes(s, z):  # pragma: no cover - compiled
+    """(min s, min z, max s z) of flat arrays (inf, inf, 0 when empty)."""
+    smin = np.inf
+    zmin = np.inf
+    c = 0.0
+    for k in range(s.shape[0]):
+        smin = min(smin, s[k])
+        zmin = min(zmin, z[k])
+        c = max(c, s[k] * z[k])
+    return smin, zmin, c

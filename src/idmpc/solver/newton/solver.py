@@ -822,8 +822,8 @@ class NewtonRiccati:
             bs = self._bs
             if accepted:
                 bs = self._bs = self._ipm.advance(bs, st.ineq, alpha)
-            rec.mu, rec.slack_min, rec.dual_min = bs.mu, bs.slack_min, bs.dual_min
-            rec.complementarity = bs.complementarity
+            rec.mu = bs.mu
+            rec.slack_min, rec.dual_min, rec.complementarity = bs.summary()
             rec.step_dual = st.ineq.alpha_d if accepted else 0.0
         return rec
 

@@ -378,8 +378,8 @@ def test_solvers_refuse_inequalities_rather_than_ignore_them():
     with pytest.raises(NotImplementedError, match=r"inequalities are not supported by C/GMRES yet \(the problem has "
                                                   r"torque_limits\)"):
         CGMRES(InverseDynamicsFormulation(p))
-    with pytest.raises(NotImplementedError, match="inequalities are not supported by NewtonRiccati yet"):
-        NewtonRiccati(p)
+    # NewtonRiccati takes them (its interior-point method, tests/solver/newton/test_interior_point.py)
+    assert NewtonRiccati(p)._ipm.m == 4
     pytest.importorskip("cyipopt")
     from idmpc.solver.ipopt import IpoptMPC
 

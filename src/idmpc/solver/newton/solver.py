@@ -55,10 +55,12 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    step a pivoted Gauss-Jordan elimination of C_w per stage, Z = [-C_B^{-1} C_N; I];
    the numpy reference :func:`condense` uses a QR factorisation of C_wᵀ: the step
    does not depend on the basis). The stage then is an unconstrained
-   LQ stage in (dx, s), s of size nv + n_f - n_P - n_f - m = nv - n_P - m. **A barrier
-   term for inequality constraints (torque, joint and friction-cone limits) is
-   added to the stage's H_i and g_i** (in (q, v, a, f), or through J_u for
-   torque limits) **before this condensation**: nothing after it changes.
+   LQ stage in (dx, s), s of size nv + n_f - n_P - n_f - m = nv - n_P - m. **The inequality
+   components g <= 0** (torque, joint and friction-cone limits, the user's) enter by a primal-dual
+   interior-point method (:mod:`.interior_point`): per stage and at x_N slacks s > 0 and duals
+   zeta > 0, and the primal-dual step's terms G_iᵀ Sigma_i G_i and G_iᵀ (Sigma_i (g_i + s_i) + mu/s_i)
+   are **added to the stage's H_i and g_i before this condensation** (as more factor rows of H_i, and
+   to HT, gT): nothing after it changes; ds and dzeta are recovered after the Riccati step.
 3. **Riccati** (:func:`riccati_step`): backward recursion of the value function
    (P_i, p_i) and the feedback s = K_i dx + k_i, then a forward rollout of the
    step from dx_0 = x̂ ⊖ x_0. The multipliers are recovered as
@@ -87,9 +89,19 @@ One iteration (:meth:`NewtonRiccati.linearize`, :func:`condense`,
    of the merit's evaluation (a KKT error of ~1e-9 on an O(1) cost), the full step is
    taken (``IterationRecord.tiny``).
 
+With inequality rows the merit adds the barrier -mu (dtau sum_i log s_i + log s_N) and the rows
+dtau rho |g_i + s_i| (rho from the duals), the directional derivative their derivatives; the step
+length starts at the fraction-to-boundary bound (tau = ``fraction_to_boundary``) on the slacks, so that
+no trial point has a non-positive slack, and backtracks from there; the duals take their own
+fraction-to-boundary step length (:mod:`.interior_point`). In :meth:`NewtonRiccati.solve` the barrier
+parameter mu decreases (monotone, when the barrier problem's KKT error is below
+``barrier_tol_factor`` mu) to ``barrier_min``; in :meth:`NewtonRiccati.update` it is fixed at
+``barrier_realtime`` (robotoc's real-time mode), the slacks and duals shifted with the primal.
+
 The KKT error reported (``info.residual_norm``, the stopping test) is the norm of
 [the stationarity in w_i divided by dtau, the dynamics and initial-state defects,
-the stage constraints], with the least-squares multipliers of the current primal
+the stage constraints (and with inequality rows g + s and s zeta - mu, the stationarity with
+the Lagrangian's G^T zeta)], with the least-squares multipliers of the current primal
 point (the costates by the backward recursion, as the ID formulation's F builds
 them): it is a function of the iterate alone, and at a feasible point it is the
 ID formulation's residual (28)-(30), (21) minimised over (eta, nu).

@@ -101,7 +101,7 @@ parameter mu decreases (monotone, when the barrier problem's KKT error is below
 The KKT error reported (``info.residual_norm``, the stopping test) is the norm of
 [the stationarity in w_i divided by dtau, the dynamics and initial-state defects,
 the stage constraints (and with inequality rows g + s and s zeta - mu, the stationarity with
-the Lagrangian's G^T zeta)], with the least-squares multipliers of the current primal
+the Lagrangian's Gᵀ zeta)], with the least-squares multipliers of the current primal
 point (the costates by the backward recursion, as the ID formulation's F builds
 them): it is a function of the iterate alone, and at a feasible point it is the
 ID formulation's residual (28)-(30), (21) minimised over (eta, nu).

@@ -20,6 +20,13 @@ from ..problem import Problem
 __all__ = ["StageInequalities"]
 
 
+def _times(t, K: int) -> np.ndarray:
+    """The stage times as a (K,) array (a scalar broadcast)."""
+    if isinstance(t, np.ndarray) and t.shape == (K,) and t.dtype == float:
+        return t
+    return np.broadcast_to(np.asarray(t, dtype=float), (K,))
+
+
 class StageInequalities:
     """g (N, m) and G_z (N, m, nz), nz = 3 nv + n_f, of the problem's inequalities over N stages.
 
@@ -71,7 +78,7 @@ class StageInequalities:
         F = np.zeros((K, 0)) if F is None or self.nf == 0 else F
         if not self.components:
             return np.zeros((K, 0))
-        t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
+        t = _times(t, K)
         return np.concatenate([g.calc(t, Q, V, A, U, F) for g in self.components], axis=1)
 
     def linearize(self, t, Q, V, A, U, F, Ju, out=None) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +89,7 @@ class StageInequalities:
         caller may have changed them: they keep what it wrote)."""
         K, nv, nf = len(A), self.nv, self.nf
         F = np.zeros((K, 0)) if F is None or nf == 0 else F
-        t = np.broadcast_to(np.asarray(t, dtype=float), (K,))
+        t = _times(t, K)
         first = out is None
         G, Gz = (np.empty((K, self.m)), np.empty((K, self.m, self.nz))) if first else out
         for g, rows, const in zip(self.components, self.slices, self._constant):

@@ -146,6 +146,7 @@ class InteriorPoint:
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)
+        self._no_terminal = (np.zeros(0), np.zeros((0, self.nx)))
         self._lin_buffers = None
         # whether stage 0's unimposed rows keep their zeros in the buffers (constant rows, not rewritten)
         self._masked_constant = all(const is not None and const[1] is None
@@ -167,14 +168,14 @@ class InteriorPoint:
         if self._masked and (first or not self._masked_constant):
             G[~self.mask] = 0.0
         nq = Q.shape[1]
-        gT, GT = self.ineq.terminal(float(ti[self.N]), xN[:nq], xN[nq:])
+        gT, GT = self.ineq.terminal(float(ti[self.N]), xN[:nq], xN[nq:]) if self.mT else self._no_terminal
         return InequalityLinearization(g=g, G=G, gT=gT, GT=GT)
 
     def values(self, ti, Q, V, A, U, F, xN) -> tuple[np.ndarray, np.ndarray]:
         """(g (N, m), gT (m_T,)) at a trial point (``ti`` as :meth:`linearize`'s)."""
         g = self.ineq.values(ti[:self.N], Q, V, A, U, F)
         nq = Q.shape[1]
-        gT = self.ineq.terminal(float(ti[self.N]), xN[:nq], xN[nq:])[0] if self.mT else np.zeros(0)
+        gT = self.ineq.terminal(float(ti[self.N]), xN[:nq], xN[nq:])[0] if self.mT else self._no_rows
         return g, gT
 
     def _effective(self, g, s):
@@ -242,12 +243,14 @@ class InteriorPoint:
     def new_penalties(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((self.N, self.m)), np.zeros(self.mT)
 
-    def update_penalties(self, rho, bs: BarrierState, st: InequalityStep, fac: float, lo: float) -> bool:
-        """rho >= fac |zeta + dzeta| + lo in place (the rows' QP multipliers); returns whether one grew."""
-        grew = _raise_penalties(rho[0].reshape(-1), bs.z.reshape(-1), st.dz.reshape(-1), fac, lo)
+    def update_penalties(self, rho, bs: BarrierState, st: InequalityStep, fac: float, lo: float) -> tuple[bool, float]:
+        """rho >= fac |zeta + dzeta| + lo in place (the rows' QP multipliers); returns (whether one grew, the
+        largest rho)."""
+        grew, top = _raise_penalties(rho[0].reshape(-1), bs.z.reshape(-1), st.dz.reshape(-1), fac, lo)
         if self.mT:
-            grew = _raise_penalties(rho[1], bs.zT, st.dzT, fac, lo) or grew
-        return grew
+            grew_T, top_T = _raise_penalties(rho[1], bs.zT, st.dzT, fac, lo)
+            grew, top = grew or grew_T, max(top, top_T)
+        return grew, top
 
     def merit_terms(self, rho, g, gT, bs: BarrierState, st: InequalityStep | None, alpha: float, dtau: float):
         """(the barrier -mu (dtau sum log s + sum log s_T), the rows' penalty dtau sum rho |g + s| +
@@ -498,14 +501,16 @@ def _log_and_penalty(rho, g, s, ds, alpha, mask):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _raise_penalties(rho, z, dz, fac, lo):  # pragma: no cover - compiled
-    """rho = max(rho, fac |z + dz| + lo) in place (flat); returns whether one grew."""
+    """rho = max(rho, fac |z + dz| + lo) in place (flat); returns (whether one grew, the largest)."""
     grew = False
+    top = 0.0
     for k in range(rho.shape[0]):
         v = fac * abs(z[k] + dz[k]) + lo
         if v > rho[k]:
             rho[k] = v
             grew = True
-    return grew
+        top = max(top, rho[k])
+    return grew, top
 
 
 @njit(cache=True)

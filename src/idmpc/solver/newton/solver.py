@@ -797,8 +797,8 @@ class NewtonRiccati:
         ist, bs = st.ineq, self._bs
         if ist is not None:  # the barrier and the inequality rows' penalties in the merit (.interior_point)
             ipm, dt = self._ipm, float(b.dtau)
-            grew = ipm.update_penalties(rho[3], bs, ist, float(s.rho_factor), float(s.rho_min)) or grew
-            rmax = max(rmax, float(rho[3][0].max(initial=0.0)), float(rho[3][1].max(initial=0.0)))
+            grew_g, rmax_g = ipm.update_penalties(rho[3], bs, ist, float(s.rho_factor), float(s.rho_min))
+            grew, rmax = grew or grew_g, max(rmax, rmax_g)
             bar, pen_g = ipm.merit_terms(rho[3], b.ineq.g, b.ineq.gT, bs, None, 0.0, dt)
             pen += pen_g
             D += ipm.directional(bs, ist, dt)

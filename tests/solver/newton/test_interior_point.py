@@ -280,3 +280,27 @@ def test_without_inequalities_the_step_is_unchanged():
 def test_bad_barrier_settings_are_named(kwargs, message):
     with pytest.raises(ValueError, match="Newton settings: " + message):
         NewtonSettings(**kwargs)
+
+
+@pytest.mark.slow
+def test_closed_loop_swingup_start_respects_the_torque_limit():
+    """The first second of the MuJoCo swing-up from hanging (N = 30, the paper's horizon and weights) under
+    NewtonRiccati.update with |u| <= 35 Nm (unconstrained, the run's peak |u| is 69 Nm, in this second):
+    the limit binds, the commanded torque never exceeds it by more than 1e-4 relative (the real-time plan's
+    u_0 is evaluated at the measured state, one iteration per period), the slacks and duals stay positive."""
+    from idmpc.closedloop import simulate
+    from idmpc.closedloop.mujoco_plant import MujocoPlant
+    lim = 35.0
+    r, p = _arm_problem(30, [TorqueLimits(limit=lim)], alpha=1.0)
+    s = NewtonRiccati(p, sampling_period=1e-3)
+    plant = MujocoPlant(r)
+    smin = []
+    try:
+        run = simulate(plant, s, np.array([-np.pi, 0.0, 0.0, 0.0]), np.zeros(4), 1.0, 1e-3,
+                       on_step=lambda k, pl: smin.append(min(s.barrier.slack_min, s.barrier.dual_min)))
+    finally:
+        plant.close()
+    u = np.abs(run.u[:, r.actuated_dofs])
+    assert u.max() <= lim * (1 + 1e-4)
+    assert u.max() > lim * (1 - 1e-3)  # active
+    assert min(smin) > 0.0

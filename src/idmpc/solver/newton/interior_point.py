@@ -52,7 +52,6 @@ Slacks start positive from any (infeasible) point: s = max(-g, s_min), zeta = mu
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -317,11 +316,11 @@ def _factor_plan(ineq: StageInequalities, nv: int):
     * any other row is its own factor row.
 
     Returns (pa, pb, grows, gcols, the number of factor rows)."""
-    from ...problem.inequalities import FrictionCone, _BoxLimits
+    from ...problem.inequalities import FrictionCone, JointPositionLimits, JointVelocityLimits, TorqueLimits
     pa, pb, groups = [], [], []
     for comp, sl in zip(ineq.components, ineq.slices):
         k0 = sl.start
-        if isinstance(comp, _BoxLimits):
+        if isinstance(comp, (TorqueLimits, JointPositionLimits, JointVelocityLimits)):  # rows: upper, then lower
             iu, il = list(comp._iu), list(comp._il)
             lower = {e: j for j, e in enumerate(il)}
             paired = set()

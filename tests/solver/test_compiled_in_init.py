@@ -33,18 +33,35 @@ def check(controller, q, v, dt, updates=5):
             "kernels": sum(1 for n in before.values() if n)}
 
 
+def with_limits(problem, inequalities, dt):
+    """Newton on the problem with inequality components (its interior-point method)."""
+    from idmpc.problem import Problem
+    from idmpc.solver.newton import NewtonRiccati, NewtonSettings
+    p = Problem(problem.robot, problem.stage_cost, problem.terminal_cost, problem.horizon, contacts=problem.contacts,
+                baumgarte=problem.baumgarte, inequalities=inequalities)
+    return NewtonRiccati(p, NewtonSettings(sampling_period=dt))
+
+
 def case(which, name):
+    from idmpc.problem.inequalities import FrictionCone, JointVelocityLimits, TorqueLimits
+    limits = name == "newton-limits"
+    name = "newton" if limits else name
     if which == "anymal":
         from idmpc.experiments import anymal as exp
         from idmpc.robot import anymal
         robot = anymal()
         q0 = exp.standing_configuration(robot=robot)
         settings = exp.AnymalSettings(N=5, kmax=3, controller=name)
-        robot, _problem, _formulation, controller, _refs = exp.build(settings, q0, robot)
+        robot, problem, _formulation, controller, _refs = exp.build(settings, q0, robot)
+        if limits:
+            controller = with_limits(problem, [FrictionCone(0.5), TorqueLimits()], settings.sampling_period)
         return check(controller, q0, np.zeros(robot.nv), settings.sampling_period)
     from idmpc.experiments.swingup import SwingupSettings, build
     settings = SwingupSettings(controller=name, N=10)
-    robot, _problem, controller = build(settings)
+    robot, problem, controller = build(settings)
+    if limits:  # with terminal rows (the velocity limit)
+        controller = with_limits(problem, [TorqueLimits(limit=5.0), JointVelocityLimits(limit=3.0)],
+                                 settings.sampling_period)
     q0, v0 = settings.initial_state()
     return check(controller, q0 + 0.1, v0, settings.sampling_period)
 
@@ -63,8 +80,8 @@ def _run(*argv) -> dict:
 
 
 def _check(experiment: str) -> None:
-    """In one fresh interpreter (the imports paid once), C/GMRES then Newton."""
-    for controller, out in _run(experiment, "cgmres", "newton").items():
+    """In one fresh interpreter (the imports paid once), C/GMRES, Newton, then Newton with inequality rows."""
+    for controller, out in _run(experiment, "cgmres", "newton", "newton-limits").items():
         assert out["kernels"] > 0  # the check sees the compiled kernels
         assert out["new"] == [], f"{experiment} {controller}: compiled in the updates, not in init: {out['new']}"
 

@@ -38,14 +38,18 @@ The line search (:meth:`~.NewtonRiccati._iterate`) works on the merit function
                 + dtau sum_ij rho_ij |g_ij + s_ij| + sum_j rho_Tj |g_Tj + s_Tj|,
 
 the penalties of the inequality rows rho >= rho_factor |zeta + dzeta| + rho_min (their QP multipliers),
-non-decreasing within a solve or update as the equality rows'. Its directional derivative along the step
+non-decreasing within an update, and within a solve at one mu, as the equality rows' (a decrease of mu
+changes the merit function: all penalties start again). Its directional derivative along the step
 adds -mu (dtau sum ds/s + sum ds_T/s_T) and minus the inequality rows' penalty (the step satisfies
 their linearisation). **Fraction to boundary**: the primal step length starts from the largest
 alpha_p <= 1 with s + alpha_p ds >= (1 - tau) s and backtracks from there, so that a trial point that
 makes a slack non-positive is never evaluated nor accepted; the duals take their own step length
 alpha_d (the largest with zeta + alpha_d dzeta >= (1 - tau) zeta, not backtracked: separate primal and
 dual step lengths as in Ipopt, since the merit does not depend on zeta), then are kept within
-[mu / (kappa_Sigma s), kappa_Sigma mu / s] (kappa_Sigma = 1e10, Ipopt's safeguard on Sigma).
+[mu / (kappa_Sigma s), kappa_Sigma mu / s] (kappa_Sigma = 1e10, Ipopt's safeguard on Sigma). The
+tiny-step rule (a predicted decrease below the merit's rounding) takes alpha_p, not 1. In the real-time
+:meth:`~.NewtonRiccati.update` a full step (alpha_p = 1) keeps the torque (33) of the line search's
+evaluation; a shorter one evaluates (33) at x̂ anew.
 
 Slacks start positive from any (infeasible) point: s = max(-g, s_min), zeta = mu / s.
 """

@@ -155,7 +155,7 @@ def test_primal_dual_step_matches_a_dense_kkt_solve_on_the_arm(links, rng):
     b = s.linearize(0.0, X, A, q, v)
     assert b.ineq.g.shape == (4, p.n_inequalities) and b.ineq.gT.shape == (4 * links,)
     assert np.any(b.ineq.g > 0)  # infeasible rows
-    assert not s._ipm.mask[0].all() and s._ipm.mask[1:].all()
+    assert not s._ipm.mask[0].all() and not s._ipm.mask[1].all() and s._ipm.mask[2:].all()
     _check_step_against_dense(s, b, _perturbed_barrier(s, b, rng))
 
 
@@ -264,6 +264,30 @@ def test_without_inequalities_the_step_is_unchanged():
     res = s.solve(0.0, q, v, U0=s.initial_guess(q, v))
     assert res.converged and s.barrier is None and s.last_barrier is None
     assert all(np.isnan(rec.mu) for rec in s.history)
+
+
+def _outside_start(alpha):
+    lo = np.array([-2.7, -1.0, -1.0, -1.0])
+    r, p = _arm_problem(10, [JointPositionLimits(lower=lo, upper=-lo), TorqueLimits(limit=50.0)], alpha=alpha)
+    return lo, NewtonRiccati(p, max_iter=200), np.array([-np.pi + 0.3, 0.0, 0.0, 0.0]), np.zeros(4)
+
+
+def test_a_start_outside_a_joint_range_returns_inside_on_a_fixed_horizon():
+    """q_0 below joint 1's lower limit by 0.14 rad: the rows that the measurement fixes (q_0, and q_1 = q_0 +
+    dtau v_0) are not imposed, the plan is inside from stage 2 on, converged."""
+    lo, s, q, v = _outside_start(None)
+    res = s.solve(0.0, q, v, U0=s.initial_guess(q, v))
+    assert res.converged, res.message
+    X = s.unpack(res.U)[0]
+    assert X[1, 0] < lo[0] and np.all(X[2:, 0] >= lo[0] - 1e-8)
+    assert s.last_barrier.slack_min > 0
+
+
+def test_init_outside_a_joint_range_on_a_growing_horizon_is_a_clear_error():
+    """With T(0) = 0 every stage of the first plan keeps q_0: no interior; init names the violated row."""
+    _, s, q, v = _outside_start(1.0)
+    with pytest.raises(ValueError, match=r"the initial state violates position_limits: joint1 lower \(by 0.142\)"):
+        s.init(0.0, q, v)
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -29,8 +29,12 @@ joint position and velocity limits), as in robotoc's Riccati-based interior-poin
 * **the KKT error** (the stopping test) is the norm of [the stationarity of the Lagrangian with the
   current duals (the kernel's residual with the gradient g_J + Gᵀ zeta), the equality blocks,
   g + s, s zeta - mu].
-* **stage 0**: the rows of a component of (q, v) alone are not imposed at stage 0 (x_0 = x̂ is the
-  measurement, which no plan can change): their rows of G are zero and their g is taken as -s there.
+* **the rows the measurement fixes** are not imposed: those of a component of (q, v) alone at stage 0
+  (x_0 = x̂) and those of a component of q alone at stage 1 too (q_1 = q_0 ⊕ dtau v_0): no plan can
+  change them, and a start outside a joint limit would leave the barrier problem without an interior.
+  Their rows of G are zero and their g is taken as -s (satisfied). From a start outside a joint range
+  the plan returns inside from stage 2 on when the horizon allows it (a fixed horizon; with T(t) growing
+  from 0 the first stages stay at q_0 and the barrier problem has no interior).
 
 The line search (:meth:`~.NewtonRiccati._iterate`) works on the merit function
 
@@ -141,11 +145,14 @@ class InteriorPoint:
         self.N, self.m, self.mT = N, self.ineq.m, self.ineq.m_terminal
         nv = problem.robot.nv
         self.nx = 2 * nv
-        # the rows of the state-only components, not imposed at stage 0 (x_0 is the measurement)
+        # the rows that the measurement fixes, not imposed: the state-only components' at stage 0 (x_0 = x̂)
+        # and the configuration-only components' at stage 1 too (q_1 = q_0 ⊕ dtau v_0)
         self.mask = np.ones((N, self.m), dtype=bool)
         for g, rows in zip(self.ineq.components, self.ineq.slices):
             if set(g.variables) <= {"q", "v"}:
                 self.mask[0, rows] = False
+            if set(g.variables) <= {"q"} and N > 1:
+                self.mask[1, rows] = False
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)
@@ -155,6 +162,7 @@ class InteriorPoint:
         self._masked_constant = all(const is not None and const[1] is None
                                     for g, const in zip(self.ineq.components, self.ineq._constant)
                                     if set(g.variables) <= {"q", "v"})
+        self._terminal_names = [f"{g.name}: {r}" for g in self.ineq.state_components for r in g.row_names]
         self._plan = _factor_plan(self.ineq, nv)
         self._support = _row_support(self.ineq, nv)
         self.n_factor = self._plan[4]
@@ -184,6 +192,13 @@ class InteriorPoint:
     def _effective(self, g, s):
         """g with stage 0's unimposed rows replaced by -s (satisfied)."""
         return np.where(self.mask, g, -s) if self._masked else g
+
+    def violated(self, t: float, q, v) -> list[str]:
+        """The rows of the state-only components that a state violates, as 'name (by amount)'."""
+        if not self.mT:
+            return []
+        gT = self.ineq.terminal(float(t), np.asarray(q, dtype=float), np.asarray(v, dtype=float))[0]
+        return [f"{self._terminal_names[k]} (by {gT[k]:.3g})" for k in np.flatnonzero(gT > 0)]
 
     # ------------------------------------------------------------------ slacks
     def start(self, lin: InequalityLinearization, mu: float) -> BarrierState:

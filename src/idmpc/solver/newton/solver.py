@@ -1009,6 +1009,11 @@ class NewtonRiccati:
         res = self.solve(t0, q0, v0, U0=U0, barrier_floor=None if self._ipm is None else self.settings.barrier_realtime)
         self.X, self.A, self.F = (x.copy() for x in self._unpack3(res.U))
         if self._ipm is not None:  # the updates continue the barrier problem at the real-time mu
+            bad = [] if res.converged else self._ipm.violated(t0, q0, v0)
+            if bad:
+                raise ValueError(f"NewtonRiccati.init: the initial state violates {', '.join(bad)}; the plan "
+                                 "cannot leave it on this horizon (its first stages keep q_0), so the barrier "
+                                 "problem has no interior: start inside the limits")
             self._barrier = self._bs = self.last_barrier.copy()
         self.t = float(t0)
         self.n_updates = 0

@@ -9,8 +9,10 @@ Each term states its residual against a reference that may depend on time:
 * :class:`CenterOfMassVelocityCost`: r = ċ(q, v) - ċ_ref.
 
 A term gives its residual and the residual's Jacobian in the tangent increments (dq, dv), q perturbed
-as q ⊕ dq (``pinocchio.integrate``), from Pinocchio's kinematics computed once per stage for all the
-terms by :class:`idmpc.stage.TaskSpaceCosts` (which of them it needs: :attr:`TaskCostTerm.needs`).
+as q ⊕ dq (``pinocchio.integrate``), from Pinocchio's kinematics computed once for all the terms by
+:class:`idmpc.stage.TaskSpaceCosts` (which of them it needs: :attr:`TaskCostTerm.needs`): the frame
+position and placement terms at the K stages at once (:meth:`TaskCostTerm.residual_batch`, on
+:class:`idmpc.stage.task_space.HorizonKinematics`), the others per stage (:meth:`TaskCostTerm.residual`).
 The solvers take from there the gradient Jᵀ W r and the Gauss-Newton Hessian Jᵀ W J.
 
 References are an array (or, for a placement, a ``pinocchio.SE3`` or a 4x4 homogeneous matrix), or a
@@ -52,13 +54,16 @@ class TaskCostTerm:
     """``0.5 r(t, q, v)ᵀ W r(t, q, v)``, r of dimension :attr:`dim`, on the robot's kinematics.
 
     Subclasses set ``dim``, ``needs`` (the stage kinematics read), ``uses_velocity`` (whether r depends
-    on v) and implement :meth:`residual`. ``weight``: scalar, (dim,) or (dim, dim) symmetric positive
+    on v) and implement :meth:`residual` (per stage) or, with ``batched = True``, :meth:`residual_batch`
+    (K stages at once). ``weight``: scalar, (dim,) or (dim, dim) symmetric positive
     semidefinite.
     """
 
     dim: int = 0
     needs: frozenset = frozenset()
     uses_velocity = False
+    #: whether the term is evaluated for K stages at once (:meth:`residual_batch`) instead of per stage
+    batched = False
     #: the shape of one reference
     ref_shape: tuple = ()
 
@@ -131,6 +136,11 @@ class TaskCostTerm:
         (:class:`idmpc.stage.task_space.StageKinematics`) and one reference."""
         raise NotImplementedError
 
+    def residual_batch(self, hk, refs, jacobian: bool):
+        """(r (K, dim), J (K, dim, 2 nv) or None) at K stages from their frame placements and Jacobians
+        ``hk`` (:class:`idmpc.stage.task_space.HorizonKinematics`) and the K references (``batched`` terms)."""
+        raise NotImplementedError
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"
 
@@ -149,18 +159,21 @@ class _FrameTerm(TaskCostTerm):
 class FramePositionCost(_FrameTerm):
     """r = p(q) - p_ref: the frame's origin in the world against a (3,) reference.
 
-    J = the first three rows of the frame's world-aligned Jacobian (``getFrameJacobian``)."""
+    J = the first three rows of the frame's world-aligned Jacobian."""
 
     dim = 3
     ref_shape = (3,)
     needs = frozenset({KINEMATICS})
+    batched = True
 
-    def residual(self, kin, ref, jacobian):
-        r = kin.placement(self.frame_id).translation - ref
+    def residual_batch(self, hk, refs, jacobian):
+        """(r (K, 3), J (K, 3, 2 nv) or None) at the K stages of ``hk``
+        (:class:`idmpc.stage.task_space.HorizonKinematics`) against the references (K, 3)."""
+        r = hk.placements(self.frame_id)[:, :3, 3] - refs
         if not jacobian:
             return r, None
-        J = np.zeros((3, 2 * self.nv))
-        J[:, :self.nv] = kin.frame_jacobian(self.frame_id, pin.LOCAL_WORLD_ALIGNED)[:3]
+        J = np.zeros((r.shape[0], 3, 2 * self.nv))
+        J[:, :, :self.nv] = hk.jacobians(self.frame_id, local=False)[:, :3]
         return r, J
 
 
@@ -174,6 +187,7 @@ class FramePlacementCost(_FrameTerm):
     dim = 6
     ref_shape = (4, 4)
     needs = frozenset({KINEMATICS})
+    batched = True
 
     def _zero_reference(self):
         return np.eye(4)
@@ -193,14 +207,21 @@ class FramePlacementCost(_FrameTerm):
             r = [x.homogeneous for x in r]
         return super()._convert_many(r, K)
 
-    def residual(self, kin, ref, jacobian):
-        M_ref = pin.SE3(ref)
-        err = M_ref.actInv(kin.placement(self.frame_id))
-        r = pin.log6(err).vector
+    def residual_batch(self, hk, refs, jacobian):
+        """(r (K, 6), J (K, 6, 2 nv) or None) at the K stages of ``hk`` against the references (K, 4, 4):
+        the log and its Jacobian in one compiled call (:func:`idmpc.stage._task_kernels.placement_residuals`)."""
+        from ..stage._task_kernels import placement_residuals
+        M = hk.placements(self.frame_id)
+        K = M.shape[0]
+        r = np.empty((K, 6))
+        refs = np.ascontiguousarray(refs, dtype=float)
         if not jacobian:
+            placement_residuals(M, refs, np.zeros((K, 6, 0)), False, r, np.zeros((K, 6, 0)))
             return r, None
-        J = np.zeros((6, 2 * self.nv))
-        J[:, :self.nv] = pin.Jlog6(err) @ kin.frame_jacobian(self.frame_id, pin.LOCAL)
+        J = np.zeros((K, 6, 2 * self.nv))
+        Jq = np.empty((K, 6, self.nv))
+        placement_residuals(M, refs, hk.jacobians(self.frame_id, local=True), True, r, Jq)
+        J[:, :, :self.nv] = Jq
         return r, J
 
 

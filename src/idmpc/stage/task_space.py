@@ -1,13 +1,15 @@
 """The task-space cost terms of a stage cost or a terminal cost, evaluated over a batch of stages.
 
-:class:`TaskSpaceCosts` makes, per stage, the Pinocchio calls that its terms need (frame placements and
-Jacobians; frame velocities and their derivatives; the centre of mass, its Jacobian and its velocity's
-derivatives) once for all the terms (:class:`StageKinematics`), and stacks the terms' residuals r_i,
+:class:`TaskSpaceCosts` makes the Pinocchio calls that its terms need once for all the terms: for the
+frame position and placement terms, one ``computeJointJacobians`` (``forwardKinematics`` without
+derivatives) on the horizon model of K copies for the K stages, the frame placements and Jacobians
+then batched (:class:`HorizonKinematics`, compiled kernels of :mod:`idmpc.stage._task_kernels`); for
+the frame velocity and centre-of-mass terms, per stage, the frame velocities and their derivatives, the
+centre of mass, its Jacobian and its velocity's derivatives (:class:`StageKinematics`). It stacks the terms' residuals r_i,
 their Jacobians J_i in the tangent increments (dq_i, dv_i) and the block-diagonal weight W. From there
 the solvers take the cost 0.5 r_iᵀ W r_i, its gradient J_iᵀ W r_i (:meth:`TaskSpaceCosts.gradient`:
 the ID formulation's costate terms) and the Gauss-Newton Hessian J_iᵀ W J_i (the Newton solver adds
-the rows J_i with weight W to its factor rows). Evaluated in numpy per stage: only problems with such
-terms call it.
+the rows J_i with weight W to its factor rows).
 """
 
 from __future__ import annotations
@@ -17,28 +19,102 @@ import pinocchio as pin
 import scipy.linalg
 
 from ..problem.task_costs import COM, KINEMATICS, VELOCITY, TaskCostTerm
+from ._task_kernels import frame_jacobians
+from .dynamics import horizon_model
 
-__all__ = ["StageKinematics", "TaskSpaceCosts"]
+__all__ = ["HorizonKinematics", "StageKinematics", "TaskSpaceCosts"]
+
+
+class HorizonKinematics:
+    """Frame placements and Jacobians at K configurations, from one Pinocchio call on the horizon model of K
+    copies (:func:`idmpc.stage.dynamics.horizon_model`, built once per K).
+
+    :meth:`load` runs ``computeJointJacobians`` (or ``forwardKinematics``, without Jacobians) on the K
+    configurations at once; a frame's placements are its parent joint's placements (read per stage from
+    the horizon model's Data) times the frame's placement in that joint, and its Jacobians come from the
+    world joint Jacobian in one compiled call (:func:`idmpc.stage._task_kernels.frame_jacobians`).
+    """
+
+    def __init__(self, model, frame_ids):
+        self.model = model
+        self.frame_ids = tuple(sorted(set(int(f) for f in frame_ids)))
+        nv = model.nv
+        self._parent, self._fMi, self._cols = {}, {}, {}
+        for f in self.frame_ids:
+            frame = model.frames[f]
+            j = int(frame.parentJoint)
+            self._parent[f] = j
+            self._fMi[f] = np.array(frame.placement.homogeneous)
+            cols = [c for s in model.supports[j] if s > 0
+                    for c in range(model.joints[s].idx_v, model.joints[s].idx_v + model.joints[s].nv)]
+            self._cols[f] = np.array(sorted(cols), dtype=np.int64)
+        self._nv = nv
+        self._models: dict = {}
+        self._M: dict = {}
+        self._J = None
+        self._Jf: dict = {}
+
+    def horizon(self, K: int):
+        """(model, data) of K copies, built on first use."""
+        if K not in self._models:
+            big = horizon_model(self.model, K)
+            self._models[K] = (big, big.createData())
+        return self._models[K]
+
+    def pinocchio_call(self, Q, jacobian: bool) -> None:
+        """The Pinocchio call of :meth:`load`: computeJointJacobians (or forwardKinematics) on the K stages."""
+        big, bd = self.horizon(Q.shape[0])
+        flat = np.ascontiguousarray(Q).reshape(-1)
+        if jacobian:
+            pin.computeJointJacobians(big, bd, flat)
+        else:
+            pin.forwardKinematics(big, bd, flat)
+
+    def load(self, Q, jacobian: bool) -> None:
+        """The kinematics at the K configurations Q (K, nq)."""
+        K = Q.shape[0]
+        self.pinocchio_call(Q, jacobian)
+        _, bd = self.horizon(K)
+        stride = self.model.njoints - 1
+        oMi = bd.oMi
+        for f in self.frame_ids:
+            j = self._parent[f]
+            Mi = np.array([oMi[j + c * stride].homogeneous for c in range(K)]) if j > 0 else np.tile(np.eye(4), (K, 1, 1))
+            self._M[f] = Mi @ self._fMi[f]
+        self._J = np.asarray(bd.J) if jacobian else None
+        self._Jf = {}
+
+    def placements(self, frame_id: int) -> np.ndarray:
+        """The frame's placements in the world (K, 4, 4) (homogeneous matrices)."""
+        return self._M[frame_id]
+
+    def jacobians(self, frame_id: int, local: bool) -> np.ndarray:
+        """The frame's Jacobians (K, 6, nv), (linear, angular): in the frame (``local``, Pinocchio's LOCAL) or
+        world-aligned at the frame's origin (LOCAL_WORLD_ALIGNED)."""
+        key = (frame_id, bool(local))
+        if key not in self._Jf:
+            if self._J is None:
+                raise RuntimeError("HorizonKinematics.load(Q, jacobian=True) first")
+            M = self._M[frame_id]
+            out = np.zeros((M.shape[0], 6, self._nv))
+            frame_jacobians(self._J, M, self._cols[frame_id], self._nv, bool(local), out)
+            self._Jf[key] = out
+        return self._Jf[key]
 
 
 class StageKinematics:
     """Pinocchio's kinematics at one (q, v), what the task terms read: one ``Data`` per kind of quantity
-    (the calls of one kind would overwrite what another reads)."""
+    (the calls of one kind would overwrite what another reads). The frame placements and Jacobians of the
+    position and placement terms are :class:`HorizonKinematics`'s."""
 
     def __init__(self, model):
         self.model = model
-        self.d_kin, self.d_vel, self.d_com = model.createData(), model.createData(), model.createData()
+        self.d_vel, self.d_com = model.createData(), model.createData()
         self._a0 = np.zeros(model.nv)
 
     def load(self, q, v, needs, jacobian: bool) -> None:
         """Compute, at (q, v), what ``needs`` asks for (with the derivatives if ``jacobian``)."""
         m = self.model
-        if KINEMATICS in needs:
-            if jacobian:
-                pin.computeJointJacobians(m, self.d_kin, q)
-            else:
-                pin.forwardKinematics(m, self.d_kin, q)
-            pin.updateFramePlacements(m, self.d_kin)
         if VELOCITY in needs:
             if jacobian:
                 pin.computeForwardKinematicsDerivatives(m, self.d_vel, q, v, self._a0)
@@ -50,12 +126,6 @@ class StageKinematics:
             pin.centerOfMass(m, self.d_com, q, v)
             if jacobian:
                 self._dvcom = pin.getCenterOfMassVelocityDerivatives(m, self.d_com).copy()
-
-    def placement(self, frame_id: int) -> pin.SE3:
-        return self.d_kin.oMf[frame_id]
-
-    def frame_jacobian(self, frame_id: int, rf) -> np.ndarray:
-        return pin.getFrameJacobian(self.model, self.d_kin, frame_id, rf)
 
     def frame_velocity(self, frame_id: int, rf) -> np.ndarray:
         return pin.getFrameVelocity(self.model, self.d_vel, frame_id, rf).vector
@@ -113,6 +183,11 @@ class TaskSpaceCosts:
         self.time_varying = any(t.time_varying for t in self.terms)
         self.kin = StageKinematics(robot.model)
         self._offsets = np.cumsum([0] + [t.dim for t in self.terms])
+        self._batched = [j for j, t in enumerate(self.terms) if t.batched]
+        self._per_stage = [j for j, t in enumerate(self.terms) if not t.batched]
+        self._stage_needs = frozenset().union(*(self.terms[j].needs for j in self._per_stage))
+        self.horizon_kinematics = (HorizonKinematics(robot.model, [self.terms[j].frame_id for j in self._batched])
+                                   if self._batched else None)
 
     @classmethod
     def build(cls, robot, terms):
@@ -137,14 +212,22 @@ class TaskSpaceCosts:
         r = np.empty((K, self.dim))
         J = np.empty((K, self.dim, 2 * nv)) if jacobian else None
         kin, off = self.kin, self._offsets
-        for i in range(K):
-            q, v = Q[i], V[i]
-            kin.load(q, v, self.needs, jacobian)
-            for j, term in enumerate(self.terms):
-                ri, Ji = term.residual(kin, refs[j][i], jacobian)
-                r[i, off[j]:off[j + 1]] = ri
+        if self._batched:
+            hk = self.horizon_kinematics
+            hk.load(Q, jacobian)
+            for j in self._batched:
+                rj, Jj = self.terms[j].residual_batch(hk, refs[j], jacobian)
+                r[:, off[j]:off[j + 1]] = rj
                 if jacobian:
-                    J[i, off[j]:off[j + 1]] = Ji
+                    J[:, off[j]:off[j + 1]] = Jj
+        if self._per_stage:
+            for i in range(K):
+                kin.load(Q[i], V[i], self._stage_needs, jacobian)
+                for j in self._per_stage:
+                    ri, Ji = self.terms[j].residual(kin, refs[j][i], jacobian)
+                    r[i, off[j]:off[j + 1]] = ri
+                    if jacobian:
+                        J[i, off[j]:off[j + 1]] = Ji
         Wr = r @ self.W
         values = 0.5 * np.einsum("ki,ki->k", r, Wr)
         return values, r, J

@@ -26,7 +26,7 @@ log = logging.getLogger("idmpc")
 
 #: modules that add a subcommand through ``add_parser(subparsers)`` and run it through ``run(args)``
 SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "idmpc.experiments.report",
-                      "idmpc.view", "idmpc.experiments.sweep")
+                      "idmpc.view", "idmpc.experiments.sweep", "idmpc.experiments.arm")
 
 
 def _add_swingup(sub):

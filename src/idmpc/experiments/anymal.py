@@ -58,11 +58,12 @@ from ..problem.contacts import (
     gravity_compensating_forces,
     gravity_compensating_torques,
 )
-from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal, standing_configuration
+from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, standing_configuration
 from ..utils.timing import median_call_time
 from .common import machine_line, timing_stats_ms, write_json
 from .disturbance_options import add_disturbance_arguments, disturbances_from_args
 from .floors import FloorSampler, NewtonFloor
+from .quadruped import quadruped_config
 
 log = logging.getLogger(__name__)
 
@@ -117,8 +118,11 @@ class AnymalSettings:
     #: "cgmres" (the paper's) or "newton" (Gauss-Newton/Riccati, ``newton_iterations`` per update)
     controller: str = "cgmres"
     newton_iterations: int = 1
+    #: the quadruped (a configuration of :mod:`idmpc.experiments.quadruped`: feet, standing pose, foot radius)
+    robot: str = "anymal"
 
     def __post_init__(self):
+        quadruped_config(self.robot)  # an unknown robot raises naming the configured ones
         if self.weights not in WEIGHTS:
             raise ValueError(f"weights must be one of {WEIGHTS}, got {self.weights!r}")
         if self.controller not in CONTROLLERS:
@@ -166,11 +170,12 @@ def paper_weights():
 
 def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     """The FHOCP of (44) around the initial configuration ``q0`` (its base position is the reference)."""
-    contacts = [PointContact(f) for f in FOOT_FRAMES]
+    cfg = quadruped_config(settings.robot)
+    contacts = [PointContact(f) for f in cfg.feet]
     Qq, Qv, Qa, Qu, Qf = paper_weights()
     base = np.asarray(q0[:3], dtype=float).copy()
 
-    q_template = np.concatenate([base, [0.0, 0.0, 0.0, 1.0], STANDING_JOINTS])
+    q_template = np.concatenate([base, [0.0, 0.0, 0.0, 1.0], cfg.joints])
     last = {"key": None}  # the controllers ask for q_ref and v_ref at the same times: computed once per time grid
 
     def references(t, s=settings):
@@ -206,7 +211,7 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
         Qq = Qq.copy()
         Qq[:3] *= DEFAULT_BASE_POSITION_SCALE
         Qq[3:7] *= DEFAULT_BASE_ORIENTATION_SCALE
-        bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES])
+        bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in cfg.feet])
         f_ref = gravity_compensating_forces(robot, bound.contacts, q0)
         u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_ref)
         u_ref[robot.passive_dofs] = 0.0
@@ -227,7 +232,7 @@ def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
     """
     from ..formulation import InverseDynamicsFormulation
     from ..solver import CGMRES, CGMRESSettings
-    robot = anymal() if robot is None else robot
+    robot = quadruped_config(settings.robot).load() if robot is None else robot
     problem, refs = build_problem(settings, robot, q0)
     formulation = InverseDynamicsFormulation(problem)
     if settings.controller == "newton":
@@ -244,12 +249,16 @@ def build(settings: AnymalSettings, q0: np.ndarray, robot=None):
     return robot, problem, formulation, controller, refs
 
 
-def initial_state(plant, robot, settle: float = 0.0):
-    """standing_configuration() at rest, optionally settled by a joint PD on the plant for ``settle`` s."""
-    q0 = standing_configuration(robot=robot)
+def initial_state(plant, robot, settle: float = 0.0, config=None):
+    """The standing configuration at rest (``config``'s, a :class:`~idmpc.experiments.quadruped.QuadrupedConfig`;
+    default ANYmal's standing_configuration()), optionally settled by a joint PD on the plant for ``settle`` s."""
+    q0 = standing_configuration(robot=robot) if config is None else config.standing_configuration(robot)
+    joints = STANDING_JOINTS if config is None else config.joints
+    kp, kd = (200.0, 5.0) if config is None else config.settle_gains
+    feet = FOOT_FRAMES if config is None else config.feet
     v0 = np.zeros(robot.nv)
     if settle > 0:
-        contacts = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in FOOT_FRAMES]).contacts
+        contacts = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in feet]).contacts
         u_g = gravity_compensating_torques(robot, contacts, q0, gravity_compensating_forces(robot, contacts, q0))
         plant.reset(q0, v0)
         dt = 2.5e-3
@@ -257,7 +266,7 @@ def initial_state(plant, robot, settle: float = 0.0):
         for _ in range(int(round(settle / dt))):
             q, v = plant.state()
             u = np.zeros(robot.nv)
-            u[act] = u_g[act] + 200.0 * (STANDING_JOINTS - q[7:]) - 5.0 * v[act]
+            u[act] = u_g[act] + kp * (joints - q[7:]) - kd * v[act]
             plant.step(u, dt)
         q0, v0 = plant.state()
         log.info("settled %.2f s: base height %.5f m, |v| %.2e", settle, q0[2], np.linalg.norm(v0))
@@ -271,10 +280,10 @@ def yaw_of(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def foot_positions(robot, q: np.ndarray) -> np.ndarray:
+def foot_positions(robot, q: np.ndarray, feet=FOOT_FRAMES) -> np.ndarray:
     """World positions (K, 4, 3) of the foot frames."""
     data = robot.create_data()
-    ids = [robot.frame_id(f) for f in FOOT_FRAMES]
+    ids = [robot.frame_id(f) for f in feet]
     out = np.empty((len(q), len(ids), 3))
     for k, qk in enumerate(q):
         pin.framesForwardKinematics(robot.model, data, qk)
@@ -286,14 +295,14 @@ def foot_positions(robot, q: np.ndarray) -> np.ndarray:
 class _ContactWatch:
     """on_step callback: records floor contacts of bodies other than the feet (a fall)."""
 
-    def __init__(self, plant, user_on_step=None):
+    def __init__(self, plant, user_on_step=None, feet=None):
         import mujoco
 
         from ..closedloop.mujoco_anymal import FLOOR_GEOM, foot_geom_names
         m = plant.mjmodel
         self._mujoco = mujoco
         self.floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_GEOM)
-        self.feet = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in foot_geom_names()}
+        self.feet = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in (feet or foot_geom_names())}
         self.first_body_contact = None
         self.user = user_on_step
 
@@ -349,9 +358,13 @@ def stage_pinocchio_time(formulation, q, v, a, f, repeats: int = 200) -> dict:
 def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure, plant_desc, timing, refs):
     t = run.t
     n = len(t)
+    cfg = quadruped_config(settings.robot)
+    # the length targets (and the fall height) are ANYmal's times the robot's standing height over ANYmal's
+    scale = cfg.length_scale(robot)
+    fall_height = FALL_HEIGHT * scale
     z = run.q[:, 2] if n else np.zeros(0)
     z_ref = float(run.meta.get("base_height_ref", np.nan))
-    fell_height = bool(n and np.min(z) < FALL_HEIGHT)
+    fell_height = bool(n and np.min(z) < fall_height)
     body = watch.first_body_contact
     fell = bool(fell_height or body is not None)
     win = (t >= settings.t1) & (t <= settings.t1 + settings.t2)
@@ -364,7 +377,7 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
         ratio = amp / settings.y_ref if settings.y_ref > 0 else float("nan")
     else:
         rms, amp, ratio = float("nan"), float("nan"), float("nan")
-    feet = foot_positions(robot, run.q) if n else np.zeros((0, 4, 3))
+    feet = foot_positions(robot, run.q, cfg.feet) if n else np.zeros((0, 4, 3))
     p_ref = formulation.contact_targets[0] if formulation.contact_targets is not None else None
     slip = float(np.linalg.norm((feet - feet[:1])[..., :2], axis=-1).max()) if n else float("nan")
     psi = np.array([np.linalg.norm(formulation.contact_error(qk)) for qk in run.q]) if n and p_ref is not None \
@@ -391,6 +404,8 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
     else:
         targets = {"max_base_height_error": 0.03, "yaw_amplitude_ratio": [0.8, 1.2], "yaw_tracking_rms": 0.03,
                    "max_foot_slip": 0.02}
+    for key in ("max_base_height_error", "max_foot_slip"):
+        targets[key] *= scale
     lo, hi = targets["yaw_amplitude_ratio"]
     met = (failure is None and not fell and hz <= targets["max_base_height_error"] and lo <= ratio <= hi
            and rms <= targets["yaw_tracking_rms"] and slip <= targets["max_foot_slip"]
@@ -399,7 +414,7 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
         "success": bool(met),
         "failure": failure,
         "fell": fell,
-        "fell_reason": ("base below %.2f m" % FALL_HEIGHT if fell_height else None) or
+        "fell_reason": ("base below %.2f m" % fall_height if fell_height else None) or
                        (f"{body['geom']} touched the floor at t = {body['time']:.3f} s" if body else None),
         "min_base_height": float(np.min(z)) if n else None,
         "base_height_ref": z_ref,
@@ -431,6 +446,8 @@ def summarize(run, settings: AnymalSettings, robot, formulation, watch, failure,
                        "stage_pinocchio_after_run_us": timing["stage_pinocchio_after_run_s"] * 1e6,
                        "pinocchio_per_update_ms": floor_ms})},
         "targets": targets,
+        "robot": robot.name,
+        "length_scale": scale,
         "weights_reason": WEIGHTS_REASON if settings.weights == "default" else "the paper's (44) and Table 3",
         "references": {"u_ref": None if refs["u_ref"] is None else np.asarray(refs["u_ref"]).tolist(),
                        "f_ref": None if refs["f_ref"] is None else np.asarray(refs["f_ref"]).tolist()},
@@ -455,16 +472,17 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     the start of the run, after the settling); the summary records them. ``plot=False``:
     no figures. Returns the summary.
     """
-    from ..closedloop.mujoco_anymal import anymal_plant
     from .anymal_plots import plot_anymal_base, plot_anymal_residuals, snapshot_times
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    robot = anymal()
-    plant = anymal_plant(robot)
+    cfg = quadruped_config(settings.robot)
+    robot = cfg.load()
+    plant = cfg.plant(robot)
     if disturbances is not None:
         disturbances.apply_to_mujoco(plant)
-    tag = f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
-    q0, v0 = initial_state(plant, robot, settings.settle)
+    tag = (f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
+           + ("" if settings.robot == "anymal" else f"_{settings.robot}"))
+    q0, v0 = initial_state(plant, robot, settings.settle, cfg)
     robot, problem, formulation, controller, refs = build(settings, q0, robot)
     frames = {}
     shots = snapshot_times(settings) if snapshots else []
@@ -502,7 +520,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = sample_floor
-    watch = _ContactWatch(plant, watch_user)
+    watch = _ContactWatch(plant, watch_user, cfg.feet)
     meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
             "base_height_ref": float(q0[2]), "q0": q0.tolist()}
     failure = None
@@ -597,6 +615,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_positive_float, default=d.alpha, help="horizon growth rate of (37)")
     p.add_argument("--kv", type=float, default=d.k_v, help="Baumgarte velocity gain k_v")
     p.add_argument("--kq", type=float, default=d.k_q, help="Baumgarte position gain k_q")
+    p.add_argument("--robot", default=d.robot,
+                   help="the quadruped: a configured robot of example-robot-data (anymal, solo12; "
+                        "idmpc.experiments.quadruped)")
     p.add_argument("--out", type=_output_dir, default="out/anymal", help="output directory")
     p.add_argument("--json", type=_output_file, default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
@@ -617,10 +638,11 @@ def run(args, on_step=None) -> int:
                                   k_q=getattr(args, "kq", AnymalSettings.k_q),
                                   controller=getattr(args, "controller", AnymalSettings.controller),
                                   newton_iterations=getattr(args, "newton_iterations",
-                                                            AnymalSettings.newton_iterations))
+                                                            AnymalSettings.newton_iterations),
+                                  robot=getattr(args, "robot", AnymalSettings.robot))
         disturbances = disturbances_from_args(args)
         if disturbances is not None:
-            disturbances.check(anymal())
+            disturbances.check(quadruped_config(settings.robot).load())
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2

@@ -156,35 +156,32 @@ class CircleTarget:
         self.p0 = np.array(M0[:3, 3])
         self.e1, self.e2 = (np.array(a) for a in PLANES[plane])
         self.radius, self.frequency, self.ramp = float(radius), float(frequency), float(ramp)
-        self._key, self._value = None, None
+        self._template = np.eye(4)
+        self._template[:3, :3] = self.R0
 
     def radius_at(self, t) -> np.ndarray:
+        """rho(t): the radius, ramped up by 3 s² - 2 s³, s = t / ramp clipped to [0, 1]."""
         t = np.asarray(t, dtype=float)
         if self.ramp == 0:
             return np.full(t.shape, self.radius)
-        s = np.clip(t / self.ramp, 0.0, 1.0)
-        return self.radius * s * s * (3.0 - 2.0 * s)
+        s = np.clip(t * (1.0 / self.ramp), 0.0, 1.0)
+        return (self.radius * s * s) * (3.0 - 2.0 * s)
 
     def positions(self, t) -> np.ndarray:
         """p_ref(t) (K, 3): p0 + rho(t) (sin(w t) e1 + (1 - cos(w t)) e2): the circle through p0, centre
         p0 + rho e2, starting at p0 towards e1."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        ph = 2.0 * math.pi * self.frequency * t
+        ph = (2.0 * math.pi * self.frequency) * t
         rho = self.radius_at(t)
-        return self.p0 + (rho * np.sin(ph))[:, None] * self.e1 + (rho * (1.0 - np.cos(ph)))[:, None] * self.e2
+        return self.p0 + np.outer(rho * np.sin(ph), self.e1) + np.outer(rho * (1.0 - np.cos(ph)), self.e2)
 
     def __call__(self, t) -> np.ndarray:
-        """M_ref at the K times (K, 4, 4), the last grid's computed once (both solvers' calls share a grid)."""
+        """M_ref at the K times (K, 4, 4), a new array per call (the solver keeps a grid's references)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        key = t.tobytes()
-        if key != self._key:
-            K = t.shape[0]
-            M = np.zeros((K, 4, 4))
-            M[:, :3, :3] = self.R0
-            M[:, :3, 3] = self.positions(t)
-            M[:, 3, 3] = 1.0
-            self._key, self._value = key, M
-        return self._value
+        M = np.empty((t.shape[0], 4, 4))
+        M[:] = self._template
+        M[:, :3, 3] = self.positions(t)
+        return M
 
 
 def tool_placements(robot, tip: str, Q: np.ndarray) -> np.ndarray:

@@ -136,9 +136,10 @@ class TaskCostTerm:
         (:class:`idmpc.stage.task_space.StageKinematics`) and one reference."""
         raise NotImplementedError
 
-    def residual_batch(self, hk, refs, jacobian: bool):
-        """(r (K, dim), J (K, dim, 2 nv) or None) at K stages from their frame placements and Jacobians
-        ``hk`` (:class:`idmpc.stage.task_space.HorizonKinematics`) and the K references (``batched`` terms)."""
+    def residual_batch(self, hk, refs, r, J) -> None:
+        """At K stages, from their frame placements and Jacobians ``hk``
+        (:class:`idmpc.stage.task_space.HorizonKinematics`) and the K references, write r (K, dim) and, unless
+        J is None, J (K, dim, 2 nv) in place (``batched`` terms)."""
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -166,15 +167,28 @@ class FramePositionCost(_FrameTerm):
     needs = frozenset({KINEMATICS})
     batched = True
 
-    def residual_batch(self, hk, refs, jacobian):
-        """(r (K, 3), J (K, 3, 2 nv) or None) at the K stages of ``hk``
+    def residual_batch(self, hk, refs, r, J):
+        """r (K, 3) and, unless J is None, J (K, 3, 2 nv) in place at the K stages of ``hk``
         (:class:`idmpc.stage.task_space.HorizonKinematics`) against the references (K, 3)."""
-        r = hk.placements(self.frame_id)[:, :3, 3] - refs
-        if not jacobian:
-            return r, None
-        J = np.zeros((r.shape[0], 3, 2 * self.nv))
-        J[:, :, :self.nv] = hk.jacobians(self.frame_id, local=False)[:, :3]
-        return r, J
+        np.subtract(hk.placements(self.frame_id)[:, :3, 3], refs, out=r)
+        if J is not None:
+            J[:, :, :self.nv] = hk.jacobians(self.frame_id, local=False)[:, :3]
+            J[:, :, self.nv:] = 0.0
+
+
+_NO_JACOBIAN = np.zeros((0, 6, 0))
+
+
+def _placement_kernel():
+    """The compiled log6 kernel (imported on first use: :mod:`idmpc.stage` imports this module)."""
+    global _PLACEMENT_KERNEL
+    if _PLACEMENT_KERNEL is None:
+        from ..stage._task_kernels import placement_residuals
+        _PLACEMENT_KERNEL = placement_residuals
+    return _PLACEMENT_KERNEL
+
+
+_PLACEMENT_KERNEL = None
 
 
 class FramePlacementCost(_FrameTerm):
@@ -207,22 +221,18 @@ class FramePlacementCost(_FrameTerm):
             r = [x.homogeneous for x in r]
         return super()._convert_many(r, K)
 
-    def residual_batch(self, hk, refs, jacobian):
-        """(r (K, 6), J (K, 6, 2 nv) or None) at the K stages of ``hk`` against the references (K, 4, 4):
-        the log and its Jacobian in one compiled call (:func:`idmpc.stage._task_kernels.placement_residuals`)."""
-        from ..stage._task_kernels import placement_residuals
+    def residual_batch(self, hk, refs, r, J):
+        """r (K, 6) and, unless J is None, J (K, 6, 2 nv) in place at the K stages of ``hk`` against the
+        references (K, 4, 4): the log and its Jacobian in one compiled call
+        (:func:`idmpc.stage._task_kernels.placement_residuals`)."""
+        kernel = _placement_kernel()
         M = hk.placements(self.frame_id)
-        K = M.shape[0]
-        r = np.empty((K, 6))
-        refs = np.ascontiguousarray(refs, dtype=float)
-        if not jacobian:
-            placement_residuals(M, refs, np.zeros((K, 6, 0)), False, r, np.zeros((K, 6, 0)))
-            return r, None
-        J = np.zeros((K, 6, 2 * self.nv))
-        Jq = np.empty((K, 6, self.nv))
-        placement_residuals(M, refs, hk.jacobians(self.frame_id, local=True), True, r, Jq)
-        J[:, :, :self.nv] = Jq
-        return r, J
+        refs = refs if refs.flags.c_contiguous else np.ascontiguousarray(refs)
+        if J is None:
+            kernel(M, refs, _NO_JACOBIAN, False, r, _NO_JACOBIAN)
+            return
+        kernel(M, refs, hk.jacobians(self.frame_id, local=True), True, r, J[:, :, :self.nv])
+        J[:, :, self.nv:] = 0.0
 
 
 class FrameVelocityCost(_FrameTerm):

@@ -90,6 +90,7 @@ def placement_residuals(M, Mref, Jl, jacobian, r, J):
     """r[k] = log6(Mref[k]⁻¹ M[k]) (6,: linear, angular) and, if ``jacobian``, J[k] = Jlog6(err) Jl[k]
     (6, n) with Jl (K, 6, n) the frame's local Jacobian, for the K stages."""
     K = M.shape[0]
+    n = J.shape[2]
     Re = np.empty((3, 3))
     pe = np.empty(3)
     w = np.empty(3)
@@ -151,7 +152,6 @@ def placement_residuals(M, Mref, Jl, jacobian, r, J):
                 for e in range(3):
                     s += C[a, e] * A[e, b]
                 L[a, 3 + b] = s
-        n = Jl.shape[2]
         for a in range(6):
             for b in range(n):
                 s = 0.0

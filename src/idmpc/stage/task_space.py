@@ -50,6 +50,7 @@ class HorizonKinematics:
             self._cols[f] = np.array(sorted(cols), dtype=np.int64)
         self._nv = nv
         self._models: dict = {}
+        self._row_cache: dict = {}
         self._M: dict = {}
         self._J = None
         self._Jf: dict = {}
@@ -75,14 +76,21 @@ class HorizonKinematics:
         K = Q.shape[0]
         self.pinocchio_call(Q, jacobian)
         _, bd = self.horizon(K)
-        stride = self.model.njoints - 1
         oMi = bd.oMi
         for f in self.frame_ids:
-            j = self._parent[f]
-            Mi = np.array([oMi[j + c * stride].homogeneous for c in range(K)]) if j > 0 else np.tile(np.eye(4), (K, 1, 1))
+            rows = self._rows(f, K)
+            Mi = np.array([oMi[j].homogeneous for j in rows]) if rows is not None else np.tile(np.eye(4), (K, 1, 1))
             self._M[f] = Mi @ self._fMi[f]
         self._J = np.asarray(bd.J) if jacobian else None
         self._Jf = {}
+
+    def _rows(self, frame_id: int, K: int):
+        """The horizon model's joints of the frame's parent in the K copies (None: the universe)."""
+        key = (frame_id, K)
+        if key not in self._row_cache:
+            j, stride = self._parent[frame_id], self.model.njoints - 1
+            self._row_cache[key] = [j + c * stride for c in range(K)] if j > 0 else None
+        return self._row_cache[key]
 
     def placements(self, frame_id: int) -> np.ndarray:
         """The frame's placements in the world (K, 4, 4) (homogeneous matrices)."""
@@ -216,10 +224,8 @@ class TaskSpaceCosts:
             hk = self.horizon_kinematics
             hk.load(Q, jacobian)
             for j in self._batched:
-                rj, Jj = self.terms[j].residual_batch(hk, refs[j], jacobian)
-                r[:, off[j]:off[j + 1]] = rj
-                if jacobian:
-                    J[:, off[j]:off[j + 1]] = Jj
+                self.terms[j].residual_batch(hk, refs[j], r[:, off[j]:off[j + 1]],
+                                             J[:, off[j]:off[j + 1]] if jacobian else None)
         if self._per_stage:
             for i in range(K):
                 kin.load(Q[i], V[i], self._stage_needs, jacobian)

@@ -1,0 +1,63 @@
+"""The compiled kernels of the frame task terms against Pinocchio's own functions (log6, Jlog6,
+getFrameJacobian), which they do not call."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from idmpc.robot.library import load
+from idmpc.stage._task_kernels import placement_residuals
+from idmpc.stage.task_space import HorizonKinematics
+from tests.conftest import floating_arm
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-7, 1e-3, 0.02, 0.7, 2.5, 3.1, np.pi - 1e-6])
+def test_placement_log_and_jacobian_match_pinocchio(angle, rng):
+    K, n = 4, 5
+    M = np.array([pin.SE3.Random().homogeneous for _ in range(K)])
+    Mref = np.empty_like(M)
+    for k in range(K):
+        axis = rng.standard_normal(3)
+        axis /= np.linalg.norm(axis)
+        err = pin.SE3(pin.exp3(angle * axis), rng.standard_normal(3))
+        Mref[k] = (pin.SE3(M[k]) * err.inverse()).homogeneous
+    Jl = rng.standard_normal((K, 6, n))
+    r, J = np.empty((K, 6)), np.empty((K, 6, n))
+    placement_residuals(M, Mref, Jl, True, r, J)
+    r_only = np.empty((K, 6))
+    placement_residuals(M, Mref, np.zeros((0, 6, 0)), False, r_only, np.zeros((0, 6, 0)))
+    for k in range(K):
+        err = pin.SE3(Mref[k]).actInv(pin.SE3(M[k]))
+        np.testing.assert_allclose(r[k], pin.log6(err).vector, atol=1e-9)
+        np.testing.assert_allclose(r_only[k], r[k], atol=0)
+        # Pinocchio's closed form of Jlog6 loses ~eps/theta^4 in one coefficient between 1e-5 and 1e-2 rad
+        tol = 1e-6 if 1e-5 < angle < 1e-2 else 1e-8
+        np.testing.assert_allclose(J[k], pin.Jlog6(err) @ Jl[k], atol=tol)
+
+
+@pytest.mark.parametrize("robot_name", ["ur5", "floating"])
+def test_frame_jacobians_match_get_frame_jacobian(robot_name):
+    robot = load("ur5") if robot_name == "ur5" else floating_arm(3)
+    m = robot.model
+    frame = m.frames[-1].name
+    fid = m.getFrameId(frame)
+    K = 3
+    Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
+    hk = HorizonKinematics(m, [fid])
+    hk.load(Q, jacobian=True)
+    d = m.createData()
+    for k in range(K):
+        pin.computeJointJacobians(m, d, Q[k])
+        pin.updateFramePlacements(m, d)
+        np.testing.assert_allclose(hk.placements(fid)[k], d.oMf[fid].homogeneous, atol=1e-12)
+        for local, rf in ((True, pin.LOCAL), (False, pin.LOCAL_WORLD_ALIGNED)):
+            np.testing.assert_allclose(hk.jacobians(fid, local)[k], pin.getFrameJacobian(m, d, fid, rf), atol=1e-12)
+
+
+def test_horizon_kinematics_without_jacobians_refuses_them():
+    robot = load("ur5")
+    fid = robot.frame_id("tool0")
+    hk = HorizonKinematics(robot.model, [fid])
+    hk.load(np.tile(robot.neutral(), (2, 1)), jacobian=False)
+    with pytest.raises(RuntimeError, match="jacobian=True"):
+        hk.jacobians(fid, local=True)

@@ -210,7 +210,8 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
     else:
         Qq = Qq.copy()
         Qq[:3] *= DEFAULT_BASE_POSITION_SCALE
-        Qq[3:7] *= DEFAULT_BASE_ORIENTATION_SCALE
+        Qq[3:7] *= (DEFAULT_BASE_ORIENTATION_SCALE if cfg.base_orientation_scale is None
+                    else cfg.base_orientation_scale)
         bound = Problem(robot, Cost(), Cost(terminal=True), contacts=[PointContact(f) for f in cfg.feet])
         f_ref = gravity_compensating_forces(robot, bound.contacts, q0)
         u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_ref)

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from ..argtypes import HelpFormatter as _Formatter
 from ..argtypes import output_dir as _output_dir
@@ -154,34 +155,51 @@ class CircleTarget:
     def __init__(self, M0: np.ndarray, radius: float, frequency: float, ramp: float, plane: str):
         self.R0 = np.array(M0[:3, :3])
         self.p0 = np.array(M0[:3, 3])
-        self.e1, self.e2 = (np.array(a) for a in PLANES[plane])
+        self.e1, self.e2 = (np.array(a, dtype=float) for a in PLANES[plane])
         self.radius, self.frequency, self.ramp = float(radius), float(frequency), float(ramp)
         self._template = np.eye(4)
         self._template[:3, :3] = self.R0
 
     def radius_at(self, t) -> np.ndarray:
         """rho(t): the radius, ramped up by 3 s² - 2 s³, s = t / ramp clipped to [0, 1]."""
-        t = np.asarray(t, dtype=float)
-        if self.ramp == 0:
-            return np.full(t.shape, self.radius)
-        s = np.clip(t * (1.0 / self.ramp), 0.0, 1.0)
-        return (self.radius * s * s) * (3.0 - 2.0 * s)
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return _circle(t, self._template, self.p0, self.e1, self.e2, self.radius,
+                                                      2.0 * math.pi * self.frequency, self.ramp, np.empty((0, 4, 4)))
 
     def positions(self, t) -> np.ndarray:
         """p_ref(t) (K, 3): p0 + rho(t) (sin(w t) e1 + (1 - cos(w t)) e2): the circle through p0, centre
         p0 + rho e2, starting at p0 towards e1."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        ph = (2.0 * math.pi * self.frequency) * t
-        rho = self.radius_at(t)
-        return self.p0 + np.outer(rho * np.sin(ph), self.e1) + np.outer(rho * (1.0 - np.cos(ph)), self.e2)
+        return self(t)[:, :3, 3]
 
     def __call__(self, t) -> np.ndarray:
         """M_ref at the K times (K, 4, 4), a new array per call (the solver keeps a grid's references)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         M = np.empty((t.shape[0], 4, 4))
-        M[:] = self._template
-        M[:, :3, 3] = self.positions(t)
+        _circle(t, self._template, self.p0, self.e1, self.e2, self.radius, 2.0 * math.pi * self.frequency,
+                self.ramp, M)
         return M
+
+
+@njit(cache=True)
+def _circle(t, template, p0, e1, e2, radius, w, ramp, out):
+    """rho(t) (K,) and, if ``out`` has K rows, out[k] = the template with translation p_ref(t_k) (the
+    target's equations, compiled: the solver asks for them twice per update)."""
+    K = t.shape[0]
+    rho = np.empty(K)
+    for k in range(K):
+        if ramp > 0.0:
+            s = min(1.0, max(0.0, t[k] / ramp))
+            rho[k] = radius * s * s * (3.0 - 2.0 * s)
+        else:
+            rho[k] = radius
+        if out.shape[0] == K:
+            a, b = rho[k] * math.sin(w * t[k]), rho[k] * (1.0 - math.cos(w * t[k]))
+            for i in range(4):
+                for j in range(4):
+                    out[k, i, j] = template[i, j]
+            for i in range(3):
+                out[k, i, 3] = p0[i] + a * e1[i] + b * e2[i]
+    return rho
 
 
 def tool_placements(robot, tip: str, Q: np.ndarray) -> np.ndarray:

@@ -8,9 +8,9 @@ joint PD gains that settle it on the floor before the run. The length targets of
 height error, foot slip, the fall height) are ANYmal's times :meth:`QuadrupedConfig.length_scale`, the
 robot's standing base height over ANYmal's; the angle targets (yaw amplitude ratio, yaw rms) are ANYmal's.
 
-Solo12 is the second robot: it stands and twists with the paper's (default) weights as they are (Go1's
-URDF loads too, but its rotor bodies and heavier legs would need their own weights and gains; not
-configured here).
+Solo12 is the second robot (2.5 kg, standing 0.48 x ANYmal's height): it stands and twists with the
+experiment's default weights, its base orientation weight raised (see its configuration). Go1's URDF
+loads and builds in MuJoCo too, but it is not configured here (no measured standing pose and gains).
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ class QuadrupedConfig:
     ``standing_joints``: the 12 joint angles (Pinocchio's order) of the standing pose and of the joint
     reference; ``foot_radius``: the plant's contact spheres (m), centred at the foot frames; ``body_geoms``:
     :class:`~idmpc.closedloop.mujoco_plant.CollisionGeom` on the links (a fall is their touching the
-    floor); ``settle_gains``: (kp N m/rad, kd N m s/rad) of the joint PD of the settling; ``loader`` and
+    floor); ``settle_gains``: (kp N m/rad, kd N m s/rad) of the joint PD of the settling;
+    ``base_orientation_scale``: the default weights' base orientation factor, if not the experiment's; ``loader`` and
     ``plant_factory``: the robot's own loader / plant builder if it has one (ANYmal's checks its joint
     order and keeps its plant), else :func:`idmpc.robot.load` and :meth:`plant`.
     """
@@ -43,6 +44,8 @@ class QuadrupedConfig:
     body_geoms: tuple = ()
     settle_gains: tuple[float, float] = (200.0, 5.0)
     friction: float = 1.0
+    #: the base orientation (quaternion) weights, times the paper's (None: the experiment's default)
+    base_orientation_scale: float | None = None
     loader: Callable | None = None
     plant_factory: Callable | None = None
 
@@ -129,9 +132,12 @@ def _anymal_config() -> QuadrupedConfig:
 
 def _solo12_config() -> QuadrupedConfig:
     # knees bent to 1.6 rad, front knees backwards and hind knees forwards (Solo12's usual stance);
-    # settle gains scaled from ANYmal's by the mass ratio (2.5 kg against 30 kg)
+    # settle gains scaled from ANYmal's by the mass ratio (2.5 kg against 30 kg). Base orientation weights
+    # 25 x the paper's (ANYmal's default: 4 x): measured with Newton over 8 s, the yaw amplitude ratio is
+    # 0.856 at 4 x, 0.927 at 10 x and 0.962 at 25 x (rms 0.012, 0.006, 0.003 rad), the base height and
+    # the feet within 2.4 mm throughout
     return QuadrupedConfig("solo12", (0.0, 0.8, -1.6) * 2 + (0.0, -0.8, 1.6) * 2, 0.015, _solo_geoms(),
-                           (20.0, 0.5), 1.0)
+                           (20.0, 0.5), 1.0, base_orientation_scale=25.0)
 
 
 _BUILDERS = {"anymal": _anymal_config, "solo12": _solo12_config}

@@ -78,7 +78,9 @@ class ArmSettings:
     duration: float = 6.0
     #: the window of the tracking statistics: the last ``window`` seconds
     window: float = 4.0
-    N: int = 10
+    #: 6 stages over 0.1 s: measured (2 s runs), 0.34 mm rms against 0.20 mm at N = 10 and 0.94 mm at N = 5
+    #: over 0.05 s, and the update's fixed part (the task terms' calls) weighs less against the stages'
+    N: int = 6
     Tf: float = 0.1
     sampling_period: float = 1e-3
     #: placement weights: (linear, angular), per axis

@@ -62,10 +62,10 @@ class HorizonKinematics:
             self._models[K] = (big, big.createData())
         return self._models[K]
 
-    def pinocchio_call(self, Q, jacobian: bool) -> None:
+    def pinocchio_call(self, Q, jacobian: bool, horizon=None) -> None:
         """The Pinocchio call of :meth:`load`: computeJointJacobians (or forwardKinematics) on the K stages."""
-        big, bd = self.horizon(Q.shape[0])
-        flat = np.ascontiguousarray(Q).reshape(-1)
+        big, bd = self.horizon(Q.shape[0]) if horizon is None else horizon
+        flat = (Q if Q.flags.c_contiguous else np.ascontiguousarray(Q)).reshape(-1)
         if jacobian:
             pin.computeJointJacobians(big, bd, flat)
         else:
@@ -74,14 +74,16 @@ class HorizonKinematics:
     def load(self, Q, jacobian: bool) -> None:
         """The kinematics at the K configurations Q (K, nq)."""
         K = Q.shape[0]
-        self.pinocchio_call(Q, jacobian)
-        _, bd = self.horizon(K)
-        oMi = bd.oMi
+        horizon = self.horizon(K)
+        self.pinocchio_call(Q, jacobian, horizon)
+        oMi = horizon[1].oMi
         for f in self.frame_ids:
             rows = self._rows(f, K)
-            Mi = np.array([oMi[j].homogeneous for j in rows]) if rows is not None else np.tile(np.eye(4), (K, 1, 1))
-            self._M[f] = Mi @ self._fMi[f]
-        self._J = np.asarray(bd.J) if jacobian else None
+            if rows is None:
+                self._M[f] = np.tile(self._fMi[f], (K, 1, 1))
+            else:
+                self._M[f] = np.matmul(np.array([oMi[j].homogeneous for j in rows]), self._fMi[f])
+        self._J = horizon[1].J if jacobian else None
         self._Jf = {}
 
     def _rows(self, frame_id: int, K: int):
@@ -234,8 +236,7 @@ class TaskSpaceCosts:
                     r[i, off[j]:off[j + 1]] = ri
                     if jacobian:
                         J[i, off[j]:off[j + 1]] = Ji
-        Wr = r @ self.W
-        values = 0.5 * np.einsum("ki,ki->k", r, Wr)
+        values = 0.5 * (r * (r @ self.W)).sum(axis=1)
         return values, r, J
 
     def value(self, Q, V, refs) -> np.ndarray:
@@ -244,4 +245,4 @@ class TaskSpaceCosts:
 
     def gradient(self, r, J) -> np.ndarray:
         """Jᵀ W r at the K stages (K, 2 nv): the gradient in (dq, dv)."""
-        return np.einsum("kij,ki->kj", J, r @ self.W)
+        return np.matmul((r @ self.W)[:, None, :], J)[:, 0]

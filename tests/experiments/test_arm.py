@@ -67,3 +67,14 @@ def test_a_urdf_path_loads_as_the_named_robot():
     assert config is None and robot.nq == 6
     robot, config = load_arm("panda")
     assert config is ARM_CONFIGS["panda"] and len(config.q0) == robot.nq
+
+
+@pytest.mark.slow
+def test_ur5_tracks_the_circle_in_closed_loop(tmp_path):
+    """2 s (the ramp, then a full circle's first half): the demo's tracking targets over the last second."""
+    from idmpc.experiments.arm import ArmSettings, run_arm
+    s = run_arm(ArmSettings(duration=2.0, window=1.0), out_dir=tmp_path, progress=False, plot=False)
+    assert s["failure"] is None
+    assert s["tracking"]["position_rms_mm"] < 1.0 and s["tracking"]["orientation_rms_mrad"] < 2.0
+    assert not s["limits"]["torque_violation"] and not s["limits"]["joint_limit_violation"]
+    assert s["limits"]["max_torque_over_limit_commanded"] < 0.5

@@ -53,3 +53,18 @@ def test_unknown_quadruped_is_named():
 def test_anymal_cli_unknown_robot_exits_2(tmp_path, capsys, caplog):
     assert main(["anymal", "--robot", "robots/dog.urdf", "--duration", "0.01", "--out", str(tmp_path)]) == 2
     assert "no quadruped configuration for 'robots/dog.urdf'" in capsys.readouterr().err + caplog.text
+
+
+@pytest.mark.slow
+def test_solo12_stands_and_twists_under_newton(tmp_path):
+    """Solo12 through the first 1.5 s of the twist (t1 = 0.5 s), Newton as ANYmal's: no fall, the base
+    height and the feet within the robot's scaled targets, the yaw following its reference."""
+    settings = AnymalSettings(robot="solo12", controller="newton", duration=2.0, t1=0.5, settle=0.3)
+    from idmpc.experiments.anymal import run_anymal
+    s = run_anymal(settings, out_dir=tmp_path, progress=False, plot=False)
+    assert s["failure"] is None and not s["fell"], s["fell_reason"]
+    assert s["robot"] == "solo12" and 0.4 < s["length_scale"] < 0.6
+    assert s["targets"]["max_base_height_error"] == pytest.approx(0.02 * s["length_scale"])
+    assert s["max_base_height_error"] < s["targets"]["max_base_height_error"]
+    assert s["max_foot_slip"] < s["targets"]["max_foot_slip"]
+    assert s["yaw_tracking_rms"] < 0.02

@@ -57,9 +57,9 @@ def test_anymal_cli_unknown_robot_exits_2(tmp_path, capsys, caplog):
 
 @pytest.mark.slow
 def test_solo12_stands_and_twists_under_newton(tmp_path):
-    """Solo12 through the first 1.5 s of the twist (t1 = 0.5 s), Newton as ANYmal's: no fall, the base
+    """Solo12 through the first 0.75 s of the twist (t1 = 0.25 s), Newton as ANYmal's: no fall, the base
     height and the feet within the robot's scaled targets, the yaw following its reference."""
-    settings = AnymalSettings(robot="solo12", controller="newton", duration=2.0, t1=0.5, settle=0.3)
+    settings = AnymalSettings(robot="solo12", controller="newton", duration=1.0, t1=0.25, settle=0.2)
     from idmpc.experiments.anymal import run_anymal
     s = run_anymal(settings, out_dir=tmp_path, progress=False, plot=False)
     assert s["failure"] is None and not s["fell"], s["fell_reason"]

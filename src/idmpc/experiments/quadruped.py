@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-import pinocchio as pin
 
 __all__ = ["QuadrupedConfig", "QUADRUPEDS", "quadruped_config"]
 
@@ -74,13 +73,8 @@ class QuadrupedConfig:
     def standing_configuration(self, robot) -> np.ndarray:
         """Identity base orientation, legs at the standing angles, the base at the height where the foot
         frames (their mean height) are one foot radius above the floor z = 0."""
-        q = pin.neutral(robot.model)
-        q[:7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-        q[7:] = self.standing_joints
-        data = robot.create_data()
-        pin.framesForwardKinematics(robot.model, data, q)
-        q[2] = self.foot_radius - float(np.mean([data.oMf[robot.frame_id(f)].translation[2] for f in self.feet]))
-        return q
+        from ..robot.library import standing_configuration
+        return standing_configuration(robot, self.standing_joints, self.feet, self.foot_radius)
 
     def contacts(self):
         from ..closedloop.mujoco_plant import FloorContact

@@ -11,9 +11,9 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 
 from .library import EXAMPLE_ROBOTS, example_robot_urdf
+from .library import standing_configuration as _standing
 from .robot import Robot
 
 logger = logging.getLogger(__name__)
@@ -72,18 +72,4 @@ def standing_configuration(base_height: float | None = None, foot_radius: float 
     floor ``z = 0``, i.e. the contact spheres of the plant just touching it.
     """
     robot = _default_robot() if robot is None else robot
-    q = pin.neutral(robot.model)
-    q[:7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-    q[7:] = STANDING_JOINTS
-    if base_height is None:
-        if not np.isfinite(foot_radius) or foot_radius < 0:
-            raise ValueError(f"foot_radius must be non-negative, got {foot_radius}")
-        data = robot.create_data()
-        pin.framesForwardKinematics(robot.model, data, q)
-        z = [data.oMf[robot.frame_id(f)].translation[2] for f in FOOT_FRAMES]
-        base_height = float(foot_radius - np.mean(z))
-        logger.debug("standing base height %.6f m (foot heights %s)", base_height, z)
-    elif not np.isfinite(base_height):
-        raise ValueError(f"base_height must be finite, got {base_height}")
-    q[2] = float(base_height)
-    return q
+    return _standing(robot, STANDING_JOINTS, FOOT_FRAMES, foot_radius, base_height)

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from .robot import Robot
 
-__all__ = ["ExampleRobot", "EXAMPLE_ROBOTS", "example_robot_data_dir", "example_robot_urdf", "load"]
+__all__ = ["ExampleRobot", "EXAMPLE_ROBOTS", "example_robot_data_dir", "example_robot_urdf", "load",
+           "standing_configuration"]
 
 _ROBOTS_RELATIVE = Path("share/example-robot-data/robots")
 
@@ -98,3 +99,24 @@ def load(name: str, passive=(), label: str | None = None) -> Robot:
     for frame in entry.feet:
         robot.frame_id(frame)  # raises naming the frame if the URDF lacks it
     return robot
+
+
+def standing_configuration(robot: Robot, joints, feet, foot_radius: float, base_height: float | None = None):
+    """A legged robot's standing configuration: identity base orientation at (0, 0, base_height), the joints
+    at ``joints``; without ``base_height``, the height putting the foot frames ``feet`` (their mean height:
+    a symmetric pose) ``foot_radius`` above the floor z = 0, the plant's contact spheres just touching it."""
+    import numpy as np
+    import pinocchio as pin
+    q = pin.neutral(robot.model)
+    q[:7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    q[7:] = joints
+    if base_height is None:
+        if not np.isfinite(foot_radius) or foot_radius < 0:
+            raise ValueError(f"foot_radius must be non-negative, got {foot_radius}")
+        data = robot.create_data()
+        pin.framesForwardKinematics(robot.model, data, q)
+        base_height = float(foot_radius - np.mean([data.oMf[robot.frame_id(f)].translation[2] for f in feet]))
+    elif not np.isfinite(base_height):
+        raise ValueError(f"base_height must be finite, got {base_height}")
+    q[2] = float(base_height)
+    return q

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 import scipy.linalg
 
-from ..problem.task_costs import COM, KINEMATICS, VELOCITY, TaskCostTerm
+from ..problem.task_costs import COM, VELOCITY, TaskCostTerm
 from ._task_kernels import frame_jacobians
 from .dynamics import horizon_model
 

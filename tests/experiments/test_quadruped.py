@@ -68,3 +68,17 @@ def test_solo12_stands_and_twists_under_newton(tmp_path):
     assert s["max_base_height_error"] < s["targets"]["max_base_height_error"]
     assert s["max_foot_slip"] < s["targets"]["max_foot_slip"]
     assert s["yaw_tracking_rms"] < 0.02
+
+
+@pytest.mark.slow
+def test_anymal_cli_solo12_writes_its_summary_and_video(tmp_path, capsys):
+    """A few updates of Solo12 through the command line: its summary names it, the video is written."""
+    import json
+    code = main(["anymal", "--robot", "solo12", "--controller", "newton", "--duration", "0.05", "--no-progress",
+                 "--video", "--out", str(tmp_path)])
+    assert code == 1                           # 50 ms: no twist to measure, the targets are not met
+    out = json.loads(capsys.readouterr().out)
+    assert not out["fell"] and out["n_updates"] == 20
+    summary = json.loads((tmp_path / "anymal_default_newton_solo12.json").read_text())
+    assert summary["robot"] == "solo12" and summary["files"]["video"].endswith((".mp4", ".gif"))
+    assert (tmp_path / summary["files"]["video"].split("/")[-1]).stat().st_size > 0

@@ -582,6 +582,20 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     return summary
 
 
+def _replay_video(settings: AnymalSettings, summary: dict) -> Path:
+    """The run's MP4 (GIF without an encoder) beside its log, replayed in the robot's plant."""
+    from ..closedloop.log import Log
+    from ..closedloop.video import render_log_video
+    cfg = quadruped_config(settings.robot)
+    robot = cfg.load()
+    plant = cfg.plant(robot)
+    try:
+        log_path = Path(summary["files"]["log"])
+        return render_log_video(Log.load(log_path), robot=robot, path=log_path.with_suffix(".mp4"), plant=plant)
+    finally:
+        plant.close()
+
+
 # ---------------------------------------------------------------------------------------- CLI
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``anymal`` subcommand (experiment 4.3) to an argparse subparsers object."""
@@ -622,6 +636,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", type=_output_dir, default="out/anymal", help="output directory")
     p.add_argument("--json", type=_output_file, default=None, help="JSON summary path (default: in --out)")
     p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
+    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=False,
+                   help="also write an MP4 replay of the run (in --out), rendered offscreen by MuJoCo from the log")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_disturbance_arguments(p)
     p.set_defaults(func=run)
@@ -650,6 +666,9 @@ def run(args, on_step=None) -> int:
     on_step = on_step or getattr(args, "on_step", None)
     summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
                          snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
+    if getattr(args, "video", False) and summary["n_updates"]:
+        summary["files"]["video"] = str(_replay_video(settings, summary))
+        write_json(summary["files"]["json"], summary)
     keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
             "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
             "optimality_error", "kkt_after_update", "n_updates", "weights_reason", "files"]

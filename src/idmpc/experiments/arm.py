@@ -6,8 +6,8 @@ The task: the tool frame's origin follows a circle of radius ``radius`` at ``fre
 along the plane's second axis), the radius ramped up smoothly (3 s² - 2 s³ of s = t / ramp) over the
 first ``ramp`` seconds, the tool's orientation held at its initial one. The cost is the tool's
 placement error in SE(3), log6(M_ref(t)⁻¹ M(q)) (:class:`~idmpc.problem.task_costs.FramePlacementCost`),
-with small posture, velocity, acceleration and torque terms; the terminal cost repeats the placement
-and velocity terms.
+with small posture, velocity, acceleration and torque terms; the terminal cost is the velocity term
+(``terminal_placement`` adds the placement term there too).
 
 What is the robot's is a configuration (:class:`ArmConfig`): the tool frame and the initial joint
 angles. The UR5 is the default: 6 joints against the Panda's 7 plus 2 finger joints (nv 9), and its
@@ -92,6 +92,9 @@ class ArmSettings:
     #: 1e-6 lets the first updates ask the shoulder for 0.98 of its limit for 3 ms; 1e-5 keeps it at 0.29
     Qu: float = 1e-5
     newton_iterations: int = 1
+    #: the placement term in the terminal cost too. Off: measured (2 s runs), 0.36 mm and 0.69 mrad rms
+    #: against 0.34 mm and 0.48 mrad with it, and the update 20 % shorter (paired, min 0.357 against 0.448 ms)
+    terminal_placement: bool = False
     q0: tuple[float, ...] | None = None
     extra: dict = field(default_factory=dict)
 
@@ -223,7 +226,9 @@ def build_problem(settings: ArmSettings, robot, tip: str, q0: np.ndarray):
     W = np.r_[np.full(3, settings.W_position), np.full(3, settings.W_orientation)]
     stage = (Cost().frame_placement(tip, W, ref).configuration(settings.Qq, q0).velocity(settings.Qv)
              .acceleration(settings.Qa).torque(settings.Qu))
-    terminal = Cost(terminal=True).frame_placement(tip, W, ref).velocity(settings.Qv)
+    terminal = Cost(terminal=True).velocity(settings.Qv)
+    if settings.terminal_placement:
+        terminal.frame_placement(tip, W, ref)
     problem = Problem(robot, stage, terminal, Horizon(N=settings.N, Tf=settings.Tf, alpha=1.0))
     return problem, target
 

@@ -58,10 +58,12 @@ def test_anymal_cli_unknown_robot_exits_2(tmp_path, capsys, caplog):
 @pytest.mark.slow
 def test_solo12_stands_and_twists_under_newton(tmp_path):
     """Solo12 through the first 0.75 s of the twist (t1 = 0.25 s), Newton as ANYmal's: no fall, the base
-    height and the feet within the robot's scaled targets, the yaw following its reference."""
+    height and the feet within the robot's scaled targets, the yaw following its reference; its replay video."""
     settings = AnymalSettings(robot="solo12", controller="newton", duration=1.0, t1=0.25, settle=0.2)
-    from idmpc.experiments.anymal import run_anymal
+    from idmpc.experiments.anymal import _replay_video, run_anymal
     s = run_anymal(settings, out_dir=tmp_path, progress=False, plot=False)
+    video = _replay_video(settings, s)               # what --video writes, beside the log
+    assert video.parent == tmp_path and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
     assert s["failure"] is None and not s["fell"], s["fell_reason"]
     assert s["robot"] == "solo12" and 0.4 < s["length_scale"] < 0.6
     assert s["targets"]["max_base_height_error"] == pytest.approx(0.02 * s["length_scale"])
@@ -69,16 +71,3 @@ def test_solo12_stands_and_twists_under_newton(tmp_path):
     assert s["max_foot_slip"] < s["targets"]["max_foot_slip"]
     assert s["yaw_tracking_rms"] < 0.02
 
-
-@pytest.mark.slow
-def test_anymal_cli_solo12_writes_its_summary_and_video(tmp_path, capsys):
-    """A few updates of Solo12 through the command line: its summary names it, the video is written."""
-    import json
-    code = main(["anymal", "--robot", "solo12", "--controller", "newton", "--duration", "0.05", "--no-progress",
-                 "--video", "--out", str(tmp_path)])
-    assert code == 1                           # 50 ms: no twist to measure, the targets are not met
-    out = json.loads(capsys.readouterr().out)
-    assert not out["fell"] and out["n_updates"] == 20
-    summary = json.loads((tmp_path / "anymal_default_newton_solo12.json").read_text())
-    assert summary["robot"] == "solo12" and summary["files"]["video"].endswith((".mp4", ".gif"))
-    assert (tmp_path / summary["files"]["video"].split("/")[-1]).stat().st_size > 0

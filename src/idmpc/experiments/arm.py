@@ -10,10 +10,11 @@ with small posture, velocity, acceleration and torque terms; the terminal cost i
 (``terminal_placement`` adds the placement term there too).
 
 What is the robot's is a configuration (:class:`ArmConfig`): the tool frame and the initial joint
-angles. The UR5 is the default: 6 joints against the Panda's 7 plus 2 finger joints (nv 9), and its
-update measured about 3.5 x faster on the same run (1.7 vs 5.8 ms median, shared machine, before the
-task terms were batched); any URDF path runs with ``tip`` given (initial angles: the middle of the
-joint ranges, or zero without range).
+angles. The UR5 is the default: 6 joints against the Panda's 7 plus 2 finger joints (nv 9); measured
+in 2 s runs, paired, on a loaded 2-core machine: update medians 0.99-1.11 ms against 1.12-1.13 ms, tool
+errors 0.34 mm / 0.48 mrad rms against 0.42 mm / 0.67 mrad, and the largest torque asked 0.29 of its
+URDF limit against the Panda's 0.93. Any URDF path runs with ``tip`` given (initial angles: the middle
+of the joint ranges, or zero without range).
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@
 * :class:`StageInequalities` (:mod:`.inequalities`): the problem's inequality components g <= 0
   and their Jacobians in the stage's increments, the torque rows through StageModel's Ju;
 * :class:`ContactTargets` (:mod:`.targets`): the contact targets of (10) and the contact error;
+* :func:`contact_sets` (:mod:`.contact_sets`): per-stage contact sets (each stage's active contacts among
+  the problem's), evaluated by :class:`ContactSetStages`, one per distinct set;
 * :class:`StageDisturbance` (:mod:`.disturbance`): a constant generalized disturbance d in the
   stage torque, u = ID - d;
 * :class:`TaskSpaceCosts` (:mod:`.task_space`): the task-space cost terms' residuals, their Jacobians
@@ -23,10 +25,11 @@ from .contact_kinematics import ContactDynamicsStack
 from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, auto_chunk, chunk_plan, horizon_model
 from .inequalities import StageInequalities
-from .model import ContactLinearization, RowBuffer, StageModel
+from .contact_sets import contact_sets, force_columns
+from .model import ContactLinearization, ContactSetStages, RowBuffer, StageModel
 from .targets import ContactTargets
 from .task_space import StageKinematics, TaskSpaceCosts
 
-__all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
+__all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactSetStages", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
            "StageDisturbance", "StageInequalities", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk",
-           "chunk_plan", "constraint_rows", "constraint_values", "horizon_model", "stack_constraints", "zero_fext"]
+           "chunk_plan", "constraint_rows", "constraint_values", "contact_sets", "force_columns", "horizon_model", "stack_constraints", "zero_fext"]

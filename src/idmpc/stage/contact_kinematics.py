@@ -414,11 +414,13 @@ class ContactDynamicsStack:
         return Jx[..., :3] - cross(self.p, Jx[..., 3:]), Jx[..., 3:]
 
     def baumgarte(self, p_ref: np.ndarray, R_ref: np.ndarray | None, k_v: float, k_q: float):
-        """Baumgarte's rows Psi (N, nf) (20) after :meth:`compute`: psi_a + k_v psi_v + k_q psi, the 3
+        """Baumgarte's rows Psi (N, nf) (20) after :meth:`compute` (targets p_ref (nc, 3) or per stage
+        (N, nc, 3), R_ref as :meth:`rotation_error`): psi_a + k_v psi_v + k_q psi, the 3
         point rows of every contact and the 3 rotation rows aw + k_v w + k_q psi_R of a surface contact;
         and (psi_R, D) of :meth:`rotation_error` (None without surface contacts)."""
         psi = np.empty((self.N, self.nf))
-        psi[:, self.lin_rows] = self.ap + k_v * self.vp + k_q * (self.p - p_ref[None])
+        p_ref = np.asarray(p_ref)
+        psi[:, self.lin_rows] = self.ap + k_v * self.vp + k_q * (self.p - (p_ref if p_ref.ndim == 3 else p_ref[None]))
         rot = None
         if self.any_surface:
             s = self.surface
@@ -427,9 +429,11 @@ class ContactDynamicsStack:
         return psi, rot
 
     def rotation_error(self, R_ref: np.ndarray):
-        """psi_R = vee(E - E^T)/2 with E = R R_ref^T, and D = d psi_R / d theta_world = (tr(E) I - E)/2."""
+        """psi_R = vee(E - E^T)/2 with E = R R_ref^T, and D = d psi_R / d theta_world = (tr(E) I - E)/2;
+        R_ref: the surface contacts' target orientations (n_surface, 3, 3), or per stage (N, n_surface, 3, 3)."""
         R = self.R[:, self.surface]
-        E = np.matmul(R, np.swapaxes(R_ref, -1, -2)[None])
+        Rt = np.swapaxes(np.asarray(R_ref), -1, -2)
+        E = np.matmul(R, Rt if Rt.ndim == 4 else Rt[None])
         psi = 0.5 * np.stack([E[..., 2, 1] - E[..., 1, 2], E[..., 0, 2] - E[..., 2, 0],
                               E[..., 1, 0] - E[..., 0, 1]], axis=-1)
         tr = np.trace(E, axis1=-2, axis2=-1)

@@ -48,7 +48,7 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
     dv_p/dq = Vq_lin - p x Vq_ang + w x J_p,
     da_p/dq = Aq_lin - p x Aq_ang + aw x J_p - v_p x Vq_ang + w x dv_p/dq,
     da_p/dv = Av_lin - p x Av_ang - v_p x J_ang + w x J_p, and dID/dq gains -J_pᵀ [f]x J_ang
-    (RNEA's derivatives hold fext fixed in the joint frames).
+    (RNEA's derivatives hold fext fixed in the joint frames). p_ref (N, nc, 3): stage i's contact targets.
     """
     nv = V.shape[1]
     nc = cj.shape[0]
@@ -112,9 +112,9 @@ def contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, V, A, F
             d0, d1, d2 = cross3(w0, w1, w2, vp0, vp1, vp2)
             ap0, ap1, ap2 = oa[0] + c0 + d0, oa[1] + c1 + d1, oa[2] + c2 + d2
             row = 3 * c
-            psi[i, row] = ap0 + k_v * vp0 + k_q * (p[0] - p_ref[c, 0])
-            psi[i, row + 1] = ap1 + k_v * vp1 + k_q * (p[1] - p_ref[c, 1])
-            psi[i, row + 2] = ap2 + k_v * vp2 + k_q * (p[2] - p_ref[c, 2])
+            psi[i, row] = ap0 + k_v * vp0 + k_q * (p[0] - p_ref[i, c, 0])
+            psi[i, row + 1] = ap1 + k_v * vp1 + k_q * (p[1] - p_ref[i, c, 1])
+            psi[i, row + 2] = ap2 + k_v * vp2 + k_q * (p[2] - p_ref[i, c, 2])
             f0, f1, f2 = fi[row], fi[row + 1], fi[row + 2]
             for s in range(ns):
                 k = sup[c, s]
@@ -197,7 +197,7 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, tau
     local joint velocities v and accelerations a_gf = a - X g (gravity ``grav`` folded in) as contiguous
     6-vectors at vaddr[i], aaddr[i]). In the joint frame the point p_l moves at v_l + w x p_l with
     classical acceleration a_l + dw x p_l + w x (v_l + w x p_l), rotated to the world, where
-    a_l = a_gf + (Rᵀ g, 0) adds g.
+    a_l = a_gf + (Rᵀ g, 0) adds g. p_ref (N, nc, 3): stage i's contact targets.
     """
     nc = cj.shape[0]
     nv = tau.shape[1]
@@ -223,7 +223,7 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, tau
                 R0, R1, R2 = oM[o + r], oM[o + 3 + r], oM[o + 6 + r]
                 pw = oM[o + 9 + r] + R0 * pl[0] + R1 * pl[1] + R2 * pl[2]
                 psi[i, row + r] = (R0 * ap0 + R1 * ap1 + R2 * ap2 + grav[r]
-                                   + k_v * (R0 * vp0 + R1 * vp1 + R2 * vp2) + k_q * (pw - p_ref[c, r]))
+                                   + k_v * (R0 * vp0 + R1 * vp1 + R2 * vp2) + k_q * (pw - p_ref[i, c, r]))
 
 
 @njit(cache=True)
@@ -262,7 +262,7 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, off
     dv_p/dq = Vq_lin - [p]x Vq_ang + [w]x J_p,
     da_p/dq = Aq_lin - [p]x Aq_ang + [aw]x J_p - [v_p]x Vq_ang + [w]x dv_p/dq,
     da_p/dv = Av_lin - [p]x Av_ang - [v_p]x J_ang + [w]x J_p; dID/dq gains -sum_c J_pᵀ [f_c]x J_ang
-    (RNEA's derivatives hold fext fixed in the joint frames).
+    (RNEA's derivatives hold fext fixed in the joint frames). p_ref (N, nc, 3): stage i's contact targets.
 
     Contact c's rows in f and Psi start at ``off[c]``: 3 linear rows, and for a surface contact
     (``sidx[c]`` >= 0, its index in ``psi_R`` (N, ns, 3) and ``D`` (N, ns, 3, 3) of
@@ -309,7 +309,7 @@ def contact_jacobians(mats, p, w, aw, vp, ap, F, p_ref, k_v, k_q, dq, dv, M, off
             _cross_rows(fc, Jang, fJ, 1.0)
             for r in range(3):
                 row = o + r
-                psi[i, row] = ap[i, c, r] + k_v * vpc[r] + k_q * (pc[r] - p_ref[c, r])
+                psi[i, row] = ap[i, c, r] + k_v * vpc[r] + k_q * (pc[r] - p_ref[i, c, r])
                 for k in range(nv):
                     Jpsi[i, row, k] = daq[r, k] + k_v * dvq[r, k] + k_q * Jp[r, k]
                     Jpsi[i, row, nv + k] = dav[r, k] + k_v * Jp[r, k]

@@ -26,6 +26,7 @@ from .buffers import (
     zero_fext,
 )
 from .contact_kinematics import ContactDynamicsStack
+from .contact_sets import contact_sets, force_columns
 from .disturbance import StageDisturbance
 from .dynamics import RNEADerivativesStack, horizon_model
 from .kernels import (
@@ -36,7 +37,7 @@ from .kernels import (
 )
 from .targets import ContactTargets
 
-__all__ = ["ContactLinearization", "RowBuffer", "StageModel"]
+__all__ = ["ContactLinearization", "ContactSetStages", "RowBuffer", "StageModel"]
 
 #: K nv up to which a horizon model of K copies is built (its Data holds (K nv)² matrices)
 VALUES_MODEL_SIZE = 256
@@ -55,8 +56,13 @@ class RowBuffer:
         self.rows = list(self.buf)
 
     def load(self, a) -> list:
-        np.copyto(self.buf, a)
-        return self.rows
+        """Copy the (n, n_cols) stack a, n <= K, into the first n rows; their views."""
+        n = len(a)
+        if n == len(self.rows):
+            np.copyto(self.buf, a)
+            return self.rows
+        np.copyto(self.buf[:n], a)
+        return self.rows[:n]
 
 
 class ContactLinearization:
@@ -130,23 +136,27 @@ class ContactLinearization:
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
     def _placements(self, Q, F) -> list:
-        """The stages' placements (``forwardKinematics`` on the horizon models) and fext of the forces F;
-        returns the rows of q."""
-        K, nq, N, big, Qb = self.K, self.model.nq, self.N, self.big, self._Qb
+        """The placements of the n = len(Q) <= N stages (``forwardKinematics`` on the horizon models) and
+        fext of the forces F; returns the rows of q."""
+        K, nq, big, Qb = self.K, self.model.nq, self.big, self._Qb
+        N = len(Q)
         rows = self._q.load(Q)
         Q = self._q.buf
         fk = pin.forwardKinematics
         for c, bd in enumerate(self.big_datas):
             n = min(K, N - c * K)
+            if n <= 0:
+                break
             Qb[c, :n * nq] = Q[c * K:c * K + n].reshape(-1)
             fk(big, bd, Qb[c])
         joint_forces(F, self.addr, self.model.njoints, self.cj, self.ci, self.cf, 0, 0, N)
         return rows
 
     def values(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf)) without derivatives (the line search's evaluations): the placements,
-        then per stage ``rnea`` with fext, whose joint velocities and accelerations give Psi."""
-        m, d, N = self.model, self.data, self.N
+        """(u (n, nv), Psi (n, nf)) of the first n = len(Q) <= N stage rows without derivatives (the line
+        search's evaluations): the placements, then per stage ``rnea`` with fext, whose joint velocities and
+        accelerations give Psi. p_ref (n, nc, 3): the stages' contact targets."""
+        m, d, N = self.model, self.data, len(Q)
         Q = self._placements(Q, F)
         V, A = self._v.load(V), self._a.load(A)
         addr, vaddr, aaddr, nJ, cj, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
@@ -160,8 +170,9 @@ class ContactLinearization:
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
-        """(u (N, nv), Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) with world-aligned forces F."""
-        m, d, N, nv, nf = self.model, self.data, self.N, self.nv, self.nf
+        """(u (n, nv), Psi (n, nf), Ju (n, nv, nz), Jpsi (n, nf, nz)) of the first n = len(Q) <= N stage rows
+        with world-aligned forces F (n, nf) and contact targets p_ref (n, nc, 3)."""
+        m, d, N, nv, nf = self.model, self.data, len(Q), self.nv, self.nf
         Q = self._placements(Q, F)
         V, A = self._v.load(V), self._a.load(A)
         Vb, Ab = self._v.buf, self._a.buf
@@ -184,7 +195,7 @@ class ContactLinearization:
         rng = np.random.default_rng(2)
         Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(N)])
         V, A, F = rng.standard_normal((N, nv)), rng.standard_normal((N, nv)), rng.standard_normal((N, nf))
-        p_ref = rng.standard_normal((len(self.cj), 3))
+        p_ref = rng.standard_normal((N, len(self.cj), 3))
         k_v, k_q = 3.0, 7.0
         got = self.linearize(Q, V, A, F, p_ref, k_v, k_q)
         cd.compute(Q, V, A, F)
@@ -198,7 +209,8 @@ class ContactLinearization:
 
 def stack_jacobians(cd: ContactDynamicsStack, F, p_ref, R_ref, k_v: float, k_q: float):
     """(Psi (N, nf), Ju (N, nv, nz), Jpsi (N, nf, nz)) from a computed :class:`ContactDynamicsStack`, point and
-    surface contacts (:func:`.kernels.contact_jacobians`; R_ref: the surface contacts' target orientations)."""
+    surface contacts (:func:`.kernels.contact_jacobians`; p_ref (N, nc, 3) the stages' contact targets, R_ref
+    (N, n_surface, 3, 3) the surface contacts' target orientations)."""
     N, nv, nf = cd.N, cd.nv, cd.nf
     nz = 3 * nv + nf
     Ju, Jpsi, psi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz)), np.empty((N, nf))
@@ -216,6 +228,77 @@ def stack_jacobians(cd: ContactDynamicsStack, F, p_ref, R_ref, k_v: float, k_q: 
     return psi, Ju, Jpsi
 
 
+class ContactSetStages:
+    """The stage functions of the stages whose active contacts are one subset S of the problem's contacts.
+
+    ``S``: the indices of the active contacts in ``problem.contacts``; ``cols``: their columns in the
+    problem's f (n_f), ``zcols``: the columns of z = (dq, dv, da, df_S) in the problem's z, ``surf``: the
+    indices of S's surface contacts among the problem's. Evaluates n <= N stages at once: u (19) and Psi
+    (20) of the contacts S, and their Jacobians in (dq, dv, da, df_S). Point contacts on one-dof joints:
+    the compiled :class:`ContactLinearization` of capacity N (its stage rows reused for any n); else the
+    numpy :class:`.contact_kinematics.ContactDynamicsStack`, one per number of stages n (built at its first
+    use); no contact: ``rnea`` / ``computeRNEADerivatives`` per stage on one ``Data``.
+    """
+
+    def __init__(self, robot, contacts, S: tuple, N: int, k_v: float, k_q: float, built=None):
+        self.robot, self.S, self.N, self.nv = robot, tuple(S), N, robot.nv
+        self.k_v, self.k_q = k_v, k_q
+        self.contacts = [contacts[c] for c in S]
+        cols, _owner = force_columns(contacts)
+        self.cols = np.concatenate([cols[c] for c in S]) if S else np.zeros(0, dtype=np.int64)
+        self.nf = len(self.cols)
+        self.zcols = np.concatenate([np.arange(3 * robot.nv), 3 * robot.nv + self.cols])
+        surf = np.cumsum([c.dim == 6 for c in contacts]) - 1
+        self.surf = np.array([surf[c] for c in S if contacts[c].dim == 6], dtype=np.int64)
+        self._stacks: dict = {}
+        self.lin = None
+        if not S:
+            self.model, self.data = robot.model, robot.create_data()
+        elif built is not None:  # the stack and the compiled path of the StageModel (every contact)
+            self._stacks[N], self.lin = built
+        else:
+            self._stacks[N] = cd = ContactDynamicsStack(robot, self.contacts, N)
+            self.lin = ContactLinearization.build(robot, self.contacts, N, cd)
+
+    def _stack(self, n: int) -> ContactDynamicsStack:
+        cd = self._stacks.get(n)
+        if cd is None:
+            cd = self._stacks[n] = ContactDynamicsStack(self.robot, self.contacts, n)
+        return cd
+
+    def values(self, Q, V, A, F, P, R):
+        """(u (n, nv), Psi (n, nf_S)) of n stages; F (n, nf_S), P (n, |S|, 3), R (n, n_surface_S, 3, 3)."""
+        n = len(Q)
+        if not self.S:
+            m, d, rnea = self.model, self.data, pin.rnea
+            u = np.empty((n, self.nv))
+            for i in range(n):
+                u[i] = rnea(m, d, Q[i], V[i], A[i])
+            return u, np.zeros((n, 0))
+        if self.lin is not None:
+            return self.lin.values(Q, V, A, F, P, self.k_v, self.k_q)
+        cd = self._stack(n)
+        cd.compute(Q, V, A, F)
+        return cd.tau.copy(), cd.baumgarte(P, R, self.k_v, self.k_q)[0]
+
+    def linearize(self, Q, V, A, F, P, R):
+        """(u, Psi, Ju (n, nv, 3 nv + nf_S), Jpsi (n, nf_S, 3 nv + nf_S)) of n stages."""
+        n, nv = len(Q), self.nv
+        if not self.S:
+            m, d, rnead = self.model, self.data, pin.computeRNEADerivatives
+            u, Ju = np.empty((n, nv)), np.empty((n, nv, 3 * nv))
+            for i in range(n):
+                dq, dv, M = rnead(m, d, Q[i], V[i], A[i])
+                u[i], Ju[i, :, :nv], Ju[i, :, nv:2 * nv], Ju[i, :, 2 * nv:] = d.tau, dq, dv, M
+            return u, np.zeros((n, 0)), Ju, np.zeros((n, 0, 3 * nv))
+        if self.lin is not None:
+            return self.lin.linearize(Q, V, A, F, P, self.k_v, self.k_q)
+        cd = self._stack(n)
+        cd.compute(Q, V, A, F)
+        psi, Ju, Jpsi = stack_jacobians(cd, F, P, R, self.k_v, self.k_q)
+        return cd.tau.copy(), psi, Ju, Jpsi
+
+
 class StageModel:
     """The stage functions of the inverse-dynamics problem over N stages, with their Jacobians.
 
@@ -229,7 +312,16 @@ class StageModel:
     :class:`ContactLinearization` where Pinocchio's storage allows it, else
     :class:`.contact_kinematics.ContactDynamicsStack` and :func:`.kernels.contact_jacobians`
     (the kinematic identities are in :mod:`.kernels`). The contact targets p_ref of (10) are
-    ``targets`` (:class:`.targets.ContactTargets`).
+    ``targets`` (:class:`.targets.ContactTargets`), the same at every stage unless set per stage
+    (:meth:`set_contact_targets`).
+
+    **Per-stage contact sets** (:meth:`set_contact_sets`): the problem's contacts are the candidates, and
+    stage i has an active subset of them (default: all, at every stage). The arrays keep the problem's
+    layout: f (N, n_f), Psi (N, n_f) and the columns of Ju, Jpsi follow ``problem.contacts``; an inactive
+    contact's force does not enter u_i (its columns of Ju are zero) and its rows of Psi and Jpsi are zero
+    (the solver decides what they stand for). The stages are evaluated grouped by contact set, by one
+    :class:`ContactSetStages` per distinct set, built at the set's first use and kept: switching sets
+    builds no model.
 
     ``disturbance`` (:meth:`set_disturbance`, a :class:`.disturbance.StageDisturbance`): a constant
     generalized force d (nv,) on the robot besides its motors, or None; the stage torque is then
@@ -245,6 +337,7 @@ class StageModel:
         self.contacts = problem.contacts
         self.nc = len(self.contacts)
         self.nf = problem.n_contact
+        self.n_surface = sum(c.dim == 6 for c in self.contacts)
         if self.nc:
             bg = problem.baumgarte
             self.k_v, self.k_q = float(bg.k_v), float(bg.k_q)
@@ -265,6 +358,15 @@ class StageModel:
         self._data = robot.create_data()
         self.targets = ContactTargets(robot, self.contacts)
         self._disturbance = StageDisturbance(robot)
+        # per-stage contact sets: the table (N, nc), the evaluators by set, the groups of stages (None: all
+        # contacts at every stage, the evaluators above); per-stage targets (None: the targets' at every stage)
+        self._force_owner = force_columns(self.contacts)[1]
+        self.active = np.ones((N, self.nc), dtype=bool)
+        self._sets: dict = {}
+        self._groups: list | None = None
+        self._stage_p = self._stage_R = None
+        self._P = np.empty((N, self.nc, 3))
+        self._R = np.empty((N, self.n_surface, 3, 3)) if self.n_surface else None
 
     @property
     def disturbance(self) -> np.ndarray | None:
@@ -281,6 +383,102 @@ class StageModel:
         """The contact targets' positions (n_contacts, 3), None until fixed."""
         return self.targets.p_ref
 
+    # ------------------------------------------------------------------ per-stage contact sets
+    def set_contact_sets(self, active) -> None:
+        """Stage i's active contacts: ``active`` None (all, at every stage), an (N, n_contacts) boolean array,
+        or N sequences of contact names (:func:`.contact_sets.contact_sets`, whose errors it raises). The
+        evaluator of a set is built at its first use and kept."""
+        table = contact_sets(self.contacts, self.N, active)
+        self.active = table
+        if table.all():
+            self._groups = None
+            return
+        groups: dict = {}
+        for i, row in enumerate(table):
+            groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
+        self._groups = [(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+
+    @property
+    def uniform(self) -> bool:
+        """Every contact active at every stage (the default)."""
+        return self._groups is None
+
+    @property
+    def active_forces(self) -> np.ndarray:
+        """(N, n_f) bool: the columns of f of each stage's active contacts."""
+        return self.active[:, self._force_owner]
+
+    def _evaluator(self, S: tuple) -> ContactSetStages:
+        ev = self._sets.get(S)
+        if ev is None:
+            built = (self.cd, self.lin) if len(S) == self.nc else None
+            ev = self._sets[S] = ContactSetStages(self.robot, self.contacts, S, self.N, self.k_v, self.k_q, built)
+        return ev
+
+    def set_contact_targets(self, p_ref, R_ref=None) -> None:
+        """Per-stage contact targets: p_ref (N, n_contacts, 3) (or (n_contacts, 3), the same at every stage)
+        and, with surface contacts, R_ref (N, n_surface, 3, 3) (or (n_surface, 3, 3)); p_ref None: back to
+        ``targets`` at every stage. Raises ``ValueError`` naming a wrong shape or a non-finite entry."""
+        if p_ref is None:
+            self._stage_p = self._stage_R = None
+            return
+        N, nc, ns = self.N, self.nc, self.n_surface
+        P = np.array(p_ref, dtype=float)
+        if P.shape == (nc, 3):
+            P = np.broadcast_to(P, (N, nc, 3)).copy()
+        if P.shape != (N, nc, 3):
+            raise ValueError(f"p_ref has shape {np.shape(p_ref)}; expected (N, n_contacts, 3) = ({N}, {nc}, 3)")
+        if not np.isfinite(P).all():
+            raise ValueError("p_ref contains NaN or inf")
+        R = None
+        if ns:
+            if R_ref is None:
+                raise ValueError(f"the problem has {ns} surface contacts: give their target orientations R_ref")
+            R = np.array(R_ref, dtype=float)
+            if R.shape == (ns, 3, 3):
+                R = np.broadcast_to(R, (N, ns, 3, 3)).copy()
+            if R.shape != (N, ns, 3, 3):
+                raise ValueError(f"R_ref has shape {np.shape(R_ref)}; expected (N, n_surface, 3, 3) = ({N}, {ns}, 3, 3)")
+            if not np.isfinite(R).all():
+                raise ValueError("R_ref contains NaN or inf")
+        elif R_ref is not None:
+            raise ValueError("R_ref given but the problem has no surface contact")
+        self._stage_p, self._stage_R = P, R
+
+    def stage_targets(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """(p_ref (N, n_contacts, 3), R_ref (N, n_surface, 3, 3) or None): each stage's contact targets."""
+        if self._stage_p is not None:
+            return self._stage_p, self._stage_R
+        tg = self.targets
+        if tg.p_ref is None:
+            raise ValueError("the contact targets are not fixed yet (targets.fix(q) or set_contact_targets)")
+        np.copyto(self._P, tg.p_ref)
+        if self._R is not None:
+            np.copyto(self._R, tg.R_ref)
+        return self._P, self._R
+
+    def _grouped(self, Q, V, A, F, jac: bool):
+        """u, Psi (and Ju, Jpsi with jac) in the problem's layout, the stages evaluated by contact set."""
+        N, nv, nf = self.N, self.nv, self.nf
+        nz = 3 * nv + nf
+        P, R = self.stage_targets()
+        u, psi = np.empty((N, nv)), np.zeros((N, nf))
+        if jac:
+            Ju, Jpsi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz))
+            urows = np.arange(nv)
+        for ev, idx in self._groups:
+            args = (Q[idx], V[idx], A[idx], F[np.ix_(idx, ev.cols)], P[np.ix_(idx, ev.S)],
+                    R[np.ix_(idx, ev.surf)] if ev.surf.size else None)
+            if not jac:
+                u[idx], psi[np.ix_(idx, ev.cols)] = ev.values(*args)
+                continue
+            u[idx], psi[np.ix_(idx, ev.cols)], Jug, Jpg = ev.linearize(*args)
+            Ju[np.ix_(idx, urows, ev.zcols)] = Jug
+            if ev.nf:
+                Jpsi[np.ix_(idx, ev.cols, ev.zcols)] = Jpg
+        return (u, psi, Ju, Jpsi) if jac else (u, psi)
+
+    # ------------------------------------------------------------------ the stage functions
     def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
         u, psi = self._id_values(Q, V, A, F)
@@ -292,7 +490,7 @@ class StageModel:
         return self._disturbance.torque(u), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
-        """(33): u = ID(q, v, a_0, f_0) - d at one state."""
+        """(33): u = ID(q, v, a_0, f_0) - d at one state (stage 0's contact set)."""
         return self._disturbance.torque(self._id_control(q, v, a0, f0))
 
     def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
@@ -311,11 +509,14 @@ class StageModel:
                     for i in range(s, e):
                         u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
             return u.copy(), np.zeros((N, 0))
+        if self._groups is not None:
+            return self._grouped(Q, V, A, F, False)
+        P, R = self.stage_targets()
         if self.lin is not None:
-            return self.lin.values(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
+            return self.lin.values(Q, V, A, F, P, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
-        return cd.tau.copy(), cd.baumgarte(self.p_ref, self.targets.R_ref, self.k_v, self.k_q)[0]
+        return cd.tau.copy(), cd.baumgarte(P, R, self.k_v, self.k_q)[0]
 
     def _id_linearize(self, Q, V, A, F):
         """(ID, Psi, Ju, Jpsi) of :meth:`linearize`."""
@@ -327,11 +528,14 @@ class StageModel:
             Ju = np.empty((N, nv, nz))
             pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
             return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
+        if self._groups is not None:
+            return self._grouped(Q, V, A, F, True)
+        P, R = self.stage_targets()
         if self.lin is not None:
-            return self.lin.linearize(Q, V, A, F, self.p_ref, self.k_v, self.k_q)
+            return self.lin.linearize(Q, V, A, F, P, self.k_v, self.k_q)
         cd = self.cd
         cd.compute(Q, V, A, F)
-        psi, Ju, Jpsi = stack_jacobians(cd, F, self.p_ref, self.targets.R_ref, self.k_v, self.k_q)
+        psi, Ju, Jpsi = stack_jacobians(cd, F, P, R, self.k_v, self.k_q)
         return cd.tau.copy(), psi, Ju, Jpsi
 
     def _id_control(self, q, v, a0, f0) -> np.ndarray:
@@ -339,10 +543,13 @@ class StageModel:
         if not self.nc:
             return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
         a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
+        if self._groups is not None:  # stage 0's contact set
+            ev = self._evaluator(tuple(int(c) for c in np.flatnonzero(self.active[0])))
+            P, R = self.stage_targets()
+            return ev.values(q[None], v[None], a0, np.ascontiguousarray(f0[:, ev.cols]), P[:1, ev.S],
+                             R[:1, ev.surf] if ev.surf.size else None)[0][0]
         if self.lin1 is not None:
-            return self.lin1.values(q[None], v[None], a0, f0, self.p_ref, self.k_v, self.k_q)[0][0]
+            return self.lin1.values(q[None], v[None], a0, f0, self.stage_targets()[0][:1], self.k_v, self.k_q)[0][0]
         cd = self.cd1
         cd.compute(q[None], v[None], a0, f0)
         return cd.tau[0].copy()
-
-

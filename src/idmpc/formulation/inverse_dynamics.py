@@ -55,7 +55,14 @@ from ..problem import Problem
 from ..stage.constraints import stack_constraints
 from ..problem.costs import FusedQuadratic
 from ..robot.robot import VECTOR_SPACE_JOINTS
-from ..stage import ContactDynamicsStack, ContactTargets, RNEADerivativesStack, StageDisturbance, TaskSpaceCosts
+from ..stage import (
+    ContactDynamicsStack,
+    ContactTargets,
+    RNEADerivativesStack,
+    StageDisturbance,
+    TaskSpaceCosts,
+    contact_sets,
+)
 from ..stage.contact_kinematics import cross
 from ._id_kernels import ContactResidualKernels
 from ._stack_id import fused_residual
@@ -223,6 +230,19 @@ class InverseDynamicsFormulation(Formulation):
         self.targets.fix(q)
         log.info("contact targets fixed: %s",
                  {c.name: p_.round(5).tolist() for c, p_ in zip(self.contacts, self.targets.p_ref)})
+
+    def set_contact_sets(self, active) -> None:
+        """Per-stage contact sets (as :meth:`~idmpc.solver.newton.NewtonRiccati.set_contact_sets`): only every
+        contact at every stage (``active`` None or all true) is accepted. The continuation of C/GMRES needs
+        an unknown U of one size over the horizon, and the contacts fix the size of each stage's block:
+        any other set raises ``ValueError`` naming the limitation and the solver that takes them."""
+        table = contact_sets(self.contacts, self.N, active)
+        if not table.all():
+            stages = np.flatnonzero(~table.all(axis=1))
+            raise ValueError(
+                f"InverseDynamicsFormulation (C/GMRES) keeps one contact set, every contact at every stage (its "
+                f"continuation needs a fixed-size U); stages {stages.tolist()} drop contacts: use NewtonRiccati "
+                "for per-stage contact sets, or a Problem with only the contacts wanted")
 
     def reset_contact_targets(self) -> None:
         """Forget the contact targets: the next residual fixes them from its initial state."""

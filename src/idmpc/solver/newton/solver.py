@@ -105,7 +105,7 @@ generally not x̂: the Newton step embeds the new measurement (initial-value emb
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
@@ -321,6 +321,11 @@ class NewtonRiccati:
         self.t = 0.0
         self.u = np.zeros(nv)
         self._ref_cache: _References | None = None
+        # per-stage contact sets (set_contact_sets): the inactive forces' (stage, column) indices, the force
+        # mask (N, n_f) of the stored solution F (None: every contact active), the gravity shares by set
+        self._pins: tuple | None = None
+        self._F_active: np.ndarray | None = None
+        self._shares: dict = {}
         self._trial_values: tuple | None = None  # (X, A, F, u, alpha) of the last line-search evaluation
         self._plan: tuple | None = None  # what the references need once (_reference_plan)
         self._diag_key = None
@@ -365,6 +370,71 @@ class NewtonRiccati:
         tg = self.stages.targets
         return None if tg.p_ref is None else (tg.p_ref, tg.R_ref)
 
+    # ------------------------------------------------------------------ per-stage contact sets
+    def set_contact_sets(self, active) -> None:
+        """Each stage's active contacts, from the next solve or update on: ``active`` None (every contact at
+        every stage, the default), an (N, n_contacts) boolean array or N sequences of contact names
+        (:meth:`~idmpc.stage.StageModel.set_contact_sets`, whose errors it raises).
+
+        F keeps the problem's layout (N, n_f). The force of a contact inactive at stage i does not enter
+        u_i, Psi_i or the cost (the force terms' references are zero there, so that with the force at zero
+        a force term adds nothing); it is held at zero by its rows of Psi_i, replaced by f_c = 0, which the
+        null-space elimination of the stage constraints satisfies exactly: its entries of the step and of
+        the stationarity residual are zero, and its rows add nothing to the merit or the KKT error at a
+        zero force. The stage keeps nv - n_P - m free directions, as with every contact. The warm start
+        (:meth:`shift`) carries each force over from the stages where its contact was active; a contact that
+        becomes active starts from its share of the weight (:func:`~idmpc.problem.contacts.gravity_forces`
+        of the stage's active contacts).
+        """
+        self.stages.set_contact_sets(active)
+        mask = self.stages.active_forces
+        self._pins = None if self.stages.uniform else np.nonzero(~mask)
+        self._ref_cache = None
+
+    def set_contact_targets(self, p_ref, R_ref=None) -> None:
+        """Per-stage contact targets p_ref (N, n_contacts, 3) and, with surface contacts, R_ref (N, n_surface,
+        3, 3) (:meth:`~idmpc.stage.StageModel.set_contact_targets`); None: the fixed targets at every stage."""
+        self.stages.set_contact_targets(p_ref, R_ref)
+
+    def _pin(self, F, psi, Jpsi=None) -> None:
+        """The rows of Psi of each stage's inactive contacts become f_c = 0 (values F, Jacobian the unit rows)."""
+        ii, cc = self._pins
+        psi[ii, cc] = F[ii, cc]
+        if Jpsi is not None:
+            Jpsi[ii, cc, 3 * self.nv + cc] = 1.0
+
+    def _gravity_share(self, active) -> np.ndarray:
+        """(n_f,): the weight split equally among the contacts of one stage's active set (zero elsewhere)."""
+        key = tuple(np.flatnonzero(active))
+        f = self._shares.get(key)
+        if f is None:
+            from ...problem.contacts import gravity_forces
+            f = np.zeros(self.nf)
+            if key:
+                cols = np.flatnonzero(active[self.stages._force_owner])
+                f[cols] = gravity_forces(self.robot, [self.problem.contacts[c] for c in key])
+            self._shares[key] = f
+        return f
+
+    def _force_references(self, rc: _References) -> _References:
+        """rc with the force terms' references zero on each stage's inactive contacts (their values, the
+        fused offsets W r and the constants 0.5 rᵀ W r)."""
+        terms = [tm for tm in self.problem.stage_cost if tm.variable == "f" and not tm.is_zero_reference]
+        if not terms:
+            return rc
+        m = self.stages.active_forces.astype(float)
+        slot, nf = VARS.index("f"), self.nf
+        offs, ref, const = rc.offs.copy(), dict(rc.ref), rc.const
+        offs[:, slot, :nf] = 0.0
+        for tm in terms:
+            r = np.asarray(rc.ref[id(tm)], dtype=float)
+            rm = r * m
+            Wr, Wrm = tm.weight.apply(r), tm.weight.apply(rm)
+            const += 0.5 * (float(np.vdot(rm, Wrm)) - float(np.vdot(r, Wr)))
+            offs[:, slot, :nf] += Wrm
+            ref[id(tm)] = rm
+        return replace(rc, ref=ref, offs=offs, const=const)
+
     # ------------------------------------------------------------------ problem functions
     def _times(self, t: float):
         dtau = self.problem.horizon.length(t) / self.N
@@ -390,7 +460,7 @@ class NewtonRiccati:
         rc = _References(t=t, dtau=dtau, ti=ti, ref=dict(const_refs), offs=offs0, offsT=offsT0, const=c0,
                          constT=cT0)
         if not callables:  # constant references: only the times change
-            self._ref_cache = rc
+            self._ref_cache = rc = rc if self._pins is None else self._force_references(rc)
             return rc
         N = self.N
         for fn, stage_terms, terminal_terms in callables:  # one evaluation over the N + 1 times per callable
@@ -406,7 +476,7 @@ class NewtonRiccati:
                     rc.constT += reference_offsets(rc.ref[key], W, wd, diag, rc.offsT, slot)
                 else:
                     rc.const += reference_offsets(rc.ref[key], W, wd, diag, rc.offs, slot)
-        self._ref_cache = rc
+        self._ref_cache = rc = rc if self._pins is None else self._force_references(rc)
         return rc
 
     def _reference_plan(self, ti):
@@ -556,6 +626,8 @@ class NewtonRiccati:
         d0, d, _ = self._dynamics(dtau, X, A, (q, v), jac=False)
         Q, V = self._split(X)
         u, psi = self.stages.values(Q[:self.N], V[:self.N], A, F)
+        if self._pins is not None:
+            self._pin(F, psi)
         psi = self._with_constraints(t, Q[:self.N], V[:self.N], A, u, psi)
         return d0, d, np.concatenate([u[:, self.passive], psi], axis=1)
 
@@ -577,6 +649,8 @@ class NewtonRiccati:
         X, A = np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(A, dtype=float)
         Qs, Vs = np.ascontiguousarray(X[:N, :nq]), np.ascontiguousarray(X[:N, nq:])
         u, psi, Ju, Jpsi = self.stages.linearize(Qs, Vs, A, F)
+        if self._pins is not None:
+            self._pin(F, psi, Jpsi)
         if self.nC:  # the general constraints' rows after the contact rows, in values and Jacobian
             C, JC = constraint_rows(self.problem.constraints, rc.ti[:N], Qs, Vs, A, u, Ju)
             psi, Jpsi = np.concatenate([psi, C], axis=1), np.concatenate([Jpsi, JC], axis=1)
@@ -681,6 +755,8 @@ class NewtonRiccati:
         rc = self._refs(b.t)
         dtau = rc.dtau
         un, psi = self.stages.values(Xn[:N, :nq], Xn[:N, nq:], An, Fn)
+        if self._pins is not None:
+            self._pin(Fn, psi)
         if self.nC:
             psi = self._with_constraints(b.t, Xn[:N, :nq], Xn[:N, nq:], An, un, psi)
         dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
@@ -839,14 +915,14 @@ class NewtonRiccati:
                            message=message)
 
     def initial_guess(self, q0, v0) -> np.ndarray:
-        """x_i = x0, a_i = 0 and, with contacts, the gravity-compensating forces of the problem's
-        force reference when it has one (else the weight split equally)."""
+        """x_i = x0, a_i = 0 and, with contacts, the weight split equally among each stage's active
+        contacts."""
         X = np.tile(np.concatenate([q0, v0]), (self.N + 1, 1))
         A = np.zeros((self.N, self.nv))
         F = np.zeros((self.N, self.nf))
         if self.nf:
-            from ...problem.contacts import gravity_forces
-            F[:] = gravity_forces(self.robot, self.problem.contacts)
+            for i, active in enumerate(self.stages.active):
+                F[i] = self._gravity_share(active)
         return self.pack(X, A, F)
 
     def init(self, t0: float, q0, v0, U0: np.ndarray | None = None) -> SolveResult:
@@ -865,6 +941,7 @@ class NewtonRiccati:
             U0 = self.initial_guess(q0, v0)
         res = self.solve(t0, q0, v0, U0=U0)
         self.X, self.A, self.F = (x.copy() for x in self._unpack3(res.U))
+        self._F_active = None if self._pins is None else self.stages.active_forces
         self.t = float(t0)
         self.n_updates = 0
         self.info = NewtonUpdateInfo(residual_norm=res.residual_norm, iterations=res.iterations,
@@ -877,18 +954,25 @@ class NewtonRiccati:
         """Run once what :meth:`update` runs, so that its compiled kernels are compiled (or loaded from
         numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
         line search from there. The solution that :meth:`init` found is kept."""
-        X, A, F, t = self.X, self.A, self.F, self.t
+        X, A, F, t, Fa = self.X, self.A, self.F, self.t, self._F_active
         self.shift(t0 + self.settings.sampling_period)
         b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)
         self._iterate(b, st, comps["total"], self.X, self.A, self.F, q0, v0, None)
-        self.X, self.A, self.F, self.t = X, A, F, t
+        self.X, self.A, self.F, self.t, self._F_active = X, A, F, t, Fa
         self._trial_values = None
 
     def shift(self, t: float) -> None:
-        """Warm start for time t: the previous solution at the fractional index j + (t - t_prev)/dtau."""
+        """Warm start for time t: the previous solution at the fractional index j + (t - t_prev)/dtau.
+
+        With per-stage contact sets, a force is interpolated over the previous stages where its contact was
+        active (:meth:`_shift_forces`), zero where it is inactive now."""
         N = self.N
         dtau = self.problem.horizon.length(t) / N
         delta = (t - self.t) / dtau if dtau > 0 else 0.0
+        sets = self._pins is not None or self._F_active is not None
+        if sets:
+            self.F = self._shift_forces(delta)
+            self._F_active = None if self._pins is None else self.stages.active_forces
         if delta == 0.0:
             return
         nq = self.nq
@@ -914,9 +998,29 @@ class NewtonRiccati:
             X[J:, :nq] = Y[N, :nq]
         A = np.empty_like(self.A)
         interpolate_rows(self.A, delta, N - 1, 0, A)
-        F = np.empty_like(self.F)
-        interpolate_rows(self.F, delta, N - 1, 0, F)
+        F = self.F
+        if not sets:
+            F = np.empty_like(self.F)
+            interpolate_rows(self.F, delta, N - 1, 0, F)
         self.X, self.A, self.F = X, A, F
+
+    def _shift_forces(self, delta: float) -> np.ndarray:
+        """F of the stages at the fractional index j + delta under the current contact sets: each active
+        force interpolated over the previous stages where its contact was active (the interpolation weights
+        of those renormalised), its share of the weight (:meth:`_gravity_share`) where none was; zero on an
+        inactive contact."""
+        N = self.N
+        old = np.ones((N, self.nf)) if self._F_active is None else self._F_active.astype(float)
+        new = self.stages.active_forces
+        Fi, Mi = np.empty_like(self.F), np.empty_like(old)
+        interpolate_rows(self.F * old, delta, N - 1, 0, Fi)
+        interpolate_rows(old, delta, N - 1, 0, Mi)
+        seen = new & (Mi > 0.0)
+        F = np.where(seen, Fi / np.where(seen, Mi, 1.0), 0.0)
+        for i in np.flatnonzero((new & ~seen).any(axis=1)):
+            cols = new[i] & ~seen[i]
+            F[i, cols] = self._gravity_share(self.stages.active[i])[cols]
+        return F
 
     def update(self, t: float, q, v) -> np.ndarray:
         """One sampling period: shift, then ``max_iter_per_update`` SQP iterations at x̂ = (q, v); the torque (33)."""
@@ -949,6 +1053,7 @@ class NewtonRiccati:
                 break
             alpha = rec.step_size
         self.X, self.A, self.F = X, A, F
+        self._F_active = None if self._pins is None else self.stages.active_forces
         self.t = float(t)
         self._xhat = (q, v)
         self.n_updates += 1

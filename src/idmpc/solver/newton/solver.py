@@ -94,6 +94,15 @@ point (the costates by the backward recursion, as the ID formulation's F builds
 them): it is a function of the iterate alone, and at a feasible point it is the
 ID formulation's residual (28)-(30), (21) minimised over (eta, nu).
 
+Per-stage contact sets (:meth:`NewtonRiccati.set_contact_sets`): the problem's contacts are the
+candidates and stage i has an active subset. The arrays keep the problem's sizes (f_i has n_f entries);
+a contact inactive at stage i is left out of u_i and of the cost, and its rows of Psi_i become
+f_c = 0: unit rows of C_w on the force's own columns, which no other row touches, so that the
+elimination of step 2 takes the force as a basic variable with C_B^{-1}'s row the unit row, its step
+-f_c = 0 exactly and its null-space rows zero. The QP in the remaining variables is the one of the
+stage without that contact (same step and multipliers as its dense solve, tested), at the price of
+eliminating those rows.
+
 The real-time iteration (:meth:`NewtonRiccati.update`) warm-starts by shifting
 the previous solution: node j of the new horizon takes the previous trajectory at
 the fractional stage index j + Δt/dtau (Δt the time since the previous update,
@@ -112,7 +121,15 @@ import pinocchio as pin
 
 from ...problem import Problem
 from ...problem.costs import FusedQuadratic
-from ...stage import RowBuffer, StageModel, TaskSpaceCosts, constraint_rows, constraint_values, horizon_model
+from ...stage import (
+    RowBuffer,
+    StageModel,
+    TaskSpaceCosts,
+    constraint_rows,
+    constraint_values,
+    force_columns,
+    horizon_model,
+)
 from ..base import SettingsCheck, SolverDivergedError, SolveResult
 from .assembly import (
     VARS,
@@ -233,7 +250,8 @@ class NewtonRiccati:
     Point contacts (3 rows of Psi, a 3-D force) and surface contacts (6 rows, a 6-D wrench: force and
     moment at the contact point, world-aligned). The general equality constraints C (22) are stage rows
     after [S̄ᵀ u_i, Psi_i]; n_P + m must not exceed nv (the stage's rows must be independent in w).
-    Inequalities are not supported yet (``NotImplementedError``).
+    Inequalities are not supported yet (``NotImplementedError``). Per-stage contact sets:
+    :meth:`set_contact_sets`; per-stage contact targets: :meth:`set_contact_targets`.
     """
 
     def __init__(self, problem: Problem, settings: NewtonSettings | None = None, **kwargs):
@@ -411,7 +429,7 @@ class NewtonRiccati:
             from ...problem.contacts import gravity_forces
             f = np.zeros(self.nf)
             if key:
-                cols = np.flatnonzero(active[self.stages._force_owner])
+                cols = np.flatnonzero(active[force_columns(self.problem.contacts)[1]])
                 f[cols] = gravity_forces(self.robot, [self.problem.contacts[c] for c in key])
             self._shares[key] = f
         return f

@@ -115,7 +115,7 @@ def test_anymal_switching_horizon_against_the_reference_and_finite_differences(r
     sm = StageModel(problem, 5)
     sm.set_contact_sets(switching_sets(problem))
     assert sm.lin is not None and not sm.uniform
-    assert [ev.lin is not None for ev, _ in sm._groups] == [True, True, False]  # the empty set: rnea per stage
+    assert [ev.lin is not None for ev, _ in sm.groups] == [True, True, False]  # the empty set: rnea per stage
     Q, V, A, F = random_stages(robot, 5, sm.nf, rng, q0)
     sm.targets.fix(q0)
     P = sm.stage_targets()[0] + 0.01 * rng.standard_normal((5, 4, 3))  # a target of its own at every stage
@@ -146,10 +146,10 @@ def test_switching_reuses_one_evaluator_per_set_and_the_default_is_unchanged(rng
     default = sm.linearize(Q, V, A, F)
     sets = switching_sets(problem)
     sm.set_contact_sets(sets)
-    first = {ev.S: ev for ev, _ in sm._groups}
+    first = {ev.S: ev for ev, _ in sm.groups}
     sm.set_contact_sets(sets[::-1])  # the same sets on other stages, in other group sizes
-    assert {ev.S: ev for ev, _ in sm._groups} == first
-    assert all(first[S] is ev for ev, _ in sm._groups for S in [ev.S])
+    assert {ev.S: ev for ev, _ in sm.groups} == first
+    assert all(first[S] is ev for ev, _ in sm.groups for S in [ev.S])
     sm.linearize(Q, V, A, F)
     assert first[(0, 1, 2, 3)].lin is sm.lin  # every contact: the default path's evaluator
     sm.set_contact_sets(None)

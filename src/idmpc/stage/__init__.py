@@ -30,6 +30,7 @@ from .model import ContactLinearization, ContactSetStages, RowBuffer, StageModel
 from .targets import ContactTargets
 from .task_space import StageKinematics, TaskSpaceCosts
 
-__all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactSetStages", "ContactTargets", "RNEADerivativesStack", "RowBuffer",
-           "StageDisturbance", "StageInequalities", "StageKinematics", "StageModel", "TaskSpaceCosts", "auto_chunk",
-           "chunk_plan", "constraint_rows", "constraint_values", "contact_sets", "force_columns", "horizon_model", "stack_constraints", "zero_fext"]
+__all__ = ["ContactDynamicsStack", "ContactLinearization", "ContactSetStages", "ContactTargets",
+           "RNEADerivativesStack", "RowBuffer", "StageDisturbance", "StageInequalities", "StageKinematics",
+           "StageModel", "TaskSpaceCosts", "auto_chunk", "chunk_plan", "constraint_rows", "constraint_values",
+           "contact_sets", "force_columns", "horizon_model", "stack_constraints", "zero_fext"]

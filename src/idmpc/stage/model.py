@@ -80,28 +80,35 @@ class ContactLinearization:
     """
 
     @classmethod
-    def build(cls, robot, contacts, N: int, reference: ContactDynamicsStack):
+    def build(cls, robot, contacts, N: int, reference: ContactDynamicsStack, share=None):
         if not reference._one_dof or reference.any_surface:  # point contacts only
             return None
         try:
-            lin = cls(robot, contacts, N)
+            lin = cls(robot, contacts, N, share)
         except LayoutError:
             return None
         return lin if lin._agrees(reference) else None
 
-    def __init__(self, robot, contacts, N: int):
+    def __init__(self, robot, contacts, N: int, share: ContactLinearization | None = None):
+        """``share``: another instance on the same robot and N (another contact set) whose Data, horizon
+        models and row buffers this one uses too (its contact tables and fext are its own): the sets are
+        evaluated one after the other, and one Data stays in cache."""
         m = self.model = robot.model
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
-        datas, fexts = stage_datas(m, 1)
+        datas, fexts = stage_datas(m, 1) if share is None else ([share.data], [zero_fext(m)])
         self.data = datas[0]
         addr, self.dq_rows = address_table(m, datas, fexts, robot.nv)
         # the placements: horizon models of K copies (their Data hold (K nv)² matrices: K nv <= 256)
-        chunks = -(-N // max(1, min(N, VALUES_MODEL_SIZE // robot.nv)))
-        self.K = K = -(-N // chunks)
-        self.big = horizon_model(m, K)
-        self.big_datas = [self.big.createData() for _ in range(chunks)]
-        self._Qb = np.tile(pin.neutral(m), (chunks, K))  # the unused copies of the last chunk stay neutral
+        if share is not None:
+            self.K, self.big, self.big_datas, self._Qb = share.K, share.big, share.big_datas, share._Qb
+            K = self.K
+        else:
+            chunks = -(-N // max(1, min(N, VALUES_MODEL_SIZE // robot.nv)))
+            self.K = K = -(-N // chunks)
+            self.big = horizon_model(m, K)
+            self.big_datas = [self.big.createData() for _ in range(chunks)]
+            self._Qb = np.tile(pin.neutral(m), (chunks, K))  # the unused copies of the last chunk stay neutral
         # stage i's row: the one Data's addresses, its own fext and its placements in copy i % K of its chunk
         self.fexts = [fexts[0]] + [zero_fext(m) for _ in range(N - 1)]
         self.addr = np.repeat(addr, N, axis=0)
@@ -129,7 +136,8 @@ class ContactLinearization:
         for j in range(1, nJ):
             if m.parents[j] == 0:
                 self.root[m.idx_vs[j]:m.idx_vs[j] + m.nvs[j]] = 1
-        self._q, self._v, self._a = RowBuffer(N, m.nq), RowBuffer(N, robot.nv), RowBuffer(N, robot.nv)
+        self._q, self._v, self._a = ((share._q, share._v, share._a) if share is not None else
+                                     (RowBuffer(N, m.nq), RowBuffer(N, robot.nv), RowBuffer(N, robot.nv)))
         # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
         self.vaddr = np.full(N, sixvector_base(self.data.v, nJ, "data.v"), dtype=np.int64)
         self.aaddr = np.full(N, sixvector_base(self.data.a_gf, nJ, "data.a_gf"), dtype=np.int64)
@@ -237,10 +245,11 @@ class ContactSetStages:
     (20) of the contacts S, and their Jacobians in (dq, dv, da, df_S). Point contacts on one-dof joints:
     the compiled :class:`ContactLinearization` of capacity N (its stage rows reused for any n); else the
     numpy :class:`.contact_kinematics.ContactDynamicsStack`, one per number of stages n (built at its first
-    use); no contact: ``rnea`` / ``computeRNEADerivatives`` per stage on one ``Data``.
+    use); no contact: ``rnea`` / ``computeRNEADerivatives`` per stage on one ``Data``. ``share``: the
+    compiled path of every contact, whose Data, horizon models and buffers the compiled path of S shares.
     """
 
-    def __init__(self, robot, contacts, S: tuple, N: int, k_v: float, k_q: float, built=None):
+    def __init__(self, robot, contacts, S: tuple, N: int, k_v: float, k_q: float, built=None, share=None):
         self.robot, self.S, self.N, self.nv = robot, tuple(S), N, robot.nv
         self.k_v, self.k_q = k_v, k_q
         self.contacts = [contacts[c] for c in S]
@@ -258,7 +267,7 @@ class ContactSetStages:
             self._stacks[N], self.lin = built
         else:
             self._stacks[N] = cd = ContactDynamicsStack(robot, self.contacts, N)
-            self.lin = ContactLinearization.build(robot, self.contacts, N, cd)
+            self.lin = ContactLinearization.build(robot, self.contacts, N, cd, share)
 
     def _stack(self, n: int) -> ContactDynamicsStack:
         cd = self._stacks.get(n)
@@ -396,7 +405,28 @@ class StageModel:
         groups: dict = {}
         for i, row in enumerate(table):
             groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
-        self._groups = [(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+        self._groups = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+
+    def _group(self, ev: ContactSetStages, idx: np.ndarray) -> tuple:
+        """(ev, idx, flat indices): the group's entries in the flattened (N, n_f) F and Psi, (N, nc, 3) p_ref,
+        (N, n_surface, 3, 3) R_ref, (N, nv, nz) Ju and (N, n_f, nz) Jpsi, so that gathering and scattering a
+        group is one ``take`` / ``put`` each (fancy indexing in three dimensions costs far more)."""
+        N, nv, nf, nc, ns = self.N, self.nv, self.nf, self.nc, self.n_surface
+        nz = 3 * nv + nf
+
+        def flat(shape, *axes):
+            return np.ravel_multi_index(np.ix_(*axes), shape).ravel()
+        three = np.arange(3)
+        S = np.asarray(ev.S, dtype=np.int64)
+        return (ev, idx, flat((N, nf), idx, ev.cols), flat((N, nc, 3), idx, S, three),
+                flat((N, ns, 3, 3), idx, ev.surf, three, three) if ev.surf.size else None,
+                flat((N, nv, nz), idx, np.arange(nv), ev.zcols), flat((N, nf, nz), idx, ev.cols, ev.zcols))
+
+    @property
+    def groups(self) -> list:
+        """[(the :class:`ContactSetStages` of a set, the indices of its stages)] in order of first stage; []
+        when every contact is active at every stage (the default evaluators)."""
+        return [] if self._groups is None else [(g[0], g[1]) for g in self._groups]
 
     @property
     def uniform(self) -> bool:
@@ -412,7 +442,8 @@ class StageModel:
         ev = self._sets.get(S)
         if ev is None:
             built = (self.cd, self.lin) if len(S) == self.nc else None
-            ev = self._sets[S] = ContactSetStages(self.robot, self.contacts, S, self.N, self.k_v, self.k_q, built)
+            ev = self._sets[S] = ContactSetStages(self.robot, self.contacts, S, self.N, self.k_v, self.k_q, built,
+                                                  self.lin)
         return ev
 
     def set_contact_targets(self, p_ref, R_ref=None) -> None:
@@ -438,7 +469,8 @@ class StageModel:
             if R.shape == (ns, 3, 3):
                 R = np.broadcast_to(R, (N, ns, 3, 3)).copy()
             if R.shape != (N, ns, 3, 3):
-                raise ValueError(f"R_ref has shape {np.shape(R_ref)}; expected (N, n_surface, 3, 3) = ({N}, {ns}, 3, 3)")
+                raise ValueError(f"R_ref has shape {np.shape(R_ref)}; expected (N, n_surface, 3, 3) = "
+                                 f"({N}, {ns}, 3, 3)")
             if not np.isfinite(R).all():
                 raise ValueError("R_ref contains NaN or inf")
         elif R_ref is not None:
@@ -465,17 +497,19 @@ class StageModel:
         u, psi = np.empty((N, nv)), np.zeros((N, nf))
         if jac:
             Ju, Jpsi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz))
-            urows = np.arange(nv)
-        for ev, idx in self._groups:
-            args = (Q[idx], V[idx], A[idx], F[np.ix_(idx, ev.cols)], P[np.ix_(idx, ev.S)],
-                    R[np.ix_(idx, ev.surf)] if ev.surf.size else None)
+        take, put = np.take, np.put
+        for ev, idx, fi, pi, ri, jui, jpi in self._groups:
+            n = len(idx)
+            args = (Q[idx], V[idx], A[idx], take(F, fi).reshape(n, ev.nf), take(P, pi).reshape(n, len(ev.S), 3),
+                    None if ri is None else take(R, ri).reshape(n, len(ev.surf), 3, 3))
             if not jac:
-                u[idx], psi[np.ix_(idx, ev.cols)] = ev.values(*args)
+                u[idx], pg = ev.values(*args)
+                put(psi, fi, pg)
                 continue
-            u[idx], psi[np.ix_(idx, ev.cols)], Jug, Jpg = ev.linearize(*args)
-            Ju[np.ix_(idx, urows, ev.zcols)] = Jug
-            if ev.nf:
-                Jpsi[np.ix_(idx, ev.cols, ev.zcols)] = Jpg
+            u[idx], pg, Jug, Jpg = ev.linearize(*args)
+            put(psi, fi, pg)
+            put(Ju, jui, Jug)
+            put(Jpsi, jpi, Jpg)
         return (u, psi, Ju, Jpsi) if jac else (u, psi)
 
     # ------------------------------------------------------------------ the stage functions

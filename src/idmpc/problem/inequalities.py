@@ -80,6 +80,11 @@ class InequalityConstraint:
         """The tangent dimension of each variable: nv for q, v, a, u and n_f for f."""
         return {"q": self.nv, "v": self.nv, "a": self.nv, "u": self.nv, "f": self.nf}
 
+    def contact_rows(self) -> dict[str, np.ndarray]:
+        """The rows that belong to one contact, by contact name: rows that are not imposed at a stage where
+        that contact is inactive (its force is zero there). Default: none (every row at every stage)."""
+        return {}
+
     def calc(self, t, q, v, a, u, f) -> np.ndarray:
         """g at the K stages, (K, dim)."""
         raise NotImplementedError
@@ -434,6 +439,11 @@ class FrictionCone(InequalityConstraint):
         self._rows_per = rows_per
         self.constant_jacobian = self.cone == "pyramid"
         return self
+
+    def contact_rows(self) -> dict[str, np.ndarray]:
+        """Each selected contact's rows (its minimum normal force and cone rows)."""
+        rp = self._rows_per
+        return {name: np.arange(c * rp, (c + 1) * rp) for c, name in enumerate(self.contact_names)}
 
     def _forces(self, f):
         """The selected contacts' forces, (K nc, 3), stage-major (a view when they are consecutive in f)."""

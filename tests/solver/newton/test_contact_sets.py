@@ -220,3 +220,39 @@ def test_bad_sets_and_the_cgmres_limitation():
     with pytest.raises(ValueError, match=r"InverseDynamicsFormulation \(C/GMRES\) keeps one contact set.*stages "
                                          r"\[1, 2, 3\] drop contacts: use NewtonRiccati"):
         f.set_contact_sets(switching_sets(problem))
+
+
+def test_friction_cones_of_inactive_contacts_are_not_imposed():
+    """With friction cones of a positive minimum normal force on every foot, the switching horizon stays
+    solvable: a foot's cone rows are not imposed at the stages where it is inactive (its force is held at
+    zero there, which its minimum normal force would forbid); at the active stages every planned force is
+    inside its cone, with positive slacks and duals throughout; switching back to all contacts imposes
+    every row again."""
+    import dataclasses
+
+    from idmpc.problem.inequalities import FrictionCone
+
+    robot, problem, q0 = anymal_problem(5)
+    cone = FrictionCone(0.5, min_normal_force=10.0)
+    problem = dataclasses.replace(problem, inequalities=[cone])
+    s = NewtonRiccati(problem)
+    s.set_contact_sets(switching_sets(problem))
+    s.stages.targets.fix(q0)
+    ipm = s._ipm
+    active = s.stages.active
+    rows = cone.contact_rows()
+    for c, contact in enumerate(problem.contacts):
+        for i in range(s.N):
+            assert ipm.mask[i, rows[contact.name]].all() == active[i, c], (i, contact.name)
+    q = q0.copy()
+    q[:3] += [0.005, -0.003, 0.004]
+    res = s.solve(T, q, np.zeros(robot.nv), U0=s.initial_guess(q, np.zeros(robot.nv)), tol=1e-8)
+    assert res.converged, res.message
+    assert all(r.slack_min > 0 and r.dual_min > 0 for r in s.history)
+    _X, _A, F = s.unpack(res.U)
+    g = F @ cone._A.T + cone._b  # the cone's rows at the plan, (N, rows)
+    assert np.all(g[ipm.mask] <= 1e-6)
+    Fz = F.reshape(s.N, 4, 3)[:, :, 2]
+    assert np.all(Fz[active] >= 10.0 - 1e-6) and np.all(F[~s.stages.active_forces] == 0.0)
+    s.set_contact_sets(None)
+    assert ipm.mask[1:].all()

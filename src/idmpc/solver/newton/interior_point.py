@@ -153,19 +153,42 @@ class InteriorPoint:
                 self.mask[0, rows] = False
             if set(g.variables) <= {"q"} and N > 1:
                 self.mask[1, rows] = False
+        self._measured_mask = self.mask.copy()
+        # the rows of each contact (:meth:`InequalityConstraint.contact_rows`), not imposed where it is inactive
+        names = [c.name for c in problem.contacts]
+        self._contact_rows = [np.concatenate([sl.start + r for g, sl in zip(self.ineq.components, self.ineq.slices)
+                                              for r in [g.contact_rows().get(name)] if r is not None] or
+                                             [np.zeros(0, dtype=np.int64)]).astype(np.int64) for name in names]
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)
         self._no_terminal = (np.zeros(0), np.zeros((0, self.nx)))
         self._lin_buffers = None
-        # whether stage 0's unimposed rows keep their zeros in the buffers (constant rows, not rewritten)
+        # whether the unimposed rows keep their zeros in the buffers (constant rows, not rewritten): those of
+        # the state-only components (stage 0) and of the per-contact ones (inactive contacts)
         self._masked_constant = all(const is not None and const[1] is None
                                     for g, const in zip(self.ineq.components, self.ineq._constant)
-                                    if set(g.variables) <= {"q", "v"})
+                                    if set(g.variables) <= {"q", "v"} or g.contact_rows())
         self._terminal_names = [f"{g.name}: {r}" for g in self.ineq.state_components for r in g.row_names]
         self._plan = _factor_plan(self.ineq, nv)
         self._support = _row_support(self.ineq, nv)
         self.n_factor = self._plan[4]
+
+    def set_contact_sets(self, active: np.ndarray) -> None:
+        """Each stage's active contacts ((N, n_contacts) boolean): the rows of a contact inactive at a stage
+        (its friction cone, whose force is held at zero there) are not imposed there, as the rows the
+        measurement fixes. A change of the table re-forms the Jacobian buffers (their constant rows are
+        written once per table)."""
+        mask = self._measured_mask.copy()
+        for c, rows in enumerate(self._contact_rows):
+            if rows.size:
+                off = np.flatnonzero(~active[:, c])
+                mask[off[:, None], rows[None, :]] = False
+        if np.array_equal(mask, self.mask):
+            return
+        self.mask = mask
+        self._masked = not bool(mask.all())
+        self._lin_buffers = None
 
     # ------------------------------------------------------------------ evaluation
     def linearize(self, ti, Q, V, A, U, F, Ju, xN) -> InequalityLinearization:

@@ -462,6 +462,8 @@ class NewtonRiccati:
         of the stage's active contacts).
         """
         self.stages.set_contact_sets(active)
+        if self._ipm is not None:  # an inactive contact's inequality rows (its friction cone) are not imposed
+            self._ipm.set_contact_sets(self.stages.active)
         mask = self.stages.active_forces
         self._pins = None if self.stages.uniform else np.nonzero(~mask)
         self._ref_cache = None

@@ -10,10 +10,9 @@ with small posture, velocity, acceleration and torque terms; the terminal cost i
 (``terminal_placement`` adds the placement term there too).
 
 What is the robot's is a configuration (:class:`ArmConfig`): the tool frame and the initial joint
-angles. The UR5 is the default: 6 joints against the Panda's 7 plus 2 finger joints (nv 9); measured
-in 2 s runs, paired, on a loaded 2-core machine: update medians 0.99-1.11 ms against 1.12-1.13 ms, tool
-errors 0.34 mm / 0.48 mrad rms against 0.42 mm / 0.67 mrad, and the largest torque asked 0.29 of its
-URDF limit against the Panda's 0.93. Any URDF path runs with ``tip`` given (initial angles: the middle
+angles. The UR5 is the default: 6 joints against the Panda's 7 plus 2 finger joints (nv 9), so a
+shorter update, and on this circle it tracks closer and asks for a smaller fraction of its URDF torque
+limits than the Panda (the paired figures are in BENCHMARKS.md). Any URDF path runs with ``tip`` given (initial angles: the middle
 of the joint ranges, or zero without range).
 """
 
@@ -79,8 +78,8 @@ class ArmSettings:
     duration: float = 6.0
     #: the window of the tracking statistics: the last ``window`` seconds
     window: float = 4.0
-    #: 6 stages over 0.1 s: measured (2 s runs), 0.34 mm rms against 0.20 mm at N = 10 and 0.94 mm at N = 5
-    #: over 0.05 s, and the update's fixed part (the task terms' calls) weighs less against the stages'
+    #: 6 stages over 0.1 s: within the tracking target with the fewest stages (BENCHMARKS.md); a shorter
+    #: horizon tracks worse, a longer one costs stages the 1 kHz update cannot afford
     N: int = 6
     Tf: float = 0.1
     sampling_period: float = 1e-3
@@ -90,11 +89,11 @@ class ArmSettings:
     Qq: float = 1e-2
     Qv: float = 1e-1
     Qa: float = 1e-5
-    #: 1e-6 lets the first updates ask the shoulder for 0.98 of its limit for 3 ms; 1e-5 keeps it at 0.29
+    #: a smaller torque weight lets the first updates ask the shoulder for nearly its whole limit
     Qu: float = 1e-5
     newton_iterations: int = 1
-    #: the placement term in the terminal cost too. Off: measured (2 s runs), 0.36 mm and 0.69 mrad rms
-    #: against 0.34 mm and 0.48 mrad with it, and the update 20 % shorter (paired, min 0.357 against 0.448 ms)
+    #: the placement term in the terminal cost too. Off by default: the tracking stays within its targets
+    #: without it and the update is shorter (one task term fewer to evaluate; figures in BENCHMARKS.md)
     terminal_placement: bool = False
     q0: tuple[float, ...] | None = None
     extra: dict = field(default_factory=dict)

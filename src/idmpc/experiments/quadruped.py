@@ -127,9 +127,8 @@ def _anymal_config() -> QuadrupedConfig:
 def _solo12_config() -> QuadrupedConfig:
     # knees bent to 1.6 rad, front knees backwards and hind knees forwards (Solo12's usual stance);
     # settle gains scaled from ANYmal's by the mass ratio (2.5 kg against 30 kg). Base orientation weights
-    # 25 x the paper's (ANYmal's default: 4 x): measured with Newton over 8 s, the yaw amplitude ratio is
-    # 0.856 at 4 x, 0.927 at 10 x and 0.962 at 25 x (rms 0.012, 0.006, 0.003 rad), the base height and
-    # the feet within 2.4 mm throughout
+    # 25 x the paper's (ANYmal's default: 4 x): the light robot's yaw lags the twist's reference with
+    # smaller ones (the amplitude ratios per weight are in BENCHMARKS.md)
     return QuadrupedConfig("solo12", (0.0, 0.8, -1.6) * 2 + (0.0, -0.8, 1.6) * 2, 0.015, _solo_geoms(),
                            (20.0, 0.5), 1.0, base_orientation_scale=25.0)
 

@@ -1,0 +1,165 @@
+"""ANYmal walking and trotting in MuJoCo: a gait from a command, the Newton real-time iteration.
+
+The plant is experiment 4.3's (:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot
+spheres, friction 1), settled under a joint PD as there; the controller
+:class:`~idmpc.gait.GaitController` (N = 18 over T = 0.5 s by default, one Newton iteration per
+2.5 ms update). The summary: fell, the mean base velocity over the last ``window`` seconds of walking
+against the command (heading frame), the yaw rate, the lateral drift (the base's distance from its
+reference line, across the heading, at the end), the base height error against the reference, the
+stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
+plant's contact spheres while the controller's set has it in stance, after the first 20 ms of the
+stance), the update time median / p99 / max (noisy on a shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..argtypes import HelpFormatter as _Formatter
+from ..argtypes import output_dir as _output_dir
+from ..argtypes import positive_float as _positive_float
+from ..argtypes import positive_int as _positive_int
+from .common import machine_line, timing_stats_ms, write_json
+
+log = logging.getLogger(__name__)
+
+#: the base is considered fallen below this height [m]
+FALL_HEIGHT = 0.3
+#: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
+SLIP_SKIP = 0.02
+
+
+@dataclass
+class GaitRunSettings:
+    gait: str = "trot"
+    vx: float = 0.3
+    vy: float = 0.0
+    yaw_rate: float = 0.0
+    duration: float = 10.0
+    swing_time: float = 0.25
+    stance_time: float | None = None  # None: swing_time (pair gaits), 3 x swing_time (walk)
+    step_height: float = 0.1
+    t_start: float = 0.5
+    N: int = 18
+    T: float = 0.5
+    sampling_period: float = 2.5e-3
+    k_v: float = 40.0
+    k_q: float = 400.0
+    settle: float = 0.5
+    window: float = 5.0
+
+    def resolved_stance(self) -> float:
+        if self.stance_time is not None:
+            return self.stance_time
+        return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
+
+
+def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
+    """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
+    from ..closedloop import ClosedLoopError, simulate
+    from ..closedloop.mujoco_anymal import anymal_plant
+    from ..gait import Command, GaitController, GaitSettings
+    from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
+    from .anymal import initial_state, yaw_of
+
+    command = Command(s.vx, s.vy, s.yaw_rate)
+    stance = s.resolved_stance()
+    period = s.swing_time + stance
+    cycles = max(0, int(math.floor((s.duration - s.t_start) / period)))
+    gs = GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,
+                      t_start=s.t_start, cycles=cycles)
+    robot = anymal()
+    plant = anymal_plant(robot)
+    q0, v0 = initial_state(plant, robot, s.settle)
+    ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
+                          k_v=s.k_v, k_q=s.k_q)
+    active, feet = [], []
+
+    def on_step(k, plant):
+        active.append(ctrl.active_now.copy())
+
+    failure = None
+    try:
+        run = simulate(plant, ctrl, q0, v0, s.duration, s.sampling_period, progress=progress, on_step=on_step)
+    except ClosedLoopError as e:
+        failure, run = str(e), e.log
+    plant.close()
+    n = len(run)
+    t, q, v = run.t[:n], run.q[:n], run.v[:n]
+    feet = np.array([ctrl.planner.foot_positions(qk) for qk in q]) if n else np.zeros((0, 4, 3))
+    active = np.array(active[:n], dtype=bool).reshape(n, 4)
+    fell = bool(failure is not None or n == 0 or np.min(q[:, 2]) < FALL_HEIGHT)
+    planner = ctrl.planner
+    t_walk_end = min(gs.t_end, s.duration)
+    win = (t >= max(gs.t_start, t_walk_end - s.window)) & (t < t_walk_end)
+    out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period)}
+    if n and win.any():
+        import pinocchio as pin
+        yaw = yaw_of(q)
+        # base velocity in the heading frame: the world velocity rotated by -yaw
+        vw = np.array([pin.Quaternion(qk[6], qk[3], qk[4], qk[5]).toRotationMatrix() @ vk[:3]
+                       for qk, vk in zip(q, v)])
+        c, sn = np.cos(yaw), np.sin(yaw)
+        vh = np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1]], axis=1)
+        ref = planner.base_position(t)
+        yref = planner.base_yaw(t)
+        d = q[:, :2] - ref[:, :2]
+        lateral = -np.sin(yref) * d[:, 0] + np.cos(yref) * d[:, 1]
+        along = np.cos(yref) * d[:, 0] + np.sin(yref) * d[:, 1]
+        z_err = q[:, 2] - ref[:, 2]
+        # stance-foot slip: horizontal travel of each foot over each stance of the controller's set
+        slip = 0.0
+        for j in range(4):
+            on = active[:, j]
+            k = 0
+            while k < n:
+                if on[k]:
+                    e = k
+                    while e < n and on[e]:
+                        e += 1
+                    seg = np.arange(k, e)
+                    seg = seg[t[seg] >= t[k] + SLIP_SKIP]
+                    if len(seg) > 1:
+                        p = feet[seg, j, :2]
+                        slip = max(slip, float(np.max(np.linalg.norm(p - p[0], axis=1))))
+                    k = e
+                else:
+                    k += 1
+        dur = float(t[win][-1] - t[win][0]) if win.sum() > 1 else float("nan")
+        out.update({
+            "command": asdict(command),
+            "window": [float(t[win][0]), float(t[win][-1])],
+            "mean_velocity": [float(vh[win, 0].mean()), float(vh[win, 1].mean())],
+            "mean_velocity_from_displacement": [
+                float((np.cos(yref[win][-1]) * (q[win][-1, 0] - q[win][0, 0])
+                       + np.sin(yref[win][-1]) * (q[win][-1, 1] - q[win][0, 1])) / dur) if dur > 0 else None],
+            "mean_yaw_rate": float(np.mean(v[win, 5])),
+            "velocity_error_ratio": (float(abs(vh[win, 0].mean() - s.vx) / abs(s.vx)) if s.vx else None),
+            "lateral_drift_final": float(lateral[-1]),
+            "lateral_drift_max": float(np.max(np.abs(lateral))),
+            "along_track_error_final": float(along[-1]),
+            "max_base_height_error": float(np.max(np.abs(z_err[t >= gs.t_start]))),
+            "max_base_height_error_window": float(np.max(np.abs(z_err[win]))),
+            "yaw_error_final": float(yaw[-1] - yref[-1]),
+            "max_stance_foot_slip": slip,
+        })
+    out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
+    out["settings"] = asdict(s)
+    out["gait_settings"] = asdict(gs)
+    out["machine"] = machine_line()
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tag = f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}"
+        run.extra["active"] = active.astype(float) if n else np.zeros((0, 4))
+        out["files"] = {"log": str(run.save(out_dir / f"{tag}.npz")), "json": str(out_dir / f"{tag}.json")}
+        write_json(out_dir / f"{tag}.json", out)
+    return out

@@ -1,0 +1,322 @@
+"""Gaits of a quadruped from a command: the contact sequence, the footholds, the swing and base references.
+
+A planner above the problem: it builds a :class:`~idmpc.problem.contact_sequence.ContactSequence` and
+keeps its footholds up to date from the measured state; the controller
+(:class:`~idmpc.gait.controller.GaitController`) samples it at the horizon's stage times.
+
+**Timing.** Each foot swings ``swing_time`` T_sw and stands ``stance_time`` T_st, with the cycle period
+P = T_sw + T_st; foot j lifts off at t_start + (o_j + n) P, n = 0, 1, ..., its offset o_j:
+
+* ``trot``: LF, RH at 0; RF, LH at 1/2 (diagonal pairs);
+* ``pace``: LF, LH at 0; RF, RH at 1/2 (lateral pairs);
+* ``bound``: LF, RF at 0; LH, RH at 1/2 (front and hind pairs);
+* ``walk``: LH 0, LF 1/4, RH 1/2, RF 3/4 (one foot at a time, the lateral sequence).
+
+The pair gaits need T_st >= T_sw (no flight phase), the walk T_st >= 3 T_sw (at most one foot in the air,
+statically stable). Before t_start and after the last full cycle (``cycles``) all four feet stand.
+
+**Command** (vx, vy) [m/s] in the base's heading frame and a yaw rate [rad/s], within
+|vx| <= 1.0, |vy| <= 0.5, |yaw rate| <= 1.0 (:data:`COMMAND_RANGES`).
+
+**Base reference** integrated from the command from the initial pose (x0, y0, yaw0) at t_start:
+yaw(t) = yaw0 + w s, s = t - t_start clipped to [0, t_end - t_start], and
+p(t) = p0 + R(yaw0) [ (vx sin(w s) - vy (1 - cos(w s))) / w, (vx (1 - cos(w s)) + vy sin(w s)) / w ]
+(the limit w -> 0: p0 + R(yaw0) (vx, vy) s); height and roll/pitch kept at the initial ones; base
+velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's free-flyer velocity) while walking.
+
+**Footholds** (Raibert's heuristic): for a stance starting at touchdown t_td in the future,
+p_td,xy = c(t) + v_cmd,w (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
+c(t) and v_xy the measured base position and world velocity, v_cmd,w the commanded velocity in the
+world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
+initial standing pose, k = sqrt(z_0 / g) (z_0 the base height above the feet); z = the ground height
+(the feet's initial height). The stance that has begun keeps the foot's measured position (x, y) at its
+first sample after touchdown, z the ground's: the contact target is where the foot landed, so that
+psi (10) starts at zero and Baumgarte's k_q psi asks for no motion of a foot that cannot slide.
+
+**Swing references** between the lift-off position p_lo (the previous stance's foothold) and the
+foothold p_td, s = (t - t_lo) / T_sw in [0, 1]:
+p(s) = p_lo + (p_td - p_lo)(3 s^2 - 2 s^3) + (0, 0, h 16 s^2 (1 - s)^2), h = ``step_height``: a cubic
+in xy and a quartic bump in z, both with zero velocity at lift-off and touchdown. In stance the
+reference is the foothold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..problem.contact_sequence import ContactSequence, Phase
+
+__all__ = ["COMMAND_RANGES", "GAITS", "Command", "GaitPlanner", "GaitSettings"]
+
+#: lift-off offsets (fractions of the cycle) per foot name suffix (legs LF, LH, RF, RH)
+GAITS = {
+    "trot": {"LF": 0.0, "RH": 0.0, "RF": 0.5, "LH": 0.5},
+    "pace": {"LF": 0.0, "LH": 0.0, "RF": 0.5, "RH": 0.5},
+    "bound": {"LF": 0.0, "RF": 0.0, "LH": 0.5, "RH": 0.5},
+    "walk": {"LH": 0.0, "LF": 0.25, "RH": 0.5, "RF": 0.75},
+}
+#: the command's stated ranges (inclusive): |vx|, |vy| [m/s], |yaw rate| [rad/s]
+COMMAND_RANGES = {"vx": 1.0, "vy": 0.5, "yaw_rate": 1.0}
+#: stated ranges of the timing settings [s] and of the step height [m]
+SWING_TIME_RANGE = (0.1, 1.0)
+STANCE_TIME_RANGE = (0.1, 3.0)
+STEP_HEIGHT_RANGE = (0.0, 0.25)
+GRAVITY = 9.81
+
+
+def _number(name, x, lo=None, hi=None):
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x):
+        raise ValueError(f"{name} must be a finite number, got {x!r}")
+    if (lo is not None and x < lo) or (hi is not None and x > hi):
+        raise ValueError(f"{name} = {x:g} is out of its range [{lo:g}, {hi:g}]")
+    return float(x)
+
+
+@dataclass(frozen=True)
+class Command:
+    """The commanded base velocity: vx, vy [m/s] in the heading frame, yaw_rate [rad/s]; out of
+    :data:`COMMAND_RANGES` -> ``ValueError`` naming the component and its range."""
+
+    vx: float = 0.0
+    vy: float = 0.0
+    yaw_rate: float = 0.0
+
+    def __post_init__(self):
+        for name, bound in COMMAND_RANGES.items():
+            _number(f"command {name}", getattr(self, name), -bound, bound)
+
+
+@dataclass(frozen=True)
+class GaitSettings:
+    """gait (one of :data:`GAITS`), swing_time, stance_time [s], step_height [m], t_start (first lift-off) [s],
+    cycles (number of gait cycles; then all feet stand)."""
+
+    gait: str = "trot"
+    swing_time: float = 0.25
+    stance_time: float = 0.25
+    step_height: float = 0.1
+    t_start: float = 0.5
+    cycles: int = 20
+
+    def __post_init__(self):
+        if self.gait not in GAITS:
+            raise ValueError(f"gait must be one of {tuple(GAITS)}, got {self.gait!r}")
+        _number("swing_time", self.swing_time, *SWING_TIME_RANGE)
+        _number("stance_time", self.stance_time, *STANCE_TIME_RANGE)
+        _number("step_height", self.step_height, *STEP_HEIGHT_RANGE)
+        _number("t_start", self.t_start, 0.0)
+        if isinstance(self.cycles, bool) or not isinstance(self.cycles, (int, np.integer)) or self.cycles < 0:
+            raise ValueError(f"cycles must be an integer >= 0, got {self.cycles!r}")
+        if self.gait == "walk" and self.stance_time < 3.0 * self.swing_time - 1e-12:
+            raise ValueError(f"walk: stance_time {self.stance_time:g} must be at least 3 x swing_time "
+                             f"({3 * self.swing_time:g}) so that one foot at a time swings")
+        if self.gait != "walk" and self.stance_time < self.swing_time - 1e-12:
+            raise ValueError(f"{self.gait}: stance_time {self.stance_time:g} must be at least swing_time "
+                             f"{self.swing_time:g} (no flight phase)")
+
+    @property
+    def period(self) -> float:
+        return self.swing_time + self.stance_time
+
+    @property
+    def t_end(self) -> float:
+        """The time after which every foot stands (the last touchdown)."""
+        P = self.period
+        last = max(GAITS[self.gait].values())
+        return self.t_start + (self.cycles - 1 + last) * P + self.swing_time if self.cycles else self.t_start
+
+
+def _leg(name: str) -> str:
+    for leg in ("LF", "LH", "RF", "RH"):
+        if name.startswith(leg):
+            return leg
+    raise ValueError(f"foot {name!r} does not name a leg (LF, LH, RF, RH)")
+
+
+def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0) -> ContactSequence:
+    """The contact sequence of ``settings`` over the feet (names starting with LF, LH, RF, RH), from t0;
+    footholds not set (the planner sets them)."""
+    offsets = GAITS[settings.gait]
+    P, Tsw = settings.period, settings.swing_time
+    swings = {f: [] for f in feet}
+    for f in feet:
+        o = offsets[_leg(f)]
+        for n in range(settings.cycles):
+            a = settings.t_start + (o + n) * P
+            swings[f].append((a, a + Tsw))
+    events = sorted({t0, *(x for s in swings.values() for iv in s for x in iv)})
+    events = [e for e in events if e >= t0]
+    phases = []
+    for k, a in enumerate(events):
+        b = events[k + 1] if k + 1 < len(events) else a + P
+        mid = 0.5 * (a + b)
+        active = [f for f in feet if not any(lo <= mid < hi for lo, hi in swings[f])]
+        if phases and tuple(active) == phases[-1].active:
+            phases[-1].end = b
+            continue
+        phases.append(Phase(a, b, active))
+    return ContactSequence(feet, phases)
+
+
+class GaitPlanner:
+    """The sequence of a gait and its references for a quadruped (see the module docstring).
+
+    ``robot``: the :class:`~idmpc.robot.Robot`; ``feet``: the foot frames (also the contacts' names);
+    ``q0``: the initial standing configuration (its foot positions are the first footholds, its base
+    pose the start of the base reference).
+    """
+
+    def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0):
+        import pinocchio as pin
+        if not isinstance(settings, GaitSettings):
+            raise TypeError("settings must be a GaitSettings")
+        if not isinstance(command, Command):
+            raise TypeError("command must be a Command")
+        self.robot, self.feet, self.settings, self.command = robot, tuple(feet), settings, command
+        self.seq = gait_sequence(self.feet, settings, t0)
+        self._data = robot.create_data()
+        self._fids = [robot.frame_id(f) for f in self.feet]
+        q0 = np.asarray(q0, dtype=float)
+        p0 = self.foot_positions(q0)
+        self.ground = float(np.mean(p0[:, 2]))
+        R0 = pin.Quaternion(q0[6], q0[3], q0[4], q0[5]).toRotationMatrix()
+        self.yaw0 = math.atan2(R0[1, 0], R0[0, 0])
+        self.base0 = q0[:3].copy()
+        self.q0 = q0.copy()
+        c, s = math.cos(self.yaw0), math.sin(self.yaw0)
+        Rz0 = np.array([[c, -s], [s, c]])
+        self.offsets = (Rz0.T @ (p0[:, :2] - q0[:2]).T).T  # r_j in the heading frame
+        self.k_raibert = math.sqrt(max(q0[2] - self.ground, 0.0) / GRAVITY)
+        for j, f in enumerate(self.feet):  # every stance until the first lift-off at the initial feet
+            for run in self.seq._stances(j):
+                self.seq.footholds[run, j] = [p0[j, 0], p0[j, 1], self.ground]
+        self.seq._filled_cache = None
+        self._landed = {}  # foot -> start time of the stance whose touchdown position is recorded
+        for j, f in enumerate(self.feet):
+            self._landed[f] = self.seq.stance_bounds(f, t0)[0] if self.seq.mask[0, j] else None
+
+    # ------------------------------------------------------------------ kinematics
+    def foot_positions(self, q) -> np.ndarray:
+        """(n_feet, 3) world positions of the feet at q (Pinocchio's frame placements)."""
+        import pinocchio as pin
+        pin.framesForwardKinematics(self.robot.model, self._data, q)
+        return np.array([self._data.oMf[i].translation for i in self._fids])
+
+    # ------------------------------------------------------------------ base reference
+    def _walking_time(self, t):
+        s = self.settings
+        return np.clip(np.asarray(t, dtype=float) - s.t_start, 0.0, s.t_end - s.t_start)
+
+    def base_yaw(self, t) -> np.ndarray:
+        return self.yaw0 + self.command.yaw_rate * self._walking_time(t)
+
+    def base_position(self, t) -> np.ndarray:
+        """(K, 3) the base position reference (module docstring)."""
+        s = self._walking_time(t)
+        cmd = self.command
+        w = cmd.yaw_rate
+        if abs(w) < 1e-9:
+            a, b = cmd.vx * s, cmd.vy * s
+        else:
+            sw, cw = np.sin(w * s), 1.0 - np.cos(w * s)
+            a, b = (cmd.vx * sw - cmd.vy * cw) / w, (cmd.vx * cw + cmd.vy * sw) / w
+        c, sn = math.cos(self.yaw0), math.sin(self.yaw0)
+        out = np.empty((len(s), 3))
+        out[:, 0] = self.base0[0] + c * a - sn * b
+        out[:, 1] = self.base0[1] + sn * a + c * b
+        out[:, 2] = self.base0[2]
+        return out
+
+    def walking(self, t) -> np.ndarray:
+        s = self.settings
+        t = np.asarray(t, dtype=float)
+        return (t >= s.t_start) & (t < s.t_end)
+
+    def command_world(self, t) -> np.ndarray:
+        """(K, 2) the commanded base velocity in the world (zero while standing)."""
+        yaw = self.base_yaw(t)
+        c, s = np.cos(yaw), np.sin(yaw)
+        on = self.walking(t)
+        return np.stack([c * self.command.vx - s * self.command.vy, s * self.command.vx + c * self.command.vy],
+                        axis=1) * on[:, None]
+
+    def configuration_reference(self, t, joints) -> np.ndarray:
+        """(K, nq): the base position and yaw reference (quaternion of the yaw), the joints ``joints``."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        q = np.empty((len(t), 7 + len(joints)))
+        q[:, :3] = self.base_position(t)
+        half = 0.5 * self.base_yaw(t)
+        q[:, 3] = q[:, 4] = 0.0
+        q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
+        q[:, 7:] = joints
+        return q
+
+    def velocity_reference(self, t, nv: int) -> np.ndarray:
+        """(K, nv): (vx, vy, 0, 0, 0, yaw rate) in the base frame while walking, zero joints."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        v = np.zeros((len(t), nv))
+        on = self.walking(t)
+        v[:, 0], v[:, 1], v[:, 5] = self.command.vx * on, self.command.vy * on, self.command.yaw_rate * on
+        return v
+
+    # ------------------------------------------------------------------ footholds
+    def update(self, t: float, q, v) -> None:
+        """Footholds from the measured state at time t: the stance just begun keeps the foot's measured
+        position (x, y, ground); the future stances get Raibert's footholds (module docstring)."""
+        import pinocchio as pin
+        seq, st = self.seq, self.settings
+        q = np.asarray(q, dtype=float)
+        feet_now = self.foot_positions(q)
+        k_now = int(seq.phase_index(t)[0])
+        R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+        v_world = (R @ v[:3])[:2]
+        cmd_now = self.command_world(np.array([t]))[0]
+        for j, f in enumerate(self.feet):
+            if seq.mask[k_now, j]:
+                start = seq.stance_bounds(f, t)[0]
+                if self._landed[f] != start:
+                    seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
+                    self._landed[f] = start
+        # the next touchdown of each foot after t (the stance following its current or next swing)
+        for j, f in enumerate(self.feet):
+            tds = [seq.starts[k] for k in range(k_now + 1, len(seq.phases))
+                   if seq.mask[k, j] and not seq.mask[k - 1, j]]
+            for t_td in tds[:1]:
+                t_td = float(t_td)
+                cmd_td = self.command_world(np.array([t_td]))[0]
+                yaw_td = float(self.base_yaw(np.array([t_td]))[0])
+                c, s = math.cos(yaw_td), math.sin(yaw_td)
+                hip = q[:2] + cmd_now * (t_td - t) + np.array([[c, -s], [s, c]]) @ self.offsets[j]
+                if not self.walking(np.array([t_td]))[0]:  # the final stance: under the hip, no step ahead
+                    p = hip
+                else:
+                    p = hip + 0.5 * st.stance_time * cmd_td + self.k_raibert * (v_world - cmd_now)
+                seq.set_foothold(f, t_td, [p[0], p[1], self.ground])
+
+    def foot_references(self, t) -> np.ndarray:
+        """(K, n_feet, 3): per time and foot, the foothold in stance, the swing curve in swing."""
+        seq = self.seq
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        idx = seq.phase_index(t)
+        P = seq._filled()
+        out = P[idx].copy()
+        h = self.settings.step_height
+        for j in range(len(self.feet)):
+            for i in np.flatnonzero(~seq.mask[idx, j]):
+                k = idx[i]
+                lo = k
+                while lo > 0 and not seq.mask[lo - 1, j]:
+                    lo -= 1
+                hi = k
+                while hi < len(seq.phases) - 1 and not seq.mask[hi + 1, j]:
+                    hi += 1
+                t_lo, t_td = seq.starts[lo], seq.ends[hi]
+                p_lo = P[lo - 1, j] if lo > 0 else P[lo, j]
+                p_td = P[hi + 1, j] if hi + 1 < len(seq.phases) else P[hi, j]
+                s = min(max((t[i] - t_lo) / (t_td - t_lo), 0.0), 1.0)
+                out[i, j] = p_lo + (p_td - p_lo) * (3 * s * s - 2 * s ** 3)
+                out[i, j, 2] += h * 16.0 * s * s * (1.0 - s) ** 2
+        return out

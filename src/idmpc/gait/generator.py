@@ -194,6 +194,9 @@ class GaitPlanner:
             for run in self.seq._stances(j):
                 self.seq.footholds[run, j] = [p0[j, 0], p0[j, 1], self.ground]
         self.seq._filled_cache = None
+        # per foot, the phases at which it touches down (a stance following a swing)
+        self._touchdowns = [np.flatnonzero(self.seq.mask[1:, j] & ~self.seq.mask[:-1, j]) + 1
+                            for j in range(len(self.feet))]
         self._landed = {}  # foot -> start time of the stance whose touchdown position is recorded
         for j, f in enumerate(self.feet):
             self._landed[f] = self.seq.stance_bounds(f, t0)[0] if self.seq.mask[0, j] else None
@@ -282,9 +285,9 @@ class GaitPlanner:
                     self._landed[f] = start
         # the next touchdown of each foot after t (the stance following its current or next swing)
         for j, f in enumerate(self.feet):
-            tds = [seq.starts[k] for k in range(k_now + 1, len(seq.phases))
-                   if seq.mask[k, j] and not seq.mask[k - 1, j]]
-            for t_td in tds[:1]:
+            tds = self._touchdowns[j]
+            m = np.searchsorted(tds, k_now, side="right")
+            for t_td in seq.starts[tds[m:m + 1]]:
                 t_td = float(t_td)
                 cmd_td = self.command_world(np.array([t_td]))[0]
                 yaw_td = float(self.base_yaw(np.array([t_td]))[0])
@@ -304,19 +307,18 @@ class GaitPlanner:
         P = seq._filled()
         out = P[idx].copy()
         h = self.settings.step_height
+        last = len(seq.phases) - 1
         for j in range(len(self.feet)):
-            for i in np.flatnonzero(~seq.mask[idx, j]):
-                k = idx[i]
-                lo = k
-                while lo > 0 and not seq.mask[lo - 1, j]:
-                    lo -= 1
-                hi = k
-                while hi < len(seq.phases) - 1 and not seq.mask[hi + 1, j]:
-                    hi += 1
-                t_lo, t_td = seq.starts[lo], seq.ends[hi]
-                p_lo = P[lo - 1, j] if lo > 0 else P[lo, j]
-                p_td = P[hi + 1, j] if hi + 1 < len(seq.phases) else P[hi, j]
-                s = min(max((t[i] - t_lo) / (t_td - t_lo), 0.0), 1.0)
-                out[i, j] = p_lo + (p_td - p_lo) * (3 * s * s - 2 * s ** 3)
-                out[i, j, 2] += h * 16.0 * s * s * (1.0 - s) ** 2
+            sw = np.flatnonzero(~seq.mask[idx, j])
+            if not sw.size:
+                continue
+            k = idx[sw]
+            lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
+            t_lo, t_td = seq.starts[lo], seq.ends[hi]
+            p_lo = P[np.maximum(lo - 1, 0), j]
+            p_td = P[np.minimum(hi + 1, last), j]
+            s = np.clip((t[sw] - t_lo) / (t_td - t_lo), 0.0, 1.0)[:, None]
+            ref = p_lo + (p_td - p_lo) * (3.0 * s * s - 2.0 * s ** 3)
+            ref[:, 2] += h * 16.0 * (s[:, 0] * (1.0 - s[:, 0])) ** 2
+            out[sw, j] = ref
         return out

@@ -102,6 +102,15 @@ class ContactSequence:
         self.mask = np.zeros((K, self.nc), dtype=bool)
         for k, ph in enumerate(phases):
             self.mask[k, [names.index(n) for n in ph.active]] = True
+        # per phase and contact, the first and last phase of the run (stance or swing) containing it
+        self.run_lo = np.zeros((K, self.nc), dtype=np.int64)
+        self.run_hi = np.zeros((K, self.nc), dtype=np.int64)
+        for c in range(self.nc):
+            for k in range(K):
+                self.run_lo[k, c] = self.run_lo[k - 1, c] if k and self.mask[k - 1, c] == self.mask[k, c] else k
+            for k in range(K - 1, -1, -1):
+                self.run_hi[k, c] = (self.run_hi[k + 1, c] if k < K - 1 and self.mask[k + 1, c] == self.mask[k, c]
+                                     else k)
         self.footholds = np.full((K, self.nc, 3), np.nan)
         for k, ph in enumerate(phases):
             for name, p in ph.footholds.items():
@@ -160,7 +169,7 @@ class ContactSequence:
         k = int(self.phase_index(time)[0])
         if not self.mask[k, c]:
             raise ValueError(f"contact {name!r} is not in stance at t = {time:g}")
-        run = next(r for r in self._stances(c) if k in r)
+        run = slice(self.run_lo[k, c], self.run_hi[k, c] + 1)
         a = np.asarray(p, dtype=float)
         if a.shape != (3,) or not np.isfinite(a).all():
             raise ValueError(f"the foothold of {name!r} must be a finite 3-vector, got {p!r}")
@@ -172,14 +181,7 @@ class ContactSequence:
         phases with the same activity of that contact)."""
         c = self.index(name)
         k = int(self.phase_index(time)[0])
-        on = self.mask[k, c]
-        lo = k
-        while lo > 0 and self.mask[lo - 1, c] == on:
-            lo -= 1
-        hi = k
-        while hi < len(self.phases) - 1 and self.mask[hi + 1, c] == on:
-            hi += 1
-        return float(self.starts[lo]), float(self.ends[hi])
+        return float(self.starts[self.run_lo[k, c]]), float(self.ends[self.run_hi[k, c]])
 
     def sets_at(self, times) -> tuple[np.ndarray, np.ndarray]:
         """(active (K, n_contacts) bool, targets (K, n_contacts, 3)) at the times (K,), with the

@@ -1,0 +1,91 @@
+"""ContactSequence: the stage sets and targets at given times, and bad sequences."""
+
+import numpy as np
+import pytest
+
+from idmpc.problem.contact_sequence import ContactSequence, Phase
+
+FEET = ("A", "B", "C")
+PA, PB, PC = np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])
+PB2 = np.array([0, 2.0, 0])
+
+
+def sequence():
+    # A stands throughout; B swings over [0.2, 0.4); C stands until 0.3
+    return ContactSequence(FEET, [
+        Phase(0.0, 0.2, ["A", "B", "C"], {"A": PA, "B": PB, "C": PC}),
+        Phase(0.2, 0.3, ["A", "C"]),
+        Phase(0.3, 0.4, ["A"]),
+        Phase(0.4, 0.6, ["A", "B"], {"B": PB2}),
+    ])
+
+
+def test_switch_inside_the_horizon_and_at_a_node():
+    seq = sequence()
+    t = np.array([0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45])  # 0.2, 0.3, 0.4: exactly at switches
+    active, P = seq.sets_at(t)
+    expected = np.array([[1, 1, 1], [1, 1, 1], [1, 0, 1], [1, 0, 1], [1, 0, 0], [1, 0, 0], [1, 1, 0], [1, 1, 0]],
+                        dtype=bool)
+    np.testing.assert_array_equal(active, expected)
+    # a stage exactly at a switch takes the phase starting there ([start, end) phases)
+    assert not active[2, 1] and active[1, 1]
+    # stance targets: the stance's foothold; A's one foothold holds over its whole stance
+    np.testing.assert_array_equal(P[:, 0], np.tile(PA, (8, 1)))
+    np.testing.assert_array_equal(P[:2, 1], [PB, PB])
+    np.testing.assert_array_equal(P[6:, 1], [PB2, PB2])
+    # an inactive contact's target is its next stance's foothold (B during its swing), else its previous (C)
+    np.testing.assert_array_equal(P[2:6, 1], np.tile(PB2, (4, 1)))
+    np.testing.assert_array_equal(P[4:, 2], np.tile(PC, (4, 1)))
+
+
+def test_beyond_the_ends_the_first_and_last_phases_hold():
+    seq = sequence()
+    active, P = seq.sets_at([-1.0, 0.6, 5.0])
+    np.testing.assert_array_equal(active, [[1, 1, 1], [1, 1, 0], [1, 1, 0]])
+    np.testing.assert_array_equal(P[2, 1], PB2)
+
+
+def test_set_foothold_moves_the_whole_stance():
+    seq = sequence()
+    seq.set_foothold("A", 0.45, [5.0, 5.0, 0.0])
+    _, P = seq.sets_at([0.0, 0.25, 0.5])
+    np.testing.assert_array_equal(P[:, 0], np.tile([5.0, 5.0, 0.0], (3, 1)))
+    with pytest.raises(ValueError, match="'B' is not in stance at t = 0.25"):
+        seq.set_foothold("B", 0.25, [0, 0, 0])
+    assert seq.stance_bounds("B", 0.25) == (0.2, 0.4)
+    assert seq.stance_bounds("A", 0.25) == (0.0, 0.6)
+
+
+def test_stance_without_a_foothold():
+    seq = ContactSequence(FEET, [Phase(0.0, 1.0, ["A"])])
+    with pytest.raises(ValueError, match="'A' is in stance at t = 0.5 without a foothold"):
+        seq.sets_at([0.5])
+
+
+@pytest.mark.parametrize("phases, message", [
+    ([], "at least one phase"),
+    ([Phase(0.0, 0.5, ["A"]), Phase(0.4, 1.0, ["B"])], r"phases 0 and 1 overlap: \[0, 0.5\) and \[0.4, 1\)"),
+    ([Phase(0.5, 1.0, ["A"]), Phase(0.0, 0.4, ["B"])], "not sorted by start time: phase 1 starts at 0"),
+    ([Phase(0.0, 0.5, ["A", "D"])], "phase 0: unknown contact 'D'"),
+    ([Phase(float("nan"), 0.5, ["A"])], "phase 0: start must be a finite number, got nan"),
+    ([Phase(0.0, float("inf"), ["A"])], "phase 0: end must be a finite number, got inf"),
+    ([Phase(0.5, 0.5, ["A"])], "phase 0: end 0.5 is not after start 0.5"),
+    ([Phase(0.0, 0.5, ["A"], {"B": PB})], "a foothold for 'B', which is not active"),
+    ([Phase(0.0, 0.5, ["A"], {"A": [0.0, np.nan, 0.0]})], "foothold of 'A' must be a finite 3-vector"),
+    ([Phase(0.0, 0.5, ["A"], {"A": PA}), Phase(0.5, 1.0, ["A"], {"A": PB})],
+     "phases 0 and 1 of one stance give different footholds"),
+])
+def test_bad_sequences(phases, message):
+    with pytest.raises(ValueError, match=message):
+        ContactSequence(FEET, phases)
+
+
+def test_bad_contacts_and_times():
+    with pytest.raises(ValueError, match="duplicate contact names"):
+        ContactSequence(("A", "A"), [Phase(0, 1, ["A"])])
+    with pytest.raises(TypeError, match="got the string 'AB'"):
+        Phase(0, 1, "AB")
+    with pytest.raises(ValueError, match="times contain NaN"):
+        sequence().sets_at([0.1, np.nan])
+    with pytest.raises(ValueError, match="unknown contact 'Z'"):
+        sequence().set_foothold("Z", 0.1, PA)

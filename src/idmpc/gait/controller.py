@@ -121,8 +121,15 @@ class GaitController:
         return self.solver.init(t0, q0, v0)
 
     def update(self, t: float, q, v) -> np.ndarray:
+        """Sample the sequence at the horizon's stage times, one Newton iteration; a failed factorisation
+        (the condensed Hessian not positive definite) is raised as ``SolverDivergedError``."""
         self._sample(t, q, v)
-        return self.solver.update(t, q, v)
+        try:
+            return self.solver.update(t, q, v)
+        except np.linalg.LinAlgError as e:
+            from ..solver import SolverDivergedError
+            raise SolverDivergedError(f"Newton failed at t = {t:.4f} s: {e}", time=t,
+                                      update=self.solver.n_updates) from e
 
     @property
     def info(self):

@@ -183,6 +183,10 @@ class ContactSequence:
         k = int(self.phase_index(time)[0])
         return float(self.starts[self.run_lo[k, c]]), float(self.ends[self.run_hi[k, c]])
 
+    def active_at(self, times) -> np.ndarray:
+        """(K, n_contacts) bool: the active contacts at the times (the conventions of the module docstring)."""
+        return self.mask[self.phase_index(times)]
+
     def sets_at(self, times) -> tuple[np.ndarray, np.ndarray]:
         """(active (K, n_contacts) bool, targets (K, n_contacts, 3)) at the times (K,), with the
         conventions of the module docstring. A stance contact without a foothold raises ``ValueError``."""

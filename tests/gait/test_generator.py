@@ -1,0 +1,165 @@
+"""The gait planner: timing of each gait, the command and settings ranges, the base reference against a
+numerical integration of the command, Raibert's footholds, the swing references' shape."""
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from idmpc.gait import Command, GaitPlanner, GaitSettings, gait_sequence
+from idmpc.robot.anymal import FOOT_FRAMES, anymal, standing_configuration
+
+LF, LH, RF, RH = range(4)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return anymal()
+
+
+def swinging(seq, t):
+    return ~seq.active_at(t)
+
+
+@pytest.mark.parametrize("gait, pairs", [("trot", [(LF, RH), (RF, LH)]), ("pace", [(LF, LH), (RF, RH)]),
+                                         ("bound", [(LF, RF), (LH, RH)])])
+def test_pair_gaits(gait, pairs):
+    gs = GaitSettings(gait=gait, swing_time=0.25, stance_time=0.25, t_start=0.5, cycles=2)
+    seq = gait_sequence(FOOT_FRAMES, gs)
+    t = np.arange(0.0, 2.0, 0.01) + 0.005
+    sw = swinging(seq, t)
+    assert not sw[t < 0.5].any() and not sw[t > gs.t_end].any()
+    (a1, a2), (b1, b2) = pairs
+    first = (t > 0.5) & (t < 0.75)
+    second = (t > 0.75) & (t < 1.0)
+    assert sw[first][:, [a1, a2]].all() and not sw[first][:, [b1, b2]].any()
+    assert sw[second][:, [b1, b2]].all() and not sw[second][:, [a1, a2]].any()
+    assert gs.t_end == pytest.approx(0.5 + 1.5 * 0.5 + 0.25)
+
+
+def test_walk_one_foot_at_a_time():
+    gs = GaitSettings(gait="walk", swing_time=0.2, stance_time=0.6, t_start=0.0, cycles=2)
+    seq = gait_sequence(FOOT_FRAMES, gs)
+    t = np.arange(0.0, 1.6, 0.01) + 0.005
+    sw = swinging(seq, t)
+    assert sw.sum(axis=1).max() == 1
+    order = [int(np.flatnonzero(sw[i])[0]) for i in (10, 30, 50, 70)]  # the lateral sequence
+    assert order == [LH, LF, RH, RF]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"gait": "gallop"}, "gait must be one of"),
+    ({"swing_time": 0.05}, r"swing_time = 0.05 is out of its range \[0.1, 1\]"),
+    ({"stance_time": float("nan")}, "stance_time must be a finite number"),
+    ({"step_height": 0.3}, r"step_height = 0.3 is out of its range \[0, 0.25\]"),
+    ({"gait": "walk", "swing_time": 0.25, "stance_time": 0.5}, "at least 3 x swing_time"),
+    ({"gait": "trot", "swing_time": 0.3, "stance_time": 0.2}, "no flight phase"),
+    ({"cycles": -1}, "cycles must be an integer >= 0"),
+])
+def test_bad_settings(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        GaitSettings(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"vx": 1.5}, r"command vx = 1.5 is out of its range \[-1, 1\]"),
+    ({"vy": -0.6}, r"command vy = -0.6 is out of its range \[-0.5, 0.5\]"),
+    ({"yaw_rate": 2.0}, r"command yaw_rate = 2 is out of its range \[-1, 1\]"),
+    ({"vx": float("nan")}, "command vx must be a finite number"),
+])
+def test_command_out_of_range(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        Command(**kwargs)
+
+
+def yawed(robot, yaw):
+    q = standing_configuration(robot=robot)
+    q[:2] = [0.3, -0.2]
+    q[3:7] = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    return q
+
+
+def test_base_reference_integrates_the_command(robot):
+    """p(t), yaw(t) against an explicit Euler integration of the command (rotated by yaw) on a fine grid."""
+    cmd = Command(0.4, -0.1, 0.5)
+    gs = GaitSettings(t_start=0.5, cycles=3)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, cmd, yawed(robot, 0.3))
+    dt = 1e-5
+    t = np.arange(0.0, gs.t_end + 0.5, dt)
+    on = (t >= gs.t_start) & (t < gs.t_end)
+    yaw = 0.3 + np.concatenate([[0.0], np.cumsum(on[:-1] * cmd.yaw_rate * dt)])
+    vx = np.cos(yaw) * cmd.vx - np.sin(yaw) * cmd.vy
+    vy = np.sin(yaw) * cmd.vx + np.cos(yaw) * cmd.vy
+    x = 0.3 + np.concatenate([[0.0], np.cumsum(on[:-1] * vx[:-1] * dt)])
+    y = -0.2 + np.concatenate([[0.0], np.cumsum(on[:-1] * vy[:-1] * dt)])
+    pick = np.arange(0, len(t), 20000)
+    ref = pl.base_position(t[pick])
+    np.testing.assert_allclose(ref[:, 0], x[pick], atol=1e-4)
+    np.testing.assert_allclose(ref[:, 1], y[pick], atol=1e-4)
+    np.testing.assert_allclose(pl.base_yaw(t[pick]), yaw[pick], atol=1e-4)
+    qr = pl.configuration_reference(t[pick], np.zeros(12))
+    np.testing.assert_allclose(np.linalg.norm(qr[:, 3:7], axis=1), 1.0)
+    vr = pl.velocity_reference(np.array([0.0, 1.0]), 18)
+    np.testing.assert_array_equal(vr[:, [0, 1, 5]], [[0, 0, 0], [0.4, -0.1, 0.5]])
+
+
+def test_raibert_footholds(robot):
+    """The footholds of the next stances from a measured state, by the formula (own evaluation)."""
+    cmd = Command(0.3, 0.1, 0.0)
+    gs = GaitSettings(t_start=0.0, cycles=4)
+    q0 = yawed(robot, 0.0)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, cmd, q0)
+    q = q0.copy()
+    q[:2] += [0.05, 0.01]
+    v = np.zeros(18)
+    v[:2] = [0.5, -0.1]  # the base frame is the world's at yaw 0
+    t = 0.1  # LF, RH swing over [0, 0.25); RF, LH stand until 0.25 and swing until 0.5
+    pl.update(t, q, v)
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q0)
+    feet0 = np.array([data.oMf[robot.model.getFrameId(f)].translation for f in FOOT_FRAMES])
+    ground = feet0[:, 2].mean()
+    k = math.sqrt((q0[2] - ground) / 9.81)
+    vc = np.array([0.3, 0.1])
+    for j, t_td in ((LF, 0.25), (RH, 0.25), (RF, 0.5), (LH, 0.5)):
+        r = feet0[j, :2] - q0[:2]
+        expect = q[:2] + vc * (t_td - t) + r + 0.5 * 0.25 * vc + k * (v[:2] - vc)
+        _, P = pl.seq.sets_at([t_td + 1e-6])
+        np.testing.assert_allclose(P[0, j, :2], expect, atol=1e-12)
+        assert P[0, j, 2] == pytest.approx(ground)
+
+
+def test_touchdown_keeps_the_landed_position(robot):
+    gs = GaitSettings(t_start=0.0, cycles=4)
+    q0 = yawed(robot, 0.0)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), q0)
+    v = np.zeros(18)
+    pl.update(0.2, q0, v)
+    q = q0.copy()
+    q[0] += 0.02  # the base (and the feet) 2 cm ahead at the first sample of LF's stance
+    pl.update(0.2525, q, v)
+    landed = pl.foot_positions(q)[LF]
+    _, P = pl.seq.sets_at([0.3])
+    np.testing.assert_allclose(P[0, LF, :2], landed[:2])
+    pl.update(0.3, q0, v)  # later samples of the same stance keep it
+    _, P2 = pl.seq.sets_at([0.3])
+    np.testing.assert_array_equal(P2[0, LF], P[0, LF])
+
+
+def test_swing_reference_shape(robot):
+    """Lift-off at the previous foothold, touchdown at the next, zero velocity at both ends, the apex
+    step_height above the straight line at mid-swing; the foothold in stance."""
+    gs = GaitSettings(t_start=0.0, cycles=4, step_height=0.08)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), yawed(robot, 0.0))
+    pl.update(0.0, pl.q0, np.zeros(18))
+    _, P = pl.seq.sets_at([-1.0, 0.3])
+    p_lo, p_td = P[0, LF], P[1, LF]
+    eps = 1e-6
+    ref = pl.foot_references(np.array([0.0, eps, 0.125, 0.25 - eps, 0.25, 0.3]))[:, LF]
+    np.testing.assert_allclose(ref[0], p_lo, atol=1e-12)
+    np.testing.assert_allclose(ref[4], p_td, atol=1e-12)
+    np.testing.assert_allclose(ref[5], p_td, atol=1e-12)
+    np.testing.assert_allclose((ref[1] - ref[0]) / eps, 0.0, atol=1e-4)
+    np.testing.assert_allclose((ref[4] - ref[3]) / eps, 0.0, atol=1e-4)
+    np.testing.assert_allclose(ref[2], 0.5 * (p_lo + p_td) + [0, 0, 0.08], atol=1e-12)

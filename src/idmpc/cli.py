@@ -27,6 +27,9 @@ log = logging.getLogger("idmpc")
 #: modules that add a subcommand through ``add_parser(subparsers)`` and run it through ``run(args)``
 SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "idmpc.experiments.report",
                       "idmpc.view", "idmpc.experiments.sweep")
+# ---- gait subcommand (branch gait) ----
+SUBCOMMAND_MODULES += ("idmpc.experiments.gait",)
+# ---- end gait subcommand ----
 
 
 def _add_swingup(sub):

@@ -163,3 +163,76 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         out["files"] = {"log": str(run.save(out_dir / f"{tag}.npz")), "json": str(out_dir / f"{tag}.json")}
         write_json(out_dir / f"{tag}.json", out)
     return out
+
+
+#: the acceptance criteria of a run (the summary's "criteria"): velocity within 10 % of a nonzero command,
+#: lateral drift at most 0.1 m, base height within 3 cm of its reference, stance-foot slip at most 2 cm
+CRITERIA = {"velocity_error_ratio": 0.1, "lateral_drift_max": 0.1, "max_base_height_error": 0.03,
+            "max_stance_foot_slip": 0.02}
+
+
+def judge(summary: dict) -> dict:
+    """{criterion: met} and "success" (not fell and every criterion met; the velocity only with vx != 0)."""
+    met = {}
+    for key, bound in CRITERIA.items():
+        x = summary.get(key)
+        if key == "velocity_error_ratio" and x is None and summary.get("mean_velocity") is not None:
+            continue
+        met[key] = x is not None and abs(x) <= bound
+    return {"met": met, "success": bool(not summary["fell"] and all(met.values()))}
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``gait`` subcommand to an argparse subparsers object."""
+    from ..gait.generator import COMMAND_RANGES, GAITS
+    d = GaitRunSettings()
+    p = subparsers.add_parser(
+        "gait", formatter_class=_Formatter,
+        help="ANYmal trotting, walking, pacing or bounding from a command (MuJoCo, Newton)",
+        description="Walk ANYmal in MuJoCo with a gait from a command: the contact sequence sampled at the "
+                    "horizon's stage times, Raibert footholds, swing-foot references, one Newton/Riccati "
+                    "iteration per update. Prints a JSON summary (fell, mean velocity against the command over "
+                    "the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
+                    "if it did not fall and met the criteria (velocity within 10 %, drift <= 0.1 m, height "
+                    "within 3 cm, slip <= 2 cm), 1 otherwise, 2 bad usage. Command ranges: |vx| <= "
+                    f"{COMMAND_RANGES['vx']:g} m/s, |vy| <= {COMMAND_RANGES['vy']:g} m/s, |yaw rate| <= "
+                    f"{COMMAND_RANGES['yaw_rate']:g} rad/s.")
+    p.add_argument("--gait", choices=tuple(GAITS), default=d.gait, help="the gait")
+    p.add_argument("--vx", type=float, default=d.vx, help="forward velocity command [m/s]")
+    p.add_argument("--vy", type=float, default=d.vy, help="lateral velocity command [m/s]")
+    p.add_argument("--yaw-rate", type=float, default=d.yaw_rate, help="yaw rate command [rad/s]")
+    p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
+    p.add_argument("--swing-time", type=_positive_float, default=d.swing_time, help="swing time [s]")
+    p.add_argument("--stance-time", type=_positive_float, default=None,
+                   help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
+    p.add_argument("--step-height", type=float, default=d.step_height, help="swing apex height [m]")
+    p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
+    p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
+    p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``gait`` subcommand; print the JSON summary; return the exit code."""
+    from ..gait import Command, GaitSettings
+    try:
+        s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
+                            swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
+                            N=args.N, T=args.T)
+        Command(s.vx, s.vy, s.yaw_rate)
+        GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),
+                     step_height=s.step_height)
+    except ValueError as e:
+        log.error("bad settings: %s", e)
+        return 2
+    summary = run_gait(s, out_dir=args.out, progress=not args.no_progress)
+    summary.update(judge(summary))
+    if "files" in summary:
+        write_json(summary["files"]["json"], summary)
+    keys = ["success", "met", "fell", "failure", "command", "window", "mean_velocity", "mean_yaw_rate",
+            "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
+            "max_stance_foot_slip", "update_time_ms", "n_updates", "files"]
+    sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
+    return 0 if summary["success"] else 1

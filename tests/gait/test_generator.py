@@ -130,21 +130,33 @@ def test_raibert_footholds(robot):
         assert P[0, j, 2] == pytest.approx(ground)
 
 
-def test_touchdown_keeps_the_landed_position(robot):
+@pytest.mark.parametrize("convention", ["planned", "measured"])
+def test_touchdown_target(robot, convention):
+    """Once LF's stance has begun its target no longer moves: the planned foothold frozen at touchdown
+    (default), or the foot's measured position at the first sample of the stance."""
     gs = GaitSettings(t_start=0.0, cycles=4)
     q0 = yawed(robot, 0.0)
-    pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), q0)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), q0, touchdown_target=convention)
     v = np.zeros(18)
     pl.update(0.2, q0, v)
+    planned = pl.seq.sets_at([0.3])[1][0, LF].copy()
     q = q0.copy()
     q[0] += 0.02  # the base (and the feet) 2 cm ahead at the first sample of LF's stance
     pl.update(0.2525, q, v)
     landed = pl.foot_positions(q)[LF]
     _, P = pl.seq.sets_at([0.3])
-    np.testing.assert_allclose(P[0, LF, :2], landed[:2])
-    pl.update(0.3, q0, v)  # later samples of the same stance keep it
+    if convention == "planned":
+        np.testing.assert_array_equal(P[0, LF], planned)
+    else:
+        np.testing.assert_allclose(P[0, LF, :2], landed[:2])
+        assert abs(landed[0] - planned[0]) > 0.01
+    q[0] += 0.05
+    v[0] = 0.4
+    pl.update(0.3, q, v)  # later samples of the same stance keep it
     _, P2 = pl.seq.sets_at([0.3])
     np.testing.assert_array_equal(P2[0, LF], P[0, LF])
+    with pytest.raises(ValueError, match="touchdown_target must be one of"):
+        GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), q0, touchdown_target="late")
 
 
 def test_swing_reference_shape(robot):

@@ -32,8 +32,8 @@ class GaitWeights:
     coordinates), joints; base and joint velocities; accelerations; torques (deviation from gravity
     compensation at standing); forces; swing-foot positions."""
 
-    def __init__(self, base_xy=200.0, base_z=2000.0, base_rot=2000.0, joints=5.0, base_v_lin=50.0,
-                 base_v_ang=50.0, joints_v=0.5, acc=0.01, torque=1e-4, force=1e-5, foot=2000.0,
+    def __init__(self, base_xy=2e3, base_z=5e4, base_rot=5e4, joints=1.0, base_v_lin=500.0,
+                 base_v_ang=500.0, joints_v=0.5, acc=0.01, torque=1e-4, force=1e-3, foot=3e4,
                  terminal_scale=1.0):
         self.Qq = np.concatenate([[base_xy, base_xy, base_z], np.full(4, base_rot), np.full(12, joints)])
         self.Qv = np.concatenate([np.full(3, base_v_lin), np.full(3, base_v_ang), np.full(12, joints_v)])
@@ -98,9 +98,9 @@ class GaitController:
 
     def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, joints,
                  sampling_period: float = 2.5e-3, N: int = 18, T: float = 0.5, weights: GaitWeights | None = None,
-                 k_v: float = 40.0, k_q: float = 400.0, inequalities=()):
+                 k_v: float = 40.0, k_q: float = 400.0, inequalities=(), touchdown_target: str = "planned"):
         from ..solver.newton import NewtonRiccati, NewtonSettings
-        self.planner = GaitPlanner(robot, feet, settings, command, q0)
+        self.planner = GaitPlanner(robot, feet, settings, command, q0, touchdown_target=touchdown_target)
         self.problem = build_gait_problem(robot, feet, self.planner, joints, weights, N, T, k_v, k_q, inequalities)
         self.solver = NewtonRiccati(self.problem, NewtonSettings(sampling_period=sampling_period,
                                                                  max_iter_per_update=1))

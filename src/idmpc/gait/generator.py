@@ -29,9 +29,12 @@ p_td,xy = c(t) + v_cmd,w (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) +
 c(t) and v_xy the measured base position and world velocity, v_cmd,w the commanded velocity in the
 world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
 initial standing pose, k = sqrt(z_0 / g) (z_0 the base height above the feet); z = the ground height
-(the feet's initial height). The stance that has begun keeps the foot's measured position (x, y) at its
-first sample after touchdown, z the ground's: the contact target is where the foot landed, so that
-psi (10) starts at zero and Baumgarte's k_q psi asks for no motion of a foot that cannot slide.
+(the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
+the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
+late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
+measured in MuJoCo, the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance,
+z the ground's: psi (10) starts at zero) took the position of feet still in the air and moving, and
+Baumgarte's k_q psi then pulled them back by up to 5 cm after they landed.
 
 **Swing references** between the lift-off position p_lo (the previous stance's foothold) and the
 foothold p_td, s = (t - t_lo) / T_sw in [0, 1]:
@@ -65,6 +68,9 @@ SWING_TIME_RANGE = (0.1, 1.0)
 STANCE_TIME_RANGE = (0.1, 3.0)
 STEP_HEIGHT_RANGE = (0.0, 0.25)
 GRAVITY = 9.81
+#: the contact target of a stance that has begun: the planned foothold (frozen at touchdown) or the foot's
+#: measured position at the first sample of the stance
+TOUCHDOWN_TARGETS = ("planned", "measured")
 
 
 def _number(name, x, lo=None, hi=None):
@@ -169,8 +175,12 @@ class GaitPlanner:
     pose the start of the base reference).
     """
 
-    def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0):
+    def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0,
+                 touchdown_target: str = "planned"):
         import pinocchio as pin
+        if touchdown_target not in TOUCHDOWN_TARGETS:
+            raise ValueError(f"touchdown_target must be one of {TOUCHDOWN_TARGETS}, got {touchdown_target!r}")
+        self.touchdown_target = touchdown_target
         if not isinstance(settings, GaitSettings):
             raise TypeError("settings must be a GaitSettings")
         if not isinstance(command, Command):
@@ -277,12 +287,13 @@ class GaitPlanner:
         R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
         v_world = (R @ v[:3])[:2]
         cmd_now = self.command_world(np.array([t]))[0]
-        for j, f in enumerate(self.feet):
-            if seq.mask[k_now, j]:
-                start = seq.stance_bounds(f, t)[0]
-                if self._landed[f] != start:
-                    seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
-                    self._landed[f] = start
+        if self.touchdown_target == "measured":
+            for j, f in enumerate(self.feet):
+                if seq.mask[k_now, j]:
+                    start = seq.stance_bounds(f, t)[0]
+                    if self._landed[f] != start:
+                        seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
+                        self._landed[f] = start
         # the next touchdown of each foot after t (the stance following its current or next swing)
         for j, f in enumerate(self.feet):
             tds = self._touchdowns[j]

@@ -33,7 +33,7 @@ class GaitWeights:
     compensation at standing); forces; swing-foot positions."""
 
     def __init__(self, base_xy=2e3, base_z=5e4, base_rot=5e4, joints=1.0, base_v_lin=500.0,
-                 base_v_ang=500.0, joints_v=0.5, acc=0.01, torque=1e-4, force=1e-3, foot=3e4,
+                 base_v_ang=500.0, joints_v=0.5, acc=1e-4, torque=1e-4, force=1e-3, foot=3e4,
                  terminal_scale=1.0):
         self.Qq = np.concatenate([[base_xy, base_xy, base_z], np.full(4, base_rot), np.full(12, joints)])
         self.Qv = np.concatenate([np.full(3, base_v_lin), np.full(3, base_v_ang), np.full(12, joints_v)])

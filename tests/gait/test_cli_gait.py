@@ -1,0 +1,41 @@
+"""The ``idmpc gait`` command: bad usage exits 2 naming the problem; a short trot in MuJoCo (slow)."""
+
+import json
+
+import pytest
+
+from idmpc.cli import main
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--vx", "1.5"], "command vx = 1.5 is out of its range [-1, 1]"),
+    (["--vy", "0.8"], "command vy = 0.8 is out of its range [-0.5, 0.5]"),
+    (["--yaw-rate", "-3"], "command yaw_rate = -3 is out of its range [-1, 1]"),
+    (["--gait", "walk", "--swing-time", "0.3", "--stance-time", "0.5"], "at least 3 x swing_time"),
+    (["--step-height", "0.5"], "step_height = 0.5 is out of its range [0, 0.25]"),
+    (["--gait", "gallop"], "argument --gait: invalid choice: 'gallop'"),
+    (["--duration", "0"], "argument --duration: must be a positive number, got 0"),
+])
+def test_bad_usage_exits_2(argv, message, tmp_path, capsys, caplog):
+    assert main(["gait", *argv, "--out", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err + caplog.text
+
+
+def test_help_lists_the_defaults(capsys):
+    assert main(["gait", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "(default: trot)" in out and "(default: 0.3)" in out and "(default: 10.0)" in out
+
+
+@pytest.mark.slow
+def test_trot_in_place_does_not_fall(tmp_path, capsys):
+    """1.5 s in MuJoCo: stand 0.5 s, then two trot cycles in place; the summary on stdout and on disk."""
+    code = main(["gait", "--vx", "0", "--duration", "1.5", "--no-progress", "--out", str(tmp_path)])
+    summary = json.loads(capsys.readouterr().out)
+    assert code in (0, 1)
+    assert not summary["fell"] and summary["failure"] is None
+    assert summary["n_updates"] == 600
+    assert summary["max_base_height_error"] < 0.03
+    assert abs(summary["lateral_drift_max"]) < 0.05
+    on_disk = json.loads(open(summary["files"]["json"]).read())
+    assert on_disk["success"] == summary["success"] and on_disk["met"] == summary["met"]

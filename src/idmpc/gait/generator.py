@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -127,7 +128,7 @@ class GaitSettings:
     def period(self) -> float:
         return self.swing_time + self.stance_time
 
-    @property
+    @cached_property
     def t_end(self) -> float:
         """The time after which every foot stands (the last touchdown)."""
         P = self.period
@@ -277,17 +278,14 @@ class GaitPlanner:
 
     # ------------------------------------------------------------------ footholds
     def update(self, t: float, q, v) -> None:
-        """Footholds from the measured state at time t: the stance just begun keeps the foot's measured
-        position (x, y, ground); the future stances get Raibert's footholds (module docstring)."""
+        """Footholds from the measured state at time t: each foot's next stance gets Raibert's foothold
+        (module docstring); a stance that has begun keeps its target (``touchdown_target``)."""
         import pinocchio as pin
         seq, st = self.seq, self.settings
         q = np.asarray(q, dtype=float)
-        feet_now = self.foot_positions(q)
         k_now = int(seq.phase_index(t)[0])
-        R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
-        v_world = (R @ v[:3])[:2]
-        cmd_now = self.command_world(np.array([t]))[0]
         if self.touchdown_target == "measured":
+            feet_now = self.foot_positions(q)
             for j, f in enumerate(self.feet):
                 if seq.mask[k_now, j]:
                     start = seq.stance_bounds(f, t)[0]
@@ -295,20 +293,32 @@ class GaitPlanner:
                         seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
                         self._landed[f] = start
         # the next touchdown of each foot after t (the stance following its current or next swing)
-        for j, f in enumerate(self.feet):
+        feet, phases = [], []
+        for j in range(len(self.feet)):
             tds = self._touchdowns[j]
-            m = np.searchsorted(tds, k_now, side="right")
-            for t_td in seq.starts[tds[m:m + 1]]:
-                t_td = float(t_td)
-                cmd_td = self.command_world(np.array([t_td]))[0]
-                yaw_td = float(self.base_yaw(np.array([t_td]))[0])
-                c, s = math.cos(yaw_td), math.sin(yaw_td)
-                hip = q[:2] + cmd_now * (t_td - t) + np.array([[c, -s], [s, c]]) @ self.offsets[j]
-                if not self.walking(np.array([t_td]))[0]:  # the final stance: under the hip, no step ahead
-                    p = hip
-                else:
-                    p = hip + 0.5 * st.stance_time * cmd_td + self.k_raibert * (v_world - cmd_now)
-                seq.set_foothold(f, t_td, [p[0], p[1], self.ground])
+            m = int(np.searchsorted(tds, k_now, side="right"))
+            if m < len(tds):
+                feet.append(j)
+                phases.append(tds[m])
+        if not feet:
+            return
+        R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+        v_world = (R @ v[:3])[:2]
+        t_td = seq.starts[phases]
+        times = np.concatenate([[t], t_td])
+        cmd = self.command_world(times)
+        yaw = self.base_yaw(t_td)
+        walking = self.walking(t_td)
+        c, s = np.cos(yaw), np.sin(yaw)
+        off = self.offsets[feet]
+        hip = (q[:2] + cmd[0] * (t_td - t)[:, None]
+               + np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], axis=1))
+        # the final stance (walking over): under the hip, no step ahead
+        p = hip + walking[:, None] * (0.5 * st.stance_time * cmd[1:] + self.k_raibert * (v_world - cmd[0]))
+        for n, j in enumerate(feet):
+            k = phases[n]
+            seq.footholds[k:seq.run_hi[k, j] + 1, j] = (p[n, 0], p[n, 1], self.ground)
+        seq._filled_cache = None
 
     def foot_references(self, t) -> np.ndarray:
         """(K, n_feet, 3): per time and foot, the foothold in stance, the swing curve in swing."""

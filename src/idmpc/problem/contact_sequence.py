@@ -208,18 +208,16 @@ class ContactSequence:
             return self._filled_cache
         P = self.footholds.copy()
         K = len(self.phases)
-        for c in range(self.nc):
-            nxt = np.full(3, np.nan)
-            for k in range(K - 1, -1, -1):
-                if self.mask[k, c]:
-                    nxt = P[k, c]
-                elif np.isfinite(nxt).all():
-                    P[k, c] = nxt
-            prev = np.full(3, np.nan)
-            for k in range(K):
-                if self.mask[k, c]:
-                    prev = P[k, c]
-                elif not np.isfinite(P[k, c]).all():
-                    P[k, c] = prev
+        cols = np.arange(self.nc)
+        off = ~self.mask
+        nxt = np.minimum(self.run_hi + 1, K - 1)  # the next stance's first phase (a swing ends at one)
+        prv = np.maximum(self.run_lo - 1, 0)  # the previous stance's last phase
+        P_next = self.footholds[nxt, cols]
+        P_prev = self.footholds[prv, cols]
+        has_next = (self.run_hi + 1 < K) & np.isfinite(P_next).all(axis=2)
+        has_prev = (self.run_lo > 0) & np.isfinite(P_prev).all(axis=2)
+        P[off & has_next] = P_next[off & has_next]
+        use_prev = off & ~has_next & has_prev
+        P[use_prev] = P_prev[use_prev]
         self._filled_cache = P
         return P

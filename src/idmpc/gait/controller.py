@@ -30,7 +30,15 @@ __all__ = ["GaitController", "GaitWeights", "build_gait_problem"]
 class GaitWeights:
     """The cost weights of the gait problem (diagonal): base position, orientation (quaternion
     coordinates), joints; base and joint velocities; accelerations; torques (deviation from gravity
-    compensation at standing); forces; swing-foot positions."""
+    compensation at standing); forces (towards zero: with per-stage sets a nonzero reference would be
+    one contact set's share); the feet's positions (the swing reference in swing, the foothold in stance).
+
+    The defaults, measured on ANYmal in MuJoCo (trot, 0.25 s swings, 10 cm steps): with base height and
+    orientation weights 2e3 the plan lowered the base by 2 cm to reach the swing references and the base
+    sank 1.5-3 cm; 5e4 holds it within 4 mm. A joint-acceleration weight of 0.01 held the swing legs back
+    (4-5 cm of a 10 cm step); 1e-4 does not. A force weight of 1e-5 let the condensed Hessian of a stage
+    lose positive definiteness in its factorisation within 1 s (conditioning); 1e-3 did not.
+    """
 
     def __init__(self, base_xy=2e3, base_z=5e4, base_rot=5e4, joints=1.0, base_v_lin=500.0,
                  base_v_ang=500.0, joints_v=0.5, acc=1e-4, torque=1e-4, force=1e-3, foot=3e4,

@@ -82,3 +82,17 @@ def test_touchdown_stage_sees_the_foot_velocity(robot):
     np.testing.assert_allclose(psi[3, :3], expect, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(psi[1, :3], 0.7)
     np.testing.assert_allclose(psi[0, :3], 0.0)
+
+
+def test_inequalities_reach_the_problem(robot):
+    """The gait problem takes the friction cones and torque limits it is given (the solver treats them once
+    it supports inequalities)."""
+    from idmpc.gait import build_gait_problem
+    from idmpc.gait.generator import GaitPlanner
+    from idmpc.problem import FrictionCone, TorqueLimits
+    q0 = standing_configuration(robot=robot)
+    pl = GaitPlanner(robot, FOOT_FRAMES, GaitSettings(cycles=1), Command(), q0)
+    ineq = [FrictionCone(mu=1.0), TorqueLimits(lower=-40.0, upper=40.0)]
+    p = build_gait_problem(robot, FOOT_FRAMES, pl, STANDING_JOINTS, N=N, T=T, inequalities=ineq)
+    assert [type(g) for g in p.inequalities] == [FrictionCone, TorqueLimits]
+    assert p.n_inequalities == 4 * 5 + 2 * 12

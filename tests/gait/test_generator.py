@@ -175,3 +175,22 @@ def test_swing_reference_shape(robot):
     np.testing.assert_allclose((ref[1] - ref[0]) / eps, 0.0, atol=1e-4)
     np.testing.assert_allclose((ref[4] - ref[3]) / eps, 0.0, atol=1e-4)
     np.testing.assert_allclose(ref[2], 0.5 * (p_lo + p_td) + [0, 0, 0.08], atol=1e-12)
+
+
+def test_lag_allowance(robot):
+    """A base 30 cm behind its integrated reference: the reference is shifted back to max_lead ahead of it
+    (the nominal reference unchanged); a base within max_lead leaves the shift as it is."""
+    gs = GaitSettings(t_start=0.0, cycles=20)
+    q0 = yawed(robot, 0.0)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), q0, max_lead=0.05)
+    t = 2.0
+    nominal = pl.nominal_base_position([t])[0]
+    q = q0.copy()
+    q[:2] = nominal[:2] - [0.3, 0.0]
+    pl.update(t, q, np.zeros(18))
+    np.testing.assert_allclose(pl.base_position([t])[0, :2] - q[:2], [0.05, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(pl.nominal_base_position([t])[0], nominal)
+    shift = pl.shift.copy()
+    q[0] += 0.02
+    pl.update(t, q, np.zeros(18))
+    np.testing.assert_array_equal(pl.shift, shift)

@@ -109,7 +109,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
                        for qk, vk in zip(q, v)])
         c, sn = np.cos(yaw), np.sin(yaw)
         vh = np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1]], axis=1)
-        ref = planner.base_position(t)
+        ref = planner.nominal_base_position(t)  # the commanded line from the start, without the lag allowance
         yref = planner.base_yaw(t)
         d = q[:, :2] - ref[:, :2]
         lateral = -np.sin(yref) * d[:, 0] + np.cos(yref) * d[:, 1]

@@ -24,6 +24,12 @@ p(t) = p0 + R(yaw0) [ (vx sin(w s) - vy (1 - cos(w s))) / w, (vx (1 - cos(w s)) 
 (the limit w -> 0: p0 + R(yaw0) (vx, vy) s); height and roll/pitch kept at the initial ones; base
 velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's free-flyer velocity) while walking.
 
+**Lag allowance**: at each update the reference is shifted (:attr:`GaitPlanner.shift`, xy) so that at
+the current time it is at most ``max_lead`` (5 cm) from the measured base: a robot that falls behind the
+integrated reference is asked to catch up by at most that distance, not by the accumulated lag (which,
+measured in MuJoCo at 0.3 m/s, grew to 20 cm in 6 s and asked the stance feet for more horizontal force
+than friction gives: they slipped, up to 10 cm per stance, and the run failed).
+
 **Footholds** (Raibert's heuristic): for a stance starting at touchdown t_td in the future,
 p_td,xy = c(t) + v_cmd,w (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
 c(t) and v_xy the measured base position and world velocity, v_cmd,w the commanded velocity in the
@@ -177,8 +183,10 @@ class GaitPlanner:
     """
 
     def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0,
-                 touchdown_target: str = "planned"):
+                 touchdown_target: str = "planned", max_lead: float = 0.05):
         import pinocchio as pin
+        self.max_lead = _number("max_lead", max_lead, 0.0)
+        self.shift = np.zeros(2)
         if touchdown_target not in TOUCHDOWN_TARGETS:
             raise ValueError(f"touchdown_target must be one of {TOUCHDOWN_TARGETS}, got {touchdown_target!r}")
         self.touchdown_target = touchdown_target
@@ -228,7 +236,14 @@ class GaitPlanner:
         return self.yaw0 + self.command.yaw_rate * self._walking_time(t)
 
     def base_position(self, t) -> np.ndarray:
-        """(K, 3) the base position reference (module docstring)."""
+        """(K, 3) the base position reference: :meth:`nominal_base_position` shifted by the lag allowance
+        (:attr:`shift`, see :meth:`update`)."""
+        out = self.nominal_base_position(t)
+        out[:, :2] += self.shift
+        return out
+
+    def nominal_base_position(self, t) -> np.ndarray:
+        """(K, 3) the base position integrated from the command (module docstring)."""
         s = self._walking_time(t)
         cmd = self.command
         w = cmd.yaw_rate
@@ -284,6 +299,11 @@ class GaitPlanner:
         seq, st = self.seq, self.settings
         q = np.asarray(q, dtype=float)
         k_now = int(seq.phase_index(t)[0])
+        # the lag allowance: the reference at t at most max_lead from the measured base (xy)
+        lead = self.nominal_base_position(np.array([t]))[0, :2] + self.shift - q[:2]
+        dist = float(np.hypot(lead[0], lead[1]))
+        if dist > self.max_lead:
+            self.shift -= lead * (1.0 - self.max_lead / dist)
         if self.touchdown_target == "measured":
             feet_now = self.foot_positions(q)
             for j, f in enumerate(self.feet):

@@ -40,7 +40,8 @@ the default): the planned foothold, frozen at touchdown, is the contact target, 
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
 measured in MuJoCo, the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance,
 z the ground's: psi (10) starts at zero) took the position of feet still in the air and moving, and
-Baumgarte's k_q psi then pulled them back by up to 5 cm after they landed.
+Baumgarte's k_q psi then pulled them back by up to 5 cm after they landed; the target of ``"measured"``
+therefore follows the foot over the stance's first samples until it is down (within 3 mm of the ground).
 
 **Swing references** between the lift-off position p_lo (the previous stance's foothold) and the
 foothold p_td, s = (t - t_lo) / T_sw in [0, 1]:
@@ -78,6 +79,8 @@ GRAVITY = 9.81
 #: the contact target of a stance that has begun: the planned foothold (frozen at touchdown) or the foot's
 #: measured position at the first sample of the stance
 TOUCHDOWN_TARGETS = ("planned", "measured")
+#: "measured": a foot within this height of the ground [m] is down (its target then no longer follows it)
+TOUCH_TOLERANCE = 3e-3
 
 
 def _number(name, x, lo=None, hi=None):
@@ -311,7 +314,8 @@ class GaitPlanner:
                     start = seq.stance_bounds(f, t)[0]
                     if self._landed[f] != start:
                         seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
-                        self._landed[f] = start
+                        if feet_now[j, 2] <= self.ground + TOUCH_TOLERANCE:  # down: the target is kept
+                            self._landed[f] = start
         # the next touchdown of each foot after t (the stance following its current or next swing)
         feet, phases = [], []
         for j in range(len(self.feet)):

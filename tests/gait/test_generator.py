@@ -124,7 +124,7 @@ def test_raibert_footholds(robot):
     vc = np.array([0.3, 0.1])
     for j, t_td in ((LF, 0.25), (RH, 0.25), (RF, 0.5), (LH, 0.5)):
         r = feet0[j, :2] - q0[:2]
-        expect = q[:2] + vc * (t_td - t) + r + 0.5 * 0.25 * vc + k * (v[:2] - vc)
+        expect = q[:2] + v[:2] * (t_td - t) + r + 0.5 * 0.25 * vc + k * (v[:2] - vc)
         _, P = pl.seq.sets_at([t_td + 1e-6])
         np.testing.assert_allclose(P[0, j, :2], expect, atol=1e-12)
         assert P[0, j, 2] == pytest.approx(ground)

@@ -56,6 +56,7 @@ class GaitRunSettings:
     settle: float = 0.5
     window: float = 5.0
     touchdown_target: str = "planned"
+    max_lead: float = 0.05
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -81,7 +82,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     plant = anymal_plant(robot)
     q0, v0 = initial_state(plant, robot, s.settle)
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
-                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target)
+                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead)
     active, feet = [], []
 
     def on_step(k, plant):

@@ -31,10 +31,12 @@ measured in MuJoCo at 0.3 m/s, grew to 20 cm in 6 s and asked the stance feet fo
 than friction gives: they slipped, up to 10 cm per stance, and the run failed).
 
 **Footholds** (Raibert's heuristic): for a stance starting at touchdown t_td in the future,
-p_td,xy = c(t) + v_cmd,w (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
+p_td,xy = c(t) + v_xy (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
 c(t) and v_xy the measured base position and world velocity, v_cmd,w the commanded velocity in the
 world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
-initial standing pose, k = sqrt(z_0 / g) (z_0 the base height above the feet); z = the ground height
+initial standing pose (c(t) + v_xy (t_td - t): the hip where the measured motion takes it; with the
+commanded velocity instead, a robot slower than the command placed its feet ahead of its hips, braked, and
+slowed down further, measured in MuJoCo at 0.3 m/s: 0.30 -> 0.06 m/s in 7 s), k = sqrt(z_0 / g) (z_0 the base height above the feet); z = the ground height
 (the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
 the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
@@ -335,7 +337,7 @@ class GaitPlanner:
         walking = self.walking(t_td)
         c, s = np.cos(yaw), np.sin(yaw)
         off = self.offsets[feet]
-        hip = (q[:2] + cmd[0] * (t_td - t)[:, None]
+        hip = (q[:2] + v_world * (t_td - t)[:, None]
                + np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], axis=1))
         # the final stance (walking over): under the hip, no step ahead
         p = hip + walking[:, None] * (0.5 * st.stance_time * cmd[1:] + self.k_raibert * (v_world - cmd[0]))

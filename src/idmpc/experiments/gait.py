@@ -57,6 +57,7 @@ class GaitRunSettings:
     window: float = 5.0
     touchdown_target: str = "planned"
     max_lead: float = 0.05
+    iterations: int = 1
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -82,7 +83,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     plant = anymal_plant(robot)
     q0, v0 = initial_state(plant, robot, s.settle)
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
-                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead)
+                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
+                          iterations=s.iterations)
     active, feet = [], []
 
     def on_step(k, plant):

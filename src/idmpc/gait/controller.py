@@ -107,13 +107,13 @@ class GaitController:
     def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, joints,
                  sampling_period: float = 2.5e-3, N: int = 18, T: float = 0.5, weights: GaitWeights | None = None,
                  k_v: float = 40.0, k_q: float = 400.0, inequalities=(), touchdown_target: str = "planned",
-                 max_lead: float = 0.05):
+                 max_lead: float = 0.05, iterations: int = 1):
         from ..solver.newton import NewtonRiccati, NewtonSettings
         self.planner = GaitPlanner(robot, feet, settings, command, q0, touchdown_target=touchdown_target,
                                    max_lead=max_lead)
         self.problem = build_gait_problem(robot, feet, self.planner, joints, weights, N, T, k_v, k_q, inequalities)
         self.solver = NewtonRiccati(self.problem, NewtonSettings(sampling_period=sampling_period,
-                                                                 max_iter_per_update=1))
+                                                                 max_iter_per_update=iterations))
         self.N, self.T = N, T
         self._index = np.arange(N, dtype=float)
         self.active_log: list = []

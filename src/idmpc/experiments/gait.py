@@ -56,7 +56,7 @@ class GaitRunSettings:
     settle: float = 0.5
     window: float = 5.0
     touchdown_target: str = "planned"
-    max_lead: float = 0.05
+    max_lead: float | None = None
     iterations: int = 1
 
     def resolved_stance(self) -> float:

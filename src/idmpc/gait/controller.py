@@ -107,7 +107,7 @@ class GaitController:
     def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, joints,
                  sampling_period: float = 2.5e-3, N: int = 18, T: float = 0.5, weights: GaitWeights | None = None,
                  k_v: float = 40.0, k_q: float = 400.0, inequalities=(), touchdown_target: str = "planned",
-                 max_lead: float = 0.05, iterations: int = 1):
+                 max_lead: float | None = None, iterations: int = 1):
         from ..solver.newton import NewtonRiccati, NewtonSettings
         self.planner = GaitPlanner(robot, feet, settings, command, q0, touchdown_target=touchdown_target,
                                    max_lead=max_lead)

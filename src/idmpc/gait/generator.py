@@ -24,11 +24,11 @@ p(t) = p0 + R(yaw0) [ (vx sin(w s) - vy (1 - cos(w s))) / w, (vx (1 - cos(w s)) 
 (the limit w -> 0: p0 + R(yaw0) (vx, vy) s); height and roll/pitch kept at the initial ones; base
 velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's free-flyer velocity) while walking.
 
-**Lag allowance**: at each update the reference is shifted (:attr:`GaitPlanner.shift`, xy) so that at
-the current time it is at most ``max_lead`` (5 cm) from the measured base: a robot that falls behind the
-integrated reference is asked to catch up by at most that distance, not by the accumulated lag (which,
-measured in MuJoCo at 0.3 m/s, grew to 20 cm in 6 s and asked the stance feet for more horizontal force
-than friction gives: they slipped, up to 10 cm per stance, and the run failed).
+**Lag allowance** (``max_lead``, default None: none): at each update the reference may be shifted
+(:attr:`GaitPlanner.shift`, xy) so that at the current time it is at most ``max_lead`` from the measured
+base: a robot that falls behind the integrated reference is then asked to catch up by at most that
+distance. Measured in MuJoCo (trot at 0.3 m/s): without it the lag grew to 0.2-0.35 m and the stance feet
+slipped (the problem has no friction cone yet); with 5 cm the robot slowed down to 0.09 m/s. Off by default.
 
 **Footholds** (Raibert's heuristic): for a stance starting at touchdown t_td in the future,
 p_td,xy = c(t) + v_xy (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
@@ -188,9 +188,9 @@ class GaitPlanner:
     """
 
     def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0,
-                 touchdown_target: str = "planned", max_lead: float = 0.05):
+                 touchdown_target: str = "planned", max_lead: float | None = None):
         import pinocchio as pin
-        self.max_lead = _number("max_lead", max_lead, 0.0)
+        self.max_lead = math.inf if max_lead is None else _number("max_lead", max_lead, 0.0)
         self.shift = np.zeros(2)
         if touchdown_target not in TOUCHDOWN_TARGETS:
             raise ValueError(f"touchdown_target must be one of {TOUCHDOWN_TARGETS}, got {touchdown_target!r}")

@@ -34,10 +34,9 @@ slipped (the problem has no friction cone yet); with 5 cm the robot slowed down 
 p_td,xy = c(t) + v_xy (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
 c(t) and v_xy the measured base position and world velocity, v_cmd,w the commanded velocity in the
 world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
-initial standing pose (c(t) + v_xy (t_td - t): the hip where the measured motion takes it; with the
-commanded velocity instead, a robot slower than the command placed its feet ahead of its hips, braked, and
-slowed down further, measured in MuJoCo at 0.3 m/s: 0.30 -> 0.06 m/s in 7 s), k = sqrt(z_0 / g) (z_0 the base height above the feet); z = the ground height
-(the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
+initial standing pose (c(t) + v_xy (t_td - t): the hip where the measured motion takes it, so that a
+robot slower than the command does not place its feet ahead of its hips), k = sqrt(z_0 / g) (z_0 the
+base height above the feet); z = the ground height (the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
 the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
 measured in MuJoCo, the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance,

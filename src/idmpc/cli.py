@@ -26,7 +26,8 @@ log = logging.getLogger("idmpc")
 
 #: modules that add a subcommand through ``add_parser(subparsers)`` and run it through ``run(args)``
 SUBCOMMAND_MODULES = ("idmpc.experiments.bench", "idmpc.experiments.anymal", "idmpc.experiments.report",
-                      "idmpc.view", "idmpc.experiments.sweep", "idmpc.experiments.arm")
+                      "idmpc.view", "idmpc.experiments.sweep", "idmpc.experiments.arm",
+                      "idmpc.experiments.gait")
 
 
 def _add_swingup(sub):

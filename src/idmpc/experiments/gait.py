@@ -1,0 +1,242 @@
+"""ANYmal walking and trotting in MuJoCo: a gait from a command, the Newton real-time iteration.
+
+The plant is experiment 4.3's (:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot
+spheres, friction 1), settled under a joint PD as there; the controller
+:class:`~idmpc.gait.GaitController` (N = 18 over T = 0.5 s by default, one Newton iteration per
+2.5 ms update). The summary: fell, the mean base velocity over the last ``window`` seconds of walking
+against the command (heading frame), the yaw rate, the lateral drift (the base's distance from its
+reference line, across the heading, at the end), the base height error against the reference, the
+stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
+plant's contact spheres while the controller's set has it in stance, after the first 20 ms of the
+stance), the update time median / p99 / max (noisy on a shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..argtypes import HelpFormatter as _Formatter
+from ..argtypes import output_dir as _output_dir
+from ..argtypes import positive_float as _positive_float
+from ..argtypes import positive_int as _positive_int
+from .common import machine_line, timing_stats_ms, write_json
+
+log = logging.getLogger(__name__)
+
+#: the base is considered fallen below this height [m]
+FALL_HEIGHT = 0.3
+#: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
+SLIP_SKIP = 0.02
+
+
+@dataclass
+class GaitRunSettings:
+    gait: str = "trot"
+    vx: float = 0.3
+    vy: float = 0.0
+    yaw_rate: float = 0.0
+    duration: float = 10.0
+    swing_time: float = 0.25
+    stance_time: float | None = None  # None: swing_time (pair gaits), 3 x swing_time (walk)
+    step_height: float = 0.1
+    t_start: float = 0.5
+    N: int = 18
+    T: float = 0.5
+    sampling_period: float = 2.5e-3
+    k_v: float = 40.0
+    k_q: float = 400.0
+    settle: float = 0.5
+    window: float = 5.0
+    touchdown_target: str = "planned"
+    max_lead: float | None = None
+    iterations: int = 1
+
+    def resolved_stance(self) -> float:
+        if self.stance_time is not None:
+            return self.stance_time
+        return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
+
+
+def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
+    """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
+    from ..closedloop import ClosedLoopError, simulate
+    from ..closedloop.mujoco_anymal import anymal_plant
+    from ..gait import Command, GaitController, GaitSettings
+    from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
+    from .anymal import initial_state, yaw_of
+
+    command = Command(s.vx, s.vy, s.yaw_rate)
+    stance = s.resolved_stance()
+    period = s.swing_time + stance
+    cycles = max(0, int(math.floor((s.duration - s.t_start) / period)))
+    gs = GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,
+                      t_start=s.t_start, cycles=cycles)
+    robot = anymal()
+    plant = anymal_plant(robot)
+    q0, v0 = initial_state(plant, robot, s.settle)
+    ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
+                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
+                          iterations=s.iterations)
+    active, feet = [], []
+
+    def on_step(k, plant):
+        active.append(ctrl.active_now.copy())
+
+    failure = None
+    try:
+        run = simulate(plant, ctrl, q0, v0, s.duration, s.sampling_period, progress=progress, on_step=on_step)
+    except ClosedLoopError as e:
+        failure, run = str(e), e.log
+    plant.close()
+    n = len(run)
+    t, q, v = run.t[:n], run.q[:n], run.v[:n]
+    feet = np.array([ctrl.planner.foot_positions(qk) for qk in q]) if n else np.zeros((0, 4, 3))
+    active = np.array(active[:n], dtype=bool).reshape(n, 4)
+    fell = bool(failure is not None or n == 0 or np.min(q[:, 2]) < FALL_HEIGHT)
+    planner = ctrl.planner
+    t_walk_end = min(gs.t_end, s.duration)
+    win = (t >= max(gs.t_start, t_walk_end - s.window)) & (t < t_walk_end)
+    out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period)}
+    if n and win.any():
+        import pinocchio as pin
+        yaw = yaw_of(q)
+        # base velocity in the heading frame: the world velocity rotated by -yaw
+        vw = np.array([pin.Quaternion(qk[6], qk[3], qk[4], qk[5]).toRotationMatrix() @ vk[:3]
+                       for qk, vk in zip(q, v)])
+        c, sn = np.cos(yaw), np.sin(yaw)
+        vh = np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1]], axis=1)
+        ref = planner.nominal_base_position(t)  # the commanded line from the start, without the lag allowance
+        yref = planner.base_yaw(t)
+        d = q[:, :2] - ref[:, :2]
+        lateral = -np.sin(yref) * d[:, 0] + np.cos(yref) * d[:, 1]
+        along = np.cos(yref) * d[:, 0] + np.sin(yref) * d[:, 1]
+        z_err = q[:, 2] - ref[:, 2]
+        # stance-foot slip: horizontal travel of each foot over each stance of the controller's set
+        slip = 0.0
+        for j in range(4):
+            on = active[:, j]
+            k = 0
+            while k < n:
+                if on[k]:
+                    e = k
+                    while e < n and on[e]:
+                        e += 1
+                    seg = np.arange(k, e)
+                    seg = seg[t[seg] >= t[k] + SLIP_SKIP]
+                    if len(seg) > 1:
+                        p = feet[seg, j, :2]
+                        slip = max(slip, float(np.max(np.linalg.norm(p - p[0], axis=1))))
+                    k = e
+                else:
+                    k += 1
+        dur = float(t[win][-1] - t[win][0]) if win.sum() > 1 else float("nan")
+        out.update({
+            "command": asdict(command),
+            "window": [float(t[win][0]), float(t[win][-1])],
+            "mean_velocity": [float(vh[win, 0].mean()), float(vh[win, 1].mean())],
+            "mean_velocity_from_displacement": [
+                float((np.cos(yref[win][-1]) * (q[win][-1, 0] - q[win][0, 0])
+                       + np.sin(yref[win][-1]) * (q[win][-1, 1] - q[win][0, 1])) / dur) if dur > 0 else None],
+            "mean_yaw_rate": float(np.mean(v[win, 5])),
+            "velocity_error_ratio": (float(abs(vh[win, 0].mean() - s.vx) / abs(s.vx)) if s.vx else None),
+            "lateral_drift_final": float(lateral[-1]),
+            "lateral_drift_max": float(np.max(np.abs(lateral))),
+            "along_track_error_final": float(along[-1]),
+            "max_base_height_error": float(np.max(np.abs(z_err[t >= gs.t_start]))),
+            "max_base_height_error_window": float(np.max(np.abs(z_err[win]))),
+            "yaw_error_final": float(yaw[-1] - yref[-1]),
+            "max_stance_foot_slip": slip,
+        })
+    out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
+    out["settings"] = asdict(s)
+    out["gait_settings"] = asdict(gs)
+    out["machine"] = machine_line()
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tag = f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}"
+        run.extra["active"] = active.astype(float) if n else np.zeros((0, 4))
+        out["files"] = {"log": str(run.save(out_dir / f"{tag}.npz")), "json": str(out_dir / f"{tag}.json")}
+        write_json(out_dir / f"{tag}.json", out)
+    return out
+
+
+#: the acceptance criteria of a run (the summary's "criteria"): velocity within 10 % of a nonzero command,
+#: lateral drift at most 0.1 m, base height within 3 cm of its reference, stance-foot slip at most 2 cm
+CRITERIA = {"velocity_error_ratio": 0.1, "lateral_drift_max": 0.1, "max_base_height_error": 0.03,
+            "max_stance_foot_slip": 0.02}
+
+
+def judge(summary: dict) -> dict:
+    """{criterion: met} and "success" (not fell and every criterion met; the velocity only with vx != 0)."""
+    met = {}
+    for key, bound in CRITERIA.items():
+        x = summary.get(key)
+        if key == "velocity_error_ratio" and x is None and summary.get("mean_velocity") is not None:
+            continue
+        met[key] = x is not None and abs(x) <= bound
+    return {"met": met, "success": bool(not summary["fell"] and all(met.values()))}
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``gait`` subcommand to an argparse subparsers object."""
+    from ..gait.generator import COMMAND_RANGES, GAITS
+    d = GaitRunSettings()
+    p = subparsers.add_parser(
+        "gait", formatter_class=_Formatter,
+        help="ANYmal trotting, walking, pacing or bounding from a command (MuJoCo, Newton)",
+        description="Walk ANYmal in MuJoCo with a gait from a command: the contact sequence sampled at the "
+                    "horizon's stage times, Raibert footholds, swing-foot references, one Newton/Riccati "
+                    "iteration per update. Prints a JSON summary (fell, mean velocity against the command over "
+                    "the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
+                    "if it did not fall and met the criteria (velocity within 10 %, drift <= 0.1 m, height "
+                    "within 3 cm, slip <= 2 cm), 1 otherwise, 2 bad usage. Command ranges: |vx| <= "
+                    f"{COMMAND_RANGES['vx']:g} m/s, |vy| <= {COMMAND_RANGES['vy']:g} m/s, |yaw rate| <= "
+                    f"{COMMAND_RANGES['yaw_rate']:g} rad/s.")
+    p.add_argument("--gait", choices=tuple(GAITS), default=d.gait, help="the gait")
+    p.add_argument("--vx", type=float, default=d.vx, help="forward velocity command [m/s]")
+    p.add_argument("--vy", type=float, default=d.vy, help="lateral velocity command [m/s]")
+    p.add_argument("--yaw-rate", type=float, default=d.yaw_rate, help="yaw rate command [rad/s]")
+    p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
+    p.add_argument("--swing-time", type=_positive_float, default=d.swing_time, help="swing time [s]")
+    p.add_argument("--stance-time", type=_positive_float, default=None,
+                   help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
+    p.add_argument("--step-height", type=float, default=d.step_height, help="swing apex height [m]")
+    p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
+    p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
+    p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    """Run the ``gait`` subcommand; print the JSON summary; return the exit code."""
+    from ..gait import Command, GaitSettings
+    try:
+        s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
+                            swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
+                            N=args.N, T=args.T)
+        Command(s.vx, s.vy, s.yaw_rate)
+        GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),
+                     step_height=s.step_height)
+    except ValueError as e:
+        log.error("bad settings: %s", e)
+        return 2
+    summary = run_gait(s, out_dir=args.out, progress=not args.no_progress)
+    summary.update(judge(summary))
+    if "files" in summary:
+        write_json(summary["files"]["json"], summary)
+    keys = ["success", "met", "fell", "failure", "command", "window", "mean_velocity", "mean_yaw_rate",
+            "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
+            "max_stance_foot_slip", "update_time_ms", "n_updates", "files"]
+    sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
+    return 0 if summary["success"] else 1

@@ -221,3 +221,60 @@ def test_tol_bounds_the_stage_optimality_conditions_near_upright(scale, within_t
         assert steady.max() <= 2 * s.tol, steady.max()
     else:  # unscaled, the check above fails: it catches the accepted plans far from optimal
         assert steady.max() > 10 * s.tol, steady.max()
+
+
+# ---------------------------------------------------------------------------- limits from the problem
+
+def _problem_with(r, inequalities, N=10):
+    return quadratic_problem(r, np.zeros(r.nq), 1.0, 0.1, 0.005, 1e-4, Horizon(N=N, Tf=1.5, alpha=1.0),
+                             inequalities=inequalities)
+
+
+def test_problem_limits_are_the_same_bounds_as_the_options():
+    """TorqueLimits / JointPositionLimits / JointVelocityLimits in the problem give the NLP exactly the bounds
+    of the constructor options with the same numbers (and the components' asymmetric or partial ones)."""
+    from idmpc.problem import JointPositionLimits, JointVelocityLimits, TorqueLimits
+    r, p = _swingup_problem(N=10)
+    lo, hi = np.full(4, -np.inf), np.full(4, np.inf)
+    lo[1], hi[1] = -0.2, 0.2
+    vel = [np.inf, 2.0, np.inf, np.inf]
+    by_options = IpoptMPC(p, torque_limits=[5.0, 6.0, 7.0], joint_limits=(lo, hi), velocity_limits=vel)
+    by_problem = IpoptMPC(_problem_with(r, [TorqueLimits(limit=[5.0, 6.0, 7.0]),
+                                            JointPositionLimits(joints=["joint2"], lower=-0.2, upper=0.2),
+                                            JointVelocityLimits(joints=[1], limit=2.0)]))
+    for f in ("torque_lower", "torque_upper", "position_lower", "position_upper", "velocity_lower",
+              "velocity_upper"):
+        assert np.array_equal(getattr(by_problem.limits, f), getattr(by_options.limits, f)), f
+    assert np.array_equal(by_problem._ipopt_bounds(), by_options._ipopt_bounds())
+    # a subset of joints and one side: the others stay unbounded; two components of one kind intersect
+    c = IpoptMPC(_problem_with(r, [TorqueLimits(joints=["joint2"], upper=3.0, lower=-4.0),
+                                   TorqueLimits(joints=["joint2", "joint3"], limit=3.5, name="second")]))
+    assert np.array_equal(c.limits.torque_upper, [np.inf, 3.0, 3.5])
+    assert np.array_equal(c.limits.torque_lower, [-np.inf, -3.5, -3.5])
+
+
+def test_problem_limits_and_options_together_are_refused():
+    from idmpc.problem import TorqueLimits
+    r, _ = _swingup_problem(N=4)
+    with pytest.raises(ValueError, match="either by the problem's inequalities or by torque_limits, not both"):
+        IpoptMPC(_problem_with(r, [TorqueLimits(limit=5.0)], N=4), torque_limits=5.0)
+
+
+def test_components_ipopt_cannot_express_are_named():
+    from idmpc.problem import LinearInequality
+    r, _ = _swingup_problem(N=4)
+    g = LinearInequality(Av=np.eye(4)[:1], b=np.ones(1), name="my_rows")
+    with pytest.raises(NotImplementedError, match=r"'my_rows' \(LinearInequality\) is not supported.*--controller "
+                                                  "newton"):
+        IpoptMPC(_problem_with(r, [g], N=4))
+
+
+def test_problem_torque_limit_is_respected_by_the_solve():
+    """The same solve as with torque_limits=5: the bound binds and holds."""
+    from idmpc.problem import TorqueLimits
+    r, _ = _swingup_problem(N=10)
+    q, v, t = np.array([-np.pi + 0.1, 0.0, 0.0, 0.0]), np.zeros(4), 0.5
+    res = IpoptMPC(_problem_with(r, [TorqueLimits(limit=5.0)]), IpoptSettings(max_iter=1000)).solve(t, q, v)
+    assert res.converged, res.info.status_msg
+    u = res.trajectory.u[:, r.actuated_dofs]
+    assert np.abs(u).max() <= 5.0 + 1e-6 and np.abs(u).max() > 4.9

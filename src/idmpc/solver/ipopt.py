@@ -141,6 +141,49 @@ class Limits:
         v_lo, v_hi = _symmetric_bounds("velocity_limits", velocity_limits, robot.velocity_limit, names)
         return cls(t_lo, t_hi, p_lo, p_hi, v_lo, v_hi)
 
+    @classmethod
+    def of_problem(cls, problem: Problem) -> Limits:
+        """The bounds of the problem's box components (:class:`~idmpc.problem.TorqueLimits`,
+        :class:`~idmpc.problem.JointPositionLimits`, :class:`~idmpc.problem.JointVelocityLimits`), with
+        their numbers: each component's (lower, upper) on its entries, several of one kind intersected.
+
+        The components hold at the stages i = 0..N-1 of the ID problem, the state ones also at x_N;
+        here u_i (i = 0..N-1) and (q_{i+1}, v_{i+1}) are the variables (q_0, v_0 the measured state), so
+        the bounds are on the same stage values. Any other component raises ``NotImplementedError``
+        naming it: this NLP has only box bounds (and no contact forces for a friction cone).
+        """
+        from ..problem.inequalities import JointPositionLimits, JointVelocityLimits, TorqueLimits
+        robot = problem.robot
+        nv = robot.nv
+        act = {int(d): k for k, d in enumerate(robot.actuated_dofs)}
+        b = {"torque": (np.full(len(act), -np.inf), np.full(len(act), np.inf)),
+             "position": (np.full(nv, -np.inf), np.full(nv, np.inf)),
+             "velocity": (np.full(nv, -np.inf), np.full(nv, np.inf))}
+        for g in problem.inequalities:
+            if isinstance(g, TorqueLimits):
+                kind, idx = "torque", [act[int(d)] for d in g.entries]
+            elif isinstance(g, JointPositionLimits):
+                if robot.nq != nv:
+                    raise ValueError("joint position limits need a robot whose configuration is a vector space "
+                                     "(nq = nv)")
+                kind, idx = "position", [int(e) for e in g.entries]  # idx_q = idx_v on a vector space
+            elif isinstance(g, JointVelocityLimits):
+                kind, idx = "velocity", [int(e) for e in g.entries]
+            else:
+                raise NotImplementedError(
+                    f"IpoptMPC: the inequality {g.name!r} ({type(g).__name__}) is not supported: the Ipopt "
+                    "baseline takes torque, joint position and joint velocity limits (variable bounds) only; "
+                    "use NewtonRiccati (--controller newton, the interior-point method) for this component")
+            lo, hi = b[kind]
+            lo[idx] = np.maximum(lo[idx], g.lower)
+            hi[idx] = np.minimum(hi[idx], g.upper)
+        for kind, (lo, hi) in b.items():
+            bad = np.flatnonzero(lo >= hi)
+            if bad.size:
+                raise ValueError(f"IpoptMPC: the problem's {kind} limits leave no interior at entry {bad[0]} "
+                                 f"(lower {lo[bad[0]]} >= upper {hi[bad[0]]})")
+        return cls(*b["torque"], *b["position"], *b["velocity"])
+
     @property
     def any(self) -> bool:
         return not all(np.all(np.isinf(getattr(self, f.name))) for f in fields(self))
@@ -408,6 +451,13 @@ class IpoptMPC:
     ``init(t, q, v)``, ``update(t, q, v) -> u`` (n_v generalized torque, zeros on the
     passive dofs) and ``info`` (:class:`IpoptInfo`) after each update.
     ``solve(t, q, v)`` converges one horizon and returns an :class:`IpoptResult`.
+
+    Bounds: the problem's :class:`~idmpc.problem.TorqueLimits`, :class:`~idmpc.problem.JointPositionLimits`
+    and :class:`~idmpc.problem.JointVelocityLimits` become the NLP's variable bounds with the components'
+    numbers (:meth:`Limits.of_problem`), so that one Problem states the same NLP to every solver; other
+    inequality components raise ``NotImplementedError`` naming them. Without inequalities in the problem,
+    the options ``torque_limits``, ``joint_limits`` and ``velocity_limits`` (None, 'urdf' or numbers,
+    :meth:`Limits.of`) give the same bounds; both at once is a ``ValueError``.
     """
 
     name = "ipopt"
@@ -423,9 +473,6 @@ class IpoptMPC:
             raise TypeError("problem must be an idmpc Problem")
         if problem.constraints:
             raise NotImplementedError("IpoptMPC does not support general equality constraints C yet")
-        if problem.inequalities:
-            raise NotImplementedError("IpoptMPC: inequalities are not supported by IpoptMPC yet (the problem has "
-                                      f"{', '.join(g.name for g in problem.inequalities)})")
         if not (math.isfinite(sampling_period) and sampling_period > 0):
             raise ValueError(f"sampling period must be positive, got {sampling_period}")
         self.problem = problem
@@ -433,7 +480,16 @@ class IpoptMPC:
         self.sampling_period = float(sampling_period)
         self.robot = problem.robot
         self.formulation = ForwardDynamicsFormulation(problem)  # references, rollout, Lie-group check
-        self.limits = Limits.of(self.robot, torque_limits, joint_limits, velocity_limits)
+        if problem.inequalities:
+            given = [n for n, x in (("torque_limits", torque_limits), ("joint_limits", joint_limits),
+                                    ("velocity_limits", velocity_limits)) if x is not None]
+            if given:
+                raise ValueError(f"IpoptMPC: give the limits either by the problem's inequalities or by "
+                                 f"{', '.join(given)}, not both (the problem has "
+                                 f"{', '.join(g.name for g in problem.inequalities)})")
+            self.limits = Limits.of_problem(problem)
+        else:
+            self.limits = Limits.of(self.robot, torque_limits, joint_limits, velocity_limits)
         self.nlp = _ShootingNLP(problem, self.formulation)
         self._ipopt = self._make_problem()
         self.x: np.ndarray | None = None
@@ -444,12 +500,17 @@ class IpoptMPC:
         self.info: IpoptInfo | None = None
         self.n_updates = 0
 
+    def _ipopt_bounds(self) -> np.ndarray:
+        """(lb, ub) (2, n) of the NLP's variables: the limits repeated over the stages."""
+        nlp, L = self.nlp, self.limits
+        lb = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_lower, L.position_lower, L.velocity_lower)))
+        ub = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_upper, L.position_upper, L.velocity_upper)))
+        return np.stack([lb, ub])
+
     def _make_problem(self):
         nlp = self.nlp
         zeros = np.zeros(nlp.m)
-        L = self.limits
-        lb = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_lower, L.position_lower, L.velocity_lower)))
-        ub = nlp.pack(*(np.broadcast_to(b, (nlp.N, b.size)) for b in (L.torque_upper, L.position_upper, L.velocity_upper)))
+        lb, ub = self._ipopt_bounds()
         p = self._cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=nlp, lb=lb, ub=ub, cl=zeros, cu=zeros)
         s = self.settings
         p.add_option("tol", float(s.tol))

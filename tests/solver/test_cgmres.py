@@ -249,3 +249,13 @@ def test_disturbance_needs_the_inverse_dynamics_formulation():
     f = InverseDynamicsFormulation(problem)
     CGMRES(f).set_disturbance(np.ones(2))
     np.testing.assert_array_equal(f.disturbance, np.ones(2))
+
+
+def test_inequalities_are_refused_naming_the_remedy():
+    from idmpc.problem import TorqueLimits
+    r = planar_arm(3)
+    p = quadratic_problem(r, np.zeros(3), 1.0, 0.1, 0.005, 1e-4, Horizon(N=4),
+                          inequalities=[TorqueLimits(limit=2.0)])
+    with pytest.raises(NotImplementedError, match=r"C/GMRES does not take inequality constraints \(the problem has "
+                                                  r"torque_limits\); use NewtonRiccati.*--controller newton"):
+        CGMRES(InverseDynamicsFormulation(p))

@@ -139,8 +139,12 @@ class CGMRES:
             raise TypeError("pass either settings or keyword settings, not both")
         ineq = getattr(getattr(formulation, "problem", None), "inequalities", ())
         if ineq:
-            raise NotImplementedError("CGMRES: inequalities are not supported by C/GMRES yet (the problem has "
-                                      f"{', '.join(g.name for g in ineq)})")
+            # C/GMRES solves the equality-constrained optimality conditions F(U) = 0 by continuation; it has no
+            # treatment of inequalities (no barrier in F, no active set)
+            raise NotImplementedError(
+                f"CGMRES: C/GMRES does not take inequality constraints (the problem has "
+                f"{', '.join(g.name for g in ineq)}); use NewtonRiccati, the interior-point Newton/Riccati solver "
+                "(on the command line: --controller newton), or drop the inequalities")
         self.formulation = formulation
         self.settings = settings
         self.robot = formulation.robot

@@ -73,12 +73,14 @@ def _add_swingup(sub):
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     from .experiments.disturbance_options import add_disturbance_arguments
     add_disturbance_arguments(p)
+    from .experiments.limit_options import add_swingup_limit_arguments
+    add_swingup_limit_arguments(p)
     p.set_defaults(func=_run_swingup)
 
 
 def _run_swingup(args) -> int:
     from .experiments.disturbance_options import disturbances_from_args
-    from .experiments.swingup import SwingupSettings, make_robot, run_swingup
+    from .experiments.swingup import SwingupSettings, check_limits, make_robot, run_swingup
     passive = (args.links,) if args.passive is None else tuple(args.passive)
     try:
         settings = SwingupSettings(links=args.links, passive=passive, N=args.N, kmax=args.kmax, Tf=args.Tf,
@@ -86,15 +88,21 @@ def _run_swingup(args) -> int:
                                    Qa=args.Qa, simulator=args.simulator, formulation=args.formulation,
                                    controller=args.controller, delay_compensation=args.delay_compensation,
                                    disturbance_estimate=args.disturbance_estimate,
-                                   disturbance_time_constant=args.disturbance_time_constant)
+                                   disturbance_time_constant=args.disturbance_time_constant,
+                                   torque_limit=args.torque_limit, joint_limits=args.joint_limits)
         disturbances = disturbances_from_args(args)
         if disturbances is not None:
             disturbances.check(make_robot(settings))
+        check_limits(settings)
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2
-    summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
-                          disturbances=disturbances)
+    try:
+        summary = run_swingup(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
+                              disturbances=disturbances)
+    except NotImplementedError as e:  # the controller cannot take the problem (C/GMRES and inequalities)
+        log.error("bad settings: %s", e)
+        return 2
     if args.video:
         from .closedloop.log import Log
         from .closedloop.video import render_log_video
@@ -103,7 +111,7 @@ def _run_swingup(args) -> int:
         summary["files"]["video"] = str(written)
         write_json(summary["files"]["json"], summary)
     _report(summary, ["success", "failure", "final_config_error", "final_velocity", "max_abs_passive_torque_applied",
-                      "max_abs_passive_torque_planned", "update_time_ms", "n_updates", "files"])
+                      "max_abs_passive_torque_planned", "update_time_ms", "n_updates", "constraints", "files"])
     return 0 if summary["success"] else 1
 
 

@@ -714,6 +714,48 @@ class MujocoPlant(Plant):
             out["contact_settings"] = dict(self.contact_settings)
         return out
 
+    # ------------------------------------------------------------------ limits
+    def set_torque_limits(self, lower, upper) -> None:
+        """Each motor's control and force range: ``lower[i] <= u_i <= upper[i]`` on the actuated dof i
+        (``lower``, ``upper`` of size nv in Pinocchio's order; an infinite pair: that motor unlimited).
+        Replaces the ranges the model was built with (the robot's effort limits)."""
+        lower, upper = self._limit_pair(lower, upper, "torque limits")
+        m = self.mjmodel
+        for a, dof in enumerate(self._act_pin_dofs):
+            lo, hi = lower[dof] / self._act_scale[a], upper[dof] / self._act_scale[a]
+            lo, hi = min(lo, hi), max(lo, hi)
+            bounded = bool(np.isfinite(lo) or np.isfinite(hi))
+            m.actuator_ctrllimited[a] = m.actuator_forcelimited[a] = int(bounded)
+            m.actuator_ctrlrange[a] = m.actuator_forcerange[a] = (lo, hi) if bounded else (0.0, 0.0)
+
+    def set_joint_ranges(self, lower, upper) -> None:
+        """The hinge and slide joints' ranges (MuJoCo's joint limits): ``lower``, ``upper`` of size nq in
+        Pinocchio's order; a joint with both bounds finite is limited to them, the others are not."""
+        nq = self.robot.nq
+        lower, upper = (np.asarray(x, dtype=float) for x in (lower, upper))
+        if lower.shape != (nq,) or upper.shape != (nq,) or np.isnan(lower).any() or np.isnan(upper).any():
+            raise ValueError(f"joint ranges must be two arrays of {nq} numbers (+-inf: no limit), got {lower}, "
+                             f"{upper}")
+        m = self.mjmodel
+        qadr_to_joint = {int(m.jnt_qposadr[j]): j for j in range(m.njnt)}
+        for pq, mq in zip(self._pin_q, self._mj_q):
+            j = qadr_to_joint[int(mq)]
+            lo, hi = float(lower[pq]), float(upper[pq])
+            limited = np.isfinite(lo) and np.isfinite(hi)
+            if limited and lo >= hi:
+                raise ValueError(f"joint range of coordinate {pq}: lower {lo} must be below upper {hi}")
+            m.jnt_limited[j] = int(limited)
+            m.jnt_range[j] = (lo, hi) if limited else (0.0, 0.0)
+
+    def _limit_pair(self, lower, upper, what):
+        nv = self.robot.nv
+        lower, upper = (np.asarray(x, dtype=float) for x in (lower, upper))
+        if lower.shape != (nv,) or upper.shape != (nv,) or np.isnan(lower).any() or np.isnan(upper).any():
+            raise ValueError(f"{what} must be two arrays of {nv} numbers (+-inf: no limit), got {lower}, {upper}")
+        if np.any(lower >= upper):
+            raise ValueError(f"{what}: lower must be below upper, got {lower}, {upper}")
+        return lower, upper
+
     # ------------------------------------------------------------------ disturbances
     def set_joint_friction(self, damping, coulomb) -> None:
         """MuJoCo's joint ``damping`` and ``frictionloss`` (dry friction, with stiction) of each dof."""

@@ -41,7 +41,8 @@ class PinocchioPlant(Plant):
         self._mask = np.zeros(robot.nv)
         self._mask[robot.actuated_dofs] = 1.0
         self.effort_limits = bool(effort_limits)
-        self._limit = robot.effort_limit if self.effort_limits else np.full(robot.nv, np.inf)
+        limit = robot.effort_limit if self.effort_limits else np.full(robot.nv, np.inf)
+        self._lower, self._upper = -limit, limit
         self._damping = self._coulomb = None
         self._forces: dict[int, np.ndarray] = {}
         self._fext = pin.StdVec_Force()
@@ -55,7 +56,7 @@ class PinocchioPlant(Plant):
         self._forces.clear()
 
     def step(self, u, duration: float) -> None:
-        tau = np.clip(self._check_torque(u), -self._limit, self._limit) * self._mask
+        tau = np.clip(self._check_torque(u), self._lower, self._upper) * self._mask
         self.applied_tau = tau
         n = max(1, int(np.ceil(duration / self.dt - 1e-9)))
         h = duration / n
@@ -79,12 +80,25 @@ class PinocchioPlant(Plant):
         return self.q.copy(), self.v.copy()
 
     def describe(self) -> dict:
-        limited = bool(np.isfinite(self._limit[self.robot.actuated_dofs]).any())
+        act = self.robot.actuated_dofs
+        limited = bool(np.isfinite(self._lower[act]).any() or np.isfinite(self._upper[act]).any())
         out = {"plant": self.name, "integrator": "RK4 (Lie group)", "dt": self.dt, "effort_limits": limited}
         if self._damping is not None:
             out["joint_friction"] = {"damping": self._damping.tolist(), "coulomb": self._coulomb.tolist(),
                                      "coulomb_velocity": FRICTION_VELOCITY}
         return out
+
+    def set_torque_limits(self, lower, upper) -> None:
+        """Clip the actuated torques to ``lower <= u <= upper`` (size nv each, +-inf: no limit) instead of the
+        robot's effort limits. The Pinocchio plant has no joint ranges (ABA has none)."""
+        nv = self.robot.nv
+        lower, upper = (np.asarray(x, dtype=float).copy() for x in (lower, upper))
+        if lower.shape != (nv,) or upper.shape != (nv,) or np.isnan(lower).any() or np.isnan(upper).any():
+            raise ValueError(f"torque limits must be two arrays of {nv} numbers (+-inf: no limit), got {lower}, "
+                             f"{upper}")
+        if np.any(lower >= upper):
+            raise ValueError(f"torque limits: lower must be below upper, got {lower}, {upper}")
+        self._lower, self._upper = lower, upper
 
     # ------------------------------------------------------------------ disturbances
     def set_joint_friction(self, damping, coulomb) -> None:

@@ -14,6 +14,14 @@ from ..problem import Horizon, quadratic_problem
 from ..robot import planar_arm
 from .common import machine_line, timing_stats_ms, write_json
 from .floors import FloorSampler, NewtonFloor, stage_call, stages_per_call
+from .limit_options import (
+    ConstraintMonitor,
+    check_components,
+    check_joint_limits,
+    check_torque_limit,
+    limit_plant,
+    swingup_inequalities,
+)
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +54,12 @@ class SwingupSettings:
     disturbance_estimate: bool = False  # offset-free: a momentum observer's estimate in the model (u = ID - d)
     disturbance_time_constant: float = 0.1  # [s], the observer's
     q0: tuple[float, ...] | None = None  # default: hanging, [-pi, 0, ..., 0]
+    #: |u_j| <= torque_limit [N m] on the actuated joints (one number or one per actuated joint), in the problem
+    #: (TorqueLimits) and the plant; None: none (the paper's problem)
+    torque_limit: float | tuple[float, ...] | None = None
+    #: joint position limits in the problem (JointPositionLimits) and MuJoCo's joint ranges: 'urdf' (the robot's)
+    #: or (lower, upper) pairs [rad], one for every joint or one per joint; None: none
+    joint_limits: str | tuple | None = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -72,6 +86,9 @@ class SwingupSettings:
                              "formulation 'id', or 'newton'")
         if not (self.disturbance_time_constant > 0 and np.isfinite(self.disturbance_time_constant)):
             raise ValueError(f"disturbance time constant must be positive, got {self.disturbance_time_constant}")
+        actuated = [f"joint{j}" for j in range(1, self.links + 1) if j not in set(self.passive)]
+        self.torque_limit = check_torque_limit(self.torque_limit, len(actuated), actuated)
+        self.joint_limits = check_joint_limits(self.joint_limits)
 
     def initial_state(self):
         q0 = np.zeros(self.links) if self.q0 is None else np.asarray(self.q0, dtype=float)
@@ -85,11 +102,19 @@ def make_robot(settings: SwingupSettings):
     return planar_arm(settings.links, passive=[j - 1 for j in settings.passive])
 
 
+def check_limits(settings: SwingupSettings) -> None:
+    """The limit settings against the robot (the components' checks) and the initial state inside the joint
+    limits; ``ValueError`` naming the problem."""
+    q0, _ = settings.initial_state()
+    check_components(make_robot(settings), swingup_inequalities(settings.torque_limit, settings.joint_limits), q0)
+
+
 def build(settings: SwingupSettings):
     """The robot, the problem (38)-(39) and the controller of the settings."""
     robot = make_robot(settings)
     horizon = Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha)
-    problem = quadratic_problem(robot, np.zeros(robot.nq), settings.Qq, settings.Qv, settings.Qa, settings.R, horizon)
+    problem = quadratic_problem(robot, np.zeros(robot.nq), settings.Qq, settings.Qv, settings.Qa, settings.R, horizon,
+                                inequalities=swingup_inequalities(settings.torque_limit, settings.joint_limits))
     controller = make_controller(problem, settings)
     return robot, problem, controller
 
@@ -193,6 +218,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     out_dir.mkdir(parents=True, exist_ok=True)
     robot, problem, controller = build(settings)
     plant = make_plant(robot if disturbances is None else disturbances.plant_robot(robot), settings)
+    limit_plant(plant, problem)
+    monitor = ConstraintMonitor(problem, controller, plant) if problem.inequalities else None
     q0, v0 = settings.initial_state()
     # Ipopt solves the FD NLP, Newton the ID one
     formulation = {"ipopt": "fd", "newton": "id"}.get(settings.controller, settings.formulation)
@@ -211,6 +238,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
         floor(k, p)
         if settings.controller == "newton":
             trials.append(controller.info.trials)
+        if monitor is not None:
+            monitor(k, p)
         if on_step is not None:
             on_step(k, p)
 
@@ -238,6 +267,8 @@ def run_swingup(settings: SwingupSettings, out_dir: str | Path = "out/swingup", 
     summary = summarize(run, settings, robot, failure, floor, line_search)
     if disturbances is not None:
         summary["disturbances"] = disturbances.to_dict()
+    if monitor is not None:
+        summary["constraints"] = monitor.summary(run)
     summary["files"] = files
     json_path = Path(json_path) if json_path else out_dir / f"{tag}.json"
     summary["files"]["json"] = str(json_path)

@@ -63,6 +63,13 @@ from ..utils.timing import median_call_time
 from .common import machine_line, timing_stats_ms, write_json
 from .disturbance_options import add_disturbance_arguments, disturbances_from_args
 from .floors import FloorSampler, NewtonFloor
+from .limit_options import (
+    TORQUE_LIMIT_CHOICES,
+    ConstraintMonitor,
+    add_anymal_limit_arguments,
+    anymal_inequalities,
+    check_mu,
+)
 
 log = logging.getLogger(__name__)
 
@@ -117,8 +124,17 @@ class AnymalSettings:
     #: "cgmres" (the paper's) or "newton" (Gauss-Newton/Riccati, ``newton_iterations`` per update)
     controller: str = "cgmres"
     newton_iterations: int = 1
+    #: the friction coefficient: FrictionCone(mu) on the feet in the controller, and MuJoCo's contact friction
+    #: (elliptic cone); None: no cone in the controller, MuJoCo friction 1
+    mu: float | None = None
+    #: "urdf": TorqueLimits at the URDF's effort limits in the controller; "none": none (the plant's motors
+    #: are limited to the URDF's either way)
+    torque_limits: str = "none"
 
     def __post_init__(self):
+        self.mu = check_mu(self.mu)
+        if self.torque_limits not in TORQUE_LIMIT_CHOICES:
+            raise ValueError(f"torque_limits must be one of {TORQUE_LIMIT_CHOICES}, got {self.torque_limits!r}")
         if self.weights not in WEIGHTS:
             raise ValueError(f"weights must be one of {WEIGHTS}, got {self.weights!r}")
         if self.controller not in CONTROLLERS:
@@ -214,7 +230,8 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
              .torque(Qu, u_ref).contact_force(Qf, f_ref))
     terminal = Cost(terminal=True).configuration(Qq, q_ref, mode="coordinates").velocity(Qv, v_ref)
     problem = Problem(robot, stage, terminal, Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha),
-                      contacts=contacts, baumgarte=Baumgarte(k_v=settings.k_v, k_q=settings.k_q))
+                      contacts=contacts, baumgarte=Baumgarte(k_v=settings.k_v, k_q=settings.k_q),
+                      inequalities=anymal_inequalities(settings.mu, settings.torque_limits))
     return problem, {"u_ref": u_ref, "f_ref": f_ref}
 
 
@@ -460,7 +477,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     robot = anymal()
-    plant = anymal_plant(robot)
+    plant = anymal_plant(robot, **({} if settings.mu is None else {"friction": settings.mu}))
     if disturbances is not None:
         disturbances.apply_to_mujoco(plant)
     tag = f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
@@ -502,6 +519,14 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = sample_floor
+    monitor = ConstraintMonitor(problem, controller, plant) if problem.inequalities else None
+    if monitor is not None:  # the plan's inequalities and MuJoCo's contact forces, after the timed update
+
+        def record_constraints(k, plant, user=watch_user):
+            monitor(k, plant)
+            if user is not None:
+                user(k, plant)
+        watch_user = record_constraints
     watch = _ContactWatch(plant, watch_user)
     meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
             "base_height_ref": float(q0[2]), "q0": q0.tolist()}
@@ -552,6 +577,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     summary = summarize(run, settings, robot, formulation, watch, failure, plant_desc, timing, refs)
     if disturbances is not None:
         summary["disturbances"] = disturbances.to_dict()
+    if monitor is not None:
+        summary["constraints"] = monitor.summary(run)
     if post_kkt:
         a = np.asarray(post_kkt)
         summary["kkt_after_update"] = {"mean": float(a.mean()), "median": float(np.median(a)),
@@ -602,6 +629,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--snapshots", action="store_true", help="render MuJoCo snapshots like Fig. 3 (PNG)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_disturbance_arguments(p)
+    add_anymal_limit_arguments(p)
     p.set_defaults(func=run)
     return p
 
@@ -617,7 +645,9 @@ def run(args, on_step=None) -> int:
                                   k_q=getattr(args, "kq", AnymalSettings.k_q),
                                   controller=getattr(args, "controller", AnymalSettings.controller),
                                   newton_iterations=getattr(args, "newton_iterations",
-                                                            AnymalSettings.newton_iterations))
+                                                            AnymalSettings.newton_iterations),
+                                  mu=getattr(args, "mu", None),
+                                  torque_limits=getattr(args, "torque_limits", AnymalSettings.torque_limits))
         disturbances = disturbances_from_args(args)
         if disturbances is not None:
             disturbances.check(anymal())
@@ -625,10 +655,14 @@ def run(args, on_step=None) -> int:
         log.error("bad settings: %s", e)
         return 2
     on_step = on_step or getattr(args, "on_step", None)
-    summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
-                         snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
+    try:
+        summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
+                             snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
+    except NotImplementedError as e:  # the controller cannot take the problem (C/GMRES and inequalities)
+        log.error("bad settings: %s", e)
+        return 2
     keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
             "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
-            "optimality_error", "kkt_after_update", "n_updates", "weights_reason", "files"]
+            "optimality_error", "kkt_after_update", "constraints", "n_updates", "weights_reason", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

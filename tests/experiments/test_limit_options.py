@@ -91,18 +91,20 @@ def test_newton_with_a_torque_limit_respects_it_in_the_plant(tmp_path, capsys):
     assert c["plan"]["samples"] == 10 and c["plan"]["torque"]["max_violation"] < 1e-6
 
 
-@pytest.mark.parametrize("simulator", ["pinocchio", "mujoco"])
+@pytest.mark.parametrize("simulator", ["pinocchio", pytest.param("mujoco", marks=pytest.mark.slow)])
 def test_ipopt_swingup_with_a_torque_limit_in_both_plants(simulator, tmp_path):
-    """The first updates from hanging push against |u| <= 20 N m (the unconstrained swing-up peaks at 151 N m):
-    planned and applied torques within it, the bound active; the plant is limited to the same numbers."""
+    """The first updates from hanging push against |u| <= 20 N m (the unconstrained swing-up peaks at 151 N m;
+    the horizon grows fast, alpha = 30, so that it binds from the second update on): planned and applied
+    torques within it (Ipopt relaxes its bounds by 1e-8 relative), the bound active; the plant is limited to
+    the same numbers."""
     from idmpc.experiments.swingup import SwingupSettings, run_swingup
-    s = SwingupSettings(controller="ipopt", simulator=simulator, torque_limit=20.0, N=10, duration=0.04)
+    s = SwingupSettings(controller="ipopt", simulator=simulator, torque_limit=20.0, N=10, alpha=30.0, duration=0.011)
     summary = run_swingup(s, out_dir=tmp_path, progress=False, plot=False)
     assert summary["failure"] is None
     c = summary["constraints"]
-    assert c["plan"]["samples"] == 4 and 0 <= c["plan"]["torque"]["max_violation"] < 1e-6
-    assert c["plan"]["torque"]["active_fraction"] == 1.0
-    assert c["plant"]["torque"]["max_violation"] == 0.0 and c["plant"]["torque"]["active_fraction"] > 0.5
+    assert c["plan"]["samples"] == 2 and 0 <= c["plan"]["torque"]["max_violation"] < 1e-6
+    assert c["plan"]["torque"]["active_fraction"] == 0.5  # not at t = 0 (zero horizon), at t = 0.01 s
+    assert c["plant"]["torque"]["max_violation"] == 0.0 and c["plant"]["torque"]["active_fraction"] > 0.7
     from idmpc.closedloop import Log
     run = Log.load(summary["files"]["log"])
     assert np.abs(run.u_applied).max() <= 20.0 + 1e-9

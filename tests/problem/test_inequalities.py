@@ -375,7 +375,7 @@ def test_solvers_refuse_inequalities_rather_than_ignore_them():
     p = quadratic_problem(r, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=4, Tf=0.5, alpha=None),
                           inequalities=[TorqueLimits(limit=5.0)])
     assert p.n_inequalities == 4
-    with pytest.raises(NotImplementedError, match=r"inequalities are not supported by C/GMRES yet \(the problem has "
+    with pytest.raises(NotImplementedError, match=r"C/GMRES does not take inequality constraints \(the problem has "
                                                   r"torque_limits\)"):
         CGMRES(InverseDynamicsFormulation(p))
     with pytest.raises(NotImplementedError, match="inequalities are not supported by NewtonRiccati yet"):
@@ -383,8 +383,12 @@ def test_solvers_refuse_inequalities_rather_than_ignore_them():
     pytest.importorskip("cyipopt")
     from idmpc.solver.ipopt import IpoptMPC
 
-    with pytest.raises(NotImplementedError, match="inequalities are not supported by IpoptMPC yet"):
-        IpoptMPC(p)
+    IpoptMPC(p)  # torque limits are the NLP's variable bounds; a component it cannot express is refused
+    user = quadratic_problem(r, np.zeros(2), 1.0, 0.1, 0.01, 1e-3, Horizon(N=4, Tf=0.5, alpha=None),
+                             inequalities=[LinearInequality(Av=np.eye(2), b=np.ones(2))])
+    with pytest.raises(NotImplementedError, match="IpoptMPC: the inequality 'linear_inequality' "
+                                                  r"\(LinearInequality\) is not supported"):
+        IpoptMPC(user)
     # the same problem without inequalities builds
     CGMRES(InverseDynamicsFormulation(base))
     NewtonRiccati(base)

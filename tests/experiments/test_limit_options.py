@@ -188,3 +188,27 @@ def test_mujoco_contact_forces_against_the_cone():
         mon._sample_contacts(plant)
         assert (mon.cone_excess[-1] <= 0) == inside
         assert (mon.cone_violation[-1] > 0) == (not inside)
+
+
+@pytest.mark.slow
+def test_newton_plan_on_anymal_gives_forces_and_torques():
+    """ANYmal (Newton/Riccati without inequalities) standing in MuJoCo: the monitor reads its plan (forces,
+    U = ID with the controller's contact targets) and evaluates a cone and the URDF's torque limits on it."""
+    from idmpc.closedloop.mujoco_anymal import anymal_plant
+    from idmpc.experiments.anymal import AnymalSettings, build, build_problem, initial_state
+    from idmpc.robot.anymal import anymal
+    robot = anymal()
+    plant = anymal_plant(robot, friction=0.5)
+    q0, v0 = initial_state(plant, robot, settle=0.2)
+    robot, _, _, c, _ = build(AnymalSettings(controller="newton"), q0, robot)
+    c.init(0.0, q0, v0)
+    u = c.update(2.5e-3, q0, v0)
+    problem, _ = build_problem(AnymalSettings(mu=0.5, torque_limits="urdf"), robot, q0)
+    mon = ConstraintMonitor(problem, c, plant, every=1)
+    mon(0, plant)
+    ti, Q, V, A, U, F, _ = planned_stages(c, mon._stage_model)
+    assert np.allclose(U[0], u, atol=1e-8) and F.shape == (20, 12) and np.all(F[:, 2::3] > 0)
+    s = mon.summary(type("Run", (), {"__len__": lambda self: 0})())
+    assert s["plan"]["samples"] == 1 and s["plan"]["friction"]["max_violation"] == 0.0
+    assert s["plan"]["torque"]["max_violation"] == 0.0
+    assert len(mon.cone_excess) == 1 and mon.cone_excess[0] <= 0

@@ -241,8 +241,9 @@ def planned_stages(controller, stage_model=None):
         dtau = c.problem.horizon.length(c.t) / N
         ti = c.t + dtau * np.arange(N)
         stages = getattr(c, "stages", None)
-        d = getattr(stages, "disturbance", None)
-        stage_model.set_disturbance(d)
+        stage_model.set_disturbance(getattr(stages, "disturbance", None))
+        if stage_model.nc:  # the contact targets of (10) are the controller's (read only here)
+            stage_model.targets = stages.targets
         U, _ = stage_model.values(Q[:N], V[:N], A, F if c.nf else None)
         return ti, Q[:N], V[:N], A, U, F, (c.t + dtau * N, Q[N], V[N])
     return None

@@ -39,9 +39,8 @@ def check_torque_limit(value, n_actuated: int | None = None, names=None):
     """``value`` as a float or a tuple of ``n_actuated`` floats, each positive and finite; ``ValueError``."""
     if value is None:
         return None
-    vals = [value] if np.isscalar(value) else list(value)
     try:
-        x = [float(v) for v in vals]
+        x = [float(v) for v in np.ravel(np.asarray(value, dtype=float))]
     except (TypeError, ValueError):
         raise ValueError(f"torque limit must be a positive number or one per actuated joint, got {value!r}") from None
     bad = [v for v in x if not (math.isfinite(v) and v > 0)]
@@ -117,12 +116,17 @@ def _joint_limits_arg(text: str):
                                          f"per joint, got {text!r}{detail}") from None
 
 
+SUMMARY_HELP = (f" With limits, the JSON summary's 'constraints' gives per constraint kind the largest violation "
+                f"in the controller's plan (every {PLAN_EVERY} updates) and in the plant, and the fraction of "
+                f"updates with the constraint active (within {ACTIVE_TOLERANCE:g} of its bound).")
+
+
 def add_swingup_limit_arguments(parser: argparse.ArgumentParser) -> None:
     """``--torque-limit`` and ``--joint-limits`` (an argument group) on ``idmpc swingup``."""
     g = parser.add_argument_group(
         "limits", "Inequality constraints of the controller's problem, enforced by the plant too. Off by default "
                   "(the paper's problem). C/GMRES takes no inequalities (exit 2): use --controller newton "
-                  "(interior point) or ipopt (variable bounds).")
+                  "(interior point) or ipopt (variable bounds)." + SUMMARY_HELP)
     g.add_argument("--torque-limit", type=_torque_limit_arg, default=None, metavar="X[,X2,...]",
                    help="|u_j| <= X [N m] on the actuated joints (one number, or one per actuated joint): "
                         "TorqueLimits in the problem, and the plant's motors (MuJoCo ctrlrange, the Pinocchio "
@@ -138,7 +142,7 @@ def add_anymal_limit_arguments(parser: argparse.ArgumentParser) -> None:
     """``--mu`` and ``--torque-limits`` (an argument group) on ``idmpc anymal``."""
     g = parser.add_argument_group(
         "limits", "Inequality constraints of the controller's problem (interior point: --controller newton; "
-                  "C/GMRES takes none, exit 2).")
+                  "C/GMRES takes none, exit 2)." + SUMMARY_HELP)
     g.add_argument("--mu", type=_mu_arg, default=None, metavar="MU",
                    help="friction coefficient: FrictionCone(mu) on the four feet in the controller (a 4-facet "
                         "pyramid inscribed in the cone, and f_n >= 0) and MuJoCo's contact friction = MU (elliptic "

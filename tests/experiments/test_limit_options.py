@@ -212,3 +212,26 @@ def test_newton_plan_on_anymal_gives_forces_and_torques():
     assert s["plan"]["samples"] == 1 and s["plan"]["friction"]["max_violation"] == 0.0
     assert s["plan"]["torque"]["max_violation"] == 0.0
     assert len(mon.cone_excess) == 1 and mon.cone_excess[0] <= 0
+
+
+def test_limit_plant_gives_the_plant_the_problem_limits():
+    """The swing-up's components reach the MuJoCo model (motor and joint ranges, per joint) and the Pinocchio
+    plant's clipping with the same numbers."""
+    from idmpc.closedloop import PinocchioPlant
+    from idmpc.closedloop.mujoco_plant import MujocoPlant
+    from idmpc.experiments.limit_options import limit_plant, swingup_inequalities
+    r = planar_arm(4, passive=[3])
+    ineq = swingup_inequalities((10.0, 20.0, 30.0), ((-4.0, 4.0), (-1.0, 1.0), (-np.inf, np.inf), (-2.0, 2.5)))
+    p = quadratic_problem(r, np.zeros(4), 1.0, 0.1, 0.005, 1e-4, Horizon(N=3), inequalities=ineq)
+    mj = MujocoPlant(r)
+    limit_plant(mj, p)
+    m = mj.mjmodel
+    assert np.array_equal(m.actuator_ctrlrange, [[-10.0, 10.0], [-20.0, 20.0], [-30.0, 30.0]])
+    assert m.actuator_ctrllimited.all()
+    assert m.jnt_limited.tolist() == [1, 1, 0, 1]
+    assert np.array_equal(m.jnt_range[[0, 1, 3]], [[-4.0, 4.0], [-1.0, 1.0], [-2.0, 2.5]])
+    pp = PinocchioPlant(r)
+    limit_plant(pp, p)
+    pp.reset(np.zeros(4), np.zeros(4))
+    pp.step(np.full(4, 100.0), 1e-3)
+    assert np.array_equal(pp.applied_tau, [10.0, 20.0, 30.0, 0.0])

@@ -43,7 +43,8 @@ NEWTON_IPM = _newton_takes_inequalities()
     (["--joint-limits=1:0"], "position_limits: the lower limit must be below the upper, not at joint1 (1.0 >= 0.0)"),
     (["--joint-limits=0:nan"], "argument --joint-limits: expected 'urdf' or LO:HI"),
     (["--joint-limits=-3:3"], "the initial state violates joint1's lower position limit (-3 rad) by 0.1416 rad"),
-    (["--joint-limits"], "position_limits: no finite position limit on the selected joints"),
+    (["--joint-limits"], "position_limits: no finite position limit on the selected joints: the robot 'arm4' has "
+                         "no position limits in its model (URDF); give them as --joint-limits=LO:HI[,...]"),
     (["--joint-limits=-4:4,-1:1"], "position_limits: lower must be a number or have shape (4,)"),
 ])
 def test_swingup_bad_limits_exit_2_and_name_the_problem(argv, message, tmp_path, capsys, caplog):

@@ -106,7 +106,14 @@ def check_limits(settings: SwingupSettings) -> None:
     """The limit settings against the robot (the components' checks) and the initial state inside the joint
     limits; ``ValueError`` naming the problem."""
     q0, _ = settings.initial_state()
-    check_components(make_robot(settings), swingup_inequalities(settings.torque_limit, settings.joint_limits), q0)
+    robot = make_robot(settings)
+    try:
+        check_components(robot, swingup_inequalities(settings.torque_limit, settings.joint_limits), q0)
+    except ValueError as e:
+        if settings.joint_limits == "urdf" and "no finite position limit" in str(e):
+            raise ValueError(f"{e}: the robot {robot.name!r} has no position limits in its model (URDF); give them "
+                             "as --joint-limits=LO:HI[,...]") from None
+        raise
 
 
 def build(settings: SwingupSettings):

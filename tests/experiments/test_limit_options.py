@@ -236,3 +236,17 @@ def test_limit_plant_gives_the_plant_the_problem_limits():
     pp.reset(np.zeros(4), np.zeros(4))
     pp.step(np.full(4, 100.0), 1e-3)
     assert np.array_equal(pp.applied_tau, [10.0, 20.0, 30.0, 0.0])
+
+
+def test_settings_check_the_limits():
+    from idmpc.experiments.anymal import AnymalSettings
+    from idmpc.experiments.swingup import SwingupSettings
+    with pytest.raises(ValueError, match="mu .* must be a positive finite number, got 0"):
+        AnymalSettings(mu=0)
+    with pytest.raises(ValueError, match=r"torque_limits must be one of \('none', 'urdf'\), got 'max'"):
+        AnymalSettings(torque_limits="max")
+    with pytest.raises(ValueError, match="torque limit: 4 values given, the robot has 3 actuated joints"):
+        SwingupSettings(torque_limit=(1.0, 2.0, 3.0, 4.0))
+    with pytest.raises(ValueError, match="joint limits contain NaN"):
+        SwingupSettings(joint_limits=((0.0, float("nan")),))
+    assert SwingupSettings(torque_limit=np.array([1.0, 2.0, 3.0])).torque_limit == (1.0, 2.0, 3.0)

@@ -63,6 +63,13 @@ from ..utils.timing import median_call_time
 from .common import machine_line, timing_stats_ms, write_json
 from .disturbance_options import add_disturbance_arguments, disturbances_from_args
 from .floors import FloorSampler, NewtonFloor
+from .limit_options import (
+    TORQUE_LIMIT_CHOICES,
+    ConstraintMonitor,
+    add_anymal_limit_arguments,
+    anymal_inequalities,
+    check_mu,
+)
 from .quadruped import quadruped_config
 
 log = logging.getLogger(__name__)
@@ -120,9 +127,18 @@ class AnymalSettings:
     newton_iterations: int = 1
     #: the quadruped (a configuration of :mod:`idmpc.experiments.quadruped`: feet, standing pose, foot radius)
     robot: str = "anymal"
+    #: the friction coefficient: FrictionCone(mu) on the feet in the controller, and MuJoCo's contact friction
+    #: (elliptic cone); None: no cone in the controller, MuJoCo friction 1
+    mu: float | None = None
+    #: "urdf": TorqueLimits at the URDF's effort limits in the controller; "none": none (the plant's motors
+    #: are limited to the URDF's either way)
+    torque_limits: str = "none"
 
     def __post_init__(self):
         quadruped_config(self.robot)  # an unknown robot raises naming the configured ones
+        self.mu = check_mu(self.mu)
+        if self.torque_limits not in TORQUE_LIMIT_CHOICES:
+            raise ValueError(f"torque_limits must be one of {TORQUE_LIMIT_CHOICES}, got {self.torque_limits!r}")
         if self.weights not in WEIGHTS:
             raise ValueError(f"weights must be one of {WEIGHTS}, got {self.weights!r}")
         if self.controller not in CONTROLLERS:
@@ -220,7 +236,8 @@ def build_problem(settings: AnymalSettings, robot, q0: np.ndarray):
              .torque(Qu, u_ref).contact_force(Qf, f_ref))
     terminal = Cost(terminal=True).configuration(Qq, q_ref, mode="coordinates").velocity(Qv, v_ref)
     problem = Problem(robot, stage, terminal, Horizon(N=settings.N, Tf=settings.Tf, alpha=settings.alpha),
-                      contacts=contacts, baumgarte=Baumgarte(k_v=settings.k_v, k_q=settings.k_q))
+                      contacts=contacts, baumgarte=Baumgarte(k_v=settings.k_v, k_q=settings.k_q),
+                      inequalities=anymal_inequalities(settings.mu, settings.torque_limits))
     return problem, {"u_ref": u_ref, "f_ref": f_ref}
 
 
@@ -478,7 +495,7 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = quadruped_config(settings.robot)
     robot = cfg.load()
-    plant = cfg.plant(robot)
+    plant = cfg.plant(robot, friction=settings.mu)
     if disturbances is not None:
         disturbances.apply_to_mujoco(plant)
     tag = (f"anymal_{settings.weights}" + ("_newton" if settings.controller == "newton" else "")
@@ -521,6 +538,14 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
             if user is not None:
                 user(k, plant)
         watch_user = sample_floor
+    monitor = ConstraintMonitor(problem, controller, plant) if problem.inequalities else None
+    if monitor is not None:  # the plan's inequalities and MuJoCo's contact forces, after the timed update
+
+        def record_constraints(k, plant, user=watch_user):
+            monitor(k, plant)
+            if user is not None:
+                user(k, plant)
+        watch_user = record_constraints
     watch = _ContactWatch(plant, watch_user, cfg.feet)
     meta = {"experiment": "anymal", "settings": asdict(settings), "robot": robot.name,
             "base_height_ref": float(q0[2]), "q0": q0.tolist()}
@@ -571,6 +596,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     summary = summarize(run, settings, robot, formulation, watch, failure, plant_desc, timing, refs)
     if disturbances is not None:
         summary["disturbances"] = disturbances.to_dict()
+    if monitor is not None:
+        summary["constraints"] = monitor.summary(run)
     if post_kkt:
         a = np.asarray(post_kkt)
         summary["kkt_after_update"] = {"mean": float(a.mean()), "median": float(np.median(a)),
@@ -640,6 +667,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="also write an MP4 replay of the run (in --out), rendered offscreen by MuJoCo from the log")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_disturbance_arguments(p)
+    add_anymal_limit_arguments(p)
     p.set_defaults(func=run)
     return p
 
@@ -656,7 +684,9 @@ def run(args, on_step=None) -> int:
                                   controller=getattr(args, "controller", AnymalSettings.controller),
                                   newton_iterations=getattr(args, "newton_iterations",
                                                             AnymalSettings.newton_iterations),
-                                  robot=getattr(args, "robot", AnymalSettings.robot))
+                                  robot=getattr(args, "robot", AnymalSettings.robot),
+                                  mu=getattr(args, "mu", None),
+                                  torque_limits=getattr(args, "torque_limits", AnymalSettings.torque_limits))
         disturbances = disturbances_from_args(args)
         if disturbances is not None:
             disturbances.check(quadruped_config(settings.robot).load())
@@ -664,13 +694,17 @@ def run(args, on_step=None) -> int:
         log.error("bad settings: %s", e)
         return 2
     on_step = on_step or getattr(args, "on_step", None)
-    summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
-                         snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
+    try:
+        summary = run_anymal(settings, out_dir=args.out, json_path=args.json, progress=not args.no_progress,
+                             snapshots=args.snapshots, on_step=on_step, disturbances=disturbances)
+    except NotImplementedError as e:  # the controller cannot take the problem (C/GMRES and inequalities)
+        log.error("bad settings: %s", e)
+        return 2
     if getattr(args, "video", False) and summary["n_updates"]:
         summary["files"]["video"] = str(_replay_video(settings, summary))
         write_json(summary["files"]["json"], summary)
     keys = ["success", "failure", "fell", "fell_reason", "max_base_height_error", "yaw_tracking_rms",
             "yaw_amplitude_ratio", "max_foot_slip", "max_contact_error", "update_time_ms", "timing",
-            "optimality_error", "kkt_after_update", "n_updates", "weights_reason", "files"]
+            "optimality_error", "kkt_after_update", "constraints", "n_updates", "weights_reason", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

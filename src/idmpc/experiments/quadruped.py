@@ -15,6 +15,8 @@ loads and builds in MuJoCo too, but it is not configured here (no measured stand
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from typing import Callable
 
@@ -81,13 +83,17 @@ class QuadrupedConfig:
         return FloorContact(frames=self.feet, radius=self.foot_radius, friction=self.friction, condim=3,
                             body_geoms=self.body_geoms)
 
-    def plant(self, robot):
+    def plant(self, robot, friction: float | None = None):
         """The MuJoCo plant: the floor, the foot spheres and link geoms, motors at the URDF's effort limits,
-        0.5 ms implicitfast steps (as ANYmal's)."""
+        0.5 ms implicitfast steps (as ANYmal's); ``friction``: the contacts' friction coefficient (elliptic
+        cone), None: the configuration's."""
         if self.plant_factory is not None:
-            return self.plant_factory(robot)
+            return self.plant_factory(robot, **({} if friction is None else {"friction": friction}))
         from ..closedloop.mujoco_plant import MujocoPlant
-        return MujocoPlant(robot, timestep=5e-4, integrator="implicitfast", contacts=self.contacts(),
+        contacts = self.contacts()
+        if friction is not None:
+            contacts = dataclasses.replace(contacts, friction=float(friction))
+        return MujocoPlant(robot, timestep=5e-4, integrator="implicitfast", contacts=contacts,
                            effort_limits=True, joint_limits=False)
 
     def length_scale(self, robot) -> float:
@@ -103,9 +109,9 @@ def _anymal():
     return anymal()
 
 
-def _anymal_plant(robot):
+def _anymal_plant(robot, **kwargs):
     from ..closedloop.mujoco_anymal import anymal_plant
-    return anymal_plant(robot)
+    return anymal_plant(robot, **kwargs)
 
 
 def _solo_geoms():

@@ -17,19 +17,6 @@ def _errors(capsys, caplog) -> str:
     return capsys.readouterr().err + caplog.text
 
 
-def _newton_takes_inequalities() -> bool:
-    """Whether NewtonRiccati accepts a problem with inequalities (its interior-point method)."""
-    from idmpc.solver.newton import NewtonRiccati
-    r = planar_arm(2)
-    p = quadratic_problem(r, np.zeros(2), 1.0, 0.1, 0.005, 1e-4, Horizon(N=3), inequalities=[TorqueLimits(limit=1.0)])
-    try:
-        NewtonRiccati(p)
-    except NotImplementedError:
-        return False
-    return True
-
-
-NEWTON_IPM = _newton_takes_inequalities()
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -75,21 +62,14 @@ def test_cgmres_with_limits_exits_2_naming_newton(tmp_path, capsys, caplog):
     assert "--controller newton" in err and "Traceback" not in err
 
 
-@pytest.mark.skipif(NEWTON_IPM, reason="NewtonRiccati takes inequalities (its interior-point method)")
-def test_newton_without_inequalities_exits_2(tmp_path, capsys, caplog):
-    assert main(["swingup", "--out", str(tmp_path), "--controller", "newton", "--torque-limit", "50",
-                 "--duration", "0.001"]) == 2
-    assert "NewtonRiccati: inequalities are not supported" in _errors(capsys, caplog)
-
-
-@pytest.mark.skipif(not NEWTON_IPM, reason="NewtonRiccati does not take inequalities yet (NotImplementedError)")
 def test_newton_with_a_torque_limit_respects_it_in_the_plant(tmp_path, capsys):
-    assert main(["swingup", "--out", str(tmp_path), "--controller", "newton", "--torque-limit", "60",
+    assert main(["swingup", "--out", str(tmp_path), "--controller", "newton", "--torque-limit", "5",
                  "--simulator", "pinocchio", "--duration", "0.1", "--no-progress"]) in (0, 1)
     summary = json.loads(capsys.readouterr().out)
     c = summary["constraints"]
     assert c["plant"]["torque"]["max_violation"] == 0.0
     assert c["plan"]["samples"] == 10 and c["plan"]["torque"]["max_violation"] < 1e-6
+    assert c["plant"]["torque"]["active_fraction"] > 0.5  # the limit binds while the arm pumps
 
 
 @pytest.mark.parametrize("simulator", ["pinocchio", pytest.param("mujoco", marks=pytest.mark.slow)])

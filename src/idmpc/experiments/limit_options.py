@@ -24,8 +24,10 @@ import pinocchio as pin
 from ..problem import FrictionCone, JointPositionLimits, TorqueLimits
 from ..problem.inequalities import JointVelocityLimits
 
-#: a row g <= 0 counts as active when g > -ACTIVE_TOLERANCE, in the row's units (N m, rad, rad/s, N)
-ACTIVE_TOLERANCE = 1e-2
+#: a row g <= 0 counts as active when g > -ACTIVE_TOLERANCE, in the row's units (N m, rad, rad/s, N): the
+#: real-time interior-point iterate (its barrier parameter fixed) stays a distance of order mu / zeta inside
+#: an active bound, a few hundredths of the row's units on the swing-up
+ACTIVE_TOLERANCE = 5e-2
 #: the plan's inequalities are evaluated every this many updates
 PLAN_EVERY = 10
 #: a measured contact force is inside the cone when ||f_t|| <= mu f_n (1 + CONE_TOLERANCE) + 1e-9 N

@@ -23,7 +23,9 @@ joint position and velocity limits), as in robotoc's Riccati-based interior-poin
   the kernel to take a per-stage Hessian block in every (q, v, a, f) block). R has fewer rows than G
   where the structure allows (:func:`_factor_plan`): one per box-limited entry (its upper and lower rows
   have opposite G), three per point contact's friction pyramid (the Cholesky factor of its 3 x 3 block
-  in the contact's force); ANYmal with pyramids and torque limits: 24 factor rows for 44 rows. At x_N the
+  in the contact's force); and none for a torque limit on a row d of Ju with a diagonal weight of its own
+  (its G is ±Ju_d: Ju_d is rescaled by sqrt(1 + Sigma / Wu[d, d]) instead, :func:`_split_plan`);
+  ANYmal with pyramids and torque limits: 12 factor rows for 44 rows. At x_N the
   term is added to the terminal Hessian HT (dense, (2 nv)²) and gradient. After the Riccati step ds and
   dzeta are recovered row by row from the linearised rows (:meth:`InteriorPoint.recover`).
 * **the KKT error** (the stopping test) is the norm of [the stationarity of the Lagrangian with the
@@ -172,7 +174,6 @@ class InteriorPoint:
         self._terminal_names = [f"{g.name}: {r}" for g in self.ineq.state_components for r in g.row_names]
         self._plan = _factor_plan(self.ineq, nv)
         self._support = _row_support(self.ineq, nv)
-        self.n_factor = self._plan[4]
 
     def set_contact_sets(self, active: np.ndarray) -> None:
         """Each stage's active contacts ((N, n_contacts) boolean): the rows of a contact inactive at a stage
@@ -240,17 +241,18 @@ class InteriorPoint:
         buffers kept between calls (read them before the next call)."""
         mu = bs.mu
         N, nu, nz = b.Ju.shape
-        key = (id(b.Wu), nu, nz)
-        nfac = self.n_factor
+        key = (id(b.Wu), nu, nz, id(b.u_con))
         if self._wu_cache is None or self._wu_cache[0] != key:
+            plan = _split_plan(self._plan, b.Wu, b.u_con)
+            nfac = plan[-1]
             W = np.zeros((nu + nfac, nu + nfac))
             W[:nu, :nu] = b.Wu
             W[nu:, nu:] = np.eye(nfac)
-            # b.Wu kept alive so that its id stays its own; the buffers of the augmented stage data
-            self._wu_cache = (key, b.Wu, W, np.empty((N, nu + nfac, nz)), np.empty((N, nz)), np.empty((N, nz)))
-        _, _, Wu, Ju, g_step, g_res = self._wu_cache
-        pa, pb, grows, gcols, _ = self._plan
-        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, pa, pb, grows, gcols,
+            # b.Wu and b.u_con kept alive so that their ids stay their own; the buffers of the augmented data
+            self._wu_cache = (key, (b.Wu, b.u_con), W, np.empty((N, nu + nfac, nz)), np.empty((N, nz)),
+                              np.empty((N, nz)), plan[:-1])
+        _, _, Wu, Ju, g_step, g_res, plan = self._wu_cache
+        rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, *plan,
                                 *self._support, Ju, g_step, g_res)
         HT, gT_step, gT_res = b.HT, b.gT, b.gT
         if self.mT:
@@ -357,24 +359,28 @@ def _factor_plan(ineq: StageInequalities, nv: int):
       ``gcols`` (groups, 3): the z columns);
     * any other row is its own factor row.
 
-    Returns (pa, pb, grows, gcols, the number of factor rows)."""
+    Returns (pa, pb, pd, grows, gcols); ``pd``: for a torque limit's pair the row of Ju its G selects
+    (-1 otherwise), which :func:`_split_plan` may rescale instead of adding a factor row."""
     from ...problem.inequalities import FrictionCone, JointPositionLimits, JointVelocityLimits, TorqueLimits
-    pa, pb, groups = [], [], []
+    pa, pb, pd, groups = [], [], [], []
     for comp, sl in zip(ineq.components, ineq.slices):
         k0 = sl.start
         if isinstance(comp, (TorqueLimits, JointPositionLimits, JointVelocityLimits)):  # rows: upper, then lower
             iu, il = list(comp._iu), list(comp._il)
             lower = {e: j for j, e in enumerate(il)}
             paired = set()
+            torque = isinstance(comp, TorqueLimits)  # G = ±(row e of Ju): a candidate for Ju's own row
             for j, e in enumerate(iu):
                 pa.append(k0 + j)
                 pb.append(k0 + len(iu) + lower[e] if e in lower else -1)
+                pd.append(int(e) if torque else -1)
                 if e in lower:
                     paired.add(lower[e])
             for j in range(len(il)):
                 if j not in paired:
                     pa.append(k0 + len(iu) + j)
                     pb.append(-1)
+                    pd.append(int(il[j]) if torque else -1)
         elif isinstance(comp, FrictionCone) and comp._rows_per > 3:
             rp = comp._rows_per
             for c, off in enumerate(comp.offsets):
@@ -382,14 +388,34 @@ def _factor_plan(ineq: StageInequalities, nv: int):
         else:
             pa += list(range(sl.start, sl.stop))
             pb += [-1] * (sl.stop - sl.start)
+            pd += [-1] * (sl.stop - sl.start)
     width = max((len(r) for r, _ in groups), default=1)
     grows = np.full((len(groups), width), -1, dtype=np.int64)
     gcols = np.zeros((len(groups), 3), dtype=np.int64)
     for k, (r, c) in enumerate(groups):
         grows[k, :len(r)] = r
         gcols[k] = c
-    return (np.asarray(pa, dtype=np.int64), np.asarray(pb, dtype=np.int64), grows, gcols,
-            len(pa) + 3 * len(groups))
+    return (np.asarray(pa, dtype=np.int64), np.asarray(pb, dtype=np.int64), np.asarray(pd, dtype=np.int64),
+            grows, gcols)
+
+
+def _split_plan(plan, Wu, u_con):
+    """The factor plan for the weight Wu: a torque limit's pair whose row d of Ju has a weight of its own
+    (Wu[d, d] > 0, no coupling to another row, not a passive row of the constraint) is not a factor row:
+    its Sigma G_dᵀ G_d = Sigma Ju_dᵀ Ju_d is Ju's own row d rescaled by sqrt(1 + Sigma / Wu[d, d]) (the same
+    Hessian, with a factor row fewer). Returns (pa, pb, the rescaled pairs' (sa, sb, sd, sw), grows, gcols,
+    the number of factor rows)."""
+    pa, pb, pd, grows, gcols = plan
+    W = np.asarray(Wu)
+    passive = set(np.asarray(u_con).tolist())
+    own = np.zeros(len(pa), dtype=bool)
+    for p, d in enumerate(pd):
+        if d >= 0 and d not in passive and W[d, d] > 0.0:
+            off = np.abs(W[d]).sum() + np.abs(W[:, d]).sum() - 2.0 * abs(W[d, d])
+            own[p] = off == 0.0
+    sd = pd[own]
+    return (pa[~own], pb[~own], pa[own], pb[own], sd, np.ascontiguousarray(W[sd, sd], dtype=float), grows, gcols,
+            int((~own).sum()) + 3 * len(grows))
 
 
 def _row_support(ineq: StageInequalities, nv: int):
@@ -410,7 +436,7 @@ def _row_support(ineq: StageInequalities, nv: int):
 
 
 @njit(cache=True)
-def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, rcols, rn, Ju_out, g_step,
+def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, sa, sb, sd, sw, grows, gcols, rcols, rn, Ju_out, g_step,
                  g_res):  # pragma: no cover - compiled
     """The stages' barrier terms: Ju_out = [Ju; R] with Rᵀ R = Gᵀ Sigma G (the rows of :func:`_factor_plan`),
     g_step = g_J + Gᵀ (Sigma (g + s) + mu/s), g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed
@@ -426,6 +452,14 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, grows, gcols, rcols, rn, 
         for a in range(nu):
             for j in range(nz):
                 Ju_out[i, a, j] = Ju[i, a, j]
+        for p in range(sa.shape[0]):  # the torque rows rescaled in place of a factor row (_split_plan)
+            w = z[i, sa[p]] / s[i, sa[p]]
+            if sb[p] >= 0:
+                w += z[i, sb[p]] / s[i, sb[p]]
+            sc = np.sqrt(1.0 + w / sw[p])
+            d = sd[p]
+            for j in range(nz):
+                Ju_out[i, d, j] *= sc
         for j in range(nz):
             g_step[i, j] = gJ[i, j]
             g_res[i, j] = gJ[i, j]

@@ -15,6 +15,8 @@ from idmpc.cli import main
     (["--step-height", "0.5"], "step_height = 0.5 is out of its range [0, 0.25]"),
     (["--gait", "gallop"], "argument --gait: invalid choice: 'gallop'"),
     (["--duration", "0"], "argument --duration: must be a positive number, got 0"),
+    (["--mu", "0"], "argument --mu: must be a positive number, got 0"),
+    (["--torque-limits", "max"], "argument --torque-limits: invalid choice: 'max'"),
 ])
 def test_bad_usage_exits_2(argv, message, tmp_path, capsys, caplog):
     assert main(["gait", *argv, "--out", str(tmp_path)]) == 2
@@ -25,6 +27,19 @@ def test_help_lists_the_defaults(capsys):
     assert main(["gait", "--help"]) == 0
     out = capsys.readouterr().out
     assert "(default: trot)" in out and "(default: 0.3)" in out and "(default: 10.0)" in out
+
+
+def test_gait_inequalities():
+    """The friction cone of --mu on the four feet, and the URDF's effort limits only with "urdf"."""
+    from idmpc.experiments.gait import gait_inequalities
+    from idmpc.problem import FrictionCone, TorqueLimits
+    from idmpc.robot.anymal import FOOT_FRAMES
+    cone, torques = gait_inequalities(0.7, "urdf")
+    assert isinstance(cone, FrictionCone) and float(cone._mu_in) == 0.7 and cone._contacts_in == list(FOOT_FRAMES)
+    assert isinstance(torques, TorqueLimits)
+    assert [type(c) for c in gait_inequalities(0.7, "none")] == [FrictionCone]
+    with pytest.raises(ValueError, match="torque_limits must be one of urdf, none, got 'max'"):
+        gait_inequalities(0.7, "max")
 
 
 @pytest.mark.slow

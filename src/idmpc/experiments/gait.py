@@ -1,9 +1,12 @@
 """ANYmal walking and trotting in MuJoCo: a gait from a command, the Newton real-time iteration.
 
 The plant is experiment 4.3's (:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot
-spheres, friction 1), settled under a joint PD as there; the controller
+spheres), its friction ``mu`` with MuJoCo's elliptic cone, settled under a joint PD as there; the controller
 :class:`~idmpc.gait.GaitController` (N = 18 over T = 0.5 s by default, one Newton iteration per
-2.5 ms update). The summary: fell, the mean base velocity over the last ``window`` seconds of walking
+2.5 ms update) imposes the friction cone (a :class:`~idmpc.problem.FrictionCone` of the same ``mu``,
+the inscribed 4-facet pyramid, on the four feet; an inactive foot's rows are dropped at its swing
+stages) and, with ``torque_limits="urdf"``, the URDF's effort limits (:class:`~idmpc.problem.TorqueLimits`),
+solved by the interior-point method of :class:`~idmpc.solver.NewtonRiccati`. The summary: fell, the mean base velocity over the last ``window`` seconds of walking
 against the command (heading frame), the yaw rate, the lateral drift (the base's distance from its
 reference line, across the heading, at the end), the base height error against the reference, the
 stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
@@ -58,11 +61,29 @@ class GaitRunSettings:
     touchdown_target: str = "planned"
     max_lead: float | None = None
     iterations: int = 1
+    mu: float = 0.5
+    torque_limits: str = "urdf"
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
             return self.stance_time
         return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
+
+
+TORQUE_LIMITS = ("urdf", "none")
+
+
+def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
+    """The controller's inequalities: the friction cone of ``mu`` on the four feet and, with
+    ``torque_limits="urdf"``, the URDF's effort limits on the twelve joints (``"none"``: no torque rows)."""
+    from ..problem import FrictionCone, TorqueLimits
+    from ..robot.anymal import FOOT_FRAMES
+    if torque_limits not in TORQUE_LIMITS:
+        raise ValueError(f"torque_limits must be one of {', '.join(TORQUE_LIMITS)}, got {torque_limits!r}")
+    out = [FrictionCone(mu, contacts=list(FOOT_FRAMES))]
+    if torque_limits == "urdf":
+        out.append(TorqueLimits())
+    return out
 
 
 def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
@@ -80,11 +101,11 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     gs = GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,
                       t_start=s.t_start, cycles=cycles)
     robot = anymal()
-    plant = anymal_plant(robot)
+    plant = anymal_plant(robot, friction=s.mu, cone="elliptic")
     q0, v0 = initial_state(plant, robot, s.settle)
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
                           k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
-                          iterations=s.iterations)
+                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits))
     active, feet = [], []
 
     def on_step(k, plant):
@@ -210,6 +231,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--stance-time", type=_positive_float, default=None,
                    help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
     p.add_argument("--step-height", type=float, default=d.step_height, help="swing apex height [m]")
+    p.add_argument("--mu", type=_positive_float, default=d.mu,
+                   help="friction coefficient: the controller's friction cone and the plant's (elliptic cone)")
+    p.add_argument("--torque-limits", choices=TORQUE_LIMITS, default=d.torque_limits,
+                   help="torque limits in the controller: the URDF's effort limits, or none")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
     p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
     p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
@@ -224,8 +249,9 @@ def run(args) -> int:
     try:
         s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
-                            N=args.N, T=args.T)
+                            N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits)
         Command(s.vx, s.vy, s.yaw_rate)
+        gait_inequalities(s.mu, s.torque_limits)
         GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),
                      step_height=s.step_height)
     except ValueError as e:

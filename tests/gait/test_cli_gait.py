@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+
 import pytest
 
 from idmpc.cli import main
@@ -54,3 +56,28 @@ def test_trot_in_place_does_not_fall(tmp_path, capsys):
     assert abs(summary["lateral_drift_max"]) < 0.05
     on_disk = json.loads(open(summary["files"]["json"]).read())
     assert on_disk["success"] == summary["success"] and on_disk["met"] == summary["met"]
+
+
+def test_cone_violation():
+    """Two feet, three samples: the excess ||f_t|| - mu f_n over stance feet only, the ratio, the share."""
+    from idmpc.experiments.gait import cone_violation
+    forces = np.array([[3.0, 4.0, 20.0, 100.0, 0.0, 1.0],    # foot 0: |f_t| = 5, f_n = 20; foot 1 in swing
+                       [6.0, 8.0, 10.0, 0.0, 0.0, 50.0],     # foot 0: 10 over 10 (outside at mu 0.5)
+                       [0.0, 0.0, 30.0, 1.0, 0.0, 40.0]])
+    active = np.array([[True, False], [True, True], [True, True]])
+    out = cone_violation(forces, active, 0.5)
+    assert out["max_cone_excess"] == pytest.approx(5.0)
+    assert out["max_tangential_ratio"] == pytest.approx(1.0)
+    assert out["min_normal_force"] == pytest.approx(10.0)
+    assert out["outside_share"] == pytest.approx(1 / 5)
+    assert cone_violation(forces, np.zeros((3, 2), bool), 0.5)["max_cone_excess"] is None
+
+
+def test_swing_clearance():
+    """Complete swings only (a swing still in the air at the end is left out), above the lift-off height."""
+    from idmpc.experiments.gait import swing_clearance
+    z = np.array([[0.02, 0.0], [0.05, 0.0], [0.12, 0.1], [0.02, 0.3], [0.02, 0.2]])
+    active = np.array([[True, True], [False, True], [False, False], [True, False], [True, False]])
+    out = swing_clearance(z, active)
+    assert out["swings"] == 1 and out["min_swing_clearance"] == pytest.approx(0.10)
+    assert swing_clearance(z, np.ones((5, 2), bool))["swings"] == 0

@@ -86,6 +86,50 @@ def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
     return out
 
 
+def cone_violation(forces: np.ndarray, active: np.ndarray, mu: float) -> dict:
+    """The controller's first-stage contact forces against Coulomb's cone, over the run's updates.
+
+    ``forces`` (n, 3 n_feet) world-aligned forces on the robot, ``active`` (n, n_feet) the stance mask:
+    the largest ``||f_t|| - mu f_n`` [N] over stance feet (<= 0: inside the exact cone; the controller
+    imposes the inscribed pyramid, so up to its slack is admissible), the largest ``||f_t|| / f_n``, the
+    smallest stance normal force and the share of stance samples outside the cone."""
+    forces = np.asarray(forces, dtype=float).reshape(len(active), -1, 3)
+    on = np.asarray(active, dtype=bool)
+    if not on.any():
+        return {"max_cone_excess": None, "max_tangential_ratio": None, "min_normal_force": None,
+                "outside_share": None}
+    f = forces[on]
+    ft, fn = np.linalg.norm(f[:, :2], axis=1), f[:, 2]
+    excess = ft - mu * fn
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(fn > 0, ft / fn, np.inf)
+    return {"max_cone_excess": float(excess.max()), "max_tangential_ratio": float(ratio.max()),
+            "min_normal_force": float(fn.min()), "outside_share": float(np.mean(excess > 1e-6))}
+
+
+def swing_clearance(heights: np.ndarray, active: np.ndarray) -> dict:
+    """Swing-foot clearance: per complete swing (a run of ``active`` False between two stances) of each
+    foot, its highest point above its height at lift-off; ``heights`` (n, n_feet) the feet's world z.
+    The smallest and the mean over the swings, and how many there were."""
+    heights, on = np.asarray(heights, dtype=float), np.asarray(active, dtype=bool)
+    apex = []
+    for j in range(on.shape[1]):
+        k = 1
+        while k < len(on):
+            if on[k - 1, j] and not on[k, j]:
+                e = k
+                while e < len(on) and not on[e, j]:
+                    e += 1
+                if e < len(on):  # landed again: a complete swing
+                    apex.append(float(heights[k:e, j].max() - heights[k - 1, j]))
+                k = e
+            else:
+                k += 1
+    if not apex:
+        return {"min_swing_clearance": None, "mean_swing_clearance": None, "swings": 0}
+    return {"min_swing_clearance": min(apex), "mean_swing_clearance": float(np.mean(apex)), "swings": len(apex)}
+
+
 def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
     """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
     from ..closedloop import ClosedLoopError, simulate
@@ -106,10 +150,11 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
                           k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
                           iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits))
-    active, feet = [], []
+    active, feet, forces = [], [], []
 
     def on_step(k, plant):
         active.append(ctrl.active_now.copy())
+        forces.append(ctrl.solver.F[0].copy())
 
     failure = None
     try:
@@ -176,6 +221,12 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
             "yaw_error_final": float(yaw[-1] - yref[-1]),
             "max_stance_foot_slip": slip,
         })
+        out["contact_forces"] = cone_violation(np.array(forces[:n]), active, s.mu)
+        out["swing"] = swing_clearance(feet[:, :, 2], active)
+        # the commanded torques over the URDF's effort limits (> 0: the plant's motors clip them)
+        lim = robot.effort_limit
+        fin = np.isfinite(lim)
+        out["max_torque_over_limit"] = float(np.max(np.abs(run.u[:n][:, fin]) - lim[fin])) if fin.any() else None
     out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
     out["settings"] = asdict(s)
     out["gait_settings"] = asdict(gs)
@@ -263,6 +314,6 @@ def run(args) -> int:
         write_json(summary["files"]["json"], summary)
     keys = ["success", "met", "fell", "failure", "command", "window", "mean_velocity", "mean_yaw_rate",
             "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
-            "max_stance_foot_slip", "update_time_ms", "n_updates", "files"]
+            "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

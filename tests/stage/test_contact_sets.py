@@ -164,6 +164,35 @@ def test_switching_reuses_one_evaluator_per_set_and_the_default_is_unchanged(rng
     np.testing.assert_allclose(sm.control(Q[0], V[0], A[0], F[0]), expect, atol=1e-9 * np.abs(expect).max())
 
 
+def test_a_recurring_table_reuses_its_groups_and_gives_the_same_numbers(rng):
+    """A table seen before gets its groups back (the same objects) and the same linearisation, bit for bit,
+    after another table in between; a full cache starts afresh."""
+    from idmpc.stage import model as stage_model
+    robot, problem, q0 = anymal_problem(5)
+    sm = StageModel(problem, 5)
+    Q, V, A, F = random_stages(robot, 5, sm.nf, rng, q0)
+    sm.targets.fix(q0)
+    sets = switching_sets(problem)
+    sm.set_contact_sets(sets)
+    groups, first = sm._groups, sm.linearize(Q, V, A, F)
+    first = [np.copy(x) for x in first]
+    sm.set_contact_sets(sets[::-1])
+    assert sm._groups is not groups
+    sm.linearize(Q, V, A, F)
+    sm.set_contact_sets(sets)
+    assert sm._groups is groups
+    for a, b in zip(sm.linearize(Q, V, A, F), first):
+        np.testing.assert_array_equal(a, b)
+    names = [c.name for c in problem.contacts]
+    for k in range(stage_model.GROUP_CACHE):  # more tables than the cache keeps
+        sm.set_contact_sets([names if (k >> i) & 1 else DIAGONAL for i in range(5)] if k < 32 else
+                            [names if (k >> i) & 1 else [] for i in range(5)])
+    assert len(sm._group_cache) <= stage_model.GROUP_CACHE
+    sm.set_contact_sets(sets)
+    for a, b in zip(sm.linearize(Q, V, A, F), first):
+        np.testing.assert_array_equal(a, b)
+
+
 def _contact_torque(robot, problem, q, f, S):
     """sum_c J_c(q)ᵀ f_c over the point contacts S (world-aligned forces): Pinocchio's joint Jacobians
     (LOCAL_WORLD_ALIGNED) moved to the contact points."""

@@ -41,6 +41,8 @@ __all__ = ["ContactLinearization", "ContactSetStages", "RowBuffer", "StageModel"
 
 #: K nv up to which a horizon model of K copies is built (its Data holds (K nv)² matrices)
 VALUES_MODEL_SIZE = 256
+#: contact-set tables whose stage groups :meth:`StageModel.set_contact_sets` keeps (then it starts afresh)
+GROUP_CACHE = 64
 
 class RowBuffer:
     """A persistent (K, n) buffer and the list of its row views, for the per-stage Pinocchio loops.
@@ -373,6 +375,7 @@ class StageModel:
         self.active = np.ones((N, self.nc), dtype=bool)
         self._sets: dict = {}
         self._groups: list | None = None
+        self._group_cache: dict = {}
         self._stage_p = self._stage_R = None
         self._P = np.empty((N, self.nc, 3))
         self._R = np.empty((N, self.n_surface, 3, 3)) if self.n_surface else None
@@ -396,16 +399,26 @@ class StageModel:
     def set_contact_sets(self, active) -> None:
         """Stage i's active contacts: ``active`` None (all, at every stage), an (N, n_contacts) boolean array,
         or N sequences of contact names (:func:`.contact_sets.contact_sets`, whose errors it raises). The
-        evaluator of a set is built at its first use and kept."""
+        evaluator of a set is built at its first use and kept, and so are the groups of a table (a gait's
+        tables recur: the same one at consecutive updates until a switch crosses a node, and once per
+        cycle), up to :data:`GROUP_CACHE` tables."""
         table = contact_sets(self.contacts, self.N, active)
         self.active = table
         if table.all():
             self._groups = None
             return
-        groups: dict = {}
-        for i, row in enumerate(table):
-            groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
-        self._groups = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+        key = table.tobytes()
+        cache = self._group_cache
+        hit = cache.get(key)
+        if hit is None:
+            groups: dict = {}
+            for i, row in enumerate(table):
+                groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
+            hit = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+            if len(cache) >= GROUP_CACHE:
+                cache.clear()
+            cache[key] = hit
+        self._groups = hit
 
     def _group(self, ev: ContactSetStages, idx: np.ndarray) -> tuple:
         """(ev, idx, flat indices): the group's entries in the flattened (N, n_f) F and Psi, (N, nc, 3) p_ref,

@@ -63,6 +63,7 @@ class GaitRunSettings:
     iterations: int = 1
     mu: float = 0.5
     torque_limits: str = "urdf"
+    foot_weight: float | None = None  # None: GaitWeights' default
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -134,7 +135,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
     from ..closedloop import ClosedLoopError, simulate
     from ..closedloop.mujoco_anymal import anymal_plant
-    from ..gait import Command, GaitController, GaitSettings
+    from ..gait import Command, GaitController, GaitSettings, GaitWeights
     from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
     from .anymal import initial_state, yaw_of
 
@@ -149,7 +150,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     q0, v0 = initial_state(plant, robot, s.settle)
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
                           k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
-                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits))
+                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
+                          weights=GaitWeights() if s.foot_weight is None else GaitWeights(foot=s.foot_weight))
     active, feet, forces = [], [], []
 
     def on_step(k, plant):

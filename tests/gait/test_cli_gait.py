@@ -19,6 +19,8 @@ from idmpc.cli import main
     (["--duration", "0"], "argument --duration: must be a positive number, got 0"),
     (["--mu", "0"], "argument --mu: must be a positive number, got 0"),
     (["--torque-limits", "max"], "argument --torque-limits: invalid choice: 'max'"),
+    (["--touchdown-target", "late"], "argument --touchdown-target: invalid choice: 'late'"),
+    (["--foot-weight", "-1"], "argument --foot-weight: must be a positive number, got -1"),
 ])
 def test_bad_usage_exits_2(argv, message, tmp_path, capsys, caplog):
     assert main(["gait", *argv, "--out", str(tmp_path)]) == 2

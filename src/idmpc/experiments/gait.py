@@ -288,6 +288,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="friction coefficient: the controller's friction cone and the plant's (elliptic cone)")
     p.add_argument("--torque-limits", choices=TORQUE_LIMITS, default=d.torque_limits,
                    help="torque limits in the controller: the URDF's effort limits, or none")
+    p.add_argument("--touchdown-target", choices=("planned", "measured"), default=d.touchdown_target,
+                   help="a stance's contact target: the planned foothold, or the foot's position at touchdown")
+    p.add_argument("--foot-weight", type=_positive_float, default=None,
+                   help="weight of the feet's position costs (default: GaitWeights' 3e4)")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
     p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
     p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
@@ -302,7 +306,8 @@ def run(args) -> int:
     try:
         s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
-                            N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits)
+                            N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits,
+                            touchdown_target=args.touchdown_target, foot_weight=args.foot_weight)
         Command(s.vx, s.vy, s.yaw_rate)
         gait_inequalities(s.mu, s.torque_limits)
         GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),

@@ -64,6 +64,7 @@ class GaitRunSettings:
     mu: float = 0.5
     torque_limits: str = "urdf"
     foot_weight: float | None = None  # None: GaitWeights' default
+    joint_weight: float | None = None  # the joint posture weight; None: GaitWeights' default
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -151,7 +152,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
                           k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
                           iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
-                          weights=GaitWeights() if s.foot_weight is None else GaitWeights(foot=s.foot_weight))
+                          weights=GaitWeights(**{k: w for k, w in (("foot", s.foot_weight),
+                                                                   ("joints", s.joint_weight)) if w is not None}))
     active, feet, forces = [], [], []
 
     def on_step(k, plant):

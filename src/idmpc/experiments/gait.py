@@ -1,9 +1,12 @@
 """ANYmal walking and trotting in MuJoCo: a gait from a command, the Newton real-time iteration.
 
 The plant is experiment 4.3's (:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot
-spheres, friction 1), settled under a joint PD as there; the controller
+spheres), its friction ``mu`` with MuJoCo's elliptic cone, settled under a joint PD as there; the controller
 :class:`~idmpc.gait.GaitController` (N = 18 over T = 0.5 s by default, one Newton iteration per
-2.5 ms update). The summary: fell, the mean base velocity over the last ``window`` seconds of walking
+2.5 ms update) imposes the friction cone (a :class:`~idmpc.problem.FrictionCone` of the same ``mu``,
+the inscribed 4-facet pyramid, on the four feet; an inactive foot's rows are dropped at its swing
+stages) and, with ``torque_limits="urdf"``, the URDF's effort limits (:class:`~idmpc.problem.TorqueLimits`),
+solved by the interior-point method of :class:`~idmpc.solver.NewtonRiccati`. The summary: fell, the mean base velocity over the last ``window`` seconds of walking
 against the command (heading frame), the yaw rate, the lateral drift (the base's distance from its
 reference line, across the heading, at the end), the base height error against the reference, the
 stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
@@ -58,6 +61,10 @@ class GaitRunSettings:
     touchdown_target: str = "planned"
     max_lead: float | None = None
     iterations: int = 1
+    mu: float = 0.5
+    torque_limits: str = "urdf"
+    foot_weight: float | None = None  # None: GaitWeights' default
+    joint_weight: float | None = None  # the joint posture weight; None: GaitWeights' default
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -65,11 +72,71 @@ class GaitRunSettings:
         return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
 
 
+TORQUE_LIMITS = ("urdf", "none")
+
+
+def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
+    """The controller's inequalities: the friction cone of ``mu`` on the four feet and, with
+    ``torque_limits="urdf"``, the URDF's effort limits on the twelve joints (``"none"``: no torque rows)."""
+    from ..problem import FrictionCone, TorqueLimits
+    from ..robot.anymal import FOOT_FRAMES
+    if torque_limits not in TORQUE_LIMITS:
+        raise ValueError(f"torque_limits must be one of {', '.join(TORQUE_LIMITS)}, got {torque_limits!r}")
+    out = [FrictionCone(mu, contacts=list(FOOT_FRAMES))]
+    if torque_limits == "urdf":
+        out.append(TorqueLimits())
+    return out
+
+
+def cone_violation(forces: np.ndarray, active: np.ndarray, mu: float) -> dict:
+    """The controller's first-stage contact forces against Coulomb's cone, over the run's updates.
+
+    ``forces`` (n, 3 n_feet) world-aligned forces on the robot, ``active`` (n, n_feet) the stance mask:
+    the largest ``||f_t|| - mu f_n`` [N] over stance feet (<= 0: inside the exact cone; the controller
+    imposes the inscribed pyramid, so up to its slack is admissible), the largest ``||f_t|| / f_n``, the
+    smallest stance normal force and the share of stance samples outside the cone."""
+    forces = np.asarray(forces, dtype=float).reshape(len(active), -1, 3)
+    on = np.asarray(active, dtype=bool)
+    if not on.any():
+        return {"max_cone_excess": None, "max_tangential_ratio": None, "min_normal_force": None,
+                "outside_share": None}
+    f = forces[on]
+    ft, fn = np.linalg.norm(f[:, :2], axis=1), f[:, 2]
+    excess = ft - mu * fn
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(fn > 0, ft / fn, np.inf)
+    return {"max_cone_excess": float(excess.max()), "max_tangential_ratio": float(ratio.max()),
+            "min_normal_force": float(fn.min()), "outside_share": float(np.mean(excess > 1e-6))}
+
+
+def swing_clearance(heights: np.ndarray, active: np.ndarray) -> dict:
+    """Swing-foot clearance: per complete swing (a run of ``active`` False between two stances) of each
+    foot, its highest point above its height at lift-off; ``heights`` (n, n_feet) the feet's world z.
+    The smallest and the mean over the swings, and how many there were."""
+    heights, on = np.asarray(heights, dtype=float), np.asarray(active, dtype=bool)
+    apex = []
+    for j in range(on.shape[1]):
+        k = 1
+        while k < len(on):
+            if on[k - 1, j] and not on[k, j]:
+                e = k
+                while e < len(on) and not on[e, j]:
+                    e += 1
+                if e < len(on):  # landed again: a complete swing
+                    apex.append(float(heights[k:e, j].max() - heights[k - 1, j]))
+                k = e
+            else:
+                k += 1
+    if not apex:
+        return {"min_swing_clearance": None, "mean_swing_clearance": None, "swings": 0}
+    return {"min_swing_clearance": min(apex), "mean_swing_clearance": float(np.mean(apex)), "swings": len(apex)}
+
+
 def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
     """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
     from ..closedloop import ClosedLoopError, simulate
     from ..closedloop.mujoco_anymal import anymal_plant
-    from ..gait import Command, GaitController, GaitSettings
+    from ..gait import Command, GaitController, GaitSettings, GaitWeights
     from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
     from .anymal import initial_state, yaw_of
 
@@ -80,15 +147,18 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     gs = GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,
                       t_start=s.t_start, cycles=cycles)
     robot = anymal()
-    plant = anymal_plant(robot)
+    plant = anymal_plant(robot, friction=s.mu, cone="elliptic")
     q0, v0 = initial_state(plant, robot, s.settle)
     ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
                           k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
-                          iterations=s.iterations)
-    active, feet = [], []
+                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
+                          weights=GaitWeights(**{k: w for k, w in (("foot", s.foot_weight),
+                                                                   ("joints", s.joint_weight)) if w is not None}))
+    active, feet, forces = [], [], []
 
     def on_step(k, plant):
         active.append(ctrl.active_now.copy())
+        forces.append(ctrl.solver.F[0].copy())
 
     failure = None
     try:
@@ -155,6 +225,12 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
             "yaw_error_final": float(yaw[-1] - yref[-1]),
             "max_stance_foot_slip": slip,
         })
+        out["contact_forces"] = cone_violation(np.array(forces[:n]), active, s.mu)
+        out["swing"] = swing_clearance(feet[:, :, 2], active)
+        # the commanded torques over the URDF's effort limits (> 0: the plant's motors clip them)
+        lim = robot.effort_limit
+        fin = np.isfinite(lim)
+        out["max_torque_over_limit"] = float(np.max(np.abs(run.u[:n][:, fin]) - lim[fin])) if fin.any() else None
     out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
     out["settings"] = asdict(s)
     out["gait_settings"] = asdict(gs)
@@ -210,6 +286,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--stance-time", type=_positive_float, default=None,
                    help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
     p.add_argument("--step-height", type=float, default=d.step_height, help="swing apex height [m]")
+    p.add_argument("--mu", type=_positive_float, default=d.mu,
+                   help="friction coefficient: the controller's friction cone and the plant's (elliptic cone)")
+    p.add_argument("--torque-limits", choices=TORQUE_LIMITS, default=d.torque_limits,
+                   help="torque limits in the controller: the URDF's effort limits, or none")
+    p.add_argument("--touchdown-target", choices=("planned", "measured"), default=d.touchdown_target,
+                   help="a stance's contact target: the planned foothold, or the foot's position at touchdown")
+    p.add_argument("--foot-weight", type=_positive_float, default=None,
+                   help="weight of the feet's position costs (default: GaitWeights' 3e4)")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
     p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
     p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
@@ -224,8 +308,10 @@ def run(args) -> int:
     try:
         s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
-                            N=args.N, T=args.T)
+                            N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits,
+                            touchdown_target=args.touchdown_target, foot_weight=args.foot_weight)
         Command(s.vx, s.vy, s.yaw_rate)
+        gait_inequalities(s.mu, s.torque_limits)
         GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),
                      step_height=s.step_height)
     except ValueError as e:
@@ -237,6 +323,6 @@ def run(args) -> int:
         write_json(summary["files"]["json"], summary)
     keys = ["success", "met", "fell", "failure", "command", "window", "mean_velocity", "mean_yaw_rate",
             "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
-            "max_stance_foot_slip", "update_time_ms", "n_updates", "files"]
+            "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

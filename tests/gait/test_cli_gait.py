@@ -42,7 +42,7 @@ def test_gait_inequalities():
     assert isinstance(cone, FrictionCone) and float(cone._mu_in) == 0.7 and cone._contacts_in == list(FOOT_FRAMES)
     assert isinstance(torques, TorqueLimits)
     assert [type(c) for c in gait_inequalities(0.7, "none")] == [FrictionCone]
-    with pytest.raises(ValueError, match="torque_limits must be one of urdf, none, got 'max'"):
+    with pytest.raises(ValueError, match="torque_limits must be one of .*none.*urdf.*, got 'max'"):
         gait_inequalities(0.7, "max")
 
 

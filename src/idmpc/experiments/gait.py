@@ -31,6 +31,7 @@ from ..argtypes import output_dir as _output_dir
 from ..argtypes import positive_float as _positive_float
 from ..argtypes import positive_int as _positive_int
 from .common import machine_line, timing_stats_ms, write_json
+from .limit_options import TORQUE_LIMIT_CHOICES as TORQUE_LIMITS
 
 log = logging.getLogger(__name__)
 
@@ -72,20 +73,13 @@ class GaitRunSettings:
         return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
 
 
-TORQUE_LIMITS = ("urdf", "none")
-
-
 def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
     """The controller's inequalities: the friction cone of ``mu`` on the four feet and, with
-    ``torque_limits="urdf"``, the URDF's effort limits on the twelve joints (``"none"``: no torque rows)."""
-    from ..problem import FrictionCone, TorqueLimits
+    ``torque_limits="urdf"``, the URDF's effort limits on the twelve joints (``"none"``: no torque rows);
+    the components of ``idmpc anymal``'s limit options (:func:`.limit_options.anymal_inequalities`)."""
     from ..robot.anymal import FOOT_FRAMES
-    if torque_limits not in TORQUE_LIMITS:
-        raise ValueError(f"torque_limits must be one of {', '.join(TORQUE_LIMITS)}, got {torque_limits!r}")
-    out = [FrictionCone(mu, contacts=list(FOOT_FRAMES))]
-    if torque_limits == "urdf":
-        out.append(TorqueLimits())
-    return out
+    from .limit_options import anymal_inequalities
+    return anymal_inequalities(mu, torque_limits, contacts=list(FOOT_FRAMES))
 
 
 def cone_violation(forces: np.ndarray, active: np.ndarray, mu: float) -> dict:

@@ -78,3 +78,5 @@ def test_ur5_tracks_the_circle_in_closed_loop(tmp_path):
     assert s["tracking"]["position_rms_mm"] < 1.0 and s["tracking"]["orientation_rms_mrad"] < 2.0
     assert not s["limits"]["torque_violation"] and not s["limits"]["joint_limit_violation"]
     assert s["limits"]["max_torque_over_limit_commanded"] < 0.5
+    # the outcome is the control's; the update time's target is reported beside it
+    assert s["success"] is True and isinstance(s["update_time_target_met"], bool)

@@ -10,8 +10,7 @@ import scipy.linalg
 from idmpc.formulation import InverseDynamicsFormulation
 from idmpc.problem.contacts import gravity_forces
 from idmpc.solver.newton import NewtonRiccati, condense, riccati_step
-from idmpc.utils.numdiff import numdiff
-from tests.solver.newton.test_solver import _dense_kkt, _retract, _terms
+from tests.solver.newton.test_solver import _cost_gradient, _dense_kkt, _stage_jacobians, _terms
 from tests.stage.test_contact_sets import DIAGONAL, anymal_problem, switching_sets
 
 T = 2.5  # during the twist's reference: dtau > 0
@@ -41,18 +40,12 @@ def test_kkt_blocks_of_a_switching_horizon_match_finite_differences(rng):
     Gauss-Newton Hessian on the active variables, against central differences (pin.integrate); an inactive
     contact's rows are f_c = 0 and its force adds nothing to the cost."""
     robot, problem, q0, s = _switching()
-    N, nv, nf, nx, nq = s.N, s.nv, s.nf, 2 * s.nv, s.nq
+    N, nv, nf, nx = s.N, s.nv, s.nf, 2 * s.nv
     X, A, F, q, v = _iterate(robot, s, q0, rng)
     b = s.linearize(T, X, A, q, v, F)
     nX = (N + 1) * nx
-    z0 = np.zeros(nX + N * (nv + nf))
     assert b.cost == pytest.approx(s.cost(T, X, A, F), rel=1e-13)
-    grad = numdiff(lambda z: s.cost(T, *_retract(s, X, A, F, z)), z0)
-    gX = np.zeros((N + 1, nx))
-    gX[:N] = b.dtau * b.g[:, :nx]
-    gX[N] = b.gT
-    gW = b.dtau * b.g[:, nx:]
-    expect = np.concatenate([gX.ravel(), gW[:, :nv].ravel(), gW[:, nv:].ravel()])
+    expect, grad = _cost_gradient(s, b, T, X, A, F)
     np.testing.assert_allclose(expect, grad, rtol=1e-6, atol=1e-7 * np.abs(grad).max())
     # at a zero inactive force the cost does not change with it: the force term's reference is zero there
     # (with the problem's reference, -W_f f_ref would be O(Q_f |f_ref|) = O(1e-2) here)
@@ -67,19 +60,7 @@ def test_kkt_blocks_of_a_switching_horizon_match_finite_differences(rng):
     Bfull = np.zeros((nx, nv + nf))
     Bfull[nv:, :nv] = b.dtau * np.eye(nv)
     for i in range(N):
-        def perturbed(zi, i=i):
-            dz = np.zeros_like(z0)
-            dz[i * nx:(i + 1) * nx] = zi[:nx]
-            dz[nX + i * nv:nX + (i + 1) * nv] = zi[nx:nx + nv]
-            dz[nX + N * nv + i * nf:nX + N * nv + (i + 1) * nf] = zi[nx + nv:]
-            return _retract(s, X, A, F, dz)
-
-        def stage(zi, i=i):
-            Xp, Ap, Fp = perturbed(zi)
-            _d0, dp, cp = s.constraints(T, Xp, Ap, q, v, Fp)
-            return np.concatenate([cp[i], dp[i]])
-
-        Jz = numdiff(stage, np.zeros(nx + nv + nf))
+        Jz, Jr = _stage_jacobians(s, T, X, A, F, q, v, i)
         C = np.concatenate([b.Cx[i], b.Cw[i]], axis=1)
         np.testing.assert_allclose(Jz[:nr], C, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(C).max()), err_msg=f"{i}")
         np.testing.assert_allclose(Jz[nr:], np.concatenate([b.Ax[i], Bfull], axis=1), rtol=1e-6, atol=1e-7)
@@ -89,13 +70,6 @@ def test_kkt_blocks_of_a_switching_horizon_match_finite_differences(rng):
         unit[np.arange(off.size), nx + nv + off] = 1.0
         np.testing.assert_array_equal(pins, unit)
 
-        def residuals(zi, i=i):
-            Xp, Ap, Fp = perturbed(zi)
-            u, _ = s.stages.values(Xp[:N, :nq], Xp[:N, nq:], Ap, Fp)
-            qres = [tm.residual(Xp[i:i + 1, :nq], tm.reference(np.array([T])))[0] for tm in _terms(s, "q")]
-            return np.concatenate(qres + [Xp[i, nq:], Ap[i], u[i], Fp[i]])
-
-        Jr = numdiff(residuals, np.zeros(nx + nv + nf))
         Ws = [tm.weight.matrix for tm in _terms(s, "q")] + [
             sum(tm.weight.matrix for tm in _terms(s, k)) for k in ("v", "a", "u", "f")]
         Hexp = Jr.T @ scipy.linalg.block_diag(*Ws) @ Jr

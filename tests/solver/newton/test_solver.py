@@ -148,6 +148,54 @@ def _terms(s, var):
     return [tm for tm in s.problem.stage_cost if tm.variable == var]
 
 
+def _cost_gradient(s, b, t, X, A, F):
+    """(b.g and b.gT in the flat tangent layout of :func:`_retract`, the cost's gradient by central
+    differences)."""
+    N, nv, nx = s.N, s.nv, 2 * s.nv
+    z0 = np.zeros((N + 1) * nx + N * (nv + s.nf))
+    grad = numdiff(lambda z: s.cost(t, *_retract(s, X, A, F, z)), z0)
+    gX = np.zeros((N + 1, nx))
+    gX[:N] = b.dtau * b.g[:, :nx]
+    gX[N] = b.gT
+    gW = b.dtau * b.g[:, nx:]
+    return np.concatenate([gX.ravel(), gW[:, :nv].ravel(), gW[:, nv:].ravel()]), grad
+
+
+def _stage_perturbation(s, X, A, F, i):
+    """zi = (dx_i, da_i, df_i) -> the iterate with stage i's variables retracted by zi."""
+    N, nv, nf, nx = s.N, s.nv, s.nf, 2 * s.nv
+    nX = (N + 1) * nx
+
+    def perturbed(zi):
+        dz = np.zeros(nX + N * (nv + nf))
+        dz[i * nx:(i + 1) * nx] = zi[:nx]
+        dz[nX + i * nv:nX + (i + 1) * nv] = zi[nx:nx + nv]
+        dz[nX + N * nv + i * nf:nX + N * nv + (i + 1) * nf] = zi[nx + nv:]
+        return _retract(s, X, A, F, dz)
+    return perturbed
+
+
+def _stage_jacobians(s, t, X, A, F, q, v, i):
+    """By central differences in stage i's (x_i, w_i): (the Jacobian of [c_i; d_i], the stage constraints and
+    the defect with x_{i+1} fixed; that of the cost residuals [q terms, v_i, a_i, u_i, f_i])."""
+    N, nq = s.N, s.nq
+    perturbed = _stage_perturbation(s, X, A, F, i)
+    n = 3 * s.nv + s.nf
+
+    def stage(zi):
+        Xp, Ap, Fp = perturbed(zi)
+        _d0, dp, cp = s.constraints(t, Xp, Ap, q, v, Fp)
+        return np.concatenate([cp[i], dp[i]])
+
+    def residuals(zi):
+        Xp, Ap, Fp = perturbed(zi)
+        u, _ = s.stages.values(Xp[:N, :nq], Xp[:N, nq:], Ap, Fp)
+        qres = [tm.residual(Xp[i:i + 1, :nq], tm.reference(np.array([t])))[0] for tm in _terms(s, "q")]
+        return np.concatenate(qres + [Xp[i, nq:], Ap[i], u[i], Fp[i]])
+
+    return numdiff(stage, np.zeros(n)), numdiff(residuals, np.zeros(n))
+
+
 CASES = ["arm", "constraint", "coordinates", "difference", "surface"]
 
 
@@ -160,17 +208,10 @@ def test_kkt_blocks_match_finite_differences(case, rng):
     a missing term, e.g. the world-aligned force term of dID/dq, is O(1) off).
     """
     s, X, A, F, q, v, t = _iterate_of(case, rng)
-    N, nv, nf, nx, nq = s.N, s.nv, s.nf, 2 * s.nv, s.nq
+    N, nv, nf, nx = s.N, s.nv, s.nf, 2 * s.nv
     b = s.linearize(t, X, A, q, v, F)
-    nX = (N + 1) * nx
-    z0 = np.zeros(nX + N * (nv + nf))
     assert b.cost == pytest.approx(s.cost(t, X, A, F), rel=1e-13)
-    grad = numdiff(lambda z: s.cost(t, *_retract(s, X, A, F, z)), z0)
-    gX = np.zeros((N + 1, nx))
-    gX[:N] = b.dtau * b.g[:, :nx]
-    gX[N] = b.gT
-    gW = b.dtau * b.g[:, nx:]
-    expect = np.concatenate([gX.ravel(), gW[:, :nv].ravel(), gW[:, nv:].ravel()])
+    expect, grad = _cost_gradient(s, b, t, X, A, F)
     np.testing.assert_allclose(expect, grad, rtol=1e-6, atol=1e-7 * np.abs(grad).max())
     d0, d, c = s.constraints(t, X, A, q, v, F)
     np.testing.assert_allclose(b.d0, d0, atol=1e-14)
@@ -186,32 +227,13 @@ def test_kkt_blocks_match_finite_differences(case, rng):
         Ws.append(sum(tm.weight.matrix for tm in _terms(s, "f")))
     Wbig = scipy.linalg.block_diag(*Ws)
     for i in range(N):
-        def perturbed(zi, i=i):
-            dz = np.zeros_like(z0)
-            dz[i * nx:(i + 1) * nx] = zi[:nx]
-            dz[nX + i * nv:nX + (i + 1) * nv] = zi[nx:nx + nv]
-            dz[nX + N * nv + i * nf:nX + N * nv + (i + 1) * nf] = zi[nx + nv:]
-            return _retract(s, X, A, F, dz)
-
-        def stage(zi, i=i):
-            Xp, Ap, Fp = perturbed(zi)
-            _d0, dp, cp = s.constraints(t, Xp, Ap, q, v, Fp)
-            return np.concatenate([cp[i], dp[i]])
-
         # stage constraints [S̄ᵀu_i, Psi_i] and the defect d_i (x_{i+1} fixed) in (x_i, w_i)
-        Jz = numdiff(stage, np.zeros(nx + nv + nf))
+        Jz, Jr = _stage_jacobians(s, t, X, A, F, q, v, i)
         C = np.concatenate([b.Cx[i], b.Cw[i]], axis=1)
         np.testing.assert_allclose(Jz[:nr], C, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(C).max()))
         np.testing.assert_allclose(Jz[nr:], np.concatenate([b.Ax[i], Bfull], axis=1), rtol=1e-6, atol=1e-7)
 
         # Gauss-Newton Hessian: sum over the cost residuals of R_iᵀ W R_i, residuals by finite differences
-        def residuals(zi, i=i):
-            Xp, Ap, Fp = perturbed(zi)
-            u, _ = s.stages.values(Xp[:N, :nq], Xp[:N, nq:], Ap, Fp)
-            qres = [tm.residual(Xp[i:i + 1, :nq], tm.reference(np.array([t])))[0] for tm in _terms(s, "q")]
-            return np.concatenate(qres + [Xp[i, nq:], Ap[i], u[i], Fp[i]])
-
-        Jr = numdiff(residuals, np.zeros(nx + nv + nf))
         Hexp = Jr.T @ Wbig @ Jr
         np.testing.assert_allclose(b.H[i], Hexp, rtol=1e-6, atol=1e-7 * np.abs(Hexp).max())
         Ju = Jr[Jr.shape[0] - nv - nf:Jr.shape[0] - nf]

@@ -31,12 +31,11 @@ from ..argtypes import output_dir as _output_dir
 from ..argtypes import positive_float as _positive_float
 from ..argtypes import positive_int as _positive_int
 from .common import machine_line, timing_stats_ms, write_json
+from .anymal import FALL_HEIGHT  # ANYmal's base is considered fallen below it, as in its twist
 from .limit_options import TORQUE_LIMIT_CHOICES as TORQUE_LIMITS
 
 log = logging.getLogger(__name__)
 
-#: the base is considered fallen below this height [m]
-FALL_HEIGHT = 0.3
 #: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
 SLIP_SKIP = 0.02
 

@@ -33,11 +33,10 @@ class GaitWeights:
     compensation at standing); forces (towards zero: with per-stage sets a nonzero reference would be
     one contact set's share); the feet's positions (the swing reference in swing, the foothold in stance).
 
-    The defaults, measured on ANYmal in MuJoCo (trot, 0.25 s swings, 10 cm steps): with base height and
-    orientation weights 2e3 the plan lowered the base by 2 cm to reach the swing references and the base
-    sank 1.5-3 cm; 5e4 holds it within 4 mm. A joint-acceleration weight of 0.01 held the swing legs back
-    (4-5 cm of a 10 cm step); 1e-4 does not. A force weight of 1e-5 let the condensed Hessian of a stage
-    lose positive definiteness in its factorisation within 1 s (conditioning); 1e-3 did not.
+    Why the defaults (ANYmal in MuJoCo, trot, 0.25 s swings, 10 cm steps; the figures are in BENCHMARKS.md):
+    lighter base height and orientation weights let the plan lower the base to reach the swing references;
+    a larger joint-acceleration weight holds the swing legs back from their step height; a smaller force
+    weight leaves a stage's condensed Hessian badly conditioned enough to lose positive definiteness.
     """
 
     def __init__(self, base_xy=2e3, base_z=5e4, base_rot=5e4, joints=1.0, base_v_lin=500.0,

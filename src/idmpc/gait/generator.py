@@ -27,8 +27,8 @@ velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's free-flye
 **Lag allowance** (``max_lead``, default None: none): at each update the reference may be shifted
 (:attr:`GaitPlanner.shift`, xy) so that at the current time it is at most ``max_lead`` from the measured
 base: a robot that falls behind the integrated reference is then asked to catch up by at most that
-distance. Measured in MuJoCo (trot at 0.3 m/s): without it the lag grew to 0.2-0.35 m and the stance feet
-slipped (the problem has no friction cone yet); with 5 cm the robot slowed down to 0.09 m/s. Off by default.
+distance. Off by default: on the trot it slowed the robot down far more than the lag it removed
+(BENCHMARKS.md).
 
 **Footholds** (Raibert's heuristic): for a stance starting at touchdown t_td in the future,
 p_td,xy = c(t) + v_xy (t_td - t) + R(yaw_td) r_j + (T_st / 2) v_cmd,w(t_td) + k (v_xy - v_cmd,w(t)),
@@ -39,10 +39,10 @@ robot slower than the command does not place its feet ahead of its hips), k = sq
 base height above the feet); z = the ground height (the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
 the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
-measured in MuJoCo, the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance,
-z the ground's: psi (10) starts at zero) took the position of feet still in the air and moving, and
-Baumgarte's k_q psi then pulled them back by up to 5 cm after they landed; the target of ``"measured"``
-therefore follows the foot over the stance's first samples until it is down (within 3 mm of the ground).
+the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance, z the ground's: psi
+(10) starts at zero) would take the position of a foot still in the air and moving, which Baumgarte's
+k_q psi then pulls back after it lands; its target therefore follows the foot over the stance's first
+samples until it is down (within 3 mm of the ground).
 
 **Swing references** between the lift-off position p_lo (the previous stance's foothold) and the
 foothold p_td, s = (t - t_lo) / T_sw in [0, 1]:

@@ -157,10 +157,12 @@ class InteriorPoint:
                 self.mask[1, rows] = False
         self._measured_mask = self.mask.copy()
         # the rows of each contact (:meth:`InequalityConstraint.contact_rows`), not imposed where it is inactive
-        names = [c.name for c in problem.contacts]
-        self._contact_rows = [np.concatenate([sl.start + r for g, sl in zip(self.ineq.components, self.ineq.slices)
-                                              for r in [g.contact_rows().get(name)] if r is not None] or
-                                             [np.zeros(0, dtype=np.int64)]).astype(np.int64) for name in names]
+        rows_of = {c.name: [] for c in problem.contacts}
+        for g, sl in zip(self.ineq.components, self.ineq.slices):
+            for name, rows in g.contact_rows().items():
+                rows_of[name].append(sl.start + rows)
+        self._contact_rows = [np.concatenate(r).astype(np.int64) if r else np.zeros(0, dtype=np.int64)
+                              for r in rows_of.values()]
         self._masked = not bool(self.mask.all())
         self._wu_cache = None
         self._no_rows = np.zeros(0)

@@ -67,8 +67,8 @@ def test_newton_and_cgmres_reach_the_same_optimum(extra):
 
 
 def test_passive_joint_and_floating_base():
-    """With a passive joint (the planar arm) and on SE(3) (a floating arm's centre of mass and a frame
-    velocity), the two solvers still agree."""
+    """With a passive joint (the planar arm) and on SE(3) (a floating arm's centre of mass, a frame
+    velocity and its angular momentum about the centre of mass), the two solvers still agree."""
     _, problem = _tip_problem(passive=[2])
     f, cg, s, X, A = _solve_both(problem, 0.0, Q0, V0)
     np.testing.assert_allclose(s.stages.control(Q0, V0, A[0], None), f.control(cg.U, Q0, V0), atol=1e-7)
@@ -78,7 +78,8 @@ def test_passive_joint_and_floating_base():
     m.addFrame(pin.Frame("tool", m.njoints - 1, fr, pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.3])),
                          pin.FrameType.OP_FRAME))
     stage = Cost().configuration(1.0).velocity(0.5).acceleration(0.01).torque(1e-3) \
-        .center_of_mass(10.0, np.array([0.05, 0.0, 0.1])).frame_velocity("tool", 1.0, np.array([0.0, 0.1, 0.0]))
+        .center_of_mass(10.0, np.array([0.05, 0.0, 0.1])).frame_velocity("tool", 1.0, np.array([0.0, 0.1, 0.0])) \
+        .centroidal_momentum(0.5, np.array([0.0, 0.05, 0.0]), part="angular")
     terminal = Cost(terminal=True).configuration(1.0).velocity(1.0).frame_position("tool", 10.0,
                                                                                   np.array([0.1, 0.1, 0.5]))
     problem = Problem(robot, stage, terminal, Horizon(N=6, Tf=0.3, alpha=None))

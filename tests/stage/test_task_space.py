@@ -8,6 +8,7 @@ from idmpc import Robot, planar_arm
 from idmpc.problem import (
     CenterOfMassCost,
     CenterOfMassVelocityCost,
+    CentroidalMomentumCost,
     Cost,
     FramePlacementCost,
     FramePositionCost,
@@ -46,6 +47,8 @@ def _terms(frame):
         FrameVelocityCost(frame, W6, np.arange(6.0) / 10, part="spatial", reference_frame="local"),
         CenterOfMassCost(A, np.array([0.1, 0.0, 0.2])),
         CenterOfMassVelocityCost(1.5, np.array([0.05, -0.1, 0.0])),
+        CentroidalMomentumCost(W6, np.array([0.1, -0.2, 0.3, 0.0, 0.05, -0.1])),
+        CentroidalMomentumCost([1.0, 2.0, 0.5], np.array([0.2, 0.0, -0.1]), part="angular"),
     ]
 
 
@@ -53,8 +56,9 @@ ROBOTS = {"planar_arm": (lambda: planar_arm(3), "tip"), "floating_arm": (floatin
 
 
 @pytest.mark.parametrize("which", list(ROBOTS))
-@pytest.mark.parametrize("k", range(7), ids=["position", "placement", "linear_velocity", "angular_velocity",
-                                             "spatial_local_velocity", "com", "com_velocity"])
+@pytest.mark.parametrize("k", range(9), ids=["position", "placement", "linear_velocity", "angular_velocity",
+                                             "spatial_local_velocity", "com", "com_velocity",
+                                             "centroidal_momentum", "angular_momentum"])
 def test_residual_jacobian_and_gradient_match_central_differences(which, k, rng):
     make, frame = ROBOTS[which]
     robot = make()
@@ -99,14 +103,24 @@ def test_residual_values_by_hand():
     M_ref = _placement_ref()
     p_ref = np.array([0.3, -0.2, 0.4])
     terms = [FramePositionCost("tip", 1.0, p_ref), FramePlacementCost("tip", 1.0, M_ref),
-             FrameVelocityCost("tip", 1.0), CenterOfMassCost(1.0), CenterOfMassVelocityCost(1.0)]
+             FrameVelocityCost("tip", 1.0), CenterOfMassCost(1.0), CenterOfMassVelocityCost(1.0),
+             CentroidalMomentumCost(1.0)]
     tasks = TaskSpaceCosts(robot, [t.bind(robot) for t in terms])
     _, r, _ = tasks.evaluate(q[None], v[None], tasks.references(np.zeros(1)), jacobian=False)
     c = pin.centerOfMass(m, robot.create_data(), q)
     vlin = pin.getFrameVelocity(m, d, fid, pin.LOCAL_WORLD_ALIGNED).linear
     dc = robot.create_data()
     pin.centerOfMass(m, dc, q, v)
-    expect = np.concatenate([M.translation - p_ref, pin.log6(M_ref.inverse() * M).vector, vlin, c, dc.vcom[0]])
+    # the centroidal momentum by its definition: m ċ and the angular momentum of the links about the CoM,
+    # each link's spatial momentum I_i v_i (in the world) moved to the CoM
+    mass = sum(m.inertias[j].mass for j in range(1, m.njoints))
+    k_G = np.zeros(3)
+    for j in range(1, m.njoints):
+        Y, oMi = m.inertias[j], d.oMi[j]
+        h_j = oMi.act(Y * d.v[j])  # the link's momentum, world frame, about the world origin
+        k_G += h_j.angular - np.cross(c, h_j.linear)
+    expect = np.concatenate([M.translation - p_ref, pin.log6(M_ref.inverse() * M).vector, vlin, c, dc.vcom[0],
+                             mass * dc.vcom[0], k_G])
     np.testing.assert_allclose(r[0], expect, atol=1e-12)
     # at the reference placement the log vanishes
     t = FramePlacementCost("tip", 1.0, M).bind(robot)

@@ -20,6 +20,7 @@ from .problem import Horizon, Problem, quadratic_problem
 from .task_costs import (
            CenterOfMassCost,
            CenterOfMassVelocityCost,
+           CentroidalMomentumCost,
            FramePlacementCost,
            FramePositionCost,
            FrameVelocityCost,
@@ -30,6 +31,7 @@ __all__ = [
            "Baumgarte",
            "CenterOfMassCost",
            "CenterOfMassVelocityCost",
+           "CentroidalMomentumCost",
            "Cost",
            "CostTerm",
            "EqualityConstraint",

@@ -260,6 +260,12 @@ class Cost:
 
         return self.add(CenterOfMassVelocityCost(weight, reference))
 
+    def centroidal_momentum(self, weight, reference: Reference = None, part: str = "spatial") -> Cost:
+        """0.5 |h_G(q, v) - h_ref|²_W (:class:`~idmpc.problem.task_costs.CentroidalMomentumCost`)."""
+        from .task_costs import CentroidalMomentumCost
+
+        return self.add(CentroidalMomentumCost(weight, reference, part=part))
+
     def bind(self, robot, dims: dict[str, int]) -> Cost:
         for term in self.tasks:
             term.bind(robot)

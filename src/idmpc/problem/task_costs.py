@@ -6,7 +6,8 @@ Each term states its residual against a reference that may depend on time:
 * :class:`FramePlacementCost`: r = log6(M_ref⁻¹ M_frame(q)) (the SE(3) log, local to the frame);
 * :class:`FrameVelocityCost`: r = the frame's linear and/or angular velocity (world-aligned or local) - ref;
 * :class:`CenterOfMassCost`: r = c(q) - c_ref;
-* :class:`CenterOfMassVelocityCost`: r = ċ(q, v) - ċ_ref.
+* :class:`CenterOfMassVelocityCost`: r = ċ(q, v) - ċ_ref;
+* :class:`CentroidalMomentumCost`: r = h_G(q, v) - h_ref, the centroidal momentum (linear, angular or both).
 
 A term gives its residual and the residual's Jacobian in the tangent increments (dq, dv), q perturbed
 as q ⊕ dq (``pinocchio.integrate``), from Pinocchio's kinematics computed once for all the terms by
@@ -27,11 +28,11 @@ import pinocchio as pin
 
 from .costs import Weight
 
-__all__ = ["CenterOfMassCost", "CenterOfMassVelocityCost", "FramePlacementCost", "FramePositionCost",
+__all__ = ["CenterOfMassCost", "CenterOfMassVelocityCost", "CentroidalMomentumCost", "FramePlacementCost", "FramePositionCost",
            "FrameVelocityCost", "TaskCostTerm"]
 
 #: the kinematics a term reads from the stage pass (:class:`idmpc.stage.TaskSpaceCosts`)
-KINEMATICS, VELOCITY, COM = "kinematics", "velocity", "com"
+KINEMATICS, VELOCITY, COM, CENTROIDAL = "kinematics", "velocity", "com", "centroidal"
 
 _REFERENCE_FRAMES = {"world_aligned": pin.LOCAL_WORLD_ALIGNED, "local": pin.LOCAL}
 
@@ -300,3 +301,29 @@ class CenterOfMassVelocityCost(TaskCostTerm):
         if not jacobian:
             return r, None
         return r, np.hstack([kin.com_velocity_derivative(), kin.com_jacobian()])
+
+
+class CentroidalMomentumCost(TaskCostTerm):
+    """r = h_G(q, v) - h_ref: the centroidal momentum h_G = A_G(q) v (Orin and Goswami), the robot's
+    spatial momentum about its centre of mass in world-aligned axes, ``part`` "linear" (3,: m ċ), "angular"
+    (3,: k_G) or "spatial" (6,: linear, angular). Its derivatives are Pinocchio's
+    ``computeCentroidalDynamicsDerivatives``: dh_G/dq, and dh_G/dv = A_G (the centroidal map)."""
+
+    uses_velocity = True
+    needs = frozenset({CENTROIDAL})
+    _PARTS = {"linear": slice(0, 3), "angular": slice(3, 6), "spatial": slice(0, 6)}
+
+    def __init__(self, weight, reference=None, part: str = "spatial", name: str | None = None):
+        if part not in self._PARTS:
+            raise ValueError(f"part must be one of {tuple(self._PARTS)}, got {part!r}")
+        self.part, self.rows = part, self._PARTS[part]
+        self.dim = 6 if part == "spatial" else 3
+        self.ref_shape = (self.dim,)
+        super().__init__(weight, reference, name or f"CentroidalMomentumCost({part})")
+
+    def residual(self, kin, ref, jacobian):
+        r = kin.centroidal_momentum()[self.rows] - ref
+        if not jacobian:
+            return r, None
+        dq, dv = kin.centroidal_momentum_derivatives()
+        return r, np.hstack([dq[self.rows], dv[self.rows]])

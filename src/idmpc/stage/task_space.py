@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 import scipy.linalg
 
-from ..problem.task_costs import COM, VELOCITY, TaskCostTerm
+from ..problem.task_costs import CENTROIDAL, COM, VELOCITY, TaskCostTerm
 from ._task_kernels import frame_jacobians
 from .dynamics import horizon_model
 
@@ -119,7 +119,7 @@ class StageKinematics:
 
     def __init__(self, model):
         self.model = model
-        self.d_vel, self.d_com = model.createData(), model.createData()
+        self.d_vel, self.d_com, self.d_cen = model.createData(), model.createData(), model.createData()
         self._a0 = np.zeros(model.nv)
 
     def load(self, q, v, needs, jacobian: bool) -> None:
@@ -136,6 +136,13 @@ class StageKinematics:
             pin.centerOfMass(m, self.d_com, q, v)
             if jacobian:
                 self._dvcom = pin.getCenterOfMassVelocityDerivatives(m, self.d_com).copy()
+        if CENTROIDAL in needs:
+            if jacobian:
+                # (dh_G/dq, dḣ_G/dq, dḣ_G/dv, dḣ_G/da = A_G); with a = 0 the same h_G as without
+                dh_dq, _, _, Ag = pin.computeCentroidalDynamicsDerivatives(m, self.d_cen, q, v, self._a0)
+                self._dh = (dh_dq.copy(), Ag.copy())
+            else:
+                pin.computeCentroidalMomentum(m, self.d_cen, q, v)
 
     def frame_velocity(self, frame_id: int, rf) -> np.ndarray:
         return pin.getFrameVelocity(self.model, self.d_vel, frame_id, rf).vector
@@ -172,6 +179,14 @@ class StageKinematics:
 
     def com_velocity_derivative(self) -> np.ndarray:
         return self._dvcom
+
+    def centroidal_momentum(self) -> np.ndarray:
+        """h_G (6,): linear, angular (Pinocchio's ``data.hg``)."""
+        return self.d_cen.hg.vector.copy()
+
+    def centroidal_momentum_derivatives(self):
+        """(dh_G/dq, dh_G/dv = A_G), (6, nv) each."""
+        return self._dh
 
 
 class TaskSpaceCosts:

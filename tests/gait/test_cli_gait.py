@@ -83,3 +83,39 @@ def test_swing_clearance():
     out = swing_clearance(z, active)
     assert out["swings"] == 1 and out["min_swing_clearance"] == pytest.approx(0.10)
     assert swing_clearance(z, np.ones((5, 2), bool))["swings"] == 0
+
+
+def test_outputs_figures_video_and_log(tmp_path):
+    """A short run (0.1 s in MuJoCo, 40 updates) writes the log with the figures' arrays, the three
+    figures (PNG), the replay video and the JSON, all listed in the summary's files."""
+    from idmpc.closedloop.log import Log
+    from idmpc.experiments.gait import GaitRunSettings, run_gait
+    from idmpc.experiments.gait_plots import plot_gait_forces
+    s = run_gait(GaitRunSettings(duration=0.1), out_dir=tmp_path, video=True)
+    files = s["files"]
+    assert set(files) == {"log", "json", "velocity_figure", "contacts_figure", "forces_figure", "video"}
+    for key in ("velocity_figure", "contacts_figure", "forces_figure"):
+        with open(files[key], "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n", key
+    assert files["video"].endswith((".mp4", ".gif")) and open(files["video"], "rb").read(64)
+    assert json.loads(open(files["json"]).read())["files"] == files
+    log = Log.load(files["log"])
+    n = s["n_updates"]
+    assert n == 40
+    shapes = {k: log.extra[k].shape for k in ("velocity_heading", "velocity_command", "active", "foot_heights",
+                                              "forces")}
+    assert shapes == {"velocity_heading": (n, 3), "velocity_command": (n, 3), "active": (n, 4),
+                      "foot_heights": (n, 4), "forces": (n, 12)}
+    # standing before t_start: the command is zero, all four feet down, the feet's heights the plant's spheres
+    assert np.all(log.extra["velocity_command"] == 0) and np.all(log.extra["active"] == 1)
+    assert np.all(np.abs(log.extra["foot_heights"] - 0.01) < 5e-3)
+    del log.extra["forces"]
+    with pytest.raises(ValueError, match="the log has no forces: not a log of idmpc gait"):
+        plot_gait_forces(log, tmp_path / "f.png", ["a", "b", "c", "d"], 0.5)
+
+
+def test_no_video_flag(tmp_path, capsys):
+    """--no-video: no replay; the summary's files name the figures."""
+    code = main(["gait", "--duration", "0.05", "--no-video", "--no-progress", "--out", str(tmp_path)])
+    files = json.loads(capsys.readouterr().out)["files"]
+    assert code in (0, 1) and "video" not in files and "forces_figure" in files

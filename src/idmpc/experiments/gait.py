@@ -11,7 +11,8 @@ against the command (heading frame), the yaw rate, the lateral drift (the base's
 reference line, across the heading, at the end), the base height error against the reference, the
 stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
 plant's contact spheres while the controller's set has it in stance, after the first 20 ms of the
-stance), the update time median / p99 / max (noisy on a shared machine).
+stance), the update time median / p99 / max (noisy on a shared machine). The outputs: the log, three
+figures (:mod:`.gait_plots`) and a replay video rendered from the log, listed in the summary's ``files``.
 """
 
 from __future__ import annotations
@@ -125,8 +126,25 @@ def swing_clearance(heights: np.ndarray, active: np.ndarray) -> dict:
     return {"min_swing_clearance": min(apex), "mean_swing_clearance": float(np.mean(apex)), "swings": len(apex)}
 
 
-def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False) -> dict:
-    """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``)."""
+def heading_velocity(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(n, 3): the base's linear velocity in the heading frame (the world velocity rotated by -yaw; forward,
+    lateral) and its yaw rate (the base frame's angular z, as the command's)."""
+    import pinocchio as pin
+    from .anymal import yaw_of
+    if not len(q):
+        return np.zeros((0, 3))
+    yaw = yaw_of(q)
+    vw = np.array([pin.Quaternion(qk[6], qk[3], qk[4], qk[5]).toRotationMatrix() @ vk[:3] for qk, vk in zip(q, v)])
+    c, sn = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1], v[:, 5]], axis=1)
+
+
+def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False, plot: bool = True,
+             video: bool = False) -> dict:
+    """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``, with the log,
+    the figures of :mod:`.gait_plots` unless ``plot=False``, and with ``video=True`` an MP4 replay of the
+    log rendered offscreen by MuJoCo (:func:`~idmpc.closedloop.video.render_log_video`); the summary's
+    ``files`` lists them)."""
     from ..closedloop import ClosedLoopError, simulate
     from ..closedloop.mujoco_anymal import anymal_plant
     from ..gait import Command, GaitController, GaitSettings, GaitWeights
@@ -168,14 +186,9 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     t_walk_end = min(gs.t_end, s.duration)
     win = (t >= max(gs.t_start, t_walk_end - s.window)) & (t < t_walk_end)
     out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period)}
+    vh = heading_velocity(q, v)
     if n and win.any():
-        import pinocchio as pin
         yaw = yaw_of(q)
-        # base velocity in the heading frame: the world velocity rotated by -yaw
-        vw = np.array([pin.Quaternion(qk[6], qk[3], qk[4], qk[5]).toRotationMatrix() @ vk[:3]
-                       for qk, vk in zip(q, v)])
-        c, sn = np.cos(yaw), np.sin(yaw)
-        vh = np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1]], axis=1)
         ref = planner.nominal_base_position(t)  # the commanded line from the start, without the lag allowance
         yref = planner.base_yaw(t)
         d = q[:, :2] - ref[:, :2]
@@ -232,8 +245,28 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         tag = f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}"
-        run.extra["active"] = active.astype(float) if n else np.zeros((0, 4))
-        out["files"] = {"log": str(run.save(out_dir / f"{tag}.npz")), "json": str(out_dir / f"{tag}.json")}
+        run.extra.update({
+            "active": active.astype(float), "velocity_heading": vh,
+            "velocity_command": planner.velocity_reference(t, robot.nv)[:, [0, 1, 5]],
+            "foot_heights": feet[:, :, 2], "forces": np.array(forces[:n]).reshape(n, 3 * len(FOOT_FRAMES))})
+        files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
+        if n and plot:
+            from .gait_plots import plot_gait_contacts, plot_gait_forces, plot_gait_velocity
+            title = f"ANYmal {s.gait}, command ({s.vx:g}, {s.vy:g}) m/s, {s.yaw_rate:g} rad/s"
+            files["velocity_figure"] = str(plot_gait_velocity(run, out_dir / f"{tag}_velocity.png", title))
+            files["contacts_figure"] = str(plot_gait_contacts(run, out_dir / f"{tag}_contacts.png",
+                                                              FOOT_FRAMES, title))
+            files["forces_figure"] = str(plot_gait_forces(run, out_dir / f"{tag}_forces.png", FOOT_FRAMES,
+                                                          s.mu, title))
+        if n and video:
+            from ..closedloop.video import render_log_video
+            replay = anymal_plant(robot, friction=s.mu, cone="elliptic")
+            try:
+                files["video"] = str(render_log_video(run, robot=robot, path=out_dir / f"{tag}.mp4", plant=replay))
+            finally:
+                replay.close()
+        files["json"] = str(out_dir / f"{tag}.json")
+        out["files"] = files
         write_json(out_dir / f"{tag}.json", out)
     return out
 
@@ -264,7 +297,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="ANYmal trotting, walking, pacing or bounding from a command (MuJoCo, Newton)",
         description="Walk ANYmal in MuJoCo with a gait from a command: the contact sequence sampled at the "
                     "horizon's stage times, Raibert footholds, swing-foot references, one Newton/Riccati "
-                    "iteration per update. Prints a JSON summary (fell, mean velocity against the command over "
+                    "iteration per update. Writes the log (.npz), figures (.png: base velocity against the command, the "
+                    "contact schedule with the foot heights, the contact forces with the cone bound), an MP4 "
+                    "replay (--no-video: none) and a JSON summary listing them, also printed (fell, mean velocity against the command over "
                     "the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
                     "if it did not fall and met the criteria (velocity within 10 %, drift <= 0.1 m, height "
                     "within 3 cm, slip <= 2 cm), 1 otherwise, 2 bad usage. Command ranges: |vx| <= "
@@ -289,7 +324,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="weight of the feet's position costs (default: GaitWeights' 3e4)")
     p.add_argument("--N", type=_positive_int, default=d.N, help="horizon stages")
     p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
-    p.add_argument("--out", type=_output_dir, default="out/gait", help="output directory (log, JSON)")
+    p.add_argument("--out", type=_output_dir, default="out/gait",
+                   help="output directory (log, figures, video, JSON)")
+    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
+                   help="also write an MP4 replay of the run (in --out), rendered offscreen by MuJoCo from the log")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p
@@ -310,7 +348,7 @@ def run(args) -> int:
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2
-    summary = run_gait(s, out_dir=args.out, progress=not args.no_progress)
+    summary = run_gait(s, out_dir=args.out, progress=not args.no_progress, video=args.video)
     summary.update(judge(summary))
     if "files" in summary:
         write_json(summary["files"]["json"], summary)

@@ -194,3 +194,124 @@ def test_lag_allowance(robot):
     q[0] += 0.02
     pl.update(t, q, np.zeros(18))
     np.testing.assert_array_equal(pl.shift, shift)
+
+
+def _planner(robot, command, gs, yaw=0.3):
+    return GaitPlanner(robot, FOOT_FRAMES, gs, command, yawed(robot, yaw))
+
+
+def test_constant_command_is_the_one_segment_schedule(robot):
+    """A Command gives the one-segment schedule of the settings' cycles; its base references are the
+    closed form of the module docstring from t_start to t_end (own evaluation), its phases the trot's."""
+    from idmpc.gait import Schedule, Segment
+    gs = GaitSettings(t_start=0.5, cycles=2, stance_time=0.3)
+    cmd = Command(0.4, -0.1, 0.5)
+    sched = Schedule.constant(gs, cmd)
+    assert sched.segments == (Segment(2 * 0.55, "trot", 0.4, -0.1, 0.5),)
+    pl, pl2 = _planner(robot, cmd, gs), _planner(robot, sched, gs)
+    t = np.linspace(0.0, 2.5, 501)
+    s = np.clip(t - 0.5, 0.0, gs.t_end - 0.5)
+    assert pl.t_end == gs.t_end == pytest.approx(0.5 + 1.5 * 0.55 + 0.25)
+    yaw = 0.3 + 0.5 * s
+    a, b = (0.4 * np.sin(0.5 * s) + 0.1 * (1 - np.cos(0.5 * s))) / 0.5, (0.4 * (1 - np.cos(0.5 * s)) - 0.1 * np.sin(0.5 * s)) / 0.5
+    x, y = 0.3 + math.cos(0.3) * a - math.sin(0.3) * b, -0.2 + math.sin(0.3) * a + math.cos(0.3) * b
+    on = (t >= 0.5) & (t < gs.t_end)
+    for p in (pl, pl2):
+        np.testing.assert_allclose(p.base_yaw(t), yaw, atol=1e-14)
+        np.testing.assert_allclose(p.nominal_base_position(t)[:, :2], np.stack([x, y], 1), atol=1e-14)
+        np.testing.assert_array_equal(p.walking(t), on)
+        np.testing.assert_allclose(p.command_world(t), np.stack([np.cos(yaw) * 0.4 + np.sin(yaw) * 0.1,
+                                                                 np.sin(yaw) * 0.4 - np.cos(yaw) * 0.1], 1) * on[:, None],
+                                   atol=1e-14)
+    # LF, RH swing over [0.5 + n P, 0.75 + n P), RF, LH over [0.775 + n P, 1.025 + n P), n = 0, 1 (P = 0.55)
+    lf_rh, rf_lh, four = ["LF_FOOT", "RH_FOOT"], ["LH_FOOT", "RF_FOOT"], sorted(FOOT_FRAMES)
+    want = [(0.0, 0.5, four), (0.5, 0.75, rf_lh), (0.75, 0.775, four), (0.775, 1.025, lf_rh), (1.025, 1.05, four),
+            (1.05, 1.3, rf_lh), (1.3, 1.325, four), (1.325, 1.575, lf_rh), (1.575, 2.125, four)]
+    got = [(ph.start, ph.end, sorted(ph.active)) for ph in pl.seq.phases]
+    assert len(got) == len(want)
+    for (a0, b0, act), (a1, b1, act1) in zip(got, want):
+        assert a0 == pytest.approx(a1, abs=1e-12) and b0 == pytest.approx(b1, abs=1e-12) and act == act1
+    assert [(ph.start, ph.end, ph.active) for ph in pl2.seq.phases] == [(ph.start, ph.end, ph.active)
+                                                                       for ph in pl.seq.phases]
+
+
+SCRIPT = [{"duration": 0.5}, {"duration": 1.2, "gait": "trot", "vx": 0.3, "yaw_rate": 0.4},
+          {"duration": 1.0, "gait": "trot", "vx": -0.2, "vy": 0.1, "yaw_rate": -0.5}, {"duration": 0.5}]
+
+
+def test_schedule_base_reference_integrates_the_piecewise_command(robot):
+    """Stand, trot turning (1.2 s: two 0.5 s cycles, then all feet down), trot back and sideways turning the
+    other way, stand: p(t), yaw(t) against an explicit Euler integration of the piecewise command over
+    the walking intervals [1.0, 2.0) and [2.2, 3.2) (t_start = 0.5)."""
+    from idmpc.gait import Schedule
+    gs = GaitSettings(t_start=0.5)
+    pl = _planner(robot, Schedule(SCRIPT), gs)
+    assert pl.t_end == pytest.approx(3.2)
+    dt = 1e-5
+    t = np.arange(0.0, 4.0, dt)
+    seg1, seg2 = (t >= 1.0) & (t < 2.0), (t >= 2.2) & (t < 3.2)
+    vx, vy, w = 0.3 * seg1 - 0.2 * seg2, 0.1 * seg2, 0.4 * seg1 - 0.5 * seg2
+    yaw = 0.3 + np.concatenate([[0.0], np.cumsum(w[:-1] * dt)])
+    wx, wy = np.cos(yaw) * vx - np.sin(yaw) * vy, np.sin(yaw) * vx + np.cos(yaw) * vy
+    x = 0.3 + np.concatenate([[0.0], np.cumsum(wx[:-1] * dt)])
+    y = -0.2 + np.concatenate([[0.0], np.cumsum(wy[:-1] * dt)])
+    pick = np.arange(0, len(t), 5000)
+    ref = pl.base_position(t[pick])
+    np.testing.assert_allclose(ref[:, 0], x[pick], atol=1e-4)
+    np.testing.assert_allclose(ref[:, 1], y[pick], atol=1e-4)
+    np.testing.assert_allclose(pl.base_yaw(t[pick]), yaw[pick], atol=1e-4)
+    np.testing.assert_array_equal(pl.walking(t[pick]), (seg1 | seg2)[pick])
+    np.testing.assert_allclose(pl.command_world(t[pick]), np.stack([wx, wy], 1)[pick], atol=1e-12)
+    vr = pl.velocity_reference(np.array([0.7, 1.5, 2.1, 2.5, 3.5]), 18)
+    np.testing.assert_array_equal(vr[:, [0, 1, 5]], [[0, 0, 0], [0.3, 0, 0.4], [0, 0, 0], [-0.2, 0.1, -0.5],
+                                                     [0, 0, 0]])
+
+
+def test_schedule_sequence_stands_between_the_gaits():
+    """The phases of a schedule: all feet down in a stand and after a segment's last cycle, a trot's pairs
+    in its segment, one foot at a time in a walk's (stance 0.75 s, swing 0.25 s: both gaits fit)."""
+    from idmpc.gait import Schedule
+    gs = GaitSettings(t_start=0.5, swing_time=0.25, stance_time=0.75)
+    sched = Schedule([{"duration": 1.0}, {"duration": 2.5, "gait": "trot"}, {"duration": 2.0, "gait": "walk"},
+                      {"duration": 1.0}])
+    seq = gait_sequence(FOOT_FRAMES, gs, 0.0, sched)
+    t = np.arange(0.0, 7.0, 0.01) + 0.005
+    sw = swinging(seq, t)
+    # t_start 0.5: stand to 1.5; trot from 1.5, two 1 s cycles, its last touchdown at 1.5 + 1.5 + 0.25;
+    # walk from 4.0, two cycles, the last touchdown at 4.0 + 1.75 + 0.25; stand from 6.0
+    assert not sw[t < 1.5].any() and not sw[(t > 3.25) & (t < 4.0)].any() and not sw[t > 6.0].any()
+    trot, walk = (t > 1.5) & (t < 3.25), (t > 4.0) & (t < 6.0)
+    assert np.all(sw[trot][:, LF] == sw[trot][:, RH]) and np.all(sw[trot][:, RF] == sw[trot][:, LH])
+    assert sw[trot].any(axis=0).all() and not (sw[trot][:, LF] & sw[trot][:, RF]).any()
+    assert sw[walk].sum(axis=1).max() == 1 and sw[walk].any(axis=0).all()
+    assert seq.phase_index(np.array([3.6]))[0] == seq.phase_index(np.array([3.3]))[0]  # one four-feet phase
+
+
+@pytest.mark.parametrize("segments, message", [
+    ([], "a schedule needs at least one segment"),
+    ([{"duration": -1.0}], "segment 0: duration must be positive, got -1"),
+    ([{"duration": 1.0}, {"duration": 0.0, "gait": "trot"}], "segment 1: duration must be positive, got 0"),
+    ([{"duration": float("inf")}], "segment 0: duration must be a finite number, got inf"),
+    ([{"duration": 1.0, "gait": "gallop"}], r"segment 0: gait must be one of \('stand', 'trot'"),
+    ([{"duration": 1.0, "gait": "trot", "vx": 1.5}], r"segment 0: command vx = 1.5 is out of its range \[-1, 1\]"),
+    ([{"duration": 1.0, "gait": "trot", "yaw_rate": -2}], r"segment 0: command yaw_rate = -2 is out of its range"),
+    ([{"duration": 1.0, "vx": 0.2}], "segment 0: a stand segment's command must be zero, got vx = 0.2"),
+    ([{"duration": 1.0, "speed": 0.2}], r"segment 0: unknown key 'speed' \(known: duration, gait, vx, vy, yaw_rate\)"),
+    ([{"gait": "trot"}], "segment 0: no duration"),
+    ("trot", "a schedule is a sequence of segments, got str"),
+])
+def test_bad_schedules(segments, message):
+    from idmpc.gait import Schedule
+    with pytest.raises((ValueError, TypeError), match=message):
+        Schedule(segments)
+
+
+@pytest.mark.parametrize("segments, message", [
+    ([{"duration": 0.4, "gait": "trot"}], r"segment 0: its duration 0.4 s is shorter than one trot cycle \(0.5 s\)"),
+    ([{"duration": 1.0}, {"duration": 2.0, "gait": "walk"}], "segment 1: walk: stance_time 0.25 must be at least 3"),
+])
+def test_schedule_timing_errors(robot, segments, message):
+    """Errors of a schedule against the gait's times, raised when the planner is built."""
+    from idmpc.gait import Schedule
+    with pytest.raises(ValueError, match=message):
+        _planner(robot, Schedule(segments), GaitSettings())

@@ -18,11 +18,22 @@ statically stable). Before t_start and after the last full cycle (``cycles``) al
 **Command** (vx, vy) [m/s] in the base's heading frame and a yaw rate [rad/s], within
 |vx| <= 1.0, |vy| <= 0.5, |yaw rate| <= 1.0 (:data:`COMMAND_RANGES`).
 
-**Base reference** integrated from the command from the initial pose (x0, y0, yaw0) at t_start:
-yaw(t) = yaw0 + w s, s = t - t_start clipped to [0, t_end - t_start], and
-p(t) = p0 + R(yaw0) [ (vx sin(w s) - vy (1 - cos(w s))) / w, (vx (1 - cos(w s)) + vy sin(w s)) / w ]
-(the limit w -> 0: p0 + R(yaw0) (vx, vy) s); height and roll/pitch kept at the initial ones; base
-velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's free-flyer velocity) while walking.
+**Schedule** (:class:`Schedule`): the command is piecewise constant, segments k = 0, 1, ... of
+(duration D_k, gait or ``"stand"``, vx, vy, yaw rate) one after the other from t_start (A_0 = t_start,
+A_(k+1) = A_k + D_k). A gait's segment holds c_k = floor(D_k / P) cycles from A_k on (foot j lifts off at
+A_k + (o_j + n) P, n < c_k) and walks over [a_k, b_k) = [A_k, A_k + (c_k - 1 + max_j o_j) P + T_sw)
+(from its first lift-off to its last touchdown); all four feet stand in a stand segment, in the rest
+of a segment after b_k and after the last segment. The constant command of :class:`GaitSettings` is the
+one-segment schedule of ``cycles`` periods (:meth:`Schedule.constant`): [a_0, b_0) = [t_start, t_end).
+
+**Base reference** integrated from the command from the initial pose (x0, y0, yaw0), segment by
+segment: with s = t - a_k clipped to [0, b_k - a_k] (the walking time of the segment k holding t, the
+last that starts at or before it) and the pose (p_k, yaw_k) the reference reached at a_k,
+yaw(t) = yaw_k + w s and
+p(t) = p_k + R(yaw_k) [ (vx sin(w s) - vy (1 - cos(w s))) / w, (vx (1 - cos(w s)) + vy sin(w s)) / w ]
+(the limit w -> 0: p_k + R(yaw_k) (vx, vy) s), (p_0, yaw_0) = (x0, y0, yaw0); height and roll/pitch kept
+at the initial ones; base velocity reference (vx, vy, 0, 0, 0, w) in the base frame (Pinocchio's
+free-flyer velocity) while walking, zero while standing.
 
 **Lag allowance** (``max_lead``, default None: none): at each update the reference may be shifted
 (:attr:`GaitPlanner.shift`, xy) so that at the current time it is at most ``max_lead`` from the measured
@@ -61,7 +72,7 @@ import numpy as np
 
 from ..problem.contact_sequence import ContactSequence, Phase
 
-__all__ = ["COMMAND_RANGES", "GAITS", "Command", "GaitPlanner", "GaitSettings"]
+__all__ = ["COMMAND_RANGES", "GAITS", "STAND", "Command", "GaitPlanner", "GaitSettings", "Schedule", "Segment"]
 
 #: lift-off offsets (fractions of the cycle) per foot name suffix (legs LF, LH, RF, RH)
 GAITS = {
@@ -70,6 +81,8 @@ GAITS = {
     "bound": {"LF": 0.0, "RF": 0.0, "LH": 0.5, "RH": 0.5},
     "walk": {"LH": 0.0, "LF": 0.25, "RH": 0.5, "RF": 0.75},
 }
+#: a schedule segment's gait while all four feet stand (its command is zero)
+STAND = "stand"
 #: the command's stated ranges (inclusive): |vx|, |vy| [m/s], |yaw rate| [rad/s]
 COMMAND_RANGES = {"vx": 1.0, "vy": 0.5, "yaw_rate": 1.0}
 #: stated ranges of the timing settings [s] and of the step height [m]
@@ -146,6 +159,107 @@ class GaitSettings:
         return self.t_start + (self.cycles - 1 + last) * P + self.swing_time if self.cycles else self.t_start
 
 
+@dataclass(frozen=True)
+class Segment:
+    """One segment of a :class:`Schedule`: ``duration`` [s] (> 0), ``gait`` (one of :data:`GAITS`, or
+    :data:`STAND`: all four feet down) and its command (vx, vy [m/s] in the heading frame, yaw_rate
+    [rad/s], within :data:`COMMAND_RANGES`; zero for a stand). Bad values raise ``ValueError`` naming them."""
+
+    duration: float
+    gait: str = STAND
+    vx: float = 0.0
+    vy: float = 0.0
+    yaw_rate: float = 0.0
+
+    def __post_init__(self):
+        d = _number("duration", self.duration)
+        if not d > 0:
+            raise ValueError(f"duration must be positive, got {d:g}")
+        if self.gait != STAND and self.gait not in GAITS:
+            raise ValueError(f"gait must be one of {(STAND, *GAITS)}, got {self.gait!r}")
+        cmd = self.command
+        if self.gait == STAND and (cmd.vx, cmd.vy, cmd.yaw_rate) != (0.0, 0.0, 0.0):
+            raise ValueError(f"a stand segment's command must be zero, got vx = {cmd.vx:g}, vy = {cmd.vy:g}, "
+                             f"yaw_rate = {cmd.yaw_rate:g}")
+
+    @property
+    def command(self) -> Command:
+        return Command(self.vx, self.vy, self.yaw_rate)
+
+    @property
+    def walking(self) -> bool:
+        return self.gait != STAND
+
+
+class Schedule:
+    """A piecewise-constant command: :class:`Segment` s one after the other from ``t_start`` (module
+    docstring). ``segments``: Segments or dicts of their fields (a script's JSON); the errors name the
+    segment: a bad field, an unknown key, no segment."""
+
+    def __init__(self, segments):
+        if isinstance(segments, (str, bytes, dict)) or not hasattr(segments, "__iter__"):
+            raise TypeError(f"a schedule is a sequence of segments, got {type(segments).__name__}")
+        out = []
+        for k, seg in enumerate(segments):
+            try:
+                if isinstance(seg, dict):
+                    known = Segment.__dataclass_fields__
+                    unknown = [key for key in seg if key not in known]
+                    if unknown:
+                        raise ValueError(f"unknown key {unknown[0]!r} (known: {', '.join(known)})")
+                    if "duration" not in seg:
+                        raise ValueError("no duration")
+                    seg = Segment(**seg)
+                elif not isinstance(seg, Segment):
+                    raise TypeError(f"a segment is a Segment or a dict, got {type(seg).__name__}")
+            except ValueError as e:
+                raise ValueError(f"segment {k}: {e}") from None
+            out.append(seg)
+        if not out:
+            raise ValueError("a schedule needs at least one segment")
+        self.segments = tuple(out)
+
+    @classmethod
+    def constant(cls, settings: GaitSettings, command: Command) -> Schedule:
+        """The constant command of ``settings``: one segment of its ``cycles`` periods of its gait (a stand
+        of one period when ``cycles`` is 0)."""
+        if not settings.cycles:
+            return cls([Segment(settings.period)])
+        return cls([Segment(settings.cycles * settings.period, settings.gait, command.vx, command.vy,
+                            command.yaw_rate)])
+
+    def __len__(self) -> int:
+        return len(self.segments)
+
+    @property
+    def duration(self) -> float:
+        return float(sum(seg.duration for seg in self.segments))
+
+    def timing(self, settings: GaitSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, a, b, c): per segment its start A_k = t_start + D_0 + ... + D_(k-1), its walking interval
+        [a_k, b_k) (empty, a_k = b_k = A_k, for a stand) and its cycles c_k, with the swing and stance times
+        of ``settings``. A gait segment shorter than one cycle, or whose gait the times do not fit (the
+        walk's T_st >= 3 T_sw, the pair gaits' T_st >= T_sw), raises ``ValueError`` naming the segment."""
+        P, Tsw = settings.period, settings.swing_time
+        n = len(self.segments)
+        A = settings.t_start + np.concatenate([[0.0], np.cumsum([seg.duration for seg in self.segments])[:-1]])
+        a, b, c = A.copy(), A.copy(), np.zeros(n, dtype=np.int64)
+        for k, seg in enumerate(self.segments):
+            if not seg.walking:
+                continue
+            try:
+                GaitSettings(gait=seg.gait, swing_time=settings.swing_time, stance_time=settings.stance_time,
+                             step_height=settings.step_height)
+            except ValueError as e:
+                raise ValueError(f"segment {k}: {e}") from None
+            c[k] = int(math.floor(seg.duration / P + 1e-9))
+            if not c[k]:
+                raise ValueError(f"segment {k}: its duration {seg.duration:g} s is shorter than one {seg.gait} "
+                                 f"cycle ({P:g} s)")
+            b[k] = a[k] + (c[k] - 1 + max(GAITS[seg.gait].values())) * P + Tsw
+        return A, a, b, c
+
+
 def _leg(name: str) -> str:
     for leg in ("LF", "LH", "RF", "RH"):
         if name.startswith(leg):
@@ -153,17 +267,25 @@ def _leg(name: str) -> str:
     raise ValueError(f"foot {name!r} does not name a leg (LF, LH, RF, RH)")
 
 
-def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0) -> ContactSequence:
-    """The contact sequence of ``settings`` over the feet (names starting with LF, LH, RF, RH), from t0;
-    footholds not set (the planner sets them)."""
-    offsets = GAITS[settings.gait]
+def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0, schedule: Schedule | None = None) -> ContactSequence:
+    """The contact sequence over the feet (names starting with LF, LH, RF, RH), from t0: of ``schedule``
+    (each gait segment's cycles, all feet down elsewhere; module docstring) with the times of
+    ``settings``, or without one of ``settings``' constant gait (:meth:`Schedule.constant`); footholds not
+    set (the planner sets them)."""
+    if schedule is None:
+        schedule = Schedule.constant(settings, Command())
     P, Tsw = settings.period, settings.swing_time
+    _, start, _, cycles = schedule.timing(settings)
     swings = {f: [] for f in feet}
     for f in feet:
-        o = offsets[_leg(f)]
-        for n in range(settings.cycles):
-            a = settings.t_start + (o + n) * P
-            swings[f].append((a, a + Tsw))
+        leg = _leg(f)
+        for seg, a0, ck in zip(schedule.segments, start, cycles):
+            if not seg.walking:
+                continue
+            o = GAITS[seg.gait][leg]
+            for n in range(ck):
+                a = a0 + (o + n) * P
+                swings[f].append((a, a + Tsw))
     events = sorted({t0, *(x for s in swings.values() for iv in s for x in iv)})
     events = [e for e in events if e >= t0]
     phases = []
@@ -182,11 +304,13 @@ class GaitPlanner:
     """The sequence of a gait and its references for a quadruped (see the module docstring).
 
     ``robot``: the :class:`~idmpc.robot.Robot`; ``feet``: the foot frames (also the contacts' names);
+    ``command``: a constant :class:`Command` (the one-segment schedule of ``settings``' gait and cycles)
+    or a :class:`Schedule` (with ``settings``' swing, stance and start times; its gait and cycles unused);
     ``q0``: the initial standing configuration (its foot positions are the first footholds, its base
     pose the start of the base reference).
     """
 
-    def __init__(self, robot, feet, settings: GaitSettings, command: Command, q0, t0: float = 0.0,
+    def __init__(self, robot, feet, settings: GaitSettings, command: Command | Schedule, q0, t0: float = 0.0,
                  touchdown_target: str = "planned", max_lead: float | None = None):
         import pinocchio as pin
         self.max_lead = math.inf if max_lead is None else _number("max_lead", max_lead, 0.0)
@@ -196,10 +320,12 @@ class GaitPlanner:
         self.touchdown_target = touchdown_target
         if not isinstance(settings, GaitSettings):
             raise TypeError("settings must be a GaitSettings")
-        if not isinstance(command, Command):
-            raise TypeError("command must be a Command")
-        self.robot, self.feet, self.settings, self.command = robot, tuple(feet), settings, command
-        self.seq = gait_sequence(self.feet, settings, t0)
+        if isinstance(command, Command):
+            command = Schedule.constant(settings, command)
+        elif not isinstance(command, Schedule):
+            raise TypeError("command must be a Command or a Schedule")
+        self.robot, self.feet, self.settings, self.schedule = robot, tuple(feet), settings, command
+        self.seq = gait_sequence(self.feet, settings, t0, command)
         self._data = robot.create_data()
         self._fids = [robot.frame_id(f) for f in self.feet]
         q0 = np.asarray(q0, dtype=float)
@@ -209,6 +335,7 @@ class GaitPlanner:
         self.yaw0 = math.atan2(R0[1, 0], R0[0, 0])
         self.base0 = q0[:3].copy()
         self.q0 = q0.copy()
+        self._schedule_references()
         c, s = math.cos(self.yaw0), math.sin(self.yaw0)
         Rz0 = np.array([[c, -s], [s, c]])
         self.offsets = (Rz0.T @ (p0[:, :2] - q0[:2]).T).T  # r_j in the heading frame
@@ -232,12 +359,43 @@ class GaitPlanner:
         return np.array([self._data.oMf[i].translation for i in self._fids])
 
     # ------------------------------------------------------------------ base reference
-    def _walking_time(self, t):
-        s = self.settings
-        return np.clip(np.asarray(t, dtype=float) - s.t_start, 0.0, s.t_end - s.t_start)
+    def _schedule_references(self) -> None:
+        """Per segment of the schedule: its walking interval [a_k, b_k), its command (vx, vy, w) and the
+        reference pose (p_k, yaw_k) reached at a_k (module docstring), integrated segment by segment."""
+        _, a, b, _ = self.schedule.timing(self.settings)
+        self._seg_a, self._seg_len = a, b - a
+        self._seg_cmd = np.array([[seg.vx, seg.vy, seg.yaw_rate] for seg in self.schedule.segments])
+        n = len(a)
+        self._seg_yaw, self._seg_p = np.empty(n), np.empty((n, 2))
+        yaw, p = self.yaw0, self.base0[:2].copy()
+        for k in range(n):
+            self._seg_yaw[k], self._seg_p[k] = yaw, p
+            d = self._displacement(k, np.array([self._seg_len[k]]), yaw)[0]
+            yaw, p = yaw + self._seg_cmd[k, 2] * self._seg_len[k], p + d
+        #: the time after which every foot stands (the last touchdown of the schedule)
+        self.t_end = float(max((bk for bk, ln in zip(b, self._seg_len) if ln > 0), default=self.settings.t_start))
+
+    def _segment(self, t):
+        """(k, s): per time the segment holding it (the last starting at or before it, the first before
+        the schedule) and its walking time s = t - a_k clipped to [0, b_k - a_k]."""
+        t = np.asarray(t, dtype=float)
+        k = np.clip(np.searchsorted(self._seg_a, t, side="right") - 1, 0, len(self._seg_a) - 1)
+        return k, np.clip(t - self._seg_a[k], 0.0, self._seg_len[k])
+
+    def _displacement(self, k, s, yaw_k) -> np.ndarray:
+        """(K, 2) the base's world displacement after walking time s in segment k from the heading yaw_k."""
+        vx, vy, w = (self._seg_cmd[k, i] for i in range(3))
+        small = np.abs(w) < 1e-9
+        w_safe = np.where(small, 1.0, w)
+        sw, cw = np.sin(w * s), 1.0 - np.cos(w * s)
+        a = np.where(small, vx * s, (vx * sw - vy * cw) / w_safe)
+        b = np.where(small, vy * s, (vx * cw + vy * sw) / w_safe)
+        c, sn = np.cos(yaw_k), np.sin(yaw_k)
+        return np.stack([c * a - sn * b, sn * a + c * b], axis=-1)
 
     def base_yaw(self, t) -> np.ndarray:
-        return self.yaw0 + self.command.yaw_rate * self._walking_time(t)
+        k, s = self._segment(t)
+        return self._seg_yaw[k] + self._seg_cmd[k, 2] * s
 
     def base_position(self, t) -> np.ndarray:
         """(K, 3) the base position reference: :meth:`nominal_base_position` shifted by the lag allowance
@@ -247,34 +405,31 @@ class GaitPlanner:
         return out
 
     def nominal_base_position(self, t) -> np.ndarray:
-        """(K, 3) the base position integrated from the command (module docstring)."""
-        s = self._walking_time(t)
-        cmd = self.command
-        w = cmd.yaw_rate
-        if abs(w) < 1e-9:
-            a, b = cmd.vx * s, cmd.vy * s
-        else:
-            sw, cw = np.sin(w * s), 1.0 - np.cos(w * s)
-            a, b = (cmd.vx * sw - cmd.vy * cw) / w, (cmd.vx * cw + cmd.vy * sw) / w
-        c, sn = math.cos(self.yaw0), math.sin(self.yaw0)
+        """(K, 3) the base position integrated from the schedule's command (module docstring)."""
+        k, s = self._segment(np.atleast_1d(t))
         out = np.empty((len(s), 3))
-        out[:, 0] = self.base0[0] + c * a - sn * b
-        out[:, 1] = self.base0[1] + sn * a + c * b
+        out[:, :2] = self._seg_p[k] + self._displacement(k, s, self._seg_yaw[k])
         out[:, 2] = self.base0[2]
         return out
 
     def walking(self, t) -> np.ndarray:
-        s = self.settings
+        """(K,) bool: t in a segment's walking interval [a_k, b_k)."""
         t = np.asarray(t, dtype=float)
-        return (t >= s.t_start) & (t < s.t_end)
+        k, _ = self._segment(t)
+        return (t >= self._seg_a[k]) & (t < self._seg_a[k] + self._seg_len[k])
+
+    def command_at(self, t) -> np.ndarray:
+        """(K, 3) the command (vx, vy, yaw rate) of the segment holding t while walking, zero while standing."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        k, _ = self._segment(t)
+        return self._seg_cmd[k] * self.walking(t)[:, None]
 
     def command_world(self, t) -> np.ndarray:
         """(K, 2) the commanded base velocity in the world (zero while standing)."""
         yaw = self.base_yaw(t)
         c, s = np.cos(yaw), np.sin(yaw)
-        on = self.walking(t)
-        return np.stack([c * self.command.vx - s * self.command.vy, s * self.command.vx + c * self.command.vy],
-                        axis=1) * on[:, None]
+        cmd = self.command_at(t)
+        return np.stack([c * cmd[:, 0] - s * cmd[:, 1], s * cmd[:, 0] + c * cmd[:, 1]], axis=1)
 
     def configuration_reference(self, t, joints) -> np.ndarray:
         """(K, nq): the base position and yaw reference (quaternion of the yaw), the joints ``joints``."""
@@ -291,8 +446,7 @@ class GaitPlanner:
         """(K, nv): (vx, vy, 0, 0, 0, yaw rate) in the base frame while walking, zero joints."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         v = np.zeros((len(t), nv))
-        on = self.walking(t)
-        v[:, 0], v[:, 1], v[:, 5] = self.command.vx * on, self.command.vy * on, self.command.yaw_rate * on
+        v[:, [0, 1, 5]] = self.command_at(t)
         return v
 
     # ------------------------------------------------------------------ footholds

@@ -30,7 +30,7 @@ def test_bad_usage_exits_2(argv, message, tmp_path, capsys, caplog):
 def test_help_lists_the_defaults(capsys):
     assert main(["gait", "--help"]) == 0
     out = capsys.readouterr().out
-    assert "(default: trot)" in out and "(default: 0.3)" in out and "(default: 10.0)" in out
+    assert "(default: trot)" in out and "(default: 0.3)" in out and "(default: 10.0; with --script" in out
 
 
 def test_gait_inequalities():
@@ -119,3 +119,93 @@ def test_no_video_flag(tmp_path, capsys):
     code = main(["gait", "--duration", "0.05", "--no-video", "--no-progress", "--out", str(tmp_path)])
     files = json.loads(capsys.readouterr().out)["files"]
     assert code in (0, 1) and "video" not in files and "forces_figure" in files
+
+
+def _script(tmp_path, content):
+    path = tmp_path / "script.json"
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    return str(path)
+
+
+@pytest.mark.parametrize("content, extra, message", [
+    (None, [], "script {path}: cannot read it (No such file or directory)"),
+    ("[{", [], "script {path}: not JSON"),
+    ({"steps": []}, [], "script {path}: an object must have one key, \"segments\", got ['steps']"),
+    ([{"duration": -1.0}], [], "script {path}: segment 0: duration must be positive, got -1"),
+    ([{"duration": 1.0}, {"duration": 2.0, "gait": "gallop"}], [], "script {path}: segment 1: gait must be one of"),
+    ([{"duration": 2.0, "gait": "trot", "vx": 1.2}], [],
+     "script {path}: segment 0: command vx = 1.2 is out of its range [-1, 1]"),
+    ([{"duration": 2.0, "gait": "trot", "vy": 0.6}], [],
+     "script {path}: segment 0: command vy = 0.6 is out of its range [-0.5, 0.5]"),
+    ([{"duration": 0.3, "gait": "trot"}], [], "segment 0: its duration 0.3 s is shorter than one trot cycle (0.5 s)"),
+    ([{"duration": 1.0}, {"duration": 4.0, "gait": "walk"}], ["--stance-time", "0.5"],
+     "segment 1: walk: stance_time 0.5 must be at least 3 x swing_time"),
+])
+def test_bad_scripts_exit_2(content, extra, message, tmp_path, capsys, caplog):
+    path = str(tmp_path / "missing.json") if content is None else _script(tmp_path, content)
+    assert main(["gait", "--script", path, *extra, "--out", str(tmp_path)]) == 2
+    assert message.format(path=path) in capsys.readouterr().err + caplog.text
+
+
+def test_default_script_and_its_stance_time():
+    """The default script: stand, trot forward, turn by pi, trot forward (back), stand; a script with a
+    walk defaults to the walk's stance time (3 x the swing time)."""
+    from idmpc.experiments.gait import GaitRunSettings, load_script
+    from idmpc.gait import Schedule
+    sched = load_script("default")
+    assert [seg.gait for seg in sched.segments] == ["stand", "trot", "trot", "trot", "stand"]
+    turn = sched.segments[2]
+    assert turn.yaw_rate * turn.duration == pytest.approx(np.pi) and sched.segments[1].vx == sched.segments[3].vx > 0
+    s = GaitRunSettings(script="default")
+    assert s.resolved_duration() == pytest.approx(0.5 + 16.5) and s.resolved_stance() == 0.25
+    assert GaitRunSettings(script="default", duration=2.0).resolved_duration() == 2.0
+    assert GaitRunSettings().resolved_duration() == 10.0
+    walk = GaitRunSettings(script="x.json", swing_time=0.2)
+    walk.schedule = lambda: Schedule([{"duration": 1.0}, {"duration": 3.2, "gait": "walk"}])
+    assert walk.resolved_stance() == pytest.approx(0.6) and walk.gait_settings().stance_time == pytest.approx(0.6)
+
+
+def test_segment_summary():
+    """Each nonzero component within 10 % of its command, each zero one within 0.05, over the window from
+    1 s (at most half the segment) after its start; a segment not run to its end is not met."""
+    from idmpc.experiments.gait import segment_summary
+    from idmpc.gait import Schedule
+    sched = Schedule([{"duration": 1.0}, {"duration": 2.0, "gait": "trot", "vx": 0.3, "yaw_rate": 0.5},
+                      {"duration": 2.0, "gait": "trot", "vx": -0.2}])
+    t = np.arange(0.0, 5.0, 0.01)
+    vh = np.zeros((len(t), 3))
+    vh[(t >= 1.5) & (t < 3.5)] = [0.28, 0.02, 0.52]  # segment 1's window [2.5, 3.5): within 10 % and 0.05
+    vh[(t >= 2.0) & (t < 2.5)] = [9.0, 9.0, 9.0]      # its transition, left out
+    vh[t >= 3.5] = [-0.17, 0.0, 0.0]                   # segment 2 15 % slow, and cut at 5 s before its end
+    rows = segment_summary(t, vh, sched, np.array([0.5, 1.5, 3.5]))
+    assert rows[0]["window"] == [1.0, 1.5] and rows[0]["met"] and rows[0]["errors"]["vx"] == 0.0
+    assert rows[1]["window"] == [2.5, 3.5] and rows[1]["met"]
+    assert rows[1]["errors"] == pytest.approx({"vx": 0.02 / 0.3, "vy": 0.02, "yaw_rate": 0.02 / 0.5})
+    assert not rows[2]["met"] and not rows[2]["reached"] and rows[2]["errors"]["vx"] == pytest.approx(0.15)
+    late = segment_summary(t[:100], vh[:100], sched, np.array([0.5, 1.5, 3.5]))
+    assert late[2]["mean"] is None and not late[2]["met"]
+
+
+def test_script_run_lists_its_segments(tmp_path):
+    """0.1 s of a script in MuJoCo: the summary names the script and its segments (none reached), the
+    outputs carry the script's tag."""
+    from idmpc.experiments.gait import GaitRunSettings, judge, run_gait
+    path = _script(tmp_path, {"segments": [{"duration": 0.5}, {"duration": 0.5, "gait": "trot", "vx": 0.1}]})
+    s = run_gait(GaitRunSettings(script=path, duration=0.1), out_dir=tmp_path)
+    assert s["script"] == path and [row["gait"] for row in s["segments"]] == ["stand", "trot"]
+    assert not any(row["reached"] for row in s["segments"]) and "velocity_error_ratio" not in s
+    assert s["files"]["log"].endswith("gait_script_script.npz")
+    j = judge(s)
+    assert j["met"]["segments"] is False and "velocity_error_ratio" not in j["met"] and not j["success"]
+
+
+@pytest.mark.slow
+def test_script_stand_trot_stand(tmp_path, capsys):
+    """A script in MuJoCo: stand 0.5 s, trot in place 1 s, stand 0.5 s (2.5 s in all): it does not fall and
+    each segment's velocity stays near zero."""
+    path = _script(tmp_path, [{"duration": 0.5}, {"duration": 1.0, "gait": "trot"}, {"duration": 0.5}])
+    code = main(["gait", "--script", path, "--no-video", "--no-progress", "--out", str(tmp_path)])
+    summary = json.loads(capsys.readouterr().out)
+    assert code in (0, 1) and not summary["fell"] and summary["n_updates"] == 1000
+    assert [row["reached"] for row in summary["segments"]] == [True, True, True]
+    assert summary["met"]["segments"], summary["segments"]

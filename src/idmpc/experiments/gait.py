@@ -37,8 +37,80 @@ from .limit_options import TORQUE_LIMIT_CHOICES as TORQUE_LIMITS
 
 log = logging.getLogger(__name__)
 
+#: the simulated time [s] of a run without a script
+DEFAULT_DURATION = 10.0
 #: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
 SLIP_SKIP = 0.02
+#: the scripted run (``--script default``): stand, trot forward at 0.3 m/s, turn by pi in place (trotting
+#: at pi/6 rad/s for 6 s), trot forward again (back to the start), stand; 0.5 s cycles (0.25 s swings)
+#: fit each segment whole
+DEFAULT_SCRIPT = (
+    {"duration": 1.0, "gait": "stand"},
+    {"duration": 4.0, "gait": "trot", "vx": 0.3},
+    {"duration": 6.0, "gait": "trot", "yaw_rate": math.pi / 6.0},
+    {"duration": 4.0, "gait": "trot", "vx": 0.3},
+    {"duration": 1.5, "gait": "stand"},
+)
+#: a segment's first seconds (at most half of it) left out of its judgement (the transition into it)
+SEGMENT_SETTLE = 1.0
+#: a segment's criteria: each nonzero command component (vx, vy, yaw rate) within 10 % of it over the
+#: segment's window, each zero one within 0.05 (m/s, rad/s) of zero
+SEGMENT_RATIO, SEGMENT_ZERO = 0.1, 0.05
+
+
+def load_script(spec: str):
+    """The :class:`~idmpc.gait.Schedule` of ``--script``: ``"default"`` (:data:`DEFAULT_SCRIPT`) or a JSON
+    file, a list of segments (objects with duration, gait, vx, vy, yaw_rate) or an object with such a list
+    under "segments"; ``ValueError`` naming the file and the problem."""
+    from ..gait import Schedule
+    if spec == "default":
+        return Schedule(DEFAULT_SCRIPT)
+    path = Path(spec)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as e:
+        raise ValueError(f"script {spec}: cannot read it ({e.strerror or e})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"script {spec}: not JSON ({e})") from None
+    if isinstance(data, dict):
+        if set(data) != {"segments"}:
+            raise ValueError(f"script {spec}: an object must have one key, \"segments\", got {sorted(data)}")
+        data = data["segments"]
+    if not isinstance(data, list):
+        raise ValueError(f"script {spec}: a script is a list of segments, got {type(data).__name__}")
+    try:
+        return Schedule(data)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"script {spec}: {e}") from None
+
+
+def segment_summary(t: np.ndarray, vh: np.ndarray, schedule, starts: np.ndarray) -> list:
+    """Per segment of ``schedule`` (starting at ``starts``): its window (from :data:`SEGMENT_SETTLE`, at most
+    half of it, after its start to its end), the mean heading-frame velocity and yaw rate ``vh`` over it
+    against the command, and whether it met the criteria (:data:`SEGMENT_RATIO`, :data:`SEGMENT_ZERO`);
+    a segment the run did not reach to its end (it ended or stopped before) did not."""
+    out = []
+    for seg, a in zip(schedule.segments, starts):
+        lo, hi = a + min(SEGMENT_SETTLE, 0.5 * seg.duration), a + seg.duration
+        win = (t >= lo) & (t < hi)
+        row = {"gait": seg.gait, "start": float(a), "end": float(hi), "window": [float(lo), float(hi)],
+               "command": [seg.vx, seg.vy, seg.yaw_rate], "reached": bool(len(t) and t[-1] >= hi - 0.01)}
+        if not win.any():
+            row.update({"mean": None, "errors": None, "met": False})
+            out.append(row)
+            continue
+        mean = vh[win].mean(axis=0)
+        errors, met = {}, row["reached"]
+        for name, c, m in zip(("vx", "vy", "yaw_rate"), row["command"], mean):
+            if c:
+                errors[name] = float(abs(m - c) / abs(c))
+                met = met and errors[name] <= SEGMENT_RATIO
+            else:
+                errors[name] = float(abs(m))
+                met = met and errors[name] <= SEGMENT_ZERO
+        row.update({"mean": [float(x) for x in mean], "errors": errors, "met": bool(met)})
+        out.append(row)
+    return out
 
 
 @dataclass
@@ -47,9 +119,9 @@ class GaitRunSettings:
     vx: float = 0.3
     vy: float = 0.0
     yaw_rate: float = 0.0
-    duration: float = 10.0
+    duration: float | None = None  # None: with a script, its end (t_start + its segments), else DEFAULT_DURATION
     swing_time: float = 0.25
-    stance_time: float | None = None  # None: swing_time (pair gaits), 3 x swing_time (walk)
+    stance_time: float | None = None  # None: swing_time (pair gaits), 3 x swing_time (walk, or a script with one)
     step_height: float = 0.1
     t_start: float = 0.5
     N: int = 18
@@ -66,11 +138,39 @@ class GaitRunSettings:
     torque_limits: str = "urdf"
     foot_weight: float | None = None  # None: GaitWeights' default
     joint_weight: float | None = None  # the joint posture weight; None: GaitWeights' default
+    script: str | None = None  # "default" or a JSON file of segments (load_script); replaces gait and command
+
+    def schedule(self):
+        """The script's :class:`~idmpc.gait.Schedule`, None without one."""
+        return None if self.script is None else load_script(self.script)
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
             return self.stance_time
-        return 3.0 * self.swing_time if self.gait == "walk" else self.swing_time
+        sched = self.schedule()
+        walk = any(seg.gait == "walk" for seg in sched.segments) if sched is not None else self.gait == "walk"
+        return 3.0 * self.swing_time if walk else self.swing_time
+
+    def resolved_duration(self) -> float:
+        if self.duration is not None:
+            return self.duration
+        sched = self.schedule()
+        return self.t_start + sched.duration if sched is not None else DEFAULT_DURATION
+
+    def gait_settings(self):
+        """The :class:`~idmpc.gait.GaitSettings` of the run: its times; without a script, the gait and the
+        cycles that fit the duration (with one, the planner uses only the times: a gait they fit, so that
+        each segment's gait is checked by :meth:`~idmpc.gait.Schedule.timing`, naming the segment)."""
+        from ..gait import GaitSettings
+        stance = self.resolved_stance()
+        sched = self.schedule()
+        if sched is not None:
+            gait = "walk" if stance >= 3.0 * self.swing_time - 1e-12 else "trot"
+            return GaitSettings(gait=gait, swing_time=self.swing_time, stance_time=stance,
+                                step_height=self.step_height, t_start=self.t_start, cycles=0)
+        cycles = max(0, int(math.floor((self.resolved_duration() - self.t_start) / (self.swing_time + stance))))
+        return GaitSettings(gait=self.gait, swing_time=self.swing_time, stance_time=stance,
+                            step_height=self.step_height, t_start=self.t_start, cycles=cycles)
 
 
 def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
@@ -151,12 +251,10 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
     from .anymal import initial_state, yaw_of
 
-    command = Command(s.vx, s.vy, s.yaw_rate)
-    stance = s.resolved_stance()
-    period = s.swing_time + stance
-    cycles = max(0, int(math.floor((s.duration - s.t_start) / period)))
-    gs = GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,
-                      t_start=s.t_start, cycles=cycles)
+    schedule = s.schedule()
+    command = Command(s.vx, s.vy, s.yaw_rate) if schedule is None else schedule
+    gs = s.gait_settings()
+    duration = s.resolved_duration()
     robot = anymal()
     plant = anymal_plant(robot, friction=s.mu, cone="elliptic")
     q0, v0 = initial_state(plant, robot, s.settle)
@@ -173,7 +271,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
 
     failure = None
     try:
-        run = simulate(plant, ctrl, q0, v0, s.duration, s.sampling_period, progress=progress, on_step=on_step)
+        run = simulate(plant, ctrl, q0, v0, duration, s.sampling_period, progress=progress, on_step=on_step)
     except ClosedLoopError as e:
         failure, run = str(e), e.log
     plant.close()
@@ -183,8 +281,9 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     active = np.array(active[:n], dtype=bool).reshape(n, 4)
     fell = bool(failure is not None or n == 0 or np.min(q[:, 2]) < FALL_HEIGHT)
     planner = ctrl.planner
-    t_walk_end = min(gs.t_end, s.duration)
-    win = (t >= max(gs.t_start, t_walk_end - s.window)) & (t < t_walk_end)
+    t_walk_end = min(planner.t_end, duration)
+    # the window: the last ``window`` seconds of walking (a script: all of its walking, judged by segment)
+    win = (t >= max(gs.t_start, t_walk_end - (s.window if schedule is None else math.inf))) & (t < t_walk_end)
     out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period)}
     vh = heading_velocity(q, v)
     if n and win.any():
@@ -214,15 +313,17 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
                 else:
                     k += 1
         dur = float(t[win][-1] - t[win][0]) if win.sum() > 1 else float("nan")
+        if schedule is None:
+            out.update({
+                "command": asdict(command),
+                "window": [float(t[win][0]), float(t[win][-1])],
+                "mean_velocity": [float(vh[win, 0].mean()), float(vh[win, 1].mean())],
+                "mean_velocity_from_displacement": [
+                    float((np.cos(yref[win][-1]) * (q[win][-1, 0] - q[win][0, 0])
+                           + np.sin(yref[win][-1]) * (q[win][-1, 1] - q[win][0, 1])) / dur) if dur > 0 else None],
+                "mean_yaw_rate": float(np.mean(v[win, 5])),
+                "velocity_error_ratio": (float(abs(vh[win, 0].mean() - s.vx) / abs(s.vx)) if s.vx else None)})
         out.update({
-            "command": asdict(command),
-            "window": [float(t[win][0]), float(t[win][-1])],
-            "mean_velocity": [float(vh[win, 0].mean()), float(vh[win, 1].mean())],
-            "mean_velocity_from_displacement": [
-                float((np.cos(yref[win][-1]) * (q[win][-1, 0] - q[win][0, 0])
-                       + np.sin(yref[win][-1]) * (q[win][-1, 1] - q[win][0, 1])) / dur) if dur > 0 else None],
-            "mean_yaw_rate": float(np.mean(v[win, 5])),
-            "velocity_error_ratio": (float(abs(vh[win, 0].mean() - s.vx) / abs(s.vx)) if s.vx else None),
             "lateral_drift_final": float(lateral[-1]),
             "lateral_drift_max": float(np.max(np.abs(lateral))),
             "along_track_error_final": float(along[-1]),
@@ -237,6 +338,14 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         lim = robot.effort_limit
         fin = np.isfinite(lim)
         out["max_torque_over_limit"] = float(np.max(np.abs(run.u[:n][:, fin]) - lim[fin])) if fin.any() else None
+    if schedule is not None:
+        out["script"] = s.script
+        starts = schedule.timing(gs)[0]
+        out["segments"] = segment_summary(t, vh, schedule, starts)
+        low = q[:, 2] < FALL_HEIGHT
+        t_fell = t[int(np.argmax(low))] if low.any() else (t[-1] if n else 0.0)
+        out["fell_in_segment"] = (int(np.clip(np.searchsorted(starts, t_fell, side="right") - 1, 0,
+                                              len(starts) - 1)) if fell else None)
     out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
     out["settings"] = asdict(s)
     out["gait_settings"] = asdict(gs)
@@ -244,7 +353,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        tag = f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}"
+        tag = (f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}" if schedule is None
+               else f"gait_script_{Path(s.script).stem}")
         run.extra.update({
             "active": active.astype(float), "velocity_heading": vh,
             "velocity_command": planner.velocity_reference(t, robot.nv)[:, [0, 1, 5]],
@@ -252,7 +362,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
         if n and plot:
             from .gait_plots import plot_gait_contacts, plot_gait_forces, plot_gait_velocity
-            title = f"ANYmal {s.gait}, command ({s.vx:g}, {s.vy:g}) m/s, {s.yaw_rate:g} rad/s"
+            title = (f"ANYmal {s.gait}, command ({s.vx:g}, {s.vy:g}) m/s, {s.yaw_rate:g} rad/s" if schedule is None
+                     else f"ANYmal, script {s.script}")
             files["velocity_figure"] = str(plot_gait_velocity(run, out_dir / f"{tag}_velocity.png", title))
             files["contacts_figure"] = str(plot_gait_contacts(run, out_dir / f"{tag}_contacts.png",
                                                               FOOT_FRAMES, title))
@@ -278,13 +389,17 @@ CRITERIA = {"velocity_error_ratio": 0.1, "lateral_drift_max": 0.1, "max_base_hei
 
 
 def judge(summary: dict) -> dict:
-    """{criterion: met} and "success" (not fell and every criterion met; the velocity only with vx != 0)."""
+    """{criterion: met} and "success" (not fell and every criterion met; the velocity only with vx != 0; a
+    script's velocity by segment, :func:`segment_summary`: "segments" met if every segment did)."""
     met = {}
     for key, bound in CRITERIA.items():
         x = summary.get(key)
-        if key == "velocity_error_ratio" and x is None and summary.get("mean_velocity") is not None:
+        if key == "velocity_error_ratio" and x is None and (summary.get("mean_velocity") is not None
+                                                           or "segments" in summary):
             continue
         met[key] = x is not None and abs(x) <= bound
+    if "segments" in summary:
+        met["segments"] = all(row["met"] for row in summary["segments"])
     return {"met": met, "success": bool(not summary["fell"] and all(met.values()))}
 
 
@@ -309,7 +424,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--vx", type=float, default=d.vx, help="forward velocity command [m/s]")
     p.add_argument("--vy", type=float, default=d.vy, help="lateral velocity command [m/s]")
     p.add_argument("--yaw-rate", type=float, default=d.yaw_rate, help="yaw rate command [rad/s]")
-    p.add_argument("--duration", type=_positive_float, default=d.duration, help="simulated time [s]")
+    p.add_argument("--duration", type=_positive_float, default=None,
+                   help=f"simulated time [s] (default: {DEFAULT_DURATION}; with --script, the script's end)")
+    p.add_argument("--script", default=None, metavar="default|FILE.json",
+                   help="a command script in place of --gait, --vx, --vy, --yaw-rate: 'default' (stand 1 s, trot "
+                        "forward at 0.3 m/s for 4 s, turn by pi in place, trot forward 4 s, stand 1.5 s) or a "
+                        "JSON list of segments {\"duration\": s, \"gait\": \"stand\" or a gait, \"vx\", "
+                        "\"vy\", \"yaw_rate\"} run one after the other from 0.5 s; each segment is judged "
+                        "(each nonzero command component within 10 %%, each zero one within 0.05)")
     p.add_argument("--swing-time", type=_positive_float, default=d.swing_time, help="swing time [s]")
     p.add_argument("--stance-time", type=_positive_float, default=None,
                    help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
@@ -340,11 +462,14 @@ def run(args) -> int:
         s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
                             N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits,
-                            touchdown_target=args.touchdown_target, foot_weight=args.foot_weight)
+                            touchdown_target=args.touchdown_target, foot_weight=args.foot_weight,
+                            script=args.script)
         Command(s.vx, s.vy, s.yaw_rate)
         gait_inequalities(s.mu, s.torque_limits)
-        GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=s.resolved_stance(),
-                     step_height=s.step_height)
+        gs = s.gait_settings()
+        sched = s.schedule()
+        if sched is not None:
+            sched.timing(gs)  # each segment's gait against the times
     except ValueError as e:
         log.error("bad settings: %s", e)
         return 2
@@ -352,7 +477,7 @@ def run(args) -> int:
     summary.update(judge(summary))
     if "files" in summary:
         write_json(summary["files"]["json"], summary)
-    keys = ["success", "met", "fell", "failure", "command", "window", "mean_velocity", "mean_yaw_rate",
+    keys = ["success", "met", "fell", "failure", "script", "segments", "fell_in_segment", "command", "window", "mean_velocity", "mean_yaw_rate",
             "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
             "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")

@@ -213,16 +213,16 @@ def test_constant_command_is_the_one_segment_schedule(robot):
     s = np.clip(t - 0.5, 0.0, gs.t_end - 0.5)
     assert pl.t_end == gs.t_end == pytest.approx(0.5 + 1.5 * 0.55 + 0.25)
     yaw = 0.3 + 0.5 * s
-    a, b = (0.4 * np.sin(0.5 * s) + 0.1 * (1 - np.cos(0.5 * s))) / 0.5, (0.4 * (1 - np.cos(0.5 * s)) - 0.1 * np.sin(0.5 * s)) / 0.5
+    a = (0.4 * np.sin(0.5 * s) + 0.1 * (1 - np.cos(0.5 * s))) / 0.5
+    b = (0.4 * (1 - np.cos(0.5 * s)) - 0.1 * np.sin(0.5 * s)) / 0.5
     x, y = 0.3 + math.cos(0.3) * a - math.sin(0.3) * b, -0.2 + math.sin(0.3) * a + math.cos(0.3) * b
     on = (t >= 0.5) & (t < gs.t_end)
     for p in (pl, pl2):
         np.testing.assert_allclose(p.base_yaw(t), yaw, atol=1e-14)
         np.testing.assert_allclose(p.nominal_base_position(t)[:, :2], np.stack([x, y], 1), atol=1e-14)
         np.testing.assert_array_equal(p.walking(t), on)
-        np.testing.assert_allclose(p.command_world(t), np.stack([np.cos(yaw) * 0.4 + np.sin(yaw) * 0.1,
-                                                                 np.sin(yaw) * 0.4 - np.cos(yaw) * 0.1], 1) * on[:, None],
-                                   atol=1e-14)
+        vw = np.stack([np.cos(yaw) * 0.4 + np.sin(yaw) * 0.1, np.sin(yaw) * 0.4 - np.cos(yaw) * 0.1], 1)
+        np.testing.assert_allclose(p.command_world(t), vw * on[:, None], atol=1e-14)
     # LF, RH swing over [0.5 + n P, 0.75 + n P), RF, LH over [0.775 + n P, 1.025 + n P), n = 0, 1 (P = 0.55)
     lf_rh, rf_lh, four = ["LF_FOOT", "RH_FOOT"], ["LH_FOOT", "RF_FOOT"], sorted(FOOT_FRAMES)
     want = [(0.0, 0.5, four), (0.5, 0.75, rf_lh), (0.75, 0.775, four), (0.775, 1.025, lf_rh), (1.025, 1.05, four),
@@ -315,3 +315,8 @@ def test_schedule_timing_errors(robot, segments, message):
     from idmpc.gait import Schedule
     with pytest.raises(ValueError, match=message):
         _planner(robot, Schedule(segments), GaitSettings())
+
+
+def test_planner_takes_a_command_or_a_schedule(robot):
+    with pytest.raises(TypeError, match="command must be a Command or a Schedule"):
+        _planner(robot, [{"duration": 1.0}], GaitSettings())

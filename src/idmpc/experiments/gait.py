@@ -13,6 +13,10 @@ stance-foot slip (the largest horizontal displacement of a foot over one of its 
 plant's contact spheres while the controller's set has it in stance, after the first 20 ms of the
 stance), the update time median / p99 / max (noisy on a shared machine). The outputs: the log, three
 figures (:mod:`.gait_plots`) and a replay video rendered from the log, listed in the summary's ``files``.
+
+A script (``--script``, :func:`load_script`) replaces the constant command by a schedule of segments
+(:class:`~idmpc.gait.Schedule`: stand or a gait, each with its command) in one closed loop; the summary
+then judges each segment (:func:`segment_summary`) and names the one it fell in.
 """
 
 from __future__ import annotations
@@ -247,7 +251,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     ``files`` lists them)."""
     from ..closedloop import ClosedLoopError, simulate
     from ..closedloop.mujoco_anymal import anymal_plant
-    from ..gait import Command, GaitController, GaitSettings, GaitWeights
+    from ..gait import Command, GaitController, GaitWeights
     from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
     from .anymal import initial_state, yaw_of
 
@@ -412,10 +416,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="ANYmal trotting, walking, pacing or bounding from a command (MuJoCo, Newton)",
         description="Walk ANYmal in MuJoCo with a gait from a command: the contact sequence sampled at the "
                     "horizon's stage times, Raibert footholds, swing-foot references, one Newton/Riccati "
-                    "iteration per update. Writes the log (.npz), figures (.png: base velocity against the command, the "
-                    "contact schedule with the foot heights, the contact forces with the cone bound), an MP4 "
-                    "replay (--no-video: none) and a JSON summary listing them, also printed (fell, mean velocity against the command over "
-                    "the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
+                    "iteration per update. Writes the log (.npz), figures (.png: base velocity against the "
+                    "command, the contact schedule with the foot heights, the contact forces with the cone "
+                    "bound), an MP4 replay (--no-video: none) and a JSON summary listing them, also printed "
+                    "(fell, mean velocity against the command over the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
                     "if it did not fall and met the criteria (velocity within 10 %, drift <= 0.1 m, height "
                     "within 3 cm, slip <= 2 cm), 1 otherwise, 2 bad usage. Command ranges: |vx| <= "
                     f"{COMMAND_RANGES['vx']:g} m/s, |vy| <= {COMMAND_RANGES['vy']:g} m/s, |yaw rate| <= "
@@ -457,7 +461,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     """Run the ``gait`` subcommand; print the JSON summary; return the exit code."""
-    from ..gait import Command, GaitSettings
+    from ..gait import Command
     try:
         s = GaitRunSettings(gait=args.gait, vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate, duration=args.duration,
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
@@ -477,8 +481,9 @@ def run(args) -> int:
     summary.update(judge(summary))
     if "files" in summary:
         write_json(summary["files"]["json"], summary)
-    keys = ["success", "met", "fell", "failure", "script", "segments", "fell_in_segment", "command", "window", "mean_velocity", "mean_yaw_rate",
-            "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
-            "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates", "files"]
+    keys = ["success", "met", "fell", "failure", "script", "segments", "fell_in_segment", "command", "window",
+            "mean_velocity", "mean_yaw_rate", "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
+            "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates",
+            "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

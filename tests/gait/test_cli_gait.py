@@ -114,9 +114,9 @@ def test_outputs_figures_video_and_log(tmp_path):
         plot_gait_forces(log, tmp_path / "f.png", ["a", "b", "c", "d"], 0.5)
 
 
-def test_no_video_flag(tmp_path, capsys):
-    """--no-video: no replay; the summary's files name the figures."""
-    code = main(["gait", "--duration", "0.05", "--no-video", "--no-progress", "--out", str(tmp_path)])
+def test_no_video_by_default(tmp_path, capsys):
+    """No replay without --video (as idmpc anymal); the summary's files name the figures."""
+    code = main(["gait", "--duration", "0.05", "--no-progress", "--out", str(tmp_path)])
     files = json.loads(capsys.readouterr().out)["files"]
     assert code in (0, 1) and "video" not in files and "forces_figure" in files
 
@@ -204,7 +204,7 @@ def test_script_stand_trot_stand(tmp_path, capsys):
     """A script in MuJoCo: stand 0.5 s, trot in place 1 s, stand 0.5 s (2.5 s in all): it does not fall and
     each segment's velocity stays near zero."""
     path = _script(tmp_path, [{"duration": 0.5}, {"duration": 1.0, "gait": "trot"}, {"duration": 0.5}])
-    code = main(["gait", "--script", path, "--no-video", "--no-progress", "--out", str(tmp_path)])
+    code = main(["gait", "--script", path, "--no-progress", "--out", str(tmp_path)])
     summary = json.loads(capsys.readouterr().out)
     assert code in (0, 1) and not summary["fell"] and summary["n_updates"] == 1000
     assert [row["reached"] for row in summary["segments"]] == [True, True, True]

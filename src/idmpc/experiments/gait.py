@@ -12,7 +12,8 @@ reference line, across the heading, at the end), the base height error against t
 stance-foot slip (the largest horizontal displacement of a foot over one of its stances, from the
 plant's contact spheres while the controller's set has it in stance, after the first 20 ms of the
 stance), the update time median / p99 / max (noisy on a shared machine). The outputs: the log, three
-figures (:mod:`.gait_plots`) and a replay video rendered from the log, listed in the summary's ``files``.
+figures (:mod:`.gait_plots`) and, with --video, a replay video rendered from the log, listed in the
+summary's ``files``.
 
 A script (``--script``, :func:`load_script`) replaces the constant command by a schedule of segments
 (:class:`~idmpc.gait.Schedule`: stand or a gait, each with its command) in one closed loop; the summary
@@ -418,7 +419,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "horizon's stage times, Raibert footholds, swing-foot references, one Newton/Riccati "
                     "iteration per update. Writes the log (.npz), figures (.png: base velocity against the "
                     "command, the contact schedule with the foot heights, the contact forces with the cone "
-                    "bound), an MP4 replay (--no-video: none) and a JSON summary listing them, also printed "
+                    "bound), with --video an MP4 replay, and a JSON summary listing them, also printed "
                     "(fell, mean velocity against the command over the last 5 s, lateral drift, base height error, stance-foot slip, update time). Exit code 0 "
                     "if it did not fall and met the criteria (velocity within 10 %, drift <= 0.1 m, height "
                     "within 3 cm, slip <= 2 cm), 1 otherwise, 2 bad usage. Command ranges: |vx| <= "
@@ -452,8 +453,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--T", type=_positive_float, default=d.T, help="horizon length [s]")
     p.add_argument("--out", type=_output_dir, default="out/gait",
                    help="output directory (log, figures, video, JSON)")
-    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
-                   help="also write an MP4 replay of the run (in --out), rendered offscreen by MuJoCo from the log")
+    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=False,
+                   help="also write an MP4 replay of the run (in --out), rendered offscreen by MuJoCo from the log "
+                        "(off by default, as idmpc anymal's: software rendering takes about a second per frame "
+                        "on a loaded 2-core machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
     return p

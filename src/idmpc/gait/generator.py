@@ -194,7 +194,7 @@ class Segment:
 class Schedule:
     """A piecewise-constant command: :class:`Segment` s one after the other from ``t_start`` (module
     docstring). ``segments``: Segments or dicts of their fields (a script's JSON); the errors name the
-    segment: a bad field, an unknown key, no segment."""
+    segment by its index from 0: a bad field, an unknown key, no segment."""
 
     def __init__(self, segments):
         if isinstance(segments, (str, bytes, dict)) or not hasattr(segments, "__iter__"):

@@ -157,7 +157,7 @@ def test_default_script_and_its_stance_time():
     turn = sched.segments[2]
     assert turn.yaw_rate * turn.duration == pytest.approx(np.pi) and sched.segments[1].vx == sched.segments[3].vx > 0
     s = GaitRunSettings(script="default")
-    assert s.resolved_duration() == pytest.approx(0.5 + 16.5) and s.resolved_stance() == 0.25
+    assert s.resolved_duration() == pytest.approx(0.5 + 21.0) and s.resolved_stance() == 0.25
     assert GaitRunSettings(script="default", duration=2.0).resolved_duration() == 2.0
     assert GaitRunSettings().resolved_duration() == 10.0
     walk = GaitRunSettings(script="x.json", swing_time=0.2)

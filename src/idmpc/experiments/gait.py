@@ -47,12 +47,13 @@ DEFAULT_DURATION = 10.0
 #: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
 SLIP_SKIP = 0.02
 #: the scripted run (``--script default``): stand, trot forward at 0.3 m/s, turn by pi in place (trotting
-#: at pi/6 rad/s for 6 s), trot forward again (back to the start), stand; 0.5 s cycles (0.25 s swings)
-#: fit each segment whole
+#: at pi / 10.5 = 0.299 rad/s, the acceptance's turn rate, for 10.5 s: at pi / 6 rad/s the hind feet slipped
+#: up to 6 cm), trot forward again (back to the start), stand; 0.5 s cycles (0.25 s swings) fit each
+#: segment whole
 DEFAULT_SCRIPT = (
     {"duration": 1.0, "gait": "stand"},
     {"duration": 4.0, "gait": "trot", "vx": 0.3},
-    {"duration": 6.0, "gait": "trot", "yaw_rate": math.pi / 6.0},
+    {"duration": 10.5, "gait": "trot", "yaw_rate": math.pi / 10.5},
     {"duration": 4.0, "gait": "trot", "vx": 0.3},
     {"duration": 1.5, "gait": "stand"},
 )
@@ -433,7 +434,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"simulated time [s] (default: {DEFAULT_DURATION}; with --script, the script's end)")
     p.add_argument("--script", default=None, metavar="default|FILE.json",
                    help="a command script in place of --gait, --vx, --vy, --yaw-rate: 'default' (stand 1 s, trot "
-                        "forward at 0.3 m/s for 4 s, turn by pi in place, trot forward 4 s, stand 1.5 s) or a "
+                        "forward at 0.3 m/s for 4 s, turn by pi in place in 10.5 s, trot forward 4 s, stand 1.5 s) "
+                        "or a "
                         "JSON list of segments {\"duration\": s, \"gait\": \"stand\" or a gait, \"vx\", "
                         "\"vy\", \"yaw_rate\"} run one after the other from 0.5 s; each segment is judged "
                         "(each nonzero command component within 10 %%, each zero one within 0.05)")

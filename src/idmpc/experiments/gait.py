@@ -435,8 +435,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--script", default=None, metavar="default|FILE.json",
                    help="a command script in place of --gait, --vx, --vy, --yaw-rate: 'default' (stand 1 s, trot "
                         "forward at 0.3 m/s for 4 s, turn by pi in place in 10.5 s, trot forward 4 s, stand 1.5 s) "
-                        "or a "
-                        "JSON list of segments {\"duration\": s, \"gait\": \"stand\" or a gait, \"vx\", "
+                        "or a JSON list of segments {\"duration\": s, \"gait\": \"stand\" or a gait, \"vx\", "
                         "\"vy\", \"yaw_rate\"} run one after the other from 0.5 s; each segment is judged "
                         "(each nonzero command component within 10 %%, each zero one within 0.05)")
     p.add_argument("--swing-time", type=_positive_float, default=d.swing_time, help="swing time [s]")

@@ -114,13 +114,6 @@ def test_outputs_figures_video_and_log(tmp_path):
         plot_gait_forces(log, tmp_path / "f.png", ["a", "b", "c", "d"], 0.5)
 
 
-def test_no_video_by_default(tmp_path, capsys):
-    """No replay without --video (as idmpc anymal); the summary's files name the figures."""
-    code = main(["gait", "--duration", "0.05", "--no-progress", "--out", str(tmp_path)])
-    files = json.loads(capsys.readouterr().out)["files"]
-    assert code in (0, 1) and "video" not in files and "forces_figure" in files
-
-
 def _script(tmp_path, content):
     path = tmp_path / "script.json"
     path.write_text(content if isinstance(content, str) else json.dumps(content))
@@ -186,17 +179,17 @@ def test_segment_summary():
     assert late[2]["mean"] is None and not late[2]["met"]
 
 
-def test_script_run_lists_its_segments(tmp_path):
-    """0.1 s of a script in MuJoCo: the summary names the script and its segments (none reached), the
-    outputs carry the script's tag."""
-    from idmpc.experiments.gait import GaitRunSettings, judge, run_gait
+def test_script_run_lists_its_segments(tmp_path, capsys):
+    """0.1 s of a script in MuJoCo: the summary names the script and its segments (none reached, so not
+    met), the outputs carry the script's tag, and there is no video without --video (as idmpc anymal)."""
     path = _script(tmp_path, {"segments": [{"duration": 0.5}, {"duration": 0.5, "gait": "trot", "vx": 0.1}]})
-    s = run_gait(GaitRunSettings(script=path, duration=0.1), out_dir=tmp_path)
-    assert s["script"] == path and [row["gait"] for row in s["segments"]] == ["stand", "trot"]
-    assert not any(row["reached"] for row in s["segments"]) and "velocity_error_ratio" not in s
-    assert s["files"]["log"].endswith("gait_script_script.npz")
-    j = judge(s)
-    assert j["met"]["segments"] is False and "velocity_error_ratio" not in j["met"] and not j["success"]
+    code = main(["gait", "--script", path, "--duration", "0.1", "--no-progress", "--out", str(tmp_path)])
+    s = json.loads(capsys.readouterr().out)
+    assert code == 1 and s["script"] == path and [row["gait"] for row in s["segments"]] == ["stand", "trot"]
+    assert not any(row["reached"] for row in s["segments"]) and s["velocity_error_ratio"] is None
+    assert s["files"]["log"].endswith("gait_script_script.npz") and "video" not in s["files"]
+    assert "forces_figure" in s["files"]
+    assert s["met"]["segments"] is False and "velocity_error_ratio" not in s["met"] and not s["success"]
 
 
 @pytest.mark.slow

@@ -363,39 +363,57 @@ class GaitPlanner:
         """Per segment of the schedule: its walking interval [a_k, b_k), its command (vx, vy, w) and the
         reference pose (p_k, yaw_k) reached at a_k (module docstring), integrated segment by segment."""
         _, a, b, _ = self.schedule.timing(self.settings)
-        self._seg_a, self._seg_len = a, b - a
+        self._seg_a, self._seg_b, self._seg_len = a, b, b - a
         self._seg_cmd = np.array([[seg.vx, seg.vy, seg.yaw_rate] for seg in self.schedule.segments])
+        self._vx, self._vy, self._w = (np.ascontiguousarray(self._seg_cmd[:, i]) for i in range(3))
+        self._seg_cache: dict = {}
         n = len(a)
         self._seg_yaw, self._seg_p = np.empty(n), np.empty((n, 2))
         yaw, p = self.yaw0, self.base0[:2].copy()
         for k in range(n):
             self._seg_yaw[k], self._seg_p[k] = yaw, p
-            d = self._displacement(k, np.array([self._seg_len[k]]), yaw)[0]
-            yaw, p = yaw + self._seg_cmd[k, 2] * self._seg_len[k], p + d
+            d = self._displacement(np.array([k]), np.array([self._seg_len[k]]), np.array([yaw]))[0]
+            yaw, p = yaw + self._w[k] * self._seg_len[k], p + d
         #: the time after which every foot stands (the last touchdown of the schedule)
         self.t_end = float(max((bk for bk, ln in zip(b, self._seg_len) if ln > 0), default=self.settings.t_start))
 
     def _segment(self, t):
-        """(k, s): per time the segment holding it (the last starting at or before it, the first before
-        the schedule) and its walking time s = t - a_k clipped to [0, b_k - a_k]."""
+        """(k, s, on): per time the segment holding it (the last starting at or before it, the first before
+        the schedule), its walking time s = t - a_k clipped to [0, b_k - a_k] and whether it walks
+        (a_k <= t < b_k). Read-only arrays, kept for the last few time grids: the references of one
+        update ask for the same grid several times."""
         t = np.asarray(t, dtype=float)
-        k = np.clip(np.searchsorted(self._seg_a, t, side="right") - 1, 0, len(self._seg_a) - 1)
-        return k, np.clip(t - self._seg_a[k], 0.0, self._seg_len[k])
+        key = (t.shape, t.tobytes())
+        hit = self._seg_cache.get(key)
+        if hit is None:
+            a = self._seg_a
+            k = np.searchsorted(a, t, side="right") - 1
+            np.maximum(k, 0, out=k)
+            ak = a[k]
+            on = (t >= ak) & (t < self._seg_b[k])
+            s = np.minimum(np.maximum(t - ak, 0.0), self._seg_len[k])
+            for x in (k, s, on):
+                x.flags.writeable = False
+            if len(self._seg_cache) >= 8:
+                self._seg_cache.clear()
+            hit = self._seg_cache[key] = (k, s, on)
+        return hit
 
     def _displacement(self, k, s, yaw_k) -> np.ndarray:
         """(K, 2) the base's world displacement after walking time s in segment k from the heading yaw_k."""
-        vx, vy, w = (self._seg_cmd[k, i] for i in range(3))
+        vx, vy, w = self._vx[k], self._vy[k], self._w[k]
+        ws = w * s
+        sw, cw = np.sin(ws), 1.0 - np.cos(ws)
         small = np.abs(w) < 1e-9
-        w_safe = np.where(small, 1.0, w)
-        sw, cw = np.sin(w * s), 1.0 - np.cos(w * s)
-        a = np.where(small, vx * s, (vx * sw - vy * cw) / w_safe)
-        b = np.where(small, vy * s, (vx * cw + vy * sw) / w_safe)
+        inv = 1.0 / np.where(small, 1.0, w)
+        a = np.where(small, vx * s, (vx * sw - vy * cw) * inv)
+        b = np.where(small, vy * s, (vx * cw + vy * sw) * inv)
         c, sn = np.cos(yaw_k), np.sin(yaw_k)
         return np.stack([c * a - sn * b, sn * a + c * b], axis=-1)
 
     def base_yaw(self, t) -> np.ndarray:
-        k, s = self._segment(t)
-        return self._seg_yaw[k] + self._seg_cmd[k, 2] * s
+        k, s, _ = self._segment(t)
+        return self._seg_yaw[k] + self._w[k] * s
 
     def base_position(self, t) -> np.ndarray:
         """(K, 3) the base position reference: :meth:`nominal_base_position` shifted by the lag allowance
@@ -406,7 +424,7 @@ class GaitPlanner:
 
     def nominal_base_position(self, t) -> np.ndarray:
         """(K, 3) the base position integrated from the schedule's command (module docstring)."""
-        k, s = self._segment(np.atleast_1d(t))
+        k, s, _ = self._segment(np.atleast_1d(t))
         out = np.empty((len(s), 3))
         out[:, :2] = self._seg_p[k] + self._displacement(k, s, self._seg_yaw[k])
         out[:, 2] = self.base0[2]
@@ -414,15 +432,12 @@ class GaitPlanner:
 
     def walking(self, t) -> np.ndarray:
         """(K,) bool: t in a segment's walking interval [a_k, b_k)."""
-        t = np.asarray(t, dtype=float)
-        k, _ = self._segment(t)
-        return (t >= self._seg_a[k]) & (t < self._seg_a[k] + self._seg_len[k])
+        return self._segment(t)[2].copy()
 
     def command_at(self, t) -> np.ndarray:
         """(K, 3) the command (vx, vy, yaw rate) of the segment holding t while walking, zero while standing."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        k, _ = self._segment(t)
-        return self._seg_cmd[k] * self.walking(t)[:, None]
+        k, _, on = self._segment(np.atleast_1d(t))
+        return self._seg_cmd[k] * on[:, None]
 
     def command_world(self, t) -> np.ndarray:
         """(K, 2) the commanded base velocity in the world (zero while standing)."""

@@ -118,7 +118,7 @@ class GaitController:
         self.active_log: list = []
 
     def _sample(self, t: float, q, v) -> None:
-        self.planner.update(t, q, v)
+        self.planner.update(t, q, v, until=t + self.T)
         ti = t + (self.T / self.N) * self._index
         active, targets = self.planner.seq.sets_at(ti)
         self.solver.set_contact_sets(active)

@@ -296,9 +296,11 @@ class GaitPlanner:
         return v
 
     # ------------------------------------------------------------------ footholds
-    def update(self, t: float, q, v) -> None:
+    def update(self, t: float, q, v, until: float | None = None) -> None:
         """Footholds from the measured state at time t: each foot's next stance gets Raibert's foothold
-        (module docstring); a stance that has begun keeps its target (``touchdown_target``)."""
+        (module docstring), and so does every later one whose swing starts before ``until`` (the end of
+        the controller's horizon; None: every later one); a stance that has begun keeps its target
+        (``touchdown_target``)."""
         import pinocchio as pin
         seq, st = self.seq, self.settings
         q = np.asarray(q, dtype=float)
@@ -317,14 +319,18 @@ class GaitPlanner:
                         seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
                         if feet_now[j, 2] <= self.ground + TOUCH_TOLERANCE:  # down: the target is kept
                             self._landed[f] = start
-        # the next touchdown of each foot after t (the stance following its current or next swing)
+        # the touchdowns of each foot after t: the next one (the stance following its current or next swing)
+        # and the later ones whose swing starts before `until`, so that no swing in the horizon aims at a
+        # stale foothold
         feet, phases = [], []
         for j in range(len(self.feet)):
             tds = self._touchdowns[j]
             m = int(np.searchsorted(tds, k_now, side="right"))
-            if m < len(tds):
+            for n in range(m, len(tds)):
+                if n > m and until is not None and seq.starts[seq.run_lo[tds[n] - 1, j]] >= until:
+                    break
                 feet.append(j)
-                phases.append(tds[m])
+                phases.append(tds[n])
         if not feet:
             return
         R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()

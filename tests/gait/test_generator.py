@@ -130,6 +130,37 @@ def test_raibert_footholds(robot):
         assert P[0, j, 2] == pytest.approx(ground)
 
 
+def test_footholds_inside_the_horizon(robot):
+    """A swing that starts inside the horizon aims at a Raibert foothold from the measured state, not at the
+    stance's initial foothold (the standing feet): LF, 1 m ahead of its start at t = 2.1 (swing until
+    2.25, stance until 2.5, swing until 2.75), with the horizon's end at 2.6 gets its touchdown at 2.75
+    planned; the one at 3.25 (its swing from 3.0, beyond the horizon) not until ``until`` allows it."""
+    cmd = Command(0.3)
+    gs = GaitSettings(t_start=0.0, cycles=10)
+    q0 = yawed(robot, 0.0)
+    pl = GaitPlanner(robot, FOOT_FRAMES, gs, cmd, q0)
+    initial = pl.seq.sets_at([3.3])[1][0, LF].copy()
+    q = q0.copy()
+    q[0] += 1.0
+    v = np.zeros(18)
+    v[0] = 0.3  # the command: the capture term is zero
+    t = 2.1
+    pl.update(t, q, v, until=t + 0.5)
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q0)
+    r = data.oMf[robot.model.getFrameId(FOOT_FRAMES[LF])].translation[:2] - q0[:2]
+    for t_td in (2.25, 2.75):
+        expect = q[:2] + v[:2] * (t_td - t) + r + 0.5 * 0.25 * np.array([0.3, 0.0])
+        np.testing.assert_allclose(pl.seq.sets_at([t_td + 1e-6])[1][0, LF, :2], expect, atol=1e-12)
+    np.testing.assert_array_equal(pl.seq.sets_at([3.3])[1][0, LF], initial)
+    ti = np.linspace(2.25, t + 0.5, 13)  # from the current swing's touchdown to the horizon's end
+    hip = q[0] + r[0] + 0.3 * (ti - t)
+    assert np.all(np.abs(pl.foot_references(ti)[:, LF, 0] - hip) < 0.1)
+    pl.update(t, q, v)  # until=None: every later touchdown
+    expect = q[:2] + v[:2] * (3.25 - t) + r + 0.5 * 0.25 * np.array([0.3, 0.0])
+    np.testing.assert_allclose(pl.seq.sets_at([3.3])[1][0, LF, :2], expect, atol=1e-12)
+
+
 @pytest.mark.parametrize("convention", ["planned", "measured"])
 def test_touchdown_target(robot, convention):
     """Once LF's stance has begun its target no longer moves: the planned foothold frozen at touchdown

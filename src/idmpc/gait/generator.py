@@ -36,7 +36,11 @@ c(t) and v_xy the measured base position and world velocity, v_cmd,w the command
 world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
 initial standing pose (c(t) + v_xy (t_td - t): the hip where the measured motion takes it, so that a
 robot slower than the command does not place its feet ahead of its hips), k = sqrt(z_0 / g) (z_0 the
-base height above the feet); z = the ground height (the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
+base height above the feet); z = the ground height (the feet's initial height). Every touchdown whose
+swing starts before the horizon's end is planned so at each update, not only each foot's next one: with
+T = one period the swing after a foot's next stance reaches into the horizon's tail, and a foothold left
+at its initial value (the standing feet) would aim that swing back at where the robot started, a pull
+growing with the distance walked. A stance that has begun keeps its foothold (``touchdown_target="planned"``,
 the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
 the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance, z the ground's: psi

@@ -83,3 +83,16 @@ def test_swing_clearance():
     out = swing_clearance(z, active)
     assert out["swings"] == 1 and out["min_swing_clearance"] == pytest.approx(0.10)
     assert swing_clearance(z, np.ones((5, 2), bool))["swings"] == 0
+
+
+@pytest.mark.slow
+def test_trot_keeps_its_pace():
+    """3 s at 0.6 m/s in MuJoCo (cones, torque limits): over the last 2 s the mean forward velocity within
+    5 % of the command (a plan whose late swings aimed at the standing feet fell 10-30 % behind as it
+    walked away from them), and the other criteria met."""
+    from idmpc.experiments.gait import GaitRunSettings, judge, run_gait
+    summary = run_gait(GaitRunSettings(vx=0.6, duration=3.0, window=2.0))
+    verdict = judge(summary)
+    assert not summary["fell"] and summary["failure"] is None
+    assert summary["velocity_error_ratio"] < 0.05, summary["mean_velocity"]
+    assert verdict["success"], verdict["met"]

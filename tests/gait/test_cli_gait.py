@@ -202,3 +202,16 @@ def test_script_stand_trot_stand(tmp_path, capsys):
     assert code in (0, 1) and not summary["fell"] and summary["n_updates"] == 1000
     assert [row["reached"] for row in summary["segments"]] == [True, True, True]
     assert summary["met"]["segments"], summary["segments"]
+
+
+@pytest.mark.slow
+def test_trot_keeps_its_pace():
+    """3 s at 0.6 m/s in MuJoCo (cones, torque limits): over the last 2 s the mean forward velocity within
+    5 % of the command (a plan whose late swings aimed at the standing feet fell 10-30 % behind as it
+    walked away from them), and the other criteria met."""
+    from idmpc.experiments.gait import GaitRunSettings, judge, run_gait
+    summary = run_gait(GaitRunSettings(vx=0.6, duration=3.0, window=2.0))
+    verdict = judge(summary)
+    assert not summary["fell"] and summary["failure"] is None
+    assert summary["velocity_error_ratio"] < 0.05, summary["mean_velocity"]
+    assert verdict["success"], verdict["met"]

@@ -47,7 +47,11 @@ c(t) and v_xy the measured base position and world velocity, v_cmd,w the command
 world (rotated by the reference yaw), r_j foot j's offset from the base in the heading frame at the
 initial standing pose (c(t) + v_xy (t_td - t): the hip where the measured motion takes it, so that a
 robot slower than the command does not place its feet ahead of its hips), k = sqrt(z_0 / g) (z_0 the
-base height above the feet); z = the ground height (the feet's initial height). A stance that has begun keeps its foothold (``touchdown_target="planned"``,
+base height above the feet); z = the ground height (the feet's initial height). Every touchdown whose
+swing starts before the horizon's end is planned so at each update, not only each foot's next one: with
+T = one period the swing after a foot's next stance reaches into the horizon's tail, and a foothold left
+at its initial value (the standing feet) would aim that swing back at where the robot started, a pull
+growing with the distance walked. A stance that has begun keeps its foothold (``touchdown_target="planned"``,
 the default): the planned foothold, frozen at touchdown, is the contact target, so that a foot that lands
 late (still moving towards it at the scheduled touchdown) is still driven to where its swing aimed;
 the alternative ``"measured"`` (the foot's (x, y) at the first sample of the stance, z the ground's: psi
@@ -465,9 +469,11 @@ class GaitPlanner:
         return v
 
     # ------------------------------------------------------------------ footholds
-    def update(self, t: float, q, v) -> None:
+    def update(self, t: float, q, v, until: float | None = None) -> None:
         """Footholds from the measured state at time t: each foot's next stance gets Raibert's foothold
-        (module docstring); a stance that has begun keeps its target (``touchdown_target``)."""
+        (module docstring), and so does every later one whose swing starts before ``until`` (the end of
+        the controller's horizon; None: every later one); a stance that has begun keeps its target
+        (``touchdown_target``)."""
         import pinocchio as pin
         seq, st = self.seq, self.settings
         q = np.asarray(q, dtype=float)
@@ -486,14 +492,18 @@ class GaitPlanner:
                         seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
                         if feet_now[j, 2] <= self.ground + TOUCH_TOLERANCE:  # down: the target is kept
                             self._landed[f] = start
-        # the next touchdown of each foot after t (the stance following its current or next swing)
+        # the touchdowns of each foot after t: the next one (the stance following its current or next swing)
+        # and the later ones whose swing starts before `until`, so that no swing in the horizon aims at a
+        # stale foothold
         feet, phases = [], []
         for j in range(len(self.feet)):
             tds = self._touchdowns[j]
             m = int(np.searchsorted(tds, k_now, side="right"))
-            if m < len(tds):
+            for n in range(m, len(tds)):
+                if n > m and until is not None and seq.starts[seq.run_lo[tds[n] - 1, j]] >= until:
+                    break
                 feet.append(j)
-                phases.append(tds[m])
+                phases.append(tds[n])
         if not feet:
             return
         R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()

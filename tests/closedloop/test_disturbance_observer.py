@@ -1,8 +1,10 @@
 """The momentum observer against plants with a known disturbance, and the controller wrapper that feeds it.
 
-The plants integrate ABA (forward dynamics) by RK4 sub-steps; the observer uses the
-momentum M v and Cᵀ v - g only, so a wrong term (C for Cᵀ, a sign) shows as an O(1)
-estimate where the disturbance is zero.
+The plants integrate ABA (forward dynamics) by RK4 sub-steps; the observer evaluates RNEA
+at each period's midpoint, so a wrong term (the end state for the midpoint, a sign) shows
+as an O(1) or first-order estimate where the disturbance is zero. Its measurement is also
+checked against the sampled momentum balance, evaluated here from CRBA's M, Pinocchio's
+C and g (none of which the observer calls).
 """
 
 import math
@@ -21,6 +23,82 @@ from idmpc.closedloop import (
 from tests.conftest import floating_arm
 
 DT = 1e-3
+
+
+def _trajectory(robot, d_true, n, tau_of_k, q0, v0, dt=DT):
+    """The sampled states (n + 1 of each) and held torques (n) of a plant that receives tau + d_true."""
+    plant = PinocchioPlant(robot)
+    plant.reset(q0, v0)
+    Q, V, U = [], [], []
+    for k in range(n):
+        q, v = plant.state()
+        Q.append(q), V.append(v), U.append(tau_of_k(k * dt))
+        plant.step(U[-1] + d_true, dt)
+    q, v = plant.state()
+    return Q + [q], V + [v], U
+
+
+def _momentum_measurement(robot, q0, v0, q1, v1, tau, dt):
+    """The sampled momentum observer's e = (p1 - p0) / dt - tau - (w0 + w1) / 2, p = M v, w = Cᵀ v - g."""
+    m, d = robot.model, robot.create_data()
+
+    def p_w(q, v):
+        M = pin.crba(m, d, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        C = pin.computeCoriolisMatrix(m, d, q, v).copy()
+        return M @ v, C.T @ v - pin.computeGeneralizedGravity(m, d, q)
+
+    (p0, w0), (p1, w1) = p_w(q0, v0), p_w(q1, v1)
+    return (p1 - p0) / dt - tau - 0.5 * (w0 + w1)
+
+
+def _swinging_arm():
+    """A fully actuated 2-link arm, its constant disturbance and the varying torque it is driven by (of t)."""
+    return (planar_arm(2), np.array([1.5, -0.7]), lambda t: np.array([2.0 * math.sin(5.0 * t), math.cos(7.0 * t)]),
+            np.array([-2.5, 0.4]), np.array([0.5, -1.0]))
+
+
+def test_measurement_is_the_momentum_balance_to_second_order():
+    """Over every period of a swinging arm under a constant d, the midpoint RNEA's e_k and the momentum
+    balance's both measure d; their errors (and difference) are second order in the period: halving it
+    divides them by about 4."""
+    robot, d, tau_of_t, q0, v0 = _swinging_arm()
+    err_mid, err_mom, diff = [], [], []
+    for dt in (2e-3, 1e-3):
+        obs = MomentumObserver(robot, 0.05, dt)
+        Q, V, U = _trajectory(robot, d, int(round(1.0 / dt)), tau_of_t, q0, v0, dt)
+        e_mid = np.array([obs.measurement(Q[k], V[k], Q[k + 1], V[k + 1], U[k]) for k in range(len(U))])
+        e_mom = np.array([_momentum_measurement(robot, Q[k], V[k], Q[k + 1], V[k + 1], U[k], dt)
+                          for k in range(len(U))])
+        err_mid.append(np.abs(e_mid - d).max())
+        err_mom.append(np.abs(e_mom - d).max())
+        diff.append(np.abs(e_mid - e_mom).max())
+    # measured, dt = 2 ms / 1 ms: 2.3e-5 / 5.7e-6 (midpoint), 4.2e-4 / 1.0e-4 (momentum), 4.4e-4 / 1.1e-4
+    # (difference), with |d| = 1.5
+    assert err_mid[0] < 1e-4 * np.abs(d).max(), err_mid
+    for e in (err_mid, err_mom, diff):
+        assert 3.0 < e[0] / e[1] < 5.0, e
+
+
+def test_estimate_matches_the_momentum_observers():
+    """The filtered estimates of both measurements, over the same swinging arm: both converge to d,
+    and they differ by far less than their distance to d at any time."""
+    robot, d, tau_of_t, q0, v0 = _swinging_arm()
+    T = 0.05
+    obs = MomentumObserver(robot, T, DT)
+    Q, V, U = _trajectory(robot, d, 1000, tau_of_t, q0, v0)
+    ref = np.zeros(robot.nv)
+    diff = 0.0
+    for k in range(len(U)):
+        est = obs.update(Q[k], V[k], U[k - 1] if k else np.zeros(robot.nv))
+        if k:
+            ref += obs.gain * (_momentum_measurement(robot, Q[k - 1], V[k - 1], Q[k], V[k], U[k - 1], DT) - ref)
+        diff = max(diff, np.abs(est - ref).max())
+    est = obs.update(Q[-1], V[-1], U[-1])
+    ref += obs.gain * (_momentum_measurement(robot, Q[-2], V[-2], Q[-1], V[-1], U[-1], DT) - ref)
+    np.testing.assert_allclose(est, d, rtol=2e-4)
+    np.testing.assert_allclose(ref, d, rtol=2e-4)
+    assert diff < 1e-4 * np.abs(d).max(), diff  # measured: 4.0e-5 |d|
 
 
 def _observe(robot, d_true, time_constant, n, tau_of_k, q0, v0):
@@ -46,7 +124,7 @@ def test_estimate_converges_to_a_constant_disturbance():
     T = 0.05
     est = _observe(robot, d, T, 1001, lambda k: np.array([2.0 * math.sin(5e-3 * k), math.cos(7e-3 * k)]),
                    np.array([-2.5, 0.4]), np.array([0.5, -1.0]))
-    # measured: 3e-6 relative up to t = 2 T, 2e-5 at the end (the quadrature of w over each period)
+    # measured: 3e-6 relative up to t = 2 T, 1.5e-5 at the end (the midpoint rule over each period)
     for k in (25, 50, 100):  # k estimates after the first measurement: d (1 - exp(-k dt / T))
         np.testing.assert_allclose(est[k], d * (1.0 - math.exp(-k * DT / T)), rtol=1e-4)
     np.testing.assert_allclose(est[-1], d, rtol=2e-4)
@@ -67,7 +145,7 @@ def test_estimate_is_zero_without_disturbance(case):
     mask[robot.actuated_dofs] = 1.0
     est = _observe(robot, np.zeros(robot.nv), 0.05, 500, lambda k: mask * math.sin(6e-3 * k), q0, v0)
     g = np.abs(pin.computeGeneralizedGravity(robot.model, robot.create_data(), q0)).max()
-    # measured: 6e-7 |g| on the arm, 1.3e-5 |g| on the spinning floating base
+    # measured: 6e-7 |g| on the arm, 1.5e-5 |g| on the spinning floating base
     assert np.abs(est).max() < 2e-4 * g, np.abs(est).max() / g
 
 
@@ -79,6 +157,25 @@ def test_bad_observer_settings_are_named():
         MomentumObserver(robot, 0.1, float("nan"))
     with pytest.raises(TypeError, match="object does not take a disturbance estimate"):
         DisturbanceCompensation(object(), MomentumObserver(robot, 0.1, DT))
+
+
+def test_bad_measurements_are_named_and_leave_the_estimate():
+    robot = planar_arm(2)
+    obs = MomentumObserver(robot, 0.1, DT)
+    q, v = np.array([0.1, 0.2]), np.array([0.3, -0.1])
+    with pytest.raises(ValueError, match=r"momentum observer: q must have shape \(2,\), got \(3,\)"):
+        obs.update(np.zeros(3), v, np.zeros(2))
+    with pytest.raises(ValueError, match="momentum observer: v contains NaN or inf"):
+        obs.update(q, np.array([0.0, np.nan]), np.zeros(2))
+    obs.update(q, v, np.zeros(2))
+    est = obs.update(q + 1e-4, v, np.array([1.0, 2.0])).copy()
+    with pytest.raises(ValueError, match="momentum observer: q contains NaN or inf"):
+        obs.update(np.array([np.inf, 0.0]), v, np.zeros(2))
+    with pytest.raises(ValueError, match="momentum observer: the applied torque contains NaN or inf"):
+        obs.update(q, v, np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"momentum observer: v must have shape \(2,\), got \(1,\)"):
+        obs.update(q, np.zeros(1), np.zeros(2))
+    np.testing.assert_array_equal(obs.estimate, est)
 
 
 class _Recorder:

@@ -1,21 +1,34 @@
 """Offset-free control: a constant generalized disturbance estimated from the measured motion.
 
-The model's generalized momentum p = M(q) v obeys, with the applied torque tau and a
-generalized force d that the model lacks (model error, unmodelled loads),
+A generalized force d that the model lacks (model error, unmodelled loads) enters the
+equations of motion beside the applied torque tau,
 
-    ṗ = tau + d + C(q, v)ᵀ v - g(q)
+    M(q) v̇ + C(q, v) v + g(q) = tau + d,   that is   d = RNEA(q, v, v̇) - tau.
 
-(Ṁ = C + Cᵀ). :class:`MomentumObserver` is the momentum observer of De Luca and
-Mattone in sampled form: over one sampling period, with the torque held, the momentum
-change p_k - p_{k-1} is the integral of the right-hand side, so that
+Over one sampling period the torque is held (tau_{k-1} from the measurement (q_{k-1},
+v_{k-1}) to the next, (q_k, v_k)) and the motion is smooth, so this balance holds at the
+period's midpoint t_{k-1/2}, where the samples give the state and the acceleration to
+second order:
 
-    e_k = (p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2,    w = Cᵀ v - g,
+    q_{k-1/2} = q_{k-1} ⊕ ½ (q_k ⊖ q_{k-1})    = q(t_{k-1/2}) + O(Δt²)   (``pin.interpolate``),
+    v_{k-1/2} = (v_{k-1} + v_k) / 2            = v(t_{k-1/2}) + O(Δt²),
+    a_{k-1/2} = (v_k - v_{k-1}) / Δt           = v̇(t_{k-1/2}) + O(Δt²)   (central difference),
 
-measures d without differentiating v (the momentum increment is exact, the quadrature
-of w is second order), and the estimate is its first-order filter, d̂_k = d̂_{k-1} +
-γ (e_k - d̂_{k-1}), γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T.
-p = M v is ``rnea(q, 0, v) - g`` (no M formed), C and g are Pinocchio's
-(``computeCoriolisMatrix``, ``computeGeneralizedGravity``).
+and :meth:`MomentumObserver.measurement` is
+
+    e_k = RNEA(q_{k-1/2}, v_{k-1/2}, a_{k-1/2}) - tau_{k-1} = d + O(Δt²):
+
+one Pinocchio call per sample. It is the sampled momentum observer of De Luca and Mattone,
+whose momentum p = M v obeys ṗ = tau + d + Cᵀ v - g (Ṁ = C + Cᵀ), to the same order:
+(p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2 with w = Cᵀ v - g is the
+trapezoidal quadrature of the same balance over the period, but needs M v, C and g at
+every sample (three Pinocchio calls) where the midpoint needs one RNEA. Both difference v
+over one period: measurement noise δv enters either as M (δv_k - δv_{k-1}) / Δt, which the
+filter below smooths.
+
+The estimate is the first-order filter of e_k, d̂_k = d̂_{k-1} + γ (e_k - d̂_{k-1}),
+γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T, so that a constant d is
+followed as d (1 - exp(-t / T)).
 
 :class:`DisturbanceCompensation` wraps a controller that has ``set_disturbance(d)``
 (C/GMRES on the inverse-dynamics formulation, Gauss-Newton/Riccati): before each update
@@ -50,33 +63,54 @@ class MomentumObserver:
         self.sampling_period = float(sampling_period)
         self.gain = 1.0 - math.exp(-self.sampling_period / self.time_constant)
         self._data = robot.create_data()
+        self._rate = 1.0 / self.sampling_period
         self.estimate = np.zeros(robot.nv)
-        self._zero = np.zeros(robot.nv)
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (p, w) at the previous measurement
+        # the previous measurement, and the buffers of one period's midpoint velocity, acceleration and e
+        self._q0, self._v0 = np.zeros(robot.nq), np.zeros(robot.nv)
+        self._v_mid, self._a, self._e = np.zeros(robot.nv), np.zeros(robot.nv), np.zeros(robot.nv)
+        self._started = False
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
         self.estimate = np.zeros(self.robot.nv) if d0 is None else self.robot.check_generalized_force(d0, "d0")
-        self._prev = None
+        self._started = False
 
-    def _momentum_terms(self, q, v):
-        """(p = M v, w = Cᵀ v - g) at (q, v)."""
-        m, d = self.robot.model, self._data
-        g = pin.computeGeneralizedGravity(m, d, q).copy()
-        p = pin.rnea(m, d, q, self._zero, v) - g  # RNEA(q, 0, a) = M a + g: M v without forming M
-        C = pin.computeCoriolisMatrix(m, d, q, v)
-        return p, C.T @ v - g
+    def measurement(self, q0, v0, q1, v1, tau) -> np.ndarray:
+        """e_k = RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) - tau (nv,): the disturbance measured over one
+        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` (see the module). Returns the
+        observer's buffer (overwritten by the next call: copy it to keep it)."""
+        m, vm, a, e = self.robot.model, self._v_mid, self._a, self._e
+        q_mid = pin.interpolate(m, q0, q1, 0.5)
+        np.subtract(v1, v0, out=a)
+        np.multiply(a, 0.5, out=vm)
+        vm += v0
+        a *= self._rate
+        return np.subtract(pin.rnea(m, self._data, q_mid, vm, a), tau, out=e)
 
     def update(self, q, v, tau) -> np.ndarray:
         """The estimate after the measurement (q, v), ``tau`` the generalized torque applied since the previous one
-        (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it)."""
-        q, v = self.robot.check_state(q, v, "momentum observer")
-        p, w = self._momentum_terms(q, v)
-        if self._prev is not None:
-            p0, w0 = self._prev
-            e = (p - p0) / self.sampling_period - tau - 0.5 * (w + w0)
-            self.estimate += self.gain * (e - self.estimate)
-        self._prev = (p, w)
+        (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it).
+
+        Raises ``ValueError`` naming the problem for a state of the wrong shape or not finite, or a torque
+        that is not finite (the estimate is then left as it was)."""
+        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        if q.shape != self._q0.shape or v.shape != self._v0.shape:
+            self.robot.check_state(q, v, "momentum observer")  # raises, naming the shape
+        if self._started:
+            e = self.measurement(self._q0, self._v0, q, v, tau)
+            # NaN and inf in q, v or tau propagate to e·e (a sum of squares: no cancellation)
+            if not math.isfinite(e @ e):
+                self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
+                self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
+                raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
+            e -= self.estimate
+            e *= self.gain
+            self.estimate += e
+        else:
+            self.robot.check_state(q, v, "momentum observer")
+            self._started = True
+        np.copyto(self._q0, q)  # the caller's arrays may change in place
+        np.copyto(self._v0, v)
         return self.estimate
 
 

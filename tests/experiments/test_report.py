@@ -45,16 +45,28 @@ def _png(path: Path) -> str:
     return str(path)
 
 
+#: the swing-up runs the fakes were asked for (the robustness sweep's among them)
+SWINGUP_CALLS: list = []
+
+
 @pytest.fixture
 def fakes(monkeypatch):
-    """Fake swing-up, bench and ANYmal runs that write small files, so the page logic is tested in seconds."""
-    from idmpc.experiments import bench, swingup
+    """Fake swing-up, bench and ANYmal runs that write small files, so the page logic is tested in seconds.
 
-    def run_swingup(settings, out_dir="out", json_path=None, progress=True, plot=True):
+    The fake swing-up fails with plant masses above x1.1; the robustness section's sweep runs its trials
+    in this process (one worker), where the fakes are."""
+    from idmpc.experiments import bench, pool, swingup
+
+    SWINGUP_CALLS.clear()
+
+    def run_swingup(settings, out_dir="out", json_path=None, progress=True, plot=True, disturbances=None):
+        SWINGUP_CALLS.append((settings.controller, disturbances))
         if settings.controller == "ipopt":
             raise RuntimeError("cyipopt exploded")
         out = Path(out_dir)
         fig = _png(out / f"{settings.formulation}.png")
+        if disturbances is not None and disturbances.mass_scale > 1.1:
+            return {"success": False, "failure": None, "final_config_error": 0.5, "files": {"figure": fig}}
         return {"success": settings.formulation == "id", "failure": None if settings.formulation == "id" else "diverged",
                 "final_config_error": 0.01, "update_time_ms": {"mean": 1.0 if settings.formulation == "id" else 2.0,
                                                                "median": 1.0},
@@ -89,6 +101,7 @@ def fakes(monkeypatch):
     monkeypatch.setitem(sys.modules, "idmpc.experiments.anymal", fake)
     monkeypatch.setattr(report, "_log_video", lambda *a, **k: None)  # no log to replay in the fakes
     monkeypatch.setattr(report, "_arm_picture", lambda root, section: report._not_available(section, "faked"))
+    monkeypatch.setattr(pool, "default_workers", lambda: 1)
 
 
 def test_page_from_fakes(tmp_path, fakes):
@@ -200,6 +213,79 @@ def test_the_cli_refuses_zero_workers(capsys):
     assert "--workers: must be >= 1, got 0" in capsys.readouterr().err
     with pytest.raises(ValueError, match="workers must be an integer >= 1, got 0"):
         build_report("unused", workers=0)
+
+
+# ---------------------------------------------------------------------- the robustness section
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """A finished sweep of real trials (2-link swing-ups of 0.05 s: all fail the criterion), made before the
+    fakes of a test replace the swing-up."""
+    from idmpc.experiments.sweep import Axis, SweepSpec, run_sweep
+    out = tmp_path_factory.mktemp("tiny") / "sweep_tiny"
+    spec = SweepSpec(experiment="swingup", controllers=("cgmres", "newton"),
+                     settings={"links": 2, "N": 5, "duration": 0.05, "simulator": "pinocchio"},
+                     axes=(Axis(("mass_scale",), (0.8, 1.2)), Axis(("noise_q", "noise_v"), ((1e-2, 1e-1),))),
+                     seeds=2)
+    run_sweep(spec, out, workers=1, progress=False)
+    return out
+
+
+def _robustness(out: Path) -> dict:
+    return next(s for s in json.loads((out / "report.json").read_text())["sections"] if s["key"] == "robustness")
+
+
+def test_the_robustness_section_runs_its_grid_in_the_out_dir_and_resumes_it(tmp_path, fakes):
+    out = tmp_path / "report"
+    text = build_report(out, quick=True, progress=False).read_text()
+    grid = report._ROBUSTNESS_GRID[True]
+    trials = [c for c in SWINGUP_CALLS if c[1] is not None]
+    assert len(trials) == 10 == len(list((out / "sweeps" / "swingup_quick" / "trials").glob("*.json")))
+    assert {c for c, _ in trials} == set(grid["controllers"])
+    table = next(t for t in _tables(text) if "success rate per cell" in t)
+    assert "95 % Wilson interval" in table and "<td>[0.34, 1.00]</td>" in table  # 2 of 2 seeds
+    md = (out / "index.md").read_text()
+    for c in grid["controllers"]:
+        assert f"| {c} | mass_scale | 1.2 | 1 | 0 | 0.00 | [0.00, 0.79] |" in md
+        assert f"| {c} | noise_q+noise_v | 0.001, 0.01 | 2 | 2 | 1.00 | [0.34, 1.00] |" in md
+        assert f"swingup, {c}: fails (success rate below 1) at mass_scale 1.2 (0/1)" in md
+    section = _robustness(out)
+    assert section["status"] == "ok" and section["figures"][0][0] == "robustness/swingup_quick.png"
+    assert (out / "robustness" / "swingup_quick.png").is_file()
+    assert "idmpc sweep --grid sweeps/swingup_quick/sweep.json --out sweeps/swingup_quick" in md
+    # run again: the finished trials are not run again, the page shows the same table
+    SWINGUP_CALLS.clear()
+    again = build_report(out, quick=True, progress=False).read_text()
+    assert [c for c in SWINGUP_CALLS if c[1] is not None] == []
+    assert next(t for t in _tables(again) if "success rate per cell" in t) == table
+
+
+def test_finished_sweeps_are_shown_instead_of_the_grid(tmp_path, tiny_sweep, fakes):
+    out = tmp_path / "report"
+    text = build_report(out, quick=True, progress=False, sweeps=[tiny_sweep]).read_text()
+    assert [c for c in SWINGUP_CALLS if c[1] is not None] == [] and not (out / "sweeps").exists()
+    table = next(t for t in _tables(text) if "success rate per cell" in t)
+    assert f"10 trials; {tiny_sweep}" in table and "<td>newton</td><td>noise_q+noise_v</td>" in table
+    section = _robustness(out)
+    assert section["figures"][0][0] == "robustness/sweep_tiny.png" and (out / "robustness" / "sweep_tiny.png").is_file()
+    assert f"idmpc sweep --grid {tiny_sweep / 'sweep.json'} --out {tiny_sweep}" in " ".join(section["commands"])
+    assert "swingup, cgmres: fails (success rate below 1) at nominal (0/1); mass_scale 0.8 (0/1)" in " ".join(
+        section["notes"])
+    assert f"--sweeps {tiny_sweep}" in text  # the page's command
+
+
+def test_a_directory_that_is_not_a_finished_sweep_is_refused_with_exit_code_2(tmp_path, tiny_sweep, capsys):
+    from idmpc.cli import main
+    assert main(["report", "--out", str(tmp_path / "r"), "--sweeps", str(tmp_path / "none")]) == 2
+    assert f"argument --sweeps: {tmp_path / 'none'} is not a directory" in capsys.readouterr().err
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    (unfinished / "sweep.json").write_text((tiny_sweep / "sweep.json").read_text())
+    assert main(["report", "--out", str(tmp_path / "r"), "--sweeps", str(tiny_sweep), str(unfinished)]) == 2
+    assert (f"{unfinished} has no results.json (the sweep has not finished: idmpc sweep --grid "
+            f"{unfinished / 'sweep.json'} --out {unfinished} resumes it)") in capsys.readouterr().err
+    with pytest.raises(ValueError, match="has no sweep.json"):
+        build_report(tmp_path / "r", sweeps=[tmp_path])
+    assert not (tmp_path / "r").exists()  # refused before anything ran
 
 
 # ---------------------------------------------------------------------- the real thing

@@ -11,6 +11,16 @@
   giving Tables 1 and 2 and a plot of time against n_J;
 * experiment 4.3, ANYmal's twisting motion,
   :func:`~idmpc.experiments.anymal.run_anymal`, giving Figs. 3 to 5 and a video,
+* a robustness section (not in the paper): the success rates of closed-loop trials
+  under disturbances, with their 95 % Wilson intervals, as tables and plots of
+  :mod:`idmpc.experiments.sweep`. By default the report runs its own small grid
+  (:data:`_ROBUSTNESS_GRID`: the swing-up under both solvers, plant masses,
+  measurement noise and delays, a few seeds) through
+  :func:`~idmpc.experiments.sweep.run_sweep` on the process pool, one worker per
+  core, into ``DIR/sweeps/`` (not replaced, resumed: a report run again skips the
+  trials already there); ``sweeps=[...]`` (``--sweeps DIR [DIR ...]``) shows
+  finished sweep directories instead, so that sweeps of many seeds run once with
+  ``idmpc sweep`` appear without rerunning them,
 
 and writes ``DIR/index.html`` and ``DIR/index.md`` with every figure and table
 of the paper beside ours, the machine, the date and the command behind each
@@ -45,6 +55,7 @@ import datetime as _dt
 import html
 import logging
 import os
+import re
 import shlex
 import shutil
 import sys
@@ -75,6 +86,25 @@ _PLAN = {
             "video_fps": 30, "anymal_video_fps": 20},
     True: {"swingup_duration": 2.0, "ipopt_duration": 0.3, "bench_joints": (4, 8), "bench_passive": (0, 2),
            "bench_updates": 20, "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 30, "anymal_video_fps": 20},
+}
+
+
+#: the robustness section's own grid (no ``sweeps`` given), full (False) and quick (True), in the keys of
+#: :class:`~idmpc.experiments.sweep.SweepSpec`: the swing-up of Section 4.1 (MuJoCo plant, the paper's
+#: settings) under C/GMRES and Newton, with plant masses x0.8 to x1.2, measurement noise sigma_q in
+#: {1e-3, 1e-2} rad x sigma_v in {1e-2, 1e-1} rad/s and delays of 1, 2 and 5 sampling periods (ms), 3 seeds
+#: per noisy cell (40 trials of 10 s). Quick: 6 s runs (the arm settles by 5-6 s), one level of each, 2 seeds
+#: (10 trials).
+_ROBUSTNESS_GRID = {
+    False: {"experiment": "swingup", "controllers": ["cgmres", "newton"], "settings": {}, "seeds": 3,
+            "axes": [{"keys": ["mass_scale"], "values": [0.8, 0.9, 1.1, 1.2]},
+                     {"keys": ["noise_q", "noise_v"],
+                      "values": [[1e-3, 1e-2], [1e-2, 1e-2], [1e-3, 1e-1], [1e-2, 1e-1]]},
+                     {"keys": ["delay"], "values": [1, 2, 5]}]},
+    True: {"experiment": "swingup", "controllers": ["cgmres", "newton"], "settings": {"duration": 6.0}, "seeds": 2,
+           "axes": [{"keys": ["mass_scale"], "values": [1.2]},
+                    {"keys": ["noise_q", "noise_v"], "values": [[1e-3, 1e-2]]},
+                    {"keys": ["delay"], "values": [5]}]},
 }
 
 
@@ -511,6 +541,87 @@ def _arm_picture(root: Path, section: _Section) -> None:
         _not_available(section, f"{type(e).__name__}: {e}")
 
 
+def check_sweeps(sweeps) -> list[Path]:
+    """The directories of ``--sweeps`` as paths, each a finished sweep (its ``sweep.json`` and ``results.json``);
+    ``ValueError`` naming the first that is not."""
+    from .sweep import load_results
+    if isinstance(sweeps, (str, Path)) or not sweeps:
+        raise ValueError(f"sweeps must be a non-empty list of sweep directories, got {sweeps!r}")
+    dirs = [Path(d) for d in sweeps]
+    for d in dirs:
+        load_results(d)
+    return dirs
+
+
+def _robustness(out_dir: Path, root: Path, quick: bool, sweeps, progress: bool, section: _Section) -> None:
+    """The robustness section: each sweep's table of success rates and its plot; the report's own grid
+    (:data:`_ROBUSTNESS_GRID`), run into ``out_dir/sweeps`` on the process pool, when ``sweeps`` is None."""
+    try:
+        from . import sweep
+    except Exception as e:
+        _not_available(section, f"idmpc.experiments.sweep cannot be imported ({type(e).__name__}: {e})")
+        return
+    if sweeps is None:
+        grid = _ROBUSTNESS_GRID[bool(quick)]
+        rel = f"sweeps/{grid['experiment']}{'_quick' if quick else ''}"
+        section.commands.append(f"run_sweep(SweepSpec.from_dict({grid!r}), {rel!r})  "
+                                f"(CLI: idmpc sweep --grid {rel}/sweep.json --out {rel})")
+        try:
+            spec = sweep.SweepSpec.from_dict(grid)
+            section.notes.append(
+                f"The report's own grid ({len(spec.trials())} trials, a few seeds per noisy cell), run on the "
+                f"process pool (one worker per core) into {rel}, which a report run again resumes. The figures of "
+                "20 seeds per noisy cell: run the grid with idmpc sweep, then show the finished directories with "
+                "idmpc report --sweeps DIR [DIR ...].")
+            sweep.run_sweep(spec, out_dir / rel, progress=progress)
+        except Exception as e:
+            _failed(section, e)
+            return
+        dirs = [(out_dir / rel, rel)]
+    else:
+        dirs = [(Path(d), None) for d in sweeps]
+    names: set = set()
+    for d, rel in dirs:
+        try:
+            spec, results = sweep.load_results(d)
+        except ValueError as e:
+            _note_failure(section, f"sweep {d}", e)
+            continue
+        shown = rel or str(d)
+        expected = len(spec.trials())
+        done = f"{results.get('trials', 0)} of {expected} trials" if results.get("trials") != expected else \
+            f"{expected} trials"
+        section.tables.append(_Table(
+            f"{spec.experiment} under disturbances, {', '.join(spec.controllers)}: success rate per cell "
+            f"({done}; {shown})", [[(h, 1) for h in sweep.TABLE_HEADER]], sweep.table_rows(results),
+            note=sweep.grid_line(spec) + " 95 % Wilson score intervals."))
+        for c, where in sweep.failures(results).items():
+            section.notes.append(f"{spec.experiment}, {c}: " + (f"fails (success rate below 1) at {'; '.join(where)}"
+                                                              if where else "succeeds in every trial of every cell"))
+        if spec.axes:
+            stem = re.sub(r"[^A-Za-z0-9._-]", "_", d.resolve().name)
+            while stem in names:
+                stem += "_"
+            names.add(stem)
+            try:
+                png = sweep.plot_results(results, spec, _mkdir(root / "robustness") / f"{stem}.png")
+                section.figures.append((_rel(png, root), f"{spec.experiment}: success rate against each axis's "
+                                                         f"disturbance, one line per controller ({shown})"))
+            except Exception as e:
+                _note_failure(section, f"plot of {shown}", e)
+        if rel is not None:
+            section.links.append((f"{rel}/results.md", f"the table as Markdown, and the trials' records in "
+                                                       f"{rel}/trials"))
+        else:
+            section.commands.append(f"idmpc sweep --grid {shlex.quote(str(d / 'sweep.json'))} --out "
+                                    f"{shlex.quote(str(d))}  (this sweep; run again, it resumes or changes nothing)")
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 # ---------------------------------------------------------------------- page
 _CSS = """
 body { font-family: sans-serif; max-width: 1200px; margin: 1em auto; padding: 0 1em; color: #222; }
@@ -549,6 +660,9 @@ _PAPER_TEXT = {
             "error without it (dotted) and the error of the original contact constraint (dash-dot): most of "
             "|F| comes from the Baumgarte rows.",
     "anymal_video": "The paper has no video; MuJoCo replaces RaiSim here.",
+    "robustness": "Not in the paper, which runs the nominal model only: closed-loop trials with the plant's masses "
+                  "scaled, measurement noise, delays (and pushes), the controller keeping its nominal model; "
+                  "success: max |q - q_ref| < 0.05 rad and max |v| < 0.1 rad/s over the last second (swing-up).",
 }
 
 
@@ -690,7 +804,8 @@ _TITLES = {"fig1": "Fig. 1: the four-link arm with a passive joint",
            "fig3": "Fig. 3: ANYmal's twisting motion, snapshots (Section 4.3)",
            "fig4": "Fig. 4: ANYmal's base position and rotation, |F|",
            "fig5": "Fig. 5: ANYmal's optimality error, by constraint",
-           "anymal_video": "ANYmal: video"}
+           "anymal_video": "ANYmal: video",
+           "robustness": "Robustness: success rates under model mismatch, measurement noise and delay"}
 
 
 def _swingup_job(key: str):
@@ -765,7 +880,7 @@ def _run_jobs(names: list, root: Path, plan: dict, progress: bool, workers: int,
 
 
 def build_report(out_dir, quick: bool = False, progress: bool = True, command: str | None = None,
-                 workers: int = 1) -> Path:
+                 workers: int = 1, sweeps=None) -> Path:
     """Run every experiment and write ``out_dir/index.html`` and ``out_dir/index.md``; returns the HTML path.
 
     ``quick`` runs short versions (see the module docstring). ``command`` is the
@@ -773,17 +888,22 @@ def build_report(out_dir, quick: bool = False, progress: bool = True, command: s
     equivalent to this call). ``workers`` > 1 runs the independent pieces (Fig. 1,
     each swing-up, ANYmal) on that many worker processes (the pool of ``idmpc
     sweep``), then the scaling benchmark alone; the page notes that the times per
-    update of those runs were measured side by side.
+    update of those runs were measured side by side. ``sweeps``: finished sweep directories whose tables
+    and plots the robustness section shows instead of running its own grid (``ValueError`` naming one that
+    is not a finished sweep, before anything runs).
     """
     from .common import machine_line, write_json
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if sweeps is not None:
+        sweeps = check_sweeps(sweeps)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     plan = dict(_PLAN[bool(quick)])
     command = command or (f"idmpc report --out {shlex.quote(str(out_dir))}{' --quick' if quick else ''}"
-                          f"{f' --workers {workers}' if workers > 1 else ''}")
+                          f"{f' --workers {workers}' if workers > 1 else ''}"
+                          + ("" if sweeps is None else " --sweeps " + " ".join(shlex.quote(str(d)) for d in sweeps)))
     start = time.perf_counter()
     date = _dt.datetime.now().astimezone().isoformat(timespec="seconds")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
@@ -800,6 +920,14 @@ def build_report(out_dir, quick: bool = False, progress: bool = True, command: s
                 sections[k].notes.append(
                     f"Run with --workers {workers}: these runs went {workers} at a time, so their times per update "
                     "were measured beside other runs of this report; --workers 1 measures them alone.")
+        # the sweep's trials are judged by their outcome, not timed: on every core, before the benchmark
+        t0 = time.perf_counter()
+        log.info("report: %s", sections["robustness"].title)
+        try:
+            _robustness(out_dir, tmp, quick, sweeps, progress, sections["robustness"])
+        except Exception as e:  # a bug in one piece must not lose the page
+            _failed(sections["robustness"], e)
+        sections["robustness"].seconds = time.perf_counter() - t0
         # the scaling benchmark times updates against its floors: it runs alone, after every other piece
         t0 = time.perf_counter()
         log.info("report: %s", sections["table12"].title)
@@ -841,7 +969,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "report", help="rerun every experiment and write DIR/index.html and DIR/index.md beside the paper",
         description="Run experiment 4.1 (C/GMRES ID and FD, Ipopt), the scaling benchmark of 4.2 (Tables 1 and 2) "
                     "and experiment 4.3 (ANYmal), and write one page with every figure and table of the paper "
-                    "beside ours, videos included. --quick: short runs, a few minutes.",
+                    "beside ours, videos included, and a robustness section: success rates of closed-loop trials "
+                    "under disturbances (its own small grid, or --sweeps of finished idmpc sweep directories). "
+                    "--quick: short runs, a few minutes.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=_output_dir, default="out/report", help="output directory (created; entries replaced whole)")
     p.add_argument("--quick", action="store_true", help="short runs and few updates, marked on the page")
@@ -849,9 +979,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="worker processes for the runs that are independent (Fig. 1, the three swing-ups, ANYmal); "
                         "their times per update are then measured side by side (noted on the page); the scaling "
                         "benchmark always runs alone, after them")
+    p.add_argument("--sweeps", nargs="+", type=_sweep_dir, default=None, metavar="DIR",
+                   help="finished sweep directories (idmpc sweep --out DIR) whose success-rate tables and plots the "
+                        "robustness section shows, instead of running its own small grid into OUT/sweeps")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
     return p
+
+
+def _sweep_dir(text: str) -> str:
+    """A finished sweep directory (argparse type of ``--sweeps``)."""
+    from .sweep import load_results
+    try:
+        load_results(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
 
 
 def run(args) -> int:
@@ -863,6 +1006,6 @@ def run(args) -> int:
     argv = sys.argv[1:]
     command = ("idmpc " + " ".join(shlex.quote(a) for a in argv)) if "report" in argv else None
     index = build_report(out, quick=args.quick, progress=not args.no_progress, command=command,
-                         workers=getattr(args, "workers", 1))
+                         workers=getattr(args, "workers", 1), sweeps=getattr(args, "sweeps", None))
     log.info("report: %s", index)
     return 0

@@ -346,6 +346,27 @@ def run_sweep(spec: SweepSpec, out: str | Path, workers: int | None = None, sche
     return results
 
 
+def load_results(out: str | Path) -> tuple[SweepSpec, dict]:
+    """The grid (``out/sweep.json``) and the results (``out/results.json``) of a sweep directory, for showing
+    them elsewhere (``idmpc report --sweeps``); ``ValueError`` naming the directory and what it lacks."""
+    out = Path(out)
+    if not out.is_dir():
+        raise ValueError(f"{out} is not a directory")
+    for name in ("sweep.json", "results.json"):
+        if not (out / name).is_file():
+            hint = ("it is not a sweep directory" if name == "sweep.json" else
+                    f"the sweep has not finished: idmpc sweep --grid {out / 'sweep.json'} --out {out} resumes it")
+            raise ValueError(f"{out} has no {name} ({hint})")
+    try:
+        spec = SweepSpec.load(out / "sweep.json")
+        results = json.loads((out / "results.json").read_text())
+    except ValueError as e:
+        raise ValueError(f"{out}: {e}") from None
+    if not isinstance(results, dict) or not isinstance(results.get("cells"), list):
+        raise ValueError(f"{out / 'results.json'} holds no table of cells")
+    return spec, results
+
+
 def tabulate(spec: SweepSpec, records: list[dict]) -> dict:
     """Success counts, rates and Wilson intervals per cell (controller x axis level), in grid order."""
     cells = []
@@ -367,20 +388,49 @@ def tabulate(spec: SweepSpec, records: list[dict]) -> dict:
     return {"experiment": spec.experiment, "spec": spec.to_dict(), "trials": len(records), "cells": cells}
 
 
-def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
-    files = {"json": str(write_json(out / "results.json", results))}
-    # the settings and the disturbances held in every cell: the table's levels alone do not say them
+#: the columns of a sweep's table (:func:`table_rows`)
+TABLE_HEADER = ("controller", "disturbance", "level", "trials", "successes", "success rate", "95 % Wilson interval")
+
+
+def grid_line(spec: SweepSpec) -> str:
+    """One sentence of what the table's levels alone do not say: the settings, the disturbances held in every
+    cell, the seeds of the noisy cells."""
     settings = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.settings.items())) or "the defaults"
     fixed = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.fixed.items())) or "none"
-    lines = [f"# Sweep: {spec.experiment}", "", f"Settings: {settings}. In every cell: {fixed}. Noisy cells: "
-             f"{spec.seeds} seed(s).", "", "| controller | disturbance | level | trials | successes | "
-             "success rate | 95 % Wilson interval |", "|---|---|---|---:|---:|---:|---|"]
+    return f"Settings: {settings}. In every cell: {fixed}. Noisy cells: {spec.seeds} seed(s)."
+
+
+def _level(cell: dict) -> str:
+    return "-" if cell["level"] is None else ", ".join(_label(v) for v in cell["level"])
+
+
+def table_rows(results: dict) -> list[list[str]]:
+    """The rows (:data:`TABLE_HEADER`) of the cells of :func:`tabulate`, in grid order."""
+    rows = []
     for c in results["cells"]:
         rate = "-" if c["success_rate"] is None else f"{c['success_rate']:.2f}"
         ci = "-" if c["ci95"] is None else f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
-        level = "-" if c["level"] is None else ", ".join(_label(v) for v in c["level"])
-        lines.append(f"| {c['controller']} | {c['axis'] or 'nominal'} | {level} | {c['trials']} | "
-                     f"{c['successes']} | {rate} | {ci} |")
+        rows.append([c["controller"], c["axis"] or "nominal", _level(c), str(c["trials"]), str(c["successes"]),
+                     rate, ci])
+    return rows
+
+
+def failures(results: dict) -> dict[str, list[str]]:
+    """Per controller, the cells where it did not succeed in every trial: "axis level (successes/trials)"."""
+    out: dict[str, list[str]] = {}
+    for c in results["cells"]:
+        out.setdefault(c["controller"], [])
+        if c["trials"] and c["successes"] < c["trials"]:
+            where = "nominal" if c["axis"] is None else f"{c['axis']} {_level(c)}"
+            out[c["controller"]].append(f"{where} ({c['successes']}/{c['trials']})")
+    return out
+
+
+def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
+    files = {"json": str(write_json(out / "results.json", results))}
+    lines = [f"# Sweep: {spec.experiment}", "", grid_line(spec), "", "| " + " | ".join(TABLE_HEADER) + " |",
+             "|---|---|---|---:|---:|---:|---|"]
+    lines += ["| " + " | ".join(row) + " |" for row in table_rows(results)]
     md = out / "results.md"
     md.write_text("\n".join(lines) + "\n")
     files["markdown"] = str(md)

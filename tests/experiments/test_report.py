@@ -307,6 +307,7 @@ def test_build_report_quick(tmp_path):
     if _available("idmpc.experiments.bench"):
         t1 = next(t for t in tables if "Table 1" in t)
         assert re.search(r"<td>\d+\.\d\d</td>", t1)  # one of our times
+    assert "success rate per cell" in text and "robustness/swingup_quick.png" in imgs  # the quick grid, run
     if _available("idmpc.experiments.anymal"):
         assert "anymal/" in text
     else:

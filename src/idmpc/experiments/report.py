@@ -28,9 +28,9 @@ item. A piece whose module is missing or whose run fails gets a "not
 available: <reason>" entry; the page is still written.
 
 ``quick=True`` makes the same page from short runs (swing-ups of 2 s, Ipopt for 0.3 s, a
-2 x 2 benchmark grid with few updates, 0.5 s of ANYmal with a small kmax),
-marked as such at the top of the page; it takes a few minutes on a 2-core
-machine.
+2 x 2 benchmark grid with few updates, 0.5 s of ANYmal with a small kmax, a robustness
+grid of 10 swing-ups of 6 s), marked as such at the top of the page; it takes a few
+minutes on a 2-core machine.
 
 ``workers`` > 1 (``idmpc report --workers N``) runs the pieces that do not
 depend on each other (Fig. 1, each of the three swing-ups, ANYmal) N at a time

@@ -42,8 +42,40 @@ import math
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from ..robot import Robot
+
+
+# the per-sample arithmetic around the Pinocchio calls, compiled: each numpy call on these (nv,) vectors
+# costs about as much as the RNEA itself
+@njit(cache=True, nogil=True)
+def _midpoint(v0, v1, rate, v_mid, a):
+    """v_mid = (v0 + v1) / 2 and a = (v1 - v0) rate: the midpoint velocity and acceleration of one period."""
+    for i in range(v0.shape[0]):
+        v_mid[i] = 0.5 * (v0[i] + v1[i])
+        a[i] = (v1[i] - v0[i]) * rate
+
+
+@njit(cache=True, nogil=True)
+def _residual(id_torque, tau, e):
+    """e = id_torque - tau; whether every entry is finite."""
+    finite = True
+    for i in range(e.shape[0]):
+        e[i] = id_torque[i] - tau[i]
+        finite = finite and math.isfinite(e[i])
+    return finite
+
+
+@njit(cache=True, nogil=True)
+def _follow(estimate, e, gain, q_prev, q, v_prev, v):
+    """estimate += gain (e - estimate); the measurement (q, v) kept as the previous one."""
+    for i in range(e.shape[0]):
+        estimate[i] += gain * (e[i] - estimate[i])
+    for i in range(q.shape[0]):
+        q_prev[i] = q[i]
+    for i in range(v.shape[0]):
+        v_prev[i] = v[i]
 
 
 class MomentumObserver:
@@ -69,48 +101,57 @@ class MomentumObserver:
         self._q0, self._v0 = np.zeros(robot.nq), np.zeros(robot.nv)
         self._v_mid, self._a, self._e = np.zeros(robot.nv), np.zeros(robot.nv), np.zeros(robot.nv)
         self._started = False
+        # compiled (or loaded from numba's disk cache) here, not at the first measurement of a closed loop
+        _midpoint(self._v0, self._v0, self._rate, self._v_mid, self._a)
+        _residual(self._e, self._v0, self._e)
+        _follow(self._e, self._v0, 0.0, self._q0.copy(), self._q0, self._v_mid, self._v0)
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
         self.estimate = np.zeros(self.robot.nv) if d0 is None else self.robot.check_generalized_force(d0, "d0")
         self._started = False
 
+    def _measure(self, q0, v0, q1, v1, tau) -> bool:
+        """e_k of :meth:`measurement` into the observer's buffer; whether it is finite. The arrays are float64,
+        contiguous, of their shapes (the kernels do not check)."""
+        m = self.robot.model
+        q_mid = pin.interpolate(m, q0, q1, 0.5)
+        _midpoint(v0, v1, self._rate, self._v_mid, self._a)
+        return _residual(pin.rnea(m, self._data, q_mid, self._v_mid, self._a), tau, self._e)
+
     def measurement(self, q0, v0, q1, v1, tau) -> np.ndarray:
         """e_k = RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) - tau (nv,): the disturbance measured over one
-        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` (see the module). Returns the
-        observer's buffer (overwritten by the next call: copy it to keep it)."""
-        m, vm, a, e = self.robot.model, self._v_mid, self._a, self._e
-        q_mid = pin.interpolate(m, q0, q1, 0.5)
-        np.subtract(v1, v0, out=a)
-        np.multiply(a, 0.5, out=vm)
-        vm += v0
-        a *= self._rate
-        return np.subtract(pin.rnea(m, self._data, q_mid, vm, a), tau, out=e)
+        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` (see the module); a new array."""
+        q0, v0 = self.robot.check_state(q0, v0, "momentum observer")
+        q1, v1 = self.robot.check_state(q1, v1, "momentum observer")
+        tau = self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
+        self._measure(*(np.ascontiguousarray(x) for x in (q0, v0, q1, v1)), tau)
+        return self._e.copy()
 
     def update(self, q, v, tau) -> np.ndarray:
         """The estimate after the measurement (q, v), ``tau`` the generalized torque applied since the previous one
         (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it).
 
-        Raises ``ValueError`` naming the problem for a state of the wrong shape or not finite, or a torque
-        that is not finite (the estimate is then left as it was)."""
-        q, v = np.asarray(q, dtype=float), np.asarray(v, dtype=float)
+        Raises ``ValueError`` naming the problem for a state or a torque of the wrong shape or not finite (the
+        estimate and the previous measurement are then left as they were)."""
+        q, v = np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float)
+        tau = np.ascontiguousarray(tau, dtype=float)
         if q.shape != self._q0.shape or v.shape != self._v0.shape:
             self.robot.check_state(q, v, "momentum observer")  # raises, naming the shape
-        if self._started:
-            e = self.measurement(self._q0, self._v0, q, v, tau)
-            # NaN and inf in q, v or tau propagate to e·e (a sum of squares: no cancellation)
-            if not math.isfinite(e @ e):
-                self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
-                self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
-                raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
-            e -= self.estimate
-            e *= self.gain
-            self.estimate += e
-        else:
-            self.robot.check_state(q, v, "momentum observer")
+        if tau.shape != self._v0.shape:
+            self.robot.check_generalized_force(tau, "momentum observer: the applied torque")  # raises
+        if not self._started:
+            q, v = self.robot.check_state(q, v, "momentum observer")
+            np.copyto(self._q0, q)
+            np.copyto(self._v0, v)
             self._started = True
-        np.copyto(self._q0, q)  # the caller's arrays may change in place
-        np.copyto(self._v0, v)
+            return self.estimate
+        # NaN and inf in q, v or tau propagate to e
+        if not self._measure(self._q0, self._v0, q, v, tau):
+            self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
+            self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
+            raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
+        _follow(self.estimate, self._e, self.gain, self._q0, q, self._v0, v)
         return self.estimate
 
 

@@ -8,7 +8,9 @@ same measured states, replayed from the log of a nominal closed-loop run:
 The controller with the estimate is the closed loop's (``loop_controller`` of the swing-up experiment:
 the momentum observer's update, then the solver's with the estimate in its model); the one without is
 the bare solver. Each starts from the log's first state and then sees the logged states (the order of
-the two alternates from step to step). Prints a JSON line: the median update of each (ms), their ratio,
+the two alternates from step to step); the observer is told the torque the plant applied in the logged
+run (its own controller's differs from it by the estimate, which on replayed states would feed back
+into the estimate), so that its estimate is the closed loop's. Prints a JSON line: the median update of each (ms), their ratio,
 the median of the paired ratios and the median of the observer's own update (us, timed on the same
 states after the replay).
 """
@@ -45,6 +47,7 @@ def main() -> None:
     times: list[list[float]] = [[], []]
     stop = min(a.start + a.count, len(t))
     for k in range(stop):
+        wrapped._applied = log.u_applied[k - 1] if k else np.zeros(robot.nv)
         for j in ((0, 1) if k % 2 else (1, 0)):  # alternate which goes first
             t0 = time.perf_counter()
             controllers[j].update(float(t[k]), Q[k], V[k])

@@ -10,9 +10,10 @@ the momentum observer's update, then the solver's with the estimate in its model
 the bare solver. Each starts from the log's first state and then sees the logged states (the order of
 the two alternates from step to step); the observer is told the torque the plant applied in the logged
 run (its own controller's differs from it by the estimate, which on replayed states would feed back
-into the estimate), so that its estimate is the closed loop's. Prints a JSON line: the median update of each (ms), their ratio,
-the median of the paired ratios and the median of the observer's own update (us, timed on the same
-states after the replay).
+into the estimate), so that its estimate is the closed loop's. Prints a JSON line: the median update of
+each (ms), their ratio, the median of the paired ratios and the median of the observer's own update (us,
+timed on the same states after the replay). The C/GMRES log is ``swingup_cgmres_id_pinocchio.npz``
+(``--controller cgmres``).
 """
 
 from __future__ import annotations

@@ -18,13 +18,12 @@ and :meth:`MomentumObserver.measurement` is
 
     e_k = RNEA(q_{k-1/2}, v_{k-1/2}, a_{k-1/2}) - tau_{k-1} = d + O(Δt²):
 
-one Pinocchio call per sample. It is the sampled momentum observer of De Luca and Mattone,
-whose momentum p = M v obeys ṗ = tau + d + Cᵀ v - g (Ṁ = C + Cᵀ), to the same order:
-(p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2 with w = Cᵀ v - g is the
-trapezoidal quadrature of the same balance over the period, but needs M v, C and g at
-every sample (three Pinocchio calls) where the midpoint needs one RNEA. Both difference v
-over one period: measurement noise δv enters either as M (δv_k - δv_{k-1}) / Δt, which the
-filter below smooths.
+one RNEA per sample (and the interpolation). It is the sampled momentum observer of De
+Luca and Mattone, whose momentum p = M v obeys ṗ = tau + d + Cᵀ v - g (Ṁ = C + Cᵀ), to
+the same order: (p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2 with w = Cᵀ v - g
+is the trapezoidal quadrature of the same balance over the period, but needs M v, C and g
+at every sample (three Pinocchio calls). Both difference v over one period: measurement
+noise δv enters either as M (δv_k - δv_{k-1}) / Δt, which the filter below smooths.
 
 The estimate is the first-order filter of e_k, d̂_k = d̂_{k-1} + γ (e_k - d̂_{k-1}),
 γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T, so that a constant d is

@@ -440,32 +440,48 @@ def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
 
 
 def plot_results(results: dict, spec: SweepSpec, path: Path) -> Path:
-    """Success rate against each axis's (first) disturbance value, one line per controller, Wilson bars."""
+    """Success rate against each axis's disturbance, one line per controller, Wilson bars.
+
+    An axis of one key is plotted against its value (the nominal cell at the undisturbed value); an axis of
+    several keys varied together against its levels in grid order (the nominal cell first), each labelled
+    with its values. The controllers' points are set a little apart, so that equal rates do not hide one."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     axes = spec.axes
     fig, panels = plt.subplots(1, len(axes), figsize=(4.2 * len(axes), 3.4), squeeze=False)
+    markers = "osD^v<>"
     for ax, axis in zip(panels[0], axes):
-        for c in spec.controllers:
+        levels = [list(v) for v in axis.values]
+        categorical = len(axis.keys) > 1
+        if categorical:
+            xs = [0.0] + [float(i + 1) for i in range(len(levels))]
+            ax.set_xticks(xs, ["nominal"] + ["+".join(_label(x) for x in v) for v in levels], rotation=20,
+                          fontsize=8)
+        else:
+            xs = [float(NEUTRAL.get(axis.keys[0], 0.0))] + [float(v[0]) for v in levels
+                                                             if isinstance(v[0], (int, float))]
+        span = (max(xs) - min(xs)) or 1.0
+        for i, c in enumerate(spec.controllers):
             pts = []
             for cell in results["cells"]:
                 if cell["controller"] != c or cell["trials"] == 0:
                     continue
-                if cell["axis"] == axis.name:
-                    x = cell["level"][0]
-                elif cell["axis"] is None:
-                    x = NEUTRAL.get(axis.keys[0], 0.0)
+                if cell["axis"] is None:
+                    x = 0.0 if categorical else NEUTRAL.get(axis.keys[0], 0.0)
+                elif cell["axis"] == axis.name and cell["level"] in levels:
+                    x = levels.index(cell["level"]) + 1.0 if categorical else cell["level"][0]
                 else:
                     continue
-                if isinstance(x, (list, tuple)) or x is None:
+                if not isinstance(x, (int, float)) or isinstance(x, bool):
                     continue
                 pts.append((float(x), cell["success_rate"], *cell["ci95"]))
             if not pts:
                 continue
             pts.sort()
             x, y, lo, hi = (np.array(v) for v in zip(*pts))
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=c)
+            dx = 0.012 * span * (i - (len(spec.controllers) - 1) / 2)
+            ax.errorbar(x + dx, y, yerr=[y - lo, hi - y], marker=markers[i % len(markers)], capsize=3, label=c)
         ax.set_xlabel(axis.name)
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)

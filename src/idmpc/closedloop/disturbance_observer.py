@@ -67,14 +67,18 @@ def _residual(id_torque, tau, e):
 
 
 @njit(cache=True, nogil=True)
-def _follow(estimate, e, gain, q_prev, q, v_prev, v):
-    """estimate += gain (e - estimate); the measurement (q, v) kept as the previous one."""
+def _follow(id_torque, tau, e, estimate, gain, q_prev, q, v_prev, v):
+    """e = id_torque - tau (:func:`_residual`); if it is finite, estimate += gain (e - estimate), the measurement
+    (q, v) kept as the previous one, and True; else False, with the estimate and the previous one as they were."""
+    if not _residual(id_torque, tau, e):
+        return False
     for i in range(e.shape[0]):
         estimate[i] += gain * (e[i] - estimate[i])
     for i in range(q.shape[0]):
         q_prev[i] = q[i]
     for i in range(v.shape[0]):
         v_prev[i] = v[i]
+    return True
 
 
 class MomentumObserver:
@@ -103,20 +107,20 @@ class MomentumObserver:
         # compiled (or loaded from numba's disk cache) here, not at the first measurement of a closed loop
         _midpoint(self._v0, self._v0, self._rate, self._v_mid, self._a)
         _residual(self._e, self._v0, self._e)
-        _follow(self._e, self._v0, 0.0, self._q0.copy(), self._q0, self._v_mid, self._v0)
+        _follow(self._v0, self._v0, self._e, self._v_mid, 0.0, self._q0.copy(), self._q0, self._a, self._v0)
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
         self.estimate = np.zeros(self.robot.nv) if d0 is None else self.robot.check_generalized_force(d0, "d0")
         self._started = False
 
-    def _measure(self, q0, v0, q1, v1, tau) -> bool:
-        """e_k of :meth:`measurement` into the observer's buffer; whether it is finite. The arrays are float64,
-        contiguous, of their shapes (the kernels do not check)."""
+    def _midpoint_inverse_dynamics(self, q0, v0, q1, v1) -> np.ndarray:
+        """RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) (Pinocchio's array) of the period from (q0, v0) to
+        (q1, v1), float64 contiguous arrays of their shapes (the kernels do not check)."""
         m = self.robot.model
         q_mid = pin.interpolate(m, q0, q1, 0.5)
         _midpoint(v0, v1, self._rate, self._v_mid, self._a)
-        return _residual(pin.rnea(m, self._data, q_mid, self._v_mid, self._a), tau, self._e)
+        return pin.rnea(m, self._data, q_mid, self._v_mid, self._a)
 
     def measurement(self, q0, v0, q1, v1, tau) -> np.ndarray:
         """e_k = RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) - tau (nv,): the disturbance measured over one
@@ -124,7 +128,8 @@ class MomentumObserver:
         q0, v0 = self.robot.check_state(q0, v0, "momentum observer")
         q1, v1 = self.robot.check_state(q1, v1, "momentum observer")
         tau = self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
-        self._measure(*(np.ascontiguousarray(x) for x in (q0, v0, q1, v1)), tau)
+        _residual(self._midpoint_inverse_dynamics(*(np.ascontiguousarray(x) for x in (q0, v0, q1, v1))), tau,
+                  self._e)
         return self._e.copy()
 
     def update(self, q, v, tau) -> np.ndarray:
@@ -146,11 +151,11 @@ class MomentumObserver:
             self._started = True
             return self.estimate
         # NaN and inf in q, v or tau propagate to e
-        if not self._measure(self._q0, self._v0, q, v, tau):
+        if not _follow(self._midpoint_inverse_dynamics(self._q0, self._v0, q, v), tau, self._e, self.estimate,
+                       self.gain, self._q0, q, self._v0, v):
             self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
             self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
             raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
-        _follow(self.estimate, self._e, self.gain, self._q0, q, self._v0, v)
         return self.estimate
 
 

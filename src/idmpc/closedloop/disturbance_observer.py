@@ -1,21 +1,33 @@
 """Offset-free control: a constant generalized disturbance estimated from the measured motion.
 
-The model's generalized momentum p = M(q) v obeys, with the applied torque tau and a
-generalized force d that the model lacks (model error, unmodelled loads),
+A generalized force d that the model lacks (model error, unmodelled loads) enters the
+equations of motion beside the applied torque tau,
 
-    ṗ = tau + d + C(q, v)ᵀ v - g(q)
+    M(q) v̇ + C(q, v) v + g(q) = tau + d,   that is   d = RNEA(q, v, v̇) - tau.
 
-(Ṁ = C + Cᵀ). :class:`MomentumObserver` is the momentum observer of De Luca and
-Mattone in sampled form: over one sampling period, with the torque held, the momentum
-change p_k - p_{k-1} is the integral of the right-hand side, so that
+Over one sampling period the torque is held (tau_{k-1} from the measurement (q_{k-1},
+v_{k-1}) to the next, (q_k, v_k)) and the motion is smooth, so this balance holds at the
+period's midpoint t_{k-1/2}, where the samples give the state and the acceleration to
+second order:
 
-    e_k = (p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2,    w = Cᵀ v - g,
+    q_{k-1/2} = q_{k-1} ⊕ ½ (q_k ⊖ q_{k-1})    = q(t_{k-1/2}) + O(Δt²)   (``pin.interpolate``),
+    v_{k-1/2} = (v_{k-1} + v_k) / 2            = v(t_{k-1/2}) + O(Δt²),
+    a_{k-1/2} = (v_k - v_{k-1}) / Δt           = v̇(t_{k-1/2}) + O(Δt²)   (central difference),
 
-measures d without differentiating v (the momentum increment is exact, the quadrature
-of w is second order), and the estimate is its first-order filter, d̂_k = d̂_{k-1} +
-γ (e_k - d̂_{k-1}), γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T.
-p = M v is ``rnea(q, 0, v) - g`` (no M formed), C and g are Pinocchio's
-(``computeCoriolisMatrix``, ``computeGeneralizedGravity``).
+and :meth:`MomentumObserver.measurement` is
+
+    e_k = RNEA(q_{k-1/2}, v_{k-1/2}, a_{k-1/2}) - tau_{k-1} = d + O(Δt²):
+
+one RNEA per sample (and the interpolation). It is the sampled momentum observer of De
+Luca and Mattone, whose momentum p = M v obeys ṗ = tau + d + Cᵀ v - g (Ṁ = C + Cᵀ), to
+the same order: (p_k - p_{k-1}) / Δt - tau_{k-1} - (w_k + w_{k-1}) / 2 with w = Cᵀ v - g
+is the trapezoidal quadrature of the same balance over the period, but needs M v, C and g
+at every sample (three Pinocchio calls). Both difference v over one period: measurement
+noise δv enters either as M (δv_k - δv_{k-1}) / Δt, which the filter below smooths.
+
+The estimate is the first-order filter of e_k, d̂_k = d̂_{k-1} + γ (e_k - d̂_{k-1}),
+γ = 1 - exp(-Δt / T): the continuous observer's ṙ = (d - r) / T, so that a constant d is
+followed as d (1 - exp(-t / T)).
 
 :class:`DisturbanceCompensation` wraps a controller that has ``set_disturbance(d)``
 (C/GMRES on the inverse-dynamics formulation, Gauss-Newton/Riccati): before each update
@@ -29,8 +41,44 @@ import math
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from ..robot import Robot
+
+
+# the per-sample arithmetic around the Pinocchio calls, compiled: each numpy call on these (nv,) vectors
+# costs about as much as the RNEA itself
+@njit(cache=True, nogil=True)
+def _midpoint(v0, v1, rate, v_mid, a):
+    """v_mid = (v0 + v1) / 2 and a = (v1 - v0) rate: the midpoint velocity and acceleration of one period."""
+    for i in range(v0.shape[0]):
+        v_mid[i] = 0.5 * (v0[i] + v1[i])
+        a[i] = (v1[i] - v0[i]) * rate
+
+
+@njit(cache=True, nogil=True)
+def _residual(id_torque, tau, e):
+    """e = id_torque - tau; whether every entry is finite."""
+    finite = True
+    for i in range(e.shape[0]):
+        e[i] = id_torque[i] - tau[i]
+        finite = finite and math.isfinite(e[i])
+    return finite
+
+
+@njit(cache=True, nogil=True)
+def _follow(id_torque, tau, e, estimate, gain, q_prev, q, v_prev, v):
+    """e = id_torque - tau (:func:`_residual`); if it is finite, estimate += gain (e - estimate), the measurement
+    (q, v) kept as the previous one, and True; else False, with the estimate and the previous one as they were."""
+    if not _residual(id_torque, tau, e):
+        return False
+    for i in range(e.shape[0]):
+        estimate[i] += gain * (e[i] - estimate[i])
+    for i in range(q.shape[0]):
+        q_prev[i] = q[i]
+    for i in range(v.shape[0]):
+        v_prev[i] = v[i]
+    return True
 
 
 class MomentumObserver:
@@ -50,33 +98,64 @@ class MomentumObserver:
         self.sampling_period = float(sampling_period)
         self.gain = 1.0 - math.exp(-self.sampling_period / self.time_constant)
         self._data = robot.create_data()
+        self._rate = 1.0 / self.sampling_period
         self.estimate = np.zeros(robot.nv)
-        self._zero = np.zeros(robot.nv)
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (p, w) at the previous measurement
+        # the previous measurement, and the buffers of one period's midpoint velocity, acceleration and e
+        self._q0, self._v0 = np.zeros(robot.nq), np.zeros(robot.nv)
+        self._v_mid, self._a, self._e = np.zeros(robot.nv), np.zeros(robot.nv), np.zeros(robot.nv)
+        self._started = False
+        # compiled (or loaded from numba's disk cache) here, not at the first measurement of a closed loop
+        _midpoint(self._v0, self._v0, self._rate, self._v_mid, self._a)
+        _residual(self._e, self._v0, self._e)
+        _follow(self._v0, self._v0, self._e, self._v_mid, 0.0, self._q0.copy(), self._q0, self._a, self._v0)
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
         self.estimate = np.zeros(self.robot.nv) if d0 is None else self.robot.check_generalized_force(d0, "d0")
-        self._prev = None
+        self._started = False
 
-    def _momentum_terms(self, q, v):
-        """(p = M v, w = Cᵀ v - g) at (q, v)."""
-        m, d = self.robot.model, self._data
-        g = pin.computeGeneralizedGravity(m, d, q).copy()
-        p = pin.rnea(m, d, q, self._zero, v) - g  # RNEA(q, 0, a) = M a + g: M v without forming M
-        C = pin.computeCoriolisMatrix(m, d, q, v)
-        return p, C.T @ v - g
+    def _midpoint_inverse_dynamics(self, q0, v0, q1, v1) -> np.ndarray:
+        """RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) (Pinocchio's array) of the period from (q0, v0) to
+        (q1, v1), float64 contiguous arrays of their shapes (the kernels do not check)."""
+        m = self.robot.model
+        q_mid = pin.interpolate(m, q0, q1, 0.5)
+        _midpoint(v0, v1, self._rate, self._v_mid, self._a)
+        return pin.rnea(m, self._data, q_mid, self._v_mid, self._a)
+
+    def measurement(self, q0, v0, q1, v1, tau) -> np.ndarray:
+        """e_k = RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) - tau (nv,): the disturbance measured over one
+        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` (see the module); a new array."""
+        q0, v0 = self.robot.check_state(q0, v0, "momentum observer")
+        q1, v1 = self.robot.check_state(q1, v1, "momentum observer")
+        tau = self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
+        _residual(self._midpoint_inverse_dynamics(*(np.ascontiguousarray(x) for x in (q0, v0, q1, v1))), tau,
+                  self._e)
+        return self._e.copy()
 
     def update(self, q, v, tau) -> np.ndarray:
         """The estimate after the measurement (q, v), ``tau`` the generalized torque applied since the previous one
-        (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it)."""
-        q, v = self.robot.check_state(q, v, "momentum observer")
-        p, w = self._momentum_terms(q, v)
-        if self._prev is not None:
-            p0, w0 = self._prev
-            e = (p - p0) / self.sampling_period - tau - 0.5 * (w + w0)
-            self.estimate += self.gain * (e - self.estimate)
-        self._prev = (p, w)
+        (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it).
+
+        Raises ``ValueError`` naming the problem for a state or a torque of the wrong shape or not finite (the
+        estimate and the previous measurement are then left as they were)."""
+        q, v = np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float)
+        tau = np.ascontiguousarray(tau, dtype=float)
+        if q.shape != self._q0.shape or v.shape != self._v0.shape:
+            self.robot.check_state(q, v, "momentum observer")  # raises, naming the shape
+        if tau.shape != self._v0.shape:
+            self.robot.check_generalized_force(tau, "momentum observer: the applied torque")  # raises
+        if not self._started:
+            q, v = self.robot.check_state(q, v, "momentum observer")
+            np.copyto(self._q0, q)
+            np.copyto(self._v0, v)
+            self._started = True
+            return self.estimate
+        # NaN and inf in q, v or tau propagate to e
+        if not _follow(self._midpoint_inverse_dynamics(self._q0, self._v0, q, v), tau, self._e, self.estimate,
+                       self.gain, self._q0, q, self._v0, v):
+            self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
+            self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
+            raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
         return self.estimate
 
 

@@ -346,6 +346,27 @@ def run_sweep(spec: SweepSpec, out: str | Path, workers: int | None = None, sche
     return results
 
 
+def load_results(out: str | Path) -> tuple[SweepSpec, dict]:
+    """The grid (``out/sweep.json``) and the results (``out/results.json``) of a sweep directory, for showing
+    them elsewhere (``idmpc report --sweeps``); ``ValueError`` naming the directory and what it lacks."""
+    out = Path(out)
+    if not out.is_dir():
+        raise ValueError(f"{out} is not a directory")
+    for name in ("sweep.json", "results.json"):
+        if not (out / name).is_file():
+            hint = ("it is not a sweep directory" if name == "sweep.json" else
+                    f"the sweep has not finished: idmpc sweep --grid {out / 'sweep.json'} --out {out} resumes it")
+            raise ValueError(f"{out} has no {name} ({hint})")
+    try:
+        spec = SweepSpec.load(out / "sweep.json")
+        results = json.loads((out / "results.json").read_text())
+    except ValueError as e:
+        raise ValueError(f"{out}: {e}") from None
+    if not isinstance(results, dict) or not isinstance(results.get("cells"), list):
+        raise ValueError(f"{out / 'results.json'} holds no table of cells")
+    return spec, results
+
+
 def tabulate(spec: SweepSpec, records: list[dict]) -> dict:
     """Success counts, rates and Wilson intervals per cell (controller x axis level), in grid order."""
     cells = []
@@ -367,20 +388,49 @@ def tabulate(spec: SweepSpec, records: list[dict]) -> dict:
     return {"experiment": spec.experiment, "spec": spec.to_dict(), "trials": len(records), "cells": cells}
 
 
-def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
-    files = {"json": str(write_json(out / "results.json", results))}
-    # the settings and the disturbances held in every cell: the table's levels alone do not say them
+#: the columns of a sweep's table (:func:`table_rows`)
+TABLE_HEADER = ("controller", "disturbance", "level", "trials", "successes", "success rate", "95 % Wilson interval")
+
+
+def grid_line(spec: SweepSpec) -> str:
+    """One sentence of what the table's levels alone do not say: the settings, the disturbances held in every
+    cell, the seeds of the noisy cells."""
     settings = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.settings.items())) or "the defaults"
     fixed = ", ".join(f"{k}={_label(v)}" for k, v in sorted(spec.fixed.items())) or "none"
-    lines = [f"# Sweep: {spec.experiment}", "", f"Settings: {settings}. In every cell: {fixed}. Noisy cells: "
-             f"{spec.seeds} seed(s).", "", "| controller | disturbance | level | trials | successes | "
-             "success rate | 95 % Wilson interval |", "|---|---|---|---:|---:|---:|---|"]
+    return f"Settings: {settings}. In every cell: {fixed}. Noisy cells: {spec.seeds} seed(s)."
+
+
+def _level(cell: dict) -> str:
+    return "-" if cell["level"] is None else ", ".join(_label(v) for v in cell["level"])
+
+
+def table_rows(results: dict) -> list[list[str]]:
+    """The rows (:data:`TABLE_HEADER`) of the cells of :func:`tabulate`, in grid order."""
+    rows = []
     for c in results["cells"]:
         rate = "-" if c["success_rate"] is None else f"{c['success_rate']:.2f}"
         ci = "-" if c["ci95"] is None else f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
-        level = "-" if c["level"] is None else ", ".join(_label(v) for v in c["level"])
-        lines.append(f"| {c['controller']} | {c['axis'] or 'nominal'} | {level} | {c['trials']} | "
-                     f"{c['successes']} | {rate} | {ci} |")
+        rows.append([c["controller"], c["axis"] or "nominal", _level(c), str(c["trials"]), str(c["successes"]),
+                     rate, ci])
+    return rows
+
+
+def failures(results: dict) -> dict[str, list[str]]:
+    """Per controller, the cells where it did not succeed in every trial: "axis level (successes/trials)"."""
+    out: dict[str, list[str]] = {}
+    for c in results["cells"]:
+        out.setdefault(c["controller"], [])
+        if c["trials"] and c["successes"] < c["trials"]:
+            where = "nominal" if c["axis"] is None else f"{c['axis']} {_level(c)}"
+            out[c["controller"]].append(f"{where} ({c['successes']}/{c['trials']})")
+    return out
+
+
+def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
+    files = {"json": str(write_json(out / "results.json", results))}
+    lines = [f"# Sweep: {spec.experiment}", "", grid_line(spec), "", "| " + " | ".join(TABLE_HEADER) + " |",
+             "|---|---|---|---:|---:|---:|---|"]
+    lines += ["| " + " | ".join(row) + " |" for row in table_rows(results)]
     md = out / "results.md"
     md.write_text("\n".join(lines) + "\n")
     files["markdown"] = str(md)
@@ -390,32 +440,48 @@ def write_results(results: dict, spec: SweepSpec, out: Path) -> dict:
 
 
 def plot_results(results: dict, spec: SweepSpec, path: Path) -> Path:
-    """Success rate against each axis's (first) disturbance value, one line per controller, Wilson bars."""
+    """Success rate against each axis's disturbance, one line per controller, Wilson bars.
+
+    An axis of one key is plotted against its value (the nominal cell at the undisturbed value); an axis of
+    several keys varied together against its levels in grid order (the nominal cell first), each labelled
+    with its values. The controllers' points are set a little apart, so that equal rates do not hide one."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     axes = spec.axes
     fig, panels = plt.subplots(1, len(axes), figsize=(4.2 * len(axes), 3.4), squeeze=False)
+    markers = "osD^v<>"
     for ax, axis in zip(panels[0], axes):
-        for c in spec.controllers:
+        levels = [list(v) for v in axis.values]
+        categorical = len(axis.keys) > 1
+        if categorical:
+            xs = [0.0] + [float(i + 1) for i in range(len(levels))]
+            ax.set_xticks(xs, ["nominal"] + ["+".join(_label(x) for x in v) for v in levels], rotation=20,
+                          fontsize=8)
+        else:
+            xs = [float(NEUTRAL.get(axis.keys[0], 0.0))] + [float(v[0]) for v in levels
+                                                             if isinstance(v[0], (int, float))]
+        span = (max(xs) - min(xs)) or 1.0
+        for i, c in enumerate(spec.controllers):
             pts = []
             for cell in results["cells"]:
                 if cell["controller"] != c or cell["trials"] == 0:
                     continue
-                if cell["axis"] == axis.name:
-                    x = cell["level"][0]
-                elif cell["axis"] is None:
-                    x = NEUTRAL.get(axis.keys[0], 0.0)
+                if cell["axis"] is None:
+                    x = 0.0 if categorical else NEUTRAL.get(axis.keys[0], 0.0)
+                elif cell["axis"] == axis.name and cell["level"] in levels:
+                    x = levels.index(cell["level"]) + 1.0 if categorical else cell["level"][0]
                 else:
                     continue
-                if isinstance(x, (list, tuple)) or x is None:
+                if not isinstance(x, (int, float)) or isinstance(x, bool):
                     continue
                 pts.append((float(x), cell["success_rate"], *cell["ci95"]))
             if not pts:
                 continue
             pts.sort()
             x, y, lo, hi = (np.array(v) for v in zip(*pts))
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=c)
+            dx = 0.012 * span * (i - (len(spec.controllers) - 1) / 2)
+            ax.errorbar(x + dx, y, yerr=[y - lo, hi - y], marker=markers[i % len(markers)], capsize=3, label=c)
         ax.set_xlabel(axis.name)
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)

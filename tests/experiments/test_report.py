@@ -239,14 +239,14 @@ def test_the_robustness_section_runs_its_grid_in_the_out_dir_and_resumes_it(tmp_
     text = build_report(out, quick=True, progress=False).read_text()
     grid = report._ROBUSTNESS_GRID[True]
     trials = [c for c in SWINGUP_CALLS if c[1] is not None]
-    assert len(trials) == 10 == len(list((out / "sweeps" / "swingup_quick" / "trials").glob("*.json")))
+    assert len(trials) == 6 == len(list((out / "sweeps" / "swingup_quick" / "trials").glob("*.json")))
     assert {c for c, _ in trials} == set(grid["controllers"])
     table = next(t for t in _tables(text) if "success rate per cell" in t)
-    assert "95 % Wilson interval" in table and "<td>[0.34, 1.00]</td>" in table  # 2 of 2 seeds
+    assert "95 % Wilson interval" in table and "<td>[0.21, 1.00]</td>" in table  # 1 of 1 seed
     md = (out / "index.md").read_text()
     for c in grid["controllers"]:
         assert f"| {c} | mass_scale | 1.2 | 1 | 0 | 0.00 | [0.00, 0.79] |" in md
-        assert f"| {c} | noise_q+noise_v | 0.001, 0.01 | 2 | 2 | 1.00 | [0.34, 1.00] |" in md
+        assert f"| {c} | noise_q+noise_v | 0.001, 0.01 | 1 | 1 | 1.00 | [0.21, 1.00] |" in md
         assert f"swingup, {c}: fails (success rate below 1) at mass_scale 1.2 (0/1)" in md
     section = _robustness(out)
     assert section["status"] == "ok" and section["figures"][0][0] == "robustness/swingup_quick.png"

@@ -65,17 +65,21 @@ def build_gait_problem(robot, feet, planner: GaitPlanner, joints, weights: GaitW
     f_g = gravity_compensating_forces(robot, bound.contacts, q0)
     u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_g)
     u_ref[robot.passive_dofs] = 0.0
-    cache = {}
+    cache = {"t": np.zeros(0)}
 
     def refs(t):
-        key = t.tobytes()
-        if cache.get("key") != key:
-            q = planner.configuration_reference(t, joints)
-            v = planner.velocity_reference(t, robot.nv)
-            p = planner.foot_references(t)
-            for a in (q, v, p):
-                a.flags.writeable = False
-            cache.update(key=key, q=q, v=v, p=p)
+        """The planner's references at the times t, evaluated once for the N + 1 stage times of an update:
+        the stage terms' times (its first N) are served from that evaluation."""
+        ct = cache["t"]
+        n = len(t)
+        if n <= len(ct) and np.array_equal(ct[:n], t):
+            return cache if n == len(ct) else {k: cache[k][:n] for k in "qvp"}
+        q = planner.configuration_reference(t, joints)
+        v = planner.velocity_reference(t, robot.nv)
+        p = planner.foot_references(t)
+        for a in (q, v, p):
+            a.flags.writeable = False
+        cache.update(t=np.array(t, dtype=float), q=q, v=v, p=p)
         return cache
 
     @vectorized

@@ -346,25 +346,23 @@ class GaitPlanner:
         seq._filled_cache = None
 
     def foot_references(self, t) -> np.ndarray:
-        """(K, n_feet, 3): per time and foot, the foothold in stance, the swing curve in swing."""
+        """(K, n_feet, 3): per time and foot, the foothold in stance, the swing curve in swing (every
+        (time, foot) pair in swing at once)."""
         seq = self.seq
         t = np.atleast_1d(np.asarray(t, dtype=float))
         idx = seq.phase_index(t)
         P = seq._filled()
-        out = P[idx].copy()
-        h = self.settings.step_height
-        last = len(seq.phases) - 1
-        for j in range(len(self.feet)):
-            sw = np.flatnonzero(~seq.mask[idx, j])
-            if not sw.size:
-                continue
-            k = idx[sw]
-            lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
-            t_lo, t_td = seq.starts[lo], seq.ends[hi]
-            p_lo = P[np.maximum(lo - 1, 0), j]
-            p_td = P[np.minimum(hi + 1, last), j]
-            s = np.clip((t[sw] - t_lo) / (t_td - t_lo), 0.0, 1.0)[:, None]
-            ref = p_lo + (p_td - p_lo) * (3.0 * s * s - 2.0 * s ** 3)
-            ref[:, 2] += h * 16.0 * (s[:, 0] * (1.0 - s[:, 0])) ** 2
-            out[sw, j] = ref
+        out = P[idx]
+        i, j = np.nonzero(~seq.mask[idx])
+        if not i.size:
+            return out
+        k = idx[i]
+        lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
+        t_lo, t_td = seq.starts[lo], seq.ends[hi]
+        p_lo = P[np.maximum(lo - 1, 0), j]
+        p_td = P[np.minimum(hi + 1, len(seq.phases) - 1), j]
+        s = np.clip((t[i] - t_lo) / (t_td - t_lo), 0.0, 1.0)[:, None]
+        ref = p_lo + (p_td - p_lo) * (3.0 * s * s - 2.0 * s ** 3)
+        ref[:, 2] += self.settings.step_height * 16.0 * (s[:, 0] * (1.0 - s[:, 0])) ** 2
+        out[i, j] = ref
         return out

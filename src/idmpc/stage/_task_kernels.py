@@ -22,11 +22,34 @@ import math
 import numpy as np
 from numba import njit
 
+from .buffers import view_at
+
 _SMALL = 1e-4  # below this angle log3's theta / (2 sin theta) is its Taylor series
 _NEAR_PI = 1e-3
 #: below this angle alpha, beta and beta'(theta)/theta are their Taylor series: the closed forms lose
 #: eps/theta^4 to cancellation (beta'/theta), the series' truncation error is below theta^4/1e5 here
 _SERIES = 1e-2  # within this of pi the rotation axis comes from the symmetric part of R
+
+
+@njit(cache=True)
+def frame_placements(base, joints, fMi, out):
+    """out[k] (4, 4) = oMi[joints[k]] fMi: a frame's world placements at K stages, read in place from the
+    joint placements ``oMi`` of a horizon model's Data (``base`` the address of its contiguous
+    [R (column-major) | t] array, :func:`idmpc.stage.buffers.se3_array_base`), fMi (4, 4) the frame's
+    placement in its parent joint."""
+    K = joints.shape[0]
+    n = 0
+    for k in range(K):
+        n = max(n, joints[k] + 1)
+    oM = view_at(base, 12 * n)
+    for k in range(K):
+        o = 12 * joints[k]
+        for r in range(3):
+            for c in range(4):
+                acc = oM[o + r] * fMi[0, c] + oM[o + 3 + r] * fMi[1, c] + oM[o + 6 + r] * fMi[2, c]
+                out[k, r, c] = acc + oM[o + 9 + r] if c == 3 else acc
+        out[k, 3, 0] = out[k, 3, 1] = out[k, 3, 2] = 0.0
+        out[k, 3, 3] = 1.0
 
 
 @njit(cache=True)

@@ -19,7 +19,8 @@ import pinocchio as pin
 import scipy.linalg
 
 from ..problem.task_costs import COM, VELOCITY, TaskCostTerm
-from ._task_kernels import frame_jacobians
+from ._task_kernels import frame_jacobians, frame_placements
+from .buffers import LayoutError, se3_array_base
 from .dynamics import horizon_model
 
 __all__ = ["HorizonKinematics", "StageKinematics", "TaskSpaceCosts"]
@@ -56,15 +57,22 @@ class HorizonKinematics:
         self._Jf: dict = {}
 
     def horizon(self, K: int):
-        """(model, data) of K copies, built on first use."""
+        """(model, data, the address of data.oMi or None) of K copies, built on first use; the address when
+        oMi is one contiguous array of [R | t] (:func:`.buffers.se3_array_base`), which
+        :func:`._task_kernels.frame_placements` then reads in place."""
         if K not in self._models:
             big = horizon_model(self.model, K)
-            self._models[K] = (big, big.createData())
+            bd = big.createData()
+            try:
+                base = se3_array_base(bd.oMi, big.njoints, "the horizon model's oMi")
+            except LayoutError:
+                base = None
+            self._models[K] = (big, bd, base)
         return self._models[K]
 
     def pinocchio_call(self, Q, jacobian: bool, horizon=None) -> None:
         """The Pinocchio call of :meth:`load`: computeJointJacobians (or forwardKinematics) on the K stages."""
-        big, bd = self.horizon(Q.shape[0]) if horizon is None else horizon
+        big, bd, _ = self.horizon(Q.shape[0]) if horizon is None else horizon
         flat = (Q if Q.flags.c_contiguous else np.ascontiguousarray(Q)).reshape(-1)
         if jacobian:
             pin.computeJointJacobians(big, bd, flat)
@@ -76,11 +84,14 @@ class HorizonKinematics:
         K = Q.shape[0]
         horizon = self.horizon(K)
         self.pinocchio_call(Q, jacobian, horizon)
-        oMi = horizon[1].oMi
+        oMi, base = horizon[1].oMi, horizon[2]
         for f in self.frame_ids:
             rows = self._rows(f, K)
             if rows is None:
                 self._M[f] = np.tile(self._fMi[f], (K, 1, 1))
+            elif base is not None:
+                M = self._M[f] = np.empty((K, 4, 4))
+                frame_placements(base, rows, self._fMi[f], M)
             else:
                 self._M[f] = np.matmul(np.array([oMi[j].homogeneous for j in rows]), self._fMi[f])
         self._J = horizon[1].J if jacobian else None
@@ -91,7 +102,7 @@ class HorizonKinematics:
         key = (frame_id, K)
         if key not in self._row_cache:
             j, stride = self._parent[frame_id], self.model.njoints - 1
-            self._row_cache[key] = [j + c * stride for c in range(K)] if j > 0 else None
+            self._row_cache[key] = np.arange(K, dtype=np.int64) * stride + j if j > 0 else None
         return self._row_cache[key]
 
     def placements(self, frame_id: int) -> np.ndarray:

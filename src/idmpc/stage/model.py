@@ -330,9 +330,11 @@ class StageModel:
     stage i has an active subset of them (default: all, at every stage). The arrays keep the problem's
     layout: f (N, n_f), Psi (N, n_f) and the columns of Ju, Jpsi follow ``problem.contacts``; an inactive
     contact's force does not enter u_i (its columns of Ju are zero) and its rows of Psi and Jpsi are zero
-    (the solver decides what they stand for). The stages are evaluated grouped by contact set, by one
-    :class:`ContactSetStages` per distinct set, built at the set's first use and kept: switching sets
-    builds no model.
+    (the solver decides what they stand for). With point contacts on the compiled path the stages are
+    evaluated in one pass of the path of every contact, the inactive contacts' forces set to zero and their
+    columns and rows then zeroed (:meth:`_masked`); otherwise grouped by contact set, by one
+    :class:`ContactSetStages` per distinct set. A set's evaluator (which also gives the control (33) of
+    stage 0's set) is built at the set's first use and kept: switching sets builds no model.
 
     ``disturbance`` (:meth:`set_disturbance`, a :class:`.disturbance.StageDisturbance`): a constant
     generalized force d (nv,) on the robot besides its motors, or None; the stage torque is then
@@ -375,6 +377,7 @@ class StageModel:
         self.active = np.ones((N, self.nc), dtype=bool)
         self._sets: dict = {}
         self._groups: list | None = None
+        self._mask: tuple | None = None  # the masked evaluation's indices of the table (_masking)
         self._group_cache: dict = {}
         self._stage_p = self._stage_R = None
         self._P = np.empty((N, self.nc, 3))
@@ -405,7 +408,7 @@ class StageModel:
         table = contact_sets(self.contacts, self.N, active)
         self.active = table
         if table.all():
-            self._groups = None
+            self._groups = self._mask = None
             return
         key = table.tobytes()
         cache = self._group_cache
@@ -414,11 +417,28 @@ class StageModel:
             groups: dict = {}
             for i, row in enumerate(table):
                 groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
-            hit = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+            hit = ([self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()],
+                   self._masking(table))
             if len(cache) >= GROUP_CACHE:
                 cache.clear()
             cache[key] = hit
-        self._groups = hit
+        self._groups, self._mask = hit
+
+    def _masking(self, table) -> tuple | None:
+        """What the masked evaluation of a table needs (None without the compiled path of every contact, or
+        with a surface contact): the force mask (N, n_f) (1 on the active contacts' columns, 0 elsewhere)
+        and the flat indices of the inactive contacts' entries in Psi (N, n_f), their force columns in Ju
+        (N, nv, nz) and their rows in Jpsi (N, n_f, nz)."""
+        if self.lin is None or self.n_surface:
+            return None
+        N, nv, nf = self.N, self.nv, self.nf
+        nz = 3 * nv + nf
+        off = ~table[:, self._force_owner]
+        ii, cc = np.nonzero(off)
+        rows, cols = np.arange(nv), np.arange(nz)
+        ju = np.ravel_multi_index((ii[:, None], rows[None, :], 3 * nv + cc[:, None]), (N, nv, nz)).ravel()
+        jp = np.ravel_multi_index((ii[:, None], cc[:, None], cols[None, :]), (N, nf, nz)).ravel()
+        return (~off).astype(float), np.ravel_multi_index((ii, cc), (N, nf)), ju, jp
 
     def _group(self, ev: ContactSetStages, idx: np.ndarray) -> tuple:
         """(ev, idx, flat indices): the group's entries in the flattened (N, n_f) F and Psi, (N, nc, 3) p_ref,
@@ -502,8 +522,28 @@ class StageModel:
             np.copyto(self._R, tg.R_ref)
         return self._P, self._R
 
+    def _masked(self, Q, V, A, F, jac: bool):
+        """u, Psi (and Ju, Jpsi with jac) of per-stage sets in one pass of the compiled path of every
+        contact: the inactive contacts' forces set to zero (so that they do not enter u, (19)), then their
+        force columns of Ju and their rows of Psi and Jpsi set to zero: the numbers of the grouped
+        evaluation, without gathering and scattering the groups."""
+        fmask, pi, jui, jpi = self._mask
+        P = self.stage_targets()[0]
+        Fm = F * fmask
+        if not jac:
+            u, psi = self.lin.values(Q, V, A, Fm, P, self.k_v, self.k_q)
+            np.put(psi, pi, 0.0)
+            return u, psi
+        u, psi, Ju, Jpsi = self.lin.linearize(Q, V, A, Fm, P, self.k_v, self.k_q)
+        np.put(psi, pi, 0.0)
+        np.put(Ju, jui, 0.0)
+        np.put(Jpsi, jpi, 0.0)
+        return u, psi, Ju, Jpsi
+
     def _grouped(self, Q, V, A, F, jac: bool):
         """u, Psi (and Ju, Jpsi with jac) in the problem's layout, the stages evaluated by contact set."""
+        if self._mask is not None:
+            return self._masked(Q, V, A, F, jac)
         N, nv, nf = self.N, self.nv, self.nf
         nz = 3 * nv + nf
         P, R = self.stage_targets()

@@ -126,6 +126,13 @@ class ContactSequence:
                             raise ValueError(f"contact {self.contacts[c]!r}: phases {given[0]} and {k} of one "
                                              "stance give different footholds")
                     self.footholds[run, c] = first
+        # what _filled needs that the footholds do not change: per phase and contact, an inactive contact's
+        # next stance's first phase (a swing ends at one) and its previous stance's last phase, if any
+        cols = np.arange(self.nc)
+        self._next = (np.minimum(self.run_hi + 1, K - 1), cols)
+        self._prev = (np.maximum(self.run_lo - 1, 0), cols)
+        self._off_next = ~self.mask & (self.run_hi + 1 < K)
+        self._off_prev = ~self.mask & (self.run_lo > 0)
         self._filled_cache = None
 
     # ------------------------------------------------------------------ queries
@@ -160,7 +167,7 @@ class ContactSequence:
         t = np.atleast_1d(np.asarray(times, dtype=float))
         if not np.isfinite(t).all():
             raise ValueError("times contain NaN or inf")
-        return np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.phases) - 1)
+        return np.minimum(np.maximum(np.searchsorted(self.starts, t, side="right") - 1, 0), len(self.phases) - 1)
 
     def set_foothold(self, name: str, time: float, p) -> None:
         """The foothold of contact ``name`` over its stance containing ``time`` (the whole stance);
@@ -194,7 +201,10 @@ class ContactSequence:
         active = self.mask[idx]
         P = self._filled()
         targets = P[idx]
-        missing = active & ~np.isfinite(targets).all(axis=2)
+        finite = np.isfinite(targets)
+        if finite.all():
+            return active, targets
+        missing = active & ~finite.all(axis=2)
         if missing.any():
             i, c = np.argwhere(missing)[0]
             raise ValueError(f"contact {self.contacts[c]!r} is in stance at t = {np.atleast_1d(times)[i]:g} "
@@ -207,17 +217,11 @@ class ContactSequence:
         if self._filled_cache is not None:
             return self._filled_cache
         P = self.footholds.copy()
-        K = len(self.phases)
-        cols = np.arange(self.nc)
-        off = ~self.mask
-        nxt = np.minimum(self.run_hi + 1, K - 1)  # the next stance's first phase (a swing ends at one)
-        prv = np.maximum(self.run_lo - 1, 0)  # the previous stance's last phase
-        P_next = self.footholds[nxt, cols]
-        P_prev = self.footholds[prv, cols]
-        has_next = (self.run_hi + 1 < K) & np.isfinite(P_next).all(axis=2)
-        has_prev = (self.run_lo > 0) & np.isfinite(P_prev).all(axis=2)
-        P[off & has_next] = P_next[off & has_next]
-        use_prev = off & ~has_next & has_prev
+        P_next = self.footholds[self._next]
+        P_prev = self.footholds[self._prev]
+        use_next = self._off_next & np.isfinite(P_next).all(axis=2)
+        use_prev = self._off_prev & ~use_next & np.isfinite(P_prev).all(axis=2)
+        P[use_next] = P_next[use_next]
         P[use_prev] = P_prev[use_prev]
         self._filled_cache = P
         return P

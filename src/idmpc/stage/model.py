@@ -375,6 +375,7 @@ class StageModel:
         # contacts at every stage, the evaluators above); per-stage targets (None: the targets' at every stage)
         self._force_owner = force_columns(self.contacts)[1]
         self.active = np.ones((N, self.nc), dtype=bool)
+        self._active_forces: tuple | None = None  # (the table, its force columns' mask)
         self._sets: dict = {}
         self._groups: list | None = None
         self._mask: tuple | None = None  # the masked evaluation's indices of the table (_masking)
@@ -406,6 +407,8 @@ class StageModel:
         tables recur: the same one at consecutive updates until a switch crosses a node, and once per
         cycle), up to :data:`GROUP_CACHE` tables."""
         table = contact_sets(self.contacts, self.N, active)
+        if np.array_equal(table, self.active):  # the same table: the same object, whose derived arrays stand
+            table = self.active
         self.active = table
         if table.all():
             self._groups = self._mask = None
@@ -468,8 +471,13 @@ class StageModel:
 
     @property
     def active_forces(self) -> np.ndarray:
-        """(N, n_f) bool: the columns of f of each stage's active contacts."""
-        return self.active[:, self._force_owner]
+        """(N, n_f) bool, read-only: the columns of f of each stage's active contacts (once per table)."""
+        cached = self._active_forces
+        if cached is None or cached[0] is not self.active:
+            af = self.active[:, self._force_owner]
+            af.flags.writeable = False
+            cached = self._active_forces = (self.active, af)
+        return cached[1]
 
     def _evaluator(self, S: tuple) -> ContactSetStages:
         ev = self._sets.get(S)

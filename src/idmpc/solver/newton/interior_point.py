@@ -156,6 +156,7 @@ class InteriorPoint:
             if set(g.variables) <= {"q"} and N > 1:
                 self.mask[1, rows] = False
         self._measured_mask = self.mask.copy()
+        self._active_table = None  # the contact table of the last set_contact_sets
         # the rows of each contact (:meth:`InequalityConstraint.contact_rows`), not imposed where it is inactive
         rows_of = {c.name: [] for c in problem.contacts}
         for g, sl in zip(self.ineq.components, self.ineq.slices):
@@ -181,7 +182,11 @@ class InteriorPoint:
         """Each stage's active contacts ((N, n_contacts) boolean): the rows of a contact inactive at a stage
         (its friction cone, whose force is held at zero there) are not imposed there, as the rows the
         measurement fixes. A change of the table re-forms the Jacobian buffers (their constant rows are
-        written once per table)."""
+        written once per table; the table of the previous call gives its mask back at once)."""
+        prev = self._active_table
+        if prev is not None and np.array_equal(prev, active):
+            return
+        self._active_table = np.array(active, dtype=bool)
         mask = self._measured_mask.copy()
         for c, rows in enumerate(self._contact_rows):
             if rows.size:

@@ -393,6 +393,7 @@ class NewtonRiccati:
         # per-stage contact sets (set_contact_sets): the inactive forces' (stage, column) indices, the force
         # mask (N, n_f) of the stored solution F (None: every contact active), the gravity shares by set
         self._pins: tuple | None = None
+        self._pins_of = None  # the force mask _pins was made of
         self._F_active: np.ndarray | None = None
         self._shares: dict = {}
         self._trial_values: tuple | None = None  # (X, A, F, u, alpha) of the last line-search evaluation
@@ -465,7 +466,9 @@ class NewtonRiccati:
         if self._ipm is not None:  # an inactive contact's inequality rows (its friction cone) are not imposed
             self._ipm.set_contact_sets(self.stages.active)
         mask = self.stages.active_forces
-        self._pins = None if self.stages.uniform else np.nonzero(~mask)
+        if mask is not self._pins_of:  # the same table gives the same mask object (StageModel.active_forces)
+            self._pins = None if self.stages.uniform else np.nonzero(~mask)
+            self._pins_of = mask
         self._ref_cache = None
 
     def set_contact_targets(self, p_ref, R_ref=None) -> None:

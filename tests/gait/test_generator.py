@@ -160,21 +160,24 @@ def test_touchdown_target(robot, convention):
 
 
 def test_swing_reference_shape(robot):
-    """Lift-off at the previous foothold, touchdown at the next, zero velocity at both ends, the apex
-    step_height above the straight line at mid-swing; the foothold in stance."""
+    """Every foot's first swing [a, b): lift-off at the previous foothold, touchdown at the next, zero
+    velocity at both ends, the apex step_height above the straight line at mid-swing; the foothold in
+    stance (all feet evaluated in one call, the diagonal pairs swinging in turns)."""
     gs = GaitSettings(t_start=0.0, cycles=4, step_height=0.08)
     pl = GaitPlanner(robot, FOOT_FRAMES, gs, Command(0.3), yawed(robot, 0.0))
     pl.update(0.0, pl.q0, np.zeros(18))
-    _, P = pl.seq.sets_at([-1.0, 0.3])
-    p_lo, p_td = P[0, LF], P[1, LF]
     eps = 1e-6
-    ref = pl.foot_references(np.array([0.0, eps, 0.125, 0.25 - eps, 0.25, 0.3]))[:, LF]
-    np.testing.assert_allclose(ref[0], p_lo, atol=1e-12)
-    np.testing.assert_allclose(ref[4], p_td, atol=1e-12)
-    np.testing.assert_allclose(ref[5], p_td, atol=1e-12)
-    np.testing.assert_allclose((ref[1] - ref[0]) / eps, 0.0, atol=1e-4)
-    np.testing.assert_allclose((ref[4] - ref[3]) / eps, 0.0, atol=1e-4)
-    np.testing.assert_allclose(ref[2], 0.5 * (p_lo + p_td) + [0, 0, 0.08], atol=1e-12)
+    for j, (a, b) in {LF: (0.0, 0.25), RH: (0.0, 0.25), RF: (0.25, 0.5), LH: (0.25, 0.5)}.items():
+        assert pl.seq.stance_bounds(FOOT_FRAMES[j], 0.5 * (a + b)) == (a, b)
+        _, P = pl.seq.sets_at([a - 1e-3, b + 0.05])
+        p_lo, p_td = P[0, j], P[1, j]
+        ref = pl.foot_references(np.array([a, a + eps, 0.5 * (a + b), b - eps, b, b + 0.05]))[:, j]
+        np.testing.assert_allclose(ref[0], p_lo, atol=1e-12)
+        np.testing.assert_allclose(ref[4], p_td, atol=1e-12)
+        np.testing.assert_allclose(ref[5], p_td, atol=1e-12)
+        np.testing.assert_allclose((ref[1] - ref[0]) / eps, 0.0, atol=1e-4)
+        np.testing.assert_allclose((ref[4] - ref[3]) / eps, 0.0, atol=1e-4)
+        np.testing.assert_allclose(ref[2], 0.5 * (p_lo + p_td) + [0, 0, 0.08], atol=1e-12)
 
 
 def test_lag_allowance(robot):

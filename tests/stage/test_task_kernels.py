@@ -61,3 +61,21 @@ def test_horizon_kinematics_without_jacobians_refuses_them():
     hk.load(np.tile(robot.neutral(), (2, 1)), jacobian=False)
     with pytest.raises(RuntimeError, match="jacobian=True"):
         hk.jacobians(fid, local=True)
+
+
+def test_placements_read_in_place_equal_those_of_pinocchios_se3_objects():
+    """The frame placements from the horizon Data's oMi read in place (joint_placements) are those of the
+    path through Pinocchio's SE3 objects, bit for bit (the path taken when oMi's storage is another)."""
+    robot = floating_arm(3)
+    m = robot.model
+    fid = m.getFrameId(m.frames[-1].name)
+    K = 4
+    Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
+    hk = HorizonKinematics(m, [fid])
+    big, bd, base = hk.horizon(K)
+    assert base is not None  # Pinocchio's oMi is one contiguous array here
+    hk.load(Q, jacobian=False)
+    fast = hk.placements(fid).copy()
+    hk._models[K] = (big, bd, None)
+    hk.load(Q, jacobian=False)
+    np.testing.assert_array_equal(fast, hk.placements(fid))

@@ -32,11 +32,10 @@ _SERIES = 1e-2  # within this of pi the rotation axis comes from the symmetric p
 
 
 @njit(cache=True)
-def frame_placements(base, joints, fMi, out):
-    """out[k] (4, 4) = oMi[joints[k]] fMi: a frame's world placements at K stages, read in place from the
+def joint_placements(base, joints, out):
+    """out[k] (4, 4): the homogeneous matrix of joint joints[k]'s world placement, read in place from the
     joint placements ``oMi`` of a horizon model's Data (``base`` the address of its contiguous
-    [R (column-major) | t] array, :func:`idmpc.stage.buffers.se3_array_base`), fMi (4, 4) the frame's
-    placement in its parent joint."""
+    [R (column-major) | t] array, :func:`idmpc.stage.buffers.se3_array_base`): a copy, no arithmetic."""
     K = joints.shape[0]
     n = 0
     for k in range(K):
@@ -45,9 +44,9 @@ def frame_placements(base, joints, fMi, out):
     for k in range(K):
         o = 12 * joints[k]
         for r in range(3):
-            for c in range(4):
-                acc = oM[o + r] * fMi[0, c] + oM[o + 3 + r] * fMi[1, c] + oM[o + 6 + r] * fMi[2, c]
-                out[k, r, c] = acc + oM[o + 9 + r] if c == 3 else acc
+            for c in range(3):
+                out[k, r, c] = oM[o + 3 * c + r]
+            out[k, r, 3] = oM[o + 9 + r]
         out[k, 3, 0] = out[k, 3, 1] = out[k, 3, 2] = 0.0
         out[k, 3, 3] = 1.0
 

@@ -19,7 +19,7 @@ import pinocchio as pin
 import scipy.linalg
 
 from ..problem.task_costs import COM, VELOCITY, TaskCostTerm
-from ._task_kernels import frame_jacobians, frame_placements
+from ._task_kernels import frame_jacobians, joint_placements
 from .buffers import LayoutError, se3_array_base
 from .dynamics import horizon_model
 
@@ -59,7 +59,7 @@ class HorizonKinematics:
     def horizon(self, K: int):
         """(model, data, the address of data.oMi or None) of K copies, built on first use; the address when
         oMi is one contiguous array of [R | t] (:func:`.buffers.se3_array_base`), which
-        :func:`._task_kernels.frame_placements` then reads in place."""
+        :func:`._task_kernels.joint_placements` then reads in place."""
         if K not in self._models:
             big = horizon_model(self.model, K)
             bd = big.createData()
@@ -89,11 +89,13 @@ class HorizonKinematics:
             rows = self._rows(f, K)
             if rows is None:
                 self._M[f] = np.tile(self._fMi[f], (K, 1, 1))
-            elif base is not None:
-                M = self._M[f] = np.empty((K, 4, 4))
-                frame_placements(base, rows, self._fMi[f], M)
             else:
-                self._M[f] = np.matmul(np.array([oMi[j].homogeneous for j in rows]), self._fMi[f])
+                if base is not None:  # the parent joints' placements copied from the Data in one call
+                    H = np.empty((K, 4, 4))
+                    joint_placements(base, rows, H)
+                else:
+                    H = np.array([oMi[int(j)].homogeneous for j in rows])
+                self._M[f] = np.matmul(H, self._fMi[f])
         self._J = horizon[1].J if jacobian else None
         self._Jf = {}
 

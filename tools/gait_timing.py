@@ -4,7 +4,8 @@ The states of a closed-loop ``idmpc gait`` run (its log and the JSON summary bes
 run's settings) are replayed into a fresh controller built as the run built it: ``init`` at the first
 state, then ``update(t_k, q_k, v_k)`` for every logged update in order, so that the warm starts evolve
 as in the run. Only the updates from ``--start`` on are timed. The floor of one iteration
-(:class:`idmpc.experiments.floors.NewtonFloor`: N x (t(stage) + mean trials x t(line-search stage)))
+(:func:`idmpc.experiments.floors.newton_update_floor`: N x (t(stage) + mean trials x t(line-search stage))
+plus the feet terms' Pinocchio calls)
 is timed at one state of the window. Usage, from the repository root::
 
     PYTHONPATH=src MUJOCO_GL=egl .venv/bin/python -m idmpc.cli gait --duration 4 --out DIR
@@ -54,12 +55,11 @@ def controller_of(pkg: str, settings: dict, q0):
 
 
 def floor_ms(controller, trials: float) -> float:
-    """N x (t(stage) + trials x t(line-search stage)) at the controller's current first node [ms]."""
-    from idmpc.experiments.floors import NewtonFloor
+    """The floor of one update at the controller's current first node [ms], as the summary of
+    ``idmpc gait`` counts it (:func:`idmpc.experiments.floors.newton_update_floor`)."""
+    from idmpc.experiments.floors import newton_update_floor
     s = controller.solver
-    fl = NewtonFloor(s)
-    q, v = s.X[0, :s.nq], s.X[0, s.nq:]
-    return s.N * (fl.stage(q, v, s.A[0], s.F[0]) + trials * fl.line_search(q, v, s.A[0], s.F[0])) * 1e3
+    return newton_update_floor(s, s.X[0, :s.nq], s.X[0, s.nq:], s.A[0], s.F[0], trials=trials)["floor_ms"]
 
 
 def stats(ms) -> dict:

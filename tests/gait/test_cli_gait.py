@@ -102,6 +102,10 @@ def test_outputs_figures_video_and_log(tmp_path):
     log = Log.load(files["log"])
     n = s["n_updates"]
     assert n == 40
+    # the update against its floor: it makes at least the floor's Pinocchio calls
+    timing = s["timing"]
+    assert timing["update_floor_ms"] > 0 and timing["median_update_over_floor"] > 1
+    assert timing["p99_update_over_floor"] >= timing["median_update_over_floor"]
     shapes = {k: log.extra[k].shape for k in ("velocity_heading", "velocity_command", "active", "foot_heights",
                                               "forces")}
     assert shapes == {"velocity_heading": (n, 3), "velocity_command": (n, 3), "active": (n, 4),

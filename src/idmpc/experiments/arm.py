@@ -37,7 +37,7 @@ from ..argtypes import positive_int as _positive_int
 from ..closedloop import ClosedLoopError, simulate
 from ..problem import Cost, Horizon, Problem, vectorized
 from .common import machine_line, timing_stats_ms, write_json
-from .floors import FloorSampler, NewtonFloor
+from .floors import FloorSampler, NewtonFloor, newton_update_floor
 
 log = logging.getLogger(__name__)
 
@@ -308,22 +308,6 @@ class CpuTimed:
         return getattr(self._controller, name)
 
 
-def task_floor(controller, q, repeats: int = 40) -> float:
-    """Seconds of the task terms' Pinocchio calls in one update: computeJointJacobians on the stage horizon
-    (the linearisation), forwardKinematics per line-search trial (counted by the caller) and the terminal
-    stage's: (linearisation s, one trial s)."""
-    from ..utils.timing import median_call_time
-    out = [0.0, 0.0]
-    for tasks, K in ((controller._tasks, controller.N), (controller._tasks_T, 1)):
-        if tasks is None or tasks.horizon_kinematics is None:
-            continue
-        Q = np.tile(q, (K, 1))
-        hk = tasks.horizon_kinematics
-        out[0] += median_call_time(lambda: hk.pinocchio_call(Q, True), repeats)
-        out[1] += median_call_time(lambda: hk.pinocchio_call(Q, False), repeats)
-    return out[0], out[1]
-
-
 def run_arm(settings: ArmSettings, out_dir="out/arm", json_path=None, progress: bool = True, video=None,
             plot: bool = True) -> dict:
     """Run the demo; write the log (.npz), the figures (.png), the JSON summary and, with ``video`` (a path),
@@ -366,20 +350,21 @@ def run_arm(settings: ArmSettings, out_dir="out/arm", json_path=None, progress: 
         log.error("%s", failure)
     plant_desc = plant.describe()
     qs = run.q[-1] if len(run) else q0
-    stage_s = floor.seconds if floor.samples else newton_floor.stage(qs, np.zeros(robot.nv), controller.A[0], None)
-    ls_s = newton_floor.line_search(qs, np.zeros(robot.nv), controller.A[0], None)
-    task_lin, task_trial = task_floor(controller, qs)
-    mean_trials = float(np.mean(trials)) if trials else 1.0
-    floor_ms = 1e3 * (settings.newton_iterations * (settings.N * stage_s + task_lin)
-                      + mean_trials * (settings.N * ls_s + task_trial))
+    fl = newton_update_floor(controller, qs, np.zeros(robot.nv), controller.A[0], None,
+                             trials=float(np.mean(trials)) if trials else 1.0,
+                             iterations=settings.newton_iterations,
+                             stage_s=floor.seconds if floor.samples else None)
+    floor_ms = fl["floor_ms"]
     files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
     summary = summarize(run, settings, robot, tip, target, failure, floor_ms, trials, plant_desc)
     if "timing" in summary:
         cpu = timing_stats_ms(np.asarray(timed.cpu_seconds))
         summary["update_cpu_time_ms"] = cpu
         summary["timing"]["median_update_cpu_over_floor"] = cpu["median"] / floor_ms if cpu["median"] else None
-        summary["timing"].update({"stage_pinocchio_us": 1e6 * stage_s, "stage_line_search_us": 1e6 * ls_s,
-                                  "task_pinocchio_us": 1e6 * task_lin, "task_trial_pinocchio_us": 1e6 * task_trial,
+        summary["timing"].update({"stage_pinocchio_us": 1e6 * fl["stage_s"],
+                                  "stage_line_search_us": 1e6 * fl["line_search_s"],
+                                  "task_pinocchio_us": 1e6 * fl["task_s"],
+                                  "task_trial_pinocchio_us": 1e6 * fl["task_trial_s"],
                                   "floor_samples": len(floor.samples)})
     if len(run) and plot:
         files.update(plot_arm_tracking(run, robot, tip, target, settings, out_dir / tag))

@@ -228,3 +228,34 @@ class NewtonFloor:
 
             t += median_call_time(horizon, repeats) / N
         return t
+
+
+def task_floor(solver, q, repeats: int = 40) -> tuple[float, float]:
+    """Seconds of the task terms' Pinocchio calls in one Newton update at configuration q on every stage:
+    (the linearisation's ``computeJointJacobians`` on the stage horizon and the terminal stage, one
+    line-search trial's ``forwardKinematics`` on the same); (0, 0) without batched task terms."""
+    out = [0.0, 0.0]
+    for tasks, K in ((solver._tasks, solver.N), (solver._tasks_T, 1)):
+        if tasks is None or tasks.horizon_kinematics is None:
+            continue
+        Q = np.tile(q, (K, 1))
+        hk = tasks.horizon_kinematics
+        out[0] += median_call_time(lambda: hk.pinocchio_call(Q, True), repeats)
+        out[1] += median_call_time(lambda: hk.pinocchio_call(Q, False), repeats)
+    return out[0], out[1]
+
+
+def newton_update_floor(solver, q, v, a, f=None, trials: float = 1.0, iterations: int = 1,
+                        stage_s: float | None = None) -> dict:
+    """The floor of one Newton update: ``iterations`` x (N t(stage) + the task terms' linearisation)
+    + ``trials`` (the mean line-search trial points per update) x (N t(line-search stage) + the task terms'
+    trial), at (q, v, a, f) on every stage (:class:`NewtonFloor`, :func:`task_floor`). ``stage_s``: t(stage)
+    sampled during a run, instead of timing it here. Returns ``floor_ms`` and its parts [s]: ``stage_s``,
+    ``line_search_s`` (per stage), ``task_s``, ``task_trial_s`` (per update)."""
+    fl = NewtonFloor(solver)
+    stage = fl.stage(q, v, a, f) if stage_s is None else stage_s
+    ls = fl.line_search(q, v, a, f)
+    task_lin, task_trial = task_floor(solver, q)
+    floor_ms = 1e3 * (iterations * (solver.N * stage + task_lin) + trials * (solver.N * ls + task_trial))
+    return {"floor_ms": floor_ms, "stage_s": stage, "line_search_s": ls, "task_s": task_lin,
+            "task_trial_s": task_trial}

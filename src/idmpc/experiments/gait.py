@@ -37,6 +37,7 @@ from ..argtypes import output_dir as _output_dir
 from ..argtypes import positive_float as _positive_float
 from ..argtypes import positive_int as _positive_int
 from .common import machine_line, timing_stats_ms, write_json
+from .floors import newton_update_floor
 from .anymal import FALL_HEIGHT  # ANYmal's base is considered fallen below it, as in its twist
 from .limit_options import TORQUE_LIMIT_CHOICES as TORQUE_LIMITS
 
@@ -269,11 +270,12 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
                           iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
                           weights=GaitWeights(**{k: w for k, w in (("foot", s.foot_weight),
                                                                    ("joints", s.joint_weight)) if w is not None}))
-    active, feet, forces = [], [], []
+    active, feet, forces, trials = [], [], [], []
 
     def on_step(k, plant):
         active.append(ctrl.active_now.copy())
         forces.append(ctrl.solver.F[0].copy())
+        trials.append(ctrl.solver.info.trials)
 
     failure = None
     try:
@@ -353,6 +355,22 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         out["fell_in_segment"] = (int(np.clip(np.searchsorted(starts, t_fell, side="right") - 1, 0,
                                               len(starts) - 1)) if fell else None)
     out["update_time_ms"] = timing_stats_ms(run.update_time[:n]) if n else None
+    if n:
+        # the floor of one update (the Pinocchio calls of its iterations and line-search trials, every
+        # stage with all four contacts, as the compiled linearisation evaluates them), timed after the run
+        # at the last iterate: against it the update's median and p99
+        sv = ctrl.solver
+        x0 = sv.X[0]
+        floor_ms = newton_update_floor(sv, x0[:robot.nq], x0[robot.nq:], sv.A[0], sv.F[0],
+                                       trials=float(np.mean(trials)) if trials else 1.0,
+                                       iterations=s.iterations)["floor_ms"]
+        stats = out["update_time_ms"]
+        out["timing"] = {"update_floor_ms": floor_ms,
+                         "floor": ("iterations x (N t(stage) + the feet terms' Pinocchio calls) + mean trials x "
+                                   "(N t(line-search stage) + the feet terms' trial)"),
+                         "median_update_over_floor": stats["median"] / floor_ms,
+                         "p99_update_over_floor": stats["p99"] / floor_ms,
+                         "line_search_trials_mean": float(np.mean(trials)) if trials else None}
     out["settings"] = asdict(s)
     out["gait_settings"] = asdict(gs)
     out["machine"] = machine_line()
@@ -486,8 +504,8 @@ def run(args) -> int:
     if "files" in summary:
         write_json(summary["files"]["json"], summary)
     keys = ["success", "met", "fell", "failure", "script", "segments", "fell_in_segment", "command", "window",
-            "mean_velocity", "mean_yaw_rate", "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max", "max_base_height_error",
-            "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit", "update_time_ms", "n_updates",
-            "files"]
+            "mean_velocity", "mean_yaw_rate", "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max",
+            "max_base_height_error", "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit",
+            "update_time_ms", "timing", "n_updates", "files"]
     sys.stdout.write(json.dumps({k: summary.get(k) for k in keys}, indent=2) + "\n")
     return 0 if summary["success"] else 1

@@ -36,12 +36,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def controller_of(pkg: str, settings: dict, q0):
-    """The GaitController of ``run_gait`` for the run's settings (``pkg``: idmpc or idmpc_base)."""
+    """The GaitController of ``run_gait`` for the run's settings (``pkg``: idmpc or idmpc_base); a revision
+    without ``experiments.gait.gait_controller`` builds it as its run_gait did (a constant command)."""
     exp = importlib.import_module(pkg + ".experiments.gait")
-    gait = importlib.import_module(pkg + ".gait")
     anymal = importlib.import_module(pkg + ".robot.anymal")
     fields = exp.GaitRunSettings.__dataclass_fields__
     s = exp.GaitRunSettings(**{k: v for k, v in settings.items() if k in fields})
+    if hasattr(exp, "gait_controller"):
+        return exp.gait_controller(s, anymal.anymal(), q0)
+    gait = importlib.import_module(pkg + ".gait")
     stance = s.resolved_stance()
     cycles = max(0, int(math.floor((s.duration - s.t_start) / (s.swing_time + stance))))
     gs = gait.GaitSettings(gait=s.gait, swing_time=s.swing_time, stance_time=stance, step_height=s.step_height,

@@ -246,6 +246,19 @@ def heading_velocity(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.stack([c * vw[:, 0] + sn * vw[:, 1], -sn * vw[:, 0] + c * vw[:, 1], v[:, 5]], axis=1)
 
 
+def gait_controller(s: GaitRunSettings, robot, q0):
+    """The :class:`~idmpc.gait.GaitController` of the run's settings for ANYmal ``robot`` standing at ``q0``."""
+    from ..gait import Command, GaitController, GaitWeights
+    from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS
+    schedule = s.schedule()
+    command = Command(s.vx, s.vy, s.yaw_rate) if schedule is None else schedule
+    weights = {k: w for k, w in (("foot", s.foot_weight), ("joints", s.joint_weight)) if w is not None}
+    return GaitController(robot, FOOT_FRAMES, s.gait_settings(), command, q0, STANDING_JOINTS, s.sampling_period,
+                          s.N, s.T, k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
+                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
+                          weights=GaitWeights(**weights))
+
+
 def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bool = False, plot: bool = True,
              video: bool = False) -> dict:
     """Run the gait in closed loop; return the summary (also written as JSON to ``out_dir``, with the log,
@@ -254,8 +267,8 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     ``files`` lists them)."""
     from ..closedloop import ClosedLoopError, simulate
     from ..closedloop.mujoco_anymal import anymal_plant
-    from ..gait import Command, GaitController, GaitWeights
-    from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS, anymal
+    from ..gait import Command
+    from ..robot.anymal import FOOT_FRAMES, anymal
     from .anymal import initial_state, yaw_of
 
     schedule = s.schedule()
@@ -265,11 +278,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     robot = anymal()
     plant = anymal_plant(robot, friction=s.mu, cone="elliptic")
     q0, v0 = initial_state(plant, robot, s.settle)
-    ctrl = GaitController(robot, FOOT_FRAMES, gs, command, q0, STANDING_JOINTS, s.sampling_period, s.N, s.T,
-                          k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
-                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
-                          weights=GaitWeights(**{k: w for k, w in (("foot", s.foot_weight),
-                                                                   ("joints", s.joint_weight)) if w is not None}))
+    ctrl = gait_controller(s, robot, q0)
     active, feet, forces, trials = [], [], [], []
 
     def on_step(k, plant):

@@ -122,8 +122,9 @@ def _stage(desc):
 
 
 @njit(cache=True, nogil=True)
-def _post(Q, V, A, Tq, H, W, C, CT, dtau, passive, F):
-    """lambda (24)-(25), gamma (26)-(27) and the rows (28), (21) of F (N, nx)."""
+def _post(Q, V, A, Tq, H, W, C, CT, dtau, passive, dp, F):
+    """lambda (24)-(25), gamma (26)-(27) and the rows (28), (21) of F (N, nx); ``dp`` (npp,) the disturbance
+    d on the passive joints, whose rows (21) are S̄ᵀ(ID - d)."""
     N, nv = A.shape
     npp = passive.shape[0]
     tv = C.shape[0] > 1
@@ -138,7 +139,7 @@ def _post(Q, V, A, Tq, H, W, C, CT, dtau, passive, F):
         for j in range(nv):
             F[k, j] = gam[j] + H[k, 2, j] + W[2, j] * A[k, j] - C[r, 2, j]
         for m in range(npp):
-            F[k, nv + m] = Tq[k, passive[m]]  # (21)
+            F[k, nv + m] = Tq[k, passive[m]] - dp[m]  # (21)
         if k > 0:
             for j in range(nv):
                 # (27) gamma_k = gamma_{k+1} + dtau (lambda_{k+1} + H_v,k), H_v = L_v^T + beta^T ID_v
@@ -155,6 +156,7 @@ class FusedIDResidual:
         model = f.robot.model
         self.N, self.nv, self.nx = N, nv, f.nx
         self.passive = np.ascontiguousarray(f.passive, dtype=np.int64)
+        self._no_d = np.zeros(len(self.passive))  # no disturbance on the passive rows (21)
         fz, fT = f._fused, f._fused_T
 
         def w(fused, k):
@@ -213,7 +215,9 @@ class FusedIDResidual:
         self._offsets[key] = (c, cT, out)
         return out
 
-    def __call__(self, Us, q0, v0, dtau, c, cT):
+    def __call__(self, Us, q0, v0, dtau, c, cT, d_passive=None):
+        """The residual F (N nx,); ``d_passive`` (npp,) the disturbance on the passive joints (None: none), the
+        torque cost's offset W_u d being in ``c`` (the formulation's ``set_disturbance``)."""
         Cu, C, CT = self.offsets(c, cT)
         dtau = float(dtau)
         q0, v0 = np.asarray(q0, dtype=np.float64), np.asarray(v0, dtype=np.float64)
@@ -223,7 +227,8 @@ class FusedIDResidual:
             rnea_d(m, d, q, v, a)
             stage(desc)
         F = np.empty((self.N, self.nx))
-        _post(self.Q, self.V, self.A, self.tau, self.H, self.W, C, CT, dtau, self.passive, F)
+        _post(self.Q, self.V, self.A, self.tau, self.H, self.W, C, CT, dtau, self.passive,
+              self._no_d if d_passive is None else d_passive, F)
         return F.reshape(-1)
 
 
@@ -240,4 +245,4 @@ def fused_residual(f, Us, q0, v0, dtau, c, cT, fm):
         st = f.__dict__["_fused_id"] = FusedIDResidual(f) if applies(f) else False
     if st is False:
         return f._residual_fast(Us, q0, v0, c, cT, fm)
-    return st(Us, q0, v0, dtau, c, cT)
+    return st(Us, q0, v0, dtau, c, cT, f._d_passive)

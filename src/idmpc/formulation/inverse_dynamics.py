@@ -149,7 +149,9 @@ class InverseDynamicsFormulation(Formulation):
             self.dyn = RNEADerivativesStack(r.model, N, backend=backend)
         self._data = r.create_data()
         self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
-        self._d_rows = self._Wd = self._static_c_d = None  # set_disturbance's constants
+        self._d_rows = self._d_passive = self._Wd = self._static_c_d = None  # set_disturbance's constants
+        # d on the passive rows (21) of F (zero elsewhere), written in place at each set_disturbance
+        self._d_rows_buffer = np.zeros((N, self.nx)) if self.np_ else None
         # Preallocated buffers of the rollout.
         self._Q = np.zeros((N + 1, nq))
         self._V = np.zeros((N + 1, nv))
@@ -279,15 +281,17 @@ class InverseDynamicsFormulation(Formulation):
         """
         self._disturbance.set(d)
         self._ref_cache.clear()  # the torque cost's offsets of time_data
-        # per-update constants of the residual: d on the passive rows, the torque cost's offset W_u d and,
-        # with time-invariant references, the offsets dict itself (one object per d, so the compiled
-        # residual's offset tables are built once per update, not once per call)
+        # per-update constants of the residual: d on the passive joints (the rows (21) S̄ᵀ(ID - d): the
+        # numpy paths and the fused kernel subtract it where they write those rows, the compiled contact
+        # residual by one vector subtraction), the torque cost's offset W_u d and, with time-invariant
+        # references, the offsets dict itself (one object per d, so the compiled residual's offset
+        # tables are built once per update, not once per call)
         d = self._disturbance.value
-        self._d_rows = None  # d on the passive rows (21) of F, zero elsewhere: one vector subtraction per call
+        self._d_rows = self._d_passive = None
         if d is not None and self.np_:
-            rows = np.zeros((self.N, self.nx))
-            rows[:, self._on:self._om] = d[self.passive]
-            self._d_rows = rows.reshape(-1)
+            self._d_passive = np.ascontiguousarray(d[self.passive])
+            self._d_rows_buffer[:, self._on:self._om] = self._d_passive
+            self._d_rows = self._d_rows_buffer.reshape(-1)
         self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
         self._static_c_d = None
         if self._Wd is not None and not self._time_varying:
@@ -510,10 +514,9 @@ class InverseDynamicsFormulation(Formulation):
 
     # ------------------------------------------------------------------ residual
     def residual(self, U, t, q0, v0):
-        if self._kern is not None:
-            F = self._residual_compiled(U, t, q0, v0)
-        else:
-            F = self._residual_numpy(U, t, q0, v0)
+        if self._kern is None:
+            return self._residual_numpy(U, t, q0, v0)  # its rows (21) are S̄ᵀ(ID - d)
+        F = self._residual_compiled(U, t, q0, v0)
         if self._d_rows is not None:
             F -= self._d_rows  # (21): S̄ᵀ(ID - d)
         return F
@@ -644,7 +647,9 @@ class InverseDynamicsFormulation(Formulation):
             F[:, nv:nv + nf] = Ff if g is None else Ff + g  # (30)
             F[:, nv + nf:on] = Psi  # (20)
         if npp:
-            F[:, on:om] = u[:, self._psel]  # (21)
+            F[:, on:om] = u[:, self._psel]  # (21) S̄ᵀ(ID - d)
+            if self._d_passive is not None:
+                F[:, on:om] -= self._d_passive
         if cons:
             if "a" in Cmu:
                 Fa += Cmu["a"]
@@ -694,7 +699,9 @@ class InverseDynamicsFormulation(Formulation):
         if "a" in f:
             Fa += f["a"].gradient(a, c["a"])
         if npp:
-            F[:, nv:] = u[:, self._psel]  # (21)
+            F[:, nv:] = u[:, self._psel]  # (21) S̄ᵀ(ID - d)
+            if self._d_passive is not None:
+                F[:, nv:] -= self._d_passive
         return F.reshape(-1)
 
     def task_references(self, t, ti):

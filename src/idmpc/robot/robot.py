@@ -185,7 +185,9 @@ class Robot:
         f = np.array(f, dtype=float)
         if f.shape != (self.nv,):
             raise ValueError(f"{what} must have shape ({self.nv},), got {f.shape}")
-        if not np.all(np.isfinite(f)):
+        # per element in Python: for the few entries of a generalized force several times cheaper than
+        # np.isfinite and its reduction (a solver takes a new disturbance estimate at every update)
+        if not all(map(math.isfinite, f.tolist())):
             raise ValueError(f"{what} contains NaN or inf: {f}")
         return f
 

@@ -1,24 +1,19 @@
-"""The swing-up's update with and without the disturbance estimate, toggled update by update in one
-controller, on the measured states of a nominal closed-loop run's log:
+"""The swing-up's update with and without the disturbance estimate, interleaved update by update on the
+same measured states, replayed from the log of a nominal closed-loop run:
 
     idmpc swingup --simulator pinocchio --controller newton --out DIR
     .venv/bin/python tools/disturbance_estimate_cost.py DIR/swingup_newton_id_pinocchio.npz [--controller newton]
         [--start K] [--count N]
 
-One solver, started from the log's first state, sees every logged state once; the updates alternate
-between the closed loop's with the estimate (``loop_controller`` of the swing-up experiment: the momentum
-observer's update, ``set_disturbance`` of its estimate, then the solver's update, all timed) and the bare
-solver's (its model's disturbance set to None before the timer starts, so that only the solver's own
-update is timed, as in a run without the estimate). Both kinds thus share the warm start and the memory
-of one controller: two controllers in one process (one with, one without) put twice the buffers in the
-caches and favour whichever touches less memory, which biased an earlier version of this tool (about
-+10 % where one controller measures about +3 %). The observer sees every state (on the bare updates
-outside the timer), told the torque the plant applied in the logged run (its own controller's differs
-from it by the estimate, which on replayed states would feed back into the estimate), so its estimate
-is the closed loop's. In a nominal run the estimate stays near zero, so the alternation does not move
-the solution. Prints a JSON line: the median update of each kind (ms), their ratio, the median of the
-ratios of consecutive pairs, and the median of the observer's own update (us, timed on the same states
-after the replay). The C/GMRES log is ``swingup_cgmres_id_pinocchio.npz`` (``--controller cgmres``).
+The controller with the estimate is the closed loop's (``loop_controller`` of the swing-up experiment:
+the momentum observer's update, then the solver's with the estimate in its model); the one without is
+the bare solver. Each starts from the log's first state and then sees the logged states (the order of
+the two alternates from step to step); the observer is told the torque the plant applied in the logged
+run (its own controller's differs from it by the estimate, which on replayed states would feed back
+into the estimate), so that its estimate is the closed loop's. Prints a JSON line: the median update of
+each (ms), their ratio, the median of the paired ratios and the median of the observer's own update (us,
+timed on the same states after the replay). The C/GMRES log is ``swingup_cgmres_id_pinocchio.npz``
+(``--controller cgmres``).
 """
 
 from __future__ import annotations
@@ -43,30 +38,24 @@ def main() -> None:
     a = ap.parse_args()
     log = Log.load(a.log)
     t, Q, V = log.t, log.q, log.v
-    settings = SwingupSettings(controller=a.controller, simulator="pinocchio", disturbance_estimate=True)
-    robot, _, solver = build(settings)
-    wrapped = loop_controller(solver, robot, settings)
-    observer = wrapped.observer
-    wrapped.init(float(t[0]), Q[0], V[0])
-    times: list[list[float]] = [[], []]  # without, with
+    plain = SwingupSettings(controller=a.controller, simulator="pinocchio")
+    robot, _, bare = build(plain)
+    _, _, inner = build(dataclasses.replace(plain, disturbance_estimate=True))
+    wrapped = loop_controller(inner, robot, dataclasses.replace(plain, disturbance_estimate=True))
+    controllers = (bare, wrapped)
+    for c in controllers:
+        c.init(float(t[0]), Q[0], V[0])
+    times: list[list[float]] = [[], []]
     stop = min(a.start + a.count, len(t))
     for k in range(stop):
-        applied = log.u_applied[k - 1] if k else np.zeros(robot.nv)
-        with_estimate = k % 2 == 1
-        if with_estimate:
-            wrapped._applied = applied
+        wrapped._applied = log.u_applied[k - 1] if k else np.zeros(robot.nv)
+        for j in ((0, 1) if k % 2 else (1, 0)):  # alternate which goes first
             t0 = time.perf_counter()
-            wrapped.update(float(t[k]), Q[k], V[k])
-        else:
-            observer.update(Q[k], V[k], applied)  # keeps the observer on every state
-            solver.set_disturbance(None)
-            t0 = time.perf_counter()
-            solver.update(float(t[k]), Q[k], V[k])
-        if k >= a.start:
-            times[with_estimate].append(time.perf_counter() - t0)
-    n = min(len(times[0]), len(times[1]))
-    T = np.array([times[0][:n], times[1][:n]]) * 1e3
-    estimate = observer.estimate.tolist()
+            controllers[j].update(float(t[k]), Q[k], V[k])
+            if k >= a.start:
+                times[j].append(time.perf_counter() - t0)
+    T = np.array(times) * 1e3
+    observer = wrapped.observer
     observer.reset()
     obs = []
     tau = np.zeros(robot.nv)
@@ -80,7 +69,7 @@ def main() -> None:
                       "ratio_of_medians": float(np.median(T[1]) / np.median(T[0])),
                       "median_of_paired_ratios": float(np.median(T[1] / T[0])),
                       "observer_update_us_median": float(np.median(obs) * 1e6),
-                      "final_estimate": estimate}))
+                      "final_estimate": observer.estimate.tolist()}))
 
 
 if __name__ == "__main__":

@@ -45,6 +45,9 @@ log = logging.getLogger(__name__)
 
 #: the simulated time [s] of a run without a script
 DEFAULT_DURATION = 10.0
+#: ANYmal's swing apex height [m]; a robot's default is this times its length scale (standing base height
+#: over ANYmal's, :meth:`~.quadruped.QuadrupedConfig.length_scale`)
+STEP_HEIGHT = 0.1
 #: a stance's first seconds left out of the slip (the touchdown's settling into the soft floor)
 SLIP_SKIP = 0.02
 #: the scripted run (``--script default``): stand, trot forward at 0.3 m/s, turn by pi in place (trotting
@@ -123,13 +126,13 @@ def segment_summary(t: np.ndarray, vh: np.ndarray, schedule, starts: np.ndarray)
 @dataclass
 class GaitRunSettings:
     gait: str = "trot"
-    vx: float = 0.3
+    vx: float | None = None  # None: the robot's default speed (QuadrupedConfig.gait_speed; ANYmal's 0.3 m/s)
     vy: float = 0.0
     yaw_rate: float = 0.0
     duration: float | None = None  # None: with a script, its end (t_start + its segments), else DEFAULT_DURATION
     swing_time: float = 0.25
     stance_time: float | None = None  # None: swing_time (pair gaits), 3 x swing_time (walk, or a script with one)
-    step_height: float = 0.1
+    step_height: float | None = None  # None: STEP_HEIGHT x the robot's length scale (ANYmal's 0.1 m)
     t_start: float = 0.5
     N: int = 18
     T: float = 0.5
@@ -146,6 +149,22 @@ class GaitRunSettings:
     foot_weight: float | None = None  # None: GaitWeights' default
     joint_weight: float | None = None  # the joint posture weight; None: GaitWeights' default
     script: str | None = None  # "default" or a JSON file of segments (load_script); replaces gait and command
+    #: the quadruped (a configuration of :mod:`.quadruped`: feet, standing pose, foot radius, plant, speed)
+    robot: str = "anymal"
+
+    def __post_init__(self):
+        from .quadruped import quadruped_config
+        cfg = quadruped_config(self.robot)  # an unknown robot raises naming the configured ones
+        if self.vx is None:
+            self.vx = cfg.gait_speed
+        if self.step_height is None:
+            self.step_height = STEP_HEIGHT * cfg.standing_scale()
+
+    @property
+    def config(self):
+        """The robot's :class:`~.quadruped.QuadrupedConfig`."""
+        from .quadruped import quadruped_config
+        return quadruped_config(self.robot)
 
     def schedule(self):
         """The script's :class:`~idmpc.gait.Schedule`, None without one."""
@@ -180,13 +199,13 @@ class GaitRunSettings:
                             step_height=self.step_height, t_start=self.t_start, cycles=cycles)
 
 
-def gait_inequalities(mu: float, torque_limits: str = "urdf") -> list:
-    """The controller's inequalities: the friction cone of ``mu`` on the four feet and, with
+def gait_inequalities(mu: float, torque_limits: str = "urdf", feet=None) -> list:
+    """The controller's inequalities: the friction cone of ``mu`` on the four feet ``feet`` (None: ANYmal's) and, with
     ``torque_limits="urdf"``, the URDF's effort limits on the twelve joints (``"none"``: no torque rows);
     the components of ``idmpc anymal``'s limit options (:func:`.limit_options.anymal_inequalities`)."""
     from ..robot.anymal import FOOT_FRAMES
     from .limit_options import anymal_inequalities
-    return anymal_inequalities(mu, torque_limits, contacts=list(FOOT_FRAMES))
+    return anymal_inequalities(mu, torque_limits, contacts=list(FOOT_FRAMES if feet is None else feet))
 
 
 def cone_violation(forces: np.ndarray, active: np.ndarray, mu: float) -> dict:
@@ -247,15 +266,18 @@ def heading_velocity(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def gait_controller(s: GaitRunSettings, robot, q0):
-    """The :class:`~idmpc.gait.GaitController` of the run's settings for ANYmal ``robot`` standing at ``q0``."""
+    """The :class:`~idmpc.gait.GaitController` of the run's settings for ``robot`` (the one of ``s.robot``'s
+    configuration) standing at ``q0``: its feet, its standing joints as the joint reference, its gait weights
+    (the configuration's, then the settings' foot and joint weights)."""
     from ..gait import Command, GaitController, GaitWeights
-    from ..robot.anymal import FOOT_FRAMES, STANDING_JOINTS
+    cfg = s.config
     schedule = s.schedule()
     command = Command(s.vx, s.vy, s.yaw_rate) if schedule is None else schedule
-    weights = {k: w for k, w in (("foot", s.foot_weight), ("joints", s.joint_weight)) if w is not None}
-    return GaitController(robot, FOOT_FRAMES, s.gait_settings(), command, q0, STANDING_JOINTS, s.sampling_period,
+    weights = dict(cfg.gait_weights)
+    weights.update({k: w for k, w in (("foot", s.foot_weight), ("joints", s.joint_weight)) if w is not None})
+    return GaitController(robot, cfg.feet, s.gait_settings(), command, q0, cfg.joints, s.sampling_period,
                           s.N, s.T, k_v=s.k_v, k_q=s.k_q, touchdown_target=s.touchdown_target, max_lead=s.max_lead,
-                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits),
+                          iterations=s.iterations, inequalities=gait_inequalities(s.mu, s.torque_limits, cfg.feet),
                           weights=GaitWeights(**weights))
 
 
@@ -266,18 +288,22 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     log rendered offscreen by MuJoCo (:func:`~idmpc.closedloop.video.render_log_video`); the summary's
     ``files`` lists them)."""
     from ..closedloop import ClosedLoopError, simulate
-    from ..closedloop.mujoco_anymal import anymal_plant
     from ..gait import Command
-    from ..robot.anymal import FOOT_FRAMES, anymal
     from .anymal import initial_state, yaw_of
 
     schedule = s.schedule()
     command = Command(s.vx, s.vy, s.yaw_rate) if schedule is None else schedule
     gs = s.gait_settings()
     duration = s.resolved_duration()
-    robot = anymal()
-    plant = anymal_plant(robot, friction=s.mu, cone="elliptic")
-    q0, v0 = initial_state(plant, robot, s.settle)
+    cfg = s.config
+    feet_names = cfg.feet
+    robot = cfg.load()
+    # the plant's friction is the controller's mu (MuJoCo's elliptic cone, the configurations' default)
+    plant = cfg.plant(robot, friction=s.mu)
+    q0, v0 = initial_state(plant, robot, s.settle, config=cfg)
+    # the length criteria and the fall height are ANYmal's times the robot's length scale (1 for ANYmal)
+    scale = cfg.standing_scale()
+    fall_height = FALL_HEIGHT * scale
     ctrl = gait_controller(s, robot, q0)
     active, feet, forces, trials = [], [], [], []
 
@@ -296,12 +322,13 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     t, q, v = run.t[:n], run.q[:n], run.v[:n]
     feet = np.array([ctrl.planner.foot_positions(qk) for qk in q]) if n else np.zeros((0, 4, 3))
     active = np.array(active[:n], dtype=bool).reshape(n, 4)
-    fell = bool(failure is not None or n == 0 or np.min(q[:, 2]) < FALL_HEIGHT)
+    fell = bool(failure is not None or n == 0 or np.min(q[:, 2]) < fall_height)
     planner = ctrl.planner
     t_walk_end = min(planner.t_end, duration)
     # the window: the last ``window`` seconds of walking (a script: all of its walking, judged by segment)
     win = (t >= max(gs.t_start, t_walk_end - (s.window if schedule is None else math.inf))) & (t < t_walk_end)
-    out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period)}
+    out = {"fell": fell, "failure": failure, "n_updates": int(n), "simulated_time": float(n * s.sampling_period),
+           "robot": s.robot, "length_scale": scale, "fall_height": fall_height, "criteria": criteria(scale)}
     vh = heading_velocity(q, v)
     if n and win.any():
         yaw = yaw_of(q)
@@ -359,7 +386,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         out["script"] = s.script
         starts = schedule.timing(gs)[0]
         out["segments"] = segment_summary(t, vh, schedule, starts)
-        low = q[:, 2] < FALL_HEIGHT
+        low = q[:, 2] < fall_height
         t_fell = t[int(np.argmax(low))] if low.any() else (t[-1] if n else 0.0)
         out["fell_in_segment"] = (int(np.clip(np.searchsorted(starts, t_fell, side="right") - 1, 0,
                                               len(starts) - 1)) if fell else None)
@@ -388,23 +415,25 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         out_dir.mkdir(parents=True, exist_ok=True)
         tag = (f"gait_{s.gait}_vx{s.vx:g}_vy{s.vy:g}_w{s.yaw_rate:g}" if schedule is None
                else f"gait_script_{Path(s.script).stem}")
+        if s.robot != "anymal":  # ANYmal's files keep their names
+            tag = f"{s.robot}_{tag}"
         run.extra.update({
             "active": active.astype(float), "velocity_heading": vh,
             "velocity_command": planner.velocity_reference(t, robot.nv)[:, [0, 1, 5]],
-            "foot_heights": feet[:, :, 2], "forces": np.array(forces[:n]).reshape(n, 3 * len(FOOT_FRAMES))})
+            "foot_heights": feet[:, :, 2], "forces": np.array(forces[:n]).reshape(n, 3 * len(feet_names))})
         files = {"log": str(run.save(out_dir / f"{tag}.npz"))}
         if n and plot:
             from .gait_plots import plot_gait_contacts, plot_gait_forces, plot_gait_velocity
-            title = (f"ANYmal {s.gait}, command ({s.vx:g}, {s.vy:g}) m/s, {s.yaw_rate:g} rad/s" if schedule is None
-                     else f"ANYmal, script {s.script}")
+            title = (f"{cfg.label} {s.gait}, command ({s.vx:g}, {s.vy:g}) m/s, {s.yaw_rate:g} rad/s"
+                     if schedule is None else f"{cfg.label}, script {s.script}")
             files["velocity_figure"] = str(plot_gait_velocity(run, out_dir / f"{tag}_velocity.png", title))
             files["contacts_figure"] = str(plot_gait_contacts(run, out_dir / f"{tag}_contacts.png",
-                                                              FOOT_FRAMES, title))
-            files["forces_figure"] = str(plot_gait_forces(run, out_dir / f"{tag}_forces.png", FOOT_FRAMES,
+                                                              feet_names, title))
+            files["forces_figure"] = str(plot_gait_forces(run, out_dir / f"{tag}_forces.png", feet_names,
                                                           s.mu, title))
         if n and video:
             from ..closedloop.video import render_log_video
-            replay = anymal_plant(robot, friction=s.mu, cone="elliptic")
+            replay = cfg.plant(robot, friction=s.mu)
             try:
                 files["video"] = str(render_log_video(run, robot=robot, path=out_dir / f"{tag}.mp4", plant=replay))
             finally:
@@ -419,13 +448,22 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
 #: lateral drift at most 0.1 m, base height within 3 cm of its reference, stance-foot slip at most 2 cm
 CRITERIA = {"velocity_error_ratio": 0.1, "lateral_drift_max": 0.1, "max_base_height_error": 0.03,
             "max_stance_foot_slip": 0.02}
+#: the criteria that are lengths [m] (scaled by the robot's length scale, :func:`criteria`)
+LENGTH_CRITERIA = ("lateral_drift_max", "max_base_height_error", "max_stance_foot_slip")
+
+
+def criteria(scale: float = 1.0) -> dict:
+    """:data:`CRITERIA` for a robot of length scale ``scale`` (its standing base height over ANYmal's): the
+    lengths times ``scale``, the velocity ratio as it is."""
+    return {k: b * scale if k in LENGTH_CRITERIA else b for k, b in CRITERIA.items()}
 
 
 def judge(summary: dict) -> dict:
-    """{criterion: met} and "success" (not fell and every criterion met; the velocity only with vx != 0; a
+    """{criterion: met} and "success" (not fell and every criterion met, against the summary's "criteria",
+    the robot's :func:`criteria`, or :data:`CRITERIA`; the velocity only with vx != 0; a
     script's velocity by segment, :func:`segment_summary`: "segments" met if every segment did)."""
     met = {}
-    for key, bound in CRITERIA.items():
+    for key, bound in summary.get("criteria", CRITERIA).items():
         x = summary.get(key)
         if key == "velocity_error_ratio" and x is None and (summary.get("mean_velocity") is not None
                                                            or "segments" in summary):
@@ -436,10 +474,15 @@ def judge(summary: dict) -> dict:
     return {"met": met, "success": bool(not summary["fell"] and all(met.values()))}
 
 
+def _solo_speed() -> float:
+    from .quadruped import SOLO12_GAIT_SPEED
+    return SOLO12_GAIT_SPEED
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``gait`` subcommand to an argparse subparsers object."""
     from ..gait.generator import COMMAND_RANGES, GAITS
-    d = GaitRunSettings()
+    d = GaitRunSettings(vx=0.0, step_height=STEP_HEIGHT)  # the defaults of the options without a robot's
     p = subparsers.add_parser(
         "gait", formatter_class=_Formatter,
         help="ANYmal trotting, walking, pacing or bounding from a command (MuJoCo, Newton)",
@@ -454,7 +497,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     f"{COMMAND_RANGES['vx']:g} m/s, |vy| <= {COMMAND_RANGES['vy']:g} m/s, |yaw rate| <= "
                     f"{COMMAND_RANGES['yaw_rate']:g} rad/s.")
     p.add_argument("--gait", choices=tuple(GAITS), default=d.gait, help="the gait")
-    p.add_argument("--vx", type=float, default=d.vx, help="forward velocity command [m/s]")
+    p.add_argument("--robot", default=d.robot,
+                   help="the quadruped: a configured robot of example-robot-data (anymal, solo12; "
+                        "idmpc.experiments.quadruped); its length criteria (drift, height, slip), fall height and "
+                        "default step height are ANYmal's times its standing height over ANYmal's")
+    p.add_argument("--vx", type=float, default=None,
+                   help="forward velocity command [m/s] (default: the robot's, anymal 0.3, solo12 "
+                        f"{_solo_speed():g})")
     p.add_argument("--vy", type=float, default=d.vy, help="lateral velocity command [m/s]")
     p.add_argument("--yaw-rate", type=float, default=d.yaw_rate, help="yaw rate command [rad/s]")
     p.add_argument("--duration", type=_positive_float, default=None,
@@ -468,7 +517,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--swing-time", type=_positive_float, default=d.swing_time, help="swing time [s]")
     p.add_argument("--stance-time", type=_positive_float, default=None,
                    help="stance time [s] (default: the swing time; a walk: 3 x the swing time)")
-    p.add_argument("--step-height", type=float, default=d.step_height, help="swing apex height [m]")
+    p.add_argument("--step-height", type=float, default=None,
+                   help=f"swing apex height [m] (default: {STEP_HEIGHT:g} x the robot's length scale, anymal "
+                        f"{STEP_HEIGHT:g})")
     p.add_argument("--mu", type=_positive_float, default=d.mu,
                    help="friction coefficient: the controller's friction cone and the plant's (elliptic cone)")
     p.add_argument("--torque-limits", choices=TORQUE_LIMITS, default=d.torque_limits,
@@ -498,9 +549,9 @@ def run(args) -> int:
                             swing_time=args.swing_time, stance_time=args.stance_time, step_height=args.step_height,
                             N=args.N, T=args.T, mu=args.mu, torque_limits=args.torque_limits,
                             touchdown_target=args.touchdown_target, foot_weight=args.foot_weight,
-                            script=args.script)
+                            script=args.script, robot=args.robot)
         Command(s.vx, s.vy, s.yaw_rate)
-        gait_inequalities(s.mu, s.torque_limits)
+        gait_inequalities(s.mu, s.torque_limits, s.config.feet)
         gs = s.gait_settings()
         sched = s.schedule()
         if sched is not None:
@@ -512,7 +563,7 @@ def run(args) -> int:
     summary.update(judge(summary))
     if "files" in summary:
         write_json(summary["files"]["json"], summary)
-    keys = ["success", "met", "fell", "failure", "script", "segments", "fell_in_segment", "command", "window",
+    keys = ["success", "met", "fell", "robot", "criteria", "failure", "script", "segments", "fell_in_segment", "command", "window",
             "mean_velocity", "mean_yaw_rate", "velocity_error_ratio", "lateral_drift_final", "lateral_drift_max",
             "max_base_height_error", "max_stance_foot_slip", "contact_forces", "swing", "max_torque_over_limit",
             "update_time_ms", "timing", "n_updates", "files"]

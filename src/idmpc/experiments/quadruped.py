@@ -49,6 +49,13 @@ class QuadrupedConfig:
     base_orientation_scale: float | None = None
     loader: Callable | None = None
     plant_factory: Callable | None = None
+    #: the name in figure titles
+    label: str = ""
+    #: ``idmpc gait``'s default forward speed [m/s] (its command without --vx)
+    gait_speed: float = 0.3
+    #: ``idmpc gait``'s weights: (name, value) pairs of :class:`~idmpc.gait.GaitWeights` in place of its
+    #: defaults (ANYmal's), () for none
+    gait_weights: tuple = ()
 
     @property
     def feet(self) -> tuple[str, ...]:
@@ -103,6 +110,13 @@ class QuadrupedConfig:
         ref = anymal.standing_configuration(anymal.load())[2] if self.name != "anymal" else own
         return float(own / ref)
 
+    def standing_scale(self) -> float:
+        """:meth:`length_scale` of the robot as :meth:`load` loads it (computed once per configuration): the
+        gait's factor on ANYmal's step height and on its length criteria (1 for ANYmal)."""
+        if self.name not in _SCALES:
+            _SCALES[self.name] = self.length_scale(self.load())
+        return _SCALES[self.name]
+
 
 def _anymal():
     from ..robot.anymal import anymal
@@ -127,7 +141,7 @@ def _anymal_config() -> QuadrupedConfig:
     from ..closedloop.mujoco_anymal import BODY_GEOMS
     from ..robot.anymal import FOOT_RADIUS, STANDING_JOINTS
     return QuadrupedConfig("anymal", tuple(STANDING_JOINTS), FOOT_RADIUS, BODY_GEOMS, (200.0, 5.0), 1.0,
-                           loader=_anymal, plant_factory=_anymal_plant)
+                           loader=_anymal, plant_factory=_anymal_plant, label="ANYmal")
 
 
 def _solo12_config() -> QuadrupedConfig:
@@ -136,12 +150,18 @@ def _solo12_config() -> QuadrupedConfig:
     # 25 x the paper's (ANYmal's default: 4 x): the light robot's yaw lags the twist's reference with
     # smaller ones (the amplitude ratios per weight are in BENCHMARKS.md)
     return QuadrupedConfig("solo12", (0.0, 0.8, -1.6) * 2 + (0.0, -0.8, 1.6) * 2, 0.015, _solo_geoms(),
-                           (20.0, 0.5), 1.0, base_orientation_scale=25.0)
+                           (20.0, 0.5), 1.0, base_orientation_scale=25.0, label="Solo12",
+                           gait_speed=SOLO12_GAIT_SPEED, gait_weights=())
 
+
+#: Solo12's default trot speed [m/s]
+SOLO12_GAIT_SPEED = 0.2
 
 _BUILDERS = {"anymal": _anymal_config, "solo12": _solo12_config}
 #: the configured quadrupeds, by name (built on first use)
 QUADRUPEDS: dict[str, QuadrupedConfig] = {}
+#: :meth:`QuadrupedConfig.standing_scale` by name
+_SCALES: dict[str, float] = {}
 
 
 def quadruped_config(name: str) -> QuadrupedConfig:

@@ -264,15 +264,22 @@ class Schedule:
         return A, a, b, c
 
 
+#: the leg of a foot frame's name prefix: ANYmal's (left/right first) and the front/hind-first names of
+#: Solo12's URDF (FL_FOOT, ...) and Go1's (rear: RL_foot, RR_foot)
+LEG_PREFIXES = {"LF": "LF", "LH": "LH", "RF": "RF", "RH": "RH", "FL": "LF", "HL": "LH", "FR": "RF", "HR": "RH",
+                "RL": "LH", "RR": "RH"}
+
+
 def _leg(name: str) -> str:
-    for leg in ("LF", "LH", "RF", "RH"):
-        if name.startswith(leg):
+    for prefix, leg in LEG_PREFIXES.items():
+        if name.startswith(prefix):
             return leg
-    raise ValueError(f"foot {name!r} does not name a leg (LF, LH, RF, RH)")
+    raise ValueError(f"foot {name!r} does not name a leg (its name starts with one of "
+                     f"{', '.join(LEG_PREFIXES)})")
 
 
 def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0, schedule: Schedule | None = None) -> ContactSequence:
-    """The contact sequence over the feet (names starting with LF, LH, RF, RH), from t0: of ``schedule``
+    """The contact sequence over the feet (names starting with LF, LH, RF, RH or another of :data:`LEG_PREFIXES`), from t0: of ``schedule``
     (each gait segment's cycles, all feet down elsewhere; module docstring) with the times of
     ``settings``, or without one of ``settings``' constant gait (:meth:`Schedule.constant`); footholds not
     set (the planner sets them)."""

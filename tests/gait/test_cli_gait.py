@@ -29,8 +29,35 @@ def test_bad_usage_exits_2(argv, message, tmp_path, capsys, caplog):
 
 def test_help_lists_the_defaults(capsys):
     assert main(["gait", "--help"]) == 0
-    out = capsys.readouterr().out
-    assert "(default: trot)" in out and "(default: 0.3)" in out and "(default: 10.0; with --script" in out
+    out = " ".join(capsys.readouterr().out.split())
+    assert "(default: trot)" in out and "(default: the robot's, anymal 0.3, solo12 0.2)" in out
+    assert "(default: 10.0; with --script" in out and "(default: anymal)" in out
+
+
+def test_unknown_robot_exits_2(tmp_path, caplog):
+    """--robot names a configured quadruped; another name (or a URDF path) is bad usage naming the configured."""
+    assert main(["gait", "--robot", "spot", "--out", str(tmp_path)]) == 2
+    assert "no quadruped configuration for 'spot'; configured: anymal, solo12" in caplog.text
+
+
+def test_robot_defaults_and_criteria():
+    """ANYmal's defaults as they were (0.3 m/s, 0.1 m steps, the criteria unscaled); Solo12's step height and
+    length criteria are ANYmal's times its standing height over ANYmal's, its speed its configuration's."""
+    from idmpc.experiments.gait import CRITERIA, GaitRunSettings, criteria, judge
+    from idmpc.experiments.quadruped import quadruped_config
+    a = GaitRunSettings()
+    assert (a.vx, a.step_height) == (0.3, 0.1) and criteria(1.0) == CRITERIA
+    solo = quadruped_config("solo12")
+    scale = solo.standing_scale()
+    assert 0.4 < scale < 0.6
+    s = GaitRunSettings(robot="solo12")
+    assert s.vx == solo.gait_speed and s.step_height == pytest.approx(0.1 * scale)
+    c = criteria(scale)
+    assert c["max_stance_foot_slip"] == pytest.approx(0.02 * scale) and c["velocity_error_ratio"] == 0.1
+    # a slip of 1.5 cm meets ANYmal's 2 cm and fails Solo12's scaled bound
+    summary = {"fell": False, "velocity_error_ratio": 0.0, "lateral_drift_max": 0.0, "max_base_height_error": 0.0,
+               "max_stance_foot_slip": 0.015}
+    assert judge(summary)["success"] and not judge({**summary, "criteria": c})["success"]
 
 
 def test_gait_inequalities():
@@ -219,3 +246,26 @@ def test_trot_keeps_its_pace():
     assert not summary["fell"] and summary["failure"] is None
     assert summary["velocity_error_ratio"] < 0.05, summary["mean_velocity"]
     assert verdict["success"], verdict["met"]
+
+
+def test_solo12_gait_controller_builds_and_updates():
+    """Solo12's gait controller from its configuration alone: its feet (front/hind-first names) get the
+    trot's legs, its cones and torque rows are on them, and one update from its standing pose gives finite
+    joint torques within the URDF's effort limits and no force on a swing foot."""
+    from idmpc.experiments.gait import GaitRunSettings, gait_controller
+    s = GaitRunSettings(robot="solo12", N=8, t_start=0.0)
+    cfg = s.config
+    robot = cfg.load()
+    q0 = cfg.standing_configuration(robot)
+    c = gait_controller(s, robot, q0)
+    assert c.planner.feet == cfg.feet == ("FL_FOOT", "FR_FOOT", "HL_FOOT", "HR_FOOT")
+    cone = c.problem.inequalities[0]
+    assert cone._contacts_in == list(cfg.feet)
+    c.init(0.0, q0, np.zeros(robot.nv))
+    u = c.update(0.01, q0, np.zeros(robot.nv))
+    # the trot's first pair (LF with RH: Solo12's FL and HR) is in swing at t = 0.01 s
+    np.testing.assert_array_equal(c.active_now, [False, True, True, False])
+    assert np.all(np.isfinite(u))
+    assert np.all(np.abs(u[6:]) <= robot.effort_limit[6:] + 1e-9)
+    F = c.solver.F.reshape(8, 4, 3)
+    np.testing.assert_array_equal(F[~c.solver.stages.active], 0.0)

@@ -9,7 +9,9 @@ height error, foot slip, the fall height) are ANYmal's times :meth:`QuadrupedCon
 robot's standing base height over ANYmal's; the angle targets (yaw amplitude ratio, yaw rms) are ANYmal's.
 
 Solo12 is the second robot (2.5 kg, standing 0.48 x ANYmal's height): it stands and twists with the
-experiment's default weights, its base orientation weight raised (see its configuration). Go1's URDF
+experiment's default weights, its base orientation weight raised (see its configuration), and trots under
+``idmpc gait --robot solo12`` with the gait's default weights (ANYmal's), its step height and the summary's
+length criteria scaled by the same factor, at its own default speed (:data:`SOLO12_GAIT_SPEED`). Go1's URDF
 loads and builds in MuJoCo too, but it is not configured here (no measured standing pose and gains).
 """
 
@@ -154,7 +156,8 @@ def _solo12_config() -> QuadrupedConfig:
                            gait_speed=SOLO12_GAIT_SPEED, gait_weights=())
 
 
-#: Solo12's default trot speed [m/s]
+#: Solo12's default trot speed [m/s]: ANYmal's 0.3 m/s at the same Froude number v^2 / (g h) (h the standing
+#: base height): 0.3 sqrt(0.484) = 0.209 m/s, rounded down
 SOLO12_GAIT_SPEED = 0.2
 
 _BUILDERS = {"anymal": _anymal_config, "solo12": _solo12_config}

@@ -1,7 +1,13 @@
-"""ANYmal walking and trotting in MuJoCo: a gait from a command, the Newton real-time iteration.
+"""A quadruped (ANYmal, or another of :mod:`.quadruped`) walking and trotting in MuJoCo: a gait from a
+command, the Newton real-time iteration.
 
-The plant is experiment 4.3's (:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot
-spheres), its friction ``mu`` with MuJoCo's elliptic cone, settled under a joint PD as there; the controller
+The robot is a :class:`~.quadruped.QuadrupedConfig` (``--robot``; its feet, standing joints, plant, default
+speed and gait weights are all that is robot-specific). ANYmal's plant is experiment 4.3's
+(:func:`idmpc.closedloop.mujoco_anymal.anymal_plant`: a floor, 1 cm foot spheres), another robot's the generic
+:class:`~idmpc.closedloop.mujoco_plant.MujocoPlant` of its configuration; the friction ``mu`` with MuJoCo's
+elliptic cone, settled under the configuration's joint PD. The length criteria (lateral drift, base height,
+slip), the fall height and the default step height are ANYmal's times the robot's length scale (its standing
+base height over ANYmal's; 1 for ANYmal, :func:`criteria`); the velocity criteria are ANYmal's. The controller
 :class:`~idmpc.gait.GaitController` (N = 18 over T = 0.5 s by default, one Newton iteration per
 2.5 ms update) imposes the friction cone (a :class:`~idmpc.problem.FrictionCone` of the same ``mu``,
 the inscribed 4-facet pyramid, on the four feet; an inactive foot's rows are dropped at its swing

@@ -269,3 +269,18 @@ def test_solo12_gait_controller_builds_and_updates():
     assert np.all(np.abs(u[6:]) <= robot.effort_limit[6:] + 1e-9)
     F = c.solver.F.reshape(8, 4, 3)
     np.testing.assert_array_equal(F[~c.solver.stages.active], 0.0)
+
+
+@pytest.mark.slow
+def test_solo12_trots(tmp_path, capsys):
+    """1.5 s of Solo12 in MuJoCo at its default speed (stand 0.5 s, two trot cycles): it does not fall, its
+    files carry its name, and the summary judges it by its scaled criteria."""
+    code = main(["gait", "--robot", "solo12", "--duration", "1.5", "--no-progress", "--out", str(tmp_path)])
+    summary = json.loads(capsys.readouterr().out)
+    assert code in (0, 1)
+    assert summary["robot"] == "solo12" and not summary["fell"] and summary["failure"] is None
+    assert summary["n_updates"] == 600
+    assert summary["criteria"]["max_base_height_error"] < 0.03
+    assert summary["max_base_height_error"] < summary["criteria"]["max_base_height_error"]
+    assert summary["max_stance_foot_slip"] < summary["criteria"]["max_stance_foot_slip"]
+    assert summary["files"]["json"].split("/")[-1].startswith("solo12_gait_trot_vx0.2")

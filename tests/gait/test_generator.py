@@ -354,3 +354,15 @@ def test_schedule_timing_errors(robot, segments, message):
 def test_planner_takes_a_command_or_a_schedule(robot):
     with pytest.raises(TypeError, match="command must be a Command or a Schedule"):
         _planner(robot, [{"duration": 1.0}], GaitSettings())
+
+
+def test_legs_of_front_hind_first_names():
+    """Solo12's and Go1's foot names (front/hind first) get the trot's legs as ANYmal's: FL and HR swing
+    together, as LF and RH; a name of no leg is refused naming the prefixes."""
+    from idmpc.gait.generator import GaitSettings, gait_sequence
+    gs = GaitSettings(t_start=0.1, cycles=1)
+    for feet in (("FL_FOOT", "FR_FOOT", "HL_FOOT", "HR_FOOT"), ("FL_foot", "FR_foot", "RL_foot", "RR_foot")):
+        active = gait_sequence(feet, gs).active_at(np.array([0.05, 0.2, 0.45]))
+        np.testing.assert_array_equal(active, [[True] * 4, [False, True, True, False], [True, False, False, True]])
+    with pytest.raises(ValueError, match="foot 'XX_FOOT' does not name a leg .*LF, LH, RF, RH, FL"):
+        gait_sequence(("XX_FOOT", "FR_FOOT", "HL_FOOT", "HR_FOOT"), gs)

@@ -239,7 +239,7 @@ def test_the_robustness_section_runs_its_grid_in_the_out_dir_and_resumes_it(tmp_
     text = build_report(out, quick=True, progress=False).read_text()
     grid = report._ROBUSTNESS_GRID[True]
     trials = [c for c in SWINGUP_CALLS if c[1] is not None]
-    assert len(trials) == 6 == len(list((out / "sweeps" / "swingup_quick" / "trials").glob("*.json")))
+    assert len(trials) == 4 == len(list((out / "sweeps" / "swingup_quick" / "trials").glob("*.json")))
     assert {c for c, _ in trials} == set(grid["controllers"])
     table = next(t for t in _tables(text) if "success rate per cell" in t)
     assert "95 % Wilson interval" in table and "<td>[0.21, 1.00]</td>" in table  # 1 of 1 seed

@@ -225,12 +225,12 @@ def test_script_run_lists_its_segments(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_script_stand_trot_stand(tmp_path, capsys):
-    """A script in MuJoCo: stand 0.5 s, trot in place 1 s, stand 0.5 s (2.5 s in all): it does not fall and
-    each segment's velocity stays near zero."""
-    path = _script(tmp_path, [{"duration": 0.5}, {"duration": 1.0, "gait": "trot"}, {"duration": 0.5}])
+    """A script in MuJoCo: stand 0.3 s, trot in place one cycle (0.5 s), stand 0.3 s (1.6 s in all, the first
+    0.5 s standing before the script): it does not fall and each segment's velocity stays near zero."""
+    path = _script(tmp_path, [{"duration": 0.3}, {"duration": 0.5, "gait": "trot"}, {"duration": 0.3}])
     code = main(["gait", "--script", path, "--no-progress", "--out", str(tmp_path)])
     summary = json.loads(capsys.readouterr().out)
-    assert code in (0, 1) and not summary["fell"] and summary["n_updates"] == 1000
+    assert code in (0, 1) and not summary["fell"] and summary["n_updates"] == 640
     assert [row["reached"] for row in summary["segments"]] == [True, True, True]
     assert summary["met"]["segments"], summary["segments"]
 

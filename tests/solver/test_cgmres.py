@@ -65,9 +65,11 @@ def test_bad_state_rejected():
 
 
 def test_divergence_raises_and_keeps_the_log():
-    """Qa = 0 makes dF/dU singular (NOTES.md): the run stops with a specific error and its log."""
+    """With Qa = 0, dF/dU becomes singular on this problem and C/GMRES diverges: the run stops with a
+    specific error and its log. The safeguard's re-convergence is held to one Newton iteration
+    per update, which cannot rescue a singular problem either, so that the run reaches its divergence soon."""
     robot, problem = _arm_problem(Qa=0.0, N=30)
-    s = CGMRES(InverseDynamicsFormulation(problem), kmax=5)
+    s = CGMRES(InverseDynamicsFormulation(problem), kmax=5, reconverge_max_iter=1)
     with pytest.raises(ClosedLoopError) as info:
         simulate(PinocchioPlant(robot, dt=5e-4), s, np.array([-np.pi, 0, 0, 0]), np.zeros(4), 2.0, 1e-3)
     err = info.value

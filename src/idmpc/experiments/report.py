@@ -29,7 +29,7 @@ available: <reason>" entry; the page is still written.
 
 ``quick=True`` makes the same page from short runs (swing-ups of 2 s, Ipopt for 0.3 s, a
 2 x 2 benchmark grid with few updates, 0.5 s of ANYmal with a small kmax, a robustness
-grid of 6 swing-ups of 6 s), marked as such at the top of the page; it takes a few
+grid of 4 swing-ups of 6 s), marked as such at the top of the page; it takes a few
 minutes on a 2-core machine.
 
 ``workers`` > 1 (``idmpc report --workers N``) runs the pieces that do not
@@ -94,7 +94,7 @@ _PLAN = {
 #: settings) under C/GMRES and Newton, with plant masses x0.8 to x1.2, measurement noise sigma_q in
 #: {1e-3, 1e-2} rad x sigma_v in {1e-2, 1e-1} rad/s and delays of 1, 2 and 5 sampling periods (ms), 3 seeds
 #: per noisy cell (40 trials of 10 s). Quick: 6 s runs (the arm settles by 5-6 s), one mass and one noise
-#: level, one seed (6 trials, the nominal runs included), to keep ``--quick`` within a few minutes.
+#: level, one seed, no nominal cell (4 trials), to keep ``--quick`` within a few minutes.
 _ROBUSTNESS_GRID = {
     False: {"experiment": "swingup", "controllers": ["cgmres", "newton"], "settings": {}, "seeds": 3,
             "axes": [{"keys": ["mass_scale"], "values": [0.8, 0.9, 1.1, 1.2]},
@@ -102,7 +102,7 @@ _ROBUSTNESS_GRID = {
                       "values": [[1e-3, 1e-2], [1e-2, 1e-2], [1e-3, 1e-1], [1e-2, 1e-1]]},
                      {"keys": ["delay"], "values": [1, 2, 5]}]},
     True: {"experiment": "swingup", "controllers": ["cgmres", "newton"], "settings": {"duration": 6.0}, "seeds": 1,
-           "axes": [{"keys": ["mass_scale"], "values": [1.2]},
+           "nominal": False, "axes": [{"keys": ["mass_scale"], "values": [1.2]},
                     {"keys": ["noise_q", "noise_v"], "values": [[1e-3, 1e-2]]}]},
 }
 

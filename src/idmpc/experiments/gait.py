@@ -173,8 +173,14 @@ class GaitRunSettings:
         return quadruped_config(self.robot)
 
     def schedule(self):
-        """The script's :class:`~idmpc.gait.Schedule`, None without one."""
-        return None if self.script is None else load_script(self.script)
+        """The script's :class:`~idmpc.gait.Schedule`, None without one: read and checked once per script (the
+        run's settings, its controller and its summary all ask for it)."""
+        if self.script is None:
+            return None
+        loaded = self.__dict__.get("_loaded_script")
+        if loaded is None or loaded[0] != self.script:
+            loaded = self.__dict__["_loaded_script"] = (self.script, load_script(self.script))
+        return loaded[1]
 
     def resolved_stance(self) -> float:
         if self.stance_time is not None:
@@ -480,14 +486,10 @@ def judge(summary: dict) -> dict:
     return {"met": met, "success": bool(not summary["fell"] and all(met.values()))}
 
 
-def _solo_speed() -> float:
-    from .quadruped import SOLO12_GAIT_SPEED
-    return SOLO12_GAIT_SPEED
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``gait`` subcommand to an argparse subparsers object."""
     from ..gait.generator import COMMAND_RANGES, GAITS
+    from .quadruped import SOLO12_GAIT_SPEED
     d = GaitRunSettings(vx=0.0, step_height=STEP_HEIGHT)  # the defaults of the options without a robot's
     p = subparsers.add_parser(
         "gait", formatter_class=_Formatter,
@@ -509,7 +511,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "default step height are ANYmal's times its standing height over ANYmal's")
     p.add_argument("--vx", type=float, default=None,
                    help="forward velocity command [m/s] (default: the robot's, anymal 0.3, solo12 "
-                        f"{_solo_speed():g})")
+                        f"{SOLO12_GAIT_SPEED:g})")
     p.add_argument("--vy", type=float, default=d.vy, help="lateral velocity command [m/s]")
     p.add_argument("--yaw-rate", type=float, default=d.yaw_rate, help="yaw rate command [rad/s]")
     p.add_argument("--duration", type=_positive_float, default=None,

@@ -123,10 +123,11 @@ class NewtonFloor:
         self._models: dict = {}
         self._placement_data = self.lin.big.createData() if self.lin is not None else None
 
-    def _horizon(self, copies: int):
+    def _horizon(self, copies: int) -> pin.Model:
+        """The horizon model of ``copies`` copies, for ``integrate`` and ``difference`` only: those take no
+        Data, and a Data of a horizon model is large (Pinocchio sizes some of its members as nv^3)."""
         if copies not in self._models:
-            m = horizon_model(self.model, copies)
-            self._models[copies] = (m, m.createData())
+            self._models[copies] = horizon_model(self.model, copies)
         return self._models[copies]
 
     def _fext(self, f):
@@ -186,7 +187,7 @@ class NewtonFloor:
         t = median_call_time(stage, repeats) + self.placements(q, repeats)
         if lie:
             N = self.N
-            big, _ = self._horizon(N)
+            big = self._horizon(N)
             Qb, dVb, Q1b = np.tile(q, N), np.tile(dv, N), np.tile(q1, N)
             t += median_call_time(lambda: pin.difference(big, Q1b, pin.integrate(big, Qb, dVb)), repeats) / N
         return t
@@ -218,7 +219,7 @@ class NewtonFloor:
             Qb, Vb, Ab = np.tile(q, K), np.tile(v, K), np.tile(a, K)
             t = median_call_time(lambda: pin.rnea(st.values_model, st.values_data, Qb, Vb, Ab), repeats) / K
         if self.lie:
-            (big, _), (big1, _) = self._horizon(N), self._horizon(N + 1)
+            big, big1 = self._horizon(N), self._horizon(N + 1)
             dv = 0.01 * v
             Qb, dVb, Q1, dV1 = np.tile(q, N), np.tile(dv, N), np.tile(q, N + 1), np.tile(dv, N + 1)
 

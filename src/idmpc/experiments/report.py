@@ -27,7 +27,8 @@ of the paper beside ours, the machine, the date and the command behind each
 item. A piece whose module is missing or whose run fails gets a "not
 available: <reason>" entry; the page is still written.
 
-``quick=True`` makes the same page from short runs (swing-ups of 2 s, Ipopt for 0.3 s, a
+``quick=True`` makes the same page from short runs (swing-ups of 2 s, C/GMRES (FD) for 1 s: it
+diverges at 1.3 s, as the paper reports, each update near there re-converging at length; Ipopt for 0.15 s, a
 2 x 2 benchmark grid with few updates, 0.5 s of ANYmal with a small kmax, a robustness
 grid of 4 swing-ups of 6 s), marked as such at the top of the page; it takes a few
 minutes on a 2-core machine.
@@ -81,11 +82,11 @@ PAPER_ANYMAL_MS = 83.0
 
 #: run lengths, full (False) and quick (True); None keeps the experiment's own default
 _PLAN = {
-    False: {"swingup_duration": 10.0, "ipopt_duration": 10.0, "bench_joints": (4, 8, 16, 24, 32),
+    False: {"swingup_duration": 10.0, "fd_duration": 10.0, "ipopt_duration": 10.0, "bench_joints": (4, 8, 16, 24, 32),
             "bench_passive": (0, 2, 4, 6, 8), "bench_updates": 200, "anymal_duration": None, "anymal_kmax": None,
             "video_fps": 30, "anymal_video_fps": 20},
-    True: {"swingup_duration": 2.0, "ipopt_duration": 0.3, "bench_joints": (4, 8), "bench_passive": (0, 2),
-           "bench_updates": 20, "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 30, "anymal_video_fps": 20},
+    True: {"swingup_duration": 2.0, "fd_duration": 1.0, "ipopt_duration": 0.15, "bench_joints": (4, 8), "bench_passive": (0, 2),
+           "bench_updates": 20, "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 10, "anymal_video_fps": 10},
 }
 
 
@@ -217,7 +218,7 @@ def _swingup_run(root: Path, plan: dict, progress: bool, key: str, fig2: _Sectio
     """One swing-up run of Section 4.1 (``key`` of :data:`_SWINGUP_RUNS`): its Fig. 2 entries, video and result."""
     from .swingup import SwingupSettings, run_swingup
     label, kw = next((label, kw) for k, label, kw in _SWINGUP_RUNS if k == key)
-    duration = plan["ipopt_duration"] if key == "ipopt" else plan["swingup_duration"]
+    duration = plan.get(f"{key}_duration", plan["swingup_duration"])
     sub = f"swingup_{key}"
     try:
         settings = SwingupSettings(duration=duration, **kw)
@@ -723,7 +724,8 @@ def _section_md(s: _Section) -> str:
 def _page(sections: list, header: dict) -> tuple[str, str]:
     quick = header["quick"]
     banner = ("<p class='quick'>QUICK MODE: short runs and few updates (swing-ups of "
-              f"{header['plan']['swingup_duration']:g} s, Ipopt {header['plan']['ipopt_duration']:g} s, benchmark "
+              f"{header['plan']['swingup_duration']:g} s, C/GMRES (FD) {header['plan']['fd_duration']:g} s, Ipopt "
+              f"{header['plan']['ipopt_duration']:g} s, benchmark "
               f"grid n_J {header['plan']['bench_joints']} x n_P {header['plan']['bench_passive']} with "
               f"{header['plan']['bench_updates']} updates, ANYmal {header['plan']['anymal_duration']:g} s with kmax = "
               f"{header['plan']['anymal_kmax']}). The numbers are NOT the paper's experiments: run "

@@ -72,10 +72,34 @@ def test_placements_read_in_place_equal_those_of_pinocchios_se3_objects():
     K = 4
     Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
     hk = HorizonKinematics(m, [fid])
-    big, bd, base = hk.horizon(K)
-    assert base is not None  # Pinocchio's oMi is one contiguous array here
+    pieces = hk.horizon(K)
+    assert all(base is not None for *_, base in pieces)  # Pinocchio's oMi is one contiguous array here
     hk.load(Q, jacobian=False)
     fast = hk.placements(fid).copy()
-    hk._models[K] = (big, bd, None)
+    hk._models[K] = [(s, e, big, bd, None) for s, e, big, bd, _ in pieces]
     hk.load(Q, jacobian=False)
     np.testing.assert_array_equal(fast, hk.placements(fid))
+
+
+def test_a_long_horizon_is_split_into_pieces_with_the_same_kinematics(monkeypatch):
+    """K stages beyond HORIZON_DATA_MAX_NV // nv copies: balanced pieces, each with its own Data, giving
+    the placements and Jacobians of one stage at a time (Pinocchio's, per configuration)."""
+    import idmpc.stage.dynamics as dynamics
+    robot = floating_arm(3)
+    m = robot.model
+    monkeypatch.setattr(dynamics, "HORIZON_DATA_MAX_NV", 2 * m.nv)  # two copies per piece
+    fid = m.getFrameId(m.frames[-1].name)
+    K = 5
+    Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
+    hk = HorizonKinematics(m, [fid])
+    pieces = hk.horizon(K)
+    assert [(s, e) for s, e, *_ in pieces] == [(0, 2), (2, 4), (4, 5)]
+    assert len({id(bd) for *_, bd, _ in pieces}) == 3
+    hk.load(Q, jacobian=True)
+    d = m.createData()
+    for k in range(K):
+        pin.computeJointJacobians(m, d, Q[k])
+        pin.updateFramePlacements(m, d)
+        np.testing.assert_allclose(hk.placements(fid)[k], d.oMf[fid].homogeneous, atol=1e-12)
+        for local, rf in ((True, pin.LOCAL), (False, pin.LOCAL_WORLD_ALIGNED)):
+            np.testing.assert_allclose(hk.jacobians(fid, local)[k], pin.getFrameJacobian(m, d, fid, rf), atol=1e-12)

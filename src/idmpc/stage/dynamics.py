@@ -47,6 +47,18 @@ def auto_chunk(nv: int, N: int) -> int:
     return max(1, min(N, CHUNK_DOFS // nv if nv < 16 else 2))
 
 
+#: the largest nv of a horizon model that the stage layer gives a Data for several stages' kinematics:
+#: Pinocchio's Data of a model with nv degrees of freedom holds 8 nv³ doubles (its second-order
+#: derivative tensors), 134 MB at nv = 128, 2.5 GB for 19 copies of ANYmal (nv = 342).
+HORIZON_DATA_MAX_NV = 128
+
+
+def horizon_copies(nv: int, K: int) -> int:
+    """Copies per horizon model (at most K) when K stages' kinematics are computed on horizon models with a
+    Data each: their nv stays within :data:`HORIZON_DATA_MAX_NV`."""
+    return max(1, min(K, HORIZON_DATA_MAX_NV // nv))
+
+
 def horizon_model(model: pin.Model, copies: int) -> pin.Model:
     """A model made of ``copies`` independent copies of ``model`` (same order of joints)."""
     big = pin.Model()

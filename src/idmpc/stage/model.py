@@ -28,7 +28,7 @@ from .buffers import (
 from .contact_kinematics import ContactDynamicsStack
 from .contact_sets import contact_sets, force_columns
 from .disturbance import StageDisturbance
-from .dynamics import RNEADerivativesStack, horizon_model
+from .dynamics import RNEADerivativesStack, horizon_copies, horizon_model
 from .kernels import (
     contact_jacobians,
     contact_linearization,
@@ -101,12 +101,12 @@ class ContactLinearization:
         datas, fexts = stage_datas(m, 1) if share is None else ([share.data], [zero_fext(m)])
         self.data = datas[0]
         addr, self.dq_rows = address_table(m, datas, fexts, robot.nv)
-        # the placements: horizon models of K copies (their Data hold (K nv)² matrices: K nv <= 256)
+        # the placements: horizon models of K copies, one Data per chunk (its size grows as (K nv)³)
         if share is not None:
             self.K, self.big, self.big_datas, self._Qb = share.K, share.big, share.big_datas, share._Qb
             K = self.K
         else:
-            chunks = -(-N // max(1, min(N, VALUES_MODEL_SIZE // robot.nv)))
+            chunks = -(-N // horizon_copies(robot.nv, N))
             self.K = K = -(-N // chunks)
             self.big = horizon_model(m, K)
             self.big_datas = [self.big.createData() for _ in range(chunks)]

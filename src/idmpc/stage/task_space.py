@@ -21,18 +21,20 @@ import scipy.linalg
 from ..problem.task_costs import CENTROIDAL, COM, VELOCITY, TaskCostTerm
 from ._task_kernels import frame_jacobians, joint_placements
 from .buffers import LayoutError, se3_array_base
-from .dynamics import horizon_model
+from .dynamics import horizon_copies, horizon_model
 
 __all__ = ["HorizonKinematics", "StageKinematics", "TaskSpaceCosts"]
 
 
 class HorizonKinematics:
-    """Frame placements and Jacobians at K configurations, from one Pinocchio call on the horizon model of K
+    """Frame placements and Jacobians at K configurations, from Pinocchio calls on horizon models of several
     copies (:func:`idmpc.stage.dynamics.horizon_model`, built once per K).
 
     :meth:`load` runs ``computeJointJacobians`` (or ``forwardKinematics``, without Jacobians) on the K
-    configurations at once; a frame's placements are its parent joint's placements (read per stage from
-    the horizon model's Data) times the frame's placement in that joint, and its Jacobians come from the
+    configurations in a few calls: the K stages are split into balanced pieces of at most
+    :func:`~idmpc.stage.dynamics.horizon_copies` copies, each piece with its own Data (a Data's size grows as
+    the cube of its model's nv). A frame's placements are its parent joint's placements (read per stage from
+    the piece's Data) times the frame's placement in that joint, and its Jacobians come from each piece's
     world joint Jacobian in one compiled call (:func:`idmpc.stage._task_kernels.frame_jacobians`).
     """
 
@@ -56,47 +58,53 @@ class HorizonKinematics:
         self._J = None
         self._Jf: dict = {}
 
-    def horizon(self, K: int):
-        """(model, data, the address of data.oMi or None) of K copies, built on first use; the address when
-        oMi is one contiguous array of [R | t] (:func:`.buffers.se3_array_base`), which
-        :func:`._task_kernels.joint_placements` then reads in place."""
+    def horizon(self, K: int) -> list:
+        """The pieces of K stages: [(first stage s, end e, model, data, the address of data.oMi or None)],
+        built on first use; the address when oMi is one contiguous array of [R | t]
+        (:func:`.buffers.se3_array_base`), which :func:`._task_kernels.joint_placements` then reads in place."""
         if K not in self._models:
-            big = horizon_model(self.model, K)
-            bd = big.createData()
-            try:
-                base = se3_array_base(bd.oMi, big.njoints, "the horizon model's oMi")
-            except LayoutError:
-                base = None
-            self._models[K] = (big, bd, base)
+            pieces, models, s = [], {}, 0
+            n = -(-K // horizon_copies(self._nv, K))
+            for c in range(n):
+                k = K // n + (1 if c < K % n else 0)
+                if k not in models:
+                    models[k] = horizon_model(self.model, k)
+                big = models[k]
+                bd = big.createData()
+                try:
+                    base = se3_array_base(bd.oMi, big.njoints, "the horizon model's oMi")
+                except LayoutError:
+                    base = None
+                pieces.append((s, s + k, big, bd, base))
+                s += k
+            self._models[K] = pieces
         return self._models[K]
 
-    def pinocchio_call(self, Q, jacobian: bool, horizon=None) -> None:
-        """The Pinocchio call of :meth:`load`: computeJointJacobians (or forwardKinematics) on the K stages."""
-        big, bd, _ = self.horizon(Q.shape[0]) if horizon is None else horizon
-        flat = (Q if Q.flags.c_contiguous else np.ascontiguousarray(Q)).reshape(-1)
-        if jacobian:
-            pin.computeJointJacobians(big, bd, flat)
-        else:
-            pin.forwardKinematics(big, bd, flat)
+    def pinocchio_call(self, Q, jacobian: bool, pieces=None) -> None:
+        """The Pinocchio calls of :meth:`load`: computeJointJacobians (or forwardKinematics) on the K stages."""
+        Q = Q if Q.flags.c_contiguous else np.ascontiguousarray(Q)
+        call = pin.computeJointJacobians if jacobian else pin.forwardKinematics
+        for s, e, big, bd, _ in self.horizon(Q.shape[0]) if pieces is None else pieces:
+            call(big, bd, Q[s:e].reshape(-1))
 
     def load(self, Q, jacobian: bool) -> None:
         """The kinematics at the K configurations Q (K, nq)."""
         K = Q.shape[0]
-        horizon = self.horizon(K)
-        self.pinocchio_call(Q, jacobian, horizon)
-        oMi, base = horizon[1].oMi, horizon[2]
+        pieces = self.horizon(K)
+        self.pinocchio_call(Q, jacobian, pieces)
         for f in self.frame_ids:
             rows = self._rows(f, K)
             if rows is None:
                 self._M[f] = np.tile(self._fMi[f], (K, 1, 1))
-            else:
+                continue
+            H = np.empty((K, 4, 4))
+            for s, e, _, bd, base in pieces:
                 if base is not None:  # the parent joints' placements copied from the Data in one call
-                    H = np.empty((K, 4, 4))
-                    joint_placements(base, rows, H)
+                    joint_placements(base, rows[:e - s], H[s:e])
                 else:
-                    H = np.array([oMi[int(j)].homogeneous for j in rows])
-                self._M[f] = np.matmul(H, self._fMi[f])
-        self._J = horizon[1].J if jacobian else None
+                    H[s:e] = [bd.oMi[int(j)].homogeneous for j in rows[:e - s]]
+            self._M[f] = np.matmul(H, self._fMi[f])
+        self._J = [(s, e, bd.J) for s, e, _, bd, _ in pieces] if jacobian else None
         self._Jf = {}
 
     def _rows(self, frame_id: int, K: int):
@@ -120,7 +128,8 @@ class HorizonKinematics:
                 raise RuntimeError("HorizonKinematics.load(Q, jacobian=True) first")
             M = self._M[frame_id]
             out = np.zeros((M.shape[0], 6, self._nv))
-            frame_jacobians(self._J, M, self._cols[frame_id], self._nv, bool(local), out)
+            for s, e, J in self._J:
+                frame_jacobians(J, M[s:e], self._cols[frame_id], self._nv, bool(local), out[s:e])
             self._Jf[key] = out
         return self._Jf[key]
 

@@ -563,11 +563,11 @@ def test_agrees_with_cgmres_on_anymal_standing():
     np.testing.assert_allclose(s.contact_error(X[3, :19]), f.contact_error(X[3, :19]), atol=1e-15)
 
 
-@pytest.mark.parametrize("N, K, chunks", [(4, 4, 1), (37, 19, 2)])
+@pytest.mark.parametrize("N, K, chunks", [(4, 4, 1), (37, 13, 3)])
 def test_in_place_contact_path_equals_the_stack(N, K, chunks, rng):
     """u, Psi and their Jacobians read in place from the one Data the stages share (compiled) equal the numpy
     ContactDynamicsStack path with the compiled contact Jacobians, and the line search's values too; with
-    the placements from one horizon model of K copies, or from two, the last padded with a neutral copy."""
+    the placements from one horizon model of K copies, or from three, the last padded with two neutral copies."""
     s, X, A, F, *_ = _iterate_of("coordinates", rng, N=N)
     st = s.stages
     assert st.lin is not None

@@ -94,7 +94,14 @@ def test_bad_disturbance_time_constant_exits_2(tmp_path, capsys):
     assert "--disturbance-time-constant" in capsys.readouterr().err
 
 
-def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys):
+def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys, monkeypatch):
+    """Without the angle weight the swing-up diverges at 0.18 s; the safeguard is held to one Newton-GMRES
+    iteration per update (its default of 10 re-converges at length at every update before that: 17 s)."""
+    import functools
+
+    import idmpc.solver
+    monkeypatch.setattr(idmpc.solver, "CGMRESSettings",
+                        functools.partial(idmpc.solver.CGMRESSettings, reconverge_max_iter=1))
     js = tmp_path / "s.json"
     code = main(["swingup", "--simulator", "pinocchio", "--Qa", "0", "--duration", "2", "--out", str(tmp_path),
                  "--json", str(js), "--no-progress"])

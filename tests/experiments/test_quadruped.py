@@ -62,7 +62,7 @@ def test_solo12_stands_and_twists_under_newton(tmp_path):
     settings = AnymalSettings(robot="solo12", controller="newton", duration=1.0, t1=0.25, settle=0.2)
     from idmpc.experiments.anymal import _replay_video, run_anymal
     s = run_anymal(settings, out_dir=tmp_path, progress=False, plot=False)
-    video = _replay_video(settings, s)               # what --video writes, beside the log
+    video = _replay_video(settings, s, fps=5)        # what --video writes (at 30 fps), beside the log
     assert video.parent == tmp_path and video.suffix in (".mp4", ".gif") and video.stat().st_size > 0
     assert s["failure"] is None and not s["fell"], s["fell_reason"]
     assert s["robot"] == "solo12" and 0.4 < s["length_scale"] < 0.6

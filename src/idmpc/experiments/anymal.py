@@ -609,8 +609,8 @@ def run_anymal(settings: AnymalSettings, out_dir: str | Path = "out/anymal", jso
     return summary
 
 
-def _replay_video(settings: AnymalSettings, summary: dict) -> Path:
-    """The run's MP4 (GIF without an encoder) beside its log, replayed in the robot's plant."""
+def _replay_video(settings: AnymalSettings, summary: dict, fps: float = 30) -> Path:
+    """The run's MP4 (GIF without an encoder) beside its log, replayed in the robot's plant at ``fps``."""
     from ..closedloop.log import Log
     from ..closedloop.video import render_log_video
     cfg = quadruped_config(settings.robot)
@@ -618,7 +618,8 @@ def _replay_video(settings: AnymalSettings, summary: dict) -> Path:
     plant = cfg.plant(robot)
     try:
         log_path = Path(summary["files"]["log"])
-        return render_log_video(Log.load(log_path), robot=robot, path=log_path.with_suffix(".mp4"), plant=plant)
+        return render_log_video(Log.load(log_path), robot=robot, path=log_path.with_suffix(".mp4"), plant=plant,
+                                fps=fps)
     finally:
         plant.close()
 

@@ -208,3 +208,37 @@ def test_wrapper_sets_the_estimate_before_each_update_with_the_applied_torque():
     assert len(inner.given) == 1 + 200  # init, then before every update
     assert np.all(inner.given[0] == 0.0) and np.all(inner.given[1] == 0.0)  # no estimate before two measurements
     assert np.abs(np.array(inner.given)).max() < 1e-4
+
+
+def test_a_bound_estimate_gives_the_torques_of_one_set_at_each_update():
+    """The Newton solver reads the observer's estimate in place (bind_disturbance): over a run whose plant
+    is 20 % heavier (the estimate moving at every update) its torques are those of the same solver given
+    the estimate by set_disturbance before each update."""
+    import dataclasses
+
+    from idmpc.experiments.swingup import SwingupSettings, build
+    s = SwingupSettings(controller="newton", simulator="pinocchio", disturbance_estimate=True,
+                        q0=(1.0, -0.5, 0.3, 0.0))
+    from idmpc.closedloop.disturbances import Disturbances
+    robot, _, _ = build(s)
+    heavy = Disturbances(mass_scale=1.2).plant_robot(robot)
+    logs = []
+    for bind in (True, False):
+        wrapped = DisturbanceCompensation(build(s)[2], MomentumObserver(robot, s.disturbance_time_constant, DT))
+        wrapped._bind = bind
+        logs.append(simulate(PinocchioPlant(heavy), wrapped, *s.initial_state(), 0.05, DT))
+        assert np.abs(wrapped.observer.estimate).max() > 1e-2
+        assert (wrapped.controller.stages.disturbance is wrapped.observer.estimate) == bind
+    np.testing.assert_array_equal(logs[0].u, logs[1].u)
+
+
+def test_bind_takes_only_a_float_vector_of_nv():
+    from idmpc.solver import NewtonRiccati  # noqa: F401  (the stage model is the solver's)
+    from idmpc.experiments.swingup import SwingupSettings, build
+    solver = build(SwingupSettings(controller="newton", simulator="pinocchio"))[2]
+    with pytest.raises(ValueError, match=r"bind takes a float64 array of shape \(4,\), got ndarray int64 \(4,\)"):
+        solver.bind_disturbance(np.zeros(4, dtype=np.int64))
+    with pytest.raises(ValueError, match=r"shape \(4,\), got list"):
+        solver.bind_disturbance([0.0] * 4)
+    with pytest.raises(ValueError, match="disturbance contains NaN or inf"):
+        solver.bind_disturbance(np.array([0.0, np.nan, 0.0, 0.0]))

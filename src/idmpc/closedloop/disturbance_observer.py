@@ -111,7 +111,8 @@ class MomentumObserver:
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
-        self.estimate = np.zeros(self.robot.nv) if d0 is None else self.robot.check_generalized_force(d0, "d0")
+        # in place: a controller may read the estimate from this array (bind_disturbance)
+        self.estimate[:] = 0.0 if d0 is None else self.robot.check_generalized_force(d0, "d0")
         self._started = False
 
     def _midpoint_inverse_dynamics(self, q0, v0, q1, v1) -> np.ndarray:
@@ -163,8 +164,9 @@ class DisturbanceCompensation:
     """A controller whose model takes the disturbance estimated by a :class:`MomentumObserver` at every update.
 
     ``controller`` has ``init(t, q, v)``, ``update(t, q, v) -> u``, ``info`` and
-    ``set_disturbance(d)``. The observer sees the torque the plant applies, u with its
-    passive components zero.
+    ``set_disturbance(d)``; one that also has ``bind_disturbance(array)`` (the Newton solver) reads the
+    observer's estimate in place, without a copy and a check at every update. The observer sees the
+    torque the plant applies, u with its passive components zero.
     """
 
     def __init__(self, controller, observer: MomentumObserver):
@@ -173,6 +175,7 @@ class DisturbanceCompensation:
                             "(it has no set_disturbance)")
         self.controller = controller
         self.observer = observer
+        self._bind = callable(getattr(controller, "bind_disturbance", None))
         self._mask = np.zeros(observer.robot.nv)
         self._mask[observer.robot.actuated_dofs] = 1.0
         self._applied = np.zeros(observer.robot.nv)  # the torque applied since the last measurement
@@ -184,11 +187,16 @@ class DisturbanceCompensation:
     def init(self, t0: float, q0, v0):
         """The observer restarts (its first measurement is the first update's); the controller's init."""
         self.observer.reset()
-        self.controller.set_disturbance(self.observer.estimate)
+        if self._bind:
+            self.controller.bind_disturbance(self.observer.estimate)
+        else:
+            self.controller.set_disturbance(self.observer.estimate)
         return self.controller.init(t0, q0, v0)
 
     def update(self, t: float, q, v) -> np.ndarray:
-        self.controller.set_disturbance(self.observer.update(q, v, self._applied))
+        d = self.observer.update(q, v, self._applied)  # updates the array the controller reads, if bound
+        if not self._bind:
+            self.controller.set_disturbance(d)
         u = self.controller.update(t, q, v)
-        self._applied = u * self._mask
+        np.multiply(u, self._mask, out=self._applied)
         return u

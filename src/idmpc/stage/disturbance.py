@@ -14,6 +14,8 @@ each hold one, so both solvers see the same equation.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..robot import Robot
@@ -25,15 +27,44 @@ class StageDisturbance:
     def __init__(self, robot: Robot):
         self.robot = robot
         self.value: np.ndarray | None = None
+        self._buffer = np.zeros(robot.nv)  # d, copied in at each set (a closed loop sets it at every update)
 
     def set(self, d) -> None:
-        """Set d (nv,), None for none; raises ``ValueError`` naming the problem when d is not a finite (nv,)
-        vector."""
-        self.value = None if d is None else self.robot.check_generalized_force(d, "disturbance")
+        """Set d (nv,) (copied), None for none; raises ``ValueError`` naming the problem when d is not a finite
+        (nv,) vector."""
+        if d is None:
+            self.value = None
+            return
+        b = self._buffer
+        # a float (nv,) array whose squared norm is finite is finite: copied without the full check
+        if type(d) is np.ndarray and d.shape == b.shape and d.dtype == b.dtype and math.isfinite(d @ d):
+            np.copyto(b, d)
+        else:
+            np.copyto(b, self.robot.check_generalized_force(d, "disturbance"))
+        self.value = b
+
+    def bind(self, d: np.ndarray) -> None:
+        """Read d from the array ``d`` (nv,) at every evaluation, as its owner updates it in place (an
+        observer's estimate, finite by construction): no copy and no check per update. ``set`` and
+        ``set(None)`` end the binding. Raises ``ValueError`` unless ``d`` is a float64 (nv,) array."""
+        if not (isinstance(d, np.ndarray) and d.dtype == np.float64 and d.shape == self._buffer.shape):
+            raise ValueError(f"disturbance: bind takes a float64 array of shape ({self.robot.nv},), got "
+                             f"{type(d).__name__} {getattr(d, 'dtype', '')} {getattr(d, 'shape', '')}")
+        self.robot.check_generalized_force(d, "disturbance")
+        self.value = d
 
     def torque(self, id_torque: np.ndarray) -> np.ndarray:
         """u = ID - d from ID (..., nv) (ID itself, not a copy, without a disturbance)."""
         return id_torque if self.value is None else id_torque - self.value
+
+    def apply(self, id_torque: np.ndarray, owned: bool) -> np.ndarray:
+        """u = ID - d from ID (..., nv): written over ID when the caller owns it (``owned``), else a new array
+        (a copy of ID without a disturbance), in one pass either way."""
+        if self.value is None:
+            return id_torque if owned else id_torque.copy()
+        if owned:
+            return np.subtract(id_torque, self.value, out=id_torque)
+        return np.subtract(id_torque, self.value)
 
     def acting_force(self, tau: np.ndarray) -> np.ndarray:
         """tau + d: the generalized force on the robot when its motors apply tau (for FD(q, v, tau + d))."""

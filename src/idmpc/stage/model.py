@@ -394,6 +394,11 @@ class StageModel:
         naming the problem when d is not a finite (nv,) vector."""
         self._disturbance.set(d)
 
+    def bind_disturbance(self, d: np.ndarray) -> None:
+        """d read in place from the caller's float64 (nv,) array at every evaluation
+        (:meth:`.disturbance.StageDisturbance.bind`)."""
+        self._disturbance.bind(d)
+
     @property
     def p_ref(self) -> np.ndarray | None:
         """The contact targets' positions (n_contacts, 3), None until fixed."""
@@ -577,16 +582,16 @@ class StageModel:
     def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
         u, psi = self._id_values(Q, V, A, F)
-        return self._disturbance.torque(u), psi
+        return self._disturbance.apply(u, owned=self.nc > 0), psi  # without contacts: the model's buffer
 
     def linearize(self, Q, V, A, F):
         """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
         u, psi, Ju, Jpsi = self._id_linearize(Q, V, A, F)
-        return self._disturbance.torque(u), psi, Ju, Jpsi
+        return self._disturbance.apply(u, owned=self.nc > 0), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) - d at one state (stage 0's contact set)."""
-        return self._disturbance.torque(self._id_control(q, v, a0, f0))
+        return self._disturbance.apply(self._id_control(q, v, a0, f0), owned=self.nc > 0)
 
     def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(ID (N, nv), Psi (N, nf)) of :meth:`values`."""
@@ -603,7 +608,7 @@ class StageModel:
                     m, d = self.robot.model, self._data
                     for i in range(s, e):
                         u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
-            return u.copy(), np.zeros((N, 0))
+            return u, self._no_rows  # the model's buffer: values() copies it (or writes ID - d)
         if self._groups is not None:
             return self._grouped(Q, V, A, F, False)
         P, R = self.stage_targets()
@@ -622,7 +627,7 @@ class StageModel:
             dyn.compute(Q, V, A)
             Ju = np.empty((N, nv, nz))
             pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
-            return dyn.tau.copy(), self._no_rows, Ju, self._no_rows_z
+            return dyn.tau, self._no_rows, Ju, self._no_rows_z  # dyn's buffer: linearize() copies it (or writes ID - d)
         if self._groups is not None:
             return self._grouped(Q, V, A, F, True)
         P, R = self.stage_targets()
@@ -635,8 +640,8 @@ class StageModel:
 
     def _id_control(self, q, v, a0, f0) -> np.ndarray:
         """ID(q, v, a_0, f_0) at one state."""
-        if not self.nc:
-            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
+        if not self.nc:  # Pinocchio's buffer: control() copies it
+            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0))
         a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
         if self._groups is not None:  # stage 0's contact set
             ev = self._evaluator(tuple(int(c) for c in np.flatnonzero(self.active[0])))

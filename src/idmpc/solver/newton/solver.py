@@ -1284,6 +1284,11 @@ class NewtonRiccati:
         S̄ᵀ(ID - d) = 0 predict d on the passive joints and the actuated torques compensate it."""
         self.stages.set_disturbance(d)
 
+    def bind_disturbance(self, d: np.ndarray) -> None:
+        """As :meth:`set_disturbance`, with d read in place from the caller's float64 (nv,) array at every
+        update (an observer's estimate, which its owner keeps finite): no copy or check per update."""
+        self.stages.bind_disturbance(d)
+
     def control(self, q, v) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) - d at the measured state."""
         return self.stages.control(np.asarray(q, dtype=float), np.asarray(v, dtype=float), self.A[0],

@@ -2,7 +2,10 @@
 
 For each benchmark below, K pairs of runs, the revision's and the working tree's alternating, each in its
 own process (the revision's ``src`` extracted by ``git archive`` and put first on ``PYTHONPATH``). It
-prints every run's median and, per benchmark, the median over the pairs of the ratio new / base::
+prints every run's median and its ratio to a Pinocchio call timed in the same run (the stage's call; in
+the benchmark's cells, the C/GMRES floor), and, per benchmark, the median over the pairs of the ratios
+new / base of both (the second is the one that the machine's phases, which move a run's median by up to
+1.8x within minutes, leave alone)::
 
     .venv/bin/python tools/ab_runs.py --base 1ac25dc --runs 3
 
@@ -31,22 +34,36 @@ CLI = "import sys; from idmpc.cli import main; sys.exit(main())"
 def _swingup(controller):
     def run(out):
         return ["swingup", "--simulator", "pinocchio", "--controller", controller, "--out", out, "--no-progress"], \
-            lambda d: {"update": json.loads(next(Path(d).glob("*.json")).read_text())["update_time_ms"]["median"]}
+            lambda d: _with_floor(json.loads(next(Path(d).glob("*.json")).read_text()),
+                                  lambda s: s["stage_call_us"] * 1e-3)
     return run
+
+
+def _with_floor(summary: dict, stage_ms) -> dict:
+    """The run's median update [ms] and its ratio to the stage's Pinocchio call timed in the same run
+    (``stage_ms`` of the summary: the same call in every revision, where the floors' definitions changed;
+    the machine's phase moves both alike, so the ratio compares runs taken minutes apart)."""
+    update = summary["update_time_ms"]["median"]
+    return {"update": update, "update / stage call": update / stage_ms(summary)}
 
 
 def _bench(out):
     def read(d):
         cells = json.loads((Path(d) / "bench.json").read_text())["cells"]
-        return {f"{k} nJ={c['n_joints']} nP={c['n_passive']}": c[f"{k}_median_ms"] for c in cells
-                for k in ("id", "fd")}
+        out = {}
+        for c in cells:
+            for k in ("id", "fd"):
+                cell = f"{k} nJ={c['n_joints']} nP={c['n_passive']}"
+                out[cell] = c[f"{k}_median_ms"]
+                out[f"{cell} / floor"] = c[f"{k}_median_ms"] / c[f"{k}_floor_ms"]
+        return out
     return ["bench", "--joints", "4,32", "--out", out, "--no-progress"], read
 
 
 def _anymal(out):
     return ["anymal", "--controller", "newton", "--duration", "3", "--out", out, "--no-progress"], \
-        lambda d: {"update": json.loads((Path(d) / "anymal_default_newton.json").read_text())
-                   ["update_time_ms"]["median"]}
+        lambda d: _with_floor(json.loads((Path(d) / "anymal_default_newton.json").read_text()),
+                              lambda s: s["timing"]["stage_pinocchio_us"] * 1e-3)
 
 
 BENCHMARKS = {"swingup cgmres": _swingup("cgmres"), "swingup newton": _swingup("newton"), "bench": _bench,
@@ -93,7 +110,7 @@ def main(argv=None) -> int:
             for key in pairs[0]["base"]:
                 b = np.array([pr["base"][key] for pr in pairs])
                 n = np.array([pr["new"][key] for pr in pairs])
-                result[f"{name}: {key}"] = {"base_median_ms": float(np.median(b)), "new_median_ms": float(np.median(n)),
+                result[f"{name}: {key}"] = {"base_median": float(np.median(b)), "new_median": float(np.median(n)),
                                             "ratio_new_over_base": float(np.median(n / b))}
     print(json.dumps({"base": args.base, "runs": args.runs, "results": result}, indent=1))
     return 0

@@ -11,6 +11,17 @@ from idmpc.stage.task_space import HorizonKinematics
 from tests.conftest import floating_arm
 
 
+def _assert_pinocchios(hk, m, fid, Q):
+    """hk's placements and Jacobians of frame fid at the configurations Q are Pinocchio's, one at a time."""
+    d = m.createData()
+    for k in range(len(Q)):
+        pin.computeJointJacobians(m, d, Q[k])
+        pin.updateFramePlacements(m, d)
+        np.testing.assert_allclose(hk.placements(fid)[k], d.oMf[fid].homogeneous, atol=1e-12)
+        for local, rf in ((True, pin.LOCAL), (False, pin.LOCAL_WORLD_ALIGNED)):
+            np.testing.assert_allclose(hk.jacobians(fid, local)[k], pin.getFrameJacobian(m, d, fid, rf), atol=1e-12)
+
+
 @pytest.mark.parametrize("angle", [0.0, 1e-7, 1e-3, 0.02, 0.7, 2.5, 3.1, np.pi - 1e-6])
 def test_placement_log_and_jacobian_match_pinocchio(angle, rng):
     K, n = 4, 5
@@ -45,13 +56,7 @@ def test_frame_jacobians_match_get_frame_jacobian(robot_name):
     Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
     hk = HorizonKinematics(m, [fid])
     hk.load(Q, jacobian=True)
-    d = m.createData()
-    for k in range(K):
-        pin.computeJointJacobians(m, d, Q[k])
-        pin.updateFramePlacements(m, d)
-        np.testing.assert_allclose(hk.placements(fid)[k], d.oMf[fid].homogeneous, atol=1e-12)
-        for local, rf in ((True, pin.LOCAL), (False, pin.LOCAL_WORLD_ALIGNED)):
-            np.testing.assert_allclose(hk.jacobians(fid, local)[k], pin.getFrameJacobian(m, d, fid, rf), atol=1e-12)
+    _assert_pinocchios(hk, m, fid, Q)
 
 
 def test_horizon_kinematics_without_jacobians_refuses_them():
@@ -96,10 +101,4 @@ def test_a_long_horizon_is_split_into_pieces_with_the_same_kinematics(monkeypatc
     assert [(s, e) for s, e, *_ in pieces] == [(0, 2), (2, 4), (4, 5)]
     assert len({id(bd) for *_, bd, _ in pieces}) == 3
     hk.load(Q, jacobian=True)
-    d = m.createData()
-    for k in range(K):
-        pin.computeJointJacobians(m, d, Q[k])
-        pin.updateFramePlacements(m, d)
-        np.testing.assert_allclose(hk.placements(fid)[k], d.oMf[fid].homogeneous, atol=1e-12)
-        for local, rf in ((True, pin.LOCAL), (False, pin.LOCAL_WORLD_ALIGNED)):
-            np.testing.assert_allclose(hk.jacobians(fid, local)[k], pin.getFrameJacobian(m, d, fid, rf), atol=1e-12)
+    _assert_pinocchios(hk, m, fid, Q)

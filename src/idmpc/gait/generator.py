@@ -358,6 +358,8 @@ class GaitPlanner:
         # per foot, the phases at which it touches down (a stance following a swing)
         self._touchdowns = [np.flatnonzero(self.seq.mask[1:, j] & ~self.seq.mask[:-1, j]) + 1
                             for j in range(len(self.feet))]
+        self._swing_cache: dict = {}  # phase indices of a time grid -> _swings
+        self._plans: dict = {}  # (current phase, phases starting before the horizon's end) -> _foothold_plan
         self._landed = {}  # foot -> start time of the stance whose touchdown position is recorded
         for j, f in enumerate(self.feet):
             self._landed[f] = self.seq.stance_bounds(f, t0)[0] if self.seq.mask[0, j] else None
@@ -482,14 +484,14 @@ class GaitPlanner:
         the controller's horizon; None: every later one); a stance that has begun keeps its target
         (``touchdown_target``)."""
         import pinocchio as pin
-        seq, st = self.seq, self.settings
+        seq = self.seq
         q = np.asarray(q, dtype=float)
         k_now = int(seq.phase_index(t)[0])
-        # the lag allowance: the reference at t at most max_lead from the measured base (xy)
-        lead = self.nominal_base_position(np.array([t]))[0, :2] + self.shift - q[:2]
-        dist = float(np.hypot(lead[0], lead[1]))
-        if dist > self.max_lead:
-            self.shift -= lead * (1.0 - self.max_lead / dist)
+        if self.max_lead < math.inf:  # the lag allowance: the reference at t at most max_lead from the base (xy)
+            lead = self.nominal_base_position(np.array([t]))[0, :2] + self.shift - q[:2]
+            dist = float(np.hypot(lead[0], lead[1]))
+            if dist > self.max_lead:
+                self.shift -= lead * (1.0 - self.max_lead / dist)
         if self.touchdown_target == "measured":
             feet_now = self.foot_positions(q)
             for j, f in enumerate(self.feet):
@@ -499,37 +501,64 @@ class GaitPlanner:
                         seq.set_foothold(f, t, [feet_now[j, 0], feet_now[j, 1], self.ground])
                         if feet_now[j, 2] <= self.ground + TOUCH_TOLERANCE:  # down: the target is kept
                             self._landed[f] = start
-        # the touchdowns of each foot after t: the next one (the stance following its current or next swing)
-        # and the later ones whose swing starts before `until`, so that no swing in the horizon aims at a
-        # stale foothold
+        plan = self._foothold_plan(k_now, until)
+        if plan is None:
+            return
+        t_td, hip_off, step, walking, rows, cols, which = plan
+        R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+        v_world = (R @ v[:3])[:2]
+        cmd0 = self.command_world(np.array([t]))[0]
+        hip = q[:2] + v_world * (t_td - t)[:, None] + hip_off
+        # the final stance (walking over): under the hip, no step ahead
+        p = hip + walking[:, None] * (step + self.k_raibert * (v_world - cmd0))
+        seq.footholds[rows, cols, :2] = p[which]
+        seq.footholds[rows, cols, 2] = self.ground
+        seq._filled_cache = None
+
+    def _foothold_plan(self, k_now: int, until: float | None):
+        """What :meth:`update` needs that depends on the time only through the current phase ``k_now`` and
+        the phases starting before ``until``, kept per such pair: the touchdowns it plans (of each foot
+        after t: the next one, the stance following its current or next swing, and the later ones whose
+        swing starts before ``until``, so that no swing in the horizon aims at a stale foothold), their
+        times t_td, the feet's offsets rotated by the reference yaw at t_td, the step (T_st / 2) v_cmd,w(t_td),
+        whether t_td is in a walking interval, and the (phase, foot) entries of the footholds each fills
+        (its whole stance). None: no touchdown to plan."""
+        seq = self.seq
+        m_until = None if until is None else int(np.searchsorted(seq.starts, until, side="left"))
+        key = (k_now, m_until)
+        plans = self._plans
+        if key in plans:
+            return plans[key]
         feet, phases = [], []
         for j in range(len(self.feet)):
             tds = self._touchdowns[j]
             m = int(np.searchsorted(tds, k_now, side="right"))
             for n in range(m, len(tds)):
-                if n > m and until is not None and seq.starts[seq.run_lo[tds[n] - 1, j]] >= until:
+                # the swing before touchdown tds[n] starts at or after `until` (starts sorted: index >= m_until)
+                if n > m and m_until is not None and seq.run_lo[tds[n] - 1, j] >= m_until:
                     break
                 feet.append(j)
                 phases.append(tds[n])
-        if not feet:
-            return
-        R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
-        v_world = (R @ v[:3])[:2]
-        t_td = seq.starts[phases]
-        times = np.concatenate([[t], t_td])
-        cmd = self.command_world(times)
-        yaw = self.base_yaw(t_td)
-        walking = self.walking(t_td)
-        c, s = np.cos(yaw), np.sin(yaw)
-        off = self.offsets[feet]
-        hip = (q[:2] + v_world * (t_td - t)[:, None]
-               + np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], axis=1))
-        # the final stance (walking over): under the hip, no step ahead
-        p = hip + walking[:, None] * (0.5 * st.stance_time * cmd[1:] + self.k_raibert * (v_world - cmd[0]))
-        for n, j in enumerate(feet):
-            k = phases[n]
-            seq.footholds[k:seq.run_hi[k, j] + 1, j] = (p[n, 0], p[n, 1], self.ground)
-        seq._filled_cache = None
+        plan = None
+        if feet:
+            t_td = seq.starts[phases]
+            cmd = self.command_world(t_td)
+            yaw = self.base_yaw(t_td)
+            c, s = np.cos(yaw), np.sin(yaw)
+            off = self.offsets[feet]
+            hip_off = np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], axis=1)
+            rows, cols, which = [], [], []
+            for n, (j, k) in enumerate(zip(feet, phases)):
+                run = range(k, seq.run_hi[k, j] + 1)
+                rows.extend(run)
+                cols.extend([j] * len(run))
+                which.extend([n] * len(run))
+            plan = (t_td, hip_off, 0.5 * self.settings.stance_time * cmd, self.walking(t_td),
+                    np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64), np.array(which, dtype=np.int64))
+        if len(plans) >= 64:
+            plans.clear()
+        plans[key] = plan
+        return plan
 
     def foot_references(self, t) -> np.ndarray:
         """(K, n_feet, 3): per time and foot, the foothold in stance, the swing curve in swing (every
@@ -539,16 +568,34 @@ class GaitPlanner:
         idx = seq.phase_index(t)
         P = seq._filled()
         out = P[idx]
-        i, j = np.nonzero(~seq.mask[idx])
-        if not i.size:
+        swings = self._swings(idx)
+        if swings is None:
             return out
-        k = idx[i]
-        lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
-        t_lo, t_td = seq.starts[lo], seq.ends[hi]
-        p_lo = P[np.maximum(lo - 1, 0), j]
-        p_td = P[np.minimum(hi + 1, len(seq.phases) - 1), j]
-        s = np.clip((t[i] - t_lo) / (t_td - t_lo), 0.0, 1.0)[:, None]
+        i, j, before, after, t_lo, length = swings
+        s = np.clip((t[i] - t_lo) / length, 0.0, 1.0)[:, None]
+        p_lo, p_td = P[before, j], P[after, j]
         ref = p_lo + (p_td - p_lo) * (3.0 * s * s - 2.0 * s ** 3)
         ref[:, 2] += self.settings.step_height * 16.0 * (s[:, 0] * (1.0 - s[:, 0])) ** 2
         out[i, j] = ref
         return out
+
+    def _swings(self, idx):
+        """The (time, foot) pairs in swing at the phases idx (K,), kept per idx: (i, j, the phase of the
+        swing's lift-off position (the previous stance's last) and of its foothold (the next stance's
+        first), its lift-off time, its duration); None if no foot swings."""
+        key = idx.tobytes()
+        hit = self._swing_cache.get(key, False)
+        if hit is not False:
+            return hit
+        seq = self.seq
+        i, j = np.nonzero(~seq.mask[idx])
+        hit = None
+        if i.size:
+            k = idx[i]
+            lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
+            t_lo = seq.starts[lo]
+            hit = (i, j, np.maximum(lo - 1, 0), np.minimum(hi + 1, len(seq.phases) - 1), t_lo, seq.ends[hi] - t_lo)
+        if len(self._swing_cache) >= 64:
+            self._swing_cache.clear()
+        self._swing_cache[key] = hit
+        return hit

@@ -75,6 +75,7 @@ from functools import cached_property
 import numpy as np
 
 from ..problem.contact_sequence import ContactSequence, Phase
+from ._references import base_references, displacement, foot_references
 
 __all__ = ["COMMAND_RANGES", "GAITS", "STAND", "Command", "GaitPlanner", "GaitSettings", "Schedule", "Segment"]
 
@@ -358,7 +359,6 @@ class GaitPlanner:
         # per foot, the phases at which it touches down (a stance following a swing)
         self._touchdowns = [np.flatnonzero(self.seq.mask[1:, j] & ~self.seq.mask[:-1, j]) + 1
                             for j in range(len(self.feet))]
-        self._swing_cache: dict = {}  # phase indices of a time grid -> _swings
         self._plans: dict = {}  # (current phase, phases starting before the horizon's end) -> _foothold_plan
         self._landed = {}  # foot -> start time of the stance whose touchdown position is recorded
         for j, f in enumerate(self.feet):
@@ -377,56 +377,34 @@ class GaitPlanner:
         reference pose (p_k, yaw_k) reached at a_k (module docstring), integrated segment by segment."""
         _, a, b, _ = self.schedule.timing(self.settings)
         self._seg_a, self._seg_b, self._seg_len = a, b, b - a
-        self._seg_cmd = np.array([[seg.vx, seg.vy, seg.yaw_rate] for seg in self.schedule.segments])
-        self._vx, self._vy, self._w = (np.ascontiguousarray(self._seg_cmd[:, i]) for i in range(3))
-        self._seg_cache: dict = {}
+        self._seg_cmd = np.array([[seg.vx, seg.vy, seg.yaw_rate] for seg in self.schedule.segments], dtype=float)
+        self._z0 = float(self.base0[2])
+        self._no_rows, self._no_times, self._no_flags = np.empty((0, 7)), np.empty(0), np.empty(0, dtype=bool)
         n = len(a)
         self._seg_yaw, self._seg_p = np.empty(n), np.empty((n, 2))
         yaw, p = self.yaw0, self.base0[:2].copy()
         for k in range(n):
             self._seg_yaw[k], self._seg_p[k] = yaw, p
-            d = self._displacement(np.array([k]), np.array([self._seg_len[k]]), np.array([yaw]))[0]
-            yaw, p = yaw + self._w[k] * self._seg_len[k], p + d
+            vx, vy, w = self._seg_cmd[k]
+            d = np.array(displacement(vx, vy, w, self._seg_len[k], yaw))
+            yaw, p = yaw + w * self._seg_len[k], p + d
         #: the time after which every foot stands (the last touchdown of the schedule)
         self.t_end = float(max((bk for bk, ln in zip(b, self._seg_len) if ln > 0), default=self.settings.t_start))
 
-    def _segment(self, t):
-        """(k, s, on): per time the segment holding it (the last starting at or before it, the first before
-        the schedule), its walking time s = t - a_k clipped to [0, b_k - a_k] and whether it walks
-        (a_k <= t < b_k). Read-only arrays, kept for the last few time grids: the references of one
-        update ask for the same grid several times."""
-        t = np.asarray(t, dtype=float)
-        key = (t.shape, t.tobytes())
-        hit = self._seg_cache.get(key)
-        if hit is None:
-            a = self._seg_a
-            k = np.searchsorted(a, t, side="right") - 1
-            np.maximum(k, 0, out=k)
-            ak = a[k]
-            on = (t >= ak) & (t < self._seg_b[k])
-            s = np.minimum(np.maximum(t - ak, 0.0), self._seg_len[k])
-            for x in (k, s, on):
-                x.flags.writeable = False
-            if len(self._seg_cache) >= 8:
-                self._seg_cache.clear()
-            hit = self._seg_cache[key] = (k, s, on)
-        return hit
-
-    def _displacement(self, k, s, yaw_k) -> np.ndarray:
-        """(K, 2) the base's world displacement after walking time s in segment k from the heading yaw_k."""
-        vx, vy, w = self._vx[k], self._vy[k], self._w[k]
-        ws = w * s
-        sw, cw = np.sin(ws), 1.0 - np.cos(ws)
-        small = np.abs(w) < 1e-9
-        inv = 1.0 / np.where(small, 1.0, w)
-        a = np.where(small, vx * s, (vx * sw - vy * cw) * inv)
-        b = np.where(small, vy * s, (vx * cw + vy * sw) * inv)
-        c, sn = np.cos(yaw_k), np.sin(yaw_k)
-        return np.stack([c * a - sn * b, sn * a + c * b], axis=-1)
+    def _base_references(self, t, **out) -> dict:
+        """The base references at the times t (K,) in one compiled pass (:func:`._references.base_references`):
+        ``out`` names the outputs wanted (pos, q, yaw, cmd, on, v, vw) and gives their arrays (K rows)."""
+        none = self._no_rows
+        g = out.get
+        base_references(np.atleast_1d(np.asarray(t, dtype=float)), self._seg_a, self._seg_b, self._seg_len,
+                        self._seg_p, self._seg_yaw, self._seg_cmd, self.shift, self._z0, g("pos", none), g("q", none),
+                        g("yaw", self._no_times), g("cmd", none), g("on", self._no_flags), g("v", none),
+                        g("vw", none))
+        return out
 
     def base_yaw(self, t) -> np.ndarray:
-        k, s, _ = self._segment(t)
-        return self._seg_yaw[k] + self._w[k] * s
+        """(K,) the yaw reference yaw_k + w s (module docstring)."""
+        return self._base_references(t, yaw=np.empty(np.size(t)))["yaw"]
 
     def base_position(self, t) -> np.ndarray:
         """(K, 3) the base position reference: :meth:`nominal_base_position` shifted by the lag allowance
@@ -437,45 +415,32 @@ class GaitPlanner:
 
     def nominal_base_position(self, t) -> np.ndarray:
         """(K, 3) the base position integrated from the schedule's command (module docstring)."""
-        k, s, _ = self._segment(np.atleast_1d(t))
-        out = np.empty((len(s), 3))
-        out[:, :2] = self._seg_p[k] + self._displacement(k, s, self._seg_yaw[k])
-        out[:, 2] = self.base0[2]
-        return out
+        return self._base_references(t, pos=np.empty((np.size(t), 3)))["pos"]
 
     def walking(self, t) -> np.ndarray:
         """(K,) bool: t in a segment's walking interval [a_k, b_k)."""
-        return self._segment(t)[2].copy()
+        return self._base_references(t, on=np.empty(np.size(t), dtype=bool))["on"]
 
     def command_at(self, t) -> np.ndarray:
         """(K, 3) the command (vx, vy, yaw rate) of the segment holding t while walking, zero while standing."""
-        k, _, on = self._segment(np.atleast_1d(t))
-        return self._seg_cmd[k] * on[:, None]
+        return self._base_references(t, cmd=np.empty((np.size(t), 3)))["cmd"]
 
     def command_world(self, t) -> np.ndarray:
         """(K, 2) the commanded base velocity in the world (zero while standing)."""
-        yaw = self.base_yaw(t)
-        c, s = np.cos(yaw), np.sin(yaw)
-        cmd = self.command_at(t)
-        return np.stack([c * cmd[:, 0] - s * cmd[:, 1], s * cmd[:, 0] + c * cmd[:, 1]], axis=1)
+        return self._base_references(t, vw=np.empty((np.size(t), 2)))["vw"]
 
     def configuration_reference(self, t, joints) -> np.ndarray:
         """(K, nq): the base position and yaw reference (quaternion of the yaw), the joints ``joints``."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         q = np.empty((len(t), 7 + len(joints)))
-        q[:, :3] = self.base_position(t)
-        half = 0.5 * self.base_yaw(t)
-        q[:, 3] = q[:, 4] = 0.0
-        q[:, 5], q[:, 6] = np.sin(half), np.cos(half)
         q[:, 7:] = joints
-        return q
+        return self._base_references(t, q=q)["q"]
 
     def velocity_reference(self, t, nv: int) -> np.ndarray:
         """(K, nv): (vx, vy, 0, 0, 0, yaw rate) in the base frame while walking, zero joints."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         v = np.zeros((len(t), nv))
-        v[:, [0, 1, 5]] = self.command_at(t)
-        return v
+        return self._base_references(t, v=v)["v"]
 
     # ------------------------------------------------------------------ footholds
     def update(self, t: float, q, v, until: float | None = None) -> None:
@@ -565,37 +530,7 @@ class GaitPlanner:
         (time, foot) pair in swing at once)."""
         seq = self.seq
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        idx = seq.phase_index(t)
-        P = seq._filled()
-        out = P[idx]
-        swings = self._swings(idx)
-        if swings is None:
-            return out
-        i, j, before, after, t_lo, length = swings
-        s = np.clip((t[i] - t_lo) / length, 0.0, 1.0)[:, None]
-        p_lo, p_td = P[before, j], P[after, j]
-        ref = p_lo + (p_td - p_lo) * (3.0 * s * s - 2.0 * s ** 3)
-        ref[:, 2] += self.settings.step_height * 16.0 * (s[:, 0] * (1.0 - s[:, 0])) ** 2
-        out[i, j] = ref
+        out = np.empty((len(t), seq.nc, 3))
+        foot_references(t, seq.phase_index(t), seq.mask, seq.run_lo, seq.run_hi, seq.starts, seq.ends, seq._filled(),
+                        float(self.settings.step_height), out)
         return out
-
-    def _swings(self, idx):
-        """The (time, foot) pairs in swing at the phases idx (K,), kept per idx: (i, j, the phase of the
-        swing's lift-off position (the previous stance's last) and of its foothold (the next stance's
-        first), its lift-off time, its duration); None if no foot swings."""
-        key = idx.tobytes()
-        hit = self._swing_cache.get(key, False)
-        if hit is not False:
-            return hit
-        seq = self.seq
-        i, j = np.nonzero(~seq.mask[idx])
-        hit = None
-        if i.size:
-            k = idx[i]
-            lo, hi = seq.run_lo[k, j], seq.run_hi[k, j]
-            t_lo = seq.starts[lo]
-            hit = (i, j, np.maximum(lo - 1, 0), np.minimum(hi + 1, len(seq.phases) - 1), t_lo, seq.ends[hi] - t_lo)
-        if len(self._swing_cache) >= 64:
-            self._swing_cache.clear()
-        self._swing_cache[key] = hit
-        return hit

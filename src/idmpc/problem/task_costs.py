@@ -171,10 +171,7 @@ class FramePositionCost(_FrameTerm):
     def residual_batch(self, hk, refs, r, J):
         """r (K, 3) and, unless J is None, J (K, 3, 2 nv) in place at the K stages of ``hk``
         (:class:`idmpc.stage.task_space.HorizonKinematics`) against the references (K, 3)."""
-        np.subtract(hk.placements(self.frame_id)[:, :3, 3], refs, out=r)
-        if J is not None:
-            J[:, :, :self.nv] = hk.jacobians(self.frame_id, local=False)[:, :3]
-            J[:, :, self.nv:] = 0.0
+        hk.positions((self.frame_id,), (0,), np.asarray(refs, dtype=float)[:, None], J is not None, r, J)
 
 
 _NO_JACOBIAN = np.zeros((0, 6, 0))

@@ -51,6 +51,50 @@ def joint_placements(base, joints, out):
         out[k, 3, 3] = 1.0
 
 
+@njit(cache=True, fastmath={"contract"})
+def frame_placements(H, fMi, out):  # pragma: no cover - compiled
+    """out[n, k] = H[n, k] fMi[n] (4, 4): the placements of n frames at K stages from their parent joints'
+    H (n, K, 4, 4) and their placements in those joints fMi (n, 4, 4), each entry one multiply-add chain
+    over the inner index in order (a BLAS product's rounding)."""
+    for n in range(H.shape[0]):
+        for k in range(H.shape[1]):
+            for i in range(4):
+                for j in range(4):
+                    acc = 0.0
+                    for e in range(4):
+                        acc += H[n, k, i, e] * fMi[n, e, j]
+                    out[n, k, i, j] = acc
+
+
+@njit(cache=True)
+def position_rows(Jw, M, frames, cols, ncols, offs, nv, refs, jacobian, r, J):  # pragma: no cover - compiled
+    """Frame position terms a = 0, 1, ... at K stages, the frame of term a the placements M[frames[a]]
+    (K, 4, 4), its rows offs[a]:offs[a] + 3 of r (K, m) and J (K, m, 2 nv): r = p - p_ref (p the frame's
+    origin, refs (K, n, 3)) and, if ``jacobian``, J = the first three rows of the frame's world-aligned
+    Jacobian (:func:`frame_jacobians`) in dq, zero in dv; the frame is supported by the dofs
+    cols[a, :ncols[a]]; Jw the horizon model's world joint Jacobian (6, K nv)."""
+    K = M.shape[1]
+    for a in range(frames.shape[0]):
+        f, o = frames[a], offs[a]
+        for k in range(K):
+            px, py, pz = M[f, k, 0, 3], M[f, k, 1, 3], M[f, k, 2, 3]
+            r[k, o] = px - refs[k, a, 0]
+            r[k, o + 1] = py - refs[k, a, 1]
+            r[k, o + 2] = pz - refs[k, a, 2]
+            if not jacobian:
+                continue
+            for b in range(3):
+                for c in range(2 * nv):
+                    J[k, o + b, c] = 0.0
+            for m in range(ncols[a]):
+                c = cols[a, m]
+                j = k * nv + c
+                wx, wy, wz = Jw[3, j], Jw[4, j], Jw[5, j]
+                J[k, o, c] = Jw[0, j] + wy * pz - wz * py
+                J[k, o + 1, c] = Jw[1, j] + wz * px - wx * pz
+                J[k, o + 2, c] = Jw[2, j] + wx * py - wy * px
+
+
 @njit(cache=True)
 def frame_jacobians(Jw, M, cols, nv, local, out):
     """out[k] (6, nv): the frame Jacobians at K stages, from the world joint Jacobian Jw (6, K nv) of the

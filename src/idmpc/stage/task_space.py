@@ -18,8 +18,8 @@ import numpy as np
 import pinocchio as pin
 import scipy.linalg
 
-from ..problem.task_costs import CENTROIDAL, COM, VELOCITY, TaskCostTerm
-from ._task_kernels import frame_jacobians, joint_placements
+from ..problem.task_costs import CENTROIDAL, COM, VELOCITY, FramePositionCost, TaskCostTerm
+from ._task_kernels import frame_jacobians, frame_placements, joint_placements, position_rows
 from .buffers import LayoutError, se3_array_base
 from .dynamics import horizon_model
 
@@ -52,6 +52,11 @@ class HorizonKinematics:
         self._nv = nv
         self._models: dict = {}
         self._row_cache: dict = {}
+        self._placement_plans: dict = {}
+        self._position_plans: dict = {}
+        self._index: dict = {}
+        self._stack = None
+        self._no_jacobian, self._no_rows = np.zeros((6, 0)), np.zeros((0, 0, 0))
         self._M: dict = {}
         self._J = None
         self._Jf: dict = {}
@@ -80,24 +85,63 @@ class HorizonKinematics:
             pin.forwardKinematics(big, bd, flat)
 
     def load(self, Q, jacobian: bool) -> None:
-        """The kinematics at the K configurations Q (K, nq)."""
+        """The kinematics at the K configurations Q (K, nq): the placements of all the frames from one copy of
+        their parent joints' placements and one compiled product with their placements in those joints
+        (:func:`._task_kernels.frame_placements`; a frame on the universe: its parent's is the identity)."""
         K = Q.shape[0]
         horizon = self.horizon(K)
         self.pinocchio_call(Q, jacobian, horizon)
         oMi, base = horizon[1].oMi, horizon[2]
-        for f in self.frame_ids:
-            rows = self._rows(f, K)
-            if rows is None:
-                self._M[f] = np.tile(self._fMi[f], (K, 1, 1))
-            else:
-                if base is not None:  # the parent joints' placements copied from the Data in one call
-                    H = np.empty((K, 4, 4))
-                    joint_placements(base, rows, H)
-                else:
-                    H = np.array([oMi[int(j)].homogeneous for j in rows])
-                self._M[f] = np.matmul(H, self._fMi[f])
+        rows, fMi, H = self._placement_plan(K)
+        moving = H[:len(rows) // K].reshape(-1, 4, 4)
+        if base is not None:  # the parent joints' placements copied from the Data in one call
+            joint_placements(base, rows, moving)
+        elif rows.size:
+            moving[:] = [oMi[int(j)].homogeneous for j in rows]
+        M = self._stack = np.empty_like(H)
+        frame_placements(H, fMi, M)
+        for f, n in self._index.items():
+            self._M[f] = M[n]
         self._J = horizon[1].J if jacobian else None
         self._Jf = {}
+
+    def _placement_plan(self, K: int):
+        """(the parent joints in the horizon model of the frames on a moving joint (n_moving K,), frame by
+        frame, the frames' placements in their joints (n, 4, 4), the parents' placements (n, K, 4, 4): the
+        moving frames' first, written by :meth:`load`, then the identity of the universe's), once per K; the
+        frames' order there is :attr:`_index` (frame id -> position)."""
+        plan = self._placement_plans.get(K)
+        if plan is None:
+            moving = [f for f in self.frame_ids if self._rows(f, K) is not None]
+            fixed = [f for f in self.frame_ids if self._rows(f, K) is None]
+            order = moving + fixed
+            self._index = {f: n for n, f in enumerate(order)}
+            rows = (np.concatenate([self._rows(f, K) for f in moving]) if moving else np.zeros(0, dtype=np.int64))
+            fMi = np.array([self._fMi[f] for f in order]).reshape(len(order), 4, 4)
+            H = np.empty((len(order), K, 4, 4))
+            H[len(moving):] = np.eye(4)
+            plan = self._placement_plans[K] = (rows, fMi, H)
+        return plan
+
+    def positions(self, frame_ids: tuple, offs, refs, jacobian: bool, r, J) -> None:
+        """Frame position terms (r = p - p_ref, J = the first three rows of the frame's world-aligned
+        Jacobian in dq, zero in dv) of the frames ``frame_ids`` at the K stages of the last :meth:`load`,
+        against refs (K, n, 3), into the rows offs[a]:offs[a] + 3 of r (K, m) and, with ``jacobian``, of
+        J (K, m, 2 nv), in one compiled call (:func:`._task_kernels.position_rows`)."""
+        plan = self._position_plans.get(frame_ids)
+        if plan is None:
+            cols = [self._cols[f] for f in frame_ids]
+            table = np.zeros((len(frame_ids), max([len(c) for c in cols] + [1])), dtype=np.int64)
+            for a, c in enumerate(cols):
+                table[a, :len(c)] = c
+            plan = self._position_plans[frame_ids] = (np.array([self._index[f] for f in frame_ids], dtype=np.int64),
+                                                      table, np.array([len(c) for c in cols], dtype=np.int64))
+        if jacobian and self._J is None:
+            raise RuntimeError("HorizonKinematics.load(Q, jacobian=True) first")
+        frames, table, ncols = plan
+        position_rows(self._J if jacobian else self._no_jacobian, self._stack, frames, table, ncols,
+                      np.asarray(offs, dtype=np.int64), self._nv, refs, bool(jacobian), r,
+                      J if jacobian else self._no_rows)
 
     def _rows(self, frame_id: int, K: int):
         """The horizon model's joints of the frame's parent in the K copies (None: the universe)."""
@@ -221,11 +265,16 @@ class TaskSpaceCosts:
         self.time_varying = any(t.time_varying for t in self.terms)
         self.kin = StageKinematics(robot.model)
         self._offsets = np.cumsum([0] + [t.dim for t in self.terms])
-        self._batched = [j for j, t in enumerate(self.terms) if t.batched]
+        self._batched = [j for j, t in enumerate(self.terms) if t.batched and not isinstance(t, FramePositionCost)]
+        # the frame position terms: all in one call (HorizonKinematics.positions)
+        self._positions = [j for j, t in enumerate(self.terms) if isinstance(t, FramePositionCost)]
+        self._position_frames = tuple(self.terms[j].frame_id for j in self._positions)
+        self._position_offsets = np.array([self._offsets[j] for j in self._positions], dtype=np.int64)
         self._per_stage = [j for j, t in enumerate(self.terms) if not t.batched]
         self._stage_needs = frozenset().union(*(self.terms[j].needs for j in self._per_stage))
-        self.horizon_kinematics = (HorizonKinematics(robot.model, [self.terms[j].frame_id for j in self._batched])
-                                   if self._batched else None)
+        kinematic = self._batched + self._positions
+        self.horizon_kinematics = (HorizonKinematics(robot.model, [self.terms[j].frame_id for j in kinematic])
+                                   if kinematic else None)
 
     @classmethod
     def build(cls, robot, terms):
@@ -250,9 +299,13 @@ class TaskSpaceCosts:
         r = np.empty((K, self.dim))
         J = np.empty((K, self.dim, 2 * nv)) if jacobian else None
         kin, off = self.kin, self._offsets
-        if self._batched:
-            hk = self.horizon_kinematics
+        hk = self.horizon_kinematics
+        if hk is not None:
             hk.load(Q, jacobian)
+        if self._positions:
+            P = np.stack([refs[j] for j in self._positions], axis=1)
+            hk.positions(self._position_frames, self._position_offsets, P, jacobian, r, J)
+        if self._batched:
             for j in self._batched:
                 self.terms[j].residual_batch(hk, refs[j], r[:, off[j]:off[j + 1]],
                                              J[:, off[j]:off[j + 1]] if jacobian else None)

@@ -298,6 +298,29 @@ def interpolate_rows(Y, delta, n_last, first_col, out):  # pragma: no cover - co
 
 
 @njit(cache=True)
+def shifted_forces(F, old, new, delta, n_last, out, fresh):  # pragma: no cover - compiled
+    """The forces of the stages at the fractional row j + delta (:func:`interpolate_rows`) under the
+    contact sets ``new`` (K, n_f) bool, from F whose active columns were ``old`` (K, n_f) (1.0 / 0.0):
+    each force active now interpolated over the previous rows where it was active, out = I(F old) / I(old)
+    where I(old) > 0, zero elsewhere; fresh[j, c]: active now but active at neither row it is interpolated
+    from (its value is the caller's). Returns the number of fresh entries."""
+    K, n = out.shape
+    FO = F * old
+    Fi, Mi = np.empty_like(out), np.empty_like(out)
+    interpolate_rows(FO, delta, n_last, 0, Fi)
+    interpolate_rows(old, delta, n_last, 0, Mi)
+    count = 0
+    for j in range(K):
+        for c in range(n):
+            seen = new[j, c] and Mi[j, c] > 0.0
+            out[j, c] = Fi[j, c] / Mi[j, c] if seen else 0.0
+            fresh[j, c] = new[j, c] and not seen
+            if fresh[j, c]:
+                count += 1
+    return count
+
+
+@njit(cache=True)
 def coordinate_terms(Q, ref, W, w, diag, R, g, Dxx):  # pragma: no cover - compiled
     """A configuration cost on the coordinates of a Lie group, r = q - q_ref, through the tangent map
     R = dq/dtangent (K, nq, nv): g[:, :nv] += Rᵀ W r, Dxx[:, :nv, :nv] += Rᵀ W R (Gauss-Newton; Dxx: the

@@ -158,6 +158,7 @@ from .assembly import (
     lie_dynamics_rows,
     penalty,
     reference_offsets,
+    shifted_forces,
     stage_constraints,
     update_penalties,
 )
@@ -1188,15 +1189,10 @@ class NewtonRiccati:
         inactive contact."""
         N = self.N
         old = np.ones((N, self.nf)) if self._F_active is None else self._F_active.astype(float)
-        new = self.stages.active_forces
-        Fi, Mi = np.empty_like(self.F), np.empty_like(old)
-        interpolate_rows(self.F * old, delta, N - 1, 0, Fi)
-        interpolate_rows(old, delta, N - 1, 0, Mi)
-        seen = new & (Mi > 0.0)
-        F = np.where(seen, Fi / np.where(seen, Mi, 1.0), 0.0)
-        for i in np.flatnonzero((new & ~seen).any(axis=1)):
-            cols = new[i] & ~seen[i]
-            F[i, cols] = self._gravity_share(self.stages.active[i])[cols]
+        F, fresh = np.empty_like(self.F), np.empty(self.F.shape, dtype=bool)
+        if shifted_forces(self.F, old, self.stages.active_forces, float(delta), N - 1, F, fresh):
+            for i in np.flatnonzero(fresh.any(axis=1)):
+                F[i, fresh[i]] = self._gravity_share(self.stages.active[i])[fresh[i]]
         return F
 
     def update(self, t: float, q, v) -> np.ndarray:

@@ -171,3 +171,34 @@ def test_unknown_frame_names_it_and_lists_known_frames():
 def test_bad_terms(term, message):
     with pytest.raises(ValueError, match=message):
         term().bind(planar_arm(3))
+
+
+def test_position_terms_of_several_frames_at_once_against_pinocchio(rng):
+    """Frame position terms of several frames (one on the universe), a placement term between them,
+    evaluated together over K stages: each term's rows against Pinocchio's frame placement and
+    world-aligned Jacobian at each stage."""
+    robot = floating_arm_with_tool()
+    m, nv = robot.model, robot.nv
+    frames = ["tool", "universe", m.frames[m.nframes - 2].name]
+    refs_p = [rng.standard_normal(3) for _ in frames]
+    terms = [FramePositionCost(frames[0], 1.0, refs_p[0]), FramePlacementCost("tool", 1.0, _placement_ref()),
+             FramePositionCost(frames[1], 2.0, refs_p[1]), FramePositionCost(frames[2], 0.5, refs_p[2])]
+    tasks = TaskSpaceCosts(robot, [t.bind(robot) for t in terms])
+    K = 3
+    Q = np.array([pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq)) for _ in range(K)])
+    V = rng.standard_normal((K, nv))
+    refs = tasks.references(np.zeros(K))
+    values, r, J = tasks.evaluate(Q, V, refs)
+    values_only = tasks.value(Q, V, refs)
+    np.testing.assert_array_equal(values_only, values)
+    d = m.createData()
+    rows = {0: slice(0, 3), 2: slice(9, 12), 3: slice(12, 15)}
+    for k in range(K):
+        pin.computeJointJacobians(m, d, Q[k])
+        pin.updateFramePlacements(m, d)
+        for j, fr in zip((0, 2, 3), frames):
+            fid = m.getFrameId(fr)
+            np.testing.assert_allclose(r[k, rows[j]], d.oMf[fid].translation - refs_p[(0, 2, 3).index(j)], atol=1e-12)
+            Jf = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)[:3]
+            np.testing.assert_allclose(J[k, rows[j], :nv], Jf, atol=1e-12)
+            assert not np.any(J[k, rows[j], nv:])

@@ -51,6 +51,13 @@ def joint_placements(base, joints, out):
         out[k, 3, 3] = 1.0
 
 
+@njit(cache=True, inline="always")
+def _origin_column(Jw, j, px, py, pz):  # pragma: no cover - compiled
+    """Column j of the world joint Jacobian Jw (6, n) moved to the point p: (v + w x p, w), world-aligned."""
+    wx, wy, wz = Jw[3, j], Jw[4, j], Jw[5, j]
+    return Jw[0, j] + wy * pz - wz * py, Jw[1, j] + wz * px - wx * pz, Jw[2, j] + wx * py - wy * px, wx, wy, wz
+
+
 @njit(cache=True, fastmath={"contract"})
 def frame_placements(H, fMi, out):  # pragma: no cover - compiled
     """out[n, k] = H[n, k] fMi[n] (4, 4): the placements of n frames at K stages from their parent joints'
@@ -71,7 +78,7 @@ def position_rows(Jw, M, frames, cols, ncols, offs, nv, refs, jacobian, r, J):  
     """Frame position terms a = 0, 1, ... at K stages, the frame of term a the placements M[frames[a]]
     (K, 4, 4), its rows offs[a]:offs[a] + 3 of r (K, m) and J (K, m, 2 nv): r = p - p_ref (p the frame's
     origin, refs (K, n, 3)) and, if ``jacobian``, J = the first three rows of the frame's world-aligned
-    Jacobian (:func:`frame_jacobians`) in dq, zero in dv; the frame is supported by the dofs
+    Jacobian (:func:`_origin_column`, as :func:`frame_jacobians`) in dq, zero in dv; the frame is supported by the dofs
     cols[a, :ncols[a]]; Jw the horizon model's world joint Jacobian (6, K nv)."""
     K = M.shape[1]
     for a in range(frames.shape[0]):
@@ -88,11 +95,7 @@ def position_rows(Jw, M, frames, cols, ncols, offs, nv, refs, jacobian, r, J):  
                     J[k, o + b, c] = 0.0
             for m in range(ncols[a]):
                 c = cols[a, m]
-                j = k * nv + c
-                wx, wy, wz = Jw[3, j], Jw[4, j], Jw[5, j]
-                J[k, o, c] = Jw[0, j] + wy * pz - wz * py
-                J[k, o + 1, c] = Jw[1, j] + wz * px - wx * pz
-                J[k, o + 2, c] = Jw[2, j] + wx * py - wy * px
+                J[k, o, c], J[k, o + 1, c], J[k, o + 2, c] = _origin_column(Jw, k * nv + c, px, py, pz)[:3]
 
 
 @njit(cache=True)
@@ -104,11 +107,7 @@ def frame_jacobians(Jw, M, cols, nv, local, out):
     for k in range(K):
         px, py, pz = M[k, 0, 3], M[k, 1, 3], M[k, 2, 3]
         for c in cols:
-            j = k * nv + c
-            wx, wy, wz = Jw[3, j], Jw[4, j], Jw[5, j]
-            lx = Jw[0, j] + wy * pz - wz * py
-            ly = Jw[1, j] + wz * px - wx * pz
-            lz = Jw[2, j] + wx * py - wy * px
+            lx, ly, lz, wx, wy, wz = _origin_column(Jw, k * nv + c, px, py, pz)
             if local:
                 for a in range(3):
                     out[k, a, c] = M[k, 0, a] * lx + M[k, 1, a] * ly + M[k, 2, a] * lz

@@ -44,6 +44,14 @@ def with_limits(problem, inequalities, dt):
 
 def case(which, name):
     from idmpc.problem.inequalities import FrictionCone, JointVelocityLimits, TorqueLimits
+    if which == "gait":  # the trot's controller through its first lift-off (the contact sets switch at 0.03 s)
+        from idmpc.experiments.gait import GaitRunSettings, gait_controller
+        from idmpc.robot.anymal import standing_configuration
+        settings = GaitRunSettings()
+        robot = settings.config.load()
+        q0 = standing_configuration(robot=robot)
+        return check(gait_controller(settings, robot, q0), q0, np.zeros(robot.nv), settings.sampling_period,
+                     updates=20)
     limits = name == "newton-limits"
     name = "newton" if limits else name
     if which == "anymal":
@@ -93,3 +101,11 @@ def test_swingup_updates_compile_nothing():
 @pytest.mark.slow
 def test_anymal_updates_compile_nothing():
     _check("anymal")
+
+
+@pytest.mark.slow
+def test_gait_updates_compile_nothing():
+    """The gait's first contact switch (the shift of the forces under new sets) compiles nothing either."""
+    out = _run("gait", "newton")["newton"]
+    assert out["kernels"] > 0
+    assert out["new"] == [], f"gait: compiled in the updates, not in init: {out['new']}"

@@ -1129,6 +1129,9 @@ class NewtonRiccati:
         numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
         line search from there. The solution that :meth:`init` found is kept."""
         X, A, F, t, barrier, Fa = self.X, self.A, self.F, self.t, self._barrier, self._F_active
+        if self.nf:  # the shift under changing contact sets (the first switch of a gait), on this horizon's arrays
+            shifted_forces(self.F, np.ones((self.N, self.nf)), self.stages.active_forces, 0.0, self.N - 1,
+                           np.empty_like(self.F), np.empty(self.F.shape, dtype=bool))
         self.shift(t0 + self.settings.sampling_period)
         self._bs = self._barrier
         b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)
@@ -1188,7 +1191,7 @@ class NewtonRiccati:
         of those renormalised), its share of the weight (:meth:`_gravity_share`) where none was; zero on an
         inactive contact."""
         N = self.N
-        old = np.ones((N, self.nf)) if self._F_active is None else self._F_active.astype(float)
+        old = np.ones((N, self.nf)) if self._F_active is None else np.ascontiguousarray(self._F_active, dtype=float)
         F, fresh = np.empty_like(self.F), np.empty(self.F.shape, dtype=bool)
         if shifted_forces(self.F, old, self.stages.active_forces, float(delta), N - 1, F, fresh):
             for i in np.flatnonzero(fresh.any(axis=1)):

@@ -114,3 +114,21 @@ def test_surface_contact_rows_match_central_differences(rng):
                              numdiff(lambda x: rows(Q[i], V[i], A[i], x), F[i])], axis=1)
         J = np.concatenate([Ju[i], Jpsi[i]])
         np.testing.assert_allclose(J, fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("max_nv", [3 * 16, 3 * 3, 3])
+def test_values_without_contacts_in_pieces_are_per_stage_rnea(max_nv, rng, monkeypatch):
+    """Without contacts the values come from rnea on horizon models of several stages' copies, split into
+    balanced pieces within HORIZON_DATA_MAX_NV (one piece, 3 + 3 + 2 + 2 stages, one per stage): each
+    stage's u is Pinocchio's rnea of that stage alone, to rounding."""
+    import idmpc.stage.dynamics as dynamics
+    monkeypatch.setattr(dynamics, "HORIZON_DATA_MAX_NV", max_nv)
+    robot, problem = _arm_problem(N=10)
+    sm = StageModel(problem, 10)
+    sizes = [e - s for s, e, *_ in sm.values_pieces]
+    assert sum(sizes) == 10 and max(sizes) - min(sizes) <= 1 and max(sizes) == min(10, max_nv // robot.nv)
+    Q, V, A, F = _stages(robot, 10, 0, rng)
+    u, _ = sm.values(Q, V, A, F)
+    d = robot.create_data()
+    for i in range(10):
+        np.testing.assert_allclose(u[i], pin.rnea(robot.model, d, Q[i], V[i], A[i]), atol=1e-12)

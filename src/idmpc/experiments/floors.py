@@ -215,9 +215,10 @@ class NewtonFloor:
             t = median_call_time(stage, repeats) + self.placements(q, repeats)
         else:
             st = self.solver.stages
-            K = st.values_chunk
+            s0, e0, big, bd = st.values_pieces[0]  # the largest piece
+            K = e0 - s0
             Qb, Vb, Ab = np.tile(q, K), np.tile(v, K), np.tile(a, K)
-            t = median_call_time(lambda: pin.rnea(st.values_model, st.values_data, Qb, Vb, Ab), repeats) / K
+            t = median_call_time(lambda: pin.rnea(big, bd, Qb, Vb, Ab), repeats) / K
         if self.lie:
             big, big1 = self._horizon(N), self._horizon(N + 1)
             dv = 0.01 * v

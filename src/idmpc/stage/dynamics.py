@@ -59,6 +59,28 @@ def horizon_copies(nv: int, K: int) -> int:
     return max(1, min(K, HORIZON_DATA_MAX_NV // nv))
 
 
+def horizon_pieces(model: pin.Model, K: int, shared_data: bool = False) -> list:
+    """K stages in balanced pieces of at most :func:`horizon_copies` copies: [(first stage s, end e, the
+    horizon model of e - s copies, a Data of it)], the models built once per size; the Data one per piece,
+    or with ``shared_data`` one per size (for calls whose outputs are read before the next piece's)."""
+    n = -(-K // horizon_copies(model.nv, K))
+    models, datas, pieces, s = {}, {}, [], 0
+    for c in range(n):
+        k = K // n + (1 if c < K % n else 0)
+        if k not in models:
+            models[k] = horizon_model(model, k)
+        big = models[k]
+        if not shared_data:
+            bd = big.createData()
+        else:
+            if k not in datas:
+                datas[k] = big.createData()
+            bd = datas[k]
+        pieces.append((s, s + k, big, bd))
+        s += k
+    return pieces
+
+
 def horizon_model(model: pin.Model, copies: int) -> pin.Model:
     """A model made of ``copies`` independent copies of ``model`` (same order of joints)."""
     big = pin.Model()

@@ -28,7 +28,7 @@ from .buffers import (
 from .contact_kinematics import ContactDynamicsStack
 from .contact_sets import contact_sets, force_columns
 from .disturbance import StageDisturbance
-from .dynamics import RNEADerivativesStack, horizon_copies, horizon_model
+from .dynamics import RNEADerivativesStack, horizon_copies, horizon_model, horizon_pieces
 from .kernels import (
     contact_jacobians,
     contact_linearization,
@@ -39,8 +39,6 @@ from .targets import ContactTargets
 
 __all__ = ["ContactLinearization", "ContactSetStages", "RowBuffer", "StageModel"]
 
-#: K nv up to which a horizon model of K copies is built (its Data holds (K nv)² matrices)
-VALUES_MODEL_SIZE = 256
 #: contact-set tables whose stage groups :meth:`StageModel.set_contact_sets` keeps (then it starts afresh)
 GROUP_CACHE = 64
 
@@ -361,11 +359,9 @@ class StageModel:
             self.lin1 = ContactLinearization.build(robot, self.contacts, 1, self.cd1)
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
-            # values by rnea in chunks of K stages on a horizon model of K copies (its Data holds
-            # (K nv)² matrices: K nv <= 256, as the stacked RNEA backend)
-            self.values_chunk = K = max(1, min(N, VALUES_MODEL_SIZE // robot.nv))
-            self.values_model = horizon_model(robot.model, K)
-            self.values_data = self.values_model.createData()
+            # values by rnea in balanced pieces of stages on horizon models of their copies (each call's
+            # output copied out before the next: one Data per size)
+            self.values_pieces = horizon_pieces(robot.model, N, shared_data=True)
             self._u = np.empty((N, robot.nv))
             self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
         self._data = robot.create_data()
@@ -597,17 +593,11 @@ class StageModel:
         """(ID (N, nv), Psi (N, nf)) of :meth:`values`."""
         N, nv = self.N, self.nv
         if not self.nc:
-            K, big, bd, u = self.values_chunk, self.values_model, self.values_data, self._u
+            u = self._u
             Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
-            for s in range(0, N, K):
-                e = min(s + K, N)
-                if e - s == K:
-                    u[s:e] = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(
-                        K, nv)
-                else:
-                    m, d = self.robot.model, self._data
-                    for i in range(s, e):
-                        u[i] = pin.rnea(m, d, Q[i], V[i], A[i])
+            for s, e, big, bd in self.values_pieces:
+                u[s:e] = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(
+                    e - s, nv)
             return u, self._no_rows  # the model's buffer: values() copies it (or writes ID - d)
         if self._groups is not None:
             return self._grouped(Q, V, A, F, False)

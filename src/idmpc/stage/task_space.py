@@ -21,7 +21,7 @@ import scipy.linalg
 from ..problem.task_costs import CENTROIDAL, COM, VELOCITY, FramePositionCost, TaskCostTerm
 from ._task_kernels import frame_jacobians, frame_placements, joint_placements, position_rows
 from .buffers import LayoutError, se3_array_base
-from .dynamics import horizon_copies, horizon_model
+from .dynamics import horizon_pieces
 
 __all__ = ["HorizonKinematics", "StageKinematics", "TaskSpaceCosts"]
 
@@ -32,7 +32,7 @@ class HorizonKinematics:
 
     :meth:`load` runs ``computeJointJacobians`` (or ``forwardKinematics``, without Jacobians) on the K
     configurations in a few calls: the K stages are split into balanced pieces of at most
-    :func:`~idmpc.stage.dynamics.horizon_copies` copies, each piece with its own Data (a Data's size grows as
+    :func:`~idmpc.stage.dynamics.horizon_copies` copies (:func:`~idmpc.stage.dynamics.horizon_pieces`), each piece with its own Data (a Data's size grows as
     the cube of its model's nv). A frame's placements are its parent joint's placements (read per stage from
     the pieces' Data) times the frame's placement in that joint, and its Jacobians come from the world joint
     Jacobian of the K stages (the pieces' side by side) in one compiled call
@@ -70,20 +70,13 @@ class HorizonKinematics:
         built on first use; the address when oMi is one contiguous array of [R | t]
         (:func:`.buffers.se3_array_base`), which :func:`._task_kernels.joint_placements` then reads in place."""
         if K not in self._models:
-            pieces, models, s = [], {}, 0
-            n = -(-K // horizon_copies(self._nv, K))
-            for c in range(n):
-                k = K // n + (1 if c < K % n else 0)
-                if k not in models:
-                    models[k] = horizon_model(self.model, k)
-                big = models[k]
-                bd = big.createData()
+            pieces = []
+            for s, e, big, bd in horizon_pieces(self.model, K):
                 try:
                     base = se3_array_base(bd.oMi, big.njoints, "the horizon model's oMi")
                 except LayoutError:
                     base = None
-                pieces.append((s, s + k, big, bd, base))
-                s += k
+                pieces.append((s, e, big, bd, base))
             self._models[K] = pieces
         return self._models[K]
 

@@ -22,7 +22,8 @@ from ..robot import Robot
 
 
 class StageDisturbance:
-    """d of u = ID - d, or None (no disturbance: every method returns its argument)."""
+    """d of u = ID - d, or None (no disturbance: the methods return their argument, or a copy of it where
+    they return a new array)."""
 
     def __init__(self, robot: Robot):
         self.robot = robot

@@ -304,7 +304,6 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
     from .anymal import initial_state, yaw_of
 
     schedule = s.schedule()
-    command = Command(s.vx, s.vy, s.yaw_rate) if schedule is None else schedule
     gs = s.gait_settings()
     duration = s.resolved_duration()
     cfg = s.config
@@ -371,7 +370,7 @@ def run_gait(s: GaitRunSettings, out_dir: str | Path | None = None, progress: bo
         dur = float(t[win][-1] - t[win][0]) if win.sum() > 1 else float("nan")
         if schedule is None:
             out.update({
-                "command": asdict(command),
+                "command": asdict(Command(s.vx, s.vy, s.yaw_rate)),
                 "window": [float(t[win][0]), float(t[win][-1])],
                 "mean_velocity": [float(vh[win, 0].mean()), float(vh[win, 1].mean())],
                 "mean_velocity_from_displacement": [

@@ -280,8 +280,9 @@ def _leg(name: str) -> str:
 
 
 def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0, schedule: Schedule | None = None) -> ContactSequence:
-    """The contact sequence over the feet (names starting with LF, LH, RF, RH or another of :data:`LEG_PREFIXES`), from t0: of ``schedule``
-    (each gait segment's cycles, all feet down elsewhere; module docstring) with the times of
+    """The contact sequence over the feet (names starting with LF, LH, RF, RH or another of
+    :data:`LEG_PREFIXES`), from t0: of ``schedule`` (each gait segment's cycles, all feet down elsewhere;
+    module docstring) with the times of
     ``settings``, or without one of ``settings``' constant gait (:meth:`Schedule.constant`); footholds not
     set (the planner sets them)."""
     if schedule is None:
@@ -507,8 +508,10 @@ class GaitPlanner:
         plan = None
         if feet:
             t_td = seq.starts[phases]
-            cmd = self.command_world(t_td)
-            yaw = self.base_yaw(t_td)
+            n_td = len(t_td)
+            ref = self._base_references(t_td, vw=np.empty((n_td, 2)), yaw=np.empty(n_td),
+                                        on=np.empty(n_td, dtype=bool))  # one pass for the three
+            cmd, yaw = ref["vw"], ref["yaw"]
             c, s = np.cos(yaw), np.sin(yaw)
             off = self.offsets[feet]
             hip_off = np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1]], axis=1)
@@ -518,7 +521,7 @@ class GaitPlanner:
                 rows.extend(run)
                 cols.extend([j] * len(run))
                 which.extend([n] * len(run))
-            plan = (t_td, hip_off, 0.5 * self.settings.stance_time * cmd, self.walking(t_td),
+            plan = (t_td, hip_off, 0.5 * self.settings.stance_time * cmd, ref["on"],
                     np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64), np.array(which, dtype=np.int64))
         if len(plans) >= 64:
             plans.clear()

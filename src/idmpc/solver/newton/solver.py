@@ -1129,9 +1129,8 @@ class NewtonRiccati:
         numba's on-disk cache) here and not in the first updates: a shift by one sampling period and a
         line search from there. The solution that :meth:`init` found is kept."""
         X, A, F, t, barrier, Fa = self.X, self.A, self.F, self.t, self._barrier, self._F_active
-        if self.nf:  # the shift under changing contact sets (the first switch of a gait), on this horizon's arrays
-            shifted_forces(self.F, np.ones((self.N, self.nf)), self.stages.active_forces, 0.0, self.N - 1,
-                           np.empty_like(self.F), np.empty(self.F.shape, dtype=bool))
+        if self.nf:  # the forces' shift under changing contact sets (a gait's first switch); its F is dropped
+            self._shift_forces(0.0)
         self.shift(t0 + self.settings.sampling_period)
         self._bs = self._barrier
         b, st, comps = self._linearize_kkt(t0, self.X, self.A, self.F, q0, v0)

@@ -96,7 +96,7 @@ def test_bad_disturbance_time_constant_exits_2(tmp_path, capsys):
 
 def test_diverging_run_exits_1_and_keeps_the_log(tmp_path, capsys, monkeypatch):
     """Without the angle weight the swing-up diverges at 0.18 s; the safeguard is held to one Newton-GMRES
-    iteration per update (its default of 10 re-converges at length at every update before that: 17 s)."""
+    iteration per update (its default of 10 re-converges at length at every update before that)."""
     import functools
 
     import idmpc.solver

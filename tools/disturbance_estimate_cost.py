@@ -48,7 +48,7 @@ def main() -> None:
     times: list[list[float]] = [[], []]
     stop = min(a.start + a.count, len(t))
     for k in range(stop):
-        np.copyto(wrapped._applied, log.u_applied[k - 1] if k else 0.0)
+        wrapped._applied = log.u_applied[k - 1] if k else np.zeros(robot.nv)
         for j in ((0, 1) if k % 2 else (1, 0)):  # alternate which goes first
             t0 = time.perf_counter()
             controllers[j].update(float(t[k]), Q[k], V[k])

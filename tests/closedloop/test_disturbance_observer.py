@@ -80,6 +80,24 @@ def test_measurement_is_the_momentum_balance_to_second_order():
         assert 3.0 < e[0] / e[1] < 5.0, e
 
 
+def test_measurement_ignores_the_torque_on_passive_joints_and_takes_pinocchios_midpoint(rng):
+    """The torque on a passive joint (which has no motor) does not enter e; on a vector space (the arm)
+    and on a Lie group (the floating arm) e is RNEA at pin.interpolate's midpoint minus the motors' torque."""
+    for robot in (planar_arm(3, passive=[2]), floating_arm()):
+        m, d = robot.model, robot.create_data()
+        o = MomentumObserver(robot, 0.05, DT)
+        q0 = pin.randomConfiguration(m, -np.ones(m.nq), np.ones(m.nq))
+        q1 = pin.integrate(m, q0, 1e-2 * rng.standard_normal(robot.nv))
+        v0, v1, tau = (rng.standard_normal(robot.nv) for _ in range(3))
+        motors = np.zeros(robot.nv)
+        motors[robot.actuated_dofs] = 1.0
+        want = pin.rnea(m, d, pin.interpolate(m, q0, q1, 0.5), 0.5 * (v0 + v1), (v1 - v0) / DT) - motors * tau
+        np.testing.assert_allclose(o.measurement(q0, v0, q1, v1, tau), want, rtol=1e-12, atol=1e-9)
+        tau_passive = tau.copy()
+        tau_passive[robot.passive_dofs] += 10.0
+        np.testing.assert_array_equal(o.measurement(q0, v0, q1, v1, tau_passive), o.measurement(q0, v0, q1, v1, tau))
+
+
 def test_estimate_matches_the_momentum_observers():
     """The filtered estimates of both measurements, over the same swinging arm: both converge to d,
     and they differ by far less than their distance to d at any time."""
@@ -210,14 +228,13 @@ def test_wrapper_sets_the_estimate_before_each_update_with_the_applied_torque():
     assert np.abs(np.array(inner.given)).max() < 1e-4
 
 
-def test_a_bound_estimate_gives_the_torques_of_one_set_at_each_update():
-    """The Newton solver reads the observer's estimate in place (bind_disturbance): over a run whose plant
-    is 20 % heavier (the estimate moving at every update) its torques are those of the same solver given
-    the estimate by set_disturbance before each update."""
-    import dataclasses
-
+@pytest.mark.parametrize("controller", ["newton", "cgmres"])
+def test_a_bound_estimate_gives_the_torques_of_one_set_at_each_update(controller):
+    """Both solvers read the observer's estimate in place (bind_disturbance): over a run whose plant is 20 %
+    heavier (the estimate moving at every update) their torques are those of the same solver given the
+    estimate by set_disturbance before each update."""
     from idmpc.experiments.swingup import SwingupSettings, build
-    s = SwingupSettings(controller="newton", simulator="pinocchio", disturbance_estimate=True,
+    s = SwingupSettings(controller=controller, simulator="pinocchio", disturbance_estimate=True,
                         q0=(1.0, -0.5, 0.3, 0.0))
     from idmpc.closedloop.disturbances import Disturbances
     robot, _, _ = build(s)
@@ -228,7 +245,8 @@ def test_a_bound_estimate_gives_the_torques_of_one_set_at_each_update():
         wrapped._bind = bind
         logs.append(simulate(PinocchioPlant(heavy), wrapped, *s.initial_state(), 0.05, DT))
         assert np.abs(wrapped.observer.estimate).max() > 1e-2
-        assert (wrapped.controller.stages.disturbance is wrapped.observer.estimate) == bind
+        model = wrapped.controller.stages if controller == "newton" else wrapped.controller.formulation
+        assert (model.disturbance is wrapped.observer.estimate) == bind
     np.testing.assert_array_equal(logs[0].u, logs[1].u)
 
 

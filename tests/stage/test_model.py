@@ -77,6 +77,34 @@ def test_jacobian_with_disturbance_matches_central_differences(contacts, rng):
         np.testing.assert_allclose(Ju[i], fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 
+@pytest.mark.parametrize("contacts", [False, True], ids=["no-contacts", "point-contacts"])
+def test_a_bound_disturbance_is_read_at_each_linearization(contacts, rng):
+    """bind_disturbance: the caller's array, changed in place, is read by the next linearize (and
+    refresh_disturbance); the values until then use the d of the last one; the torques equal those of
+    set_disturbance with the same d."""
+    robot, problem = contact_problem(False) if contacts else _arm_problem()
+    N = problem.horizon.N
+    sm, ref = StageModel(problem, N), StageModel(problem, N)
+    Q, V, A, F = _stages(robot, N, sm.nf, rng)
+    if contacts:
+        sm.targets.fix(Q[0])
+        ref.targets.fix(Q[0])
+    d = rng.standard_normal(robot.nv)
+    sm.bind_disturbance(d)
+    for _ in range(2):
+        ref.set_disturbance(d.copy())
+        np.testing.assert_array_equal(sm.linearize(Q, V, A, F)[0], ref.linearize(Q, V, A, F)[0])
+        np.testing.assert_array_equal(sm.values(Q, V, A, F)[0], ref.values(Q, V, A, F)[0])
+        d_old = d.copy()
+        d += rng.standard_normal(robot.nv)  # the owner's update, in place
+        np.testing.assert_array_equal(sm.values(Q, V, A, F)[0], ref.values(Q, V, A, F)[0])  # d_old still
+        np.testing.assert_allclose(sm.control(Q[0], V[0], A[0], F[0] if sm.nf else None),
+                                   ref.control(Q[0], V[0], A[0], F[0] if sm.nf else None) + d_old - d, atol=1e-12)
+    sm.refresh_disturbance()
+    ref.set_disturbance(d.copy())
+    np.testing.assert_array_equal(sm.values(Q, V, A, F)[0], ref.values(Q, V, A, F)[0])
+
+
 def test_disturbance_bad_input():
     robot, problem = _arm_problem()
     sm = StageModel(problem, 4)

@@ -49,28 +49,35 @@ from ..robot import Robot
 # the per-sample arithmetic around the Pinocchio calls, compiled: each numpy call on these (nv,) vectors
 # costs about as much as the RNEA itself
 @njit(cache=True, nogil=True)
-def _midpoint(v0, v1, rate, v_mid, a):
-    """v_mid = (v0 + v1) / 2 and a = (v1 - v0) rate: the midpoint velocity and acceleration of one period."""
+def _midpoint(q0, q1, v0, v1, rate, q_mid, v_mid, a):
+    """v_mid = (v0 + v1) / 2 and a = (v1 - v0) rate: the midpoint velocity and acceleration of one period; on a
+    vector space (q_mid of q0's size), q_mid = q0 + (q1 - q0) / 2, which is ``pin.interpolate(model, q0, q1,
+    0.5)`` there (its formula), else q_mid is left alone."""
     for i in range(v0.shape[0]):
         v_mid[i] = 0.5 * (v0[i] + v1[i])
         a[i] = (v1[i] - v0[i]) * rate
+    if q_mid.shape[0] == q0.shape[0]:
+        for i in range(q0.shape[0]):
+            q_mid[i] = q0[i] + 0.5 * (q1[i] - q0[i])
 
 
 @njit(cache=True, nogil=True)
-def _residual(id_torque, tau, e):
-    """e = id_torque - tau; whether every entry is finite."""
+def _residual(id_torque, tau, motors, e):
+    """e = id_torque - motors tau (the applied torque, zero on the joints without a motor); whether every entry
+    is finite."""
     finite = True
     for i in range(e.shape[0]):
-        e[i] = id_torque[i] - tau[i]
+        e[i] = id_torque[i] - motors[i] * tau[i]
         finite = finite and math.isfinite(e[i])
     return finite
 
 
 @njit(cache=True, nogil=True)
-def _follow(id_torque, tau, e, estimate, gain, q_prev, q, v_prev, v):
-    """e = id_torque - tau (:func:`_residual`); if it is finite, estimate += gain (e - estimate), the measurement
-    (q, v) kept as the previous one, and True; else False, with the estimate and the previous one as they were."""
-    if not _residual(id_torque, tau, e):
+def _follow(id_torque, tau, motors, e, estimate, gain, q_prev, q, v_prev, v):
+    """e = id_torque - motors tau (:func:`_residual`); if it is finite, estimate += gain (e - estimate), the
+    measurement (q, v) kept as the previous one, and True; else False, with the estimate and the previous one
+    as they were."""
+    if not _residual(id_torque, tau, motors, e):
         return False
     for i in range(e.shape[0]):
         estimate[i] += gain * (e[i] - estimate[i])
@@ -85,7 +92,8 @@ class MomentumObserver:
     """The estimate d̂ (nv,) of a constant generalized disturbance, from sampled (q, v) and the applied torques.
 
     ``time_constant`` T [s] of the estimate's first-order response; ``sampling_period`` Δt [s]
-    between the measurements given to :meth:`update`.
+    between the measurements given to :meth:`update`. The torques given to it are the motors': their
+    components on the robot's passive joints (which have none) are taken as zero.
     """
 
     def __init__(self, robot: Robot, time_constant: float, sampling_period: float):
@@ -103,11 +111,17 @@ class MomentumObserver:
         # the previous measurement, and the buffers of one period's midpoint velocity, acceleration and e
         self._q0, self._v0 = np.zeros(robot.nq), np.zeros(robot.nv)
         self._v_mid, self._a, self._e = np.zeros(robot.nv), np.zeros(robot.nv), np.zeros(robot.nv)
+        # on a vector space (nq = nv: revolute, prismatic, ... joints) the midpoint configuration is written by
+        # the midpoint kernel into this buffer; else it is pin.interpolate's, and the buffer is empty
+        self._q_mid = np.zeros(robot.nq if robot.nq == robot.nv else 0)
+        self._motors = np.zeros(robot.nv)
+        self._motors[robot.actuated_dofs] = 1.0
         self._started = False
         # compiled (or loaded from numba's disk cache) here, not at the first measurement of a closed loop
-        _midpoint(self._v0, self._v0, self._rate, self._v_mid, self._a)
-        _residual(self._e, self._v0, self._e)
-        _follow(self._v0, self._v0, self._e, self._v_mid, 0.0, self._q0.copy(), self._q0, self._a, self._v0)
+        _midpoint(self._q0, self._q0, self._v0, self._v0, self._rate, self._q_mid, self._v_mid, self._a)
+        _residual(self._e, self._v0, self._motors, self._e)
+        _follow(self._v0, self._v0, self._motors, self._e, self._v_mid, 0.0, self._q0.copy(), self._q0, self._a,
+                self._v0)
 
     def reset(self, d0=None) -> None:
         """Forget the measurements; the estimate restarts from ``d0`` (default zero)."""
@@ -118,24 +132,27 @@ class MomentumObserver:
     def _midpoint_inverse_dynamics(self, q0, v0, q1, v1) -> np.ndarray:
         """RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) (Pinocchio's array) of the period from (q0, v0) to
         (q1, v1), float64 contiguous arrays of their shapes (the kernels do not check)."""
-        m = self.robot.model
-        q_mid = pin.interpolate(m, q0, q1, 0.5)
-        _midpoint(v0, v1, self._rate, self._v_mid, self._a)
-        return pin.rnea(m, self._data, q_mid, self._v_mid, self._a)
+        q_mid = self._q_mid
+        _midpoint(q0, q1, v0, v1, self._rate, q_mid, self._v_mid, self._a)
+        if q_mid.shape[0] != q0.shape[0]:
+            q_mid = pin.interpolate(self.robot.model, q0, q1, 0.5)
+        return pin.rnea(self.robot.model, self._data, q_mid, self._v_mid, self._a)
 
     def measurement(self, q0, v0, q1, v1, tau) -> np.ndarray:
         """e_k = RNEA(q_{k-1/2}, v_{k-1/2}, (v_k - v_{k-1}) / Δt) - tau (nv,): the disturbance measured over one
-        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` (see the module); a new array."""
+        sampling period, from (q0, v0) to (q1, v1) under the held torque ``tau`` of the motors (see the module);
+        a new array."""
         q0, v0 = self.robot.check_state(q0, v0, "momentum observer")
         q1, v1 = self.robot.check_state(q1, v1, "momentum observer")
         tau = self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
         _residual(self._midpoint_inverse_dynamics(*(np.ascontiguousarray(x) for x in (q0, v0, q1, v1))), tau,
-                  self._e)
+                  self._motors, self._e)
         return self._e.copy()
 
     def update(self, q, v, tau) -> np.ndarray:
-        """The estimate after the measurement (q, v), ``tau`` the generalized torque applied since the previous one
-        (ignored at the first measurement). Returns the estimate (the observer's array: copy it to keep it).
+        """The estimate after the measurement (q, v), ``tau`` the generalized torque of the motors since the
+        previous one (ignored at the first measurement; its passive components are taken as zero). Returns the
+        estimate (the observer's array: copy it to keep it).
 
         Raises ``ValueError`` naming the problem for a state or a torque of the wrong shape or not finite (the
         estimate and the previous measurement are then left as they were)."""
@@ -152,8 +169,8 @@ class MomentumObserver:
             self._started = True
             return self.estimate
         # NaN and inf in q, v or tau propagate to e
-        if not _follow(self._midpoint_inverse_dynamics(self._q0, self._v0, q, v), tau, self._e, self.estimate,
-                       self.gain, self._q0, q, self._v0, v):
+        if not _follow(self._midpoint_inverse_dynamics(self._q0, self._v0, q, v), tau, self._motors, self._e,
+                       self.estimate, self.gain, self._q0, q, self._v0, v):
             self.robot.check_state(q, v, "momentum observer")  # raises for a state not finite
             self.robot.check_generalized_force(tau, "momentum observer: the applied torque")
             raise ValueError(f"momentum observer: the disturbance measured at q = {q}, v = {v} overflows")
@@ -164,9 +181,9 @@ class DisturbanceCompensation:
     """A controller whose model takes the disturbance estimated by a :class:`MomentumObserver` at every update.
 
     ``controller`` has ``init(t, q, v)``, ``update(t, q, v) -> u``, ``info`` and
-    ``set_disturbance(d)``; one that also has ``bind_disturbance(array)`` (the Newton solver) reads the
+    ``set_disturbance(d)``; one that also has ``bind_disturbance(array)`` (both solvers) reads the
     observer's estimate in place, without a copy and a check at every update. The observer sees the
-    torque the plant applies, u with its passive components zero.
+    controller's u (it takes the passive components as zero, as the plant applies them).
     """
 
     def __init__(self, controller, observer: MomentumObserver):
@@ -176,9 +193,8 @@ class DisturbanceCompensation:
         self.controller = controller
         self.observer = observer
         self._bind = callable(getattr(controller, "bind_disturbance", None))
-        self._mask = np.zeros(observer.robot.nv)
-        self._mask[observer.robot.actuated_dofs] = 1.0
-        self._applied = np.zeros(observer.robot.nv)  # the torque applied since the last measurement
+        # the torque applied since the last measurement: the controller's last u, read before its next update
+        self._applied = np.zeros(observer.robot.nv)
 
     @property
     def info(self):
@@ -187,6 +203,7 @@ class DisturbanceCompensation:
     def init(self, t0: float, q0, v0):
         """The observer restarts (its first measurement is the first update's); the controller's init."""
         self.observer.reset()
+        self._applied = np.zeros(self.observer.robot.nv)
         if self._bind:
             self.controller.bind_disturbance(self.observer.estimate)
         else:
@@ -198,5 +215,5 @@ class DisturbanceCompensation:
         if not self._bind:
             self.controller.set_disturbance(d)
         u = self.controller.update(t, q, v)
-        np.multiply(u, self._mask, out=self._applied)
+        self._applied = u
         return u

@@ -215,6 +215,14 @@ class FusedIDResidual:
         self._offsets[key] = (c, cT, out)
         return out
 
+    def refresh_offsets(self, c) -> None:
+        """Rewrite the cached tables of the offsets ``c`` whose torque entry changed in place (a bound
+        disturbance's W_u d: :meth:`.inverse_dynamics.InverseDynamicsFormulation.refresh_disturbance`)."""
+        for cc, _cT, (Cu, C, _CT) in self._offsets.values():
+            if cc is c:
+                C[:, 3] = c["u"]
+                Cu[:] = C[:, 3]
+
     def __call__(self, Us, q0, v0, dtau, c, cT, d_passive=None):
         """The residual F (N nx,); ``d_passive`` (npp,) the disturbance on the passive joints (None: none), the
         torque cost's offset W_u d being in ``c`` (the formulation's ``set_disturbance``)."""

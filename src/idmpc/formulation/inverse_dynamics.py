@@ -150,6 +150,7 @@ class InverseDynamicsFormulation(Formulation):
         self._data = r.create_data()
         self._disturbance = StageDisturbance(r)  # d of u = ID(q, v, a, f) - d (set_disturbance)
         self._d_rows = self._d_passive = self._Wd = self._static_c_d = None  # set_disturbance's constants
+        self._bound_d = False  # d bound in place (bind_disturbance), its constants rewritten at each refresh
         # d on the passive rows (21) of F (zero elsewhere), written in place at each set_disturbance
         self._d_rows_buffer = np.zeros((N, self.nx)) if self.np_ else None
         # Preallocated buffers of the rollout.
@@ -280,18 +281,58 @@ class InverseDynamicsFormulation(Formulation):
         see it too.
         """
         self._disturbance.set(d)
-        self._ref_cache.clear()  # the torque cost's offsets of time_data
-        # per-update constants of the residual: d on the passive joints (the rows (21) S̄ᵀ(ID - d): the
-        # numpy paths and the fused kernel subtract it where they write those rows, the compiled contact
-        # residual by one vector subtraction), the torque cost's offset W_u d and, with time-invariant
-        # references, the offsets dict itself (one object per d, so the compiled residual's offset
-        # tables are built once per update, not once per call)
+        self._bound_d = False
+        self._disturbance_constants()
+
+    def bind_disturbance(self, d: np.ndarray) -> None:
+        """As :meth:`set_disturbance`, with d read in place from the caller's float64 (nv,) array (an
+        observer's estimate, which its owner keeps finite) at each :meth:`refresh_disturbance`, which
+        C/GMRES calls at the start of every update and solve: the per-update constants are rewritten in
+        their arrays, with no check and no new object."""
+        self._disturbance.bind(d)
+        self._bound_d = True
+        self._disturbance_constants()
+
+    def refresh_disturbance(self) -> None:
+        """Read a bound d (:meth:`bind_disturbance`) into the residual's constants; nothing without one."""
+        if self._bound_d:
+            self._disturbance_constants(in_place=True)
+
+    def _disturbance_constants(self, in_place: bool = False) -> None:
+        """The residual's per-update constants of d: d on the passive joints (the rows (21) S̄ᵀ(ID - d): the
+        numpy paths and the fused kernel subtract it where they write those rows, the compiled contact
+        residual by one vector subtraction), the torque cost's offset W_u d and, with time-invariant
+        references, the offsets dict itself (one object whose arrays follow d, so the compiled residual's
+        offset tables are built once, not once per call). ``in_place``: the arrays of the previous call,
+        rewritten for a bound d's new value."""
         d = self._disturbance.value
+        if in_place:
+            if self._d_passive is not None:
+                np.take(d, self.passive, out=self._d_passive)
+                if self._d_rows is not None:
+                    self._d_rows_buffer[:, self._on:self._om] = self._d_passive
+            if self._Wd is not None:
+                np.dot(d, self._fused["u"].W, out=self._Wd)
+                if self._static_c_d is not None:
+                    cu = self._static_c.get("u")
+                    u_off = self._static_c_d["u"]
+                    if cu is None:
+                        np.copyto(u_off, self._Wd)
+                    else:
+                        np.add(cu, self._Wd, out=u_off)
+                    fused = self.__dict__.get("_fused_id")
+                    if fused:
+                        fused.refresh_offsets(self._static_c_d)
+            if self._time_varying or self._kern is not None:
+                self._ref_cache.clear()  # offsets of the references' times, built with the previous d
+            return
+        self._ref_cache.clear()  # the torque cost's offsets of time_data
         self._d_rows = self._d_passive = None
         if d is not None and self.np_:
             self._d_passive = np.ascontiguousarray(d[self.passive])
-            self._d_rows_buffer[:, self._on:self._om] = self._d_passive
-            self._d_rows = self._d_rows_buffer.reshape(-1)
+            if self._kern is not None:
+                self._d_rows_buffer[:, self._on:self._om] = self._d_passive
+                self._d_rows = self._d_rows_buffer.reshape(-1)
         self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
         self._static_c_d = None
         if self._Wd is not None and not self._time_varying:

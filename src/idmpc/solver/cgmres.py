@@ -160,6 +160,7 @@ class CGMRES:
         self.info: UpdateInfo | None = None
         self.n_evaluations = 0
         self._qshape, self._vshape = (self.robot.nq,), (self.robot.nv,)
+        self._refresh_disturbance = None  # the formulation's, once a disturbance is bound (bind_disturbance)
 
     # ------------------------------------------------------------------ helpers
     def _F(self, U, t, q, v):
@@ -204,6 +205,8 @@ class CGMRES:
         per restart) is stopped by the Eisenstat-Walker-type forcing term 1e-3.
         """
         q, v = self._check_state(q, v)
+        if self._refresh_disturbance is not None:
+            self._refresh_disturbance()
         f = self.formulation
         U = (self.U if U0 is None else np.asarray(U0, dtype=float)).copy()
         if U.shape != (f.dim,):
@@ -245,6 +248,8 @@ class CGMRES:
         """One sampling period of C/GMRES at the measured (q, v); returns the torque (33)."""
         s = self.settings
         q, v = self._check_state(q, v)
+        if self._refresh_disturbance is not None:
+            self._refresh_disturbance()
         f, m, h = self.formulation, self.robot.model, s.h
         U = self.U
         F0 = self._F(U, t, q, v)
@@ -317,6 +322,18 @@ class CGMRES:
             raise TypeError(f"the {self.formulation.name!r} formulation does not take a disturbance "
                             "(the inverse-dynamics one does)")
         setter(d)
+        self._refresh_disturbance = None
+
+    def bind_disturbance(self, d: np.ndarray) -> None:
+        """As :meth:`set_disturbance`, with d read in place from the caller's float64 (nv,) array at the start
+        of every update and solve (an observer's estimate, which its owner keeps finite): no copy, check or
+        new object per update (the formulation's ``bind_disturbance``)."""
+        binder = getattr(self.formulation, "bind_disturbance", None)
+        if binder is None:
+            raise TypeError(f"the {self.formulation.name!r} formulation does not take a disturbance "
+                            "(the inverse-dynamics one does)")
+        binder(d)
+        self._refresh_disturbance = self.formulation.refresh_disturbance
 
     def control(self, q, v) -> np.ndarray:
         """(33), or (34)+(33) with delay compensation, from the current solution."""

@@ -23,12 +23,19 @@ from ..robot import Robot
 
 class StageDisturbance:
     """d of u = ID - d, or None (no disturbance: the methods return their argument, or a copy of it where
-    they return a new array)."""
+    they return a new array).
 
-    def __init__(self, robot: Robot):
+    ``rows``: the number of stages whose torques (rows, nv) :meth:`apply` takes at once; d is kept copied
+    into each of these rows, so that u = ID - d of a horizon is one elementwise pass (numpy's broadcast
+    of a vector over rows costs several times more for the few joints of a stage).
+    """
+
+    def __init__(self, robot: Robot, rows: int = 0):
         self.robot = robot
         self.value: np.ndarray | None = None
         self._buffer = np.zeros(robot.nv)  # d, copied in at each set (a closed loop sets it at every update)
+        self._rows = np.zeros((rows, robot.nv))  # d in every row, as of the last set, bind or refresh
+        self._zero = np.zeros(robot.nv)
 
     def set(self, d) -> None:
         """Set d (nv,) (copied), None for none; raises ``ValueError`` naming the problem when d is not a finite
@@ -43,16 +50,33 @@ class StageDisturbance:
         else:
             np.copyto(b, self.robot.check_generalized_force(d, "disturbance"))
         self.value = b
+        self.refresh()
 
     def bind(self, d: np.ndarray) -> None:
-        """Read d from the array ``d`` (nv,) at every evaluation, as its owner updates it in place (an
-        observer's estimate, finite by construction): no copy and no check per update. ``set`` and
-        ``set(None)`` end the binding. Raises ``ValueError`` unless ``d`` is a float64 (nv,) array."""
+        """Read d from the array ``d`` (nv,), as its owner updates it in place (an observer's estimate, finite
+        by construction), at each :meth:`refresh` (the stage model's linearization: d is constant during one
+        solver iteration): no copy and no check per update. ``set`` and ``set(None)`` end the binding.
+        Raises ``ValueError`` unless ``d`` is a float64 (nv,) array."""
         if not (isinstance(d, np.ndarray) and d.dtype == np.float64 and d.shape == self._buffer.shape):
             raise ValueError(f"disturbance: bind takes a float64 array of shape ({self.robot.nv},), got "
                              f"{type(d).__name__} {getattr(d, 'dtype', '')} {getattr(d, 'shape', '')}")
         self.robot.check_generalized_force(d, "disturbance")
         self.value = d
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Copy d into the rows of :meth:`apply` (for a bound d: its current value)."""
+        if self.value is not None and self._rows.shape[0]:
+            np.copyto(self._rows, self.value)
+
+    def rows(self) -> np.ndarray | None:
+        """d in each of the rows (rows, nv) as of the last refresh, None without a disturbance."""
+        return None if self.value is None else self._rows
+
+    def kernel_operands(self) -> tuple[np.ndarray, np.ndarray]:
+        """(d (nv,), the rows (rows, nv)) for a compiled pass that writes ID - d and refreshes the rows
+        (:func:`.kernels.pack_free_stages`); d is zero without a disturbance."""
+        return (self._zero if self.value is None else self.value), self._rows
 
     def torque(self, id_torque: np.ndarray) -> np.ndarray:
         """u = ID - d from ID (..., nv) (ID itself, not a copy, without a disturbance)."""
@@ -60,12 +84,14 @@ class StageDisturbance:
 
     def apply(self, id_torque: np.ndarray, owned: bool) -> np.ndarray:
         """u = ID - d from ID (..., nv): written over ID when the caller owns it (``owned``), else a new array
-        (a copy of ID without a disturbance), in one pass either way."""
+        (a copy of ID without a disturbance), in one pass either way; ID of ``rows`` stages takes d as of the
+        last refresh."""
         if self.value is None:
             return id_torque if owned else id_torque.copy()
+        d = self._rows if id_torque.shape == self._rows.shape else self.value
         if owned:
-            return np.subtract(id_torque, self.value, out=id_torque)
-        return np.subtract(id_torque, self.value)
+            return np.subtract(id_torque, d, out=id_torque)
+        return np.subtract(id_torque, d)
 
     def acting_force(self, tau: np.ndarray) -> np.ndarray:
         """tau + d: the generalized force on the robot when its motors apply tau (for FD(q, v, tau + d))."""

@@ -241,6 +241,18 @@ def pack_torque_jacobian(dq, dv, M, Ju):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def pack_free_stages(dq, dv, M, tau, d, rows, Ju, u):  # pragma: no cover - compiled
+    """Without contacts: Ju of :func:`pack_torque_jacobian`, u = tau - d (N, nv), and d (nv,) copied into each
+    of the ``rows`` (N, nv) (d zero: u = tau, rows zero)."""
+    pack_torque_jacobian(dq, dv, M, Ju)
+    N, nv = u.shape
+    for i in range(N):
+        for a in range(nv):
+            u[i, a] = tau[i, a] - d[a]
+            rows[i, a] = d[a]
+
+
+@njit(cache=True)
 def _cross_rows(x, M, out, sign):  # pragma: no cover - compiled
     """out += sign [x]x M for a 3-vector x and a (3, n) M."""
     n = M.shape[1]

@@ -33,7 +33,7 @@ from .kernels import (
     contact_jacobians,
     contact_linearization,
     contact_values,
-    pack_torque_jacobian,
+    pack_free_stages,
 )
 from .targets import ContactTargets
 
@@ -362,11 +362,10 @@ class StageModel:
             # values by rnea in balanced pieces of stages on horizon models of their copies (each call's
             # output copied out before the next: one Data per size)
             self.values_pieces = horizon_pieces(robot.model, N, shared_data=True)
-            self._u = np.empty((N, robot.nv))
             self._no_rows, self._no_rows_z = np.zeros((N, 0)), np.zeros((N, 0, 3 * robot.nv))
         self._data = robot.create_data()
         self.targets = ContactTargets(robot, self.contacts)
-        self._disturbance = StageDisturbance(robot)
+        self._disturbance = StageDisturbance(robot, rows=N)
         # per-stage contact sets: the table (N, nc), the evaluators by set, the groups of stages (None: all
         # contacts at every stage, the evaluators above); per-stage targets (None: the targets' at every stage)
         self._force_owner = force_columns(self.contacts)[1]
@@ -391,9 +390,13 @@ class StageModel:
         self._disturbance.set(d)
 
     def bind_disturbance(self, d: np.ndarray) -> None:
-        """d read in place from the caller's float64 (nv,) array at every evaluation
-        (:meth:`.disturbance.StageDisturbance.bind`)."""
+        """d read in place from the caller's float64 (nv,) array at every :meth:`linearize` (and
+        :meth:`refresh_disturbance`; :meth:`.disturbance.StageDisturbance.bind`)."""
         self._disturbance.bind(d)
+
+    def refresh_disturbance(self) -> None:
+        """Read a bound d now (:meth:`linearize` does; the values between two linearizations use the same d)."""
+        self._disturbance.refresh()
 
     @property
     def p_ref(self) -> np.ndarray | None:
@@ -577,28 +580,50 @@ class StageModel:
     # ------------------------------------------------------------------ the stage functions
     def values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
         """(u (N, nv), Psi (N, nf)) at the N stages."""
+        if not self.nc:
+            return self._free_values(Q, V, A), self._no_rows
         u, psi = self._id_values(Q, V, A, F)
-        return self._disturbance.apply(u, owned=self.nc > 0), psi  # without contacts: the model's buffer
+        return self._disturbance.apply(u, owned=True), psi
 
     def linearize(self, Q, V, A, F):
-        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df)."""
+        """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df); a bound d read anew."""
+        if not self.nc:
+            return self._free_linearize(Q, V, A)
+        self._disturbance.refresh()
         u, psi, Ju, Jpsi = self._id_linearize(Q, V, A, F)
-        return self._disturbance.apply(u, owned=self.nc > 0), psi, Ju, Jpsi
+        return self._disturbance.apply(u, owned=True), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) - d at one state (stage 0's contact set)."""
         return self._disturbance.apply(self._id_control(q, v, a0, f0), owned=self.nc > 0)
 
-    def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
-        """(ID (N, nv), Psi (N, nf)) of :meth:`values`."""
+    def _free_values(self, Q, V, A) -> np.ndarray:
+        """u = ID - d (N, nv), a new array, without contacts: rnea on the horizon pieces, each output copied
+        (or d subtracted) into u as it comes, in one pass with or without d."""
+        nv = self.nv
+        u = np.empty((self.N, nv))
+        rows = self._disturbance.rows()
+        Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
+        for s, e, big, bd in self.values_pieces:
+            tau = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(e - s, nv)
+            if rows is None:
+                u[s:e] = tau
+            else:
+                np.subtract(tau, rows[s:e], out=u[s:e])
+        return u
+
+    def _free_linearize(self, Q, V, A):
+        """:meth:`linearize` without contacts: the derivative stacks packed into Ju and u = ID - d (a new
+        array) by one compiled pass, which also copies a bound d into the rows of later values."""
         N, nv = self.N, self.nv
-        if not self.nc:
-            u = self._u
-            Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
-            for s, e, big, bd in self.values_pieces:
-                u[s:e] = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(
-                    e - s, nv)
-            return u, self._no_rows  # the model's buffer: values() copies it (or writes ID - d)
+        dyn = self.dyn
+        dyn.compute(Q, V, A)
+        Ju, u = np.empty((N, nv, 3 * nv)), np.empty((N, nv))
+        pack_free_stages(dyn.dq, dyn.dv, dyn.M, dyn.tau, *self._disturbance.kernel_operands(), Ju, u)
+        return u, self._no_rows, Ju, self._no_rows_z
+
+    def _id_values(self, Q, V, A, F) -> tuple[np.ndarray, np.ndarray]:
+        """(ID (N, nv), Psi (N, nf)) of :meth:`values` with contacts, arrays the caller owns."""
         if self._groups is not None:
             return self._grouped(Q, V, A, F, False)
         P, R = self.stage_targets()
@@ -609,15 +634,7 @@ class StageModel:
         return cd.tau.copy(), cd.baumgarte(P, R, self.k_v, self.k_q)[0]
 
     def _id_linearize(self, Q, V, A, F):
-        """(ID, Psi, Ju, Jpsi) of :meth:`linearize`."""
-        N, nv, nf = self.N, self.nv, self.nf
-        nz = 3 * nv + nf
-        if not self.nc:
-            dyn = self.dyn
-            dyn.compute(Q, V, A)
-            Ju = np.empty((N, nv, nz))
-            pack_torque_jacobian(dyn.dq, dyn.dv, dyn.M, Ju)
-            return dyn.tau, self._no_rows, Ju, self._no_rows_z  # dyn's buffer: linearize() copies it (or writes ID - d)
+        """(ID, Psi, Ju, Jpsi) of :meth:`linearize` with contacts, arrays the caller owns."""
         if self._groups is not None:
             return self._grouped(Q, V, A, F, True)
         P, R = self.stage_targets()

@@ -696,6 +696,7 @@ class NewtonRiccati:
         """J = sum_i L(t_i, q_i, v_i, a_i, ID(q_i, v_i, a_i, f_i), f_i) dtau + phi(t_N, q_N, v_N)."""
         F = np.zeros((self.N, self.nf)) if F is None else F
         Q, V = self._split(X)
+        self.stages.refresh_disturbance()
         u, _ = self.stages.values(Q[:self.N], V[:self.N], A, F)
         return self._cost(self._refs(t), self._stage_vars(X, A, F, u), X[self.N:])
 
@@ -706,6 +707,7 @@ class NewtonRiccati:
         dtau, _ = self._times(t)
         d0, d, _ = self._dynamics(dtau, X, A, (q, v), jac=False)
         Q, V = self._split(X)
+        self.stages.refresh_disturbance()
         u, psi = self.stages.values(Q[:self.N], V[:self.N], A, F)
         if self._pins is not None:
             self._pin(F, psi)
@@ -1284,7 +1286,7 @@ class NewtonRiccati:
 
     def bind_disturbance(self, d: np.ndarray) -> None:
         """As :meth:`set_disturbance`, with d read in place from the caller's float64 (nv,) array at every
-        update (an observer's estimate, which its owner keeps finite): no copy or check per update."""
+        linearization (an observer's estimate, which its owner keeps finite): no copy or check per update."""
         self.stages.bind_disturbance(d)
 
     def control(self, q, v) -> np.ndarray:

@@ -173,17 +173,23 @@ def test_bad_terms(term, message):
         term().bind(planar_arm(3))
 
 
-@pytest.mark.parametrize("pieces", [1, 2])
-def test_position_terms_of_several_frames_at_once_against_pinocchio(pieces, rng, monkeypatch):
+@pytest.mark.parametrize("pieces, in_place", [(1, True), (2, True), (2, False)])
+def test_position_terms_of_several_frames_at_once_against_pinocchio(pieces, in_place, rng, monkeypatch):
     """Frame position terms of several frames (one on the universe), a placement term between them,
     evaluated together over K stages (on one horizon model, or on two pieces, the placements and joint
-    Jacobians gathered from both): each term's rows against Pinocchio's frame placement and world-aligned
-    Jacobian at each stage."""
+    Jacobians gathered from both; the placements read in place from the Data or, where oMi is not one
+    array, through Pinocchio's SE3 objects): each term's rows against Pinocchio's frame placement and
+    world-aligned Jacobian at each stage."""
     import idmpc.stage.dynamics as dynamics
+    import idmpc.stage.task_space as task_space
     robot = floating_arm_with_tool()
     m, nv = robot.model, robot.nv
     if pieces == 2:
         monkeypatch.setattr(dynamics, "HORIZON_DATA_MAX_NV", 2 * nv)  # K = 3 stages: pieces of 2 and 1
+    if not in_place:
+        def not_one_array(items, n, what):
+            raise task_space.LayoutError(what)
+        monkeypatch.setattr(task_space, "se3_array_base", not_one_array)
     frames = ["tool", "universe", m.frames[m.nframes - 2].name]
     refs_p = [rng.standard_normal(3) for _ in frames]
     terms = [FramePositionCost(frames[0], 1.0, refs_p[0]), FramePlacementCost("tool", 1.0, _placement_ref()),
@@ -197,6 +203,7 @@ def test_position_terms_of_several_frames_at_once_against_pinocchio(pieces, rng,
     values_only = tasks.value(Q, V, refs)
     np.testing.assert_array_equal(values_only, values)
     assert len(tasks.horizon_kinematics.horizon(K)) == pieces
+    assert (tasks.horizon_kinematics._placement_plan(K)[3] is not None) == in_place
     d = m.createData()
     rows = {0: slice(0, 3), 2: slice(9, 12), 3: slice(12, 15)}
     for k in range(K):

@@ -32,21 +32,17 @@ _SERIES = 1e-2  # within this of pi the rotation axis comes from the symmetric p
 
 
 @njit(cache=True)
-def joint_placements(base, joints, out):
-    """out[k] (4, 4): the homogeneous matrix of joint joints[k]'s world placement, read in place from the
-    joint placements ``oMi`` of a horizon model's Data (``base`` the address of its contiguous
-    [R (column-major) | t] array, :func:`idmpc.stage.buffers.se3_array_base`): a copy, no arithmetic."""
-    K = joints.shape[0]
-    n = 0
-    for k in range(K):
-        n = max(n, joints[k] + 1)
-    oM = view_at(base, 12 * n)
-    for k in range(K):
-        o = 12 * joints[k]
+def joint_placements(bases, piece, joints, out):
+    """out[k] (4, 4): the homogeneous matrix of the world placement of joint joints[k] of the horizon model of
+    piece piece[k], read in place from the joint placements ``oMi`` of that piece's Data (``bases[p]`` the
+    address of its contiguous [R (column-major) | t] array, :func:`idmpc.stage.buffers.se3_array_base`): a
+    copy, no arithmetic."""
+    for k in range(joints.shape[0]):
+        oM = view_at(bases[piece[k]] + 96 * joints[k], 12)
         for r in range(3):
             for c in range(3):
-                out[k, r, c] = oM[o + 3 * c + r]
-            out[k, r, 3] = oM[o + 9 + r]
+                out[k, r, c] = oM[3 * c + r]
+            out[k, r, 3] = oM[9 + r]
         out[k, 3, 0] = out[k, 3, 1] = out[k, 3, 2] = 0.0
         out[k, 3, 3] = 1.0
 

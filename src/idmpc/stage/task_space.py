@@ -95,18 +95,14 @@ class HorizonKinematics:
         K, nv = Q.shape[0], self._nv
         pieces = self.horizon(K)
         self.pinocchio_call(Q, jacobian, pieces)
-        rows, fMi, H = self._placement_plan(K)
+        rows, fMi, H, gather = self._placement_plan(K)
         n_moving = len(rows) // K
-        one_call = len(pieces) == 1 and pieces[0][4] is not None
-        if one_call:  # every parent's placements copied from the one Data in one call
-            joint_placements(pieces[0][4], rows, H[:n_moving].reshape(-1, 4, 4))
-        for s, e, _, bd, base in () if one_call else pieces:
-            for i in range(n_moving):  # frame i's parents at the piece's stages (copies 0 .. e - s - 1)
-                r = rows[i * K:i * K + e - s]
-                if base is not None:  # copied from the Data in one call
-                    joint_placements(base, r, H[i, s:e])
-                else:
-                    H[i, s:e] = [bd.oMi[int(j)].homogeneous for j in r]
+        if gather is not None:  # every parent's placements copied from the pieces' Data in one call
+            joint_placements(*gather, H[:n_moving].reshape(-1, 4, 4))
+        else:
+            for s, e, _, bd, _ in pieces:
+                for i in range(n_moving):  # frame i's parents at the piece's stages (copies 0 .. e - s - 1)
+                    H[i, s:e] = [bd.oMi[int(j)].homogeneous for j in rows[i * K:i * K + e - s]]
         M = self._stack = np.empty_like(H)
         frame_placements(H, fMi, M)
         for f, n in self._index.items():
@@ -128,8 +124,10 @@ class HorizonKinematics:
     def _placement_plan(self, K: int):
         """(the parent joints in the horizon model of the frames on a moving joint (n_moving K,), frame by
         frame, the frames' placements in their joints (n, 4, 4), the parents' placements (n, K, 4, 4): the
-        moving frames' first, written by :meth:`load`, then the identity of the universe's), once per K; the
-        frames' order there is :attr:`_index` (frame id -> position)."""
+        moving frames' first, written by :meth:`load`, then the identity of the universe's, and the
+        operands of :func:`._task_kernels.joint_placements` for those (the pieces' oMi addresses, and per
+        frame and stage its piece and its parent joint there; None where a piece's oMi is not one array)),
+        once per K; the frames' order there is :attr:`_index` (frame id -> position)."""
         plan = self._placement_plans.get(K)
         if plan is None:
             moving = [f for f in self.frame_ids if self._rows(f, K) is not None]
@@ -140,7 +138,18 @@ class HorizonKinematics:
             fMi = np.array([self._fMi[f] for f in order]).reshape(len(order), 4, 4)
             H = np.empty((len(order), K, 4, 4))
             H[len(moving):] = np.eye(4)
-            plan = self._placement_plans[K] = (rows, fMi, H)
+            pieces = self.horizon(K)
+            gather = None
+            if all(base is not None for *_, base in pieces):
+                piece = np.concatenate([np.full(e - s, p, dtype=np.int64) for p, (s, e, *_) in enumerate(pieces)])
+                first = np.array([pieces[p][0] for p in piece], dtype=np.int64)
+                stage = np.arange(K, dtype=np.int64)
+                # frame i at stage k: joint rows[i K + (k - s)] of the k-th stage's piece, whose first is s
+                joints = np.concatenate([rows[i * K + stage - first] for i in range(len(moving))]) if moving \
+                    else np.zeros(0, dtype=np.int64)
+                gather = (np.array([base for *_, base in pieces], dtype=np.int64), np.tile(piece, len(moving)),
+                          joints)
+            plan = self._placement_plans[K] = (rows, fMi, H, gather)
         return plan
 
     def positions(self, frame_ids: tuple, offs, refs, jacobian: bool, r, J) -> None:

@@ -96,6 +96,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
         e(max(nr, 1)), e(max(nr, 1)),  # tv, mu
         e(nu), e(nu),  # ru, uv
         e(nF),  # fv
+        e(nu, i64),  # gix: the row of Gk, Gz of each factor row of G (-1: its Jw is zero, and so are they)
     )
 
 
@@ -375,7 +376,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
      Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
-     fv) = ws
+     fv, gix) = ws
     N, nr = c.shape
     nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
@@ -445,12 +446,18 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
-        for a in range(nuf):
+        ng = 0  # the factor rows of G whose Jw (on the basic columns) is not zero: the task rows in x alone,
+        for a in range(nuf):  # the barrier's rows of an inactive contact's force have a zero one
             u = ufac[a]
+            nzj = False
             for m in range(nr):
-                Jb[a, m] = Ju[i, u, nx + basic[i, m]]
-        _mm(Jb[:nuf], KB[i], Gk[:nuf])  # Jw [Kc, kc]
-        _mm(Jb[:nuf], ZB[i], Gz[:nuf])  # Jw Z - Jw_N
+                v = Ju[i, u, nx + basic[i, m]]
+                Jb[ng, m] = v
+                nzj = nzj or v != 0.0
+            gix[a] = ng if nzj else -1
+            ng += nzj
+        _mm(Jb[:ng], KB[i], Gk[:ng])  # Jw [Kc, kc]
+        _mm(Jb[:ng], ZB[i], Gz[:ng])  # Jw Z - Jw_N
         for a in range(nx):  # gradient [g_x + Kcᵀ g_w; Zᵀ g_w] + Fᵀ Omega f0 (the basic rows' terms with F's)
             gcx[a] = g[i, a]
         for l in range(ns):
@@ -462,19 +469,22 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 cf = g[i, nx + basic[i, m]] + w * KB[i, m, nx]  # the linear term and f0 (Omega F)
                 if w != 0.0:
                     row = nx + nF
+                    nzr = False
                     for a in range(nx):
                         v = KB[i, m, a]
                         X1[row, a] = dt * v
                         X2[row, a] = w * v
                         gcx[a] += cf * v
+                        nzr = nzr or v != 0.0
                     row = nv + nF
                     for l in range(ns):
                         v = ZB[i, m, l]
                         Y1[row, l] = v
                         Y1w[nF, l] = w * v
                         gcs[l] += cf * v
+                        nzr = nzr or v != 0.0
                     fv[nF] = 0.0  # done
-                    nF += 1
+                    nF += nzr  # a zero row (an inactive contact's force, held at zero) adds nothing
                 else:
                     for a in range(nx):
                         gcx[a] += cf * KB[i, m, a]
@@ -512,28 +522,44 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for a in range(nuf):
             u = ufac[a]
             row = nx + nF
+            ga = gix[a]
+            if ga < 0:  # Jw = 0 on the basic columns: the row is Ju's own (J_x; J_w on the free columns)
+                for b in range(nx):
+                    qx[b] = Ju[i, u, b]
+                for l in range(ns):
+                    S[l] = Ju[i, u, nx + nonb[i, l]]
+                f0 = 0.0
+            else:
+                for b in range(nx):
+                    qx[b] = Ju[i, u, b] + Gk[ga, b]
+                for l in range(ns):
+                    S[l] = Ju[i, u, nx + nonb[i, l]] + Gz[ga, l]
+                f0 = Gk[ga, nx]
             if diag_u:
                 w = wu[u]
-                cf = w * Gk[a, nx]
+                cf = w * f0
+                nzr = False
                 for b in range(nx):
-                    v = Ju[i, u, b] + Gk[a, b]
+                    v = qx[b]
                     X1[row, b] = dt * v
                     X2[row, b] = w * v
                     gcx[b] += cf * v
+                    nzr = nzr or v != 0.0
                 for l in range(ns):
-                    v = Ju[i, u, nx + nonb[i, l]] + Gz[a, l]
+                    v = S[l]
                     Y1[nv + nF, l] = v
                     Y1w[nF, l] = w * v
                     gcs[l] += cf * v
+                    nzr = nzr or v != 0.0
                 fv[nF] = 0.0  # done
-                nF += 1
+                nF += nzr  # a zero row (a barrier row of an inactive contact) adds nothing
                 continue
             else:
                 for b in range(nx):
-                    X1[row, b] = Ju[i, u, b] + Gk[a, b]
+                    X1[row, b] = qx[b]
                 for l in range(ns):
-                    Y1[nv + nF, l] = Ju[i, u, nx + nonb[i, l]] + Gz[a, l]
-            fv[nF] = Gk[a, nx]  # Jw kc
+                    Y1[nv + nF, l] = S[l]
+            fv[nF] = f0  # Jw kc
             nF += 1
         if not diag_u and nuf > 0:
             _mm(Wue, X1[nx + base:nx + nF], X2[nx + base:nx + nF])

@@ -373,7 +373,7 @@ class StageModel:
         self.active = np.ones((N, self.nc), dtype=bool)
         self._active_forces: tuple | None = None  # (the table, its force columns' mask)
         self._sets: dict = {}
-        self._groups: list | None = None
+        self._groups: list | None = None  # [the table, its groups (None until needed)]: see _group_list
         self._mask: tuple | None = None  # the masked evaluation's indices of the table (_masking)
         self._group_cache: dict = {}
         self._stage_p = self._stage_R = None
@@ -406,7 +406,8 @@ class StageModel:
         or N sequences of contact names (:func:`.contact_sets.contact_sets`, whose errors it raises). The
         evaluator of a set is built at its first use and kept, and so are the groups of a table (a gait's
         tables recur: the same one at consecutive updates until a switch crosses a node, and once per
-        cycle), up to :data:`GROUP_CACHE` tables."""
+        cycle), up to :data:`GROUP_CACHE` tables. With the masked evaluation (:meth:`_masking`) the groups
+        and their evaluators are built only when asked for (:attr:`groups`): the masked pass needs neither."""
         table = contact_sets(self.contacts, self.N, active)
         if np.array_equal(table, self.active):  # the same table: the same object, whose derived arrays stand
             table = self.active
@@ -418,15 +419,24 @@ class StageModel:
         cache = self._group_cache
         hit = cache.get(key)
         if hit is None:
-            groups: dict = {}
-            for i, row in enumerate(table):
-                groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
-            hit = ([self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()],
-                   self._masking(table))
+            entry = [table.copy(), None]
+            hit = (entry, self._masking(table))
+            if hit[1] is None:  # the grouped evaluation: its groups now
+                self._group_list(entry)
             if len(cache) >= GROUP_CACHE:
                 cache.clear()
             cache[key] = hit
         self._groups, self._mask = hit
+
+    def _group_list(self, entry: list) -> list:
+        """The groups of the table of a cache entry [table, groups]: (evaluator, stage indices, flat indices
+        of :meth:`_group`) per contact set, in order of first stage; built at the first call and kept."""
+        if entry[1] is None:
+            groups: dict = {}
+            for i, row in enumerate(entry[0]):
+                groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
+            entry[1] = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+        return entry[1]
 
     def _masking(self, table) -> tuple | None:
         """What the masked evaluation of a table needs (None without the compiled path of every contact, or
@@ -463,7 +473,7 @@ class StageModel:
     def groups(self) -> list:
         """[(the :class:`ContactSetStages` of a set, the indices of its stages)] in order of first stage; []
         when every contact is active at every stage (the default evaluators)."""
-        return [] if self._groups is None else [(g[0], g[1]) for g in self._groups]
+        return [] if self._groups is None else [(g[0], g[1]) for g in self._group_list(self._groups)]
 
     @property
     def uniform(self) -> bool:
@@ -560,7 +570,7 @@ class StageModel:
         if jac:
             Ju, Jpsi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz))
         take, put = np.take, np.put
-        for ev, idx, fi, pi, ri, jui, jpi in self._groups:
+        for ev, idx, fi, pi, ri, jui, jpi in self._group_list(self._groups):
             n = len(idx)
             args = (Q[idx], V[idx], A[idx], take(F, fi).reshape(n, ev.nf), take(P, pi).reshape(n, len(ev.S), 3),
                     None if ri is None else take(R, ri).reshape(n, len(ev.surf), 3, 3))

@@ -157,6 +157,7 @@ class InteriorPoint:
                 self.mask[1, rows] = False
         self._measured_mask = self.mask.copy()
         self._active_table = None  # the contact table of the last set_contact_sets
+        self._masks: dict = {}  # the mask of each contact table met (a gait's tables recur once per cycle)
         # the rows of each contact (:meth:`InequalityConstraint.contact_rows`), not imposed where it is inactive
         rows_of = {c.name: [] for c in problem.contacts}
         for g, sl in zip(self.ineq.components, self.ineq.slices):
@@ -182,16 +183,23 @@ class InteriorPoint:
         """Each stage's active contacts ((N, n_contacts) boolean): the rows of a contact inactive at a stage
         (its friction cone, whose force is held at zero there) are not imposed there, as the rows the
         measurement fixes. A change of the table re-forms the Jacobian buffers (their constant rows are
-        written once per table; the table of the previous call gives its mask back at once)."""
+        written once per table; the table of the previous call gives its mask back at once, and a table met
+        before its mask from a cache: a gait's tables recur once per cycle)."""
         prev = self._active_table
         if prev is not None and np.array_equal(prev, active):
             return
         self._active_table = np.array(active, dtype=bool)
-        mask = self._measured_mask.copy()
-        for c, rows in enumerate(self._contact_rows):
-            if rows.size:
-                off = np.flatnonzero(~active[:, c])
-                mask[off[:, None], rows[None, :]] = False
+        key = self._active_table.tobytes()
+        mask = self._masks.get(key)
+        if mask is None:
+            mask = self._measured_mask.copy()
+            for c, rows in enumerate(self._contact_rows):
+                if rows.size:
+                    off = np.flatnonzero(~active[:, c])
+                    mask[off[:, None], rows[None, :]] = False
+            if len(self._masks) >= 64:
+                self._masks.clear()
+            self._masks[key] = mask
         if np.array_equal(mask, self.mask):
             return
         self.mask = mask

@@ -227,6 +227,20 @@ def contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, tau
 
 
 @njit(cache=True)
+def zero_force_entries(ii, cc, c0, psi, Ju, Jpsi):  # pragma: no cover - compiled
+    """For each (stage ii[t], force column cc[t]): psi[i, c] = 0, column c0 + c of Ju[i] and row c of
+    Jpsi[i] zero (an inactive contact's force, which does not enter u or Psi)."""
+    nv, nz = Ju.shape[1], Ju.shape[2]
+    for t in range(ii.shape[0]):
+        i, c = ii[t], cc[t]
+        psi[i, c] = 0.0
+        for r in range(nv):
+            Ju[i, r, c0 + c] = 0.0
+        for j in range(nz):
+            Jpsi[i, c, j] = 0.0
+
+
+@njit(cache=True)
 def pack_torque_jacobian(dq, dv, M, Ju):  # pragma: no cover - compiled
     """Ju = [dID/dq, dID/dv, M, 0] (N, nv, nz) from the derivative stacks (no contacts)."""
     N, nv, nz = Ju.shape

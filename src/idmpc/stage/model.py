@@ -34,6 +34,7 @@ from .kernels import (
     contact_linearization,
     contact_values,
     pack_torque_jacobian,
+    zero_force_entries,
 )
 from .targets import ContactTargets
 
@@ -441,18 +442,14 @@ class StageModel:
     def _masking(self, table) -> tuple | None:
         """What the masked evaluation of a table needs (None without the compiled path of every contact, or
         with a surface contact): the force mask (N, n_f) (1 on the active contacts' columns, 0 elsewhere)
-        and the flat indices of the inactive contacts' entries in Psi (N, n_f), their force columns in Ju
-        (N, nv, nz) and their rows in Jpsi (N, n_f, nz)."""
+        and the inactive contacts' entries: their flat indices in Psi (N, n_f), and their stages and force
+        columns (for :func:`.kernels.zero_force_entries`)."""
         if self.lin is None or self.n_surface:
             return None
-        N, nv, nf = self.N, self.nv, self.nf
-        nz = 3 * nv + nf
+        N, nf = self.N, self.nf
         off = ~table[:, self._force_owner]
-        ii, cc = np.nonzero(off)
-        rows, cols = np.arange(nv), np.arange(nz)
-        ju = np.ravel_multi_index((ii[:, None], rows[None, :], 3 * nv + cc[:, None]), (N, nv, nz)).ravel()
-        jp = np.ravel_multi_index((ii[:, None], cc[:, None], cols[None, :]), (N, nf, nz)).ravel()
-        return (~off).astype(float), np.ravel_multi_index((ii, cc), (N, nf)), ju, jp
+        ii, cc = (np.ascontiguousarray(x, dtype=np.int64) for x in np.nonzero(off))
+        return (~off).astype(float), np.ravel_multi_index((ii, cc), (N, nf)), ii, cc
 
     def _group(self, ev: ContactSetStages, idx: np.ndarray) -> tuple:
         """(ev, idx, flat indices): the group's entries in the flattened (N, n_f) F and Psi, (N, nc, 3) p_ref,
@@ -546,7 +543,7 @@ class StageModel:
         contact: the inactive contacts' forces set to zero (so that they do not enter u, (19)), then their
         force columns of Ju and their rows of Psi and Jpsi set to zero: the numbers of the grouped
         evaluation, without gathering and scattering the groups."""
-        fmask, pi, jui, jpi = self._mask
+        fmask, pi, ii, cc = self._mask
         P = self.stage_targets()[0]
         Fm = F * fmask
         if not jac:
@@ -554,9 +551,7 @@ class StageModel:
             np.put(psi, pi, 0.0)
             return u, psi
         u, psi, Ju, Jpsi = self.lin.linearize(Q, V, A, Fm, P, self.k_v, self.k_q)
-        np.put(psi, pi, 0.0)
-        np.put(Ju, jui, 0.0)
-        np.put(Jpsi, jpi, 0.0)
+        zero_force_entries(ii, cc, 3 * self.nv, psi, Ju, Jpsi)
         return u, psi, Ju, Jpsi
 
     def _grouped(self, Q, V, A, F, jac: bool):

@@ -358,6 +358,9 @@ class StageModel:
             # the compiled path on one Data per stage when Pinocchio's storage allows it (else the stack)
             self.lin = ContactLinearization.build(robot, self.contacts, N, self.cd)
             self.lin1 = ContactLinearization.build(robot, self.contacts, 1, self.cd1)
+            if self.lin is not None:  # the masked evaluation's kernel compiled (or loaded) here, not at a
+                e = np.zeros(0, dtype=np.int64)  # gait's first switch inside an update
+                zero_force_entries(e, e, 0, np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1, 1)))
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
             # values by rnea in balanced pieces of stages on horizon models of their copies (each call's

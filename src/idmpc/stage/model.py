@@ -34,6 +34,7 @@ from .kernels import (
     contact_linearization,
     contact_values,
     pack_free_stages,
+    zero_force_entries,
 )
 from .targets import ContactTargets
 
@@ -357,6 +358,9 @@ class StageModel:
             # the compiled path on one Data per stage when Pinocchio's storage allows it (else the stack)
             self.lin = ContactLinearization.build(robot, self.contacts, N, self.cd)
             self.lin1 = ContactLinearization.build(robot, self.contacts, 1, self.cd1)
+            if self.lin is not None:  # the masked evaluation's kernel compiled (or loaded) here, not at a
+                e = np.zeros(0, dtype=np.int64)  # gait's first switch inside an update
+                zero_force_entries(e, e, 0, np.zeros((1, 1)), np.zeros((1, 1, 1)), np.zeros((1, 1, 1)))
         else:
             self.dyn = RNEADerivativesStack(robot.model, N)
             # values by rnea in balanced pieces of stages on horizon models of their copies (each call's
@@ -372,7 +376,7 @@ class StageModel:
         self.active = np.ones((N, self.nc), dtype=bool)
         self._active_forces: tuple | None = None  # (the table, its force columns' mask)
         self._sets: dict = {}
-        self._groups: list | None = None
+        self._groups: list | None = None  # [the table, its groups (None until needed)]: see _group_list
         self._mask: tuple | None = None  # the masked evaluation's indices of the table (_masking)
         self._group_cache: dict = {}
         self._stage_p = self._stage_R = None
@@ -409,7 +413,8 @@ class StageModel:
         or N sequences of contact names (:func:`.contact_sets.contact_sets`, whose errors it raises). The
         evaluator of a set is built at its first use and kept, and so are the groups of a table (a gait's
         tables recur: the same one at consecutive updates until a switch crosses a node, and once per
-        cycle), up to :data:`GROUP_CACHE` tables."""
+        cycle), up to :data:`GROUP_CACHE` tables. With the masked evaluation (:meth:`_masking`) the groups
+        and their evaluators are built only when asked for (:attr:`groups`): the masked pass needs neither."""
         table = contact_sets(self.contacts, self.N, active)
         if np.array_equal(table, self.active):  # the same table: the same object, whose derived arrays stand
             table = self.active
@@ -421,31 +426,36 @@ class StageModel:
         cache = self._group_cache
         hit = cache.get(key)
         if hit is None:
-            groups: dict = {}
-            for i, row in enumerate(table):
-                groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
-            hit = ([self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()],
-                   self._masking(table))
+            entry = [table.copy(), None]
+            hit = (entry, self._masking(table))
+            if hit[1] is None:  # the grouped evaluation: its groups now
+                self._group_list(entry)
             if len(cache) >= GROUP_CACHE:
                 cache.clear()
             cache[key] = hit
         self._groups, self._mask = hit
 
+    def _group_list(self, entry: list) -> list:
+        """The groups of the table of a cache entry [table, groups]: (evaluator, stage indices, flat indices
+        of :meth:`_group`) per contact set, in order of first stage; built at the first call and kept."""
+        if entry[1] is None:
+            groups: dict = {}
+            for i, row in enumerate(entry[0]):
+                groups.setdefault(tuple(int(c) for c in np.flatnonzero(row)), []).append(i)
+            entry[1] = [self._group(self._evaluator(S), np.asarray(idx, dtype=np.int64)) for S, idx in groups.items()]
+        return entry[1]
+
     def _masking(self, table) -> tuple | None:
         """What the masked evaluation of a table needs (None without the compiled path of every contact, or
         with a surface contact): the force mask (N, n_f) (1 on the active contacts' columns, 0 elsewhere)
-        and the flat indices of the inactive contacts' entries in Psi (N, n_f), their force columns in Ju
-        (N, nv, nz) and their rows in Jpsi (N, n_f, nz)."""
+        and the inactive contacts' entries: their flat indices in Psi (N, n_f), and their stages and force
+        columns (for :func:`.kernels.zero_force_entries`)."""
         if self.lin is None or self.n_surface:
             return None
-        N, nv, nf = self.N, self.nv, self.nf
-        nz = 3 * nv + nf
+        N, nf = self.N, self.nf
         off = ~table[:, self._force_owner]
-        ii, cc = np.nonzero(off)
-        rows, cols = np.arange(nv), np.arange(nz)
-        ju = np.ravel_multi_index((ii[:, None], rows[None, :], 3 * nv + cc[:, None]), (N, nv, nz)).ravel()
-        jp = np.ravel_multi_index((ii[:, None], cc[:, None], cols[None, :]), (N, nf, nz)).ravel()
-        return (~off).astype(float), np.ravel_multi_index((ii, cc), (N, nf)), ju, jp
+        ii, cc = (np.ascontiguousarray(x, dtype=np.int64) for x in np.nonzero(off))
+        return (~off).astype(float), np.ravel_multi_index((ii, cc), (N, nf)), ii, cc
 
     def _group(self, ev: ContactSetStages, idx: np.ndarray) -> tuple:
         """(ev, idx, flat indices): the group's entries in the flattened (N, n_f) F and Psi, (N, nc, 3) p_ref,
@@ -466,7 +476,7 @@ class StageModel:
     def groups(self) -> list:
         """[(the :class:`ContactSetStages` of a set, the indices of its stages)] in order of first stage; []
         when every contact is active at every stage (the default evaluators)."""
-        return [] if self._groups is None else [(g[0], g[1]) for g in self._groups]
+        return [] if self._groups is None else [(g[0], g[1]) for g in self._group_list(self._groups)]
 
     @property
     def uniform(self) -> bool:
@@ -539,7 +549,7 @@ class StageModel:
         contact: the inactive contacts' forces set to zero (so that they do not enter u, (19)), then their
         force columns of Ju and their rows of Psi and Jpsi set to zero: the numbers of the grouped
         evaluation, without gathering and scattering the groups."""
-        fmask, pi, jui, jpi = self._mask
+        fmask, pi, ii, cc = self._mask
         P = self.stage_targets()[0]
         Fm = F * fmask
         if not jac:
@@ -547,9 +557,7 @@ class StageModel:
             np.put(psi, pi, 0.0)
             return u, psi
         u, psi, Ju, Jpsi = self.lin.linearize(Q, V, A, Fm, P, self.k_v, self.k_q)
-        np.put(psi, pi, 0.0)
-        np.put(Ju, jui, 0.0)
-        np.put(Jpsi, jpi, 0.0)
+        zero_force_entries(ii, cc, 3 * self.nv, psi, Ju, Jpsi)
         return u, psi, Ju, Jpsi
 
     def _grouped(self, Q, V, A, F, jac: bool):
@@ -563,7 +571,7 @@ class StageModel:
         if jac:
             Ju, Jpsi = np.zeros((N, nv, nz)), np.zeros((N, nf, nz))
         take, put = np.take, np.put
-        for ev, idx, fi, pi, ri, jui, jpi in self._groups:
+        for ev, idx, fi, pi, ri, jui, jpi in self._group_list(self._groups):
             n = len(idx)
             args = (Q[idx], V[idx], A[idx], take(F, fi).reshape(n, ev.nf), take(P, pi).reshape(n, len(ev.S), 3),
                     None if ri is None else take(R, ri).reshape(n, len(ev.surf), 3, 3))

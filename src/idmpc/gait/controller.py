@@ -65,21 +65,23 @@ def build_gait_problem(robot, feet, planner: GaitPlanner, joints, weights: GaitW
     f_g = gravity_compensating_forces(robot, bound.contacts, q0)
     u_ref = gravity_compensating_torques(robot, bound.contacts, q0, f_g)
     u_ref[robot.passive_dofs] = 0.0
-    cache = {"t": np.zeros(0)}
+    cache = {"t": np.zeros(0), "bytes": b""}
 
     def refs(t):
         """The planner's references at the times t, evaluated once for the N + 1 stage times of an update:
-        the stage terms' times (its first N) are served from that evaluation."""
-        ct = cache["t"]
-        n = len(t)
-        if n <= len(ct) and np.array_equal(ct[:n], t):
-            return cache if n == len(ct) else {k: cache[k][:n] for k in "qvp"}
+        the stage terms' times (its first N) are served from that evaluation. The times are compared by
+        their bytes (one call; a -0.0 for 0.0 only costs a new evaluation)."""
+        t = np.ascontiguousarray(t, dtype=float)
+        tb, cb = t.tobytes(), cache["bytes"]
+        if len(tb) <= len(cb) and cb.startswith(tb):
+            n = len(t)
+            return cache if n == len(cache["t"]) else {k: cache[k][:n] for k in "qvp"}
         q = planner.configuration_reference(t, joints)
         v = planner.velocity_reference(t, robot.nv)
         p = planner.foot_references(t)
         for a in (q, v, p):
             a.flags.writeable = False
-        cache.update(t=np.array(t, dtype=float), q=q, v=v, p=p)
+        cache.update(t=t.copy(), bytes=tb, q=q, v=v, p=p)
         return cache
 
     @vectorized

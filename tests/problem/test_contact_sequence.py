@@ -89,3 +89,41 @@ def test_bad_contacts_and_times():
         sequence().sets_at([0.1, np.nan])
     with pytest.raises(ValueError, match="unknown contact 'Z'"):
         sequence().set_foothold("Z", 0.1, PA)
+
+
+def test_inactive_targets_and_phase_indices_against_a_plain_scan(rng):
+    """A random sequence with unknown footholds: each inactive contact's target is the foothold of the first
+    stance after it if known, else of the last one before it if known, else NaN; each time's phase the last
+    one starting at or before it (the first before all); both by a scan of the phases written here."""
+    names = ("A", "B", "C", "D")
+    K = 40
+    mask = rng.random((K, len(names))) < 0.6
+    mask[:, 0] = True  # never no contact at all
+    phases = []
+    for k in range(K):
+        active = [n for n, m in zip(names, mask[k]) if m]
+        holds = {n: rng.standard_normal(3) for n in active
+                 if (k == 0 or not mask[k - 1, names.index(n)]) and rng.random() < 0.7}  # a stance's first phase
+        phases.append(Phase(0.1 * k, 0.1 * (k + 1), active, holds))
+    seq = ContactSequence(names, phases)
+    got = seq._filled()
+    F = seq.footholds
+    for k in range(K):
+        for c in range(len(names)):
+            if mask[k, c]:
+                want = F[k, c]
+            else:
+                after = next((j for j in range(k + 1, K) if mask[j, c]), None)
+                before = next((j for j in range(k - 1, -1, -1) if mask[j, c]), None)
+                want = np.full(3, np.nan)
+                if after is not None and np.isfinite(F[after, c]).all():
+                    want = F[after, c]
+                elif before is not None and np.isfinite(F[before, c]).all():
+                    want = F[before, c]
+            np.testing.assert_array_equal(got[k, c], want)
+    t = np.concatenate([[-1.0, 0.0, 4.0, 7.5], 4.2 * rng.random(50)])
+    want = [max([k for k in range(K) if 0.1 * k <= x] or [0]) for x in t]
+    np.testing.assert_array_equal(seq.phase_index(t), want)
+    np.testing.assert_array_equal(seq.phase_index(t.reshape(2, -1)), np.reshape(want, (2, -1)))
+    with pytest.raises(ValueError, match="times contain NaN or inf"):
+        seq.phase_index([0.1, np.nan])

@@ -25,8 +25,49 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 __all__ = ["ContactSequence", "Phase"]
+
+
+@njit(cache=True)
+def _phase_indices(starts, t, out):  # pragma: no cover - compiled
+    """out[k]: the last phase whose start is <= t[k] (0 before the first), as ``np.searchsorted(starts, t,
+    'right') - 1`` clipped to the phases; False (out partly written) when a time is not finite."""
+    K = starts.shape[0]
+    for k in range(t.shape[0]):
+        tk = t[k]
+        if not math.isfinite(tk):
+            return False
+        lo, hi = 0, K  # the first start > tk, by bisection
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if starts[mid] <= tk:
+                lo = mid + 1
+            else:
+                hi = mid
+        out[k] = min(max(lo - 1, 0), K - 1)
+    return True
+
+
+@njit(cache=True)
+def _filled_footholds(footholds, mask, run_lo, run_hi, out):  # pragma: no cover - compiled
+    """out = the footholds (phases, n_contacts, 3) with an inactive contact's replaced by its next stance's
+    foothold if that is known (finite), else by its previous stance's if known, else left (NaN)."""
+    K, nc = mask.shape
+    for k in range(K):
+        for c in range(nc):
+            src = k
+            if not mask[k, c]:
+                kn, kp = run_hi[k, c] + 1, run_lo[k, c] - 1
+                if kn < K and math.isfinite(footholds[kn, c, 0]) and math.isfinite(footholds[kn, c, 1]) \
+                        and math.isfinite(footholds[kn, c, 2]):
+                    src = kn
+                elif kp >= 0 and math.isfinite(footholds[kp, c, 0]) and math.isfinite(footholds[kp, c, 1]) \
+                        and math.isfinite(footholds[kp, c, 2]):
+                    src = kp
+            for r in range(3):
+                out[k, c, r] = footholds[src, c, r]
 
 
 class Phase:
@@ -126,13 +167,6 @@ class ContactSequence:
                             raise ValueError(f"contact {self.contacts[c]!r}: phases {given[0]} and {k} of one "
                                              "stance give different footholds")
                     self.footholds[run, c] = first
-        # what _filled needs that the footholds do not change: per phase and contact, an inactive contact's
-        # next stance's first phase (a swing ends at one) and its previous stance's last phase, if any
-        cols = np.arange(self.nc)
-        self._next = (np.minimum(self.run_hi + 1, K - 1), cols)
-        self._prev = (np.maximum(self.run_lo - 1, 0), cols)
-        self._off_next = ~self.mask & (self.run_hi + 1 < K)
-        self._off_prev = ~self.mask & (self.run_lo > 0)
         self._filled_cache = None
 
     # ------------------------------------------------------------------ queries
@@ -165,9 +199,10 @@ class ContactSequence:
         """The phase of each time (K,): the last phase whose start is <= t (the first before the first
         phase), so that [start, end) phases hold and a gap or the end keeps the previous phase."""
         t = np.atleast_1d(np.asarray(times, dtype=float))
-        if not np.isfinite(t).all():
+        out = np.empty(t.shape, dtype=np.int64)
+        if not _phase_indices(self.starts, np.ascontiguousarray(t).reshape(-1), out.reshape(-1)):
             raise ValueError("times contain NaN or inf")
-        return np.minimum(np.maximum(np.searchsorted(self.starts, t, side="right") - 1, 0), len(self.phases) - 1)
+        return out
 
     def set_foothold(self, name: str, time: float, p) -> None:
         """The foothold of contact ``name`` over its stance containing ``time`` (the whole stance);
@@ -216,12 +251,7 @@ class ContactSequence:
         previous one's; NaN if neither is known)."""
         if self._filled_cache is not None:
             return self._filled_cache
-        P = self.footholds.copy()
-        P_next = self.footholds[self._next]
-        P_prev = self.footholds[self._prev]
-        use_next = self._off_next & np.isfinite(P_next).all(axis=2)
-        use_prev = self._off_prev & ~use_next & np.isfinite(P_prev).all(axis=2)
-        P[use_next] = P_next[use_next]
-        P[use_prev] = P_prev[use_prev]
+        P = np.empty_like(self.footholds)
+        _filled_footholds(self.footholds, self.mask, self.run_lo, self.run_hi, P)
         self._filled_cache = P
         return P

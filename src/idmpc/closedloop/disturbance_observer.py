@@ -111,9 +111,9 @@ class MomentumObserver:
         # the previous measurement, and the buffers of one period's midpoint velocity, acceleration and e
         self._q0, self._v0 = np.zeros(robot.nq), np.zeros(robot.nv)
         self._v_mid, self._a, self._e = np.zeros(robot.nv), np.zeros(robot.nv), np.zeros(robot.nv)
-        # on a vector space (nq = nv: revolute, prismatic, ... joints) the midpoint configuration is written by
-        # the midpoint kernel into this buffer; else it is pin.interpolate's, and the buffer is empty
-        self._q_mid = np.zeros(robot.nq if robot.nq == robot.nv else 0)
+        # on a vector space the midpoint configuration is written by the midpoint kernel into this buffer;
+        # else it is pin.interpolate's, and the buffer is empty
+        self._q_mid = np.zeros(robot.nq if robot.is_vector_space else 0)
         self._motors = np.zeros(robot.nv)
         self._motors[robot.actuated_dofs] = 1.0
         self._started = False

@@ -82,11 +82,12 @@ PAPER_ANYMAL_MS = 83.0
 
 #: run lengths, full (False) and quick (True); None keeps the experiment's own default
 _PLAN = {
-    False: {"swingup_duration": 10.0, "fd_duration": 10.0, "ipopt_duration": 10.0, "bench_joints": (4, 8, 16, 24, 32),
-            "bench_passive": (0, 2, 4, 6, 8), "bench_updates": 200, "anymal_duration": None, "anymal_kmax": None,
-            "video_fps": 30, "anymal_video_fps": 20},
-    True: {"swingup_duration": 2.0, "fd_duration": 1.0, "ipopt_duration": 0.15, "bench_joints": (4, 8), "bench_passive": (0, 2),
-           "bench_updates": 20, "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 10, "anymal_video_fps": 10},
+    False: {"swingup_duration": 10.0, "fd_duration": 10.0, "ipopt_duration": 10.0,
+            "bench_joints": (4, 8, 16, 24, 32), "bench_passive": (0, 2, 4, 6, 8), "bench_updates": 200,
+            "anymal_duration": None, "anymal_kmax": None, "video_fps": 30, "anymal_video_fps": 20},
+    True: {"swingup_duration": 2.0, "fd_duration": 1.0, "ipopt_duration": 0.15,
+           "bench_joints": (4, 8), "bench_passive": (0, 2), "bench_updates": 20,
+           "anymal_duration": 0.5, "anymal_kmax": 5, "video_fps": 10, "anymal_video_fps": 10},
 }
 
 

@@ -303,40 +303,41 @@ class InverseDynamicsFormulation(Formulation):
         numpy paths and the fused kernel subtract it where they write those rows, the compiled contact
         residual by one vector subtraction), the torque cost's offset W_u d and, with time-invariant
         references, the offsets dict itself (one object whose arrays follow d, so the compiled residual's
-        offset tables are built once, not once per call). ``in_place``: the arrays of the previous call,
-        rewritten for a bound d's new value."""
+        offset tables are built once, not once per call). Their arrays are allocated for a new d, and
+        rewritten ``in_place`` for a bound d's new value."""
         d = self._disturbance.value
-        if in_place:
-            if self._d_passive is not None:
-                np.take(d, self.passive, out=self._d_passive)
-                if self._d_rows is not None:
-                    self._d_rows_buffer[:, self._on:self._om] = self._d_passive
-            if self._Wd is not None:
-                np.dot(d, self._fused["u"].W, out=self._Wd)
-                if self._static_c_d is not None:
+        if not in_place:
+            self._ref_cache.clear()  # the torque cost's offsets of time_data
+            self._d_rows = self._d_passive = self._Wd = self._static_c_d = None
+            if d is None:
+                return
+            if self.np_:
+                self._d_passive = np.empty(self.np_)
+                if self._kern is not None:
+                    self._d_rows = self._d_rows_buffer.reshape(-1)
+            if "u" in self._fused:
+                self._Wd = np.empty(self.nv)
+                if not self._time_varying:
                     cu = self._static_c.get("u")
-                    u_off = self._static_c_d["u"]
-                    if cu is None:
-                        np.copyto(u_off, self._Wd)
-                    else:
-                        np.add(cu, self._Wd, out=u_off)
-                    fused = self.__dict__.get("_fused_id")
-                    if fused:
-                        fused.refresh_offsets(self._static_c_d)
-            if self._time_varying or self._kern is not None:
-                self._ref_cache.clear()  # offsets of the references' times, built with the previous d
-            return
-        self._ref_cache.clear()  # the torque cost's offsets of time_data
-        self._d_rows = self._d_passive = None
-        if d is not None and self.np_:
-            self._d_passive = np.ascontiguousarray(d[self.passive])
-            if self._kern is not None:
+                    self._static_c_d = {**self._static_c,
+                                        "u": np.empty(self.nv if cu is None else np.broadcast(cu, self._Wd).shape)}
+        elif self._time_varying or self._kern is not None:
+            self._ref_cache.clear()  # offsets of the references' times, built with the previous d
+        if self._d_passive is not None:
+            np.take(d, self.passive, out=self._d_passive)
+            if self._d_rows is not None:
                 self._d_rows_buffer[:, self._on:self._om] = self._d_passive
-                self._d_rows = self._d_rows_buffer.reshape(-1)
-        self._Wd = None if d is None or "u" not in self._fused else d @ self._fused["u"].W
-        self._static_c_d = None
-        if self._Wd is not None and not self._time_varying:
-            self._static_c_d = self._offset_torque_cost(self._static_c)
+        if self._Wd is not None:
+            np.dot(d, self._fused["u"].W, out=self._Wd)
+            if self._static_c_d is not None:
+                cu, u_off = self._static_c.get("u"), self._static_c_d["u"]
+                if cu is None:
+                    np.copyto(u_off, self._Wd)
+                else:
+                    np.add(cu, self._Wd, out=u_off)
+                fused = self.__dict__.get("_fused_id")
+                if fused:  # its cached offset tables of this dict
+                    fused.refresh_offsets(self._static_c_d)
 
     def _offset_torque_cost(self, c: dict) -> dict:
         """The fused offsets with the torque cost's c_u + W_u d: W_u (ID - d) - c_u = W_u ID - (c_u + W_u d)."""

@@ -282,9 +282,8 @@ def _leg(name: str) -> str:
 def gait_sequence(feet, settings: GaitSettings, t0: float = 0.0, schedule: Schedule | None = None) -> ContactSequence:
     """The contact sequence over the feet (names starting with LF, LH, RF, RH or another of
     :data:`LEG_PREFIXES`), from t0: of ``schedule`` (each gait segment's cycles, all feet down elsewhere;
-    module docstring) with the times of
-    ``settings``, or without one of ``settings``' constant gait (:meth:`Schedule.constant`); footholds not
-    set (the planner sets them)."""
+    module docstring) with the times of ``settings``, or without one of ``settings``' constant gait
+    (:meth:`Schedule.constant`); footholds not set (the planner sets them)."""
     if schedule is None:
         schedule = Schedule.constant(settings, Command())
     P, Tsw = settings.period, settings.swing_time

@@ -317,23 +317,23 @@ class CGMRES:
     def set_disturbance(self, d) -> None:
         """The constant generalized disturbance d (nv,) of the model from the next update on, u = ID - d
         (the formulation's ``set_disturbance``; None: none)."""
-        setter = getattr(self.formulation, "set_disturbance", None)
-        if setter is None:
-            raise TypeError(f"the {self.formulation.name!r} formulation does not take a disturbance "
-                            "(the inverse-dynamics one does)")
-        setter(d)
+        self._disturbance_method("set_disturbance")(d)
         self._refresh_disturbance = None
 
     def bind_disturbance(self, d: np.ndarray) -> None:
         """As :meth:`set_disturbance`, with d read in place from the caller's float64 (nv,) array at the start
         of every update and solve (an observer's estimate, which its owner keeps finite): no copy, check or
         new object per update (the formulation's ``bind_disturbance``)."""
-        binder = getattr(self.formulation, "bind_disturbance", None)
-        if binder is None:
+        self._disturbance_method("bind_disturbance")(d)
+        self._refresh_disturbance = self.formulation.refresh_disturbance
+
+    def _disturbance_method(self, name: str):
+        """The formulation's method ``name`` of the disturbance; ``TypeError`` for one without a disturbance."""
+        method = getattr(self.formulation, name, None)
+        if method is None:
             raise TypeError(f"the {self.formulation.name!r} formulation does not take a disturbance "
                             "(the inverse-dynamics one does)")
-        binder(d)
-        self._refresh_disturbance = self.formulation.refresh_disturbance
+        return method
 
     def control(self, q, v) -> np.ndarray:
         """(33), or (34)+(33) with delay compensation, from the current solution."""

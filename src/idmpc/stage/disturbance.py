@@ -22,8 +22,7 @@ from ..robot import Robot
 
 
 class StageDisturbance:
-    """d of u = ID - d, or None (no disturbance: the methods return their argument, or a copy of it where
-    they return a new array).
+    """d of u = ID - d, or None (no disturbance: the methods return their argument).
 
     ``rows``: the number of stages whose torques (rows, nv) :meth:`apply` takes at once; d is kept copied
     into each of these rows, so that u = ID - d of a horizon is one elementwise pass (numpy's broadcast
@@ -82,16 +81,13 @@ class StageDisturbance:
         """u = ID - d from ID (..., nv) (ID itself, not a copy, without a disturbance)."""
         return id_torque if self.value is None else id_torque - self.value
 
-    def apply(self, id_torque: np.ndarray, owned: bool) -> np.ndarray:
-        """u = ID - d from ID (..., nv): written over ID when the caller owns it (``owned``), else a new array
-        (a copy of ID without a disturbance), in one pass either way; ID of ``rows`` stages takes d as of the
-        last refresh."""
+    def apply(self, id_torque: np.ndarray) -> np.ndarray:
+        """u = ID - d written over ID (..., nv), the caller's array (ID itself without a disturbance); ID of
+        ``rows`` stages takes d as of the last refresh."""
         if self.value is None:
-            return id_torque if owned else id_torque.copy()
-        d = self._rows if id_torque.shape == self._rows.shape else self.value
-        if owned:
-            return np.subtract(id_torque, d, out=id_torque)
-        return np.subtract(id_torque, d)
+            return id_torque
+        return np.subtract(id_torque, self._rows if id_torque.shape == self._rows.shape else self.value,
+                           out=id_torque)
 
     def acting_force(self, tau: np.ndarray) -> np.ndarray:
         """tau + d: the generalized force on the robot when its motors apply tau (for FD(q, v, tau + d))."""

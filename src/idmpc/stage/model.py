@@ -591,7 +591,7 @@ class StageModel:
         if not self.nc:
             return self._free_values(Q, V, A), self._no_rows
         u, psi = self._id_values(Q, V, A, F)
-        return self._disturbance.apply(u, owned=True), psi
+        return self._disturbance.apply(u), psi
 
     def linearize(self, Q, V, A, F):
         """(u, Psi, Ju (N, nv, nz), Jpsi (N, nf, nz)), z = (dq, dv, da, df); a bound d read anew."""
@@ -599,11 +599,11 @@ class StageModel:
             return self._free_linearize(Q, V, A)
         self._disturbance.refresh()
         u, psi, Ju, Jpsi = self._id_linearize(Q, V, A, F)
-        return self._disturbance.apply(u, owned=True), psi, Ju, Jpsi
+        return self._disturbance.apply(u), psi, Ju, Jpsi
 
     def control(self, q, v, a0, f0) -> np.ndarray:
         """(33): u = ID(q, v, a_0, f_0) - d at one state (stage 0's contact set)."""
-        return self._disturbance.apply(self._id_control(q, v, a0, f0), owned=self.nc > 0)
+        return self._disturbance.apply(self._id_control(q, v, a0, f0))
 
     def _free_values(self, Q, V, A) -> np.ndarray:
         """u = ID - d (N, nv), a new array, without contacts: rnea on the horizon pieces, each output copied
@@ -654,9 +654,9 @@ class StageModel:
         return cd.tau.copy(), psi, Ju, Jpsi
 
     def _id_control(self, q, v, a0, f0) -> np.ndarray:
-        """ID(q, v, a_0, f_0) at one state."""
-        if not self.nc:  # Pinocchio's buffer: control() copies it
-            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0))
+        """ID(q, v, a_0, f_0) at one state, an array the caller owns."""
+        if not self.nc:
+            return pin.rnea(self.robot.model, self._data, q, v, np.ascontiguousarray(a0)).copy()
         a0, f0 = np.ascontiguousarray(a0)[None], np.ascontiguousarray(f0)[None]
         if self._groups is not None:  # stage 0's contact set
             ev = self._evaluator(tuple(int(c) for c in np.flatnonzero(self.active[0])))

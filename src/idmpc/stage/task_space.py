@@ -33,10 +33,10 @@ class HorizonKinematics:
     :meth:`load` runs ``computeJointJacobians`` (or ``forwardKinematics``, without Jacobians) on the K
     configurations in a few calls: the K stages are split into balanced pieces of at most
     :func:`~idmpc.stage.dynamics.horizon_copies` copies (:func:`~idmpc.stage.dynamics.horizon_pieces`), each
-    piece with its own Data (a Data's size grows as the cube of its model's nv). A frame's placements are its parent joint's placements (read per stage from
-    the pieces' Data) times the frame's placement in that joint, and its Jacobians come from the world joint
-    Jacobian of the K stages (the pieces' side by side) in one compiled call
-    (:func:`idmpc.stage._task_kernels.frame_jacobians`).
+    piece with its own Data (a Data's size grows as the cube of its model's nv). A frame's placements are its
+    parent joint's placements (read from the pieces' Data) times the frame's placement in that joint, and its
+    Jacobians come from the world joint Jacobian of the K stages (the pieces' side by side) in one compiled
+    call (:func:`idmpc.stage._task_kernels.frame_jacobians`).
     """
 
     def __init__(self, model, frame_ids):

@@ -62,6 +62,13 @@ def test_check_state_errors():
         r.check_state(np.zeros(3), np.zeros(2))
     with pytest.raises(ValueError, match="NaN"):
         r.check_state(np.array([0.0, np.nan]), np.zeros(2))
+    with pytest.raises(ValueError, match="v contains NaN or inf"):
+        r.check_state(np.zeros(2), np.array([-np.inf, 1.0]))
+    with pytest.raises(ValueError, match="q contains NaN or inf"):
+        r.check_state(np.array([np.inf, -np.inf]), np.zeros(2))
+    big = np.array([1e200, -1e200])  # finite, but its squares overflow: accepted
+    q, v = r.check_state(big, big)
+    assert np.array_equal(q, big) and np.array_equal(v, big)
     with pytest.raises(ValueError, match="unknown frame 'foot'"):
         r.frame_id("foot")
 

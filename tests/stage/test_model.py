@@ -6,6 +6,7 @@ import pytest
 
 from idmpc import planar_arm
 from idmpc.problem import Cost, Horizon, Problem
+from idmpc.problem.contacts import PointContact
 from idmpc.stage import StageModel
 from idmpc.utils.numdiff import numdiff
 from tests.stage.test_contact_kinematics import contact_problem
@@ -160,3 +161,29 @@ def test_values_without_contacts_in_pieces_are_per_stage_rnea(max_nv, rng, monke
     d = robot.create_data()
     for i in range(10):
         np.testing.assert_allclose(u[i], pin.rnea(robot.model, d, Q[i], V[i], A[i]), atol=1e-12)
+
+
+@pytest.mark.parametrize("N", [1, 7])
+def test_compiled_contact_linearization_on_any_number_of_stages(N, rng):
+    """The compiled stages (their Pinocchio calls into a few Data, each compiled call reading several) against
+    the numpy stack, on every leading block of n <= N stage rows (N not a multiple of the batch)."""
+    from idmpc.stage.model import DATA_BATCH, ContactLinearization, stack_jacobians
+    from idmpc.stage.contact_kinematics import ContactDynamicsStack
+    from tests.formulation.test_contacts import contact_robot
+
+    robot = contact_robot()
+    contacts = Problem(robot, Cost(), Cost(terminal=True),
+                       contacts=[PointContact("tip", offset=[0.01, 0.02, 0.03]), PointContact("corner")]).contacts
+    assert N == 1 or N % DATA_BATCH
+    lin = ContactLinearization.build(robot, contacts, N, ContactDynamicsStack(robot, contacts, N))
+    assert lin is not None
+    Q, V, A, F = _stages(robot, N, lin.nf, rng)
+    P = rng.standard_normal((N, 2, 3))
+    for n in range(1, N + 1):
+        got = lin.linearize(Q[:n], V[:n], A[:n], F[:n], P[:n], 3.0, 7.0) + lin.values(Q[:n], V[:n], A[:n], F[:n],
+                                                                                      P[:n], 3.0, 7.0)
+        cd = ContactDynamicsStack(robot, contacts, n)
+        cd.compute(Q[:n], V[:n], A[:n], F[:n])
+        psi, Ju, Jpsi = stack_jacobians(cd, F[:n], P[:n], None, 3.0, 7.0)
+        for a, b in zip(got, (cd.tau, psi, Ju, Jpsi, cd.tau, psi)):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * max(1.0, float(np.abs(b).max())))

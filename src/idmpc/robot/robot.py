@@ -172,13 +172,13 @@ class Robot:
             raise ValueError(f"{what}: q must have shape ({self.nq},), got {q.shape}")
         if v.shape != (self.nv,):
             raise ValueError(f"{what}: v must have shape ({self.nv},), got {v.shape}")
-        if math.isfinite(q.sum()) and math.isfinite(v.sum()):  # NaN and inf propagate to the sums (fast path)
+        if math.isfinite(q.dot(q) + v.dot(v)):  # NaN and inf propagate to the squared norms (fast path)
             return q, v
         if not np.all(np.isfinite(q)):
             raise ValueError(f"{what}: q contains NaN or inf: {q}")
         if not np.all(np.isfinite(v)):
             raise ValueError(f"{what}: v contains NaN or inf: {v}")
-        return q, v  # finite entries whose sum overflows
+        return q, v  # finite entries whose squares overflow
 
     def check_generalized_force(self, f, what: str = "generalized force") -> np.ndarray:
         """Return ``f`` as a float array of shape (nv,), or raise ``ValueError`` naming the problem."""

@@ -40,6 +40,11 @@ from .targets import ContactTargets
 
 __all__ = ["ContactLinearization", "ContactSetStages", "RowBuffer", "StageModel"]
 
+#: the stages that :class:`ContactLinearization` evaluates into as many Pinocchio ``Data`` before one compiled
+#: call reads them all: each call's dispatch costs about as much as the kernel's work on one stage, and a few
+#: Data stay in the core's cache (N of them do not, between updates)
+DATA_BATCH = 4
+
 #: contact-set tables whose stage groups :meth:`StageModel.set_contact_sets` keeps (then it starts afresh)
 GROUP_CACHE = 64
 
@@ -50,16 +55,17 @@ class RowBuffer:
     the stack copied into the buffer once per call (:meth:`load`).
     """
 
-    __slots__ = ("buf", "rows")
+    __slots__ = ("buf", "rows", "K")
 
     def __init__(self, K: int, n: int):
         self.buf = np.empty((K, n))
         self.rows = list(self.buf)
+        self.K = K
 
     def load(self, a) -> list:
         """Copy the (n, n_cols) stack a, n <= K, into the first n rows; their views."""
         n = len(a)
-        if n == len(self.rows):
+        if n == self.K:
             np.copyto(self.buf, a)
             return self.rows
         np.copyto(self.buf[:n], a)
@@ -93,12 +99,14 @@ class ContactLinearization:
     def __init__(self, robot, contacts, N: int, share: ContactLinearization | None = None):
         """``share``: another instance on the same robot and N (another contact set) whose Data, horizon
         models and row buffers this one uses too (its contact tables and fext are its own): the sets are
-        evaluated one after the other, and one Data stays in cache."""
+        evaluated one after the other, and the same few Data stay in cache."""
         m = self.model = robot.model
         self.N, self.nv, self.nf = N, robot.nv, 3 * len(contacts)
         nJ = m.njoints
-        datas, fexts = stage_datas(m, 1) if share is None else ([share.data], [zero_fext(m)])
-        self.data = datas[0]
+        B = min(DATA_BATCH, N)
+        datas, fexts = stage_datas(m, B) if share is None else (share.datas, [zero_fext(m) for _ in range(B)])
+        self.datas = datas
+        self._stage_datas = [datas[i % B] for i in range(N)]
         addr, self.dq_rows = address_table(m, datas, fexts, robot.nv)
         # the placements: horizon models of K copies, one Data per chunk (its size grows as (K nv)³)
         if share is not None:
@@ -110,9 +118,9 @@ class ContactLinearization:
             self.big = horizon_model(m, K)
             self.big_datas = [self.big.createData() for _ in range(chunks)]
             self._Qb = np.tile(pin.neutral(m), (chunks, K))  # the unused copies of the last chunk stay neutral
-        # stage i's row: the one Data's addresses, its own fext and its placements in copy i % K of its chunk
-        self.fexts = [fexts[0]] + [zero_fext(m) for _ in range(N - 1)]
-        self.addr = np.repeat(addr, N, axis=0)
+        # stage i's row: the addresses of Data i % B, its own fext and its placements in copy i % K of its chunk
+        self.fexts = fexts + [zero_fext(m) for _ in range(N - B)]
+        self.addr = addr[np.arange(N) % B]
         bases = [se3_array_base(bd.oMi, self.big.njoints, "the horizon model's oMi") for bd in self.big_datas]
         for i in range(N):
             c, k = divmod(i, K)
@@ -140,8 +148,8 @@ class ContactLinearization:
         self._q, self._v, self._a = ((share._q, share._v, share._a) if share is not None else
                                      (RowBuffer(N, m.nq), RowBuffer(N, robot.nv), RowBuffer(N, robot.nv)))
         # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
-        self.vaddr = np.full(N, sixvector_base(self.data.v, nJ, "data.v"), dtype=np.int64)
-        self.aaddr = np.full(N, sixvector_base(self.data.a_gf, nJ, "data.a_gf"), dtype=np.int64)
+        self.vaddr = np.array([sixvector_base(datas[i % B].v, nJ, "data.v") for i in range(N)], dtype=np.int64)
+        self.aaddr = np.array([sixvector_base(datas[i % B].a_gf, nJ, "data.a_gf") for i in range(N)], dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
     def _placements(self, Q, F) -> list:
@@ -165,23 +173,25 @@ class ContactLinearization:
         """(u (n, nv), Psi (n, nf)) of the first n = len(Q) <= N stage rows without derivatives (the line
         search's evaluations): the placements, then per stage ``rnea`` with fext, whose joint velocities and
         accelerations give Psi. p_ref (n, nc, 3): the stages' contact targets."""
-        m, d, N = self.model, self.data, len(Q)
+        m, ds, N, B = self.model, self._stage_datas, len(Q), len(self.datas)
         Q = self._placements(Q, F)
         V, A = self._v.load(V), self._a.load(A)
         addr, vaddr, aaddr, nJ, cj, p_loc, grav = (self.addr, self.vaddr, self.aaddr, m.njoints, self.cj,
                                                    self.p_loc, self.grav)
         k_v, k_q = float(k_v), float(k_q)
         psi, u = np.empty((N, self.nf)), np.empty((N, self.nv))
-        rnea = pin.rnea
-        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
-            rnea(m, d, q, v, a, fx)
-            contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, u, psi, i, i + 1)
+        rnea, fx = pin.rnea, self.fexts
+        for i0 in range(0, N, B):  # B stages into their B Data, then one compiled call reads them
+            i1 = min(i0 + B, N)
+            for i in range(i0, i1):
+                rnea(m, ds[i], Q[i], V[i], A[i], fx[i])
+            contact_values(addr, vaddr, aaddr, nJ, cj, p_loc, grav, p_ref, k_v, k_q, u, psi, i0, i1)
         return u, psi
 
     def linearize(self, Q, V, A, F, p_ref, k_v, k_q):
         """(u (n, nv), Psi (n, nf), Ju (n, nv, nz), Jpsi (n, nf, nz)) of the first n = len(Q) <= N stage rows
         with world-aligned forces F (n, nf) and contact targets p_ref (n, nc, 3)."""
-        m, d, N, nv, nf = self.model, self.data, len(Q), self.nv, self.nf
+        m, ds, N, nv, nf, B = self.model, self._stage_datas, len(Q), self.nv, self.nf, len(self.datas)
         Q = self._placements(Q, F)
         V, A = self._v.load(V), self._a.load(A)
         Vb, Ab = self._v.buf, self._a.buf
@@ -191,11 +201,13 @@ class ContactLinearization:
         nz = 3 * nv + nf
         u, psi = np.empty((N, nv)), np.empty((N, nf))
         Ju, Jpsi = np.empty((N, nv, nz)), np.empty((N, nf, nz))
-        rnead = pin.computeRNEADerivatives
-        for i, (q, v, a, fx) in enumerate(zip(Q, V, A, self.fexts)):
-            rnead(m, d, q, v, a, fx)
+        rnead, fx = pin.computeRNEADerivatives, self.fexts
+        for i0 in range(0, N, B):
+            i1 = min(i0 + B, N)
+            for i in range(i0, i1):
+                rnead(m, ds[i], Q[i], V[i], A[i], fx[i])
             contact_linearization(addr, dq_rows, nJ, cj, p_loc, sup, nsup, root, Vb, Ab, F, p_ref, k_v, k_q, u,
-                                  Ju, Jpsi, psi, i, i + 1)
+                                  Ju, Jpsi, psi, i0, i1)
         return u, psi, Ju, Jpsi
 
     def _agrees(self, cd: ContactDynamicsStack) -> bool:
@@ -611,7 +623,8 @@ class StageModel:
         nv = self.nv
         u = np.empty((self.N, nv))
         rows = self._disturbance.rows()
-        Q, V, A = (np.ascontiguousarray(x) for x in (Q, V, A))
+        asc = np.ascontiguousarray
+        Q, V, A = asc(Q), asc(V), asc(A)
         for s, e, big, bd in self.values_pieces:
             tau = pin.rnea(big, bd, Q[s:e].reshape(-1), V[s:e].reshape(-1), A[s:e].reshape(-1)).reshape(e - s, nv)
             if rows is None:

@@ -538,8 +538,8 @@ class NewtonRiccati:
         if plan is None:
             plan = self._plan = self._reference_plan(ti)
         const_refs, callables, varying, offs0, offsT0, c0, cT0 = plan
-        rc = _References(t=t, dtau=dtau, ti=ti, ref=dict(const_refs), offs=offs0, offsT=offsT0, const=c0,
-                         constT=cT0)
+        rc = _References(t=t, dtau=dtau, ti=ti, ref=dict(const_refs) if callables else const_refs, offs=offs0,
+                         offsT=offsT0, const=c0, constT=cT0)  # the constant references' dict is not written
         if not callables:  # constant references: only the times change
             self._ref_cache = rc = rc if self._pins is None else self._force_references(rc)
             return rc
@@ -847,7 +847,9 @@ class NewtonRiccati:
         dJ = fused_change(X, A, b.u, F, Xn, An, un, Fn, *self._tab, rc.offs, nq)
         if self._lie_terms:
             dJ += self._lie_change(rc, self._lie_terms, X[:N, :nq], Xn[:N, :nq])
-        ts, tT = self._task_values(rc, Xn[:N, :nq], Xn[:N, nq:], Xn[N:, :nq], Xn[N:, nq:])
+        ts, tT = 0.0, 0.0
+        if self._tasks is not None or self._tasks_T is not None:
+            ts, tT = self._task_values(rc, Xn[:N, :nq], Xn[:N, nq:], Xn[N:, :nq], Xn[N:, nq:])
         dJ += ts - b.task_cost[0]  # the task-space terms' change, as a difference of values
         dJ *= dtau
         Ad, Ud, Fd, _ = self._terminal_dummies

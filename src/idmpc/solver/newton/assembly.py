@@ -24,41 +24,88 @@ VARS = ("q", "v", "a", "u", "f")
 
 
 @njit(cache=True, inline="always")
-def _weighted(W, w, k, diag, x, i, c0, n, out):  # pragma: no cover - compiled
-    """out[:n] = W[k] x with x = row i of a stack from column c0 (W[k] diagonal: w[k] * x)."""
-    if diag:
-        for r in range(n):
-            out[r] = w[k, r] * x[i, c0 + r]
-    else:
-        for r in range(n):
-            acc = 0.0
-            for l in range(n):
-                acc += W[k, r, l] * x[i, c0 + l]
-            out[r] = acc
-
-
-@njit(cache=True, inline="always")
-def _grad_row(x, i, c0, n, W, w, k, diag, offs, gk):  # pragma: no cover - compiled
-    """gk[:n] = W[k] y - c_i for y = x[i, c0:c0 + n]; returns 0.5 yᵀ W y - yᵀ c_i."""
-    _weighted(W, w, k, diag, x, i, c0, n, gk)
+def _grad_diag(x, i, c0, n, w, k, offs, g, gc0):  # pragma: no cover - compiled
+    """g[i, gc0:gc0 + n] += W[k] y - c_i for y = x[i, c0:c0 + n] and a diagonal W[k] = diag(w[k]); returns
+    0.5 yᵀ W y - yᵀ c_i."""
     val = 0.0
     for r in range(n):
+        y = x[i, c0 + r]
+        gk = w[k, r] * y
         c = offs[i, k, r]
-        val += x[i, c0 + r] * (0.5 * gk[r] - c)
-        gk[r] -= c
+        val += y * (0.5 * gk - c)
+        g[i, gc0 + r] += gk - c
     return val
 
 
 @njit(cache=True, inline="always")
-def _change_row(x0, x1, i, c0, n, W, w, k, diag, offs, mid, gm):  # pragma: no cover - compiled
-    """(y1 - y0)ᵀ (W (y0 + y1)/2 - c_i) for y = x[i, c0:c0 + n]."""
+def _grad_full(x, i, c0, n, W, w, k, diag, offs, g, gc0):  # pragma: no cover - compiled
+    """:func:`_grad_diag` for any W[k] (``diag``: use its diagonal w[k])."""
+    val = 0.0
     for r in range(n):
-        mid[0, r] = 0.5 * (x0[i, c0 + r] + x1[i, c0 + r])
-    _weighted(W, w, k, diag, mid, 0, 0, n, gm)
+        if diag:
+            gk = w[k, r] * x[i, c0 + r]
+        else:
+            gk = 0.0
+            for l in range(n):
+                gk += W[k, r, l] * x[i, c0 + l]
+        c = offs[i, k, r]
+        val += x[i, c0 + r] * (0.5 * gk - c)
+        g[i, gc0 + r] += gk - c
+    return val
+
+
+@njit(cache=True, inline="always")
+def _change_diag(x0, x1, i, c0, n, w, k, offs):  # pragma: no cover - compiled
+    """(y1 - y0)ᵀ (W[k] (y0 + y1)/2 - c_i) for y = x[i, c0:c0 + n] and a diagonal W[k] = diag(w[k])."""
     out = 0.0
     for r in range(n):
-        out += (x1[i, c0 + r] - x0[i, c0 + r]) * (gm[r] - offs[i, k, r])
+        gm = w[k, r] * (0.5 * (x0[i, c0 + r] + x1[i, c0 + r]))
+        out += (x1[i, c0 + r] - x0[i, c0 + r]) * (gm - offs[i, k, r])
     return out
+
+
+@njit(cache=True, inline="always")
+def _change_full(x0, x1, i, c0, n, W, w, k, diag, offs):  # pragma: no cover - compiled
+    """:func:`_change_diag` for any W[k] (``diag``: use its diagonal w[k])."""
+    out = 0.0
+    for r in range(n):
+        if diag:
+            gm = w[k, r] * (0.5 * (x0[i, c0 + r] + x1[i, c0 + r]))
+        else:
+            gm = 0.0
+            for l in range(n):
+                gm += W[k, r, l] * (0.5 * (x0[i, c0 + l] + x1[i, c0 + l]))
+        out += (x1[i, c0 + r] - x0[i, c0 + r]) * (gm - offs[i, k, r])
+    return out
+
+
+@njit(cache=True, inline="always")
+def _torque_gradient(U, i, nv, W, w, diag, offs, Ju, g, nz):  # pragma: no cover - compiled
+    """g[i] += Ju_iᵀ (W u_i - c_i) (the torque term through u's Jacobian); returns 0.5 uᵀ W u - uᵀ c_i."""
+    val = 0.0
+    for r in range(nv):
+        if diag:
+            gr = w[3, r] * U[i, r]
+        else:
+            gr = 0.0
+            for l in range(nv):
+                gr += W[3, r, l] * U[i, l]
+        c = offs[i, 3, r]
+        val += U[i, r] * (0.5 * gr - c)
+        gr -= c
+        if gr != 0.0:
+            for j in range(nz):
+                g[i, j] += Ju[i, r, j] * gr
+    return val
+
+
+@njit(cache=True)
+def _all_diagonal(flags) -> bool:  # pragma: no cover - compiled
+    """Whether every present fused term has a diagonal weight."""
+    for k in range(flags.shape[0]):
+        if flags[k, 0] and not flags[k, 1]:
+            return False
+    return True
 
 
 @njit(cache=True)
@@ -68,40 +115,42 @@ def fused_gradient(X, A, U, F, Ju, W, w, flags, offs, nq, nv, g):  # pragma: no 
 
     K = g.shape[0] stages; X (>= K, nq + nv) (rows of the states), A, U (K, nv), F (K, nf);
     per variable k of VARS: W[k] (n, n) padded, w[k] its diagonal, flags[k] = (present, diagonal),
-    offs[i, k] the offset c_i. Ju (K, nv, nz) is read only when u is present. (Written out per
-    variable: a numba function returning or slicing arrays costs reference counting, more than the
-    arithmetic at these sizes.)
+    offs[i, k] the offset c_i. Ju (K, nv, nz) is read only when u is present. Each entry is accumulated
+    where it goes, and diagonal weights (the common case) have a loop of their own: scratch arrays, numba
+    functions returning or slicing arrays, and the full weights' loops beside the diagonal ones all cost
+    more than the arithmetic at these sizes.
     """
     K, nz = g.shape
     nf = F.shape[1]
     val = 0.0
-    gk = np.empty(W.shape[1])
+    if _all_diagonal(flags):
+        for i in range(K):
+            for j in range(nz):
+                g[i, j] = 0.0
+            if flags[0, 0]:
+                val += _grad_diag(X, i, 0, nq, w, 0, offs, g, 0)
+            if flags[1, 0]:
+                val += _grad_diag(X, i, nq, nv, w, 1, offs, g, nv)
+            if flags[2, 0]:
+                val += _grad_diag(A, i, 0, nv, w, 2, offs, g, 2 * nv)
+            if flags[3, 0]:
+                val += _torque_gradient(U, i, nv, W, w, True, offs, Ju, g, nz)
+            if flags[4, 0]:
+                val += _grad_diag(F, i, 0, nf, w, 4, offs, g, 3 * nv)
+        return val
     for i in range(K):
         for j in range(nz):
             g[i, j] = 0.0
         if flags[0, 0]:
-            val += _grad_row(X, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs, gk)
-            for r in range(nq):
-                g[i, r] += gk[r]
+            val += _grad_full(X, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs, g, 0)
         if flags[1, 0]:
-            val += _grad_row(X, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs, gk)
-            for r in range(nv):
-                g[i, nv + r] += gk[r]
+            val += _grad_full(X, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs, g, nv)
         if flags[2, 0]:
-            val += _grad_row(A, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs, gk)
-            for r in range(nv):
-                g[i, 2 * nv + r] += gk[r]
-        if flags[3, 0]:  # u: Juᵀ gk
-            val += _grad_row(U, i, 0, nv, W, w, 3, flags[3, 1] != 0, offs, gk)
-            for r in range(nv):
-                gr = gk[r]
-                if gr != 0.0:
-                    for j in range(nz):
-                        g[i, j] += Ju[i, r, j] * gr
+            val += _grad_full(A, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs, g, 2 * nv)
+        if flags[3, 0]:
+            val += _torque_gradient(U, i, nv, W, w, flags[3, 1] != 0, offs, Ju, g, nz)
         if flags[4, 0]:
-            val += _grad_row(F, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs, gk)
-            for r in range(nf):
-                g[i, 3 * nv + r] += gk[r]
+            val += _grad_full(F, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs, g, 3 * nv)
     return val
 
 
@@ -131,19 +180,30 @@ def fused_change(X0, A0, U0, F0, X1, A1, U1, F1, W, w, flags, offs, nq):  # prag
     K, nv = A0.shape
     nf = F0.shape[1]
     out = 0.0
-    mid = np.empty((1, W.shape[1]))
-    gm = np.empty(W.shape[1])
+    if _all_diagonal(flags):  # a loop of its own (:func:`fused_gradient`)
+        for i in range(K):
+            if flags[0, 0]:
+                out += _change_diag(X0, X1, i, 0, nq, w, 0, offs)
+            if flags[1, 0]:
+                out += _change_diag(X0, X1, i, nq, nv, w, 1, offs)
+            if flags[2, 0]:
+                out += _change_diag(A0, A1, i, 0, nv, w, 2, offs)
+            if flags[3, 0]:
+                out += _change_diag(U0, U1, i, 0, nv, w, 3, offs)
+            if flags[4, 0]:
+                out += _change_diag(F0, F1, i, 0, nf, w, 4, offs)
+        return out
     for i in range(K):
         if flags[0, 0]:
-            out += _change_row(X0, X1, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs, mid, gm)
+            out += _change_full(X0, X1, i, 0, nq, W, w, 0, flags[0, 1] != 0, offs)
         if flags[1, 0]:
-            out += _change_row(X0, X1, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs, mid, gm)
+            out += _change_full(X0, X1, i, nq, nv, W, w, 1, flags[1, 1] != 0, offs)
         if flags[2, 0]:
-            out += _change_row(A0, A1, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs, mid, gm)
+            out += _change_full(A0, A1, i, 0, nv, W, w, 2, flags[2, 1] != 0, offs)
         if flags[3, 0]:
-            out += _change_row(U0, U1, i, 0, nv, W, w, 3, flags[3, 1] != 0, offs, mid, gm)
+            out += _change_full(U0, U1, i, 0, nv, W, w, 3, flags[3, 1] != 0, offs)
         if flags[4, 0]:
-            out += _change_row(F0, F1, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs, mid, gm)
+            out += _change_full(F0, F1, i, 0, nf, W, w, 4, flags[4, 1] != 0, offs)
     return out
 
 

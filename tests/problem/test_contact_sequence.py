@@ -106,7 +106,7 @@ def test_inactive_targets_and_phase_indices_against_a_plain_scan(rng):
                  if (k == 0 or not mask[k - 1, names.index(n)]) and rng.random() < 0.7}  # a stance's first phase
         phases.append(Phase(0.1 * k, 0.1 * (k + 1), active, holds))
     seq = ContactSequence(names, phases)
-    got = seq._filled()
+    got = seq.filled_footholds()
     F = seq.footholds
     for k in range(K):
         for c in range(len(names)):
@@ -127,3 +127,16 @@ def test_inactive_targets_and_phase_indices_against_a_plain_scan(rng):
     np.testing.assert_array_equal(seq.phase_index(t.reshape(2, -1)), np.reshape(want, (2, -1)))
     with pytest.raises(ValueError, match="times contain NaN or inf"):
         seq.phase_index([0.1, np.nan])
+
+
+def test_written_footholds_reach_the_filled_targets():
+    """write_footholds (a planner's writes) replaces the kept filled footholds: the next query sees them."""
+    seq = ContactSequence(("A", "B"), [Phase(0.0, 0.5, ["A", "B"], {"A": [0, 0, 0], "B": [1, 0, 0]}),
+                                      Phase(0.5, 1.0, ["A"]), Phase(1.0, 1.5, ["A", "B"], {"B": [2, 0, 0]})])
+    np.testing.assert_array_equal(seq.filled_footholds()[1, 1], [2, 0, 0])  # B's next stance's foothold
+    seq.write_footholds(seq.stances(1)[1], 1, [3.0, 0.5, 0.0])
+    np.testing.assert_array_equal(seq.filled_footholds()[1, 1], [3.0, 0.5, 0.0])
+    active, targets = seq.sets_at([0.7, 1.2])
+    np.testing.assert_array_equal(targets[:, 1], [[3.0, 0.5, 0.0]] * 2)
+    seq.write_footholds(np.array([0]), np.array([0]), np.array([[0.1, 0.2, 0.0]]))
+    np.testing.assert_array_equal(seq.sets_at([0.2])[1][0, 0], [0.1, 0.2, 0.0])

@@ -353,9 +353,8 @@ class GaitPlanner:
         self.offsets = (Rz0.T @ (p0[:, :2] - q0[:2]).T).T  # r_j in the heading frame
         self.k_raibert = math.sqrt(max(q0[2] - self.ground, 0.0) / GRAVITY)
         for j, f in enumerate(self.feet):  # every stance until the first lift-off at the initial feet
-            for run in self.seq._stances(j):
-                self.seq.footholds[run, j] = [p0[j, 0], p0[j, 1], self.ground]
-        self.seq._filled_cache = None
+            for run in self.seq.stances(j):
+                self.seq.write_footholds(run, j, [p0[j, 0], p0[j, 1], self.ground])
         # per foot, the phases at which it touches down (a stance following a swing)
         self._touchdowns = [np.flatnonzero(self.seq.mask[1:, j] & ~self.seq.mask[:-1, j]) + 1
                             for j in range(len(self.feet))]
@@ -476,9 +475,9 @@ class GaitPlanner:
         hip = q[:2] + v_world * (t_td - t)[:, None] + hip_off
         # the final stance (walking over): under the hip, no step ahead
         p = hip + walking[:, None] * (step + self.k_raibert * (v_world - cmd0))
-        seq.footholds[rows, cols, :2] = p[which]
-        seq.footholds[rows, cols, 2] = self.ground
-        seq._filled_cache = None
+        P = np.empty((len(rows), 3))
+        P[:, :2], P[:, 2] = p[which], self.ground
+        seq.write_footholds(rows, cols, P)
 
     def _foothold_plan(self, k_now: int, until: float | None):
         """What :meth:`update` needs that depends on the time only through the current phase ``k_now`` and
@@ -533,6 +532,6 @@ class GaitPlanner:
         seq = self.seq
         t = np.atleast_1d(np.asarray(t, dtype=float))
         out = np.empty((len(t), seq.nc, 3))
-        foot_references(t, seq.phase_index(t), seq.mask, seq.run_lo, seq.run_hi, seq.starts, seq.ends, seq._filled(),
-                        float(self.settings.step_height), out)
+        foot_references(t, seq.phase_index(t), seq.mask, seq.run_lo, seq.run_hi, seq.starts, seq.ends,
+                        seq.filled_footholds(), float(self.settings.step_height), out)
         return out

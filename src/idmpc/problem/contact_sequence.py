@@ -158,7 +158,7 @@ class ContactSequence:
                 self._store(k, names.index(name), p)
         # a foothold given in one phase of a stance holds over the whole stance
         for c in range(self.nc):
-            for run in self._stances(c):
+            for run in self.stances(c):
                 given = [k for k in run if np.isfinite(self.footholds[k, c]).all()]
                 if given:
                     first = self.footholds[given[0], c].copy()
@@ -176,7 +176,7 @@ class ContactSequence:
             raise ValueError(f"phase {k}: the foothold of {self.contacts[c]!r} must be a finite 3-vector, got {p!r}")
         self.footholds[k, c] = a
 
-    def _stances(self, c: int) -> list[list[int]]:
+    def stances(self, c: int) -> list[list[int]]:
         """Contact c's stances: runs of consecutive phase indices in which it is active."""
         runs, cur = [], []
         for k in range(len(self.phases)):
@@ -218,6 +218,13 @@ class ContactSequence:
         self.footholds[run, c] = a
         self._filled_cache = None
 
+    def write_footholds(self, phases, contacts, P) -> None:
+        """Set the footholds of the (phase, contact) entries ``phases``, ``contacts`` (index arrays, or a run of
+        phases and one contact) to ``P`` (3-vectors, broadcast as numpy does), unchecked: a planner's writes,
+        many per update (:meth:`set_foothold` checks one stance's)."""
+        self.footholds[phases, contacts] = P
+        self._filled_cache = None
+
     def stance_bounds(self, name: str, time: float) -> tuple[float, float]:
         """(start, end) of contact ``name``'s stance or swing containing ``time`` (the run of consecutive
         phases with the same activity of that contact)."""
@@ -234,7 +241,7 @@ class ContactSequence:
         conventions of the module docstring. A stance contact without a foothold raises ``ValueError``."""
         idx = self.phase_index(times)
         active = self.mask[idx]
-        P = self._filled()
+        P = self.filled_footholds()
         targets = P[idx]
         finite = np.isfinite(targets)
         if finite.all():
@@ -246,9 +253,9 @@ class ContactSequence:
                              "without a foothold")
         return active, np.nan_to_num(targets, nan=0.0)
 
-    def _filled(self) -> np.ndarray:
+    def filled_footholds(self) -> np.ndarray:
         """The footholds (phases, n_contacts, 3), an inactive contact's the next stance's foothold (else the
-        previous one's; NaN if neither is known)."""
+        previous one's; NaN if neither is known); kept until a foothold changes (not to be written)."""
         if self._filled_cache is not None:
             return self._filled_cache
         P = np.empty_like(self.footholds)

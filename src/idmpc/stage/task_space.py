@@ -304,6 +304,8 @@ class TaskSpaceCosts:
         kinematic = self._batched + self._positions
         self.horizon_kinematics = (HorizonKinematics(robot.model, [self.terms[j].frame_id for j in kinematic])
                                    if kinematic else None)
+        self._P = (None, None)  # (references, the position terms' targets stacked (K, n, 3)), the last ones
+        self._w = np.diag(self.W).copy() if np.array_equal(self.W, np.diag(np.diag(self.W))) else None
 
     @classmethod
     def build(cls, robot, terms):
@@ -332,7 +334,7 @@ class TaskSpaceCosts:
         if hk is not None:
             hk.load(Q, jacobian)
         if self._positions:
-            P = np.stack([refs[j] for j in self._positions], axis=1)
+            P = self._position_targets(refs)
             hk.positions(self._position_frames, self._position_offsets, P, jacobian, r, J)
         if self._batched:
             for j in self._batched:
@@ -346,8 +348,18 @@ class TaskSpaceCosts:
                     r[i, off[j]:off[j + 1]] = ri
                     if jacobian:
                         J[i, off[j]:off[j + 1]] = Ji
-        values = 0.5 * (r * (r @ self.W)).sum(axis=1)
+        values = 0.5 * ((r * r) @ self._w if self._w is not None else (r * (r @ self.W)).sum(axis=1))
         return values, r, J
+
+    def _position_targets(self, refs) -> np.ndarray:
+        """The frame position terms' targets (K, n_terms, 3) of the references ``refs``, stacked once for the
+        linearisation and the line search of the same times (the same list)."""
+        if self._P[0] is not refs:
+            P = np.empty((len(refs[self._positions[0]]), len(self._positions), 3))
+            for n, j in enumerate(self._positions):
+                P[:, n] = refs[j]
+            self._P = (refs, P)
+        return self._P[1]
 
     def value(self, Q, V, refs) -> np.ndarray:
         """The costs at the K stages (K,)."""

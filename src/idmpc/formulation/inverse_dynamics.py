@@ -611,12 +611,12 @@ class InverseDynamicsFormulation(Formulation):
         """The residual in whole-horizon numpy (the reference, and the path outside the compiled one)."""
         N, nv, npp = self.N, self.nv, self.np_
         Us = U.reshape(N, self.nx)
-        a = Us[:, :nv]
         dtau, ti, srefs, trefs, c, cT, fm = self.time_data(t)
         if fm is not None:
             # the vector-space fast path, fused stage by stage in compiled calls (falls back to
             # _residual_fast for non-diagonal weights; tests/formulation check the two agree)
             return fused_residual(self, Us, q0, v0, dtau, c, cT, fm)
+        a = Us[:, :nv]
         Q, V = self.rollout(a, dtau, q0, v0)
         Qs, Vs = Q[:N], V[:N]
         nf, on, om = self.nf, self._on, self._om

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from idmpc.solver.newton import KKTBlocks, condense, kkt_residual, riccati_step
-from idmpc.solver.newton.kernel import sqp_step, sqp_workspace
+from idmpc.solver.newton.kernel import NO_TERMS, sqp_step, sqp_workspace
 
 RTOL = 1e-9
 
@@ -72,7 +72,7 @@ def _fast(b, ws=None):
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
     out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws,
-                         b.g, b.gT)
+                         b.g, b.gT, *NO_TERMS)
     return out, (diag_w, diag_u)
 
 
@@ -153,3 +153,42 @@ def test_weighted_constraint_rows_of_ju_are_left_out_exactly(diag):
     assert np.all(np.diag(b.Wu)[:n_p] > 0)
     out, _ = _fast(b)
     _assert_equal(out, _reference(b))
+
+
+@pytest.mark.parametrize("diag", [True, False])
+def test_per_stage_weights_and_blocks_equal_their_factor_rows(diag):
+    """The per-stage additions to Ju's rows' weights (wadd) and the 3 x 3 blocks in w (Mb, zero at one stage,
+    singular at another) against the reference with the same Hessian by more factor rows of unit weight:
+    sqrt(wadd_d) Ju_d and the blocks' square roots."""
+    rng = np.random.default_rng(5)
+    N, nv, nf, nr = 4, 9, 6, 12
+    b = _blocks(rng, N, nv, nf, nr, diag=diag)
+    nx, nw, nu = 2 * nv, nv + nf, nv
+    rows = np.array([2, 5, 7])
+    wadd = np.zeros((N, nu))
+    wadd[:, rows] = rng.uniform(0.5, 3.0, (N, len(rows)))
+    bcols = np.array([[nv, nv + 1, nv + 2], [nv + 3, nv + 4, nv + 5], [1, 4, 6]], dtype=np.int64)
+    Mb = np.empty((N, len(bcols), 3, 3))
+    for i in range(N):
+        for q in range(len(bcols)):
+            A = rng.standard_normal((5, 3))
+            Mb[i, q] = A.T @ A
+    Mb[2, 1] = 0.0  # an inactive block
+    Mb[1, 0] = np.outer([1.0, 2.0, 0.5], [1.0, 2.0, 0.5])  # a singular one
+    nb = 3 * len(bcols)
+    Ju = np.concatenate([b.Ju, np.zeros((N, nb, nx + nw)), np.sqrt(wadd[:, rows, None]) * b.Ju[:, rows]], axis=1)
+    for i in range(N):
+        for q, cols in enumerate(bcols):
+            w, V = np.linalg.eigh(Mb[i, q])
+            Ju[i, nu + 3 * q:nu + 3 * q + 3][:, nx + cols] = (V * np.sqrt(np.maximum(w, 0.0))).T
+    Wu = np.eye(Ju.shape[1])
+    Wu[:nu, :nu] = b.Wu
+    ref = _reference(replace(b, Ju=Ju, Wu=Wu))
+    ws = sqp_workspace(N, nx, nw, nr, nu, len(bcols))
+    dww, wu = np.ascontiguousarray(np.diag(b.Dww)), np.ascontiguousarray(np.diag(b.Wu))
+    out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
+           "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
+    out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag, b.Wu, wu, diag, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
+                         b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws,
+                         b.g, b.gT, wadd, Mb, bcols)
+    _assert_equal(out, ref)

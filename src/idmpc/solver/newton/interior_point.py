@@ -17,15 +17,14 @@ joint position and velocity limits), as in robotoc's Riccati-based interior-poin
 
   **before the equality elimination** (:func:`.kkt.condense`, the compiled :func:`.kernel.sqp_step`):
   the step in (x, w) is the Riccati step of that LQ problem, unchanged otherwise. The compiled step
-  takes H by its factors; the term Gᵀ Sigma G enters as more factor rows R under Ju's with unit
-  weight, Rᵀ R = Gᵀ Sigma G: exact (the same product) and with no change to the kernel, whose cost
-  grows with the number of factor rows and nothing else (a dense per-stage term instead would need
-  the kernel to take a per-stage Hessian block in every (q, v, a, f) block). R has fewer rows than G
-  where the structure allows (:func:`_factor_plan`): one per box-limited entry (its upper and lower rows
-  have opposite G), three per point contact's friction pyramid (the Cholesky factor of its 3 x 3 block
-  in the contact's force); and none for a torque limit on a row d of Ju with a diagonal weight of its own
-  (its G is ±Ju_d: Ju_d is rescaled by sqrt(1 + Sigma / Wu[d, d]) instead, :func:`_split_plan`);
-  ANYmal with pyramids and torque limits: 12 factor rows for 44 rows. At x_N the
+  takes H by its factors, and the term Gᵀ Sigma G enters in the cheapest of three exact forms
+  (:func:`_factor_plan`): a torque limit on a row d of Ju that Wu weighs (its G is ±Ju_d) adds its
+  Sigma_upper + Sigma_lower to that row's weight (the kernel's per-stage ``wadd``, :func:`_split_plan`);
+  a point contact's friction pyramid (1 + facets rows in its 3 force components) is its 3 x 3 block
+  Gᵀ Sigma G in the contact's force (the kernel's ``Mb``, which merges it with the force's own weight);
+  any other row is a factor row R under Ju's with unit weight, Rᵀ R = Gᵀ Sigma G (one per box-limited
+  entry: its upper and lower rows have opposite G), Ju then copied with them. ANYmal with pyramids and
+  torque limits: no factor row, Ju not copied. At x_N the
   term is added to the terminal Hessian HT (dense, (2 nv)²) and gradient. After the Riccati step ds and
   dzeta are recovered row by row from the linearised rows (:meth:`InteriorPoint.recover`).
 * **the KKT error** (the stopping test) is the norm of [the stationarity of the Lagrangian with the
@@ -249,26 +248,35 @@ class InteriorPoint:
 
     # ------------------------------------------------------------------ the step
     def augment(self, b, lin: InequalityLinearization, bs: BarrierState):
-        """The condensed stage data of the primal-dual step: (Ju with the rows sqrt(Sigma) G, Wu with unit
-        weights on them, the step's gradient g_J + Gᵀ (Sigma (g + s) + mu/s), the residual's gradient
-        g_J + Gᵀ zeta, HT + G_Tᵀ Sigma_T G_T, the step's gT, the residual's gT) and the squared norms
-        (|g + s|², |s zeta - mu|²). The stage part in one compiled call (:func:`_stage_terms`) into
-        buffers kept between calls (read them before the next call)."""
+        """The condensed stage data of the primal-dual step: (Ju, with the factor rows sqrt(Sigma) G under it
+        if any (else Ju itself), Wu with unit weights on them, the per-stage additions ``wadd`` to its
+        rows' weights (the torque limits' Sigma), the friction cones' 3 x 3 blocks ``Mb`` in w and their
+        columns ``bcols`` (:func:`.kernel.sqp_step`), the step's gradient g_J + Gᵀ (Sigma (g + s) + mu/s),
+        the residual's gradient g_J + Gᵀ zeta, HT + G_Tᵀ Sigma_T G_T, the step's gT, the residual's gT) and
+        the squared norms (|g + s|², |s zeta - mu|²). The stage part in one compiled call
+        (:func:`_stage_terms`) into buffers kept between calls (read them before the next call)."""
         mu = bs.mu
         N, nu, nz = b.Ju.shape
         key = (id(b.Wu), nu, nz, id(b.u_con))
         if self._wu_cache is None or self._wu_cache[0] != key:
             plan = _split_plan(self._plan, b.Wu, b.u_con)
             nfac = plan[-1]
-            W = np.zeros((nu + nfac, nu + nfac))
-            W[:nu, :nu] = b.Wu
-            W[nu:, nu:] = np.eye(nfac)
+            W = b.Wu
+            if nfac:
+                W = np.zeros((nu + nfac, nu + nfac))
+                W[:nu, :nu] = b.Wu
+                W[nu:, nu:] = np.eye(nfac)
+            grows, gcols = plan[-3], plan[-2]
+            wadd = np.zeros((N if len(plan[2]) else 0, nu + nfac))
             # b.Wu and b.u_con kept alive so that their ids stay their own; the buffers of the augmented data
-            self._wu_cache = (key, (b.Wu, b.u_con), W, np.empty((N, nu + nfac, nz)), np.empty((N, nz)),
-                              np.empty((N, nz)), plan[:-1])
-        _, _, Wu, Ju, g_step, g_res, plan = self._wu_cache
+            self._wu_cache = (key, (b.Wu, b.u_con), W, np.empty((N, nu + nfac, nz)) if nfac else None, wadd,
+                              np.zeros((N, len(grows), 3, 3)), np.ascontiguousarray(gcols - self.nx),
+                              np.empty((N, nz)), np.empty((N, nz)), plan[:-1])
+        _, _, Wu, Ju, wadd, Mb, bcols, g_step, g_res, plan = self._wu_cache
+        if Ju is None:  # no factor rows: Ju as it is
+            Ju = b.Ju
         rp2, rc2 = _stage_terms(b.Ju, lin.G, lin.g, bs.s, bs.z, self.mask, float(mu), b.g, *plan,
-                                *self._support, Ju, g_step, g_res)
+                                *self._support, Ju, wadd, Mb, g_step, g_res)
         HT, gT_step, gT_res = b.HT, b.gT, b.gT
         if self.mT:
             rpT = lin.gT + bs.sT
@@ -279,7 +287,7 @@ class InteriorPoint:
             gT_res = b.gT + lin.GT.T @ bs.zT
             rp2 += float(rpT @ rpT)
             rc2 += float(rcT @ rcT)
-        return (Ju, Wu, g_step, g_res, HT, gT_step, gT_res), (rp2, rc2)
+        return (Ju, Wu, wadd, Mb, bcols, g_step, g_res, HT, gT_step, gT_res), (rp2, rc2)
 
     def recover(self, lin: InequalityLinearization, bs: BarrierState, dX, dW) -> InequalityStep:
         """ds = -(g + s) - G dz, dzeta = (mu - s zeta - zeta ds) / s, row by row; the fraction-to-boundary
@@ -375,7 +383,7 @@ def _factor_plan(ineq: StageInequalities, nv: int):
     * any other row is its own factor row.
 
     Returns (pa, pb, pd, grows, gcols); ``pd``: for a torque limit's pair the row of Ju its G selects
-    (-1 otherwise), which :func:`_split_plan` may rescale instead of adding a factor row."""
+    (-1 otherwise), whose weight :func:`_split_plan` may raise instead of adding a factor row."""
     from ...problem.inequalities import FrictionCone, JointPositionLimits, JointVelocityLimits, TorqueLimits
     pa, pb, pd, groups = [], [], [], []
     for comp, sl in zip(ineq.components, ineq.slices):
@@ -415,22 +423,15 @@ def _factor_plan(ineq: StageInequalities, nv: int):
 
 
 def _split_plan(plan, Wu, u_con):
-    """The factor plan for the weight Wu: a torque limit's pair whose row d of Ju has a weight of its own
-    (Wu[d, d] > 0, no coupling to another row, not a passive row of the constraint) is not a factor row:
-    its Sigma G_dᵀ G_d = Sigma Ju_dᵀ Ju_d is Ju's own row d rescaled by sqrt(1 + Sigma / Wu[d, d]) (the same
-    Hessian, with a factor row fewer). Returns (pa, pb, the rescaled pairs' (sa, sb, sd, sw), grows, gcols,
-    the number of factor rows)."""
+    """The factor plan for the weight Wu: a torque limit's pair whose row d of Ju has a weight (Wu[d, d] > 0,
+    so that the kernel keeps the row; not a passive row of the constraint) is not a factor row: its
+    Sigma G_dᵀ G_d = Sigma Ju_dᵀ Ju_d is Sigma added to row d's weight (the same Hessian, with a factor row
+    fewer). Returns (pa, pb, the raised pairs' (sa, sb, sd), grows, gcols, the number of factor rows)."""
     pa, pb, pd, grows, gcols = plan
     W = np.asarray(Wu)
     passive = set(np.asarray(u_con).tolist())
-    own = np.zeros(len(pa), dtype=bool)
-    for p, d in enumerate(pd):
-        if d >= 0 and d not in passive and W[d, d] > 0.0:
-            off = np.abs(W[d]).sum() + np.abs(W[:, d]).sum() - 2.0 * abs(W[d, d])
-            own[p] = off == 0.0
-    sd = pd[own]
-    return (pa[~own], pb[~own], pa[own], pb[own], sd, np.ascontiguousarray(W[sd, sd], dtype=float), grows, gcols,
-            int((~own).sum()) + 3 * len(grows))
+    own = np.array([d >= 0 and d not in passive and W[d, d] > 0.0 for d in pd], dtype=bool)
+    return pa[~own], pb[~own], pa[own], pb[own], pd[own], grows, gcols, int((~own).sum())
 
 
 def _row_support(ineq: StageInequalities, nv: int):
@@ -451,30 +452,28 @@ def _row_support(ineq: StageInequalities, nv: int):
 
 
 @njit(cache=True)
-def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, sa, sb, sd, sw, grows, gcols, rcols, rn, Ju_out, g_step,
-                 g_res):  # pragma: no cover - compiled
-    """The stages' barrier terms: Ju_out = [Ju; R] with Rᵀ R = Gᵀ Sigma G (the rows of :func:`_factor_plan`),
-    g_step = g_J + Gᵀ (Sigma (g + s) + mu/s), g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the unimposed
-    rows); returns (|g + s|², |s zeta - mu|²)."""
+def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, sa, sb, sd, grows, gcols, rcols, rn, Ju_out, wadd, Mb,
+                 g_step, g_res):  # pragma: no cover - compiled
+    """The stages' barrier terms in the forms of :func:`_factor_plan`, Gᵀ Sigma G = the torque limits'
+    ``wadd`` on their rows of Ju + the cones' blocks ``Mb`` + Rᵀ R (Ju_out = [Ju; R], written when R has
+    rows), g_step = g_J + Gᵀ (Sigma (g + s) + mu/s), g_res = g_J + Gᵀ zeta (Sigma = zeta/s, g = -s on the
+    unimposed rows); returns (|g + s|², |s zeta - mu|²)."""
     N, nu, nz = Ju.shape
     m = G.shape[1]
     npair = pa.shape[0]
     ng, width = grows.shape
-    M = np.empty((3, 3))
     rp2 = 0.0
     rc2 = 0.0
     for i in range(N):
-        for a in range(nu):
-            for j in range(nz):
-                Ju_out[i, a, j] = Ju[i, a, j]
-        for p in range(sa.shape[0]):  # the torque rows rescaled in place of a factor row (_split_plan)
+        if npair > 0:
+            for a in range(nu):
+                for j in range(nz):
+                    Ju_out[i, a, j] = Ju[i, a, j]
+        for p in range(sa.shape[0]):  # the torque rows' weights raised in place of a factor row (_split_plan)
             w = z[i, sa[p]] / s[i, sa[p]]
             if sb[p] >= 0:
                 w += z[i, sb[p]] / s[i, sb[p]]
-            sc = np.sqrt(1.0 + w / sw[p])
-            d = sd[p]
-            for j in range(nz):
-                Ju_out[i, d, j] *= sc
+            wadd[i, sd[p]] = w
         for j in range(nz):
             g_step[i, j] = gJ[i, j]
             g_res[i, j] = gJ[i, j]
@@ -507,7 +506,8 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, sa, sb, sd, sw, grows, gc
             for j in range(nz):
                 Ju_out[i, r, j] = sq * G[i, a, j]
             r += 1
-        for q in range(ng):
+        for q in range(ng):  # a cone's block Gᵀ Sigma G in its contact's force (zero where it is not imposed)
+            M = Mb[i, q]
             for a in range(3):
                 for b in range(3):
                     M[a, b] = 0.0
@@ -515,28 +515,13 @@ def _stage_terms(Ju, G, g, s, z, mask, mu, gJ, pa, pb, sa, sb, sd, sw, grows, gc
                 k = grows[q, t]
                 if k < 0:
                     break
+                if not mask[i, k]:
+                    continue
                 w = z[i, k] / s[i, k]
                 for a in range(3):
                     ga = w * G[i, k, gcols[q, a]]
                     for b in range(3):
                         M[a, b] += ga * G[i, k, gcols[q, b]]
-            for a in range(3):  # Cholesky M = L Lᵀ in place (lower); a non-positive pivot: a zero column
-                acc = M[a, a]
-                for t in range(a):
-                    acc -= M[a, t] * M[a, t]
-                d = np.sqrt(acc) if acc > 0.0 else 0.0
-                M[a, a] = d
-                for b in range(a + 1, 3):
-                    acc = M[b, a]
-                    for t in range(a):
-                        acc -= M[b, t] * M[a, t]
-                    M[b, a] = acc / d if d > 0.0 else 0.0
-            for t in range(3):  # R = Lᵀ on the group's columns: row t of R is column t of L
-                for j in range(nz):
-                    Ju_out[i, r + t, j] = 0.0
-                for a in range(t, 3):
-                    Ju_out[i, r + t, gcols[q, a]] = M[a, t]
-            r += 3
     return rp2, rc2
 
 

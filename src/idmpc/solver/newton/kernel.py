@@ -40,11 +40,15 @@ _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included)
 _PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
 
+#: :func:`sqp_step`'s (wadd, Mb, bcols) of a Hessian without per-stage weights and blocks
+NO_TERMS = (np.zeros((0, 0)), np.zeros((0, 0, 3, 3)), np.zeros((0, 3), dtype=np.int64))
 
-def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> tuple:
+
+def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: int = 0) -> tuple:
     """Allocate the workspace of :func:`sqp_step` once: a tuple of arrays (none needs initialising).
 
-    ``nu``: the rows of Ju (default nx // 2 = nv). Per stage it keeps the null-space factors and the
+    ``nu``: the rows of Ju (default nx // 2 = nv); ``nb``: the 3 x 3 blocks of the Hessian in w (``Mb`` of
+    :func:`sqp_step`). Per stage it keeps the null-space factors and the
     Cholesky factors of the Riccati step; the value function (P, p) only for the stage in hand and the
     next (the costates come from the QP's stationarity, not from P); the rest is one stage's scratch
     (ANYmal, N = 20: 16 kB per stage and 0.13 MB of scratch, 0.45 MB in all).
@@ -54,7 +58,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
     nv = nx // 2
     nu = nv if nu is None else nu
     ns = nw - nr
-    nF = nw + nu  # at most: the factor rows of the condensed Hessian
+    nF = nw + nu + 3 * nb  # at most: the factor rows of the condensed Hessian
     e, i64 = np.empty, np.int64
     return (
         # per stage
@@ -97,6 +101,9 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None) -> t
         e(nu), e(nu),  # ru, uv
         e(nF),  # fv
         e(nu, i64),  # gix: the row of Gk, Gz of each factor row of G (-1: its Jw is zero, and so are they)
+        e(nw, i64),  # inblk: the w columns of the stage's nonzero blocks of Mb (their weights enter the blocks)
+        e((3, 3)),  # Lb: a block's Cholesky factor
+        e(nu),  # wst: the stage's weights of Ju's rows (Wu's diagonal + wadd; on the rows ueff)
     )
 
 
@@ -335,12 +342,19 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
 def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
-             dX, dW, lam, nu, E, ws, gr, gTr):  # pragma: no cover - compiled
+             dX, dW, lam, nu, E, ws, gr, gTr, wadd, Mb, bcols):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
     (N, nw); returns |E|² (the KKT error's stationarity block).
 
-    The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dq_i, Dv, Dww) + Ju_iᵀ Wu Ju_i
-    (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju`` (N, nu, nx + nw). The
+    The Gauss-Newton Hessian enters by its factors, H_i = blkdiag(Dq_i, Dv, Dww) + Ju_iᵀ (Wu + diag(wadd_i))
+    Ju_i + sum_b E_bᵀ Mb_ib E_b (``dww``, ``wu``: the diagonals, used when ``diag_w`` / ``diag_u``); ``Ju``
+    (N, nu, nx + nw); ``wadd`` (N, nu) per-stage additions to the weights of Ju's rows (the barrier's
+    Sigma of a torque limit; (0, nu): none), on rows that Wu already weighs; ``Mb`` (N, nb, 3, 3) positive
+    semidefinite blocks in w on the columns ``bcols`` (nb, 3) (w indices, disjoint blocks: a friction
+    cone's Gᵀ Sigma G on its contact's force; nb = 0: none). With a diagonal Dww a nonzero block and
+    Dww's diagonal on its columns enter as 3 factor rows, L_bᵀ T_b (L_b L_bᵀ = Mb_ib + diag(dww_b), T_b the
+    block's rows of T), in place of the columns' own weights (a zero block: the columns as without it).
+    The
     dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
     constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
     passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi, then
@@ -376,7 +390,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
      Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
-     fv, gix) = ws
+     fv, gix, inblk, Lb, wst) = ws
     N, nr = c.shape
     nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
@@ -396,6 +410,8 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
             ueff[nue] = u
             nue += 1
     Wue = Wue_flat[:nue * nue].reshape((nue, nue))
+    nwa = wadd.shape[0] > 0
+    nbk = Mb.shape[1]
     # the factor rows of G = Ju T: with a diagonal Wu, not the constraint's rows (G_c = 0 on null(C_w):
     # C_w, C_x hold them, and their f0 = Ju_c,w kc meets a zero row of Omega G): ufac[:nuf]
     nuf = 0
@@ -412,6 +428,9 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for a in range(nue):
             for b in range(nue):
                 Wue[a, b] = Wu[ueff[a], ueff[b]]
+    else:
+        for a in range(nue):
+            wst[ueff[a]] = wu[ueff[a]]
     for a in range(nx):
         for b in range(nx):
             Ps[N & 1, a, b] = HT[a, b]
@@ -446,6 +465,20 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for a in range(nx):
             lk[a] = lk2[a]
         # ---- condensation: the factor rows F of the Hessian in (x, s), stacked under the dynamics
+        if nwa:  # the stage's weights of Ju's rows
+            if diag_u:
+                for a in range(nue):
+                    wst[ueff[a]] = wu[ueff[a]] + wadd[i, ueff[a]]
+            else:
+                for a in range(nue):
+                    Wue[a, a] = Wu[ueff[a], ueff[a]] + wadd[i, ueff[a]]
+        for j in range(nw):
+            inblk[j] = 0
+        if diag_w:  # the columns of the nonzero blocks: their weights enter the blocks' factor rows
+            for q in range(nbk):
+                if Mb[i, q, 0, 0] != 0.0 or Mb[i, q, 1, 1] != 0.0 or Mb[i, q, 2, 2] != 0.0:
+                    for t in range(3):
+                        inblk[bcols[q, t]] = 1
         ng = 0  # the factor rows of G whose Jw (on the basic columns) is not zero: the task rows in x alone,
         for a in range(nuf):  # the barrier's rows of an inactive contact's force have a zero one
             u = ufac[a]
@@ -465,7 +498,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         nF = 0
         if diag_w:  # the basic rows of [Kc, Z] with a weight (the free rows add diag(d_N) to Hss)
             for m in range(nr):
-                w = dww[basic[i, m]]
+                w = 0.0 if inblk[basic[i, m]] else dww[basic[i, m]]
                 cf = g[i, nx + basic[i, m]] + w * KB[i, m, nx]  # the linear term and f0 (Omega F)
                 if w != 0.0:
                     row = nx + nF
@@ -518,6 +551,56 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 for a in range(nx):
                     X1[nx + j, a] *= dt
             nF = nw
+        for q in range(nbk):  # the blocks' factor rows L_bᵀ T_b (unit weight; f0 = L_bᵀ kc_b)
+            if not (Mb[i, q, 0, 0] != 0.0 or Mb[i, q, 1, 1] != 0.0 or Mb[i, q, 2, 2] != 0.0):
+                continue
+            for a in range(3):
+                for b in range(3):
+                    Lb[a, b] = Mb[i, q, a, b]
+                if diag_w:
+                    Lb[a, a] += dww[bcols[q, a]]
+            for a in range(3):  # Cholesky in place (lower, from the lower part); a zero pivot: a zero column
+                acc = Lb[a, a]
+                for t in range(a):
+                    acc -= Lb[a, t] * Lb[a, t]
+                dd = np.sqrt(acc) if acc > 0.0 else 0.0
+                Lb[a, a] = dd
+                for b in range(a + 1, 3):
+                    acc = Lb[b, a]
+                    for t in range(a):
+                        acc -= Lb[b, t] * Lb[a, t]
+                    Lb[b, a] = acc / dd if dd > 0.0 else 0.0
+            for r in range(3):
+                row = nx + nF
+                yr = nv + nF
+                for b in range(nx):
+                    X2[row, b] = 0.0
+                for l in range(ns):
+                    Y1[yr, l] = 0.0
+                f0 = 0.0
+                for t in range(r, 3):
+                    lt = Lb[t, r]
+                    if lt != 0.0:
+                        m = pos[bcols[q, t]]
+                        if m >= 0:
+                            for b in range(nx):
+                                X2[row, b] += lt * KB[i, m, b]
+                            for l in range(ns):
+                                Y1[yr, l] += lt * ZB[i, m, l]
+                            f0 += lt * KB[i, m, nx]
+                        else:
+                            Y1[yr, -1 - m] += lt
+                nzr = False
+                for b in range(nx):
+                    v = X2[row, b]
+                    X1[row, b] = dt * v
+                    nzr = nzr or v != 0.0
+                for l in range(ns):
+                    v = Y1[yr, l]
+                    Y1w[nF, l] = v
+                    nzr = nzr or v != 0.0
+                fv[nF] = f0
+                nF += nzr
         base = nF  # the rows of G = Ju T
         for a in range(nuf):
             u = ufac[a]
@@ -536,7 +619,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                     S[l] = Ju[i, u, nx + nonb[i, l]] + Gz[ga, l]
                 f0 = Gk[ga, nx]
             if diag_u:
-                w = wu[u]
+                w = wst[u]
                 cf = w * f0
                 nzr = False
                 for b in range(nx):
@@ -613,7 +696,8 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         _mm(Y1[nv:2 * nv + nF].T, Y1w[:nF + nv], Qss)  # Hss (- the free rows' weights) + dt Zaᵀ P_vv Za
         if diag_w:
             for l in range(ns):
-                Qss[l, l] += dww[nonb[i, l]]
+                if not inblk[nonb[i, l]]:
+                    Qss[l, l] += dww[nonb[i, l]]
         for b in range(nx):
             qx[b] = dt * gcx[b]
         for r in range(nx):
@@ -686,7 +770,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     # ---- costates and the QP's stage multipliers, backwards (the recursion kept only two P): the QP's
     # stationarity in w_i, e_i = g_w + (H dz)_w + B̃ᵀ lam_{i+1} = C_wᵀ mu (exact at its solution), gives
     # nu_i = -dt mu by least squares; its stationarity in x_i the costate (= P_i dx_i + p_i)
-    # lam_i = dt (g_x + (H dz)_x) + C_xᵀ nu_i + Axᵀ lam_{i+1}, H = blkdiag(Dq, Dv, Dww) + Juᵀ Wu Ju
+    # lam_i = dt (g_x + (H dz)_x) + C_xᵀ nu_i + Axᵀ lam_{i+1}, H = blkdiag(Dq, Dv, Dww) + Juᵀ Wu Ju (+ the blocks)
     for r in range(nx):
         acc = gT[r]
         for b in range(nx):
@@ -705,8 +789,11 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
             ru[a] = acc
         if diag_u:
             for a in range(nue):
-                uv[a] = wu[ueff[a]] * ru[a]
+                uv[a] = (wu[ueff[a]] + wadd[i, ueff[a]] if nwa else wu[ueff[a]]) * ru[a]
         else:
+            if nwa:
+                for a in range(nue):
+                    Wue[a, a] = Wu[ueff[a], ueff[a]] + wadd[i, ueff[a]]
             for a in range(nue):
                 acc = 0.0
                 for b in range(nue):
@@ -721,6 +808,12 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 for k in range(nw):
                     acc += Dww[j, k] * dW[i, k]
                 ev[j] = acc
+        for q in range(nbk):  # + the blocks' Mb dw
+            for a in range(3):
+                acc = 0.0
+                for b in range(3):
+                    acc += Mb[i, q, a, b] * dW[i, bcols[q, b]]
+                ev[bcols[q, a]] += acc
         for a in range(nv):  # g_x + blkdiag(Dq, Dv) dx
             acc, acc2 = g[i, a], g[i, nv + a]
             for b in range(nv):

@@ -159,11 +159,14 @@ def test_weighted_constraint_rows_of_ju_are_left_out_exactly(diag):
 def test_per_stage_weights_and_blocks_equal_their_factor_rows(diag):
     """The per-stage additions to Ju's rows' weights (wadd) and the 3 x 3 blocks in w (Mb, zero at one stage,
     singular at another) against the reference with the same Hessian by more factor rows of unit weight:
-    sqrt(wadd_d) Ju_d and the blocks' square roots."""
+    sqrt(wadd_d) Ju_d and the blocks' square roots. Two rows of Ju in x alone (a task term's; with a
+    diagonal Wu added to P directly), one of them with a weight added."""
     rng = np.random.default_rng(5)
     N, nv, nf, nr = 4, 9, 6, 12
     b = _blocks(rng, N, nv, nf, nr, diag=diag)
     nx, nw, nu = 2 * nv, nv + nf, nv
+    b.Ju[:, [0, 2], nx:] = 0.0
+    b.Ju[:, 0, [1, 4, 5, 11]] = 0.0  # sparse in x
     rows = np.array([2, 5, 7])
     wadd = np.zeros((N, nu))
     wadd[:, rows] = rng.uniform(0.5, 3.0, (N, len(rows)))

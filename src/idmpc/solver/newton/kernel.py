@@ -104,6 +104,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: 
         e(nw, i64),  # inblk: the w columns of the stage's nonzero blocks of Mb (their weights enter the blocks)
         e((3, 3)),  # Lb: a block's Cholesky factor
         e(nu),  # wst: the stage's weights of Ju's rows (Wu's diagonal + wadd; on the rows ueff)
+        e((nu, nx), i64), e((nu, nx)), e(nu, i64), e(nu),  # the rows of G in x alone: columns, values, counts, weights
     )
 
 
@@ -390,7 +391,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
      Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
-     fv, gix, inblk, Lb, wst) = ws
+     fv, gix, inblk, Lb, wst, xoc, xov, xon, xow) = ws
     N, nr = c.shape
     nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
@@ -602,15 +603,31 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 fv[nF] = f0
                 nF += nzr
         base = nF  # the rows of G = Ju T
+        nxo = 0  # those in x alone (a task term's, Jw = 0), with a diagonal Wu: w J_xᵀ J_x added to P's Hxx directly
         for a in range(nuf):
             u = ufac[a]
             row = nx + nF
             ga = gix[a]
             if ga < 0:  # Jw = 0 on the basic columns: the row is Ju's own (J_x; J_w on the free columns)
+                xonly = diag_u
+                for l in range(ns):
+                    v = Ju[i, u, nx + nonb[i, l]]
+                    S[l] = v
+                    xonly = xonly and v == 0.0
+                if xonly:  # its sparse J_x (f0 = 0: no gradient term)
+                    n = 0
+                    for b in range(nx):
+                        v = Ju[i, u, b]
+                        if v != 0.0:
+                            xoc[nxo, n] = b
+                            xov[nxo, n] = v
+                            n += 1
+                    xon[nxo] = n
+                    xow[nxo] = dt * wst[u]
+                    nxo += n > 0
+                    continue
                 for b in range(nx):
                     qx[b] = Ju[i, u, b]
-                for l in range(ns):
-                    S[l] = Ju[i, u, nx + nonb[i, l]]
                 f0 = 0.0
             else:
                 for b in range(nx):
@@ -727,7 +744,14 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 X2[row + l, b] = v
                 qx[b] -= dt * yl * v
         Pi = Ps[i & 1]  # P_i (P_{i+1} read above: two buffers)
-        _mm(X1[:row + ns].T, X2[:row + ns], Pi)  # Apᵀ P Ap + dt (Hxx - Dxx) - dt Yxᵀ Yx
+        _mm(X1[:row + ns].T, X2[:row + ns], Pi)  # Apᵀ P Ap + dt (Hxx - Dxx - the rows in x alone) - dt Yxᵀ Yx
+        for k in range(nxo):  # + dt w J_xᵀ J_x of the rows in x alone
+            n = xon[k]
+            for p in range(n):
+                cv = xow[k] * xov[k, p]
+                ap = xoc[k, p]
+                for t in range(n):
+                    Pi[ap, xoc[k, t]] += cv * xov[k, t]
         for a in range(nv):  # + dt Dxx, Dxx = blkdiag(Dq, Dv)
             for b in range(nv):
                 Pi[a, b] += dt * Dq[i, a, b]

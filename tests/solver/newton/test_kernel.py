@@ -21,8 +21,9 @@ def _spd(rng, n, scale=1.0, floor=0.1):
     return scale * (0.2 * A @ A.T / n + floor * np.eye(n))
 
 
-def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
-    """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v)."""
+def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0, joints=0):
+    """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v); ``joints``:
+    the last q rows those of joints on a vector space, [e_j, dtau e_j] (sparse rows of A)."""
     nx, nw = 2 * nv, nv + nf
     nz = nx + nw
     Dq, Dv = np.stack([_spd(rng, nv) for _ in range(N)]), _spd(rng, nv)  # Dxx_i = blkdiag(Dq_i, Dv)
@@ -42,6 +43,9 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     Ax[:, :nv, :nv] = np.eye(nv) + 0.01 * rng.standard_normal((N, nv, nv))
     Ax[:, :nv, nv:] = dtau * np.eye(nv) + 0.001 * rng.standard_normal((N, nv, nv))
     Ax[:, nv:, nv:] = np.eye(nv)
+    for j in range(nv - joints, nv):
+        Ax[:, j, :] = 0.0
+        Ax[:, j, j], Ax[:, j, nv + j] = 1.0, dtau
     Cw = rng.standard_normal((N, nr, nw))
     g, HT, gT = rng.standard_normal((N, nz)), _spd(rng, nx), rng.standard_normal(nx)
     Cx = rng.standard_normal((N, nr, nx))
@@ -94,6 +98,7 @@ CASES = {  # N, nv, nf, nr, options
     "forces without own weight": (4, 9, 6, 12, {"zero_dw": 6}),
     "odd number of constraints": (4, 9, 6, 11, {"zero_wu": 6}),
     "ANYmal's shapes": (3, 18, 12, 18, {"zero_wu": 6}),
+    "ANYmal's shapes, its joints' dynamics": (3, 18, 12, 18, {"zero_wu": 6, "joints": 12}),
     "no constraint": (5, 4, 0, 0, {}),
     "no constraint, non-diagonal weights": (4, 4, 2, 0, {"diag": False}),
 }

@@ -39,6 +39,7 @@ from ...stage.kernels import FASTMATH as _FM
 _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included) is a rank deficiency
 _PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
+_SPARSE_ROW = 4  # a row of Ap with at most this many nonzeros enters P Ap and Apᵀ P Ap by loops, not BLAS
 
 #: :func:`sqp_step`'s (wadd, Mb, bcols) of a Hessian without per-stage weights and blocks
 NO_TERMS = (np.zeros((0, 0)), np.zeros((0, 0, 3, 3)), np.zeros((0, 3), dtype=np.int64))
@@ -105,6 +106,11 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: 
         e((3, 3)),  # Lb: a block's Cholesky factor
         e(nu),  # wst: the stage's weights of Ju's rows (Wu's diagonal + wadd; on the rows ueff)
         e((nu, nx), i64), e((nu, nx)), e(nu, i64), e(nu),  # the rows of G in x alone: columns, values, counts, weights
+        e((nx, nx)),  # Mf = P Ap
+        e(nx * nx),  # Pd (flat): P's columns of Ap's dense rows
+        e((nx, nx)),  # Ad: Ap's dense rows
+        e(nx, i64),  # dro: their indices
+        e(nx, i64), e((nx, _SPARSE_ROW), i64), e((nx, _SPARSE_ROW)), e(nx, i64),  # Ap's sparse rows: row, cols, values, counts
     )
 
 
@@ -391,7 +397,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     """
     (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
      Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
-     fv, gix, inblk, Lb, wst, xoc, xov, xon, xow) = ws
+     fv, gix, inblk, Lb, wst, xoc, xov, xon, xow, Mf, Pd_flat, Ad, dro, spr, spc, spv, spn) = ws
     N, nr = c.shape
     nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
@@ -707,7 +713,46 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for r in range(nx):
             sv[r] = qx[r]
         # ---- Riccati
-        _mm(Ps[(i + 1) & 1], X1[:nx], X2[:nx])  # M = P Ap
+        # M = P Ap: BLAS on Ap's dense rows (the floating base's q rows, the basic a's v rows), loops on its
+        # sparse ones (a joint's q row [e_j, dt e_j], a free a's v row e_j); M's v rows into X2 for Qsx
+        Pn = Ps[(i + 1) & 1]
+        nd = 0
+        nsp = 0
+        for r in range(nx):
+            n = 0
+            for b in range(nx):
+                n += X1[r, b] != 0.0
+            if n > _SPARSE_ROW:
+                dro[nd] = r
+                for b in range(nx):
+                    Ad[nd, b] = X1[r, b]
+                nd += 1
+            else:
+                n = 0
+                for b in range(nx):
+                    v = X1[r, b]
+                    if v != 0.0:
+                        spc[nsp, n] = b
+                        spv[nsp, n] = v
+                        n += 1
+                spr[nsp] = r
+                spn[nsp] = n
+                nsp += 1
+        Pd = Pd_flat[:nx * nd].reshape((nx, nd))
+        for a in range(nx):
+            for t in range(nd):
+                Pd[a, t] = Pn[a, dro[t]]
+        _mm(Pd, Ad[:nd], Mf)
+        for k in range(nsp):
+            r = spr[k]
+            for p in range(spn[k]):
+                b = spc[k, p]
+                v = spv[k, p]
+                for a in range(nx):
+                    Mf[a, b] += Pn[a, r] * v
+        for r in range(nv, nx):
+            for b in range(nx):
+                X2[r, b] = Mf[r, b]
         _mm(Y1[:nv + nF].T, X2[nv:nx + nF], Qsx)  # Zaᵀ (P Ap)_v + Hsx
         _mm(Pvv, Y1[:nv], Y1w[nF:nF + nv])  # P_vv Za
         _mm(Y1[nv:2 * nv + nF].T, Y1w[:nF + nv], Qss)  # Hss (- the free rows' weights) + dt Zaᵀ P_vv Za
@@ -744,7 +789,21 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 X2[row + l, b] = v
                 qx[b] -= dt * yl * v
         Pi = Ps[i & 1]  # P_i (P_{i+1} read above: two buffers)
-        _mm(X1[:row + ns].T, X2[:row + ns], Pi)  # Apᵀ P Ap + dt (Hxx - Dxx - the rows in x alone) - dt Yxᵀ Yx
+        top = nx - nd  # Ap's dense rows and theirs of M just above the factor rows (Ap, M_v read above)
+        for t in range(nd):
+            r = dro[t]
+            for b in range(nx):
+                X1[top + t, b] = Ad[t, b]
+                X2[top + t, b] = Mf[r, b]
+        # Apᵀ P Ap + dt (Hxx - Dxx - the rows in x alone) - dt Yxᵀ Yx, Ap's sparse rows apart
+        _mm(X1[top:row + ns].T, X2[top:row + ns], Pi)
+        for k in range(nsp):  # + Ap_rᵀ M_r of Ap's sparse rows
+            r = spr[k]
+            for p in range(spn[k]):
+                b = spc[k, p]
+                v = spv[k, p]
+                for a in range(nx):
+                    Pi[b, a] += v * Mf[r, a]
         for k in range(nxo):  # + dt w J_xᵀ J_x of the rows in x alone
             n = xon[k]
             for p in range(n):

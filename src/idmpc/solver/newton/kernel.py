@@ -40,13 +40,14 @@ _RANK_RTOL = 1e-12  # a pivot below this times its row's scale (growth included)
 _PIVOT_TAU = 0.1  # threshold pivoting: a pivot is at least this fraction of its row's largest (equilibrated)
 _GEMM_MIN = 150  # products with fewer multiply-adds run as loops; larger ones by np.dot into workspace (BLAS)
 _SPARSE_ROW = 4  # a row of Ap with at most this many nonzeros enters P Ap and Apᵀ P Ap by loops, not BLAS
+_SPARSE_NX = 16  # ... from this state dimension on (below it the products are too small for the split to pay)
 
 #: :func:`sqp_step`'s (wadd, Mb, bcols) of a Hessian without per-stage weights and blocks
 NO_TERMS = (np.zeros((0, 0)), np.zeros((0, 0, 3, 3)), np.zeros((0, 3), dtype=np.int64))
 
 
 def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: int = 0) -> tuple:
-    """Allocate the workspace of :func:`sqp_step` once: a tuple of arrays (none needs initialising).
+    """Allocate the workspace of :func:`sqp_step` once (none of it needs initialising).
 
     ``nu``: the rows of Ju (default nx // 2 = nv); ``nb``: the 3 x 3 blocks of the Hessian in w (``Mb`` of
     :func:`sqp_step`). Per stage it keeps the null-space factors and the
@@ -60,58 +61,95 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: 
     nu = nv if nu is None else nu
     ns = nw - nr
     nF = nw + nu + 3 * nb  # at most: the factor rows of the condensed Hessian
-    e, i64 = np.empty, np.int64
-    return (
+    return _allocate([
         # per stage
-        e((N, nr), i64),  # basic: the pivot columns of C_w (w indices); C_B = C_w[:, basic]
-        e((N, ns), i64),  # nonb: the free w indices, s = w[nonb]
-        e((N, nr, nr)),  # Binv = C_B^{-1}
-        e((N, nr, ns)),  # ZB = -C_B^{-1} C_N: Z = [ZB; I] on the rows (basic; nonb)
-        e((N, nr, nx + 1)),  # KB = -C_B^{-1} [C_x, c] = [Kc, kc] on the basic rows (zero on the free ones)
-        e((N, ns, ns)),  # Lz: Cholesky factor of Zᵀ Z
-        e((N, ns, ns)),  # Lq: Cholesky factor of Q_ss
-        e((N, ns, nx + 1)),  # Yc = Lq^{-1} [Q_sx, q_s]
-        e((2, nx, nx)),  # P_i, P_{i+1} (the recursion's value function, in turns)
-        e((2, nx)),  # p_i, p_{i+1}
+        ("basic", (N, nr), True),  # the pivot columns of C_w (w indices); C_B = C_w[:, basic]
+        ("nonb", (N, ns), True),  # the free w indices, s = w[nonb]
+        ("Binv", (N, nr, nr), False),  # Binv = C_B^{-1}
+        ("ZB", (N, nr, ns), False),  # ZB = -C_B^{-1} C_N: Z = [ZB; I] on the rows (basic; nonb)
+        ("KB", (N, nr, nx + 1), False),  # KB = -C_B^{-1} [C_x, c] = [Kc, kc] on the basic rows (zero on the free ones)
+        ("Lz", (N, ns, ns), False),  # Cholesky factor of Zᵀ Z
+        ("Lq", (N, ns, ns), False),  # Cholesky factor of Q_ss
+        ("Yc", (N, ns, nx + 1), False),  # Yc = Lq^{-1} [Q_sx, q_s]
+        ("Ps", (2, nx, nx), False),  # P_i, P_{i+1} (the recursion's value function, in turns)
+        ("ps", (2, nx), False),  # p_i, p_{i+1}
         # one stage
-        e((nr, nw + nr)),  # Aw: elimination of [C_w, I]
-        e((nr, nx + 1)),  # Cr = -[C_x, c]
-        e((nr, nw)),  # Uc: the compacted [U_N, L^{-1}] of the backward pass
-        e(nw, i64),  # pos: position of w_j in basic (>= 0) or -1 - its position in nonb
-        e(max(nr, 1)),  # rscale: the rows' scales of the rank test
-        e(nw, i64),  # cnt: the columns' nonzero counts in C_w (the pivots' preference)
-        e(nw),  # cmax: the columns' largest entries in C_w (the pivots' scaling)
-        e((nu, nr)),  # Jb: Ju's basic w columns on the weighted rows
-        e((nu, nx + 1)),  # Gk = Jb KB
-        e((nu, ns)),  # Gz = Jb ZB
-        e((nx + nF + ns, nx)),  # X1 = [Ap; dt F_x; -dt Yc_x]
-        e((nx + nF + ns, nx)),  # X2 = [P Ap; Omega F_x; Yc_x]
-        e((2 * nv + nF, ns)),  # Y1 = [Za; F_s; dt Za]
-        e((nF + nv, ns)),  # Y1w = [Omega F_s; P_vv Za]
-        e((ns, nx)),  # Qsx
-        e((ns, ns)),  # Qss
-        e((nv, nv)),  # Pvv: the v-block of the next stage's P
-        e(nu, i64),  # ueff: the rows of Ju with a weight
-        e(nu, i64),  # ufac: those of them in the factor rows
-        e(nu * nu),  # Wue (flat): Wu on those rows
-        e(nx), e(nx), e(nx), e(nx), e(nx),  # sv, gcx, lk, lk2, qx
-        e(nx + nw),  # zv: (dx, dw) of a stage
-        e(ns), e(ns),  # gcs, S
-        e(nw), e(nw),  # ev, Ev
-        e(max(nr, 1)), e(max(nr, 1)),  # tv, mu
-        e(nu), e(nu),  # ru, uv
-        e(nF),  # fv
-        e(nu, i64),  # gix: the row of Gk, Gz of each factor row of G (-1: its Jw is zero, and so are they)
-        e(nw, i64),  # inblk: the w columns of the stage's nonzero blocks of Mb (their weights enter the blocks)
-        e((3, 3)),  # Lb: a block's Cholesky factor
-        e(nu),  # wst: the stage's weights of Ju's rows (Wu's diagonal + wadd; on the rows ueff)
-        e((nu, nx), i64), e((nu, nx)), e(nu, i64), e(nu),  # the rows of G in x alone: columns, values, counts, weights
-        e((nx, nx)),  # Mf = P Ap
-        e(nx * nx),  # Pd (flat): P's columns of Ap's dense rows
-        e((nx, nx)),  # Ad: Ap's dense rows
-        e(nx, i64),  # dro: their indices
-        e(nx, i64), e((nx, _SPARSE_ROW), i64), e((nx, _SPARSE_ROW)), e(nx, i64),  # Ap's sparse rows: row, cols, values, counts
-    )
+        ("Aw", (nr, nw + nr), False),  # elimination of [C_w, I]
+        ("Cr", (nr, nx + 1), False),  # Cr = -[C_x, c]
+        ("Uc", (nr, nw), False),  # the compacted [U_N, L^{-1}] of the backward pass
+        ("pos", (nw,), True),  # position of w_j in basic (>= 0) or -1 - its position in nonb
+        ("rscale", (max(nr, 1),), False),  # the rows' scales of the rank test
+        ("cnt", (nw,), True),  # the columns' nonzero counts in C_w (the pivots' preference)
+        ("cmax", (nw,), False),  # the columns' largest entries in C_w (the pivots' scaling)
+        ("Jb", (nu, nr), False),  # Ju's basic w columns on the weighted rows
+        ("Gk", (nu, nx + 1), False),  # Gk = Jb KB
+        ("Gz", (nu, ns), False),  # Gz = Jb ZB
+        ("X1", (nx + nF + ns, nx), False),  # X1 = [Ap; dt F_x; -dt Yc_x]
+        ("X2", (nx + nF + ns, nx), False),  # X2 = [P Ap; Omega F_x; Yc_x]
+        ("Y1", (2 * nv + nF, ns), False),  # Y1 = [Za; F_s; dt Za]
+        ("Y1w", (nF + nv, ns), False),  # Y1w = [Omega F_s; P_vv Za]
+        ("Qsx", (ns, nx), False),
+        ("Qss", (ns, ns), False),
+        ("Pvv", (nv, nv), False),  # the v-block of the next stage's P
+        ("ueff", (nu,), True),  # the rows of Ju with a weight
+        ("ufac", (nu,), True),  # those of them in the factor rows
+        ("Wue_flat", (nu * nu,), False),  # Wue (flat): Wu on those rows
+        ("sv", (nx,), False), ("gcx", (nx,), False), ("lk", (nx,), False), ("lk2", (nx,), False), ("qx", (nx,), False),
+        ("zv", (nx + nw,), False),  # (dx, dw) of a stage
+        ("gcs", (ns,), False), ("S", (ns,), False),
+        ("ev", (nw,), False), ("Ev", (nw,), False),
+        ("tv", (max(nr, 1),), False), ("mu", (max(nr, 1),), False),
+        ("ru", (nu,), False), ("uv", (nu,), False),
+        ("fv", (nF,), False),
+        ("gix", (nu,), True),  # the row of Gk, Gz of each factor row of G (-1: its Jw is zero, and so are they)
+        ("inblk", (nw,), True),  # the w columns of the stage's nonzero blocks of Mb (their weights enter the blocks)
+        ("Lb", (3, 3), False),  # a block's Cholesky factor
+        ("wst", (nu,), False),  # the stage's weights of Ju's rows (Wu's diagonal + wadd; on the rows ueff)
+        # the rows of G in x alone: columns, values, counts, weights
+        ("xoc", (nu, nx), True), ("xov", (nu, nx), False), ("xon", (nu,), True), ("xow", (nu,), False),
+        ("Mf", (nx, nx), False),  # Mf = P Ap
+        ("Pd_flat", (nx * nx,), False),  # Pd (flat): P's columns of Ap's dense rows
+        ("Ad", (nx, nx), False),  # Ap's dense rows
+        ("dro", (nx,), True),  # their indices
+        # Ap's sparse rows: row, columns, values, counts
+        ("spr", (nx,), True), ("spc", (nx, _SPARSE_ROW), True), ("spv", (nx, _SPARSE_ROW), False),
+        ("spn", (nx,), True),
+    ])
+
+
+def _allocate(specs) -> tuple:
+    """The workspace's arrays in two flat buffers (float, int64; each array at a multiple of 8 entries) and
+    their table (offset and up to 3 dimensions per array, in the order of ``specs``): a tuple of three
+    arrays, which numba unboxes at a call far faster than one of sixty (a microsecond less per call)."""
+    lay = np.ones((len(specs), 4), dtype=np.int64)
+    size = [0, 0]
+    for k, (_, shape, is_int) in enumerate(specs):
+        n = int(np.prod(shape))
+        lay[k, 0] = size[is_int]
+        lay[k, 1:1 + len(shape)] = shape
+        size[is_int] += -(-n // 8) * 8
+    return np.empty(size[0]), np.empty(size[1], dtype=np.int64), lay
+
+
+@njit(cache=True, inline="always")
+def _v1(buf, lay, k):  # pragma: no cover - compiled
+    """Array k of the workspace's table (1-d)."""
+    o = lay[k, 0]
+    return buf[o:o + lay[k, 1]]
+
+
+@njit(cache=True, inline="always")
+def _v2(buf, lay, k):  # pragma: no cover - compiled
+    """Array k of the workspace's table (2-d)."""
+    o = lay[k, 0]
+    return buf[o:o + lay[k, 1] * lay[k, 2]].reshape((lay[k, 1], lay[k, 2]))
+
+
+@njit(cache=True, inline="always")
+def _v3(buf, lay, k):  # pragma: no cover - compiled
+    """Array k of the workspace's table (3-d)."""
+    o = lay[k, 0]
+    return buf[o:o + lay[k, 1] * lay[k, 2] * lay[k, 3]].reshape((lay[k, 1], lay[k, 2], lay[k, 3]))
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
@@ -348,6 +386,59 @@ def _least_squares(i, e, Ev, mu, ZB, basic, nonb, Lz, Binv, zt, tv):  # pragma: 
 
 
 @njit(cache=True, fastmath=_FM, error_model="numpy")
+def _p_ap(P, X1, X2, nv, Mf, Pd_flat, Ad, dro, spr, spc, spv, spn):  # pragma: no cover - compiled
+    """Mf = P Ap (Ap = X1[:nx]) by BLAS on Ap's dense rows (the floating base's q rows, the basic a's v rows:
+    Ad, their indices dro) and by loops on its rows of at most _SPARSE_ROW nonzeros (a joint's q row
+    [e_j, dt e_j], a free a's v row e_j: spr, spc, spv, spn); M's v rows into X2[nv:nx] (for Q_sx).
+    Returns (the dense rows' count, the sparse rows' count); all rows dense: Mf = X2[:nx] = P Ap at once."""
+    nx = P.shape[0]
+    nd = 0
+    nsp = 0
+    for r in range(nx):
+        n = 0
+        for b in range(nx):
+            n += X1[r, b] != 0.0
+        if n > _SPARSE_ROW:
+            dro[nd] = r
+            for b in range(nx):
+                Ad[nd, b] = X1[r, b]
+            nd += 1
+        else:
+            n = 0
+            for b in range(nx):
+                v = X1[r, b]
+                if v != 0.0:
+                    spc[nsp, n] = b
+                    spv[nsp, n] = v
+                    n += 1
+            spr[nsp] = r
+            spn[nsp] = n
+            nsp += 1
+    if nsp == 0:
+        _mm(P, X1[:nx], X2[:nx])
+        for r in range(nx):
+            for b in range(nx):
+                Mf[r, b] = X2[r, b]
+        return nd, nsp
+    Pd = Pd_flat[:nx * nd].reshape((nx, nd))
+    for a in range(nx):
+        for t in range(nd):
+            Pd[a, t] = P[a, dro[t]]
+    _mm(Pd, Ad[:nd], Mf)
+    for k in range(nsp):
+        r = spr[k]
+        for p in range(spn[k]):
+            b = spc[k, p]
+            v = spv[k, p]
+            for a in range(nx):
+                Mf[a, b] += P[a, r] * v
+    for r in range(nv, nx):
+        for b in range(nx):
+            X2[r, b] = Mf[r, b]
+    return nd, nsp
+
+
+@njit(cache=True, fastmath=_FM, error_model="numpy")
 def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT, Aq, c, d0, d, dt, nv,
              dX, dW, lam, nu, E, ws, gr, gTr, wadd, Mb, bcols):  # pragma: no cover - compiled
     """The SQP step: fills the step (dX, dW), the QP multipliers (lam, nu) and the stationarity residual E
@@ -395,9 +486,68 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     * P is not symmetrised (the reference averages it with its transpose; here it stays symmetric to
       rounding, and nothing relies on its symmetry).
     """
-    (basic, nonb, Binv, ZB, KB, Lz, Lq, Yc, Ps, ps, Aw, Cr, Uc, pos, rscale, cnt, cmax, Jb, Gk, Gz, X1, X2,
-     Y1, Y1w, Qsx, Qss, Pvv, ueff, ufac, Wue_flat, sv, gcx, lk, lk2, qx, zv, gcs, S, ev, Ev, tv, mu, ru, uv,
-     fv, gix, inblk, Lb, wst, xoc, xov, xon, xow, Mf, Pd_flat, Ad, dro, spr, spc, spv, spn) = ws
+    fb, ib, lay = ws  # the arrays of the table of sqp_workspace, in its order
+    basic = _v2(ib, lay, 0)
+    nonb = _v2(ib, lay, 1)
+    Binv = _v3(fb, lay, 2)
+    ZB = _v3(fb, lay, 3)
+    KB = _v3(fb, lay, 4)
+    Lz = _v3(fb, lay, 5)
+    Lq = _v3(fb, lay, 6)
+    Yc = _v3(fb, lay, 7)
+    Ps = _v3(fb, lay, 8)
+    ps = _v2(fb, lay, 9)
+    Aw = _v2(fb, lay, 10)
+    Cr = _v2(fb, lay, 11)
+    Uc = _v2(fb, lay, 12)
+    pos = _v1(ib, lay, 13)
+    rscale = _v1(fb, lay, 14)
+    cnt = _v1(ib, lay, 15)
+    cmax = _v1(fb, lay, 16)
+    Jb = _v2(fb, lay, 17)
+    Gk = _v2(fb, lay, 18)
+    Gz = _v2(fb, lay, 19)
+    X1 = _v2(fb, lay, 20)
+    X2 = _v2(fb, lay, 21)
+    Y1 = _v2(fb, lay, 22)
+    Y1w = _v2(fb, lay, 23)
+    Qsx = _v2(fb, lay, 24)
+    Qss = _v2(fb, lay, 25)
+    Pvv = _v2(fb, lay, 26)
+    ueff = _v1(ib, lay, 27)
+    ufac = _v1(ib, lay, 28)
+    Wue_flat = _v1(fb, lay, 29)
+    sv = _v1(fb, lay, 30)
+    gcx = _v1(fb, lay, 31)
+    lk = _v1(fb, lay, 32)
+    lk2 = _v1(fb, lay, 33)
+    qx = _v1(fb, lay, 34)
+    zv = _v1(fb, lay, 35)
+    gcs = _v1(fb, lay, 36)
+    S = _v1(fb, lay, 37)
+    ev = _v1(fb, lay, 38)
+    Ev = _v1(fb, lay, 39)
+    tv = _v1(fb, lay, 40)
+    mu = _v1(fb, lay, 41)
+    ru = _v1(fb, lay, 42)
+    uv = _v1(fb, lay, 43)
+    fv = _v1(fb, lay, 44)
+    gix = _v1(ib, lay, 45)
+    inblk = _v1(ib, lay, 46)
+    Lb = _v2(fb, lay, 47)
+    wst = _v1(fb, lay, 48)
+    xoc = _v2(ib, lay, 49)
+    xov = _v2(fb, lay, 50)
+    xon = _v1(ib, lay, 51)
+    xow = _v1(fb, lay, 52)
+    Mf = _v2(fb, lay, 53)
+    Pd_flat = _v1(fb, lay, 54)
+    Ad = _v2(fb, lay, 55)
+    dro = _v1(ib, lay, 56)
+    spr = _v1(ib, lay, 57)
+    spc = _v2(ib, lay, 58)
+    spv = _v2(fb, lay, 59)
+    spn = _v1(ib, lay, 60)
     N, nr = c.shape
     nx = Aq.shape[2]
     nw = Ju.shape[2] - nx
@@ -713,46 +863,13 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
         for r in range(nx):
             sv[r] = qx[r]
         # ---- Riccati
-        # M = P Ap: BLAS on Ap's dense rows (the floating base's q rows, the basic a's v rows), loops on its
-        # sparse ones (a joint's q row [e_j, dt e_j], a free a's v row e_j); M's v rows into X2 for Qsx
+        # M = P Ap (M's rows into X2[:nx]; from _SPARSE_NX on by Ap's dense rows, :func:`_p_ap`)
         Pn = Ps[(i + 1) & 1]
-        nd = 0
-        nsp = 0
-        for r in range(nx):
-            n = 0
-            for b in range(nx):
-                n += X1[r, b] != 0.0
-            if n > _SPARSE_ROW:
-                dro[nd] = r
-                for b in range(nx):
-                    Ad[nd, b] = X1[r, b]
-                nd += 1
-            else:
-                n = 0
-                for b in range(nx):
-                    v = X1[r, b]
-                    if v != 0.0:
-                        spc[nsp, n] = b
-                        spv[nsp, n] = v
-                        n += 1
-                spr[nsp] = r
-                spn[nsp] = n
-                nsp += 1
-        Pd = Pd_flat[:nx * nd].reshape((nx, nd))
-        for a in range(nx):
-            for t in range(nd):
-                Pd[a, t] = Pn[a, dro[t]]
-        _mm(Pd, Ad[:nd], Mf)
-        for k in range(nsp):
-            r = spr[k]
-            for p in range(spn[k]):
-                b = spc[k, p]
-                v = spv[k, p]
-                for a in range(nx):
-                    Mf[a, b] += Pn[a, r] * v
-        for r in range(nv, nx):
-            for b in range(nx):
-                X2[r, b] = Mf[r, b]
+        if nx < _SPARSE_NX:
+            _mm(Pn, X1[:nx], X2[:nx])
+            nd, nsp = nx, 0
+        else:
+            nd, nsp = _p_ap(Pn, X1, X2, nv, Mf, Pd_flat, Ad, dro, spr, spc, spv, spn)
         _mm(Y1[:nv + nF].T, X2[nv:nx + nF], Qsx)  # Zaᵀ (P Ap)_v + Hsx
         _mm(Pvv, Y1[:nv], Y1w[nF:nF + nv])  # P_vv Za
         _mm(Y1[nv:2 * nv + nF].T, Y1w[:nF + nv], Qss)  # Hss (- the free rows' weights) + dt Zaᵀ P_vv Za
@@ -790,11 +907,12 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
                 qx[b] -= dt * yl * v
         Pi = Ps[i & 1]  # P_i (P_{i+1} read above: two buffers)
         top = nx - nd  # Ap's dense rows and theirs of M just above the factor rows (Ap, M_v read above)
-        for t in range(nd):
-            r = dro[t]
-            for b in range(nx):
-                X1[top + t, b] = Ad[t, b]
-                X2[top + t, b] = Mf[r, b]
+        if nsp > 0:
+            for t in range(nd):
+                r = dro[t]
+                for b in range(nx):
+                    X1[top + t, b] = Ad[t, b]
+                    X2[top + t, b] = Mf[r, b]
         # Apᵀ P Ap + dt (Hxx - Dxx - the rows in x alone) - dt Yxᵀ Yx, Ap's sparse rows apart
         _mm(X1[top:row + ns].T, X2[top:row + ns], Pi)
         for k in range(nsp):  # + Ap_rᵀ M_r of Ap's sparse rows

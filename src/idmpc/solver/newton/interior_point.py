@@ -371,15 +371,15 @@ def _boundary(x: np.ndarray, dx: np.ndarray, tau: float) -> float:
 
 
 def _factor_plan(ineq: StageInequalities, nv: int):
-    """How the rows' Gᵀ Sigma G enters as factor rows R (Rᵀ R = Gᵀ Sigma G), fewer than the rows where the
-    structure allows, exactly:
+    """How the rows' Gᵀ Sigma G enters the kernel's Hessian, exactly and with fewer terms than rows where the
+    structure allows:
 
     * the upper and lower rows of one entry of a box limit (torque, joint position and velocity) have
       opposite G: one factor row sqrt(Sigma_upper + Sigma_lower) G_upper (``pa``, ``pb``; pb = -1: a row
-      on its own);
+      on its own), or for a torque limit that sum added to its row's weight (:func:`_split_plan`);
     * a point contact's friction-pyramid rows (1 + facets of them) depend on its 3 force components only:
-      3 factor rows, the transposed Cholesky factor of their 3 x 3 Gᵀ Sigma G (``grows`` (groups, rows),
-      ``gcols`` (groups, 3): the z columns);
+      their 3 x 3 Gᵀ Sigma G, a block of the kernel's ``Mb`` (``grows`` (groups, rows), ``gcols``
+      (groups, 3): the z columns);
     * any other row is its own factor row.
 
     Returns (pa, pb, pd, grows, gcols); ``pd``: for a torque limit's pair the row of Ju its G selects

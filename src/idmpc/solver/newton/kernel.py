@@ -472,11 +472,14 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
       skip. The step does not depend on the basis; the multipliers nu and the stationarity residual
       E are those of the least-squares formula (:func:`_least_squares`, through Zᵀ Z), as the
       reference's (C_w⁺ from the QR).
-    * Condensed Hessian by its factor rows F (the weighted basic rows of [Kc, Z] and the weighted
-      rows of G = Ju T; rows of zero weight, in Wu or a diagonal Dww, are skipped), stacked under the
-      dynamics so that Qxx = dt Hxx + Apᵀ P Ap - dt Qsxᵀ Qss^{-1} Qsx (the Riccati update itself,
-      with Yc = Lq^{-1} Qsx), Qsx = Hsx + (B̃Z)ᵀ P Ap and Qss = Hss + dt (B̃Z)ᵀ P B̃Z are one BLAS
-      product each (besides M = P Ap and P_vv B̃Z).
+    * Condensed Hessian by its factor rows F (the weighted basic rows of [Kc, Z], the blocks' rows
+      L_bᵀ T_b and the weighted rows of G = Ju T; rows of zero weight, in Wu or a diagonal Dww, are
+      skipped), stacked under the dynamics so that Qxx = dt Hxx + Apᵀ P Ap - dt Qsxᵀ Qss^{-1} Qsx (the
+      Riccati update itself, with Yc = Lq^{-1} Qsx), Qsx = Hsx + (B̃Z)ᵀ P Ap and Qss = Hss + dt (B̃Z)ᵀ P B̃Z
+      are one BLAS product each (besides M = P Ap and P_vv B̃Z). With a diagonal Wu a row of G in x alone
+      (a task term's: its Jw is zero) adds dt w J_xᵀ J_x to P on its nonzero columns instead, and from
+      nx = _SPARSE_NX on the rows of Ap with at most _SPARSE_ROW nonzeros enter P Ap and Apᵀ P Ap by
+      loops, the others by BLAS (:func:`_p_ap`).
     * One backward sweep: stage i's null space, its KKT-residual costate and its Riccati step; the
       rollout then needs neither Ap nor K: s = K dx + k = -Lq^{-T} Yc (dx, 1),
       dw = Kc dx + kc + Z s, dx_{i+1} = A dx + d + dt B̃ dw.

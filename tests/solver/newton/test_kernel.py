@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from idmpc.solver.newton import KKTBlocks, condense, kkt_residual, riccati_step
-from idmpc.solver.newton.kernel import sqp_step, sqp_workspace
+from idmpc.solver.newton.kernel import NO_TERMS, sqp_step, sqp_workspace
 
 RTOL = 1e-9
 
@@ -21,8 +21,9 @@ def _spd(rng, n, scale=1.0, floor=0.1):
     return scale * (0.2 * A @ A.T / n + floor * np.eye(n))
 
 
-def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
-    """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v)."""
+def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0, joints=0):
+    """Random KKTBlocks: stage weights by their factors, the dynamics' v rows [0, I] (a moves v); ``joints``:
+    the last q rows those of joints on a vector space, [e_j, dtau e_j] (sparse rows of A)."""
     nx, nw = 2 * nv, nv + nf
     nz = nx + nw
     Dq, Dv = np.stack([_spd(rng, nv) for _ in range(N)]), _spd(rng, nv)  # Dxx_i = blkdiag(Dq_i, Dv)
@@ -42,6 +43,9 @@ def _blocks(rng, N, nv, nf, nr, dtau=0.01, diag=True, zero_wu=0, zero_dw=0):
     Ax[:, :nv, :nv] = np.eye(nv) + 0.01 * rng.standard_normal((N, nv, nv))
     Ax[:, :nv, nv:] = dtau * np.eye(nv) + 0.001 * rng.standard_normal((N, nv, nv))
     Ax[:, nv:, nv:] = np.eye(nv)
+    for j in range(nv - joints, nv):
+        Ax[:, j, :] = 0.0
+        Ax[:, j, j], Ax[:, j, nv + j] = 1.0, dtau
     Cw = rng.standard_normal((N, nr, nw))
     g, HT, gT = rng.standard_normal((N, nz)), _spd(rng, nx), rng.standard_normal(nx)
     Cx = rng.standard_normal((N, nr, nx))
@@ -72,7 +76,7 @@ def _fast(b, ws=None):
            "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
     out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag_w, b.Wu, wu, diag_u, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
                          b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws,
-                         b.g, b.gT)
+                         b.g, b.gT, *NO_TERMS)
     return out, (diag_w, diag_u)
 
 
@@ -94,6 +98,7 @@ CASES = {  # N, nv, nf, nr, options
     "forces without own weight": (4, 9, 6, 12, {"zero_dw": 6}),
     "odd number of constraints": (4, 9, 6, 11, {"zero_wu": 6}),
     "ANYmal's shapes": (3, 18, 12, 18, {"zero_wu": 6}),
+    "ANYmal's shapes, its joints' dynamics": (3, 18, 12, 18, {"zero_wu": 6, "joints": 12}),
     "no constraint": (5, 4, 0, 0, {}),
     "no constraint, non-diagonal weights": (4, 4, 2, 0, {"diag": False}),
 }
@@ -153,3 +158,45 @@ def test_weighted_constraint_rows_of_ju_are_left_out_exactly(diag):
     assert np.all(np.diag(b.Wu)[:n_p] > 0)
     out, _ = _fast(b)
     _assert_equal(out, _reference(b))
+
+
+@pytest.mark.parametrize("diag", [True, False])
+def test_per_stage_weights_and_blocks_equal_their_factor_rows(diag):
+    """The per-stage additions to Ju's rows' weights (wadd) and the 3 x 3 blocks in w (Mb, zero at one stage,
+    singular at another) against the reference with the same Hessian by more factor rows of unit weight:
+    sqrt(wadd_d) Ju_d and the blocks' square roots. Two rows of Ju in x alone (a task term's; with a
+    diagonal Wu added to P directly), one of them with a weight added."""
+    rng = np.random.default_rng(5)
+    N, nv, nf, nr = 4, 9, 6, 12
+    b = _blocks(rng, N, nv, nf, nr, diag=diag)
+    nx, nw, nu = 2 * nv, nv + nf, nv
+    b.Ju[:, [0, 2], nx:] = 0.0
+    b.Ju[:, 0, [1, 4, 5, 11]] = 0.0  # sparse in x
+    rows = np.array([2, 5, 7])
+    wadd = np.zeros((N, nu))
+    wadd[:, rows] = rng.uniform(0.5, 3.0, (N, len(rows)))
+    bcols = np.array([[nv, nv + 1, nv + 2], [nv + 3, nv + 4, nv + 5], [1, 4, 6]], dtype=np.int64)
+    Mb = np.empty((N, len(bcols), 3, 3))
+    for i in range(N):
+        for q in range(len(bcols)):
+            A = rng.standard_normal((5, 3))
+            Mb[i, q] = A.T @ A
+    Mb[2, 1] = 0.0  # an inactive block
+    Mb[1, 0] = np.outer([1.0, 2.0, 0.5], [1.0, 2.0, 0.5])  # a singular one
+    nb = 3 * len(bcols)
+    Ju = np.concatenate([b.Ju, np.zeros((N, nb, nx + nw)), np.sqrt(wadd[:, rows, None]) * b.Ju[:, rows]], axis=1)
+    for i in range(N):
+        for q, cols in enumerate(bcols):
+            w, V = np.linalg.eigh(Mb[i, q])
+            Ju[i, nu + 3 * q:nu + 3 * q + 3][:, nx + cols] = (V * np.sqrt(np.maximum(w, 0.0))).T
+    Wu = np.eye(Ju.shape[1])
+    Wu[:nu, :nu] = b.Wu
+    ref = _reference(replace(b, Ju=Ju, Wu=Wu))
+    ws = sqp_workspace(N, nx, nw, nr, nu, len(bcols))
+    dww, wu = np.ascontiguousarray(np.diag(b.Dww)), np.ascontiguousarray(np.diag(b.Wu))
+    out = {"dX": np.empty((N + 1, nx)), "dW": np.empty((N, nw)), "lam": np.empty((N + 1, nx)),
+           "nu": np.zeros((N, nr)), "E": np.empty((N, nw))}
+    out["sq"] = sqp_step(b.Dq, b.Dv, b.Dww, dww, diag, b.Wu, wu, diag, b.u_con, b.Ju, b.Jc, b.g, b.HT, b.gT, b.Aq, b.c,
+                         b.d0, b.d, float(b.dtau), nv, out["dX"], out["dW"], out["lam"], out["nu"], out["E"], ws,
+                         b.g, b.gT, wadd, Mb, bcols)
+    _assert_equal(out, ref)

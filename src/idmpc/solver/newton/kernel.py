@@ -120,7 +120,7 @@ def sqp_workspace(N: int, nx: int, nw: int, nr: int, nu: int | None = None, nb: 
 def _allocate(specs) -> tuple:
     """The workspace's arrays in two flat buffers (float, int64; each array at a multiple of 8 entries) and
     their table (offset and up to 3 dimensions per array, in the order of ``specs``): a tuple of three
-    arrays, which numba unboxes at a call far faster than one of sixty (a microsecond less per call)."""
+    arrays, which numba unboxes at a call far faster than a tuple of sixty."""
     lay = np.ones((len(specs), 4), dtype=np.int64)
     size = [0, 0]
     for k, (_, shape, is_int) in enumerate(specs):

@@ -82,7 +82,8 @@ def foot_references(t, idx, mask, run_lo, run_hi, starts, ends, P, step_height, 
     stance; in swing (from the previous stance's foothold p_lo to the next one's p_td, over the swing
     [t_lo, t_td), s = (t - t_lo) / (t_td - t_lo) clipped to [0, 1])
     p_lo + (p_td - p_lo)(3 s² - 2 s³) + (0, 0, h 16 s² (1 - s)²). P (phases, n_feet, 3): the footholds
-    with an inactive foot's the next stance's (:meth:`~idmpc.problem.contact_sequence.ContactSequence.filled_footholds`)."""
+    with an inactive foot's the next stance's
+    (:meth:`~idmpc.problem.contact_sequence.ContactSequence.filled_footholds`)."""
     last = P.shape[0] - 1
     for i in range(t.shape[0]):
         k = idx[i]

@@ -452,8 +452,7 @@ def sqp_step(Dq, Dv, Dww, dww, diag_w, Wu, wu, diag_u, u_con, Ju, Jc, g, HT, gT,
     cone's Gᵀ Sigma G on its contact's force; nb = 0: none). With a diagonal Dww a nonzero block and
     Dww's diagonal on its columns enter as 3 factor rows, L_bᵀ T_b (L_b L_bᵀ = Mb_ib + diag(dww_b), T_b the
     block's rows of T), in place of the columns' own weights (a zero block: the columns as without it).
-    The
-    dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
+    The dynamics' Jacobian in x_i by its q rows ``Aq`` (N, nv, nx) (its v rows are [0, I]). The stage
     constraints C_x x + C_w w + c = 0 (c (N, nr)) have as rows [C_x, C_w] Ju's rows ``u_con`` (the
     passive torques S̄ᵀ u) and then those of ``Jc`` (N, nr - len(u_con), nx + nw) (the contacts' Psi, then
     the general constraints C): Ju's rows u_con of G = Ju T vanish, so that with a diagonal Wu they add

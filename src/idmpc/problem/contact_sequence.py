@@ -215,8 +215,7 @@ class ContactSequence:
         a = np.asarray(p, dtype=float)
         if a.shape != (3,) or not np.isfinite(a).all():
             raise ValueError(f"the foothold of {name!r} must be a finite 3-vector, got {p!r}")
-        self.footholds[run, c] = a
-        self._filled_cache = None
+        self.write_footholds(run, c, a)
 
     def write_footholds(self, phases, contacts, P) -> None:
         """Set the footholds of the (phase, contact) entries ``phases``, ``contacts`` (index arrays, or a run of

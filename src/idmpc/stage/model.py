@@ -148,8 +148,8 @@ class ContactLinearization:
         self._q, self._v, self._a = ((share._q, share._v, share._a) if share is not None else
                                      (RowBuffer(N, m.nq), RowBuffer(N, robot.nv), RowBuffer(N, robot.nv)))
         # the joints' local velocities and accelerations with gravity, as RNEA leaves them (the values)
-        self.vaddr = np.array([sixvector_base(datas[i % B].v, nJ, "data.v") for i in range(N)], dtype=np.int64)
-        self.aaddr = np.array([sixvector_base(datas[i % B].a_gf, nJ, "data.a_gf") for i in range(N)], dtype=np.int64)
+        self.vaddr = np.array([sixvector_base(d.v, nJ, "data.v") for d in self._stage_datas], dtype=np.int64)
+        self.aaddr = np.array([sixvector_base(d.a_gf, nJ, "data.a_gf") for d in self._stage_datas], dtype=np.int64)
         self.grav = np.ascontiguousarray(m.gravity.linear, dtype=float)
 
     def _placements(self, Q, F) -> list:

@@ -39,15 +39,14 @@ def _grad_diag(x, i, c0, n, w, k, offs, g, gc0):  # pragma: no cover - compiled
 
 @njit(cache=True, inline="always")
 def _grad_full(x, i, c0, n, W, w, k, diag, offs, g, gc0):  # pragma: no cover - compiled
-    """:func:`_grad_diag` for any W[k] (``diag``: use its diagonal w[k])."""
+    """:func:`_grad_diag` for any W[k] (``diag``: W[k] is diagonal, :func:`_grad_diag` itself)."""
+    if diag:
+        return _grad_diag(x, i, c0, n, w, k, offs, g, gc0)
     val = 0.0
     for r in range(n):
-        if diag:
-            gk = w[k, r] * x[i, c0 + r]
-        else:
-            gk = 0.0
-            for l in range(n):
-                gk += W[k, r, l] * x[i, c0 + l]
+        gk = 0.0
+        for l in range(n):
+            gk += W[k, r, l] * x[i, c0 + l]
         c = offs[i, k, r]
         val += x[i, c0 + r] * (0.5 * gk - c)
         g[i, gc0 + r] += gk - c
@@ -66,15 +65,14 @@ def _change_diag(x0, x1, i, c0, n, w, k, offs):  # pragma: no cover - compiled
 
 @njit(cache=True, inline="always")
 def _change_full(x0, x1, i, c0, n, W, w, k, diag, offs):  # pragma: no cover - compiled
-    """:func:`_change_diag` for any W[k] (``diag``: use its diagonal w[k])."""
+    """:func:`_change_diag` for any W[k] (``diag``: W[k] is diagonal, :func:`_change_diag` itself)."""
+    if diag:
+        return _change_diag(x0, x1, i, c0, n, w, k, offs)
     out = 0.0
     for r in range(n):
-        if diag:
-            gm = w[k, r] * (0.5 * (x0[i, c0 + r] + x1[i, c0 + r]))
-        else:
-            gm = 0.0
-            for l in range(n):
-                gm += W[k, r, l] * (0.5 * (x0[i, c0 + l] + x1[i, c0 + l]))
+        gm = 0.0
+        for l in range(n):
+            gm += W[k, r, l] * (0.5 * (x0[i, c0 + l] + x1[i, c0 + l]))
         out += (x1[i, c0 + r] - x0[i, c0 + r]) * (gm - offs[i, k, r])
     return out
 

@@ -163,7 +163,7 @@ from .assembly import (
     update_penalties,
 )
 from .interior_point import BarrierState, InteriorPoint
-from .kernel import sqp_step, sqp_workspace
+from .kernel import NO_TERMS, sqp_step, sqp_workspace
 from .kkt import KKTBlocks, RiccatiStep
 
 __all__ = ["IterationRecord", "NewtonRiccati", "NewtonSettings", "NewtonUpdateInfo"]
@@ -963,12 +963,10 @@ class NewtonRiccati:
             bs = self._bs if bs is None else bs
             (Ju, Wu, *terms, g, gr, HT, gT, gTr), (ineq2, comp2) = self._ipm.augment(b, b.ineq, bs)
         wkey = (N, nr, Ju.shape[1], 0 if terms is None else terms[1].shape[1])
-        if self._ws_key != wkey:  # the workspace, and the kernel's empty terms (kept with it)
-            from .kernel import NO_TERMS
-            self._ws = (sqp_workspace(N, nx, nw, nr, *wkey[2:]), NO_TERMS)
+        if self._ws_key != wkey:
+            self._ws = sqp_workspace(N, nx, nw, nr, *wkey[2:])
             self._ws_key = wkey
-        ws, none = self._ws
-        wadd, Mb, bcols = none if terms is None else terms
+        wadd, Mb, bcols = NO_TERMS if terms is None else terms
         dX = np.empty((N + 1, nx))
         dW = np.empty((N, nw))
         lam = np.empty((N + 1, nx))
@@ -982,7 +980,7 @@ class NewtonRiccati:
             self._diag_key = key
         dww, diag_w, wu, diag_u = self._diag
         sq = sqp_step(b.Dq, b.Dv, Dww, dww, diag_w, Wu, wu, diag_u, b.u_con, Ju, b.Jc, g, HT, gT, b.Aq, b.c,
-                      b.d0, b.d, float(b.dtau), nv, dX, dW, lam, nu, E, ws, gr, gTr, wadd, Mb, bcols)
+                      b.d0, b.d, float(b.dtau), nv, dX, dW, lam, nu, E, self._ws, gr, gTr, wadd, Mb, bcols)
         dyn2, c2p, c2f = constraint_norms(b.d0, b.d, b.c, self.np_)
         comps = {"total": math.sqrt(sq + dyn2 + c2p + c2f), "stationarity": math.sqrt(sq),
                  "dynamics": math.sqrt(dyn2), "passive_torque": math.sqrt(c2p)}
